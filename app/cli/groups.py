@@ -1,0 +1,31 @@
+"""The `dasip` command tree. Command modules attach their commands to these groups."""
+
+from __future__ import annotations
+
+import typer
+
+root = typer.Typer(
+    name="dasip",
+    help="DASIP studio: label robot frames, train difficulty classifiers, run adaptive SIP rollouts.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+demo = typer.Typer(help="Scripted-expert demonstrations.", no_args_is_help=True)
+user = typer.Typer(help="Accounts.", no_args_is_help=True)
+token = typer.Typer(help="Personal API tokens.", no_args_is_help=True)
+export = typer.Typer(help="Export labels, models and datasets.", no_args_is_help=True)
+train = typer.Typer(help="Train difficulty classifiers (enqueued as jobs unless --inline).", no_args_is_help=True)
+policy = typer.Typer(help="Stochastic interpolant policies: train and evaluate.", no_args_is_help=True)
+
+root.add_typer(demo, name="demo")
+root.add_typer(user, name="user")
+root.add_typer(token, name="token")
+root.add_typer(export, name="export")
+root.add_typer(train, name="train")
+root.add_typer(policy, name="policy")
+
+
+class CliError(Exception):
+    """A problem the user can fix: printed as one line, exit status 2, no traceback."""

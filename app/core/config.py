@@ -1,0 +1,79 @@
+"""Settings from the environment, with defaults that work on an empty machine."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+
+def _env(name: str, default: str | None = None) -> str | None:
+    value = os.environ.get(name)
+    return value if value not in (None, "") else default
+
+
+@dataclass(frozen=True)
+class Settings:
+    data_dir: Path
+    database_url: str
+    queue_url: str
+    admin_password: str | None
+    host: str
+    port: int
+    vlm_path: str | None
+    demo: bool
+    session_days: int = 14
+    login_failures_allowed: int = 10
+    login_window_s: int = 15 * 60
+    extra: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def frames_dir(self) -> Path:
+        return self.data_dir / "frames"
+
+    @property
+    def artifacts_dir(self) -> Path:
+        return self.data_dir / "artifacts"
+
+    @property
+    def datasets_dir(self) -> Path:
+        return self.data_dir / "datasets"
+
+    @property
+    def jobs_dir(self) -> Path:
+        return self.data_dir / "jobs"
+
+    @property
+    def uploads_dir(self) -> Path:
+        return self.data_dir / "uploads"
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.database_url.startswith("sqlite")
+
+    @classmethod
+    def from_env(cls) -> Settings:
+        data_dir = Path(_env("DASIP_DATA_DIR", "./dasip-data")).expanduser().resolve()
+        database_url = _env("DASIP_DATABASE_URL", f"sqlite:///{data_dir / 'dasip.db'}")
+        queue_url = _env("DASIP_QUEUE_URL", f"sqlite:///{data_dir / 'queue.db'}")
+        return cls(
+            data_dir=data_dir,
+            database_url=database_url,
+            queue_url=queue_url,
+            admin_password=_env("DASIP_ADMIN_PASSWORD"),
+            host=_env("DASIP_HOST", "127.0.0.1"),
+            port=int(_env("DASIP_PORT", "8000")),
+            vlm_path=_env("DASIP_VLM_PATH"),
+            demo=_env("DASIP_DEMO", "1") not in ("0", "false", "no"),
+        )
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    return Settings.from_env()
+
+
+def reset_settings_cache() -> None:
+    """Tests change the environment between apps; forget the cached settings."""
+    get_settings.cache_clear()

@@ -1,0 +1,123 @@
+"""The inference triple: how much compute one policy call spends.
+
+A triple is (steps, solver, ode|sde) plus the last-step option, written as a string
+``steps:solver:mode[:last]``, e.g. ``100:heun:sde:tweedie`` or ``1:euler:ode``.
+Classifier artifacts carry a mapping label -> triple string; this module parses it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Literal
+
+Solver = Literal["euler", "heun", "rk4"]
+Mode = Literal["ode", "sde"]
+LastStep = Literal["none", "euler", "tweedie"]
+
+SOLVERS: tuple[str, ...] = ("euler", "heun", "rk4")
+MODES: tuple[str, ...] = ("ode", "sde")
+LAST_STEPS: tuple[str, ...] = ("none", "euler", "tweedie")
+
+# Network evaluations per integration step. Heun's corrector evaluates at the predicted
+# point, so nothing is reused between steps; Euler-Maruyama and SDE-Heun count the same.
+_EVALS_PER_STEP = {"euler": 1, "heun": 2, "rk4": 4}
+
+
+class TripleError(ValueError):
+    """A triple string or mapping that cannot be parsed."""
+
+
+@dataclass(frozen=True, order=True)
+class Triple:
+    steps: int
+    solver: Solver = "euler"
+    mode: Mode = "ode"
+    last: LastStep = "none"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.steps, int) or isinstance(self.steps, bool) or self.steps < 1:
+            raise TripleError(f"steps must be an integer >= 1, got {self.steps!r}")
+        if self.solver not in SOLVERS:
+            raise TripleError(f"unknown solver {self.solver!r} (choose from {', '.join(SOLVERS)})")
+        if self.mode not in MODES:
+            raise TripleError(f"unknown mode {self.mode!r} (choose from {', '.join(MODES)})")
+        if self.last not in LAST_STEPS:
+            raise TripleError(f"unknown last step {self.last!r} (choose from {', '.join(LAST_STEPS)})")
+
+    @classmethod
+    def parse(cls, text: str | Triple) -> Triple:
+        if isinstance(text, Triple):
+            return text
+        if not isinstance(text, str):
+            raise TripleError(f"a triple is a string like '10:heun:ode', got {text!r}")
+        parts = [p.strip().lower() for p in text.strip().split(":")]
+        if not 3 <= len(parts) <= 4:
+            raise TripleError(f"bad triple {text!r}: expected steps:solver:ode|sde[:none|euler|tweedie]")
+        try:
+            steps = int(parts[0])
+        except ValueError:
+            raise TripleError(f"bad triple {text!r}: steps {parts[0]!r} is not an integer") from None
+        last = parts[3] if len(parts) == 4 else "none"
+        return cls(steps=steps, solver=parts[1], mode=parts[2], last=last)  # type: ignore[arg-type]
+
+    @property
+    def nfe(self) -> int:
+        """Network evaluations one sample with this triple costs."""
+        return self.steps * _EVALS_PER_STEP[self.solver] + (0 if self.last == "none" else 1)
+
+    def __str__(self) -> str:
+        return f"{self.steps}:{self.solver}:{self.mode}:{self.last}"
+
+
+MIN_TRIPLE = Triple(1, "euler", "ode", "none")
+
+# The paper's table "State difficulty categories and their computational requirements".
+# The last-step choices (not in that table) follow the paper's Push-T ablation: Tweedie after Heun SDE.
+PAPER_MAPPING: dict[str, str] = {
+    "I": "1:euler:ode:none",
+    "N": "5:euler:ode:none",
+    "G": "10:euler:ode:none",
+    "S": "50:euler:sde:euler",
+    "C": "100:heun:sde:tweedie",
+    "E": "1:euler:ode:none",
+}
+
+# The paper's three-level variant (Section 3.3): Easy 5 Euler ODE, Medium 10 Heun ODE, Hard 20 RK4 SDE.
+# The six labels fold onto the three levels. (An RK4 SDE step advances the drift with RK4 and adds the
+# Brownian increment once per step.)
+PAPER_THREE_LEVEL_MAPPING: dict[str, str] = {
+    "I": "5:euler:ode:none",
+    "E": "5:euler:ode:none",
+    "N": "10:heun:ode:none",
+    "G": "10:heun:ode:none",
+    "S": "20:rk4:sde:tweedie",
+    "C": "20:rk4:sde:tweedie",
+}
+
+MAPPING_PRESETS: dict[str, dict[str, str]] = {
+    "paper": PAPER_MAPPING,
+    "paper-3level": PAPER_THREE_LEVEL_MAPPING,
+}
+
+
+def parse_mapping(mapping: Mapping[str, str]) -> dict[str, Triple]:
+    """Parse a label -> triple-string mapping (plain data from an artifact manifest)."""
+    if not isinstance(mapping, Mapping) or not mapping:
+        raise TripleError("a mapping is a non-empty object of label -> 'steps:solver:mode[:last]'")
+    out: dict[str, Triple] = {}
+    for label, text in mapping.items():
+        try:
+            out[str(label)] = Triple.parse(text)
+        except TripleError as exc:
+            raise TripleError(f"mapping entry {label!r}: {exc}") from None
+    return out
+
+
+def format_mapping(mapping: Mapping[str, Triple | str]) -> dict[str, str]:
+    return {label: str(Triple.parse(t)) for label, t in mapping.items()}
+
+
+def most_expensive(mapping: Mapping[str, Triple]) -> Triple:
+    """The triple of a mapping with the highest NFE (ties: the later in sort order)."""
+    return max(mapping.values(), key=lambda t: (t.nfe, t))
