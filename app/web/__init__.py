@@ -1,0 +1,1 @@
+"""HTML pages (Jinja2 templates in /templates, assets in /static)."""
