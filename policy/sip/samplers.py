@@ -1,0 +1,237 @@
+"""ODE and SDE samplers for a network that predicts velocity, score or noise (data at t = 0, noise at t = 1).
+
+    result = sample(model, x_init, "10:heun:sde:tweedie", "linear", "velocity", generator=g, cond=obs)
+    result.x    # samples, shape of x_init
+    result.nfe  # network calls actually made (== Triple.nfe)
+
+`model(x, t, cond)` returns the network's prediction of `target`; t is a float tensor of shape (B,) in x's
+dtype (never cast to an integer). Integration runs on a uniform grid from t_start (near 1) down to t_stop:
+- ODE: dx/dt = v(x, t) with Euler, Heun (2 calls a step) or classic RK4 (4 calls a step).
+- SDE: the paper's reverse-time SDE dX = [v - w/2 s] dt + sqrt(w) dW-bar, t: 1 -> 0, written as
+  v + k e with the noise estimate e (policy/sip/diffusion.py). Euler-Maruyama; Heun in SiT's form (add the
+  step's Brownian increment first, then a predictor/corrector on the drift); RK4 (the drift by RK4, the
+  Brownian increment added once per step, before the drift, as in Heun).
+- Last step (one more call): none (stop at t_stop), euler (one ODE Euler step from t_stop to 0), tweedie
+  (the data estimate E[x* | X_{t_stop}] = (x - sigma e) / alpha).
+Every drift evaluation is ONE network call: v, e and the data estimate are affine in the network output
+with coefficients that depend on t only (policy/sip/targets.py); they are computed once per call of
+`sample` for the whole grid, so a step costs the network call plus a few tensor operations.
+
+Grid ends (see `grid_ends`), with SAMPLE_EPS = 1e-3:
+- t_start = 1 - SAMPLE_EPS for Linear / GVP when the drift divides by alpha (alpha_1 = 0): a score or noise
+  target, or an SDE with sbdm diffusion; otherwise t_start = 1 (VP: alpha_1 ~ 0.0066, nothing is singular).
+- t_stop = 0 only for Linear / GVP with a velocity target and, in SDE mode, a diffusion whose drift stays
+  finite at t = 0 (sigma, sbdm); otherwise SAMPLE_EPS (VP always: D and d_sigma are infinite at t = 0; score /
+  noise targets are not trained below 1e-3; constant w has k = w / (2 sigma)).
+- With a last step, t_stop = last_step_size (default 0.04, SiT's default) and the last step reaches t = 0.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from policy.sip.diffusion import Diffusion
+from policy.sip.errors import SIPError
+from policy.sip.interpolants import Interpolant, get_interpolant
+from policy.sip.targets import check_target, conversion
+from policy.triple import Triple, TripleError
+
+Tensor = torch.Tensor
+Model = Callable[[Tensor, Tensor, Any], Tensor]
+
+SAMPLE_EPS = 1e-3
+LAST_STEP_SIZE = 0.04
+
+
+@dataclass
+class SampleResult:
+    x: Tensor
+    nfe: int
+
+
+@dataclass(frozen=True)
+class GridEnds:
+    start: float  # t of x_init
+    stop: float  # t where the integration steps end
+    final: float  # t of the returned samples (0 after a last step, else stop)
+
+
+def grid_ends(
+    interpolant: str | Interpolant,
+    target: str,
+    mode: str,
+    last: str = "none",
+    diffusion: str | Diffusion | None = None,
+    last_step_size: float = LAST_STEP_SIZE,
+) -> GridEnds:
+    """Where the time grid starts and stops for (interpolant, target, mode, last step, diffusion)."""
+    interp = get_interpolant(interpolant)
+    target = check_target(target)
+    if mode not in ("ode", "sde"):
+        raise SIPError(f"unknown mode {mode!r} (choose from ode, sde)")
+    if last not in ("none", "euler", "tweedie"):
+        raise SIPError(f"unknown last step {last!r} (choose from none, euler, tweedie)")
+    diff = Diffusion.parse(diffusion)
+    sde = mode == "sde"
+
+    start = 1.0
+    if interp.alpha_at_noise_end == 0.0 and (
+        target != "velocity" or (sde and diff.singular_at_noise_end(interp))
+    ):
+        start = 1.0 - SAMPLE_EPS
+
+    stop = 0.0
+    if interp.name == "vp" or interp.alpha_at_noise_end != 0.0 or target != "velocity":
+        stop = SAMPLE_EPS
+    if sde and diff.singular_at_data_end():
+        stop = SAMPLE_EPS
+
+    if last != "none":
+        size = float(last_step_size)
+        if not (stop <= size < start):
+            raise SIPError(
+                f"last_step_size must lie in [{stop:g}, {start:g}) for this configuration, got {last_step_size!r}"
+            )
+        stop = size
+    return GridEnds(start=start, stop=stop, final=0.0 if last != "none" else stop)
+
+
+def time_grid(ends: GridEnds, steps: int) -> Tensor:
+    """steps + 1 float64 times from ends.start down to ends.stop (uniform)."""
+    if steps < 1:
+        raise SIPError(f"steps must be >= 1, got {steps}")
+    return torch.linspace(ends.start, ends.stop, steps + 1, dtype=torch.float64)
+
+
+def sample(
+    model: Model,
+    x_init: Tensor,
+    triple: Triple | str,
+    interpolant: str | Interpolant,
+    target: str,
+    generator: torch.Generator | None = None,
+    cond: Any = None,
+    diffusion: str | Diffusion | None = None,
+    last_step_size: float = LAST_STEP_SIZE,
+) -> SampleResult:
+    """Integrate from x_init (B, ...) at t_start to the data end with `triple`; see the module docstring."""
+    try:
+        triple = Triple.parse(triple)
+    except TripleError as exc:
+        raise SIPError(str(exc)) from None
+    if not isinstance(x_init, Tensor) or not x_init.is_floating_point() or x_init.ndim < 1:
+        raise SIPError("x_init must be a float tensor of shape (B, ...)")
+    interp = get_interpolant(interpolant)
+    target = check_target(target)
+    diff = Diffusion.parse(diffusion)
+    ends = grid_ends(interp, target, triple.mode, triple.last, diff, last_step_size)
+    plan = _Plan(interp, target, triple, diff, ends, x_init)
+    with torch.no_grad():
+        return plan.run(model, x_init, generator, cond)
+
+
+class _Plan:
+    """All per-time scalars of one sampling call, computed once in float64 on the whole grid."""
+
+    def __init__(
+        self, interp: Interpolant, target: str, triple: Triple, diff: Diffusion, ends: GridEnds, x: Tensor
+    ) -> None:
+        self.triple = triple
+        grid = time_grid(ends, triple.steps)
+        h = grid[1:] - grid[:-1]  # negative: t decreases
+        if triple.solver == "euler":
+            stage_t = grid[:-1, None]
+        elif triple.solver == "heun":
+            stage_t = torch.stack([grid[:-1], grid[1:]], dim=1)
+        else:
+            mid = grid[:-1] + 0.5 * h
+            stage_t = torch.stack([grid[:-1], mid, mid, grid[1:]], dim=1)
+        times = stage_t.reshape(-1)
+        if triple.last != "none":
+            times = torch.cat([times, grid[-1:]])
+
+        v_out, v_x = conversion(interp, target, "velocity", times)
+        if triple.mode == "sde":
+            e_out, e_x = conversion(interp, target, "noise", times)
+            k = diff.k(interp, times)
+            a_out, a_x = v_out + k * e_out, v_x + k * e_x
+            # Brownian increment of step i: sqrt(w(t_i) |h_i|) N(0, I).
+            self.noise_std = torch.sqrt(diff.w(interp, grid[:-1]) * h.abs()).tolist()
+        else:
+            a_out, a_x = v_out, v_x
+        if triple.last == "euler":
+            last_out, last_x = v_out[-1:], v_x[-1:]
+        elif triple.last == "tweedie":
+            last_out, last_x = conversion(interp, target, "data", grid[-1:])
+        else:
+            last_out = last_x = torch.zeros(0, dtype=torch.float64)
+        coeffs = torch.cat([a_out, a_x, last_out, last_x])
+        if not torch.isfinite(coeffs).all():
+            # A bug in grid_ends, never the user's input: the grid touches a singular end.
+            raise SIPError(f"drift coefficients are not finite on the time grid {grid.tolist()}")
+        n_stage = stage_t.shape[1]
+        pairs = list(zip(a_out.tolist(), a_x.tolist(), strict=True))
+        self.steps = [(h_i, pairs[i * n_stage : (i + 1) * n_stage]) for i, h_i in enumerate(h.tolist())]
+        # (c_out, c_x, dt) of the last step; dt = 0 - t_stop for euler.
+        self.last = (
+            (last_out.item(), last_x.item(), -float(grid[-1])) if triple.last != "none" else (0.0, 0.0, 0.0)
+        )
+        # One (B,) time tensor per stage, in x's dtype, made up front.
+        batch = x.shape[0]
+        self.t_model = list(times.to(x.dtype).to(x.device)[:, None].repeat(1, batch).unbind(0))
+
+    def run(self, model: Model, x: Tensor, generator: torch.Generator | None, cond: Any) -> SampleResult:
+        nfe = 0
+        t_iter = iter(self.t_model)
+        shape = x.shape
+
+        def field(y: Tensor, coeffs: tuple[float, float]) -> Tensor:
+            nonlocal nfe
+            out = model(y, next(t_iter), cond)
+            nfe += 1
+            if out.shape != shape:
+                raise SIPError(f"the model returned shape {tuple(out.shape)}, expected {tuple(shape)}")
+            c_out, c_x = coeffs
+            if c_x == 0.0:
+                return out if c_out == 1.0 else out * c_out
+            return torch.add(out * c_out, y, alpha=c_x)
+
+        sde = self.triple.mode == "sde"
+        solver = self.triple.solver
+        add = torch.add  # x + alpha * y in one kernel
+        for i, (h, stage) in enumerate(self.steps):
+            if solver == "euler":
+                # Euler-Maruyama: drift at the current point, then the Brownian increment.
+                x = add(x, field(x, stage[0]), alpha=h)
+                if sde:
+                    x = add(x, _randn(x, generator), alpha=self.noise_std[i])
+                continue
+            if sde:  # Heun / RK4 (SiT's order): the increment first, then the drift's predictor/corrector
+                x = add(x, _randn(x, generator), alpha=self.noise_std[i])
+            if solver == "heun":
+                k1 = field(x, stage[0])
+                k2 = field(add(x, k1, alpha=h), stage[1])
+                x = add(x, k1 + k2, alpha=0.5 * h)
+            else:
+                k1 = field(x, stage[0])
+                k2 = field(add(x, k1, alpha=0.5 * h), stage[1])
+                k3 = field(add(x, k2, alpha=0.5 * h), stage[2])
+                k4 = field(add(x, k3, alpha=h), stage[3])
+                # No in-place updates: a model may hand back a tensor it still owns (even its input).
+                x = add(x, add(k1 + k4, k2 + k3, alpha=2.0), alpha=h / 6.0)
+        if self.triple.last == "euler":  # x + (0 - t_stop) v
+            c_out, c_x, dt = self.last
+            x = add(x, field(x, (c_out, c_x)), alpha=dt)
+        elif self.triple.last == "tweedie":
+            x = field(x, self.last[:2])
+        return SampleResult(x=x, nfe=nfe)
+
+
+def _randn(x: Tensor, generator: torch.Generator | None) -> Tensor:
+    if generator is None or generator.device == x.device:
+        return torch.randn(x.shape, generator=generator, dtype=x.dtype, device=x.device)
+    return torch.randn(x.shape, generator=generator, dtype=x.dtype, device=generator.device).to(x.device)
