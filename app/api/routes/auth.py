@@ -1,0 +1,103 @@
+"""Login, logout, the caller's account and password change."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+from pydantic import BaseModel
+from starlette.concurrency import run_in_threadpool
+
+from app.api.deps import CurrentUser, DbDep, SettingsDep, client_ip
+from app.core import security
+from app.services import users as user_service
+from app.services.errors import BadRequest
+
+router = APIRouter(prefix="/api/auth", tags=["auth"])
+
+
+class LoginBody(BaseModel):
+    username: str
+    password: str
+
+
+class PasswordBody(BaseModel):
+    old_password: str
+    new_password: str
+
+
+def _set_cookie(response: Response, request: Request, raw: str, days: int) -> None:
+    response.set_cookie(
+        security.SESSION_COOKIE,
+        raw,
+        max_age=days * 86400,
+        httponly=True,
+        samesite="lax",
+        secure=request.url.scheme == "https",
+        path="/",
+    )
+
+
+async def _login_body(request: Request) -> LoginBody:
+    # JSON for scripts and fetch(), form fields for a plain HTML form.
+    ctype = request.headers.get("content-type", "")
+    try:
+        if ctype.startswith(("application/x-www-form-urlencoded", "multipart/form-data")):
+            form = await request.form()
+            return LoginBody(username=str(form.get("username", "")), password=str(form.get("password", "")))
+        return LoginBody.model_validate(await request.json())
+    except Exception:
+        raise BadRequest("send {\"username\": ..., \"password\": ...} as JSON") from None
+
+
+@router.post("/login", openapi_extra={"requestBody": {"content": {"application/json": {"schema": LoginBody.model_json_schema()}}}})
+async def login(request: Request, response: Response, db: DbDep, settings: SettingsDep) -> dict:
+    """Start a session: sets the HttpOnly session cookie; send `csrf_token` back as X-CSRF-Token on writes."""
+    body = await _login_body(request)
+    raw, user = await run_in_threadpool(
+        user_service.login,
+        db,
+        body.username,
+        body.password,
+        ip=client_ip(request),
+        user_agent=request.headers.get("user-agent", ""),
+        session_days=settings.session_days,
+        failures_allowed=settings.login_failures_allowed,
+        window_s=settings.login_window_s,
+    )
+    _set_cookie(response, request, raw, settings.session_days)
+    return {"csrf_token": user.csrf_token, "user": {"id": user.id, "name": user.name, "role": user.role}}
+
+
+@router.post("/logout")
+def logout(response: Response, user: CurrentUser, db: DbDep) -> dict:
+    if user.session_id is not None:
+        user_service.logout(db, user.session_id)
+    response.delete_cookie(security.SESSION_COOKIE, path="/")
+    return {"ok": True}
+
+
+@router.get("/me")
+def me(user: CurrentUser) -> dict:
+    return {
+        "id": user.id,
+        "name": user.name,
+        "role": user.role,
+        "simulated": user.is_simulated,
+        "via": user.via,
+        "csrf_token": user.csrf_token,
+    }
+
+
+@router.post("/password")
+def change_password(
+    body: PasswordBody, request: Request, response: Response, user: CurrentUser, db: DbDep, settings: SettingsDep
+) -> dict:
+    """Change your password: every session of yours ends; a session login gets a fresh one."""
+    user_service.change_password(db, user.id, body.old_password, body.new_password)
+    if user.via != "session":
+        return {"ok": True, "csrf_token": None}
+    raw, fresh = user_service.start_session(
+        db, user.id, ip=client_ip(request), user_agent=request.headers.get("user-agent", ""),
+        session_days=settings.session_days,
+    )
+    _set_cookie(response, request, raw, settings.session_days)
+    return {"ok": True, "csrf_token": fresh.csrf_token}

@@ -1,0 +1,37 @@
+"""Personal API tokens: for scripts, sent as `Authorization: Bearer <token>`."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from pydantic import BaseModel
+
+from app.api.deps import CurrentUser, DbDep
+from app.models import Role
+from app.services import users as user_service
+
+router = APIRouter(prefix="/api/tokens", tags=["tokens"])
+
+
+class NewToken(BaseModel):
+    name: str = "token"
+
+
+@router.get("")
+def list_tokens(user: CurrentUser, db: DbDep) -> list[dict]:
+    """Your tokens (admins: everyone's)."""
+    owner = None if user.has_role(Role.admin) else user.id
+    return [user_service.token_dict(t) for t in user_service.list_tokens(db, owner)]
+
+
+@router.post("", status_code=201)
+def create_token(body: NewToken, user: CurrentUser, db: DbDep) -> dict:
+    """A new token for yourself. `token` is shown only in this answer."""
+    raw, row = user_service.create_token(db, user.id, body.name)
+    return {**user_service.token_dict(row), "token": raw}
+
+
+@router.delete("/{token_id}")
+def revoke_token(token_id: int, user: CurrentUser, db: DbDep) -> dict:
+    owner = None if user.has_role(Role.admin) else user.id
+    user_service.revoke_token(db, token_id, owner_id=owner)
+    return {"ok": True}

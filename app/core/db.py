@@ -1,0 +1,175 @@
+"""Database engines, transactions and migrations.
+
+SQLite (default): WAL, busy_timeout, foreign keys on, and `BEGIN IMMEDIATE` for every write transaction, so a
+read-then-write transaction never fails with "database is locked" halfway (FACTS.md). PostgreSQL: row locks
+(`SELECT ... FOR UPDATE`) where a transaction reads what it then changes; unique constraints catch the rest and
+`Database.write` retries those transactions.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import TypeVar
+
+import sqlalchemy as sa
+from sqlalchemy import event
+from sqlalchemy.engine import Engine
+from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
+from sqlmodel import Session
+
+from app.core.config import Settings
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
+SQLITE_BUSY_TIMEOUT_MS = 10_000
+_IMMEDIATE = "dasip_immediate"
+
+
+class DatabaseError(Exception):
+    """The database cannot be opened or migrated; the message says which and why."""
+
+
+def _sqlite_engine(url: str) -> Engine:
+    engine = sa.create_engine(
+        url,
+        connect_args={"check_same_thread": False, "timeout": SQLITE_BUSY_TIMEOUT_MS / 1000},
+        pool_size=20,
+        max_overflow=20,
+        pool_timeout=30,
+    )
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_conn, _record) -> None:  # type: ignore[no-untyped-def]
+        # Autocommit at the driver level: SQLAlchemy's "begin" hook below emits BEGIN itself.
+        dbapi_conn.isolation_level = None
+        cur = dbapi_conn.cursor()
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+        cur.execute("PRAGMA foreign_keys=ON")
+        cur.execute("PRAGMA synchronous=NORMAL")  # safe with WAL; a crash may lose the last commits, never corrupt
+        cur.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn) -> None:  # type: ignore[no-untyped-def]
+        immediate = conn.get_execution_options().get(_IMMEDIATE, False)
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+    return engine
+
+
+def make_engine(url: str) -> Engine:
+    if url.startswith("sqlite"):
+        if url.startswith("sqlite:///") and url != "sqlite:///:memory:":
+            Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+        return _sqlite_engine(url)
+    return sa.create_engine(url, pool_size=20, max_overflow=20, pool_pre_ping=True, pool_timeout=30)
+
+
+def _retryable(exc: Exception) -> bool:
+    """Races another transaction can win: a unique-key collision, a deadlock, a serialization failure."""
+    if isinstance(exc, IntegrityError):
+        return True
+    if isinstance(exc, OperationalError | DBAPIError):
+        code = getattr(getattr(exc, "orig", None), "sqlstate", None)
+        return code in ("40001", "40P01")  # serialization_failure, deadlock_detected
+    return False
+
+
+class Database:
+    """One engine per URL. `read()` for plain reads, `write()` / `run_write()` for every change."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.engine = make_engine(url)
+        self.is_sqlite = url.startswith("sqlite")
+        # Same pool, but write transactions start with BEGIN IMMEDIATE on SQLite.
+        self._write_engine = self.engine.execution_options(**{_IMMEDIATE: True}) if self.is_sqlite else self.engine
+
+    @contextmanager
+    def read(self) -> Iterator[Session]:
+        """A session for reads; whatever it changed is rolled back. Loaded objects stay usable afterwards."""
+        with Session(self.engine, expire_on_commit=False, autoflush=False) as session:
+            try:
+                yield session
+            finally:
+                session.expunge_all()  # a rollback would expire them
+                session.rollback()
+
+    @contextmanager
+    def write(self) -> Iterator[Session]:
+        """One transaction: committed when the block ends, rolled back on any exception."""
+        with Session(self._write_engine, expire_on_commit=False) as session:
+            try:
+                yield session
+                session.commit()
+            except BaseException:
+                session.rollback()
+                raise
+
+    def run_write(self, fn: Callable[[Session], T], attempts: int = 8) -> T:
+        """Run `fn` in one write transaction, again from the start if a concurrent transaction won a race."""
+        for attempt in range(attempts):
+            try:
+                with self.write() as session:
+                    return fn(session)
+            except (IntegrityError, OperationalError, DBAPIError) as exc:
+                if attempt == attempts - 1 or not _retryable(exc):
+                    raise
+                time.sleep(0.002 * (attempt + 1))
+        raise AssertionError("unreachable")
+
+    def dispose(self) -> None:
+        self.engine.dispose()
+
+
+_databases: dict[str, Database] = {}
+_lock = threading.Lock()
+
+
+def get_database(settings: Settings) -> Database:
+    """The process-wide Database for the settings' URL (engines and pools are shared)."""
+    with _lock:
+        db = _databases.get(settings.database_url)
+        if db is None:
+            db = _databases[settings.database_url] = Database(settings.database_url)
+        return db
+
+
+def forget_databases() -> None:
+    """Tests drop their databases: close the pools first."""
+    with _lock:
+        for db in _databases.values():
+            db.dispose()
+        _databases.clear()
+
+
+def alembic_config(database_url: str):  # type: ignore[no-untyped-def]
+    from alembic.config import Config
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    cfg.set_main_option("sqlalchemy.url", database_url.replace("%", "%%"))
+    cfg.attributes["configure_logger"] = False
+    return cfg
+
+
+def migrate(settings: Settings) -> None:
+    """Bring the database to the newest migration (idempotent; run on every start)."""
+    from alembic import command
+
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    db = get_database(settings)
+    try:
+        with db.engine.begin() as conn:
+            cfg = alembic_config(settings.database_url)
+            cfg.attributes["connection"] = conn
+            command.upgrade(cfg, "head")
+    except OperationalError as exc:
+        raise DatabaseError(f"cannot open the database {settings.database_url!r}: {exc.orig}") from exc

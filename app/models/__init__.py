@@ -1,0 +1,55 @@
+"""DB models (SQLModel). Importing this package registers every table on `SQLModel.metadata`.
+
+One module per resource; later issues add theirs (e.g. app/models/job.py) and import it here.
+"""
+
+from __future__ import annotations
+
+from sqlmodel import SQLModel
+
+from app.models.base import NAMING_CONVENTION, utcnow
+from app.models.frame import Frame, FrameSlot
+from app.models.project import Dataset, Episode, Project
+from app.models.snapshot import Snapshot, SnapshotRow
+from app.models.user import ROLE_RANK, ApiToken, AuthSession, LoginFailure, Role, User
+from app.models.vote import (
+    UNSURE,
+    Consensus,
+    ConsensusMethod,
+    ConsensusStatus,
+    Lease,
+    Skip,
+    Vote,
+    VoteEvent,
+    VoteMode,
+)
+
+metadata = SQLModel.metadata
+
+__all__ = [
+    "NAMING_CONVENTION",
+    "ROLE_RANK",
+    "UNSURE",
+    "ApiToken",
+    "AuthSession",
+    "Consensus",
+    "ConsensusMethod",
+    "ConsensusStatus",
+    "Dataset",
+    "Episode",
+    "Frame",
+    "FrameSlot",
+    "Lease",
+    "LoginFailure",
+    "Project",
+    "Role",
+    "Skip",
+    "Snapshot",
+    "SnapshotRow",
+    "User",
+    "Vote",
+    "VoteEvent",
+    "VoteMode",
+    "metadata",
+    "utcnow",
+]

@@ -1,0 +1,110 @@
+"""Votes, their audit log, queue leases, skips and the consensus of each frame."""
+
+from __future__ import annotations
+
+import datetime as dt
+from enum import StrEnum
+from typing import Any
+
+from sqlalchemy import JSON, Column, ForeignKeyConstraint, Index, UniqueConstraint
+from sqlmodel import Field, SQLModel
+
+from app.models.base import utcnow
+
+UNSURE = "unsure"
+
+
+class VoteMode(StrEnum):
+    frame = "frame"  # one frame at a time
+    timeline = "timeline"  # phase boundaries on an episode's timeline
+
+
+class Vote(SQLModel, table=True):
+    """One annotator's answer for one frame: a project letter or "unsure"."""
+
+    __table_args__ = (
+        UniqueConstraint("frame_id", "slot"),
+        UniqueConstraint("frame_id", "user_id"),
+        ForeignKeyConstraint(
+            ["frame_id", "slot"], ["frame_slot.frame_id", "frame_slot.slot"], ondelete="CASCADE"
+        ),
+        Index("ix_vote_user_frame", "user_id", "frame_id"),
+    )
+    id: int | None = Field(default=None, primary_key=True)
+    frame_id: int = Field(foreign_key="frame.id", ondelete="CASCADE")
+    slot: int
+    user_id: int = Field(foreign_key="user.id", ondelete="CASCADE")
+    label: str = Field(max_length=16)
+    mode: str = Field(default=VoteMode.frame.value, max_length=16)
+    created_at: dt.datetime = Field(default_factory=utcnow)
+    updated_at: dt.datetime = Field(default_factory=utcnow)
+
+
+class VoteEvent(SQLModel, table=True):
+    """Audit log: every cast, change and undo of a vote (who, old, new, when)."""
+
+    __tablename__ = "vote_event"
+    __table_args__ = (Index("ix_vote_event_project_at", "project_id", "at"),)
+    id: int | None = Field(default=None, primary_key=True)
+    project_id: int = Field(foreign_key="project.id", ondelete="CASCADE")
+    frame_id: int = Field(foreign_key="frame.id", index=True, ondelete="CASCADE")
+    user_id: int = Field(foreign_key="user.id", ondelete="CASCADE")
+    old_label: str | None = Field(default=None, max_length=16)  # None: a new vote
+    new_label: str | None = Field(default=None, max_length=16)  # None: undone
+    mode: str = Field(default=VoteMode.frame.value, max_length=16)
+    at: dt.datetime = Field(default_factory=utcnow)
+
+
+class Lease(SQLModel, table=True):
+    """A slot handed out by the queue, held for a short while so nobody else is handed it."""
+
+    __table_args__ = (
+        UniqueConstraint("frame_id", "user_id"),
+        ForeignKeyConstraint(
+            ["frame_id", "slot"], ["frame_slot.frame_id", "frame_slot.slot"], ondelete="CASCADE"
+        ),
+        Index("ix_lease_user", "user_id", "project_id"),
+    )
+    frame_id: int = Field(foreign_key="frame.id", primary_key=True, ondelete="CASCADE")
+    slot: int = Field(primary_key=True)
+    user_id: int = Field(foreign_key="user.id", ondelete="CASCADE")
+    project_id: int = Field(foreign_key="project.id", ondelete="CASCADE")
+    expires_at: dt.datetime
+
+
+class Skip(SQLModel, table=True):
+    """An annotator passed on a frame: the queue gives it to someone else."""
+
+    user_id: int = Field(foreign_key="user.id", primary_key=True, ondelete="CASCADE")
+    frame_id: int = Field(foreign_key="frame.id", primary_key=True, ondelete="CASCADE")
+    at: dt.datetime = Field(default_factory=utcnow)
+
+
+class ConsensusStatus(StrEnum):
+    open = "open"  # fewer than k votes
+    resolved = "resolved"
+    review = "review"  # a tie or too many "unsure": a researcher adjudicates
+
+
+class ConsensusMethod(StrEnum):
+    unanimous = "unanimous"
+    majority = "majority"
+    adjudicated = "adjudicated"
+
+
+class Consensus(SQLModel, table=True):
+    """The resolved label of a frame, recomputed from its votes inside every vote transaction."""
+
+    __table_args__ = (Index("ix_consensus_project_status", "project_id", "status"),)
+    frame_id: int = Field(foreign_key="frame.id", primary_key=True, ondelete="CASCADE")
+    project_id: int = Field(foreign_key="project.id", ondelete="CASCADE")
+    status: str = Field(default=ConsensusStatus.open.value, max_length=16)
+    label: str | None = Field(default=None, max_length=16)
+    method: str | None = Field(default=None, max_length=16)
+    counts: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))  # letter -> votes
+    n_votes: int = 0
+    n_unsure: int = 0
+    adjudicated_label: str | None = Field(default=None, max_length=16)
+    adjudicated_by: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
+    adjudicated_at: dt.datetime | None = None
+    updated_at: dt.datetime = Field(default_factory=utcnow)

@@ -1,0 +1,365 @@
+"""Accounts, login sessions, personal API tokens and login throttling."""
+
+from __future__ import annotations
+
+import datetime as dt
+import re
+from dataclasses import dataclass
+
+from sqlalchemy import delete, func, update
+from sqlmodel import Session, select
+
+from app.core import security
+from app.core.db import Database
+from app.models import ROLE_RANK, ApiToken, AuthSession, LoginFailure, Role, User, utcnow
+from app.services.errors import Conflict, Invalid, NotAuthenticated, NotFound, Throttled
+
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+TOKEN_TOUCH_S = 60  # write a token's last_used_at at most this often
+
+
+@dataclass(frozen=True)
+class AuthUser:
+    """Who made a request, detached from any DB session."""
+
+    id: int
+    name: str
+    role: Role
+    is_simulated: bool
+    via: str  # "session" or "token"
+    session_id: int | None = None
+    csrf_token: str | None = None  # only for session (cookie) logins
+
+    def has_role(self, role: Role) -> bool:
+        return ROLE_RANK[self.role] >= ROLE_RANK[role]
+
+
+def user_dict(user: User) -> dict:
+    return {
+        "id": user.id,
+        "name": user.name,
+        "role": user.role,
+        "is_active": user.is_active,
+        "simulated": user.is_simulated,
+        "created_at": user.created_at.isoformat(),
+    }
+
+
+def parse_role(role: str) -> Role:
+    try:
+        return Role(role)
+    except ValueError:
+        raise Invalid(f"role: {role!r} is not one of {', '.join(r.value for r in Role)}") from None
+
+
+def check_name(name: str) -> str:
+    if not NAME_RE.match(name or ""):
+        raise Invalid(f"name: {name!r} must be 1-64 letters, digits, '_', '.' or '-' and start with a letter or digit")
+    return name
+
+
+def check_password(password: str) -> str:
+    if len(password or "") < security.MIN_PASSWORD_LENGTH:
+        raise Invalid(f"password: needs at least {security.MIN_PASSWORD_LENGTH} characters")
+    return password
+
+
+def get_user_by_name(session: Session, name: str) -> User:
+    user = session.exec(select(User).where(User.name == name)).first()
+    if user is None:
+        raise NotFound(f"no user named {name!r}")
+    return user
+
+
+def create_user(
+    db: Database, name: str, role: str | Role, password: str | None, *, simulated: bool = False
+) -> User:
+    """A new account. `password` None makes an account that cannot log in (simulated users, token-only scripts)."""
+    check_name(name)
+    role = parse_role(str(role))
+    pw_hash = security.hash_password(check_password(password)) if password is not None else None
+
+    def tx(session: Session) -> User:
+        if session.exec(select(User.id).where(func.lower(User.name) == name.lower())).first() is not None:
+            raise Conflict(f"a user named {name!r} exists already")
+        user = User(name=name, role=role.value, password_hash=pw_hash, is_simulated=simulated)
+        session.add(user)
+        session.flush()
+        return user
+
+    return db.run_write(tx)
+
+
+def list_users(db: Database) -> list[User]:
+    with db.read() as session:
+        return list(session.exec(select(User).order_by(User.name)).all())
+
+
+def _revoke_sessions(session: Session, user_id: int, keep: int | None = None) -> None:
+    stmt = update(AuthSession).where(AuthSession.user_id == user_id, AuthSession.revoked_at.is_(None))
+    if keep is not None:
+        stmt = stmt.where(AuthSession.id != keep)
+    session.execute(stmt.values(revoked_at=utcnow()))
+
+
+def update_user(
+    db: Database,
+    user_id: int,
+    *,
+    role: str | None = None,
+    is_active: bool | None = None,
+    password: str | None = None,
+) -> User:
+    """Admin changes. A new password or deactivation ends every session of the user."""
+    new_role = parse_role(role) if role is not None else None
+    pw_hash = security.hash_password(check_password(password)) if password is not None else None
+
+    def tx(session: Session) -> User:
+        user = session.get(User, user_id)
+        if user is None:
+            raise NotFound(f"no user with id {user_id}")
+        if new_role is not None:
+            if user.role == Role.admin and new_role != Role.admin:
+                _keep_one_admin(session, user.id)
+            user.role = new_role.value
+        if is_active is not None:
+            if not is_active and user.role == Role.admin:
+                _keep_one_admin(session, user.id)
+            user.is_active = is_active
+            if not is_active:
+                _revoke_sessions(session, user.id)
+        if pw_hash is not None:
+            user.password_hash = pw_hash
+            user.password_changed_at = utcnow()
+            _revoke_sessions(session, user.id)
+        session.add(user)
+        return user
+
+    return db.run_write(tx)
+
+
+def _keep_one_admin(session: Session, leaving: int) -> None:
+    others = session.exec(
+        select(func.count()).select_from(User).where(
+            User.role == Role.admin.value, User.is_active.is_(True), User.id != leaving
+        )
+    ).one()
+    if others == 0:
+        raise Conflict("this is the last active admin: make another admin first")
+
+
+# --- login, sessions, throttling ---
+
+
+def _failures(session: Session, username: str, ip: str, since: dt.datetime) -> int:
+    return session.exec(
+        select(func.count()).select_from(LoginFailure).where(
+            LoginFailure.username == username.lower(), LoginFailure.ip == ip, LoginFailure.at > since
+        )
+    ).one()
+
+
+def login(
+    db: Database,
+    username: str,
+    password: str,
+    *,
+    ip: str,
+    user_agent: str = "",
+    session_days: int = 14,
+    failures_allowed: int = 10,
+    window_s: int = 15 * 60,
+) -> tuple[str, AuthUser]:
+    """Check the password; return the raw session token (for the cookie) and the user.
+
+    After `failures_allowed` failures for this account from this IP within `window_s`, every attempt is refused
+    with Throttled (429) until the window has passed, even with the right password.
+    """
+    now = utcnow()
+    since = now - dt.timedelta(seconds=window_s)
+    key = (username or "").lower()[:64]
+    with db.read() as session:
+        if _failures(session, key, ip, since) >= failures_allowed:
+            raise Throttled("too many failed logins: try again later", retry_after=window_s)
+        user = session.exec(select(User).where(func.lower(User.name) == key)).first()
+    ok = security.verify_password(password or "", user.password_hash if user else None)
+    if not ok or user is None or not user.is_active:
+
+        def record(session: Session) -> None:
+            session.add(LoginFailure(username=key, ip=ip[:64], at=now))
+            # Old failures are useless: keep the table small.
+            session.execute(delete(LoginFailure).where(LoginFailure.at < since))
+
+        db.run_write(record)
+        raise NotAuthenticated("wrong user name or password")
+    raw = security.new_token()
+
+    def start(session: Session) -> int:
+        session.execute(delete(LoginFailure).where(LoginFailure.username == key, LoginFailure.ip == ip))
+        row = AuthSession(
+            token_hash=security.token_hash(raw),
+            user_id=user.id,
+            expires_at=now + dt.timedelta(days=session_days),
+            ip=ip[:64],
+            user_agent=(user_agent or "")[:255],
+        )
+        session.add(row)
+        session.flush()
+        return row.id
+
+    session_id = db.run_write(start)
+    return raw, _auth_user(user, "session", session_id, security.csrf_for(raw))
+
+
+def _auth_user(user: User, via: str, session_id: int | None = None, csrf: str | None = None) -> AuthUser:
+    return AuthUser(
+        id=user.id,
+        name=user.name,
+        role=Role(user.role),
+        is_simulated=user.is_simulated,
+        via=via,
+        session_id=session_id,
+        csrf_token=csrf,
+    )
+
+
+def user_for_session(db: Database, raw: str) -> AuthUser | None:
+    now = utcnow()
+    with db.read() as session:
+        row = session.exec(
+            select(AuthSession, User)
+            .join(User, User.id == AuthSession.user_id)
+            .where(AuthSession.token_hash == security.token_hash(raw))
+        ).first()
+    if row is None:
+        return None
+    auth, user = row
+    if auth.revoked_at is not None or auth.expires_at <= now or not user.is_active:
+        return None
+    return _auth_user(user, "session", auth.id, security.csrf_for(raw))
+
+
+def user_for_token(db: Database, raw: str) -> AuthUser | None:
+    now = utcnow()
+    with db.read() as session:
+        row = session.exec(
+            select(ApiToken, User)
+            .join(User, User.id == ApiToken.user_id)
+            .where(ApiToken.token_hash == security.token_hash(raw))
+        ).first()
+    if row is None:
+        return None
+    token, user = row
+    if token.revoked_at is not None or not user.is_active:
+        return None
+    if token.last_used_at is None or (now - token.last_used_at).total_seconds() > TOKEN_TOUCH_S:
+
+        def touch(session: Session) -> None:
+            session.execute(update(ApiToken).where(ApiToken.id == token.id).values(last_used_at=now))
+
+        db.run_write(touch)
+    return _auth_user(user, "token")
+
+
+def logout(db: Database, session_id: int) -> None:
+    def tx(session: Session) -> None:
+        session.execute(
+            update(AuthSession).where(AuthSession.id == session_id).values(revoked_at=utcnow())
+        )
+
+    db.run_write(tx)
+
+
+def change_password(
+    db: Database, user_id: int, old_password: str, new_password: str
+) -> None:
+    """The user's own change: every session of the user ends (the caller starts a new one)."""
+    check_password(new_password)
+    with db.read() as session:
+        user = session.get(User, user_id)
+    if user is None or not security.verify_password(old_password or "", user.password_hash):
+        raise Invalid("old_password: wrong password")
+    new_hash = security.hash_password(new_password)
+
+    def tx(session: Session) -> None:
+        row = session.get(User, user_id)
+        row.password_hash = new_hash
+        row.password_changed_at = utcnow()
+        session.add(row)
+        _revoke_sessions(session, user_id)
+
+    db.run_write(tx)
+
+
+def start_session(db: Database, user_id: int, *, ip: str, user_agent: str = "", session_days: int = 14) -> tuple[str, AuthUser]:
+    """A fresh session without a password check (after a password change)."""
+    raw = security.new_token()
+
+    def tx(session: Session) -> tuple[int, User]:
+        user = session.get(User, user_id)
+        row = AuthSession(
+            token_hash=security.token_hash(raw),
+            user_id=user_id,
+            expires_at=utcnow() + dt.timedelta(days=session_days),
+            ip=ip[:64],
+            user_agent=(user_agent or "")[:255],
+        )
+        session.add(row)
+        session.flush()
+        return row.id, user
+
+    session_id, user = db.run_write(tx)
+    return raw, _auth_user(user, "session", session_id, security.csrf_for(raw))
+
+
+# --- personal API tokens ---
+
+
+def create_token(db: Database, user_id: int, name: str = "") -> tuple[str, ApiToken]:
+    """A new token; the raw value is returned once and never stored."""
+    raw = security.new_token(security.TOKEN_PREFIX)
+    name = (name or "token")[:64]
+
+    def tx(session: Session) -> ApiToken:
+        if session.get(User, user_id) is None:
+            raise NotFound(f"no user with id {user_id}")
+        row = ApiToken(token_hash=security.token_hash(raw), prefix=raw[:10], name=name, user_id=user_id)
+        session.add(row)
+        session.flush()
+        return row
+
+    return raw, db.run_write(tx)
+
+
+def list_tokens(db: Database, user_id: int | None = None) -> list[ApiToken]:
+    with db.read() as session:
+        stmt = select(ApiToken).order_by(ApiToken.id)
+        if user_id is not None:
+            stmt = stmt.where(ApiToken.user_id == user_id)
+        return list(session.exec(stmt).all())
+
+
+def revoke_token(db: Database, token_id: int, *, owner_id: int | None = None) -> None:
+    """Revoke a token; with `owner_id`, only that user's own (someone else's is reported as unknown)."""
+
+    def tx(session: Session) -> None:
+        row = session.get(ApiToken, token_id)
+        if row is None or (owner_id is not None and row.user_id != owner_id):
+            raise NotFound(f"no token with id {token_id}")
+        if row.revoked_at is None:
+            row.revoked_at = utcnow()
+            session.add(row)
+
+    db.run_write(tx)
+
+
+def token_dict(token: ApiToken) -> dict:
+    return {
+        "id": token.id,
+        "name": token.name,
+        "prefix": token.prefix,
+        "user_id": token.user_id,
+        "created_at": token.created_at.isoformat(),
+        "last_used_at": token.last_used_at.isoformat() if token.last_used_at else None,
+        "revoked": token.revoked_at is not None,
+    }
