@@ -1,0 +1,254 @@
+"""Closed-loop evaluation of a policy checkpoint at one fixed triple (the community protocol).
+
+Episode i starts from env seed `seed + i` (Push-T seeds 100000.. are Diffusion Policy's test states).
+`vector` environments run in lockstep and share one batched policy call per control step; the policy is
+called with the last n_obs_steps observations (the first observation repeated at the start) and its
+n_action_steps actions are executed before the next call, or until the episode ends.
+
+Reported: success rate (Push-T: coverage > 0.95 within 300 steps, the task's own rule) with a Wilson 95%
+interval, mean max coverage (Push-T), and compute: per policy call the NFE and wall time (median, p95; a
+call serves a whole batch), and per episode the number of calls it took part in, its NFE total (the NFE of
+those calls: what one sample cost) and its share of policy wall time (each batched call's time divided by
+its batch size). All randomness of the sampler comes from one torch generator seeded with `sample_seed`, so
+results repeat for the same (seed, episodes, vector, sample_seed).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from policy.triple import Triple
+
+Progress = Callable[[float, str], None]
+
+
+class EvaluationError(ValueError):
+    """Bad evaluation arguments (one line naming the problem)."""
+
+
+@dataclass
+class EpisodeRecord:
+    seed: int
+    success: bool
+    steps: int
+    max_coverage: float | None
+    final_coverage: float | None
+    calls: int = 0
+    nfe: int = 0
+    policy_wall_s: float = 0.0
+    video: str | None = None
+
+
+@dataclass
+class _Slot:
+    env: Any
+    record: EpisodeRecord
+    history: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    frames: list[np.ndarray] = field(default_factory=list)
+    done: bool = False
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    return float(np.percentile(np.asarray(values, dtype=np.float64), q)) if values else None
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: int) -> None:
+    """H.264 mp4 via PyAV, written under a temporary name and renamed."""
+    import av
+
+    if not frames:
+        raise EvaluationError(f"{path}: no frames to write")
+    h, w = frames[0].shape[:2]
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with av.open(str(tmp), mode="w", format="mp4") as container:
+            stream = container.add_stream("libx264", rate=int(fps))
+            stream.width, stream.height = w - w % 2, h - h % 2
+            stream.pix_fmt = "yuv420p"
+            for img in frames:
+                frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img[: stream.height, : stream.width]),
+                                                   format="rgb24")
+                for packet in stream.encode(frame):
+                    container.mux(packet)
+            for packet in stream.encode():
+                container.mux(packet)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _history_batch(slots: list[_Slot], keys: list[str]) -> dict[str, np.ndarray]:
+    return {k: np.stack([np.stack(s.history[k]) for s in slots]) for k in keys}
+
+
+def evaluate(
+    policy: Any,
+    env_name: str,
+    *,
+    episodes: int = 50,
+    seed: int = 100000,
+    triple: str | Triple = "10:heun:ode",
+    vector: int = 8,
+    sample_seed: int = 0,
+    video_dir: str | Path | None = None,
+    video_size: int = 256,
+    max_steps: int | None = None,
+    progress: Progress | None = None,
+    env_factory: Callable[[], Any] | None = None,
+) -> dict[str, Any]:
+    """Roll out `policy` (a SIPPolicy or anything with .config and .act) and return the results as a dict."""
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise EvaluationError(f"episodes must be an integer >= 1, got {episodes!r}")
+    if isinstance(vector, bool) or not isinstance(vector, int) or vector < 1:
+        raise EvaluationError(f"vector must be an integer >= 1, got {vector!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise EvaluationError(f"seed must be a non-negative integer, got {seed!r}")
+    triple = Triple.parse(triple)
+    cfg = policy.config
+    if cfg.task not in ("unknown", env_name):
+        raise EvaluationError(f"the checkpoint was trained on {cfg.task!r}, not {env_name!r}")
+    image_size = cfg.image_size if cfg.obs_type == "image" else None
+    keys = (["state"] if cfg.obs_type == "state" or cfg.use_state_with_image else []) + (
+        ["image"] if cfg.obs_type == "image" else [])
+
+    def make() -> Any:
+        if env_factory is not None:
+            return env_factory()
+        from policy.envs import make_env
+
+        kwargs = {"image_size": image_size}
+        if max_steps is not None:
+            kwargs["max_steps"] = max_steps
+        return make_env(env_name, **kwargs)
+
+    videos = Path(video_dir) if video_dir is not None else None
+    if videos is not None:
+        videos.mkdir(parents=True, exist_ok=True)
+    generator = torch.Generator().manual_seed(int(sample_seed))
+    n_envs = min(vector, episodes)
+    envs = [make() for _ in range(n_envs)]
+    if envs[0].state_dim != cfg.state_dim or envs[0].action_dim != cfg.action_dim:
+        raise EvaluationError(f"{env_name}: state/action dims {envs[0].state_dim}/{envs[0].action_dim} do not match "
+                              f"the checkpoint's {cfg.state_dim}/{cfg.action_dim}")
+    fps = int(getattr(envs[0], "fps", 10))
+    calls: list[dict[str, float]] = []
+    records: list[EpisodeRecord] = []
+    t_start = time.perf_counter()
+    done_episodes = 0
+    try:
+        for group_start in range(0, episodes, n_envs):
+            seeds = list(range(seed + group_start, seed + min(group_start + n_envs, episodes)))
+            slots: list[_Slot] = []
+            for env, s in zip(envs, seeds, strict=False):
+                obs = env.reset(s)
+                cov = None if env_name != "pusht" else float(env.privileged()["coverage"][0])
+                slot = _Slot(env, EpisodeRecord(seed=s, success=bool(env.success), steps=0, max_coverage=cov,
+                                                final_coverage=cov))
+                for k in keys:
+                    slot.history[k] = [obs[k]] * cfg.n_obs_steps
+                if videos is not None:
+                    slot.frames.append(env.render(video_size))
+                slot.done = bool(env.success)
+                slots.append(slot)
+            while True:
+                active = [s for s in slots if not s.done]
+                if not active:
+                    break
+                batch = _history_batch(active, keys)
+                obs_in: Any = batch if cfg.obs_type == "image" else batch["state"]
+                t0 = time.perf_counter()
+                actions, nfe = policy.act(obs_in, triple, generator)
+                wall = time.perf_counter() - t0
+                calls.append({"batch": len(active), "nfe": nfe, "wall_s": wall})
+                for slot, chunk in zip(active, actions, strict=True):
+                    rec = slot.record
+                    rec.calls += 1
+                    rec.nfe += nfe
+                    rec.policy_wall_s += wall / len(active)
+                    for a in chunk:
+                        obs, _, done, info = slot.env.step(a)
+                        rec.steps += 1
+                        for k in keys:
+                            slot.history[k] = [*slot.history[k][1:], obs[k]]
+                        if "coverage" in info:
+                            c = float(info["coverage"])
+                            rec.final_coverage = c
+                            rec.max_coverage = c if rec.max_coverage is None else max(rec.max_coverage, c)
+                        if videos is not None:
+                            slot.frames.append(slot.env.render(video_size))
+                        if done:
+                            rec.success = bool(info.get("success", slot.env.success))
+                            slot.done = True
+                            break
+            for slot in slots:
+                if videos is not None:
+                    name = f"{env_name}_seed{slot.record.seed}_{'success' if slot.record.success else 'fail'}.mp4"
+                    write_video(slot.frames, videos / name, fps)
+                    slot.record.video = name
+                    slot.frames.clear()
+                records.append(slot.record)
+            done_episodes += len(slots)
+            if progress is not None:
+                k = sum(r.success for r in records)
+                progress(done_episodes / episodes, f"{done_episodes}/{episodes} episodes, {k} successes")
+    finally:
+        for env in envs:
+            with contextlib.suppress(Exception):  # best effort: the results are already in memory
+                env.close()
+    wall_total = time.perf_counter() - t_start
+    n_success = sum(r.success for r in records)
+    lo, hi = wilson_interval(n_success, len(records))
+    covs = [r.max_coverage for r in records if r.max_coverage is not None]
+    call_ms = [c["wall_s"] * 1000 for c in calls]
+    call_nfe = [float(c["nfe"]) for c in calls]
+    ep_nfe = [float(r.nfe) for r in records]
+    ep_wall = [r.policy_wall_s for r in records]
+    return {
+        "env": env_name,
+        "triple": str(triple),
+        "triple_nfe": triple.nfe,
+        "episodes": len(records),
+        "seeds": [seed, seed + episodes - 1],
+        "vector": n_envs,
+        "sample_seed": int(sample_seed),
+        "torch_threads": torch.get_num_threads(),
+        "success_rate": n_success / len(records),
+        "n_success": n_success,
+        "success_ci95": [lo, hi],
+        "mean_max_coverage": float(np.mean(covs)) if covs else None,
+        "mean_steps": float(np.mean([r.steps for r in records])),
+        "per_call": {
+            "calls": len(calls),
+            "nfe_median": _percentile(call_nfe, 50), "nfe_p95": _percentile(call_nfe, 95),
+            "wall_ms_median": _percentile(call_ms, 50), "wall_ms_p95": _percentile(call_ms, 95),
+            "batch_median": _percentile([float(c["batch"]) for c in calls], 50),
+        },
+        "per_episode_totals": {
+            "nfe_median": _percentile(ep_nfe, 50), "nfe_p95": _percentile(ep_nfe, 95),
+            "policy_wall_s_median": _percentile(ep_wall, 50), "policy_wall_s_p95": _percentile(ep_wall, 95),
+        },
+        "wall_s": wall_total,
+        "per_episode": [vars(r) for r in records],
+        "video_dir": str(videos) if videos is not None else None,
+    }
