@@ -1,0 +1,692 @@
+"""Training of the CNN and ResNet-18 difficulty classifiers into an artifact.
+
+``train_classifier`` takes plain data (uint8 frames, labels or vote distributions, the snapshot's
+episode-level split, the project's classes and the label -> triple mapping), trains with the paper's
+recipe, evaluates on the held-out test split and writes an artifact atomically. It reports progress,
+stops cooperatively (:class:`Cancelled`, nothing written at ``out``) and resumes from the per-epoch
+state it keeps in ``checkpoint_dir``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from classifiers.artifact import ArtifactError, Manifest, write_artifact
+from classifiers.cnn import (
+    DEFAULT_IMAGE_SIZE,
+    KINDS,
+    WEIGHTS,
+    CNNClassifier,
+    build_model,
+    load_backbone_weights,
+)
+from classifiers.cnn import save_weights as _save_weights
+from classifiers.evaluation import (
+    PAPER_NOISE_SIGMAS,
+    PAPER_TRAIN_SIZES,
+    evaluate,
+    majority_baseline,
+    measure_latency,
+    plot_confusion,
+)
+from classifiers.preprocess import ImageError, Preprocessing, add_noise, channel_stats, prepare
+
+SPLITS = ("train", "val", "test")
+CHECKPOINT = "train_state.pt"
+STUDIES = "studies.json"
+Progress = Callable[[float, str], None]
+ShouldStop = Callable[[], bool]
+
+
+class TrainingError(ValueError):
+    """Bad input to training; the message names the argument or parameter and the problem."""
+
+
+class Cancelled(Exception):
+    """``should_stop()`` answered True; nothing was written at ``out`` (the checkpoint stays)."""
+
+
+@dataclass
+class TrainParams:
+    """Training parameters; defaults follow the paper's appendix table where it gives one."""
+
+    image_size: int | None = None  # None: 32 for cnn (the paper), 96 for resnet18
+    epochs: int = 100
+    patience: int = 15  # early stopping on the validation loss; best weights are kept
+    batch_size: int = 64
+    lr: float = 1e-3  # Adam
+    weight_decay: float = 0.0
+    dropout: float | None = None  # None: 0.5 for cnn (the paper), none for resnet18 (torchvision's head)
+    balanced_sampling: bool = True  # draw samples with weight n / (n_classes x class_count)
+    class_weighting: bool = True  # the same inverse-frequency weights on each class's loss term
+    soft_labels: bool = True  # (N, C) targets train against the vote distribution; False: its argmax
+    augment: bool = True
+    flip: bool = True  # horizontal, p = 0.5
+    rotation: float = 15.0  # degrees, uniform in [-r, r]
+    color_jitter: list[float] = field(default_factory=lambda: [0.2, 0.2, 0.2, 0.0])  # brightness contrast saturation hue
+    equalize: bool = True
+    normalize: bool = True  # per-channel mean/std of the training split; False: mean = std = 0.5
+    pretrained_weights: str | None = None  # resnet18 only: a local torchvision state dict file
+    data_efficiency: list[int] | None = None  # train sizes to study ([] or None: skip); True: the paper's
+    noise_robustness: list[float] | None = None  # sigmas to study; True: the paper's
+    noise_seed: int = 42
+    latency_runs: int = 200
+    device: str = "auto"  # auto: cuda when available
+    check_every: int = 5  # batches between should_stop() calls
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any] | TrainParams | None, **overrides: Any) -> TrainParams:
+        base = data.to_dict() if isinstance(data, TrainParams) else dict(data or {})
+        base.update(overrides)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(base) - names)
+        if unknown:
+            raise TrainingError(f"params: unknown parameter(s) {unknown} (known: {', '.join(sorted(names))})")
+        p = cls(**base)
+        p._check()
+        return p
+
+    def _check(self) -> None:
+        def need(ok: bool, name: str, what: str) -> None:
+            if not ok:
+                raise TrainingError(f"params.{name}: {what}, got {getattr(self, name)!r}")
+
+        def is_int(v: Any) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        need(self.image_size is None or (is_int(self.image_size) and self.image_size >= 8), "image_size",
+             "must be an integer >= 8 or null")
+        for name in ("epochs", "batch_size", "check_every"):
+            need(is_int(getattr(self, name)) and getattr(self, name) >= 1, name, "must be an integer >= 1")
+        for name in ("patience", "latency_runs", "noise_seed"):
+            need(is_int(getattr(self, name)) and getattr(self, name) >= 0, name, "must be an integer >= 0")
+        need(isinstance(self.lr, int | float) and self.lr > 0, "lr", "must be a number > 0")
+        need(isinstance(self.weight_decay, int | float) and self.weight_decay >= 0, "weight_decay", "must be >= 0")
+        need(self.dropout is None or (isinstance(self.dropout, int | float) and 0 <= self.dropout < 1), "dropout",
+             "must be in [0, 1) or null")
+        need(isinstance(self.rotation, int | float) and 0 <= self.rotation <= 180, "rotation", "must be in [0, 180]")
+        need(isinstance(self.color_jitter, list | tuple) and len(self.color_jitter) == 4
+             and all(isinstance(v, int | float) and v >= 0 for v in self.color_jitter)
+             and self.color_jitter[3] <= 0.5, "color_jitter",
+             "must be [brightness, contrast, saturation, hue], each >= 0, hue <= 0.5")
+        self.color_jitter = [float(v) for v in self.color_jitter]
+        need(self.device in ("auto", "cpu", "cuda") or str(self.device).startswith("cuda:"), "device",
+             "must be auto, cpu or cuda[:N]")
+        if self.data_efficiency is True:
+            self.data_efficiency = list(PAPER_TRAIN_SIZES)
+        if self.noise_robustness is True:
+            self.noise_robustness = list(PAPER_NOISE_SIGMAS)
+        if self.data_efficiency is False:
+            self.data_efficiency = None
+        if self.noise_robustness is False:
+            self.noise_robustness = None
+        need(self.data_efficiency is None or (isinstance(self.data_efficiency, list | tuple)
+             and all(is_int(v) and v >= 2 for v in self.data_efficiency)), "data_efficiency",
+             "must be a list of training sizes >= 2, true (the paper's) or null")
+        need(self.noise_robustness is None or (isinstance(self.noise_robustness, list | tuple)
+             and all(isinstance(v, int | float) and v >= 0 for v in self.noise_robustness)), "noise_robustness",
+             "must be a list of sigmas >= 0, true (the paper's) or null")
+        for name in ("balanced_sampling", "class_weighting", "soft_labels", "augment", "flip", "equalize",
+                     "normalize"):
+            need(isinstance(getattr(self, name), bool), name, "must be true or false")
+
+
+# ---------------------------------------------------------------------------------------------
+# class balance (the paper: weights = n_samples / (n_classes x class_counts))
+
+
+def class_balance_weights(targets: np.ndarray) -> np.ndarray:
+    """Inverse-frequency weight per class from (N, C) soft/one-hot targets (class count = the vote
+    mass of the class). n_classes counts the classes that occur; a class that does not occur gets 0."""
+    counts = np.asarray(targets, dtype=np.float64).sum(axis=0)
+    present = counts > 0
+    weights = np.zeros_like(counts)
+    weights[present] = counts.sum() / (present.sum() * counts[present])
+    return weights
+
+
+def sample_weights(targets: np.ndarray) -> np.ndarray:
+    """Per-sample draw weight: its target's expected class weight (the paper's formula for hard labels)."""
+    return np.asarray(targets, dtype=np.float64) @ class_balance_weights(targets)
+
+
+# ---------------------------------------------------------------------------------------------
+# input checks
+
+
+@dataclass
+class _Data:
+    images: np.ndarray | list[np.ndarray]
+    soft: np.ndarray  # (N, C) float64, rows sum to 1
+    hard: np.ndarray  # (N,) int64 argmax
+    index: dict[str, np.ndarray]  # split -> positions
+    given_soft: bool
+
+
+def _check_inputs(images: Any, targets: Any, split: Any, classes: Any, mapping: Any, kind: str,
+                  soft_labels: bool) -> _Data:
+    if kind not in KINDS:
+        raise TrainingError(f"kind: unknown classifier kind {kind!r} (choose from {', '.join(KINDS)})")
+    if not isinstance(classes, Sequence) or isinstance(classes, str) or len(classes) < 2 \
+            or not all(isinstance(c, str) and c for c in classes):
+        raise TrainingError("classes: must be a list of at least two label strings")
+    if len(set(classes)) != len(classes):
+        raise TrainingError(f"classes: labels repeat in {list(classes)}")
+    if not isinstance(mapping, Mapping) or not all(isinstance(v, str) for v in mapping.values()):
+        raise TrainingError("mapping: must be an object of label -> triple string")
+    missing = [c for c in classes if c not in mapping]
+    if missing:
+        raise TrainingError(f"mapping: no triple for classes {missing}")
+
+    if isinstance(images, np.ndarray):
+        if images.dtype != np.uint8 or images.ndim != 4 or images.shape[3] != 3:
+            raise TrainingError(f"images: expected uint8 (N, H, W, 3), got {images.dtype} {tuple(images.shape)}")
+        n = len(images)
+        imgs: np.ndarray | list[np.ndarray] = images
+    elif isinstance(images, Sequence) and not isinstance(images, str):
+        imgs = [np.asarray(x) for x in images]
+        for i, x in enumerate(imgs):
+            if x.dtype != np.uint8 or x.ndim != 3 or x.shape[2] != 3:
+                raise TrainingError(f"images[{i}]: expected uint8 (H, W, 3), got {x.dtype} {tuple(x.shape)}")
+        if imgs and len({x.shape for x in imgs}) == 1:
+            imgs = np.stack(imgs)
+        n = len(imgs)
+    else:
+        raise TrainingError("images: expected a uint8 array (N, H, W, 3) or a list of (H, W, 3) arrays")
+    if n == 0:
+        raise TrainingError("images: no images")
+
+    t = np.asarray(targets)
+    c = len(classes)
+    if t.ndim == 1:
+        if len(t) != n:
+            raise TrainingError(f"targets: {len(t)} labels for {n} images")
+        if not (np.issubdtype(t.dtype, np.integer) or (np.issubdtype(t.dtype, np.floating)
+                                                       and np.all(t == np.round(t)))):
+            raise TrainingError(f"targets: class indices must be integers, got dtype {t.dtype}")
+        if t.min() < 0 or t.max() >= c:
+            raise TrainingError(f"targets: class indices must lie in [0, {c - 1}], found {t.min()}..{t.max()}")
+        soft = np.eye(c, dtype=np.float64)[t.astype(np.int64)]
+        given_soft = False
+    elif t.ndim == 2:
+        if t.shape != (n, c):
+            raise TrainingError(f"targets: soft labels must have shape ({n}, {c}), got {t.shape}")
+        soft = t.astype(np.float64)
+        if not np.all(np.isfinite(soft)) or soft.min() < 0:
+            raise TrainingError("targets: soft labels must be finite and >= 0")
+        sums = soft.sum(axis=1, keepdims=True)
+        empty = np.flatnonzero(sums[:, 0] <= 0)
+        if len(empty):
+            raise TrainingError(f"targets: soft label rows without any mass (e.g. row {int(empty[0])})")
+        soft = soft / sums
+        given_soft = True
+        if not soft_labels:
+            soft = np.eye(c, dtype=np.float64)[soft.argmax(axis=1)]
+    else:
+        raise TrainingError(f"targets: expected (N,) class indices or (N, C) soft labels, got shape {t.shape}")
+
+    s = np.asarray(split)
+    if s.shape != (n,):
+        raise TrainingError(f"split: expected {n} entries of train/val/test, got shape {s.shape}")
+    bad = sorted({str(v) for v in s.tolist()} - set(SPLITS))
+    if bad:
+        raise TrainingError(f"split: unknown value(s) {bad} (use train, val, test)")
+    index = {name: np.flatnonzero(s == name) for name in SPLITS}
+    if len(index["train"]) < 2:
+        raise TrainingError(f"split: at least two training images are needed, got {len(index['train'])}")
+    return _Data(imgs, soft, soft.argmax(axis=1), index, given_soft)
+
+
+def _fingerprint(data: _Data, classes: Sequence[str], kind: str, params: TrainParams, seed: int) -> str:
+    h = hashlib.sha256()
+    if isinstance(data.images, np.ndarray):
+        h.update(np.ascontiguousarray(data.images).tobytes())
+    else:
+        for img in data.images:
+            h.update(str(img.shape).encode())
+            h.update(np.ascontiguousarray(img).tobytes())
+    h.update(data.soft.astype(np.float32).tobytes())
+    for name in SPLITS:
+        h.update(data.index[name].astype(np.int64).tobytes())
+    relevant = {k: v for k, v in params.to_dict().items() if k not in ("latency_runs", "check_every", "device")}
+    h.update(json.dumps({"classes": list(classes), "kind": kind, "seed": seed, "params": relevant},
+                        sort_keys=True).encode())
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------
+# the training loop
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise TrainingError(f"params.device: {name!r} asked for but no CUDA device is available")
+    return dev
+
+
+def _augmenter(params: TrainParams) -> Callable[[torch.Tensor], torch.Tensor] | None:
+    from torchvision.transforms import v2
+
+    steps: list[Any] = []
+    if params.flip:
+        steps.append(v2.RandomHorizontalFlip(p=0.5))
+    if params.rotation > 0:
+        steps.append(v2.RandomRotation(params.rotation, interpolation=v2.InterpolationMode.BILINEAR))
+    b, c, s, h = params.color_jitter
+    if any(v > 0 for v in (b, c, s, h)):
+        steps.append(v2.ColorJitter(brightness=b or None, contrast=c or None, saturation=s or None, hue=h or None))
+    if not params.augment or not steps:
+        return None
+    compose = v2.Compose(steps)
+
+    def apply(batch: torch.Tensor) -> torch.Tensor:
+        # one draw of the random parameters per image (v2 would share them across a batch tensor)
+        return torch.stack([compose(img) for img in batch])
+
+    return apply
+
+
+def _soft_cross_entropy(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
+    """Categorical cross-entropy against (B, C) distributions; class weights scale each class's term
+    and the mean is over the batch (Keras' class_weight)."""
+    logp = F.log_softmax(logits, dim=1)
+    terms = target * logp if weight is None else target * weight * logp
+    return -terms.sum(dim=1).mean()
+
+
+@dataclass
+class _FitResult:
+    model: nn.Module
+    history: list[dict[str, float | None]]
+    epochs_run: int
+    best_epoch: int
+    stopped_early: bool
+    seconds: float
+    class_weights: list[float]
+    resumed_from_epoch: int
+    pretrained: dict[str, Any] | None
+
+
+def _rng_state(device: torch.device) -> dict[str, Any]:
+    state = {"cpu": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _set_rng_state(state: Mapping[str, Any], device: torch.device) -> None:
+    torch.set_rng_state(state["cpu"])
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"], device)
+
+
+def _save_atomic(obj: Any, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(obj, str(tmp))
+    os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def _own_rng(seed: int, device: torch.device) -> Iterator[None]:
+    # the caller's global RNG is left as it was: training draws from a forked, seeded one
+    devices = [device.index or 0] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices):
+        torch.manual_seed(seed)
+        yield
+
+
+def _fit(prepared: torch.Tensor, soft: np.ndarray, train_idx: np.ndarray, val_idx: np.ndarray,
+         spec: dict[str, Any], pre: Preprocessing, params: TrainParams, seed: int, device: torch.device,
+         ckpt: Path | None, fingerprint: str, report: Callable[[float, str], None],
+         should_stop: ShouldStop | None) -> _FitResult:
+    """Train one network; ``report(fraction_of_this_fit, message)``."""
+    t0 = time.perf_counter()
+    with _own_rng(seed, device):
+        model = build_model(spec)
+        pretrained = load_backbone_weights(model, params.pretrained_weights) if params.pretrained_weights else None
+        model.to(device)
+        opt = torch.optim.Adam(model.parameters(), lr=params.lr, weight_decay=params.weight_decay)
+        train_soft = soft[train_idx]
+        cw = class_balance_weights(train_soft)
+        weight = torch.tensor(cw, dtype=torch.float32, device=device) if params.class_weighting else None
+        draw = torch.tensor(sample_weights(train_soft), dtype=torch.float64)
+        augment = _augmenter(params)
+        y_all = torch.tensor(soft, dtype=torch.float32)
+        x_val = pre.normalize(prepared[val_idx]) if len(val_idx) else None
+        y_val = y_all[val_idx]
+
+        state: dict[str, Any] = {"epoch": 0, "history": [], "best_val": float("inf"), "best_epoch": 0,
+                                 "bad_epochs": 0, "best_state": None, "done": False}
+        resumed = 0
+        if ckpt is not None and ckpt.is_file():
+            try:
+                saved = torch.load(str(ckpt), map_location="cpu", weights_only=True)
+            except Exception as exc:
+                raise TrainingError(f"{ckpt}: checkpoint cannot be read ({exc}); delete it to start over") from None
+            if saved.get("fingerprint") != fingerprint:
+                raise TrainingError(f"{ckpt}: checkpoint belongs to a different training run; delete it to start over")
+            model.load_state_dict(saved["model"])
+            opt.load_state_dict(saved["optimizer"])
+            _set_rng_state(saved["rng"], device)
+            state = {k: saved[k] for k in state}
+            resumed = int(state["epoch"])
+
+        n_train = len(train_idx)
+        bs = params.batch_size
+        epoch = int(state["epoch"])
+        while not state["done"] and epoch < params.epochs:
+            if should_stop is not None and should_stop():
+                raise Cancelled(f"cancelled before epoch {epoch + 1}")
+            order = (torch.multinomial(draw, n_train, replacement=True) if params.balanced_sampling
+                     else torch.randperm(n_train))
+            model.train()
+            total, seen = 0.0, 0
+            for b, start in enumerate(range(0, n_train, bs)):
+                if should_stop is not None and b % params.check_every == 0 and b and should_stop():
+                    raise Cancelled(f"cancelled in epoch {epoch + 1}")
+                pick = order[start:start + bs].numpy()
+                if len(pick) < 2:  # BatchNorm cannot train on one sample; it is drawn again next epoch
+                    continue
+                rows = train_idx[pick]
+                xb = prepared[torch.from_numpy(rows)]
+                if augment is not None:
+                    xb = augment(xb)
+                xb = pre.normalize(xb).to(device)
+                yb = y_all[torch.from_numpy(rows)].to(device)
+                loss = _soft_cross_entropy(model(xb), yb, weight)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                total += loss.item() * len(rows)
+                seen += len(rows)
+            epoch += 1
+            entry: dict[str, float | None] = {"epoch": epoch, "train_loss": round(total / max(seen, 1), 6),
+                                              "val_loss": None, "val_accuracy": None}
+            if x_val is not None:
+                model.eval()
+                with torch.inference_mode():
+                    logits = torch.cat([model(x_val[i:i + 256].to(device)).float().cpu()
+                                        for i in range(0, len(x_val), 256)])
+                val_loss = float(_soft_cross_entropy(logits, y_val, None))
+                entry["val_loss"] = round(val_loss, 6)
+                entry["val_accuracy"] = round(float((logits.argmax(1) == y_val.argmax(1)).float().mean()), 6)
+                if val_loss < state["best_val"]:
+                    state["best_val"], state["best_epoch"], state["bad_epochs"] = val_loss, epoch, 0
+                    state["best_state"] = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+                else:
+                    state["bad_epochs"] += 1
+            else:
+                state["best_epoch"] = epoch
+            state["history"].append(entry)
+            state["epoch"] = epoch
+            stop_early = x_val is not None and state["bad_epochs"] >= params.patience
+            if stop_early or epoch >= params.epochs:
+                state["done"] = True
+                if state["best_state"] is not None:
+                    model.load_state_dict(state["best_state"])
+            if ckpt is not None:
+                _save_atomic({"fingerprint": fingerprint, "model": model.state_dict(),
+                              "optimizer": opt.state_dict(), "rng": _rng_state(device), **state}, ckpt)
+            msg = f"epoch {epoch}/{params.epochs} train loss {entry['train_loss']:.4f}"
+            if entry["val_loss"] is not None:
+                msg += f" val loss {entry['val_loss']:.4f} val acc {entry['val_accuracy']:.3f}"
+            if stop_early:
+                msg += f" (early stop, best epoch {state['best_epoch']})"
+            report(1.0 if state["done"] else epoch / params.epochs, msg)
+
+    model.eval()
+    history = list(state["history"])
+    return _FitResult(model=model.cpu(), history=history, epochs_run=int(state["epoch"]),
+                      best_epoch=int(state["best_epoch"]),
+                      stopped_early=bool(state["done"]) and int(state["epoch"]) < params.epochs,
+                      seconds=round(time.perf_counter() - t0, 3), class_weights=[round(float(w), 6) for w in cw],
+                      resumed_from_epoch=resumed, pretrained=pretrained)
+
+
+# ---------------------------------------------------------------------------------------------
+# the public entry point
+
+
+def _take(images: np.ndarray | list[np.ndarray], idx: np.ndarray) -> np.ndarray | list[np.ndarray]:
+    return images[idx] if isinstance(images, np.ndarray) else [images[i] for i in idx]
+
+
+def train_classifier(
+    images: np.ndarray | Sequence[np.ndarray],
+    targets: np.ndarray,
+    split: Sequence[str] | np.ndarray,
+    classes: Sequence[str],
+    mapping: Mapping[str, str],
+    out: str | os.PathLike[str],
+    kind: str = "cnn",
+    snapshot: Mapping[str, Any] | None = None,
+    params: Mapping[str, Any] | TrainParams | None = None,
+    seed: int = 0,
+    progress: Progress | None = None,
+    should_stop: ShouldStop | None = None,
+    checkpoint_dir: str | os.PathLike[str] | None = None,
+    overwrite: bool = False,
+    **overrides: Any,
+) -> Path:
+    """Train a ``cnn`` or ``resnet18`` classifier and write its artifact at ``out``; returns ``out``.
+
+    images: RGB uint8 (N, H, W, 3) or a list of (H, W, 3); targets: (N,) class indices into
+    ``classes`` or (N, C) vote distributions; split: (N,) of "train"/"val"/"test" (val drives early
+    stopping, test is held out for the metrics). ``params`` (a :class:`TrainParams` or a dict of its
+    fields) and keyword ``overrides`` set the training parameters. Deterministic for a seed on CPU.
+    """
+    p = TrainParams.from_mapping(params, **overrides)
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise TrainingError(f"seed: must be an integer, got {seed!r}")
+    if snapshot is not None and not isinstance(snapshot, Mapping):
+        raise TrainingError("snapshot: must be an object like {'id': ..., 'hash': ...}")
+    if kind != "resnet18" and p.pretrained_weights:
+        raise TrainingError("params.pretrained_weights: only the resnet18 kind takes pretrained weights")
+    if p.pretrained_weights and not Path(p.pretrained_weights).is_file():
+        raise TrainingError(f"params.pretrained_weights: {p.pretrained_weights}: no such file")
+    data = _check_inputs(images, targets, split, classes, mapping, kind, p.soft_labels)
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise ArtifactError(f"{out}: already exists")
+    classes = list(classes)
+    device = _device(p.device)
+    ckdir = Path(checkpoint_dir) if checkpoint_dir is not None else None
+    if ckdir is not None:
+        ckdir.mkdir(parents=True, exist_ok=True)
+    tell = progress or (lambda fraction, message: None)
+
+    size = p.image_size or DEFAULT_IMAGE_SIZE[kind]
+    if kind == "cnn" and size % 8:
+        raise TrainingError(f"params.image_size: the cnn needs a multiple of 8, got {size}")
+    try:
+        prepared = prepare(data.images, size, p.equalize)
+    except ImageError as exc:
+        raise TrainingError(f"images: {exc}") from None
+    if p.normalize:
+        mean, std = channel_stats(prepared[torch.from_numpy(data.index["train"])])
+        pre = Preprocessing(image_size=size, equalize=p.equalize, mean=mean, std=std)
+    else:
+        pre = Preprocessing(image_size=size, equalize=p.equalize)
+    dropout = p.dropout if p.dropout is not None else (0.5 if kind == "cnn" else 0.0)
+    spec = {"kind": kind, "n_classes": len(classes), "image_size": size, "dropout": dropout}
+    fingerprint = _fingerprint(data, classes, kind, p, seed)
+
+    # progress: each fit weighs its training size; evaluation and studies' evaluation share the rest
+    sizes = [n for n in (p.data_efficiency or []) if n <= len(data.index["train"])]
+    weights = [len(data.index["train"])] + sizes
+    total = float(sum(weights)) * 1.05
+    done_before = [sum(weights[:i]) for i in range(len(weights))]
+
+    def part(i: int, label: str) -> Callable[[float, str], None]:
+        def report(fraction: float, message: str) -> None:
+            tell(min(1.0, (done_before[i] + fraction * weights[i]) / total), f"{label}{message}")
+        return report
+
+    tell(0.0, f"training {kind} on {len(data.index['train'])} images ({device.type})")
+    fit = _fit(prepared, data.soft, data.index["train"], data.index["val"], spec, pre, p, seed, device,
+               ckdir / CHECKPOINT if ckdir else None, fingerprint, part(0, ""), should_stop)
+    clf = CNNClassifier(fit.model, pre, classes, dict(mapping), device="cpu")
+
+    # evaluation on CPU, through the same predict path the loaded artifact uses
+    test_idx, val_idx, train_idx = data.index["test"], data.index["val"], data.index["train"]
+    test_images = _take(data.images, test_idx)
+    test_probs = clf.predict(test_images) if len(test_idx) else np.zeros((0, len(classes)), np.float32)
+    metrics: dict[str, Any] = {
+        "test": evaluate(test_probs, data.hard[test_idx], classes),
+        "val": evaluate(clf.predict(_take(data.images, val_idx)) if len(val_idx) else test_probs[:0],
+                        data.hard[val_idx], classes),
+        "baseline": majority_baseline(data.hard[train_idx], data.hard[test_idx], classes),
+        "labels_compared": "argmax of the given vote distributions" if data.given_soft else "given labels",
+    }
+    for key in ("val",):  # the confusion matrix of the validation split is not kept: test is the report
+        metrics[key].pop("confusion_matrix", None)
+        metrics[key].pop("per_class", None)
+    if should_stop is not None and should_stop():
+        raise Cancelled("cancelled before the latency measurement")
+    lat_images = test_images if len(test_idx) else _take(data.images, train_idx)
+    metrics["latency"] = measure_latency(clf.predict, lat_images, runs=p.latency_runs)
+    metrics["training"] = {"epochs_run": fit.epochs_run, "best_epoch": fit.best_epoch,
+                           "stopped_early": fit.stopped_early, "seconds": fit.seconds,
+                           "resumed_from_epoch": fit.resumed_from_epoch, "device": device.type,
+                           "class_weights": dict(zip(classes, fit.class_weights, strict=True))}
+
+    # the paper's two optional studies
+    if p.data_efficiency:
+        metrics["data_efficiency"] = _data_efficiency(prepared, data, classes, spec, pre, p, seed, device, ckdir,
+                                                      fingerprint, part, should_stop)
+    if p.noise_robustness:
+        metrics["noise_robustness"] = _noise_robustness(clf, test_images, data.hard[test_idx], p)
+    if should_stop is not None and should_stop():
+        raise Cancelled("cancelled before writing the artifact")
+
+    counts = {c: round(float(v), 3) for c, v in zip(classes, data.soft[train_idx].sum(axis=0), strict=True)}
+    manifest = Manifest(
+        kind=kind, classes=classes, mapping=dict(mapping),
+        preprocessing=pre.to_dict(), metrics=metrics, snapshot=dict(snapshot or {}),
+        params={"model": spec, "train": p.to_dict(), "seed": seed,
+                "pretrained": fit.pretrained,
+                "data": {"n": {s: int(len(data.index[s])) for s in SPLITS}, "soft_labels": data.given_soft
+                         and p.soft_labels, "train_class_mass": counts},
+                "torch": torch.__version__, "fingerprint": fingerprint},
+    )
+    cm = metrics["test"]["confusion_matrix"]
+    with write_artifact(out, manifest, overwrite=overwrite) as tmp:
+        _save_weights(fit.model, tmp / WEIGHTS)
+        _write_json(tmp / "history.json", {"history": fit.history, "best_epoch": fit.best_epoch})
+        _write_json(tmp / "predictions.json", {
+            "split": "test", "index": test_idx.tolist(), "classes": classes,
+            "given": data.hard[test_idx].tolist(), "probs": test_probs.astype(np.float64).tolist()})
+        if cm is not None:
+            _write_json(tmp / "confusion_matrix.json", cm)
+            plot_confusion(cm["matrix"], classes, tmp / "confusion_matrix.png",
+                           title=f"{kind} test split: accuracy {metrics['test']['accuracy']:.3f}"
+                                 f" (majority {metrics['baseline']['accuracy']:.3f})")
+    if ckdir is not None:  # the run is complete: its resume state is no longer needed
+        for f in [ckdir / CHECKPOINT, ckdir / STUDIES, *ckdir.glob("train_state_n*.pt")]:
+            f.unlink(missing_ok=True)
+    tell(1.0, f"done: test accuracy {metrics['test']['accuracy']}, majority {metrics['baseline']['accuracy']}")
+    return out
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.write_text(json.dumps(obj, indent=1) + "\n")
+
+
+def _data_efficiency(prepared: torch.Tensor, data: _Data, classes: list[str], spec: dict[str, Any],
+                     pre: Preprocessing, p: TrainParams, seed: int, device: torch.device, ckdir: Path | None,
+                     fingerprint: str, part: Callable[[int, str], Callable[[float, str], None]],
+                     should_stop: ShouldStop | None) -> dict[str, Any]:
+    """Train on the first n of one seeded shuffle of the training split (nested subsets), same
+    validation and test splits, same recipe; accuracy on the test split per n."""
+    train_idx, test_idx = data.index["train"], data.index["test"]
+    order = train_idx[np.random.default_rng(seed).permutation(len(train_idx))]
+    done: dict[str, Any] = {}
+    store = ckdir / STUDIES if ckdir else None
+    if store is not None and store.is_file():
+        saved = json.loads(store.read_text())
+        if saved.get("fingerprint") == fingerprint:
+            done = saved.get("rows", {})
+    rows = []
+    fit_no = 0
+    test_images = _take(data.images, test_idx)
+    for n in p.data_efficiency or []:
+        if n > len(train_idx):
+            rows.append({"train_images": n, "accuracy": None, "test_size": int(len(test_idx)),
+                         "skipped": f"only {len(train_idx)} training images"})
+            continue
+        fit_no += 1
+        if str(n) not in done:
+            sub_params = dataclasses.replace(p, data_efficiency=None, noise_robustness=None)
+            fit = _fit(prepared, data.soft, order[:n], data.index["val"], spec, pre, sub_params, seed, device,
+                       ckdir / f"train_state_n{n}.pt" if ckdir else None, fingerprint, part(fit_no, f"[{n} images] "),
+                       should_stop)
+            clf = CNNClassifier(fit.model, pre, classes, device="cpu")
+            probs = clf.predict(test_images) if len(test_idx) else np.zeros((0, len(classes)), np.float32)
+            acc = evaluate(probs, data.hard[test_idx], classes)["accuracy"]
+            done[str(n)] = {"train_images": n, "accuracy": acc, "test_size": int(len(test_idx)),
+                            "epochs_run": fit.epochs_run}
+            if store is not None:
+                _write_json_atomic(store, {"fingerprint": fingerprint, "rows": done})
+        rows.append(done[str(n)])
+    return {"rows": rows, "test_size": int(len(test_idx)), "subsets": "nested, one seeded shuffle of train"}
+
+
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj))
+    os.replace(tmp, path)
+
+
+def _noise_robustness(clf: CNNClassifier, images: np.ndarray | list[np.ndarray], labels: np.ndarray,
+                      p: TrainParams) -> dict[str, Any]:
+    """Accuracy of this artifact's model on the test split with Gaussian noise added to the frames
+    (scaled to [0, 1], clipped), before the usual preprocessing."""
+    rows = []
+    clean = None
+    for sigma in p.noise_robustness or []:
+        if len(labels) == 0:
+            rows.append({"sigma": float(sigma), "accuracy": None, "delta": None})
+            continue
+        noisy = add_noise(images, float(sigma), seed=p.noise_seed)
+        acc = float((clf.predict(noisy).argmax(axis=1) == labels).mean())
+        if sigma == 0:
+            clean = acc
+        rows.append({"sigma": float(sigma), "accuracy": round(acc, 6)})
+    if clean is None and len(labels):
+        clean = float((clf.predict(images).argmax(axis=1) == labels).mean())
+    for r in rows:
+        r["delta"] = None if r["accuracy"] is None or clean is None else round(r["accuracy"] - clean, 6)
+    return {"rows": rows, "seed": p.noise_seed, "test_size": int(len(labels)), "clean_accuracy": clean,
+            "applied_to": "frames scaled to [0, 1] before preprocessing, clipped"}
+
+
+def remove_checkpoints(checkpoint_dir: str | os.PathLike[str]) -> None:
+    """Forget a run's resume state (for a job that is restarted from scratch)."""
+    ck = Path(checkpoint_dir)
+    if ck.is_dir():
+        for f in [ck / CHECKPOINT, ck / STUDIES, *ck.glob("train_state_n*.pt")]:
+            f.unlink(missing_ok=True)
+
+
+__all__ = ["Cancelled", "TrainParams", "TrainingError", "class_balance_weights", "remove_checkpoints",
+           "sample_weights", "train_classifier"]
