@@ -1,0 +1,122 @@
+/* The import page: choose or name a project, drop files, upload them with progress; the API's error is shown
+ * as it comes (bad uploads store nothing). */
+(function () {
+  "use strict";
+  const { api, upload, el, fmt, toast } = DASIP;
+  const page = DASIP.pageData();
+  const $ = (id) => document.getElementById(id);
+  const NEW = "__new__";
+  const NAME_RE = /^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$/;
+  let files = [];
+
+  function size(n) {
+    if (n < 1024) return n + " B";
+    if (n < 1024 * 1024) return (n / 1024).toFixed(1) + " KB";
+    if (n < 1024 * 1024 * 1024) return (n / 1024 / 1024).toFixed(1) + " MB";
+    return (n / 1024 / 1024 / 1024).toFixed(2) + " GB";
+  }
+
+  function renderFiles() {
+    const box = $("file-list");
+    box.replaceChildren();
+    files.forEach((f, i) => box.appendChild(el("div", { class: "file" },
+      el("span", { text: f.name }),
+      el("span", { class: "row" }, el("span", { class: "muted small", text: size(f.size) }),
+        el("button", { type: "button", class: "btn small ghost", text: "remove", onclick: () => { files.splice(i, 1); renderFiles(); } })))));
+    $("import-submit").disabled = files.length === 0;
+  }
+
+  function addFiles(list) {
+    for (const f of list) if (!files.some((g) => g.name === f.name && g.size === f.size)) files.push(f);
+    renderFiles();
+    $("import-error").hidden = true;
+  }
+
+  const zone = $("dropzone");
+  const input = $("file-input");
+  zone.addEventListener("click", () => input.click());
+  zone.addEventListener("keydown", (ev) => { if (ev.key === "Enter" || ev.key === " ") { ev.preventDefault(); input.click(); } });
+  input.addEventListener("change", () => { addFiles(input.files); input.value = ""; });
+  ["dragenter", "dragover"].forEach((t) => zone.addEventListener(t, (ev) => { ev.preventDefault(); zone.classList.add("over"); }));
+  ["dragleave", "drop"].forEach((t) => zone.addEventListener(t, (ev) => { ev.preventDefault(); zone.classList.remove("over"); }));
+  zone.addEventListener("drop", (ev) => {
+    const items = ev.dataTransfer ? ev.dataTransfer.items : null;
+    if (items && [...items].some((it) => it.webkitGetAsEntry && it.webkitGetAsEntry() && it.webkitGetAsEntry().isDirectory)) {
+      toast("Folders cannot be uploaded as they are: zip the folder first (a zarr or LeRobot dataset is a folder).", "warn", 6000);
+    }
+    if (ev.dataTransfer && ev.dataTransfer.files.length) addFiles([...ev.dataTransfer.files].filter((f) => f.size > 0 || f.type));
+  });
+  // A file dropped next to the zone must not make the browser leave the page.
+  window.addEventListener("dragover", (ev) => ev.preventDefault());
+  window.addEventListener("drop", (ev) => ev.preventDefault());
+
+  const select = $("project-select");
+  select.addEventListener("change", () => { $("new-name-field").hidden = select.value !== NEW; });
+
+  async function loadProjects() {
+    let list = [];
+    try {
+      const raw = await api("GET", "/api/projects");
+      list = Array.isArray(raw) ? raw : raw.projects || [];
+    } catch (err) {
+      if (err.status === 401) return;
+    }
+    select.replaceChildren();
+    list.forEach((p) => select.appendChild(el("option", { value: p.name, text: p.title && p.title !== p.name ? p.title + " (" + p.name + ")" : p.name, selected: p.name === page.chosen })));
+    select.appendChild(el("option", { value: NEW, text: "+ a new project…", selected: !list.length }));
+    $("new-name-field").hidden = select.value !== NEW;
+  }
+
+  function showError(text) {
+    $("import-error").textContent = text;
+    $("import-error").hidden = false;
+  }
+
+  $("import-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const project = select.value === NEW ? $("new-name").value.trim() : select.value;
+    if (!NAME_RE.test(project)) { showError("Project name: use 1–64 letters, digits, “-”, “_” or “.”, starting with a letter or digit."); return; }
+    const every = Number($("every").value);
+    if (!Number.isInteger(every) || every < 1) { showError("Every n-th step: a whole number of at least 1."); return; }
+    if (!files.length) { showError("Choose at least one file."); return; }
+    const form = new FormData();
+    files.forEach((f) => form.append("files", f, f.name));
+    form.append("every", String(every));
+    form.append("adaptive", $("adaptive").checked ? "true" : "false");
+    $("import-error").hidden = true;
+    $("import-submit").disabled = true;
+    const bar = $("upload-bar");
+    bar.hidden = false;
+    $("import-status").textContent = "Uploading…";
+    try {
+      const res = await upload("/api/projects/" + encodeURIComponent(project) + "/import", form, (share) => {
+        bar.firstElementChild.style.width = (100 * share).toFixed(0) + "%";
+        if (share >= 1) $("import-status").textContent = "Extracting frames…";
+      });
+      $("import-status").textContent = "";
+      const body = $("import-result-body");
+      body.replaceChildren(
+        el("p", {}, "Project ", el("strong", { text: project }), ": ",
+          fmt.int(res.n_episodes !== undefined ? res.n_episodes : res.episodes) + " episodes, ",
+          fmt.int(res.n_frames !== undefined ? res.n_frames : res.frames) + " frames to label."),
+        res.source_format ? el("p", { class: "small muted", text: "Read as " + res.source_format + "." }) : null,
+        el("div", { class: "row" },
+          el("a", { class: "btn primary", href: "/projects/" + encodeURIComponent(project) + "/label", text: "Start labelling" }),
+          el("a", { class: "btn", href: "/projects/" + encodeURIComponent(project), text: "Project overview" })));
+      $("import-result").hidden = false;
+      files = [];
+      renderFiles();
+      toast("Import finished.", "ok");
+      loadProjects().then(() => { select.value = project; $("new-name-field").hidden = true; });
+    } catch (err) {
+      $("import-status").textContent = "";
+      if (err.status !== 401) showError("Not imported (nothing was stored): " + err.message);
+      $("import-submit").disabled = files.length === 0;
+    } finally {
+      bar.hidden = true;
+      bar.firstElementChild.style.width = "0%";
+    }
+  });
+
+  loadProjects();
+})();

@@ -1,0 +1,393 @@
+/* The labelling page: one frame at a time from the project's queue, keys for labels, no page reloads.
+ *
+ * Flow: GET project (label set, my progress) -> GET next -> show the frame; a key or a click casts the vote
+ * (PUT), then the next frame replaces it. Undo (Backspace) takes back the last vote of this page and shows that
+ * frame again. The neighbours' images are preloaded by the filmstrip, so the next frame usually comes from cache.
+ */
+(function () {
+  "use strict";
+  const { api, el, toast, fmt, labelColor } = DASIP;
+  const page = DASIP.pageData();
+  const P = encodeURIComponent(page.project);
+
+  const $ = (id) => document.getElementById(id);
+  const app = $("label-app");
+  const img = $("frame-img");
+
+  const state = {
+    labels: [],          // [{letter, name, description}]
+    letterIndex: {},     // "I" -> 0
+    keyMap: {},          // "i" -> "I", "1" -> "I", "u" -> "unsure"
+    current: null,       // normalized frame
+    revisiting: false,   // the current frame was opened from the filmstrip / timeline, not handed out by the queue
+    history: [],         // [{frame, previous, label}] votes cast on this page, newest last (for undo)
+    episodes: new Map(), // episode id -> {frames: [{id, index, mine}], total}
+    busy: false,
+    doneToday: null,
+    remaining: null,
+    total: null,
+    voteTimes: [],       // Date.now() of each vote on this page (for votes / min)
+  };
+
+  // ---- adapters: the one place that knows the API's field names ----
+  function normFrame(raw) {
+    const neighbours = (raw.neighbours || raw.neighbors || []).map((n) => ({
+      id: n.id !== undefined ? n.id : (n.frame_id !== undefined ? n.frame_id : null),
+      index: n.index !== undefined ? n.index : n.step,
+      imageUrl: n.image_url || n.thumb_url || n.url || null,
+      mine: n.my_vote !== undefined ? n.my_vote : (n.mine !== undefined ? n.mine : null),
+      current: !!n.current,
+    }));
+    return {
+      id: raw.id !== undefined ? raw.id : raw.frame_id,
+      imageUrl: raw.image_url || raw.url,
+      episode: raw.episode_id !== undefined ? raw.episode_id : (raw.episode && typeof raw.episode === "object" ? raw.episode.id : raw.episode),
+      episodeName: raw.episode_name || (raw.episode && typeof raw.episode === "object" ? raw.episode.name : null),
+      index: raw.index !== undefined ? raw.index : raw.step,
+      length: raw.episode_length !== undefined ? raw.episode_length : (raw.episode && raw.episode.length),
+      mine: raw.my_vote !== undefined ? raw.my_vote : null,
+      neighbours: neighbours,
+    };
+  }
+  function applyProgress(p) {
+    if (!p) return;
+    const mine = p.my_progress || p.mine || p.progress_me || p;
+    if (mine.done_today !== undefined) state.doneToday = mine.done_today;
+    if (mine.remaining !== undefined) state.remaining = mine.remaining;
+    if (mine.total !== undefined) state.total = mine.total;
+  }
+
+  // ---- rendering ----
+  function setState(name) { app.dataset.state = name; }
+  function showOnly(which) {
+    $("stage-loading").hidden = which !== "loading";
+    $("stage-done").hidden = which !== "done";
+    $("stage-error").hidden = which !== "error";
+    const frame = which === "frame";
+    img.hidden = !frame;
+    $("frame-info").hidden = !frame;
+    if (!frame) $("frame-vote").hidden = true;
+    setState(which);
+  }
+
+  function renderLabels() {
+    const box = $("labels");
+    box.replaceChildren();
+    const compact = state.labels.length > 7;
+    state.labels.forEach((l, i) => {
+      box.appendChild(el("button", {
+        type: "button", class: "label-btn" + (compact ? " compact" : ""), "data-label": l.letter,
+        style: { "--chip": labelColor(i) }, title: l.description || l.name, onclick: () => vote(l.letter),
+      },
+      el("span", { class: "key", text: keyFor(l.letter) }),
+      el("span", { class: "name", text: l.name ? l.name + " (" + l.letter + ")" : l.letter }),
+      el("span", { class: "desc", text: l.description || "" })));
+    });
+    $("last-digit").textContent = String(Math.min(9, state.labels.length));
+  }
+  function keyFor(letter) {
+    for (const [k, v] of Object.entries(state.keyMap)) if (v === letter && k.length === 1 && !/\d/.test(k)) return k.toUpperCase();
+    return letter;
+  }
+
+  function renderProgress() {
+    $("done-today").textContent = fmt.int(state.doneToday);
+    $("remaining").textContent = fmt.int(state.remaining);
+    const done = state.doneToday || 0;
+    const rem = state.remaining || 0;
+    $("progress-bar").style.width = (done + rem > 0 ? Math.round((100 * done) / (done + rem)) : 0) + "%";
+    const now = Date.now();
+    state.voteTimes = state.voteTimes.filter((t) => now - t < 5 * 60 * 1000);
+    if (state.voteTimes.length >= 3) {
+      const minutes = Math.max((now - state.voteTimes[0]) / 60000, 0.25);
+      $("session-rate").textContent = fmt.fixed(state.voteTimes.length / minutes, 0);
+    }
+    $("btn-undo").disabled = state.history.length === 0 || state.busy;
+  }
+
+  function labelName(letter) {
+    if (letter === "unsure") return "Unsure";
+    const l = state.labels[state.letterIndex[letter]];
+    return l ? l.name || l.letter : letter;
+  }
+  function chip(letter) {
+    const i = letter === "unsure" ? -1 : state.letterIndex[letter];
+    return el("span", { class: "chip", style: { "--chip": labelColor(i === undefined ? -1 : i) }, text: letter === "unsure" ? "?" : letter });
+  }
+
+  async function renderFrame(frame) {
+    state.current = frame;
+    // Decode before swapping so the old frame never blinks to an empty box.
+    const next = new Image();
+    next.src = frame.imageUrl;
+    try { await next.decode(); } catch (e) { /* the <img> shows the broken state itself */ }
+    if (state.current !== frame) return;
+    img.src = frame.imageUrl;
+    img.dataset.frameId = String(frame.id);
+    img.classList.toggle("pixelated", (next.naturalWidth || 0) > 0 && next.naturalWidth < 256);
+    const ep = frame.episodeName || ("episode " + frame.episode);
+    $("frame-info").textContent = ep + " · step " + frame.index + (frame.length ? " / " + frame.length : "") +
+      (state.revisiting ? " · revisiting" : "");
+    showOnly("frame");
+    const voteBox = $("frame-vote");
+    if (frame.mine) {
+      voteBox.replaceChildren(el("span", { text: "your vote" }), chip(frame.mine));
+      voteBox.hidden = false;
+    } else {
+      voteBox.hidden = true;
+    }
+    document.querySelectorAll(".label-btn").forEach((b) => b.classList.toggle("selected", b.dataset.label === frame.mine));
+    renderFilmstrip(frame);
+    await renderTimeline(frame);
+  }
+
+  function renderFilmstrip(frame) {
+    const strip = $("filmstrip");
+    strip.replaceChildren();
+    const items = frame.neighbours.length ? frame.neighbours : [{ id: frame.id, index: frame.index, imageUrl: frame.imageUrl, current: true }];
+    items.forEach((n) => {
+      const isCurrent = n.current || n.id === frame.id;
+      const mine = mineFor(frame.episode, n.id, n.mine);
+      const b = el("button", {
+        type: "button", class: "thumb" + (isCurrent ? " current" : "") + (n.id === null ? " unsampled" : ""),
+        title: "step " + n.index + (mine ? " · your vote " + mine : ""), "aria-label": "step " + n.index,
+        onclick: () => { if (n.id !== null && !isCurrent) revisit(n.id); },
+      },
+      n.imageUrl ? el("img", { src: n.imageUrl, alt: "", loading: "eager", decoding: "async" }) : null,
+      el("span", { class: "idx", text: String(n.index) }),
+      mine ? chip(mine) : null);
+      strip.appendChild(b);
+    });
+    const cur = strip.querySelector(".current");
+    if (cur) cur.scrollIntoView({ block: "nearest", inline: "center" });
+  }
+
+  function mineFor(episode, frameId, fallback) {
+    const ep = state.episodes.get(episode);
+    if (ep && frameId !== null) {
+      const f = ep.frames.find((x) => x.id === frameId);
+      if (f) return f.mine;
+    }
+    return fallback || null;
+  }
+
+  async function loadEpisode(episode, force) {
+    if (!force && state.episodes.has(episode)) return state.episodes.get(episode);
+    try {
+      const raw = await api("GET", "/api/projects/" + P + "/episodes/" + encodeURIComponent(episode));
+      const frames = (raw.frames || []).map((f) => ({
+        id: f.id !== undefined ? f.id : f.frame_id, index: f.index !== undefined ? f.index : f.step,
+        mine: f.my_vote !== undefined ? f.my_vote : (f.mine !== undefined ? f.mine : null),
+      }));
+      const ep = { frames: frames, length: raw.length, name: raw.name };
+      state.episodes.set(episode, ep);
+      return ep;
+    } catch (err) {
+      if (err.status !== 401) $("tl-title").textContent = "Episode timeline unavailable: " + err.message;
+      return null;
+    }
+  }
+
+  async function renderTimeline(frame) {
+    const ep = await loadEpisode(frame.episode, false);
+    if (!ep || state.current !== frame) return;
+    const track = $("tl-track");
+    track.replaceChildren();
+    let voted = 0;
+    ep.frames.forEach((f) => {
+      if (f.id === frame.id && frame.mine === null && f.mine) frame.mine = f.mine;
+      const i = f.mine === "unsure" ? -1 : state.letterIndex[f.mine];
+      if (f.mine) voted++;
+      track.appendChild(el("button", {
+        type: "button", class: "cell" + (f.id === frame.id ? " current" : ""), "data-frame": f.id,
+        title: "step " + f.index + (f.mine ? " · your vote: " + labelName(f.mine) : " · not voted by you"),
+        "aria-label": "step " + f.index,
+        style: f.mine ? { background: labelColor(i === undefined ? -1 : i) } : null,
+        onclick: () => { if (f.id !== frame.id) revisit(f.id); },
+      }));
+    });
+    $("tl-title").textContent = (ep.name || frame.episodeName || "Episode " + frame.episode) + ": your labels";
+    $("tl-legend").textContent = voted + " of " + ep.frames.length + " sampled frames voted by you";
+  }
+
+  function flash(letter) {
+    const f = $("flash");
+    f.replaceChildren(document.createTextNode(letter === "unsure" ? "?" : letter));
+    const i = letter === "unsure" ? -1 : state.letterIndex[letter];
+    f.style.color = "#fff";
+    f.style.textShadow = "0 0 18px " + (i === undefined ? "#000" : getComputedStyle(document.documentElement).getPropertyValue("--label-" + (i % 8)));
+    f.classList.add("show");
+    requestAnimationFrame(() => requestAnimationFrame(() => f.classList.remove("show")));
+  }
+
+  function setBusy(on) {
+    state.busy = on;
+    $("busy").classList.toggle("on", on);
+    renderProgress();
+  }
+
+  function rememberMine(frame, letter) {
+    const ep = state.episodes.get(frame.episode);
+    if (ep) {
+      const f = ep.frames.find((x) => x.id === frame.id);
+      if (f) f.mine = letter;
+    }
+  }
+
+  // ---- actions ----
+  async function loadNext() {
+    state.revisiting = false;
+    try {
+      const raw = await api("GET", "/api/projects/" + P + "/next");
+      if (raw === null || raw === "") {
+        state.current = null;
+        showOnly("done");
+        $("done-stats").textContent = state.doneToday !== null ? "You cast " + fmt.int(state.doneToday) + " votes today." : "";
+        return;
+      }
+      applyProgress(raw.progress);
+      renderProgress();
+      await renderFrame(normFrame(raw));
+    } catch (err) {
+      if (err.status === 401) return;
+      $("stage-error-text").textContent = err.message;
+      showOnly("error");
+    }
+  }
+
+  async function vote(letter) {
+    const frame = state.current;
+    if (!frame || state.busy) return;
+    setBusy(true);
+    flash(letter);
+    try {
+      const res = await api("PUT", "/api/frames/" + encodeURIComponent(frame.id) + "/vote", { label: letter });
+      const previous = frame.mine;
+      state.history.push({ frame: frame, previous: previous, label: letter });
+      if (state.history.length > 200) state.history.shift();
+      if (!previous) {
+        state.doneToday = (state.doneToday || 0) + 1;
+        if (state.remaining) state.remaining -= 1;
+      }
+      applyProgress(res && res.progress);
+      state.voteTimes.push(Date.now());
+      frame.mine = letter;
+      rememberMine(frame, letter);
+      setBusy(false);
+      await loadNext();
+    } catch (err) {
+      setBusy(false);
+      if (err.status === 401) return;
+      if (err.status === 409) {
+        toast("Not saved: " + err.message + " Moving on to another frame.", "warn");
+        await loadNext();
+      } else {
+        toast("Vote not saved: " + err.message, "error");
+      }
+    }
+  }
+
+  async function skip() {
+    const frame = state.current;
+    if (!frame || state.busy) return;
+    if (state.revisiting) { await loadNext(); return; }
+    setBusy(true);
+    try {
+      await api("POST", "/api/frames/" + encodeURIComponent(frame.id) + "/skip");
+      toast("Skipped: the frame goes to someone else.", "info", 1500);
+      setBusy(false);
+      await loadNext();
+    } catch (err) {
+      setBusy(false);
+      if (err.status !== 401) toast("Skip failed: " + err.message, "error");
+    }
+  }
+
+  async function undo() {
+    if (state.busy || !state.history.length) return;
+    const item = state.history[state.history.length - 1];
+    setBusy(true);
+    try {
+      const path = "/api/frames/" + encodeURIComponent(item.frame.id) + "/vote";
+      if (item.previous) await api("PUT", path, { label: item.previous });
+      else await api("DELETE", path);
+      state.history.pop();
+      if (!item.previous) {
+        state.doneToday = Math.max(0, (state.doneToday || 0) - 1);
+        if (state.remaining !== null) state.remaining += 1;
+      }
+      state.voteTimes.pop();
+      item.frame.mine = item.previous;
+      rememberMine(item.frame, item.previous);
+      toast(item.previous ? "Vote restored to " + item.previous + "." : "Vote undone: label the frame again.", "ok", 1500);
+      setBusy(false);
+      state.revisiting = false;
+      await renderFrame(item.frame);
+    } catch (err) {
+      setBusy(false);
+      if (err.status !== 401) toast("Undo failed: " + err.message, "error");
+    }
+  }
+
+  async function revisit(frameId) {
+    if (state.busy) return;
+    try {
+      const raw = await api("GET", "/api/frames/" + encodeURIComponent(frameId));
+      state.revisiting = true;
+      const frame = normFrame(raw);
+      if (frame.mine === null) frame.mine = mineFor(frame.episode, frame.id, null);
+      await renderFrame(frame);
+    } catch (err) {
+      if (err.status !== 401) toast("Cannot open that frame: " + err.message, "error");
+    }
+  }
+
+  // ---- keys ----
+  function buildKeyMap() {
+    state.keyMap = {};
+    state.labels.forEach((l, i) => {
+      state.keyMap[l.letter.toLowerCase()] = l.letter;
+      if (i < 9) state.keyMap[String(i + 1)] = l.letter;
+    });
+    // "u" is unsure unless the project uses U as a label letter.
+    const unsureKey = state.keyMap.u ? "?" : "u";
+    state.keyMap[unsureKey] = "unsure";
+    $("unsure-key").textContent = unsureKey.toUpperCase();
+  }
+
+  document.addEventListener("keydown", (ev) => {
+    if (DASIP.isTyping(ev) || ev.ctrlKey || ev.metaKey || ev.altKey) return;
+    if (app.dataset.state !== "frame") return;
+    if (ev.key === " " || ev.key === "Spacebar") { ev.preventDefault(); if (!ev.repeat) skip(); return; }
+    if (ev.key === "Backspace") { ev.preventDefault(); if (!ev.repeat) undo(); return; }
+    if (ev.repeat) return; // a held key must not cast a vote on every frame that follows
+    const target = state.keyMap[ev.key.toLowerCase()];
+    if (target) { ev.preventDefault(); vote(target); }
+  });
+  $("btn-unsure").addEventListener("click", () => vote("unsure"));
+  $("btn-skip").addEventListener("click", skip);
+  $("btn-undo").addEventListener("click", undo);
+  $("done-retry").addEventListener("click", () => { showOnly("loading"); loadNext(); });
+  $("error-retry").addEventListener("click", () => { showOnly("loading"); start(); });
+  // Buttons keep focus after a click; Space would then press the button again instead of skipping.
+  document.addEventListener("mouseup", (ev) => { const b = ev.target.closest && ev.target.closest("button"); if (b) b.blur(); });
+
+  async function start() {
+    try {
+      const project = await api("GET", "/api/projects/" + P);
+      state.labels = (project.labels || project.label_set || []).map((l) => (typeof l === "string" ? { letter: l, name: l, description: "" } : l));
+      state.letterIndex = {};
+      state.labels.forEach((l, i) => { state.letterIndex[l.letter] = i; });
+      buildKeyMap();
+      renderLabels();
+      applyProgress(project.my_progress || project.progress_me || project.mine);
+      renderProgress();
+      await loadNext();
+    } catch (err) {
+      if (err.status === 401) return;
+      $("stage-error-text").textContent = err.message;
+      showOnly("error");
+    }
+  }
+  start();
+})();

@@ -1,0 +1,103 @@
+/* A project's overview: progress, my progress, the label set, episodes, exports and snapshots. */
+(function () {
+  "use strict";
+  const { api, el, fmt, labelColor, toast } = DASIP;
+  const page = DASIP.pageData();
+  const me = page.me || {};
+  const P = encodeURIComponent(page.project);
+  const $ = (id) => document.getElementById(id);
+
+  function fill(p) {
+    $("p-title").textContent = p.title || p.name;
+    $("p-sub").textContent = [p.title && p.title !== p.name ? p.name : null, p.description || null,
+      fmt.int(p.n_episodes) + " episodes", "each frame needs " + p.k + " votes from distinct annotators"].filter(Boolean).join(" · ");
+    const pr = p.progress || {};
+    const total = pr.frames !== undefined ? pr.frames : p.n_frames;
+    const complete = pr.complete !== undefined ? pr.complete : pr.done;
+    $("s-complete").textContent = fmt.int(complete) + " / " + fmt.int(total);
+    $("s-complete-bar").style.width = (total ? (100 * complete) / total : 0).toFixed(1) + "%";
+    $("s-complete-hint").textContent = total ? fmt.pct(complete / total, 1) + " of the project's frames" : "";
+    const mine = p.my_progress || p.mine || {};
+    $("s-today").textContent = fmt.int(mine.done_today);
+    $("s-remaining").textContent = fmt.int(mine.remaining) + " frames remaining for you";
+    $("s-votes").textContent = fmt.int(pr.votes);
+    const review = pr.review !== undefined ? pr.review : p.n_review;
+    $("s-review").textContent = fmt.int(review) + " frames in review";
+    const link = $("review-link");
+    if (link && review) link.textContent = "Review queue (" + review + ")";
+    const r = p.votes_per_minute || p.rates || {};
+    $("s-rate").textContent = fmt.fixed(r.frame, 0) + " · " + fmt.fixed(r.timeline, 0);
+
+    const body = $("label-table").querySelector("tbody");
+    body.replaceChildren();
+    (p.labels || []).forEach((l, i) => body.appendChild(el("tr", {},
+      el("td", { style: { width: "36px" } }, el("span", { class: "chip", style: { "--chip": labelColor(i) }, text: l.letter })),
+      el("td", {}, el("strong", { text: l.name || l.letter }), el("div", { class: "small muted", text: l.description || "" })))));
+  }
+
+  async function loadEpisodes() {
+    const body = $("ep-table").querySelector("tbody");
+    try {
+      const raw = await api("GET", "/api/projects/" + P + "/episodes");
+      const list = Array.isArray(raw) ? raw : raw.episodes || [];
+      body.replaceChildren();
+      if (!list.length) body.appendChild(el("tr", {}, el("td", { colspan: 4, class: "empty", text: "No episodes yet." })));
+      list.slice(0, 200).forEach((e) => body.appendChild(el("tr", {},
+        el("td", { text: e.name || "episode " + e.id }),
+        el("td", { class: "num", text: fmt.int(e.n_frames) }),
+        el("td", { class: "num", text: fmt.int(e.my_votes) }),
+        el("td", { class: "right" }, el("a", { href: "/projects/" + P + "/timeline?episode=" + encodeURIComponent(e.id), text: "timeline" })))));
+      if (list.length > 200) body.appendChild(el("tr", {}, el("td", { colspan: 4, class: "muted small", text: (list.length - 200) + " more episodes" })));
+    } catch (err) {
+      if (err.status !== 401) body.replaceChildren(el("tr", {}, el("td", { colspan: 4, class: "muted", text: "Episodes unavailable: " + err.message })));
+    }
+  }
+
+  async function loadSnapshots() {
+    const table = $("snap-table");
+    if (!table) return;
+    const body = table.querySelector("tbody");
+    try {
+      const raw = await api("GET", "/api/projects/" + P + "/snapshots");
+      const list = Array.isArray(raw) ? raw : raw.snapshots || [];
+      body.replaceChildren();
+      if (!list.length) body.appendChild(el("tr", {}, el("td", { colspan: 4, class: "muted", text: "No snapshots yet: training freezes one, or freeze it here." })));
+      list.slice(0, 10).forEach((s) => body.appendChild(el("tr", {},
+        el("td", { class: "mono", text: s.id }), el("td", { text: fmt.date(s.created_at) }),
+        el("td", { class: "num", text: fmt.int(s.n_frames) }), el("td", { class: "mono", text: String(s.content_hash || "").slice(0, 12) }))));
+    } catch (err) {
+      if (err.status !== 401) body.replaceChildren(el("tr", {}, el("td", { colspan: 4, class: "muted", text: "Snapshots unavailable: " + err.message })));
+    }
+  }
+
+  const snapButton = $("snap-create");
+  if (snapButton) {
+    snapButton.addEventListener("click", async () => {
+      snapButton.disabled = true;
+      try {
+        const s = await api("POST", "/api/projects/" + P + "/snapshots");
+        toast("Snapshot " + s.id + " frozen: " + fmt.int(s.n_frames) + " frames.", "ok");
+        loadSnapshots();
+      } catch (err) {
+        if (err.status !== 401) toast("No snapshot: " + err.message, "error");
+      } finally {
+        snapButton.disabled = false;
+      }
+    });
+  }
+
+  async function start() {
+    try {
+      fill(await api("GET", "/api/projects/" + P));
+      document.getElementById("project-app").dataset.state = "ready";
+    } catch (err) {
+      if (err.status === 401) return;
+      $("p-error").textContent = err.status === 404 ? "There is no project named " + page.project + "." : "Cannot load the project: " + err.message;
+      $("p-error").hidden = false;
+      return;
+    }
+    loadEpisodes();
+    if (me.is_researcher) loadSnapshots();
+  }
+  start();
+})();

@@ -1,0 +1,137 @@
+/* The review page: a researcher decides the consensus of tied / unsure frames, one after another. */
+(function () {
+  "use strict";
+  const { api, el, toast, fmt, labelColor } = DASIP;
+  const page = DASIP.pageData();
+  const P = encodeURIComponent(page.project);
+  const $ = (id) => document.getElementById(id);
+  const app = $("review-app");
+
+  const state = { labels: [], letterIndex: {}, keyMap: {}, queue: [], at: 0, current: null, busy: false, done: 0 };
+
+  function chip(letter) {
+    const i = letter === "unsure" ? -1 : state.letterIndex[letter];
+    return el("span", { class: "chip", style: { "--chip": labelColor(i === undefined ? -1 : i) }, text: letter === "unsure" ? "?" : letter });
+  }
+  function show(which) {
+    $("stage-loading").hidden = which !== "loading";
+    $("stage-done").hidden = which !== "done";
+    $("frame-img").hidden = which !== "frame";
+    $("frame-info").hidden = which !== "frame";
+    app.dataset.state = which;
+  }
+
+  function renderLabels() {
+    const box = $("labels");
+    box.replaceChildren();
+    state.labels.forEach((l, i) => box.appendChild(el("button", {
+      type: "button", class: "label-btn", "data-label": l.letter, style: { "--chip": labelColor(i) }, title: l.description || "",
+      onclick: () => decide(l.letter),
+    }, el("span", { class: "key", text: l.letter }), el("span", { class: "name", text: "Decide: " + (l.name || l.letter) }),
+    el("span", { class: "desc", text: l.description || "" }))));
+  }
+
+  function queueId(item) { return item.frame_id !== undefined ? item.frame_id : item.id; }
+
+  async function showFrame(item) {
+    const id = queueId(item);
+    let f;
+    try {
+      f = await api("GET", "/api/frames/" + encodeURIComponent(id));
+    } catch (err) {
+      if (err.status !== 401) toast("Cannot open frame " + id + ": " + err.message, "error");
+      return;
+    }
+    state.current = { id: id, raw: f };
+    const img = $("frame-img");
+    img.src = f.image_url;
+    img.classList.add("pixelated");
+    img.dataset.frameId = String(id);
+    const epName = f.episode_name || (f.episode && f.episode.name) || ("episode " + (f.episode_id !== undefined ? f.episode_id : f.episode));
+    $("frame-info").textContent = epName + " · step " + (f.index !== undefined ? f.index : "?") + " · frame " + id;
+    show("frame");
+    const c = f.consensus || {};
+    $("r-reason").textContent = c.reason || item.reason || (c.status === "review" ? "tie or unsure" : c.status || "in review");
+    const counts = f.distribution || c.counts || item.counts || {};
+    const total = Object.values(counts).reduce((s, v) => s + Number(v || 0), 0);
+    const dist = $("r-dist");
+    dist.replaceChildren();
+    Object.entries(counts).sort((a, b) => b[1] - a[1]).forEach(([label, n]) => dist.appendChild(el("div", { class: "drow" },
+      chip(label), el("div", { class: "bar" }, el("i", { style: { width: (total ? (100 * n) / total : 0) + "%", background: label === "unsure" ? "var(--label-unsure)" : labelColor(state.letterIndex[label]) } })),
+      el("span", { class: "num", text: String(n) }))));
+    const votes = $("r-votes");
+    votes.replaceChildren();
+    (f.votes || []).forEach((v) => votes.appendChild(el("div", { class: "vote" },
+      chip(v.label), el("span", { class: "who", text: v.user || v.name || v.annotator || "?" }),
+      v.simulated ? el("span", { class: "badge sim", text: "simulated" }) : null,
+      v.mode === "timeline" ? el("span", { class: "badge", text: "timeline" }) : null)));
+    if (!(f.votes || []).length) votes.appendChild(el("div", { class: "small muted", text: fmt.int(f.n_votes) + " votes (names hidden)" }));
+    const episodeId = f.episode_id !== undefined ? f.episode_id : (f.episode && f.episode.id);
+    $("btn-timeline").href = "/projects/" + P + "/timeline" + (episodeId !== undefined ? "?episode=" + encodeURIComponent(episodeId) : "");
+    const strip = $("filmstrip");
+    strip.replaceChildren();
+    (f.neighbours || []).forEach((n) => strip.appendChild(el("div", { class: "thumb" + (n.id === id || n.current ? " current" : "") },
+      el("img", { src: n.image_url, alt: "" }), el("span", { class: "idx", text: String(n.index) }))));
+  }
+
+  async function loadQueue() {
+    try {
+      const raw = await api("GET", "/api/projects/" + P + "/review");
+      state.queue = Array.isArray(raw) ? raw : raw.frames || raw.items || [];
+      state.at = 0;
+      $("r-left").textContent = fmt.int(raw.total !== undefined ? raw.total : state.queue.length);
+      if (!state.queue.length) { show("done"); return; }
+      await showFrame(state.queue[0]);
+    } catch (err) {
+      if (err.status !== 401) { toast("Cannot load the review queue: " + err.message, "error"); show("done"); }
+    }
+  }
+
+  async function advance() {
+    state.at += 1;
+    if (state.at >= state.queue.length) { await loadQueue(); return; }
+    await showFrame(state.queue[state.at]);
+  }
+
+  async function decide(letter) {
+    if (!state.current || state.busy) return;
+    state.busy = true;
+    try {
+      await api("POST", "/api/frames/" + encodeURIComponent(state.current.id) + "/adjudicate", { label: letter });
+      state.done += 1;
+      $("r-done").textContent = String(state.done);
+      const left = Math.max(0, Number($("r-left").textContent.replace(/,/g, "")) - 1);
+      $("r-left").textContent = fmt.int(left);
+      toast("Frame " + state.current.id + " decided: " + letter + ".", "ok", 1500);
+      state.queue.splice(state.at, 1);
+      state.at -= 1;
+      await advance();
+    } catch (err) {
+      if (err.status !== 401) toast("Not saved: " + err.message, "error");
+    } finally {
+      state.busy = false;
+    }
+  }
+
+  document.addEventListener("keydown", (ev) => {
+    if (DASIP.isTyping(ev) || ev.ctrlKey || ev.metaKey || ev.altKey || ev.repeat || app.dataset.state !== "frame") return;
+    if (ev.key === " ") { ev.preventDefault(); advance(); return; }
+    const letter = state.keyMap[ev.key.toLowerCase()];
+    if (letter) { ev.preventDefault(); decide(letter); }
+  });
+  $("btn-next").addEventListener("click", advance);
+  document.addEventListener("mouseup", (ev) => { const b = ev.target.closest && ev.target.closest("button"); if (b) b.blur(); });
+
+  async function start() {
+    try {
+      const p = await api("GET", "/api/projects/" + P);
+      state.labels = p.labels || [];
+      state.labels.forEach((l, i) => { state.letterIndex[l.letter] = i; state.keyMap[l.letter.toLowerCase()] = l.letter; });
+      renderLabels();
+      await loadQueue();
+    } catch (err) {
+      if (err.status !== 401) toast("Cannot load the project: " + err.message, "error");
+    }
+  }
+  start();
+})();
