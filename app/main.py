@@ -2,17 +2,24 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from fastapi import FastAPI
-from fastapi.staticfiles import StaticFiles
 
 from app.api.errors import install_error_handlers
-from app.api.routes import auth, docs, tokens, users
+from app.api.routes import (
+    auth,
+    docs,
+    episodes,
+    exports,
+    frames,
+    imports,
+    projects,
+    review,
+    snapshots,
+    tokens,
+    users,
+)
 from app.core.config import Settings, get_settings
 from app.core.db import get_database, migrate
-
-STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
 
 _SECURITY_HEADERS = [
     (b"x-content-type-options", b"nosniff"),
@@ -44,7 +51,19 @@ class SecurityHeaders:
 
 
 def _routers() -> list:
-    return [auth.router, users.router, tokens.router, docs.router]
+    return [
+        auth.router,
+        users.router,
+        tokens.router,
+        projects.router,
+        episodes.router,
+        frames.router,
+        review.router,
+        imports.router,
+        exports.router,
+        snapshots.router,
+        docs.router,
+    ]
 
 
 def create_app(settings: Settings | None = None, *, run_migrations: bool = True) -> FastAPI:
@@ -66,6 +85,5 @@ def create_app(settings: Settings | None = None, *, run_migrations: bool = True)
     from app.web.pages import router as pages_router
 
     app.include_router(pages_router)
-    app.mount("/static", StaticFiles(directory=STATIC_DIR, check_dir=False), name="static")
     app.add_middleware(SecurityHeaders)
     return app

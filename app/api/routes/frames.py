@@ -1,0 +1,72 @@
+"""Frames by id: details, the image, votes (cast, change, undo), skips."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from fastapi.responses import FileResponse, Response
+from pydantic import BaseModel
+
+from app.api.deps import CurrentUser, DbDep, SettingsDep
+from app.models import Frame, Role
+from app.services import images
+from app.services import queue as queue_service
+from app.services import votes as vote_service
+from app.services.errors import NotFound
+
+router = APIRouter(prefix="/api/frames", tags=["frames"])
+
+
+class VoteBody(BaseModel):
+    label: str  # one of the project's letters, or "unsure"
+
+
+def _vote_dict(result: vote_service.VoteResult) -> dict:
+    return {
+        "frame_id": result.frame_id,
+        "label": result.label,
+        "changed": result.changed,
+        "n_votes": result.n_votes,
+        "consensus": result.consensus,
+    }
+
+
+@router.get("/{frame_id}")
+def get_frame(frame_id: int, user: CurrentUser, db: DbDep) -> dict:
+    """Votes count, distribution and consensus; researchers also see who voted what and the history."""
+    return queue_service.frame_detail(db, frame_id, user.id, with_voters=user.has_role(Role.researcher))
+
+
+@router.get("/{frame_id}/image", response_class=FileResponse)
+def frame_image(frame_id: int, request: Request, _user: CurrentUser, db: DbDep, settings: SettingsDep) -> Response:
+    """The frame's image (PNG or JPEG). Content never changes, so it is cached; ETag is the content hash."""
+    with db.read() as session:
+        frame = session.get(Frame, frame_id)
+    if frame is None:
+        raise NotFound(f"no frame with id {frame_id}")
+    etag = f'"{frame.image_hash}"'
+    headers = {"ETag": etag, "Cache-Control": "private, max-age=31536000, immutable"}
+    if request.headers.get("if-none-match") == etag:
+        return Response(status_code=304, headers=headers)
+    path = images.image_path(settings.frames_dir, frame.image_hash, frame.image_ext)
+    if not path.is_file():
+        raise NotFound(f"the image of frame {frame_id} is missing on the server")
+    return FileResponse(path, media_type=images.EXTENSIONS[frame.image_ext], headers=headers)
+
+
+@router.put("/{frame_id}/vote")
+def put_vote(frame_id: int, body: VoteBody, user: CurrentUser, db: DbDep) -> dict:
+    """Cast or change your vote (a project letter or "unsure"). 409 when the frame already has its k votes."""
+    return _vote_dict(vote_service.cast_vote(db, user.id, frame_id, body.label))
+
+
+@router.delete("/{frame_id}/vote")
+def delete_vote(frame_id: int, user: CurrentUser, db: DbDep) -> dict:
+    """Undo your vote on this frame."""
+    return _vote_dict(vote_service.undo_vote(db, user.id, frame_id))
+
+
+@router.post("/{frame_id}/skip")
+def skip(frame_id: int, user: CurrentUser, db: DbDep) -> dict:
+    """Pass on this frame: the queue will not give it to you again (revisit it by id if you want)."""
+    vote_service.skip_frame(db, user.id, frame_id)
+    return {"ok": True}

@@ -1,0 +1,99 @@
+"""Projects, addressed by name: list, read, create and change (admins), the queue, progress, agreement."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Response
+from pydantic import BaseModel
+
+from app.api.deps import AdminUser, CurrentUser, DbDep, ResearcherUser
+from app.services import agreement as agreement_service
+from app.services import projects as project_service
+from app.services import queue as queue_service
+
+router = APIRouter(prefix="/api/projects", tags=["projects"])
+
+
+class NewProject(BaseModel):
+    name: str
+    title: str = ""
+    description: str = ""
+    labels: list[dict[str, Any]] | None = None  # default: the paper's six (I N G S C E)
+    k: int = 3
+
+
+class ProjectPatch(BaseModel):
+    title: str | None = None
+    description: str | None = None
+    labels: list[dict[str, Any]] | None = None
+    k: int | None = None
+
+
+@router.get("")
+def list_projects(user: CurrentUser, db: DbDep) -> list[dict]:
+    out = []
+    with db.read() as session:
+        for project in project_service.list_projects(db):
+            out.append(project_service.project_dict(project, project_service.project_counts(session, project)))
+    return out
+
+
+@router.post("", status_code=201)
+def create_project(body: NewProject, admin: AdminUser, db: DbDep) -> dict:
+    project = project_service.create_project(
+        db, body.name, title=body.title, description=body.description, labels=body.labels, k=body.k,
+        created_by=admin.id,
+    )
+    return project_service.project_dict(project)
+
+
+@router.get("/{project}")
+def get_project(project: str, user: CurrentUser, db: DbDep) -> dict:
+    """The project's label set (letters, names, descriptions), k, counts, and the caller's progress."""
+    with db.read() as session:
+        row = project_service.get_project(session, project)
+        out = project_service.project_dict(row, project_service.project_counts(session, row))
+    out["progress"] = queue_service.progress(db, user.id, project)
+    return out
+
+
+@router.patch("/{project}")
+def update_project(project: str, body: ProjectPatch, _admin: AdminUser, db: DbDep) -> dict:
+    row = project_service.update_project(
+        db, project, title=body.title, description=body.description, labels=body.labels, k=body.k
+    )
+    return project_service.project_dict(row)
+
+
+@router.get("/{project}/next", responses={204: {"description": "nothing left to label for you"}})
+def next_frame(project: str, user: CurrentUser, db: DbDep) -> Any:
+    """The next frame to label (leased to you for a short while), or 204 when nothing is left for you."""
+    frame = queue_service.next_frame(db, user.id, project)
+    if frame is None:
+        return Response(status_code=204)
+    frame["progress"] = queue_service.progress(db, user.id, project)
+    return frame
+
+
+@router.get("/{project}/progress")
+def progress(project: str, user: CurrentUser, db: DbDep) -> dict:
+    """Your progress: done today (UTC), done in all, frames still open to you."""
+    return queue_service.progress(db, user.id, project)
+
+
+@router.get("/{project}/episodes")
+def list_episodes(project: str, user: CurrentUser, db: DbDep) -> list[dict]:
+    from app.services.episodes import list_episodes as list_eps
+
+    return list_eps(db, project, user.id)
+
+
+@router.get("/{project}/agreement")
+def agreement(project: str, _user: ResearcherUser, db: DbDep) -> dict:
+    """Fleiss' kappa, Krippendorff's alpha (overall and per label), annotator-vs-annotator confusion,
+    per-annotator agreement with consensus and votes per hour, votes per minute by mode, frames in review,
+    progress, and the phase-grammar check."""
+    return agreement_service.agreement(db, project)
+
+

@@ -1,0 +1,30 @@
+"""Label snapshots (researchers): freeze the consensus labels for training; list and read them."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from app.api.deps import DbDep, ResearcherUser
+from app.services import snapshots as snapshot_service
+from app.services.errors import NotFound
+
+router = APIRouter(prefix="/api/projects", tags=["snapshots"])
+
+
+@router.post("/{project}/snapshots", status_code=201)
+def create(project: str, user: ResearcherUser, db: DbDep) -> dict:
+    """Freeze the resolved frames now; unchanged labels give back the existing snapshot (same id and hash)."""
+    return snapshot_service.create_snapshot(project, db, created_by=user.id).as_dict()
+
+
+@router.get("/{project}/snapshots")
+def list_snapshots(project: str, _user: ResearcherUser, db: DbDep) -> list[dict]:
+    return [s.as_dict() for s in snapshot_service.list_snapshots(project, db)]
+
+
+@router.get("/{project}/snapshots/{snapshot_id}")
+def get_snapshot(project: str, snapshot_id: str, _user: ResearcherUser, db: DbDep) -> dict:
+    info = snapshot_service.get_snapshot(snapshot_id, db)
+    if info.project != project:
+        raise NotFound(f"no snapshot {snapshot_id!r} in project {project!r}")
+    return info.as_dict()

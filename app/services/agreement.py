@@ -1,0 +1,235 @@
+"""Agreement and quality of a project's votes.
+
+Fleiss' kappa (statsmodels) over frames with k label votes (no "unsure"); Krippendorff's alpha (krippendorff,
+nominal) over every frame with at least two label votes; both also per label, one-vs-rest. The annotator-vs-
+annotator confusion matrix counts, for every frame, each ordered pair of different annotators' answers (so it is
+symmetric; the paper's N vs G boundary shows as a large N/G cell). Per annotator: votes, agreement with the
+consensus, agreement with the oracle phase where the source had one, votes per hour. Votes per minute by mode
+(frame vs episode-timeline). The phase-grammar check flags episodes whose consensus sequence breaks
+I -> N -> G/S/C -> E and says where.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, defaultdict
+from typing import Any
+
+import numpy as np
+from sqlmodel import select
+
+from app.core.db import Database
+from app.models import UNSURE, Consensus, ConsensusStatus, Episode, Frame, User, Vote, VoteEvent
+from app.services.projects import get_project, letters, project_counts
+
+# Expected order of the paper's phases; G, S and C are one stage (a task uses one or several of them).
+PHASE_RANK = {"I": 0, "N": 1, "G": 2, "S": 2, "C": 2, "E": 3}
+ACTIVE_GAP_CAP_S = 120.0  # a longer pause between two votes counts as a break, not as labelling time
+MIN_ACTIVE_S = 1.0  # each vote costs at least this much (votes cast in one request: a timeline)
+
+
+def _num(x: float) -> float | None:
+    return None if x is None or not math.isfinite(float(x)) else round(float(x), 4)
+
+
+def fleiss(table: np.ndarray) -> float | None:
+    from statsmodels.stats.inter_rater import fleiss_kappa
+
+    if table.shape[0] < 2 or table.sum() == 0:
+        return None
+    with np.errstate(all="ignore"):
+        return _num(fleiss_kappa(table, method="fleiss"))
+
+
+def kripp(value_counts: np.ndarray) -> float | None:
+    import krippendorff
+
+    usable = value_counts[value_counts.sum(axis=1) >= 2]
+    if usable.shape[0] < 2 or np.count_nonzero(usable.sum(axis=0)) < 2:
+        return None  # alpha is undefined when every answer is the same value
+    with np.errstate(all="ignore"):
+        return _num(krippendorff.alpha(value_counts=usable, level_of_measurement="nominal"))
+
+
+def active_seconds(times: list[float]) -> float:
+    """Labelling time from sorted event times: the gaps between events, each capped, at least MIN_ACTIVE_S a vote."""
+    if not times:
+        return 0.0
+    gaps = np.diff(np.asarray(times)) if len(times) > 1 else np.zeros(0)
+    return float(np.minimum(gaps, ACTIVE_GAP_CAP_S).sum()) + MIN_ACTIVE_S
+
+
+def grammar_breaks(sequence: list[tuple[int, int, str]]) -> list[dict[str, Any]]:
+    """Where a consensus sequence [(index, frame_id, label)] in step order breaks I -> N -> G/S/C -> E."""
+    breaks = []
+    best = -1
+    prev: tuple[int, int, str] | None = None
+    for index, frame_id, label in sequence:
+        rank = PHASE_RANK.get(label)
+        if rank is None:
+            continue
+        if rank < best and prev is not None:
+            breaks.append({"index": index, "frame_id": frame_id, "label": label, "after": prev[2],
+                           "after_index": prev[0]})
+        best = max(best, rank)
+        prev = (index, frame_id, label)
+    return breaks
+
+
+def agreement(db: Database, project_name: str) -> dict[str, Any]:
+    with db.read() as session:
+        project = get_project(session, project_name)
+        counts = project_counts(session, project)
+        letter_list = letters(project)
+        votes = session.exec(
+            select(Vote.frame_id, Vote.user_id, Vote.label, Vote.mode)
+            .join(Frame, Frame.id == Vote.frame_id)
+            .where(Frame.project_id == project.id)
+        ).all()
+        frames = session.exec(
+            select(Frame.id, Frame.episode_id, Frame.index, Frame.phase, Consensus.status, Consensus.label)
+            .join(Consensus, Consensus.frame_id == Frame.id, isouter=True)
+            .where(Frame.project_id == project.id)
+            .order_by(Frame.seq)
+        ).all()
+        episodes = {e.id: e for e in session.exec(select(Episode).where(Episode.project_id == project.id)).all()}
+        events = session.exec(
+            select(VoteEvent.user_id, VoteEvent.mode, VoteEvent.at, VoteEvent.old_label, VoteEvent.new_label)
+            .where(VoteEvent.project_id == project.id)
+            .order_by(VoteEvent.at, VoteEvent.id)
+        ).all()
+        users = {u.id: u for u in session.exec(select(User).where(User.id.in_({v[1] for v in votes} | {e[0] for e in events}))).all()}
+
+    cats = letter_list + [UNSURE]
+    col = {c: i for i, c in enumerate(cats)}
+    by_frame: dict[int, list[tuple[int, str]]] = defaultdict(list)
+    for fid, uid, label, _mode in votes:
+        by_frame[fid].append((uid, label))
+    info = {fid: (eid, idx, phase, status, label) for fid, eid, idx, phase, status, label in frames}
+
+    # --- kappa and alpha, overall and per label ---
+    fids = sorted(by_frame)
+    vc = np.zeros((len(fids), len(letter_list)), dtype=float)
+    for r, fid in enumerate(fids):
+        for _uid, label in by_frame[fid]:
+            if label != UNSURE:
+                vc[r, col[label]] += 1
+    full = vc[vc.sum(axis=1) == project.k] if len(fids) else vc
+    per_label = {}
+    for j, letter in enumerate(letter_list):
+        yes = vc[:, j]
+        binary = np.stack([yes, vc.sum(axis=1) - yes], axis=1) if len(fids) else np.zeros((0, 2))
+        binary_full = binary[binary.sum(axis=1) == project.k] if len(fids) else binary
+        per_label[letter] = {
+            "fleiss_kappa": fleiss(binary_full),
+            "krippendorff_alpha": kripp(binary),
+            "votes": int(yes.sum()),
+        }
+
+    # --- confusion between annotators ---
+    confusion = np.zeros((len(cats), len(cats)), dtype=int)
+    for fid in fids:
+        answers = [col[label] for _uid, label in by_frame[fid]]
+        for a in range(len(answers)):
+            for b in range(len(answers)):
+                if a != b:
+                    confusion[answers[a], answers[b]] += 1
+    pairs = []
+    for a in range(len(cats)):
+        for b in range(a + 1, len(cats)):
+            if confusion[a, b]:
+                pairs.append({"labels": [cats[a], cats[b]], "count": int(confusion[a, b])})
+    pairs.sort(key=lambda p: -p["count"])
+
+    # --- annotators ---
+    per_user: dict[int, Counter] = defaultdict(Counter)
+    for fid in fids:
+        _eid, _idx, phase, status, cons = info.get(fid, (None, None, None, None, None))
+        for uid, label in by_frame[fid]:
+            c = per_user[uid]
+            c["votes"] += 1
+            c["unsure"] += label == UNSURE
+            if status == ConsensusStatus.resolved.value and cons is not None:
+                c["with_consensus"] += 1
+                c["agree"] += label == cons
+            if phase is not None:
+                c["with_oracle"] += 1
+                c["oracle_agree"] += label == phase
+    times: dict[int, list[float]] = defaultdict(list)
+    mode_times: dict[tuple[int, str], list[float]] = defaultdict(list)
+    mode_votes: Counter = Counter()
+    for uid, mode, at, old, new in events:
+        t = at.timestamp()
+        times[uid].append(t)
+        mode_times[(uid, mode)].append(t)
+        if old is None and new is not None:
+            mode_votes[mode] += 1
+    annotators = []
+    for uid, c in sorted(per_user.items(), key=lambda kv: users[kv[0]].name if kv[0] in users else ""):
+        user = users.get(uid)
+        hours = active_seconds(times.get(uid, [])) / 3600
+        annotators.append(
+            {
+                "user": user.name if user else str(uid),
+                "simulated": bool(user and user.is_simulated),
+                "votes": c["votes"],
+                "unsure": c["unsure"],
+                "agreement_with_consensus": _num(c["agree"] / c["with_consensus"]) if c["with_consensus"] else None,
+                "agreement_with_oracle": _num(c["oracle_agree"] / c["with_oracle"]) if c["with_oracle"] else None,
+                "votes_per_hour": _num(c["votes"] / hours) if hours > 0 else None,
+            }
+        )
+    by_mode = {}
+    for mode in sorted({m for _u, m in mode_times}):
+        seconds = sum(active_seconds(ts) for (u, m), ts in mode_times.items() if m == mode)
+        by_mode[mode] = {
+            "votes": mode_votes[mode],
+            "active_minutes": _num(seconds / 60),
+            "votes_per_minute": _num(mode_votes[mode] / (seconds / 60)) if seconds > 0 else None,
+        }
+
+    # --- phase grammar and oracle accuracy of the consensus ---
+    seqs: dict[int, list[tuple[int, int, str]]] = defaultdict(list)
+    oracle_total = oracle_agree = 0
+    for fid, (eid, idx, phase, status, label) in info.items():
+        if status == ConsensusStatus.resolved.value and label is not None:
+            seqs[eid].append((idx, fid, label))
+            if phase is not None:
+                oracle_total += 1
+                oracle_agree += label == phase
+    grammar = []
+    for eid, seq in seqs.items():
+        seq.sort()
+        breaks = grammar_breaks(seq)
+        if breaks:
+            runs = [seq[0][2]]
+            for _i, _f, label in seq[1:]:
+                if label != runs[-1]:
+                    runs.append(label)
+            ep = episodes.get(eid)
+            grammar.append({"episode_id": eid, "episode": ep.name if ep else str(eid), "sequence": " ".join(runs),
+                            "breaks": breaks})
+    grammar.sort(key=lambda g: episodes[g["episode_id"]].position if g["episode_id"] in episodes else 0)
+
+    return {
+        "project": project.name,
+        "k": project.k,
+        "labels": letter_list,
+        "progress": {**counts, "done": _num(counts["votes"] / counts["votes_needed"]) if counts["votes_needed"] else None},
+        "frames_voted": len(fids),
+        "fleiss_kappa": fleiss(full),
+        "fleiss_frames": int(full.shape[0]),
+        "krippendorff_alpha": kripp(vc),
+        "per_label": per_label,
+        "confusion": {"labels": cats, "matrix": confusion.tolist(), "top_pairs": pairs[:10]},
+        "annotators": annotators,
+        "votes_per_minute_by_mode": by_mode,
+        "review": counts["review"],
+        "consensus_vs_oracle": _num(oracle_agree / oracle_total) if oracle_total else None,
+        "phase_grammar": {
+            "checked": bool(set(PHASE_RANK) & set(letter_list)),
+            "episodes_checked": len(seqs),
+            "episodes_flagged": len(grammar),
+            "flagged": grammar,
+        },
+    }

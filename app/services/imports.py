@@ -1,0 +1,304 @@
+"""Import episodes into a project: any format of policy.episodes' importers -> episode store -> frames.
+
+`import_path` converts the source into a native episode store under the data dir's datasets/, picks the frames
+to label (`extract_frames`: every n-th step plus adaptive picks, with reasons), stores each frame image once
+(content-addressed) with the oracle phase when the store has one, and adds dataset, episodes, frames, slots and
+empty consensus rows in ONE transaction. On any error nothing stays behind: no rows, no store, no new images.
+
+Uploads (`import_upload`): the file is saved under a generated name in uploads/, size-limited, unpacked (zip)
+with every member checked, imported as above, and removed afterwards, whatever happened.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import shutil
+import uuid
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import BinaryIO
+
+from sqlalchemy import func
+from sqlmodel import Session, select
+
+from app.core.config import Settings
+from app.core.db import Database
+from app.models import Consensus, Dataset, Episode, Frame, FrameSlot, Project
+from app.services import images
+from app.services.errors import BadRequest, Invalid, ServiceError, TooLarge, UnsupportedType
+from app.services.projects import create_project, get_project
+
+log = logging.getLogger(__name__)
+
+UPLOAD_SUFFIXES = {".zip", ".hdf5", ".h5", ".mp4", ".webm", ".mkv", ".avi", ".mov"}
+DEFAULT_UPLOAD_LIMIT = 2 * 1024**3  # bytes, also for the unpacked size of a zip
+MAX_ZIP_MEMBERS = 200_000
+
+
+@dataclass(frozen=True)
+class ImportResult:
+    project: str
+    dataset_id: int
+    name: str
+    source_format: str
+    episodes: int
+    frames: int
+    new_images: int
+
+    def as_dict(self) -> dict:
+        return self.__dict__.copy()
+
+
+def _store_name(source: Path) -> str:
+    stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", source.name)[:80].strip("._") or "dataset"
+    return stem
+
+
+def import_path(
+    db: Database,
+    settings: Settings,
+    project_name: str,
+    source: str | Path,
+    *,
+    every: int = 5,
+    adaptive: bool = True,
+    created_by: int | None = None,
+    create: bool = False,
+    display_name: str | None = None,
+) -> ImportResult:
+    """Import one source (a file or folder in any supported format) into the project."""
+    from policy.episodes import EpisodeFormatError
+    from policy.episodes.extract import extract_frames
+    from policy.episodes.importers import detect_format, import_to_store
+
+    if every < 1:
+        raise Invalid(f"every: must be at least 1, not {every}")
+    source = Path(source)
+    if create:
+        create_project(db, project_name, created_by=created_by, exist_ok=True)
+    else:
+        with db.read() as session:
+            get_project(session, project_name)
+
+    settings.datasets_dir.mkdir(parents=True, exist_ok=True)
+    store_dir = f"ds-{uuid.uuid4().hex[:16]}"
+    dest = settings.datasets_dir / store_dir
+    new_files: list[Path] = []
+    try:
+        try:
+            fmt = detect_format(source)
+            store = import_to_store(source, dest)
+            picks = extract_frames(store, every=every, adaptive=adaptive)
+        except EpisodeFormatError as exc:
+            raise Invalid(str(exc)) from None
+        if not store.image_keys:
+            raise Invalid(f"{display_name or source.name}: holds no image array, so there is nothing to label")
+        image_key = "img" if "img" in store.image_keys else store.image_keys[0]
+        letters = store.phase_letters
+        phases = store.load(["phase"])["phase"] if "phase" in store.keys else None
+
+        frame_rows: list[dict] = []
+        for pick in picks:
+            img = store.frame(pick.episode, pick.index, image_key)
+            digest, ext, new = images.store_image(settings.frames_dir, img)
+            if new:
+                new_files.append(images.image_path(settings.frames_dir, digest, ext))
+            phase = None
+            if phases is not None:
+                code = int(phases[store.episodes[pick.episode].start + pick.index])
+                phase = letters[code] if 0 <= code < len(letters) else None
+            frame_rows.append(
+                {"episode": pick.episode, "index": pick.index, "reason": pick.reason, "hash": digest, "ext": ext,
+                 "h": int(img.shape[0]), "w": int(img.shape[1]), "phase": phase}
+            )
+        name = display_name or source.name
+
+        def tx(session: Session) -> ImportResult:
+            project = get_project(session, project_name)
+            dataset = Dataset(
+                project_id=project.id, name=name[:255], store_dir=store_dir, source_format=fmt, every=every,
+                adaptive=adaptive, created_by=created_by,
+            )
+            session.add(dataset)
+            session.flush()
+            next_pos = session.exec(
+                select(func.coalesce(func.max(Episode.position), -1)).where(Episode.project_id == project.id)
+            ).one() + 1
+            seq = session.exec(
+                select(func.coalesce(func.max(Frame.seq), -1)).where(Frame.project_id == project.id)
+            ).one() + 1
+            stem = _unique_stem(session, project, _store_name(Path(name)))
+            episode_ids: dict[int, int] = {}
+            for offset, info in enumerate(store.episodes):
+                ep = Episode(
+                    project_id=project.id, dataset_id=dataset.id, source_index=info.index,
+                    position=next_pos + offset, name=f"{stem}/ep{info.index:04d}", length=info.length,
+                    env=str(info.env or store.attrs.get("env") or "")[:64],
+                    seed=int(info.seed) if isinstance(info.seed, int) else None,
+                    success=bool(info.success) if info.success is not None else None,
+                )
+                session.add(ep)
+                session.flush()
+                episode_ids[info.index] = ep.id
+            frames = []
+            for row in sorted(frame_rows, key=lambda r: (r["episode"], r["index"])):
+                frame = Frame(
+                    project_id=project.id, episode_id=episode_ids[row["episode"]], index=row["index"], seq=seq,
+                    image_hash=row["hash"], image_ext=row["ext"], width=row["w"], height=row["h"],
+                    phase=row["phase"], pick_reason=row["reason"][:64],
+                )
+                seq += 1
+                frames.append(frame)
+            session.add_all(frames)
+            session.flush()
+            session.add_all(
+                [FrameSlot(frame_id=f.id, slot=s) for f in frames for s in range(project.k)]
+                + [Consensus(frame_id=f.id, project_id=project.id) for f in frames]
+            )
+            dataset.n_episodes, dataset.n_frames = len(episode_ids), len(frames)
+            session.add(dataset)
+            session.flush()
+            return ImportResult(project.name, dataset.id, name, fmt, len(episode_ids), len(frames), len(new_files))
+
+        return db.run_write(tx, attempts=1)
+    except BaseException:
+        shutil.rmtree(dest, ignore_errors=True)
+        for path in new_files:
+            path.unlink(missing_ok=True)
+        raise
+
+
+def _unique_stem(session: Session, project: Project, stem: str) -> str:
+    taken = set(
+        session.exec(
+            select(Episode.name).where(Episode.project_id == project.id, Episode.name.like(f"{stem}%/ep%"))
+        ).all()
+    )
+    stems = {name.rsplit("/ep", 1)[0] for name in taken}
+    if stem not in stems:
+        return stem
+    n = 2
+    while f"{stem}-{n}" in stems:
+        n += 1
+    return f"{stem}-{n}"
+
+
+# --- uploads ---
+
+
+def _safe_unzip(archive: Path, out: Path, limit: int, label: str) -> Path:
+    """Unpack with every member checked: no absolute paths, no '..', no links, bounded total size."""
+    try:
+        zf = zipfile.ZipFile(archive)
+    except (zipfile.BadZipFile, OSError):
+        raise BadRequest(f"{label}: not a readable zip file") from None
+    with zf:
+        members = zf.infolist()
+        if len(members) > MAX_ZIP_MEMBERS:
+            raise BadRequest(f"{label}: more than {MAX_ZIP_MEMBERS} files in the archive")
+        total = 0
+        for m in members:
+            name = PurePosixPath(m.filename)
+            mode = (m.external_attr >> 16) & 0o170000
+            if name.is_absolute() or ".." in name.parts or "\\" in m.filename or re.match(r"^[A-Za-z]:", m.filename):
+                raise BadRequest(f"{label}: unsafe path {m.filename!r} in the archive")
+            if mode == 0o120000:
+                raise BadRequest(f"{label}: symbolic link {m.filename!r} in the archive")
+            total += m.file_size
+            if total > limit:
+                raise TooLarge(f"{label}: unpacks to more than {limit} bytes")
+        out.mkdir(parents=True)
+        try:
+            for m in members:
+                target = out / m.filename
+                if m.is_dir():
+                    target.mkdir(parents=True, exist_ok=True)
+                    continue
+                target.parent.mkdir(parents=True, exist_ok=True)
+                with zf.open(m) as src, open(target, "wb") as dst:
+                    shutil.copyfileobj(src, dst, 1 << 20)
+        except (zipfile.BadZipFile, OSError, EOFError) as exc:
+            raise BadRequest(f"{label}: damaged zip file ({exc})") from None
+    # A zip of one folder: import that folder.
+    entries = [e for e in out.iterdir() if not e.name.startswith(".") and e.name != "__MACOSX"]
+    if len(entries) == 1 and entries[0].is_dir() and not _looks_like_zarr(out):
+        return entries[0]
+    return out
+
+
+def _looks_like_zarr(folder: Path) -> bool:
+    return any((folder / n).exists() for n in (".zgroup", "zarr.json", "meta"))
+
+
+def import_upload(
+    db: Database,
+    settings: Settings,
+    project_name: str,
+    filename: str,
+    stream: BinaryIO,
+    *,
+    every: int = 5,
+    adaptive: bool = True,
+    created_by: int | None = None,
+    limit: int = DEFAULT_UPLOAD_LIMIT,
+) -> ImportResult:
+    """Save an uploaded file under a generated name, check it, import it; the upload is always removed after."""
+    display = PurePosixPath((filename or "upload").replace("\\", "/")).name[:255] or "upload"
+    suffix = PurePosixPath(display).suffix.lower()
+    if suffix not in UPLOAD_SUFFIXES:
+        raise UnsupportedType(
+            f"{display}: unsupported file type {suffix or '(none)'!r}; upload one of {', '.join(sorted(UPLOAD_SUFFIXES))}"
+            " (a folder dataset or image folder goes in a .zip)"
+        )
+    with db.read() as session:
+        get_project(session, project_name)
+    settings.uploads_dir.mkdir(parents=True, exist_ok=True)
+    work = settings.uploads_dir / f"up-{uuid.uuid4().hex}"
+    work.mkdir()
+    try:
+        saved = work / f"upload{suffix}"
+        size = 0
+        with open(saved, "wb") as out:
+            while chunk := stream.read(1 << 20):
+                size += len(chunk)
+                if size > limit:
+                    raise TooLarge(f"{display}: larger than the upload limit of {limit} bytes")
+                out.write(chunk)
+        if size == 0:
+            raise BadRequest(f"{display}: the file is empty")
+        source = saved
+        if suffix == ".zip":
+            source = _safe_unzip(saved, work / "unpacked", limit, display)
+            saved.unlink()
+        return import_path(
+            db, settings, project_name, source, every=every, adaptive=adaptive, created_by=created_by,
+            display_name=display.removesuffix(".zip") if suffix == ".zip" else display,
+        )
+    except ServiceError as exc:
+        # Messages name the user's file, never the server's generated path.
+        exc.message = _alias(exc.message, work, display)
+        raise
+    except Exception as exc:
+        log.exception("import of upload %s failed", display)
+        raise Invalid(f"{display}: cannot be imported ({type(exc).__name__}: {_alias(str(exc), work, display)})") from None
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _alias(message: str, work: Path, display: str) -> str:
+    for prefix in (str(work / "unpacked"), str(work / "upload"), str(work)):
+        message = message.replace(prefix, display)
+    return message
+
+
+def list_datasets(db: Database, project_name: str) -> list[dict]:
+    with db.read() as session:
+        project = get_project(session, project_name)
+        rows = session.exec(select(Dataset).where(Dataset.project_id == project.id).order_by(Dataset.id)).all()
+    return [
+        {"id": d.id, "name": d.name, "format": d.source_format, "every": d.every, "adaptive": d.adaptive,
+         "episodes": d.n_episodes, "frames": d.n_frames, "created_at": d.created_at.isoformat()}
+        for d in rows
+    ]

@@ -1,0 +1,216 @@
+"""The labelling queue: which frame an annotator gets next, breadth-first, with a short lease.
+
+`next_frame` hands out the frame with the fewest votes (then episode order) that the annotator has neither voted
+nor skipped and that still has a slot free of votes and of other annotators' unexpired leases. It leases that slot
+to the annotator for `LEASE_S` seconds (the lease row's primary key (frame, slot) keeps two annotators from holding
+the same slot); asking again before voting returns the same frame. Votes and skips end the lease; leases expire.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from sqlalchemy import and_, delete, exists, func
+from sqlmodel import Session, select
+
+from app.core.db import Database
+from app.models import Consensus, Episode, Frame, Lease, Project, Skip, Vote, VoteEvent, utcnow
+from app.services.projects import get_project
+from app.services.votes import _take_slot, consensus_dict, lock_frame
+
+LEASE_S = 120
+NEIGHBOURS = 3  # sampled frames each side, for the filmstrip
+
+
+def image_url(frame_id: int) -> str:
+    return f"/api/frames/{frame_id}/image"
+
+
+def _candidate(session: Session, project: Project, user_id: int, now: dt.datetime, tried: list[int]) -> int | None:
+    others_leasing = (
+        select(func.count())
+        .select_from(Lease)
+        .where(Lease.frame_id == Frame.id, Lease.expires_at > now, Lease.user_id != user_id)
+        .scalar_subquery()
+    )
+    stmt = (
+        select(Frame.id)
+        .where(
+            Frame.project_id == project.id,
+            Frame.n_votes < project.k,
+            ~exists().where(and_(Vote.frame_id == Frame.id, Vote.user_id == user_id)),
+            ~exists().where(and_(Skip.frame_id == Frame.id, Skip.user_id == user_id)),
+            Frame.n_votes + others_leasing < project.k,
+        )
+        .order_by(Frame.n_votes, Frame.seq)
+        .limit(1)
+        # PostgreSQL: frames another transaction is leasing or voting right now are passed over, not waited for.
+        .with_for_update(skip_locked=True, of=Frame)
+    )
+    if tried:
+        stmt = stmt.where(Frame.id.not_in(tried))
+    return session.exec(stmt).first()
+
+
+def next_frame(db: Database, user_id: int, project_name: str, lease_s: int = LEASE_S) -> dict[str, Any] | None:
+    """The next frame for this annotator (a dict for the API), or None when nothing is left for them."""
+
+    def tx(session: Session) -> dict[str, Any] | None:
+        now = utcnow()
+        project = get_project(session, project_name)
+        expires = now + dt.timedelta(seconds=lease_s)
+        mine = session.exec(
+            select(Lease).where(Lease.user_id == user_id, Lease.project_id == project.id).order_by(Lease.expires_at)
+        ).all()
+        for lease in mine:
+            if lease.expires_at > now:
+                frame = lock_frame(session, lease.frame_id)
+                lease.expires_at = expires
+                session.add(lease)
+                return frame_payload(session, frame, project, user_id, lease_expires_at=expires)
+            session.delete(lease)
+        session.flush()
+        tried: list[int] = []
+        for _ in range(20):
+            frame_id = _candidate(session, project, user_id, now, tried)
+            if frame_id is None:
+                return None
+            frame = lock_frame(session, frame_id)
+            slot = _take_slot(session, frame, user_id, now)
+            if slot is None:  # filled between the query and the lock
+                tried.append(frame_id)
+                continue
+            session.add(Lease(frame_id=frame.id, slot=slot, user_id=user_id, project_id=project.id, expires_at=expires))
+            return frame_payload(session, frame, project, user_id, lease_expires_at=expires)
+        return None
+
+    return db.run_write(tx)
+
+
+def frame_payload(
+    session: Session,
+    frame: Frame,
+    project: Project,
+    user_id: int,
+    *,
+    lease_expires_at: dt.datetime | None = None,
+) -> dict[str, Any]:
+    """What the labelling page needs: the frame, its episode, the filmstrip neighbours and the caller's votes."""
+    episode = session.get(Episode, frame.episode_id)
+    around = session.exec(
+        select(Frame.id, Frame.index)
+        .where(Frame.episode_id == frame.episode_id)
+        .order_by(Frame.index)
+    ).all()
+    pos = next(i for i, (fid, _) in enumerate(around) if fid == frame.id)
+    window = around[max(0, pos - NEIGHBOURS) : pos + NEIGHBOURS + 1]
+    my_votes = dict(
+        session.exec(
+            select(Vote.frame_id, Vote.label).where(
+                Vote.user_id == user_id, Vote.frame_id.in_([fid for fid, _ in window])
+            )
+        ).all()
+    )
+    return {
+        "id": frame.id,
+        "project": project.name,
+        "image_url": image_url(frame.id),
+        "episode": {"id": episode.id, "name": episode.name, "position": episode.position, "length": episode.length},
+        "index": frame.index,
+        "position": pos,  # among the episode's sampled frames
+        "n_frames_in_episode": len(around),
+        "width": frame.width,
+        "height": frame.height,
+        "my_vote": my_votes.get(frame.id),
+        "neighbours": [
+            {"id": fid, "index": idx, "image_url": image_url(fid), "my_vote": my_votes.get(fid), "current": fid == frame.id}
+            for fid, idx in window
+        ],
+        "lease_expires_at": lease_expires_at.isoformat() if lease_expires_at else None,
+    }
+
+
+def progress(db: Database, user_id: int, project_name: str) -> dict[str, Any]:
+    """Done today (UTC) and in all, and how many frames are still open to this annotator."""
+    now = utcnow()
+    today = now.replace(hour=0, minute=0, second=0, microsecond=0)
+    with db.read() as session:
+        project = get_project(session, project_name)
+        done = session.exec(
+            select(func.count())
+            .select_from(Vote)
+            .join(Frame, Frame.id == Vote.frame_id)
+            .where(Frame.project_id == project.id, Vote.user_id == user_id)
+        ).one()
+        # Votes first cast today (a change of an old vote is not new work).
+        done_today = session.exec(
+            select(func.count())
+            .select_from(Vote)
+            .join(Frame, Frame.id == Vote.frame_id)
+            .where(Frame.project_id == project.id, Vote.user_id == user_id, Vote.created_at >= today)
+        ).one()
+        remaining = session.exec(
+            select(func.count())
+            .select_from(Frame)
+            .where(
+                Frame.project_id == project.id,
+                Frame.n_votes < project.k,
+                ~exists().where(and_(Vote.frame_id == Frame.id, Vote.user_id == user_id)),
+                ~exists().where(and_(Skip.frame_id == Frame.id, Skip.user_id == user_id)),
+            )
+        ).one()
+        skipped = session.exec(
+            select(func.count()).select_from(Skip).join(Frame, Frame.id == Skip.frame_id).where(
+                Frame.project_id == project.id, Skip.user_id == user_id
+            )
+        ).one()
+    return {"done_today": done_today, "done": done, "remaining": remaining, "skipped": skipped}
+
+
+def frame_detail(db: Database, frame_id: int, user_id: int, *, with_voters: bool) -> dict[str, Any]:
+    """GET /api/frames/{id}: votes count, distribution, consensus; voter names and history for researchers."""
+    from app.models import User
+
+    with db.read() as session:
+        frame = session.get(Frame, frame_id)
+        if frame is None:
+            from app.services.errors import NotFound
+
+            raise NotFound(f"no frame with id {frame_id}")
+        project = session.get(Project, frame.project_id)
+        out = frame_payload(session, frame, project, user_id)
+        row = session.get(Consensus, frame.id)
+        out["k"] = project.k
+        out["n_votes"] = frame.n_votes
+        out["consensus"] = consensus_dict(row, project)
+        if with_voters:
+            votes = session.exec(
+                select(Vote, User).join(User, User.id == Vote.user_id).where(Vote.frame_id == frame.id).order_by(Vote.slot)
+            ).all()
+            out["votes"] = [
+                {"user": u.name, "simulated": u.is_simulated, "label": v.label, "mode": v.mode, "slot": v.slot,
+                 "at": v.updated_at.isoformat()}
+                for v, u in votes
+            ]
+            events = session.exec(
+                select(VoteEvent, User).join(User, User.id == VoteEvent.user_id).where(VoteEvent.frame_id == frame.id)
+                .order_by(VoteEvent.at, VoteEvent.id)
+            ).all()
+            out["history"] = [
+                {"user": u.name, "old": e.old_label, "new": e.new_label, "mode": e.mode, "at": e.at.isoformat()}
+                for e, u in events
+            ]
+            out["phase"] = frame.phase  # the oracle: never for annotators
+            out["pick_reason"] = frame.pick_reason
+            if row is not None and row.adjudicated_by is not None:
+                adj = session.get(User, row.adjudicated_by)
+                out["consensus"]["adjudicated_by"] = adj.name if adj else None
+    return out
+
+
+def release_leases(db: Database, user_id: int) -> None:
+    def tx(session: Session) -> None:
+        session.execute(delete(Lease).where(Lease.user_id == user_id))
+
+    db.run_write(tx)

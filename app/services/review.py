@@ -1,0 +1,48 @@
+"""Frames waiting for a researcher: ties and frames with too many "unsure" votes."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import func
+from sqlmodel import select
+
+from app.core.db import Database
+from app.models import Consensus, ConsensusStatus, Episode, Frame, User, Vote
+from app.services.projects import get_project
+from app.services.queue import image_url
+
+
+def review_queue(db: Database, project_name: str, limit: int = 200) -> dict[str, Any]:
+    with db.read() as session:
+        project = get_project(session, project_name)
+        total = session.exec(
+            select(func.count()).select_from(Consensus).where(
+                Consensus.project_id == project.id, Consensus.status == ConsensusStatus.review.value
+            )
+        ).one()
+        rows = session.exec(
+            select(Frame, Consensus, Episode)
+            .join(Consensus, Consensus.frame_id == Frame.id)
+            .join(Episode, Episode.id == Frame.episode_id)
+            .where(Consensus.project_id == project.id, Consensus.status == ConsensusStatus.review.value)
+            .order_by(Frame.seq)
+            .limit(limit)
+        ).all()
+        ids = [f.id for f, _, _ in rows]
+        votes: dict[int, list[dict]] = {}
+        if ids:
+            for v, u in session.exec(
+                select(Vote, User).join(User, User.id == Vote.user_id).where(Vote.frame_id.in_(ids)).order_by(Vote.slot)
+            ).all():
+                votes.setdefault(v.frame_id, []).append({"user": u.name, "simulated": u.is_simulated, "label": v.label})
+    frames = []
+    for frame, cons, episode in rows:
+        ranked = sorted(cons.counts.items(), key=lambda kv: -kv[1])
+        reason = "unsure" if cons.n_unsure and (not ranked or cons.n_unsure >= ranked[0][1]) else "tie"
+        frames.append(
+            {"id": frame.id, "image_url": image_url(frame.id), "episode": episode.name, "episode_id": episode.id,
+             "index": frame.index, "counts": cons.counts, "unsure": cons.n_unsure, "reason": reason,
+             "votes": votes.get(frame.id, [])}
+        )
+    return {"project": project.name, "total": total, "frames": frames}
