@@ -107,8 +107,8 @@ def _gripper_spec(attrs: Mapping[str, Any], gripper: tuple[str, int] | None | bo
     spec = attrs.get("gripper")
     if isinstance(spec, Mapping) and "key" in spec and "dim" in spec:
         return str(spec["key"]), int(spec["dim"])
-    if attrs.get("env") == "lift":
-        return "action", -1  # robosuite's OSC controllers put the gripper command last (-1 open, 1 closed)
+    if attrs.get("env") in ("lift", "can"):
+        return "action", -1  # robosuite's Panda controller puts the gripper command last (-1 open, +1 close)
     return None
 
 
@@ -170,7 +170,7 @@ def extract_frames(
     """Frames to label from a whole store (or only `episodes` of it), or from one episode's arrays.
 
     `gripper` names the gripper signal as (array key, dimension); default: the store's attrs["gripper"]
-    ({"key": ..., "dim": ...}), else ("action", -1) for Lift, else none; False turns it off.
+    ({"key": ..., "dim": ...}), else ("action", -1) for Lift and Can, else none; False turns it off.
     `min_gap`: adaptive picks nearer than this to another pick are dropped (default every // 2, at least 1).
     """
     if isinstance(source, EpisodeStore):

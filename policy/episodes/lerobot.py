@@ -114,19 +114,26 @@ def _stats(arr: np.ndarray) -> dict[str, Any]:
 
 
 def _image_stats(store: EpisodeStore, key: str, max_frames: int = 500) -> dict[str, Any]:
-    """Per-channel stats in 0..1, shape (3, 1, 1) as LeRobot keeps them, from an evenly spaced sample."""
+    """Per-channel stats in 0..1, shape (3, 1, 1) as LeRobot keeps them, from an evenly spaced sample of frames.
+    Computed from 256-bin histograms: exact for uint8 and far cheaper than float reductions over every pixel."""
     idx = np.unique(np.linspace(0, store.n_steps - 1, min(max_frames, store.n_steps)).astype(int))
     arr = store.array(key)
-    x = np.stack([np.asarray(arr[int(i)]) for i in idx]).astype(np.float64) / 255.0
-    per = x.reshape(-1, 3)
+    hist = np.zeros((3, 256), np.int64)
+    for i in idx:
+        frame = np.asarray(arr[int(i)]).reshape(-1, 3)
+        for c in range(3):
+            hist[c] += np.bincount(frame[:, c], minlength=256)
+    levels = np.arange(256) / 255.0
+    total = hist.sum(1)
+    mean = (hist * levels).sum(1) / total
+    std = np.sqrt(np.maximum((hist * levels**2).sum(1) / total - mean**2, 0.0))
+    lo = np.array([levels[np.flatnonzero(h)[0]] for h in hist])
+    hi = np.array([levels[np.flatnonzero(h)[-1]] for h in hist])
 
     def shaped(v: np.ndarray) -> list:
         return v.reshape(3, 1, 1).tolist()
 
-    return {
-        "min": shaped(per.min(0)), "max": shaped(per.max(0)), "mean": shaped(per.mean(0)),
-        "std": shaped(per.std(0)), "count": [int(len(idx))],
-    }
+    return {"min": shaped(lo), "max": shaped(hi), "mean": shaped(mean), "std": shaped(std), "count": [int(len(idx))]}
 
 
 def _frames(arr: Any, n: int, block: int = 64) -> Iterator[np.ndarray]:

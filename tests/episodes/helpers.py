@@ -26,7 +26,9 @@ def frames(n: int, size: int = 32, seed: int = 0) -> np.ndarray:
     for i in range(n):
         img = np.full((size, size, 3), (230, 225, 220), np.uint8)
         cv2.rectangle(img, (2, 2), (size // 3, size // 4), (90, 120, 90), -1)
-        cv2.circle(img, (int(x0 + i) % size, int(y0)), max(2, size // 8), (40, 40, 200), -1)
+        span = size - 8  # the disk bounces between the walls: no sudden jumps
+        x = 4 + abs((int(x0) + i) % (2 * span) - span)
+        cv2.circle(img, (x, int(y0)), max(2, size // 8), (40, 40, 200), -1)
         out[i] = img
     return out
 
