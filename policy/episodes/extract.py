@@ -117,7 +117,7 @@ def pick_steps(
     *,
     every: int = 5,
     adaptive: bool = True,
-    image_key: str = "img",
+    image_key: str | None = None,
     gripper: tuple[str, int] | None = None,
     min_gap: int | None = None,
     episode_index: int = 0,
@@ -136,7 +136,11 @@ def pick_steps(
     chosen.setdefault(length - 1, "last")
     if adaptive:
         candidates: list[tuple[int, str, float]] = []
-        images = episode.get(image_key)
+        if image_key is None:  # "img", else the first (T, H, W, 3) array
+            image_key = "img" if "img" in episode else next(
+                (k for k, v in episode.items() if np.ndim(v) == 4 and np.shape(v)[-1] == 3), None
+            )
+        images = episode.get(image_key) if image_key is not None else None
         if images is not None and images.ndim == 4:
             candidates += _image_picks(np.asarray(images))
         skip = None
@@ -163,7 +167,7 @@ def extract_frames(
     adaptive: bool = True,
     *,
     episodes: Sequence[int] | None = None,
-    image_key: str = "img",
+    image_key: str | None = None,
     gripper: tuple[str, int] | None | bool = None,
     min_gap: int | None = None,
 ) -> list[Pick]:
@@ -171,10 +175,13 @@ def extract_frames(
 
     `gripper` names the gripper signal as (array key, dimension); default: the store's attrs["gripper"]
     ({"key": ..., "dim": ...}), else ("action", -1) for Lift and Can, else none; False turns it off.
+    `image_key`: the images compared for "image-change" (default "img", else the first image array).
     `min_gap`: adaptive picks nearer than this to another pick are dropped (default every // 2, at least 1).
     """
     if isinstance(source, EpisodeStore):
         spec = _gripper_spec(source.attrs, gripper)
+        if image_key is None and source.image_keys:
+            image_key = "img" if "img" in source.image_keys else source.image_keys[0]
         # read only what the signals need; without adaptive picks only the episode length matters
         keys = [k for k in source.keys if k in (image_key, "action") or (spec is not None and k == spec[0])]
         picks: list[Pick] = []

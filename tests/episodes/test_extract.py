@@ -131,3 +131,11 @@ def test_bad_arguments() -> None:
     with pytest.raises(ValueError, match="differ in length"):
         extract_frames({"img": frames(5, 16), "action": np.zeros((4, 2))})
     assert extract_frames({"img": np.zeros((0, 8, 8, 3), np.uint8)}) == []
+
+
+def test_image_key_defaults_to_the_only_camera(tmp_path: Path) -> None:
+    ep = _scene_cut_episode(30, cut=13)
+    with EpisodeWriter(tmp_path / "ds") as w:
+        w.add_episode({"img_top": ep["img"], "action": ep["action"]})
+    assert _reasons(extract_frames(EpisodeStore.open(tmp_path / "ds")))[13] == "image-change"
+    assert _reasons(extract_frames({"img_top": ep["img"]}))[13] == "image-change"
