@@ -115,7 +115,7 @@ def channel_stats(prepared: torch.Tensor) -> tuple[list[float], list[float]]:
     """Per-channel mean and std of uint8 (B, 3, S, S) images scaled to [0, 1]."""
     x = prepared.to(torch.float64) / 255.0
     mean = x.mean(dim=(0, 2, 3))
-    std = x.std(dim=(0, 2, 3)).clamp_min(1e-3)
+    std = x.std(dim=(0, 2, 3), correction=0).clamp_min(1e-3)
     return [round(float(v), 6) for v in mean], [round(float(v), 6) for v in std]
 
 

@@ -1,0 +1,244 @@
+"""Training behaviour: beats the majority baseline, soft labels, class balancing, cancel, resume."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from classifiers.artifact import ArtifactError, load_artifact, read_manifest
+from classifiers.training import (
+    CHECKPOINT,
+    Cancelled,
+    TrainingError,
+    _soft_cross_entropy,
+    class_balance_weights,
+    sample_weights,
+    train_classifier,
+)
+
+from .conftest import CLASSES, MAPPING, shapes, splits
+
+FAST = {"augment": False, "latency_runs": 3, "image_size": 16}
+
+
+def test_cnn_beats_majority_baseline_on_held_out_frames(trained: Path) -> None:
+    m = read_manifest(trained)
+    test, base = m.metrics["test"], m.metrics["baseline"]
+    assert test["n"] == 96
+    assert base["label"] == "I"  # the most common class of the training split
+    assert test["accuracy"] >= 0.8
+    assert test["accuracy"] >= base["accuracy"] + 0.3
+    assert m.params["model"] == {"kind": "cnn", "n_classes": 4, "image_size": 32, "dropout": 0.5}
+    assert m.snapshot == {"id": "snap-1", "hash": "abc123"}
+    assert m.params["data"]["n"] == {"train": 312, "val": 72, "test": 96}
+
+
+def test_soft_labels_train_against_vote_distributions(tmp_path: Path) -> None:
+    images, labels = shapes(360, seed=3)
+    rng = np.random.default_rng(3)
+    # five simulated annotators: right with p = 0.7, otherwise a random label
+    votes = np.where(rng.random((len(labels), 5)) < 0.7, labels[:, None], rng.integers(0, 4, (len(labels), 5)))
+    soft = np.stack([np.bincount(v, minlength=4) for v in votes]).astype(np.float64)
+    split = splits(len(images))
+    out = train_classifier(images, soft, split, CLASSES, MAPPING, tmp_path / "soft", epochs=10, patience=4,
+                           **FAST)
+    m = read_manifest(out)
+    assert m.params["data"]["soft_labels"] is True
+    assert m.metrics["labels_compared"].startswith("argmax")
+    # the class mass, not a count of argmax labels, drives the weights
+    assert m.params["data"]["train_class_mass"]["S"] == pytest.approx(
+        (soft[split == "train"] / 5)[:, 3].sum(), abs=1e-3)
+    assert m.metrics["test"]["accuracy"] >= m.metrics["baseline"]["accuracy"] + 0.25
+
+
+def test_soft_cross_entropy_matches_its_formula() -> None:
+    logits = torch.tensor([[2.0, 0.0, -1.0], [0.5, 0.5, 0.0]])
+    target = torch.tensor([[0.5, 0.5, 0.0], [0.0, 0.0, 1.0]])
+    weight = torch.tensor([1.0, 2.0, 3.0])
+    logp = torch.log_softmax(logits, 1)
+    manual = -(0.5 * logp[0, 0] + 0.5 * 2.0 * logp[0, 1] + 3.0 * logp[1, 2]) / 2
+    assert float(_soft_cross_entropy(logits, target, weight)) == pytest.approx(float(manual))
+    hard = torch.nn.functional.cross_entropy(logits, torch.tensor([0, 2]))
+    assert float(_soft_cross_entropy(logits, torch.eye(3)[[0, 2]], None)) == pytest.approx(float(hard))
+
+
+def test_balance_weights_follow_the_paper_formula() -> None:
+    labels = np.array([0] * 6 + [1] * 3 + [2] * 1)
+    onehot = np.eye(4)[labels]  # class 3 never occurs
+    w = class_balance_weights(onehot)
+    # n_samples / (n_classes x class_count) over the three classes that occur
+    assert w.tolist() == pytest.approx([10 / (3 * 6), 10 / (3 * 3), 10 / (3 * 1), 0.0])
+    s = sample_weights(onehot)
+    assert s.sum() == pytest.approx(len(labels))
+    # a draw with these weights sees each occurring class about equally often
+    draws = torch.multinomial(torch.tensor(s), 30000, replacement=True, generator=torch.Generator().manual_seed(0))
+    freq = np.bincount(labels[draws.numpy()], minlength=3) / 30000
+    assert freq == pytest.approx([1 / 3] * 3, abs=0.02)
+
+
+def test_sampling_and_class_weights_each_balance_the_learned_prior(tmp_path: Path) -> None:
+    # every frame the same: the network can learn nothing but the label prior it is trained towards
+    frame = np.random.default_rng(0).integers(0, 256, (16, 16, 3)).astype(np.uint8)
+    x = np.repeat(frame[None], 100, axis=0)
+    y = (np.arange(100) % 10 == 0).astype(np.int64)  # 10 % rare class
+    two, mapping = ["a", "b"], {"a": "1:euler:ode", "b": "10:euler:ode"}
+    rare = {}
+    for name, bs, cw in [("none", False, False), ("sampling", True, False), ("weights", False, True),
+                         ("both", True, True)]:
+        out = train_classifier(x, y, np.array(["train"] * 100), two, mapping, tmp_path / name, epochs=15,
+                               batch_size=50, balanced_sampling=bs, class_weighting=cw, **FAST)
+        m = read_manifest(out)
+        assert m.params["train"]["balanced_sampling"] is bs and m.params["train"]["class_weighting"] is cw
+        assert m.metrics["training"]["class_weights"] == {"a": pytest.approx(100 / (2 * 90)), "b": 5.0}
+        rare[name] = float(load_artifact(out).predict(frame[None])[0, 1])
+    assert rare["none"] < 0.2  # the data's 10 %
+    assert 0.35 < rare["sampling"] < 0.7 and 0.35 < rare["weights"] < 0.7  # each alone: balanced, 50 %
+    assert rare["both"] > 0.75  # together (the paper's recipe) they over-correct towards the rare class
+
+
+def test_cancel_leaves_nothing_at_out(tmp_path: Path) -> None:
+    images, labels = shapes(160, seed=5)
+    calls = {"n": 0}
+
+    def stop_on_third_call() -> bool:
+        calls["n"] += 1
+        return calls["n"] >= 3
+
+    out = tmp_path / "cancelled"
+    with pytest.raises(Cancelled):
+        train_classifier(images, labels, splits(160), CLASSES, MAPPING, out, epochs=20, batch_size=16,
+                         should_stop=stop_on_third_call, **FAST)
+    assert calls["n"] == 3
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cancel_after_training_still_leaves_nothing(tmp_path: Path) -> None:
+    images, labels = shapes(120, seed=6)
+    seen: list[str] = []
+    out = tmp_path / "late"
+    with pytest.raises(Cancelled):
+        train_classifier(images, labels, splits(120), CLASSES, MAPPING, out, epochs=2,
+                         progress=lambda f, msg: seen.append(msg),
+                         should_stop=lambda: any(s.startswith("epoch 2/2") for s in seen), **FAST)
+    assert seen and seen[-1].startswith("epoch 2/2")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_resume_from_checkpoint_matches_an_uninterrupted_run(tmp_path: Path) -> None:
+    images, labels = shapes(200, seed=7)
+    split = splits(200)
+    params = {"epochs": 4, "patience": 10, "batch_size": 32, "augment": True, "latency_runs": 3, "image_size": 16}
+    full = train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / "full", seed=11, **params)
+
+    ck = tmp_path / "ck"
+    fractions: list[float] = []
+    messages: list[str] = []
+
+    def progress(fraction: float, message: str) -> None:
+        fractions.append(fraction)
+        messages.append(message)
+
+    with pytest.raises(Cancelled):
+        train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / "resumed", seed=11, progress=progress,
+                         checkpoint_dir=ck, should_stop=lambda: any(m.startswith("epoch 2/") for m in messages),
+                         **params)
+    assert (ck / CHECKPOINT).is_file() and not (tmp_path / "resumed").exists()
+    assert fractions == sorted(fractions) and 0 < fractions[-1] < 1
+
+    # a different run must not pick up this state
+    with pytest.raises(TrainingError, match="different training run"):
+        train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / "other", seed=12, checkpoint_dir=ck,
+                         **params)
+
+    resumed = train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / "resumed", seed=11,
+                               checkpoint_dir=ck, **params)
+    a, b = read_manifest(full), read_manifest(resumed)
+    assert b.metrics["training"]["resumed_from_epoch"] == 2 and a.metrics["training"]["resumed_from_epoch"] == 0
+    assert b.metrics["training"]["epochs_run"] == 4
+    wa, wb = load_file(str(full / "model.safetensors")), load_file(str(resumed / "model.safetensors"))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert a.metrics["test"] == b.metrics["test"]
+    assert not (ck / CHECKPOINT).exists()  # a finished run drops its resume state
+
+
+def test_same_seed_same_model_different_seed_different_model(tmp_path: Path) -> None:
+    images, labels = shapes(96, seed=8)
+    split = splits(96)
+    runs = [train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / f"r{i}", seed=s, epochs=2,
+                             **{**FAST, "augment": True}) for i, s in enumerate([1, 1, 2])]
+    w = [load_file(str(r / "model.safetensors")) for r in runs]
+    assert all(torch.equal(w[0][k], w[1][k]) for k in w[0])
+    assert not all(torch.equal(w[0][k], w[2][k]) for k in w[0])
+
+
+def test_training_leaves_the_callers_rng_alone(tmp_path: Path) -> None:
+    images, labels = shapes(64, seed=9)
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    train_classifier(images, labels, splits(64), CLASSES, MAPPING, tmp_path / "x", epochs=1, **FAST)
+    assert torch.equal(torch.rand(3), expected)
+
+
+def test_resnet18_variant_trains_and_loads(tmp_path: Path) -> None:
+    from torchvision.models import resnet18
+
+    images, labels = shapes(80, seed=10)
+    weights = tmp_path / "resnet18.pth"
+    torch.manual_seed(0)
+    torch.save(resnet18(weights=None).state_dict(), weights)
+    out = train_classifier(images, labels, splits(80), CLASSES, MAPPING, tmp_path / "r18", kind="resnet18",
+                           epochs=1, image_size=32, augment=False, latency_runs=3, pretrained_weights=str(weights))
+    m = read_manifest(out)
+    assert m.kind == "resnet18" and m.params["model"]["image_size"] == 32
+    assert m.params["pretrained"]["file"] == "resnet18.pth" and len(m.params["pretrained"]["sha256"]) == 64
+    clf = load_artifact(out)
+    probs = clf.predict(images[:5])
+    assert probs.shape == (5, 4) and np.allclose(probs.sum(1), 1, atol=1e-5)
+
+
+def _args(**change: object) -> dict[str, object]:
+    images, labels = shapes(20, seed=0)
+    base: dict[str, object] = {"images": images, "targets": labels, "split": splits(20), "classes": CLASSES,
+                               "mapping": MAPPING}
+    base.update(change)
+    return base
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"images": np.zeros((20, 8, 8, 3), np.float32)}, "images: expected uint8"),
+        ({"images": [np.zeros((8, 8), np.uint8)] * 20}, r"images\[0\]"),
+        ({"targets": np.full(20, 7)}, r"targets: class indices must lie in \[0, 3\]"),
+        ({"targets": np.zeros((20, 3))}, r"targets: soft labels must have shape \(20, 4\)"),
+        ({"targets": -np.ones((20, 4))}, "targets: soft labels must be finite and >= 0"),
+        ({"targets": np.zeros(19, int)}, "targets: 19 labels for 20 images"),
+        ({"split": np.array(["train"] * 19 + ["holdout"])}, r"split: unknown value\(s\) \['holdout'\]"),
+        ({"split": np.array(["test"] * 19 + ["train"])}, "split: at least two training images"),
+        ({"classes": ["I", "I", "G", "S"]}, "classes: labels repeat"),
+        ({"mapping": {"I": "1:euler:ode"}}, r"mapping: no triple for classes \['N', 'G', 'S'\]"),
+        ({"kind": "vit"}, "kind: unknown classifier kind 'vit'"),
+        ({"epochz": 3}, r"params: unknown parameter\(s\) \['epochz'\]"),
+        ({"epochs": 0}, "params.epochs: must be an integer >= 1"),
+        ({"color_jitter": [0.1]}, "params.color_jitter"),
+        ({"pretrained_weights": "/nowhere.pth"}, "params.pretrained_weights: only the resnet18"),
+        ({"kind": "resnet18", "pretrained_weights": "/nowhere.pth"}, "/nowhere.pth: no such file"),
+        ({"image_size": 20}, "params.image_size: the cnn needs a multiple of 8"),
+    ],
+)
+def test_bad_input_gives_one_clear_error(tmp_path: Path, change: dict[str, object], message: str) -> None:
+    with pytest.raises(TrainingError, match=message):
+        train_classifier(out=tmp_path / "never", **_args(**change))
+    assert not (tmp_path / "never").exists()
+
+
+def test_existing_out_is_refused_before_training(tmp_path: Path) -> None:
+    (tmp_path / "taken").mkdir()
+    with pytest.raises(ArtifactError, match="already exists"):
+        train_classifier(out=tmp_path / "taken", should_stop=lambda: pytest.fail("training started"), **_args())
