@@ -390,6 +390,7 @@ def _fit(prepared: torch.Tensor, soft: np.ndarray, train_idx: np.ndarray, val_id
             _set_rng_state(saved["rng"], device)
             state = {k: saved[k] for k in state}
             resumed = int(state["epoch"])
+            report(1.0 if state["done"] else resumed / params.epochs, f"resumed after epoch {resumed}")
 
         n_train = len(train_idx)
         bs = params.batch_size
@@ -519,7 +520,9 @@ def train_classifier(
     if kind == "cnn" and size % 8:
         raise TrainingError(f"params.image_size: the cnn needs a multiple of 8, got {size}")
     try:
-        prepared = prepare(data.images, size, p.equalize)
+        # in chunks: resizing all frames at once would hold a float copy of every full-size frame
+        prepared = torch.cat([prepare(data.images[i:i + 1024], size, p.equalize)
+                              for i in range(0, len(data.images), 1024)])
     except ImageError as exc:
         raise TrainingError(f"images: {exc}") from None
     if p.normalize:

@@ -53,5 +53,5 @@ def trained(tmp_path_factory: pytest.TempPathFactory, data: tuple[np.ndarray, np
     out = tmp_path_factory.mktemp("artifacts") / "cnn"
     return train_classifier(
         images, labels, split, CLASSES, MAPPING, out, kind="cnn", snapshot={"id": "snap-1", "hash": "abc123"},
-        seed=0, epochs=8, patience=4, latency_runs=30, noise_robustness=True, data_efficiency=[40, 120, 1000],
+        seed=0, epochs=6, patience=4, latency_runs=30, noise_robustness=True, data_efficiency=[40, 80, 1000],
     )

@@ -53,7 +53,7 @@ def test_manifest_carries_the_evaluation(trained: Path) -> None:
     assert 0 < lat["median_ms"] <= lat["p95_ms"] < 1000
     assert lat["input_shape"] == [16, 16, 3]
     tr = m.metrics["training"]
-    assert 1 <= tr["best_epoch"] <= tr["epochs_run"] <= 8 and tr["device"] == "cpu"
+    assert 1 <= tr["best_epoch"] <= tr["epochs_run"] <= 6 and tr["device"] == "cpu"
     hist = json.loads((trained / "history.json").read_text())["history"]
     assert len(hist) == tr["epochs_run"] and all(h["val_loss"] is not None for h in hist)
     assert m.preprocessing["image_size"] == 32 and m.preprocessing["equalize"] is True
@@ -64,11 +64,11 @@ def test_manifest_carries_the_evaluation(trained: Path) -> None:
 def test_data_efficiency_study_is_shaped_like_the_paper_table(trained: Path) -> None:
     study = read_manifest(trained).metrics["data_efficiency"]
     rows = study["rows"]
-    assert [r["train_images"] for r in rows] == [40, 120, 1000]
+    assert [r["train_images"] for r in rows] == [40, 80, 1000]
     assert all(0.0 <= r["accuracy"] <= 1.0 and r["test_size"] == 96 for r in rows[:2])
     assert rows[2]["accuracy"] is None and rows[2]["skipped"] == "only 312 training images"
     table = data_efficiency_markdown(rows, "synthetic")
-    assert table.splitlines()[0] == "| Environment | 40 | 120 | 1000 | Test Set Size |"
+    assert table.splitlines()[0] == "| Environment | 40 | 80 | 1000 | Test Set Size |"
     assert table.splitlines()[2].startswith("| synthetic | ") and table.endswith("| - | 96 |")
 
 
