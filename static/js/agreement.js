@@ -8,10 +8,6 @@
   const $ = (id) => document.getElementById(id);
 
   function num(x) { return x === null || x === undefined ? null : Number(x); }
-  function metric(obj, ...names) {
-    for (const n of names) if (obj && obj[n] !== undefined && obj[n] !== null) return typeof obj[n] === "object" && obj[n].overall !== undefined ? obj[n].overall : obj[n];
-    return null;
-  }
   // Landis & Koch's words, so a number means something to a newcomer.
   function verdict(k) {
     if (k === null || Number.isNaN(k)) return "not enough votes yet";
@@ -57,6 +53,8 @@
     table.appendChild(body);
     table.appendChild(el("caption", { text: "counts of vote pairs; green diagonal = agreement, red = confusion" }));
     const note = $("confusion-note");
+    const top = (conf.top_pairs || []).find((t) => !t.labels.includes("unsure"));
+    if (top) worst = { a: top.labels[0], b: top.labels[1], n: top.count };
     if (worst) {
       table.querySelectorAll('td[data-a="' + worst.a + '"][data-b="' + worst.b + '"], td[data-a="' + worst.b + '"][data-b="' + worst.a + '"]')
         .forEach((td) => td.classList.add("boundary"));
@@ -73,28 +71,28 @@
   }
 
   function perLabelRows(a) {
-    const raw = a.per_label || a.labels_agreement || {};
-    if (Array.isArray(raw)) return raw.map((r) => ({ label: r.label || r.letter, kappa: num(r.kappa), alpha: num(r.alpha), frames: r.frames !== undefined ? r.frames : r.n }));
-    return Object.entries(raw).map(([label, r]) => ({ label: label, kappa: num(r.kappa), alpha: num(r.alpha), frames: r.frames !== undefined ? r.frames : r.n }));
+    return Object.entries(a.per_label || {}).map(([label, r]) => ({
+      label: label, kappa: num(r.fleiss_kappa), alpha: num(r.krippendorff_alpha), votes: r.votes,
+    }));
   }
 
   function render(a, project) {
     const letters = (project.labels || []).map((l) => l.letter);
     const letterIndex = {};
     letters.forEach((l, i) => { letterIndex[l] = i; });
-    const kappa = num(metric(a, "fleiss_kappa", "kappa"));
-    const alpha = num(metric(a, "krippendorff_alpha", "alpha"));
+    const kappa = num(a.fleiss_kappa);
+    const alpha = num(a.krippendorff_alpha);
     $("m-kappa").textContent = fmt.fixed(kappa, 3);
-    $("m-kappa-note").textContent = verdict(kappa);
+    $("m-kappa-note").textContent = verdict(kappa) + (a.fleiss_frames !== undefined ? " · over " + fmt.int(a.fleiss_frames) + " frames with all their votes" : "");
     $("m-alpha").textContent = fmt.fixed(alpha, 3);
     $("m-alpha-note").textContent = verdict(alpha);
-    const pr = a.progress || project.progress || {};
-    const total = pr.frames !== undefined ? pr.frames : project.n_frames;
-    const complete = pr.complete !== undefined ? pr.complete : pr.done;
+    const pr = a.progress || {};
+    const total = pr.frames;
+    const complete = (pr.resolved || 0) + (pr.review || 0);
     $("m-complete").textContent = fmt.int(complete) + " / " + fmt.int(total);
     $("m-complete-bar").style.width = (total ? (100 * complete) / total : 0).toFixed(1) + "%";
     $("m-complete-note").textContent = fmt.int(pr.votes) + " votes cast";
-    const review = a.review !== undefined ? (typeof a.review === "object" ? a.review.frames : a.review) : (pr.review !== undefined ? pr.review : null);
+    const review = a.review !== undefined ? a.review : pr.review;
     $("m-review").textContent = fmt.int(review);
     if (review) $("review-btn").textContent = "Review queue (" + review + ")";
 
@@ -107,39 +105,59 @@
       body.appendChild(el("tr", { "data-label": r.label },
         el("td", {}, chipFor(r.label, letterIndex), " ", (project.labels[letterIndex[r.label]] || {}).name || ""),
         el("td", { class: "num", text: fmt.fixed(r.kappa, 2) }), el("td", { class: "num", text: fmt.fixed(r.alpha, 2) }),
-        el("td", { class: "num", text: fmt.int(r.frames) }),
+        el("td", { class: "num", text: fmt.int(r.votes) }),
         el("td", {}, el("div", { class: "bar" }, el("i", { style: { width: (100 * k).toFixed(0) + "%", background: labelColor(letterIndex[r.label]) } })))));
     });
 
     const ab = $("annotators").querySelector("tbody");
     ab.replaceChildren();
-    const people = a.annotators || a.per_annotator || [];
-    if (!people.length) ab.appendChild(el("tr", {}, el("td", { colspan: 6, class: "empty", text: "No votes yet." })));
+    const people = a.annotators || [];
+    if (!people.length) ab.appendChild(el("tr", {}, el("td", { colspan: 7, class: "empty", text: "No votes yet." })));
     people.forEach((p) => {
-      const agree = num(p.agreement !== undefined ? p.agreement : p.agreement_with_consensus);
-      ab.appendChild(el("tr", { "data-user": p.name },
-        el("td", {}, el("strong", { text: p.name }), " ", p.simulated || p.is_simulated ? el("span", { class: "badge sim", title: "Votes cast by dasip simulate-annotators from the oracle phases", text: "simulated" }) : null),
-        el("td", { class: "num", text: fmt.int(p.votes !== undefined ? p.votes : p.n_votes) }),
-        el("td", { class: "num", text: fmt.int(p.unsure !== undefined ? p.unsure : p.n_unsure) }),
-        el("td", { class: "num", text: fmt.pct(agree, 1) }),
+      const agree = num(p.agreement_with_consensus);
+      const oracle = num(p.agreement_with_oracle);
+      ab.appendChild(el("tr", { "data-user": p.user },
+        el("td", {}, el("strong", { text: p.user }), " ", p.simulated ? el("span", { class: "badge sim", title: "Votes cast by dasip simulate-annotators from the oracle phases", text: "simulated" }) : null),
+        el("td", { class: "num", text: fmt.int(p.votes) }),
+        el("td", { class: "num", text: fmt.int(p.unsure) }),
+        el("td", { class: "num", title: agree === null ? "none of this annotator's frames is resolved yet" : "", text: agree === null ? "–" : fmt.pct(agree, 1) }),
         el("td", {}, el("div", { class: "bar ok" }, el("i", { style: { width: agree === null ? "0" : (100 * agree).toFixed(0) + "%" } }))),
+        el("td", { class: "num", text: oracle === null ? "–" : fmt.pct(oracle, 1) }),
         el("td", { class: "num", text: fmt.fixed(p.votes_per_hour, 0) })));
     });
+    renderModes(a.votes_per_minute_by_mode || {});
 
     const gb = $("grammar").querySelector("tbody");
     gb.replaceChildren();
-    const g = a.grammar || a.phase_grammar || {};
-    const flags = Array.isArray(g) ? g : g.flags || g.episodes || [];
-    if (g.order) $("grammar-order").textContent = g.order;
-    if (!flags.length) gb.appendChild(el("tr", {}, el("td", { colspan: 4, class: "muted", text: "No episode breaks the order (among episodes with consensus labels)." })));
+    const g = a.phase_grammar || {};
+    const flags = g.flagged || [];
+    $("grammar-summary").textContent = g.checked === false ? (g.reason || "Not checked for this label set.")
+      : fmt.int(g.episodes_flagged) + " of " + fmt.int(g.episodes_checked) + " episodes with consensus labels break the order.";
+    if (!flags.length) gb.appendChild(el("tr", {}, el("td", { colspan: 4, class: "muted", text: "No episode breaks the order." })));
     flags.forEach((f) => {
-      const id = f.episode_id !== undefined ? f.episode_id : f.id;
-      gb.appendChild(el("tr", { "data-episode": id },
-        el("td", { text: f.episode || f.name || ("episode " + id) }),
-        el("td", { class: "mono", text: f.sequence || "" }),
-        el("td", { text: f.problem || f.message || "" }),
-        el("td", { class: "right" }, el("a", { href: "/projects/" + P + "/timeline?episode=" + encodeURIComponent(id), text: "open timeline" }))));
+      const breaks = (f.breaks || []).map((b) => b.label + " at step " + b.index + " after " + b.after + " (step " + b.after_index + ")");
+      gb.appendChild(el("tr", { "data-episode": f.episode_id },
+        el("td", { text: f.episode }),
+        el("td", {}, el("span", { class: "row", style: { gap: "3px" } }, (f.sequence || "").split(" ").filter(Boolean).map((l) => chipFor(l, letterIndex)))),
+        el("td", { class: "small", text: breaks.slice(0, 3).join("; ") + (breaks.length > 3 ? "; +" + (breaks.length - 3) + " more" : "") }),
+        el("td", { class: "right" }, el("a", { class: "btn small", href: "/projects/" + P + "/timeline?episode=" + encodeURIComponent(f.episode_id), text: "Open timeline" }))));
     });
+  }
+
+  function renderModes(modes) {
+    const box = $("modes");
+    box.replaceChildren();
+    const names = { frame: "frame by frame", timeline: "episode timeline" };
+    const entries = Object.entries(modes);
+    if (!entries.length) { box.appendChild(el("span", { class: "muted small", text: "No votes yet." })); return; }
+    entries.forEach(([mode, m]) => box.appendChild(el("div", { class: "stat", "data-mode": mode },
+      el("span", { class: "value", text: fmt.fixed(m.votes_per_minute, 0) }),
+      el("span", { class: "label", text: "votes / min, " + (names[mode] || mode) }),
+      el("span", { class: "hint", text: fmt.int(m.votes) + " votes in " + fmt.fixed(m.active_minutes, 1) + " active minutes" }))));
+    if (modes.frame && modes.timeline && modes.frame.votes_per_minute) {
+      box.appendChild(el("div", { class: "stat" }, el("span", { class: "value", text: fmt.fixed(modes.timeline.votes_per_minute / modes.frame.votes_per_minute, 1) + "×" }),
+        el("span", { class: "label", text: "timeline mode vs frame by frame" })));
+    }
   }
 
   async function load() {

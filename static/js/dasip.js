@@ -126,7 +126,14 @@
         if (v === undefined || v === null || v === false) continue;
         if (k === "class") node.className = v;
         else if (k === "text") node.textContent = v;
-        else if (k === "style" && typeof v === "object") Object.assign(node.style, v);
+        else if (k === "style" && typeof v === "object") {
+          // Custom properties ("--chip") only take effect through setProperty.
+          for (const [name, value] of Object.entries(v)) {
+            if (value === undefined || value === null) continue;
+            if (name.startsWith("--")) node.style.setProperty(name, value);
+            else node.style[name] = value;
+          }
+        }
         else if (k === "dataset") Object.assign(node.dataset, v);
         else if (k.startsWith("on") && typeof v === "function") node.addEventListener(k.slice(2), v);
         else if (v === true) node.setAttribute(k, "");

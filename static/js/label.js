@@ -51,7 +51,7 @@
   }
   function applyProgress(p) {
     if (!p) return;
-    const mine = p.my_progress || p.mine || p.progress_me || p;
+    const mine = p;
     if (mine.done_today !== undefined) state.doneToday = mine.done_today;
     if (mine.remaining !== undefined) state.remaining = mine.remaining;
     if (mine.total !== undefined) state.total = mine.total;
@@ -158,8 +158,9 @@
       mine ? chip(mine) : null);
       strip.appendChild(b);
     });
+    // Centre the current thumbnail by scrolling the strip only (scrollIntoView would move the page).
     const cur = strip.querySelector(".current");
-    if (cur) cur.scrollIntoView({ block: "nearest", inline: "center" });
+    if (cur) strip.scrollLeft = cur.offsetLeft - strip.offsetLeft - (strip.clientWidth - cur.offsetWidth) / 2;
   }
 
   function mineFor(episode, frameId, fallback) {
@@ -174,7 +175,7 @@
   async function loadEpisode(episode, force) {
     if (!force && state.episodes.has(episode)) return state.episodes.get(episode);
     try {
-      const raw = await api("GET", "/api/projects/" + P + "/episodes/" + encodeURIComponent(episode));
+      const raw = await api("GET", "/api/episodes/" + encodeURIComponent(episode));
       const frames = (raw.frames || []).map((f) => ({
         id: f.id !== undefined ? f.id : f.frame_id, index: f.index !== undefined ? f.index : f.step,
         mine: f.my_vote !== undefined ? f.my_vote : (f.mine !== undefined ? f.mine : null),
@@ -380,7 +381,7 @@
       state.labels.forEach((l, i) => { state.letterIndex[l.letter] = i; });
       buildKeyMap();
       renderLabels();
-      applyProgress(project.my_progress || project.progress_me || project.mine);
+      applyProgress(project.progress);
       renderProgress();
       await loadNext();
     } catch (err) {

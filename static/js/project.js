@@ -10,18 +10,18 @@
   function fill(p) {
     $("p-title").textContent = p.title || p.name;
     $("p-sub").textContent = [p.title && p.title !== p.name ? p.name : null, p.description || null,
-      fmt.int(p.n_episodes) + " episodes", "each frame needs " + p.k + " votes from distinct annotators"].filter(Boolean).join(" · ");
-    const pr = p.progress || {};
-    const total = pr.frames !== undefined ? pr.frames : p.n_frames;
-    const complete = pr.complete !== undefined ? pr.complete : pr.done;
+      fmt.int((p.counts || {}).episodes) + " episodes", "each frame needs " + p.k + " votes from distinct annotators"].filter(Boolean).join(" · ");
+    const pr = p.counts || {};
+    const total = pr.frames;
+    const complete = (pr.resolved || 0) + (pr.review || 0);
     $("s-complete").textContent = fmt.int(complete) + " / " + fmt.int(total);
     $("s-complete-bar").style.width = (total ? (100 * complete) / total : 0).toFixed(1) + "%";
     $("s-complete-hint").textContent = total ? fmt.pct(complete / total, 1) + " of the project's frames" : "";
-    const mine = p.my_progress || p.mine || {};
+    const mine = p.progress || {};
     $("s-today").textContent = fmt.int(mine.done_today);
     $("s-remaining").textContent = fmt.int(mine.remaining) + " frames remaining for you";
     $("s-votes").textContent = fmt.int(pr.votes);
-    const review = pr.review !== undefined ? pr.review : p.n_review;
+    const review = pr.review;
     $("s-review").textContent = fmt.int(review) + " frames in review";
     const link = $("review-link");
     if (link && review) link.textContent = "Review queue (" + review + ")";

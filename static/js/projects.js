@@ -6,18 +6,16 @@
   const me = page.me || {};
   const box = document.getElementById("project-list");
 
+  // counts: the project's frames by consensus status; a frame is complete once it has its k votes.
   function progressOf(p) {
-    const pr = p.progress || {};
-    const total = pr.frames !== undefined ? pr.frames : (p.n_frames !== undefined ? p.n_frames : null);
-    const complete = pr.complete !== undefined ? pr.complete : (pr.done !== undefined ? pr.done : null);
-    return { total: total, complete: complete, review: pr.review !== undefined ? pr.review : p.n_review };
+    const c = p.counts || {};
+    return { total: c.frames, complete: (c.resolved || 0) + (c.review || 0), review: c.review, episodes: c.episodes };
   }
-  function mineOf(p) { return p.my_progress || p.mine || {}; }
 
   function card(p) {
     const enc = encodeURIComponent(p.name);
     const pr = progressOf(p);
-    const mine = mineOf(p);
+    const mine = { done_today: null, remaining: null };
     const share = pr.total ? pr.complete / pr.total : 0;
     const target = page.target === "review" ? "/projects/" + enc + "/review"
       : page.target === "agreement" ? "/projects/" + enc + "/agreement" : "/projects/" + enc;
@@ -32,15 +30,15 @@
     return el("article", { class: "card project-card", "data-project": p.name },
       el("h2", {}, el("a", { href: target, text: p.title || p.name })),
       el("div", { class: "meta", text: [p.title && p.title !== p.name ? p.name : null,
-        fmt.int(p.n_episodes) + " episodes", fmt.int(pr.total) + " frames", "k = " + p.k].filter(Boolean).join(" · ") }),
+        fmt.int(pr.episodes) + " episodes", fmt.int(pr.total) + " frames", "k = " + p.k].filter(Boolean).join(" · ") }),
       p.description ? el("p", { class: "small muted", text: p.description }) : null,
       el("div", { class: "row", style: { justifyContent: "space-between", marginBottom: "4px" } },
         el("span", { class: "small muted", text: "frames with all " + p.k + " votes" }),
         el("span", { class: "small", text: fmt.int(pr.complete) + " / " + fmt.int(pr.total) + " (" + fmt.pct(share) + ")" })),
       el("div", { class: "bar ok" }, el("i", { style: { width: (100 * share).toFixed(1) + "%" } })),
       el("div", { class: "row small", style: { marginTop: "10px", gap: "18px" } },
-        el("span", {}, el("strong", { text: fmt.int(mine.done_today) }), " done by you today"),
-        el("span", {}, el("strong", { text: fmt.int(mine.remaining) }), " remaining for you"),
+        el("span", {}, el("strong", { class: "mine-today", text: fmt.int(mine.done_today) }), " done by you today"),
+        el("span", {}, el("strong", { class: "mine-remaining", text: fmt.int(mine.remaining) }), " remaining for you"),
         pr.review ? el("span", {}, el("strong", { text: fmt.int(pr.review) }), " in review") : null),
       el("div", { style: { marginTop: "12px" } }, legend),
       actions);
@@ -58,7 +56,15 @@
             : el("p", { class: "small", text: "A researcher creates projects by importing episodes." })));
         return;
       }
-      list.forEach((p) => box.appendChild(card(p)));
+      list.forEach((p) => {
+        const c = card(p);
+        box.appendChild(c);
+        // The list has no per-user numbers: ask for each project's progress (a handful of projects at most).
+        api("GET", "/api/projects/" + encodeURIComponent(p.name) + "/progress").then((m) => {
+          c.querySelector(".mine-today").textContent = fmt.int(m.done_today);
+          c.querySelector(".mine-remaining").textContent = fmt.int(m.remaining);
+        }).catch(() => {});
+      });
     } catch (err) {
       if (err.status === 401) return;
       box.replaceChildren(el("div", { class: "alert error", text: "Cannot load the projects: " + err.message }));

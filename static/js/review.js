@@ -25,7 +25,7 @@
     const box = $("labels");
     box.replaceChildren();
     state.labels.forEach((l, i) => box.appendChild(el("button", {
-      type: "button", class: "label-btn", "data-label": l.letter, style: { "--chip": labelColor(i) }, title: l.description || "",
+      type: "button", class: "label-btn compact", "data-label": l.letter, style: { "--chip": labelColor(i) }, title: l.description || "",
       onclick: () => decide(l.letter),
     }, el("span", { class: "key", text: l.letter }), el("span", { class: "name", text: "Decide: " + (l.name || l.letter) }),
     el("span", { class: "desc", text: l.description || "" }))));
@@ -51,7 +51,9 @@
     $("frame-info").textContent = epName + " · step " + (f.index !== undefined ? f.index : "?") + " · frame " + id;
     show("frame");
     const c = f.consensus || {};
-    $("r-reason").textContent = c.reason || item.reason || (c.status === "review" ? "tie or unsure" : c.status || "in review");
+    const reasons = { tie: "tied votes", unsure: "too many “unsure”" };
+    const reason = item.reason || c.reason;
+    $("r-reason").textContent = reasons[reason] || reason || "in review";
     const counts = f.distribution || c.counts || item.counts || {};
     const total = Object.values(counts).reduce((s, v) => s + Number(v || 0), 0);
     const dist = $("r-dist");
@@ -97,7 +99,7 @@
     if (!state.current || state.busy) return;
     state.busy = true;
     try {
-      await api("POST", "/api/frames/" + encodeURIComponent(state.current.id) + "/adjudicate", { label: letter });
+      await api("PUT", "/api/frames/" + encodeURIComponent(state.current.id) + "/adjudication", { label: letter });
       state.done += 1;
       $("r-done").textContent = String(state.done);
       const left = Math.max(0, Number($("r-left").textContent.replace(/,/g, "")) - 1);

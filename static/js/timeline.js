@@ -30,20 +30,24 @@
       index: f.index !== undefined ? f.index : f.step,
       imageUrl: f.image_url || f.url,
       mine: f.my_vote !== undefined ? f.my_vote : (f.mine !== undefined ? f.mine : null),
+      // All k votes cast by others: a timeline segment cannot add this annotator's vote here.
+      full: !!f.full && !f.my_vote,
     })).sort((a, b) => a.index - b.index);
   }
   function normEpisodeRow(e) {
-    return {
-      id: e.id, name: e.name || ("episode " + e.id),
-      nFrames: e.n_frames !== undefined ? e.n_frames : (e.frames !== undefined ? e.frames : null),
-      myVotes: e.my_votes !== undefined ? e.my_votes : (e.n_my_votes !== undefined ? e.n_my_votes : null),
-      open: e.n_open !== undefined ? e.n_open : (e.open_frames !== undefined ? e.open_frames : null),
-    };
+    return { id: e.id, name: e.name || ("episode " + e.id), nFrames: e.frames, myVotes: e.my_votes,
+      votes: e.votes, votesNeeded: e.votes_needed };
   }
+  // Project-wide votes per minute by mode: GET /api/projects/{p} "votes_per_minute" when the API gives it,
+  // else (researchers) the agreement endpoint's "votes_per_minute_by_mode".
   function ratesFrom(p) {
-    const r = p.votes_per_minute || p.rates || (p.stats && p.stats.votes_per_minute) || null;
-    if (!r) return null;
-    return { frame: r.frame, timeline: r.timeline };
+    const r = p.votes_per_minute;
+    if (r) return { frame: r.frame, timeline: r.timeline };
+    if (p.votes_per_minute_by_mode) {
+      const m = p.votes_per_minute_by_mode;
+      return { frame: m.frame ? m.frame.votes_per_minute : null, timeline: m.timeline ? m.timeline.votes_per_minute : null };
+    }
+    return null;
   }
 
   // ---- segments ----
@@ -115,7 +119,7 @@
     box.replaceChildren();
     state.labels.forEach((l, i) => {
       box.appendChild(el("button", {
-        type: "button", class: "label-btn", "data-label": l.letter, style: { "--chip": labelColor(i) },
+        type: "button", class: "label-btn tight", "data-label": l.letter, style: { "--chip": labelColor(i) },
         title: l.description || l.name, onclick: () => mark(l.letter),
       }, el("span", { class: "key", text: l.letter }),
       el("span", { class: "name", text: (l.name || l.letter) + " starts here" }),
@@ -133,9 +137,10 @@
     frames.forEach((f, i) => {
       const isStart = i > 0 && segs.some((s) => s.start === i);
       box.appendChild(el("button", {
-        type: "button", class: "sframe" + (i === state.cursor ? " cursor" : "") + (isStart ? " boundary" : ""),
+        type: "button", class: "sframe" + (i === state.cursor ? " cursor" : "") + (isStart ? " boundary" : "") + (f.full ? " full" : ""),
         "data-pos": i, "data-start": isStart ? (labelAt[i] === "unsure" ? "?" : labelAt[i] || "–") : null,
-        title: "step " + f.index + " · segment: " + labelName(labelAt[i]) + (f.mine ? " · your earlier vote: " + labelName(f.mine) : ""),
+        title: "step " + f.index + " · segment: " + labelName(labelAt[i]) + (f.mine ? " · your earlier vote: " + labelName(f.mine) : "") +
+          (f.full ? " · has all its votes already (yours would not count)" : ""),
         onclick: () => { state.cursor = i; render(); },
       },
       el("img", { src: f.imageUrl, alt: "step " + f.index, loading: "lazy", decoding: "async" }),
@@ -143,8 +148,13 @@
       el("div", { class: "mine", style: { background: f.mine ? colorOf(f.mine) : "transparent" } }),
       el("span", { class: "idx", text: String(f.index) })));
     });
+    // Scroll the strip only (scrollIntoView would scroll the whole page too).
     const cur = box.querySelector(".cursor");
-    if (cur) cur.scrollIntoView({ block: "nearest", inline: "nearest" });
+    if (cur) {
+      const left = cur.offsetLeft - box.offsetLeft;
+      if (left < box.scrollLeft) box.scrollLeft = left - 8;
+      else if (left + cur.offsetWidth > box.scrollLeft + box.clientWidth) box.scrollLeft = left + cur.offsetWidth - box.clientWidth + 8;
+    }
     const mine = frames.filter((f) => f.mine).length;
     $("scrub-note").textContent = frames.length + " sampled frames · you voted " + mine;
   }
@@ -156,11 +166,13 @@
     let votes = 0;
     segments().forEach((s) => {
       const n = s.end - s.start + 1;
-      if (s.label) votes += n;
+      let open = 0;
+      for (let i = s.start; i <= s.end; i++) if (!frames[i].full) open++;
+      if (s.label) votes += open;
       box.appendChild(el("div", { class: "segment", "data-label": s.label || "" },
         chip(s.label),
         el("span", { text: labelName(s.label) }),
-        el("span", { class: "range", text: "steps " + frames[s.start].index + "–" + frames[s.end].index + " · " + n + " frame" + (n === 1 ? "" : "s") }),
+        el("span", { class: "range", text: "steps " + frames[s.start].index + "–" + frames[s.end].index + " · " + n + " frame" + (n === 1 ? "" : "s") + (open < n ? " (" + (n - open) + " full)" : "") }),
         el("button", { type: "button", class: "btn small ghost", text: "Go", onclick: () => { state.cursor = s.start; render(); } })));
     });
     const button = $("btn-submit");
@@ -202,9 +214,9 @@
     const sel = $("ep-select");
     sel.replaceChildren();
     state.episodes.forEach((e) => {
-      const done = e.nFrames !== null && e.myVotes !== null && e.myVotes >= e.nFrames;
+      const done = e.nFrames !== undefined && e.myVotes !== undefined && e.myVotes >= e.nFrames;
       sel.appendChild(el("option", { value: String(e.id), selected: state.episode && e.id === state.episode.id,
-        text: e.name + (e.nFrames !== null ? " · " + (e.myVotes || 0) + "/" + e.nFrames : "") + (done ? " ✓" : "") }));
+        text: e.name + (e.nFrames !== undefined && e.nFrames !== null ? " · you " + (e.myVotes || 0) + "/" + e.nFrames : "") + (done ? " ✓" : "") }));
     });
   }
 
@@ -219,7 +231,7 @@
   // ---- loading and saving ----
   async function openEpisode(id) {
     try {
-      const raw = await api("GET", "/api/projects/" + P + "/episodes/" + encodeURIComponent(id));
+      const raw = await api("GET", "/api/episodes/" + encodeURIComponent(id));
       state.episode = { id: raw.id !== undefined ? raw.id : id, name: raw.name, length: raw.length, frames: normEpisodeFrames(raw) };
       state.starts = new Map([[0, null]]);
       state.cursor = 0;
@@ -246,7 +258,9 @@
     if (step < 0) return at > 0 ? state.episodes[at - 1].id : null;
     for (let i = at + 1; i < state.episodes.length; i++) {
       const e = state.episodes[i];
-      if (e.nFrames === null || e.myVotes === null || e.myVotes < e.nFrames) return e.id;
+      // The next episode with frames that still need votes and that this annotator has not voted through.
+      const needsVotes = e.votes === undefined || e.votesNeeded === undefined || e.votes < e.votesNeeded;
+      if (needsVotes && (e.myVotes === undefined || e.myVotes < e.nFrames)) return e.id;
     }
     return at + 1 < state.episodes.length ? state.episodes[at + 1].id : null;
   }
@@ -273,10 +287,10 @@
     renderSegments();
     const seconds = Math.max(1, (Date.now() - state.openedAt) / 1000);
     try {
-      const res = await api("POST", "/api/projects/" + P + "/episodes/" + encodeURIComponent(state.episode.id) + "/timeline", { segments: segs });
-      const cast = res && (res.cast !== undefined ? res.cast : res.votes);
-      const changed = res && res.changed;
-      const full = res && (res.full !== undefined ? res.full : res.skipped);
+      const res = await api("PUT", "/api/episodes/" + encodeURIComponent(state.episode.id) + "/timeline", { segments: segs });
+      const cast = res.voted;
+      const changed = res.changed;
+      const full = Array.isArray(res.full) ? res.full.length : res.full;
       const parts = [];
       if (cast !== undefined) parts.push(fmt.int(cast) + " new votes");
       if (changed) parts.push(fmt.int(changed) + " changed");
@@ -287,7 +301,7 @@
       box.textContent = "Saved: " + parts.join(", ") + ". Enter opens the next episode.";
       box.hidden = false;
       state.saved = true;
-      const fresh = await api("GET", "/api/projects/" + P + "/episodes/" + encodeURIComponent(state.episode.id));
+      const fresh = await api("GET", "/api/episodes/" + encodeURIComponent(state.episode.id));
       state.episode.frames = normEpisodeFrames(fresh);
       await refreshEpisodes();
       loadRates();
@@ -302,7 +316,8 @@
   async function loadRates() {
     try {
       const p = await api("GET", "/api/projects/" + P);
-      const r = ratesFrom(p);
+      let r = ratesFrom(p);
+      if (!r && (page.me || {}).is_researcher) r = ratesFrom(await api("GET", "/api/projects/" + P + "/agreement"));
       if (r) {
         $("rate-timeline").textContent = fmt.fixed(r.timeline, 0);
         $("rate-frame").textContent = fmt.fixed(r.frame, 0);

@@ -1,0 +1,243 @@
+"""The labelling studio in a real browser (Debian's Chromium through Playwright) against a live server."""
+
+from __future__ import annotations
+
+import httpx
+import pytest
+
+from tests.browser.conftest import PASSWORD, Live
+
+pytestmark = pytest.mark.browser
+
+
+def api(page, path: str) -> dict:  # type: ignore[no-untyped-def]
+    """GET through the page's own cookies (what the browser's session sees)."""
+    response = page.request.get(path)
+    assert response.ok, f"GET {path}: {response.status} {response.text()}"
+    return response.json()
+
+
+def current_frame(page) -> str:  # type: ignore[no-untyped-def]
+    page.wait_for_selector('#label-app[data-state="frame"]')
+    return page.get_attribute("#frame-img", "data-frame-id")
+
+
+def press_and_wait_new_frame(page, key: str) -> str:  # type: ignore[no-untyped-def]
+    old = current_frame(page)
+    page.keyboard.press(key)
+    page.wait_for_function(
+        """old => document.getElementById('label-app').dataset.state !== 'frame'
+                 || document.getElementById('frame-img').dataset.frameId !== old""",
+        arg=old,
+    )
+    return old
+
+
+def test_logged_out_page_redirects_to_login_then_back(new_page, live: Live) -> None:
+    page = new_page()
+    page.goto(f"/projects/{live.project}/label")
+    assert "/login?next=" in page.url
+    assert page.is_visible("#login-form")
+    page.fill("#username", "ann")
+    page.fill("#password", "wrong password")
+    page.click("#login-form button[type=submit]")
+    page.wait_for_selector("#login-error:not([hidden])")
+    assert "/login" in page.url
+    page.fill("#password", PASSWORD)
+    page.click("#login-form button[type=submit]")
+    page.wait_for_url(f"**/projects/{live.project}/label")
+    current_frame(page)
+    assert page.js_errors == []
+
+
+def test_label_five_frames_with_keys_undo_and_skip(new_page, live: Live, output_dir) -> None:
+    page = new_page("ann")
+    page.goto(f"/projects/{live.project}/label")
+    current_frame(page)
+    page.evaluate("window.__sameDocument = true")  # survives only if no vote reloads the page
+    before = api(page, f"/api/projects/{live.project}/progress")
+
+    letters = ["i", "n", "n", "c", "e"]
+    voted = [press_and_wait_new_frame(page, key) for key in letters]
+    assert len(set(voted)) == 5, "each key press labels a different frame"
+    for frame_id, letter in zip(voted, letters, strict=True):
+        assert api(page, f"/api/frames/{frame_id}")["my_vote"] == letter.upper()
+    progress = api(page, f"/api/projects/{live.project}/progress")
+    assert progress["done"] == before["done"] + 5
+    page.wait_for_function("() => document.getElementById('done-today').textContent.trim() === '5'")
+    # The episode timeline shows this annotator's own earlier labels.
+    assert page.locator("#tl-track .cell[style*='background']").count() >= 5
+    page.screenshot(path=str(output_dir / "labelling.png"))
+
+    # Backspace undoes the last vote and shows that frame again.
+    page.keyboard.press("Backspace")
+    page.wait_for_function("id => document.getElementById('frame-img').dataset.frameId === id", arg=voted[-1])
+    assert api(page, f"/api/frames/{voted[-1]}")["my_vote"] is None
+    assert api(page, f"/api/projects/{live.project}/progress")["done"] == before["done"] + 4
+    press_and_wait_new_frame(page, "g")
+    assert api(page, f"/api/frames/{voted[-1]}")["my_vote"] == "G"
+
+    # Space skips: the frame is remembered as skipped and another one appears.
+    skipped = press_and_wait_new_frame(page, " ")
+    assert api(page, f"/api/projects/{live.project}/progress")["skipped"] == before["skipped"] + 1
+    assert api(page, f"/api/frames/{skipped}")["my_vote"] is None
+    assert current_frame(page) != skipped
+
+    # "u" answers unsure (its own answer, not a label).
+    unsure = press_and_wait_new_frame(page, "u")
+    assert api(page, f"/api/frames/{unsure}")["my_vote"] == "unsure"
+    assert page.evaluate("window.__sameDocument === true")
+    assert page.js_errors == []
+
+
+def test_label_buttons_work_by_click_and_done_state(new_page, live: Live) -> None:
+    page = new_page("bob")
+    page.goto(f"/projects/{live.tiny}/label")
+    current_frame(page)
+    for _ in range(20):
+        if page.get_attribute("#label-app", "data-state") == "done":
+            break
+        old = current_frame(page)
+        page.click('.label-btn[data-label="I"]')
+        page.wait_for_function(
+            "old => document.getElementById('label-app').dataset.state === 'done'"
+            " || document.getElementById('frame-img').dataset.frameId !== old",
+            arg=old,
+        )
+    page.wait_for_selector('[data-testid="done"]:not([hidden])')
+    assert page.request.get(f"/api/projects/{live.tiny}/next").status == 204
+    assert api(page, f"/api/projects/{live.tiny}/progress")["remaining"] == 0
+    assert page.js_errors == []
+
+
+def test_timeline_mode_votes_every_sampled_frame_of_each_segment(new_page, live: Live) -> None:
+    episode = live.episodes[0]
+    page = new_page("cleo")
+    page.goto(f"/projects/{live.project}/timeline?episode={episode}")
+    page.wait_for_selector('#tm-app[data-state="ready"]')
+    frames = api(page, f"/api/episodes/{episode}")["frames"]
+    n = len(frames)
+    assert n >= 8
+    # I from the first frame, N from the 3rd, C from the 6th, E on the last two.
+    for key in ["Home", "i", "ArrowRight", "ArrowRight", "n", "ArrowRight", "ArrowRight", "ArrowRight", "c", "End",
+                "ArrowLeft", "e"]:
+        page.keyboard.press(key)
+    assert page.locator("#segments .segment").count() == 4
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#submit-result:not([hidden])")
+    assert "Saved" in page.inner_text("#submit-result")
+
+    after = api(page, f"/api/episodes/{episode}")["frames"]
+    expected = ["I"] * 2 + ["N"] * 3 + ["C"] * (n - 7) + ["E"] * 2
+    assert [f["my_vote"] for f in after] == expected
+    # Removing a boundary merges two segments (nothing is saved until Enter).
+    page.keyboard.press("Home")
+    page.keyboard.press("ArrowRight")
+    page.keyboard.press("ArrowRight")
+    page.keyboard.press("x")
+    assert page.locator("#segments .segment").count() == 3
+    assert page.js_errors == []
+
+
+def test_agreement_page(new_page, live: Live) -> None:
+    page = new_page("rita")
+    page.goto(f"/projects/{live.project}/agreement")
+    page.wait_for_selector('#agreement-app[data-state="ready"]')
+    kappa = float(page.inner_text("#m-kappa"))
+    alpha = float(page.inner_text("#m-alpha"))
+    assert -1.0 <= kappa <= 1.0 and -1.0 <= alpha <= 1.0
+    # The heat map shows the N vs C confusion the fixture's third simulated annotator makes.
+    cell = page.locator('#confusion td[data-a="N"][data-b="C"]')
+    assert int(cell.inner_text()) > 0
+    assert "boundary" in (cell.get_attribute("class") or "")
+    assert page.locator("#per-label tbody tr").count() == 6
+    sim = page.locator('#annotators tr[data-user="sim-a"]')
+    assert "simulated" in sim.inner_text()
+    # Phase grammar: the third episode goes C -> N; its link opens that episode's timeline.
+    flagged = page.locator(f'#grammar tr[data-episode="{live.episodes[2]}"]')
+    assert flagged.count() == 1
+    flagged.locator("a").click()
+    page.wait_for_url(f"**/projects/{live.project}/timeline?episode={live.episodes[2]}")
+    page.wait_for_selector('#tm-app[data-state="ready"]')
+    assert page.js_errors == []
+
+
+def test_review_adjudication(new_page, live: Live) -> None:
+    page = new_page("rita")
+    page.goto(f"/projects/{live.project}/review")
+    page.wait_for_selector('#review-app[data-state="frame"]')
+    frame_id = int(page.get_attribute("#frame-img", "data-frame-id"))
+    assert frame_id in live.review_frames
+    assert page.locator("#r-votes .vote").count() == 3
+    page.keyboard.press("c")
+    page.wait_for_function("() => document.getElementById('r-done').textContent === '1'")
+    consensus = api(page, f"/api/frames/{frame_id}")["consensus"]
+    assert consensus["label"] == "C"
+    assert consensus["method"] == "adjudicated"
+    assert page.js_errors == []
+
+
+def test_annotator_gets_the_403_page_on_researcher_pages(new_page, live: Live) -> None:
+    page = new_page("ann")
+    for path in (f"/projects/{live.project}/agreement", f"/projects/{live.project}/review", "/import", "/users"):
+        response = page.goto(path)
+        assert response is not None and response.status == 403, path
+        assert page.is_visible('[data-testid="error-page"]')
+        assert "Not allowed" in page.inner_text("h1")
+    page.goto("/projects")
+    assert page.locator("nav a", has_text="Agreement").count() == 0
+
+
+def test_expired_session_sends_the_labeller_to_login(new_page, live: Live) -> None:
+    page = new_page("bob")
+    page.goto(f"/projects/{live.project}/label")
+    current_frame(page)
+    csrf = page.get_attribute('meta[name="csrf-token"]', "content")
+    assert page.request.post("/api/auth/logout", headers={"X-CSRF-Token": csrf}).ok  # the session ends server-side
+    page.keyboard.press("i")
+    page.wait_for_url("**/login?next=*expired=1")
+    assert page.is_visible('[data-testid="expired"]')
+    # Logging in again goes back to the labelling page.
+    page.fill("#username", "bob")
+    page.fill("#password", PASSWORD)
+    page.click("#login-form button[type=submit]")
+    page.wait_for_url(f"**/projects/{live.project}/label")
+
+
+def test_tokens_page_shows_a_token_once_and_revokes_it(new_page, live: Live) -> None:
+    page = new_page("bob")
+    page.goto("/tokens")
+    page.fill("#token-name", "browser test script")
+    page.click("#token-form button[type=submit]")
+    page.wait_for_selector('[data-testid="token-shown"]:not([hidden])')
+    token = page.inner_text("#token-value").strip()
+    bearer = {"Authorization": f"Bearer {token}"}
+    assert httpx.get(live.base_url + "/api/projects", headers=bearer).status_code == 200
+    row = page.locator("#tokens-table tbody tr", has_text="browser test script")
+    page.once("dialog", lambda dialog: dialog.accept())
+    row.locator("button", has_text="Revoke").click()
+    page.wait_for_selector('#tokens-table tr:has-text("browser test script") .badge.bad')
+    assert httpx.get(live.base_url + "/api/projects", headers=bearer).status_code == 401
+    page.reload()
+    assert token not in page.content()
+
+
+def test_admin_adds_a_user_who_can_log_in(new_page, live: Live) -> None:
+    page = new_page("admin")
+    page.goto("/users")
+    page.fill("#new-name", "dana")
+    page.select_option("#new-role", "researcher")
+    page.fill("#new-password", "dana-password-1")
+    page.click("#add-form button[type=submit]")
+    page.wait_for_selector('#users-table tr[data-user="dana"]')
+    assert page.locator('#users-table tr[data-user="sim-a"] .badge.sim').count() == 1
+
+    other = new_page()
+    other.goto("/login")
+    other.fill("#username", "dana")
+    other.fill("#password", "dana-password-1")
+    other.click("#login-form button[type=submit]")
+    other.wait_for_url("**/projects")
+    assert "researcher" in (other.text_content(".user-menu .role-badge") or "")
+    other.goto("/login")  # a logged-in user visiting /login goes on to the projects
+    assert other.url.endswith("/projects")
