@@ -5,7 +5,8 @@ the image codec choice, and the LeRobot video round-trip error.
 
 Frames are synthetic Push-T-like renders (flat background, a moving grey T and a blue disk, drawn with
 OpenCV) so that compression behaves as on rendered frames, not as on noise. Writes bench/out/episode_store.json
-and bench/out/episode_store.md and prints the table. Single process; zarr's own I/O threads as configured.
+and bench/out/episode_store.md and prints the table. Read times are medians per call (the machine is shared).
+Single process; zarr's own I/O threads as configured.
 """
 
 from __future__ import annotations
@@ -71,11 +72,14 @@ def make_episode(rng: np.random.Generator, steps: int, size: int) -> dict[str, n
 
 
 def timed(fn, n: int) -> float:
-    """Mean milliseconds per call over n calls."""
-    t = time.perf_counter()
-    for _ in range(n):
+    """Median milliseconds per call over n calls: the machine is shared, and the median ignores the calls
+    that another process's burst slowed down."""
+    times = np.empty(n)
+    for i in range(n):
+        t = time.perf_counter()
         fn()
-    return (time.perf_counter() - t) / n * 1000
+        times[i] = time.perf_counter() - t
+    return float(np.median(times)) * 1000
 
 
 def folder_mb(path: Path) -> float:
@@ -83,18 +87,19 @@ def folder_mb(path: Path) -> float:
 
 
 def codec_comparison(frames: np.ndarray, work: Path, rng: np.random.Generator) -> list[dict]:
-    """The same frames under other compressors and chunkings: why the store uses lz4 and one frame a chunk."""
+    """The same frames under other compressors and chunkings: why the store uses zstd and one frame a chunk."""
     rows = []
     options = [
-        ("blosc lz4, no shuffle, 1 frame/chunk (used)", Blosc(cname="lz4", clevel=5, shuffle=Blosc.NOSHUFFLE), 1),
-        ("blosc zstd-3, no shuffle, 1 frame/chunk", Blosc(cname="zstd", clevel=3, shuffle=Blosc.NOSHUFFLE), 1),
+        ("blosc zstd-3, no shuffle, 1 frame/chunk (used)", Blosc(cname="zstd", clevel=3, shuffle=Blosc.NOSHUFFLE), 1),
+        ("blosc lz4, no shuffle, 1 frame/chunk", Blosc(cname="lz4", clevel=5, shuffle=Blosc.NOSHUFFLE), 1),
         ("blosc zstd-3, bit shuffle, 1 frame/chunk", Blosc(cname="zstd", clevel=3, shuffle=Blosc.BITSHUFFLE), 1),
         ("no compression, 1 frame/chunk", None, 1),
-        ("blosc lz4, no shuffle, 16 frames/chunk", Blosc(cname="lz4", clevel=5, shuffle=Blosc.NOSHUFFLE), 16),
+        ("blosc zstd-3, no shuffle, 16 frames/chunk", Blosc(cname="zstd", clevel=3, shuffle=Blosc.NOSHUFFLE), 16),
     ]
     n = len(frames)
-    for name, comp, per_chunk in options:
-        path = work / f"codec-{len(rows)}.zarr"
+    arrays = []
+    for k, (name, comp, per_chunk) in enumerate(options):
+        path = work / f"codec-{k}.zarr"
         t = time.perf_counter()
         arr = zarr.create_array(
             str(path), shape=frames.shape, chunks=(per_chunk, *frames.shape[1:]), dtype=np.uint8,
@@ -102,13 +107,18 @@ def codec_comparison(frames: np.ndarray, work: Path, rng: np.random.Generator) -
         )
         arr[...] = frames
         write_ms = (time.perf_counter() - t) / n * 1000
-        arr = zarr.open_array(str(path), mode="r")
-        idx = rng.integers(0, n, 300)
-        it = iter(idx)
-        read_ms = timed(lambda a=arr, i=it: a[int(next(i))], len(idx))
+        arrays.append(zarr.open_array(str(path), mode="r"))
         rows.append({"layout": name, "MB per 1000 frames": round(folder_mb(path) / n * 1000, 1),
-                     "write ms/frame": round(write_ms, 3), "random frame read ms": round(read_ms, 3)})
-        shutil.rmtree(path)
+                     "write ms/frame": round(write_ms, 3)})
+    # reads interleaved across the layouts, so that a burst of outside load hits them all alike
+    times = np.empty((len(options), 400))
+    for j, i in enumerate(rng.integers(0, n, 400).tolist()):
+        for k, arr in enumerate(arrays):
+            t = time.perf_counter()
+            arr[i]
+            times[k, j] = time.perf_counter() - t
+    for k, row in enumerate(rows):
+        row["random frame read ms"] = round(float(np.median(times[k])) * 1000, 3)
     return rows
 
 
@@ -179,7 +189,8 @@ def main() -> None:
         lowdim_equal = all(np.array_equal(src.array(key)[...], back.array(key)[...]) for key in src.lowdim_keys)
         video_mb = folder_mb(work / "lr" / "videos")
 
-        codecs = codec_comparison(np.concatenate([p["img"] for p in pool[:10]])[:1500], work, rng)
+        sample = np.concatenate([p["img"] for p in pool[:10]])[:1500]
+        codecs = codec_comparison(sample, work, rng)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -216,7 +227,7 @@ def main() -> None:
                                                    f"low-dim arrays equal: {lowdim_equal}"),
     ]
     md = ["| measure | value |", "| --- | --- |", *[f"| {a} | {b} |" for a, b in rows], "",
-          "| image layout (1500 frames) | MB per 1000 frames | write ms/frame | random frame read ms |",
+          f"| image layout ({len(sample)} frames of {args.size}x{args.size}) | MB per 1000 frames | write ms/frame | random frame read ms |",
           "| --- | --- | --- | --- |",
           *[f"| {c['layout']} | {c['MB per 1000 frames']} | {c['write ms/frame']} | {c['random frame read ms']} |"
             for c in codecs]]

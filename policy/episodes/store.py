@@ -7,7 +7,7 @@ DATASET/
   .zattrs             {"dasip_format": 1, "phase_letters": ..., "episodes": [{...}, ...], ...}
 ```
 
-Images (any `(T, H, W, 3)` uint8 array, `data/img` by convention) are stored one frame per chunk, so the web
+Images (any `(T, H, W, 3)` uint8 array, `data/img` by convention) are stored one frame per chunk (Blosc zstd), so the web
 app and the trainer can read one frame without decompressing its neighbours. Low-dim arrays are stored in
 chunks of about 256 KiB and cached whole in memory on first use: they are small (a 15,000-step Push-T dataset's
 state, action, reward, success and phase take well under 2 MB) and training reads them all anyway.
@@ -49,8 +49,9 @@ _LOWDIM_CHUNK_BYTES = 256 * 1024
 
 
 def _image_compressor() -> Blosc:
-    # lz4 without shuffle: rendered frames compress well and decode fastest (bench/episode_store.py)
-    return Blosc(cname="lz4", clevel=5, shuffle=Blosc.NOSHUFFLE)
+    # zstd level 3 without shuffle: half the size of lz4 on rendered frames at the same random-read time
+    # (bench/episode_store.py compares them); shuffling bytes of uint8 pixels only hurts
+    return Blosc(cname="zstd", clevel=3, shuffle=Blosc.NOSHUFFLE)
 
 
 def _lowdim_compressor() -> Blosc:
