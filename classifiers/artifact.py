@@ -225,6 +225,11 @@ def update_mapping(path: str | os.PathLike[str], mapping: Mapping[str, str], not
     """Write a new version of an artifact's mapping in place (manifest rewritten atomically)."""
     folder = Path(path)
     manifest = read_manifest(folder, verify=False)
+    # checked here: a non-string triple would make the rewritten manifest unreadable
+    if not isinstance(mapping, Mapping) or not all(
+        isinstance(k, str) and isinstance(v, str) for k, v in mapping.items()
+    ):
+        raise ArtifactError(f"{folder}: new mapping must be an object of label -> triple string")
     missing = [c for c in manifest.classes if c not in mapping]
     if missing:
         raise ArtifactError(f"{folder}: new mapping has no triple for classes {missing}")
@@ -284,8 +289,12 @@ def zip_artifact(path: str | os.PathLike[str], out: str | os.PathLike[str]) -> P
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for p in [folder / MANIFEST, *_iter_files(folder)]:
-            zf.write(p, arcname=f"{folder.name}/{p.relative_to(folder)}")
-    os.replace(tmp, out)
+    try:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for p in [folder / MANIFEST, *_iter_files(folder)]:
+                zf.write(p, arcname=f"{folder.name}/{p.relative_to(folder)}")
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # no half-written zip beside the real one
+        raise
     return out

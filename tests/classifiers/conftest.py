@@ -54,4 +54,8 @@ def trained(tmp_path_factory: pytest.TempPathFactory, data: tuple[np.ndarray, np
     return train_classifier(
         images, labels, split, CLASSES, MAPPING, out, kind="cnn", snapshot={"id": "snap-1", "hash": "abc123"},
         seed=0, epochs=6, patience=4, latency_runs=30, noise_robustness=True, data_efficiency=[40, 80, 1000],
+        progress=lambda fraction, message: PROGRESS.append((fraction, message)),
     )
+
+
+PROGRESS: list[tuple[float, str]] = []  # what the shared training run reported

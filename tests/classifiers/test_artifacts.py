@@ -156,6 +156,20 @@ def test_update_mapping_versions_the_mapping(copy: Path) -> None:
     assert read_manifest(copy).mapping_version == 2
 
 
+def test_update_mapping_refuses_non_string_triples(copy: Path) -> None:
+    with pytest.raises(ArtifactError, match="new mapping must be an object of label -> triple string"):
+        update_mapping(copy, {**MAPPING, "S": 50})  # type: ignore[dict-item]
+    assert read_manifest(copy).mapping == MAPPING
+
+
+def test_manifest_naming_a_file_outside_the_artifact_is_caught(copy: Path) -> None:
+    (copy.parent / "outside.bin").write_bytes(b"x")
+    files = {**read_manifest(copy, verify=False).files, "../outside.bin": sha256_file(copy.parent / "outside.bin")}
+    _rewrite_manifest(copy, files=files)
+    with pytest.raises(ArtifactError, match="names a file outside the artifact"):
+        load_artifact(copy)
+
+
 def test_zip_refuses_a_damaged_artifact(copy: Path, tmp_path: Path) -> None:
     (copy / "history.json").write_text("{}")
     with pytest.raises(ArtifactError, match="'history.json' is damaged"):

@@ -20,7 +20,7 @@ from classifiers.training import (
     train_classifier,
 )
 
-from .conftest import CLASSES, MAPPING, shapes, splits
+from .conftest import CLASSES, MAPPING, PROGRESS, shapes, splits
 
 FAST = {"augment": False, "latency_runs": 3, "image_size": 16}
 
@@ -35,6 +35,26 @@ def test_cnn_beats_majority_baseline_on_held_out_frames(trained: Path) -> None:
     assert m.params["model"] == {"kind": "cnn", "n_classes": 4, "image_size": 32, "dropout": 0.5}
     assert m.snapshot == {"id": "snap-1", "hash": "abc123"}
     assert m.params["data"]["n"] == {"train": 312, "val": 72, "test": 96}
+
+
+def test_progress_is_monotonic_through_training_and_studies(trained: Path) -> None:
+    fractions = [f for f, _ in PROGRESS]
+    assert fractions == sorted(fractions) and fractions[0] == 0.0 and fractions[-1] == 1.0
+    messages = [m for _, m in PROGRESS]
+    assert sum(m.startswith("epoch ") for m in messages) == read_manifest(trained).metrics["training"]["epochs_run"]
+    assert any(m.startswith("[40 images] epoch 1/6") for m in messages)
+    assert any(m.startswith("[80 images] epoch") for m in messages)
+    assert messages[-1].startswith("done: test accuracy")
+
+
+def test_frames_of_different_sizes_train_and_evaluate(tmp_path: Path) -> None:
+    images, labels = shapes(60, seed=4)
+    frames = [np.pad(img, ((0, i % 3 * 4), (0, 0), (0, 0))) for i, img in enumerate(images)]
+    out = train_classifier(frames, labels, splits(60), CLASSES, MAPPING, tmp_path / "sizes", epochs=1,
+                           noise_robustness=[0.0, 0.3], **FAST)
+    m = read_manifest(out)
+    assert m.metrics["test"]["n"] == 12 and len(m.metrics["noise_robustness"]["rows"]) == 2
+    assert load_artifact(out).predict(frames[:3]).shape == (3, 4)
 
 
 def test_soft_labels_train_against_vote_distributions(tmp_path: Path) -> None:
