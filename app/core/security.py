@@ -8,6 +8,7 @@ import secrets
 from functools import lru_cache
 
 from pwdlib import PasswordHash
+from pwdlib.hashers.argon2 import Argon2Hasher
 
 SESSION_COOKIE = "dasip_session"
 CSRF_HEADER = "X-CSRF-Token"
@@ -17,7 +18,10 @@ MIN_PASSWORD_LENGTH = 8
 
 @lru_cache(maxsize=1)
 def _hasher() -> PasswordHash:
-    return PasswordHash.recommended()  # argon2id
+    # argon2id with OWASP's recommended minimum (19 MiB, 2 passes, 1 lane): ~0.1 s here. pwdlib's default
+    # (64 MiB, 3 passes, 4 lanes) took ~0.8 s a login on this shared 2-core machine. Hashes keep their
+    # parameters, so old ones still verify if these change.
+    return PasswordHash((Argon2Hasher(time_cost=2, memory_cost=19456, parallelism=1),))
 
 
 # A fixed hash to verify against when the user does not exist, so both cases take the same time.

@@ -17,7 +17,7 @@ from sqlmodel import Session, select
 from app.core.db import Database
 from app.models import Consensus, Episode, Frame, Lease, Project, Skip, Vote, VoteEvent, utcnow
 from app.services.projects import get_project
-from app.services.votes import _take_slot, consensus_dict, lock_frame
+from app.services.votes import consensus_dict, lock_frame, take_slot
 
 LEASE_S = 120
 NEIGHBOURS = 3  # sampled frames each side, for the filmstrip
@@ -77,7 +77,7 @@ def next_frame(db: Database, user_id: int, project_name: str, lease_s: int = LEA
             if frame_id is None:
                 return None
             frame = lock_frame(session, frame_id)
-            slot = _take_slot(session, frame, user_id, now)
+            slot = take_slot(session, frame, project.k, user_id, now)
             if slot is None:  # filled between the query and the lock
                 tried.append(frame_id)
                 continue

@@ -38,8 +38,8 @@ def review_queue(db: Database, project_name: str, limit: int = 200) -> dict[str,
                 votes.setdefault(v.frame_id, []).append({"user": u.name, "simulated": u.is_simulated, "label": v.label})
     frames = []
     for frame, cons, episode in rows:
-        ranked = sorted(cons.counts.items(), key=lambda kv: -kv[1])
-        reason = "unsure" if cons.n_unsure and (not ranked or cons.n_unsure >= ranked[0][1]) else "tie"
+        ranked = sorted(cons.counts.values(), reverse=True)
+        reason = "tie" if len(ranked) > 1 and ranked[0] == ranked[1] else "unsure"
         frames.append(
             {"id": frame.id, "image_url": image_url(frame.id), "episode": episode.name, "episode_id": episode.id,
              "index": frame.index, "counts": cons.counts, "unsure": cons.n_unsure, "reason": reason,

@@ -13,14 +13,13 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import delete
+from sqlalchemy import delete, or_
 from sqlmodel import Session, select
 
 from app.core.db import Database
 from app.models import (
     Consensus,
     Frame,
-    FrameSlot,
     Lease,
     Project,
     Skip,
@@ -51,26 +50,27 @@ def lock_frame(session: Session, frame_id: int) -> Frame:
     return frame
 
 
-def free_slot(session: Session, frame: Frame, user_id: int, now: dt.datetime) -> int | None:
-    """The slot this user may take: their own leased slot, else the lowest slot nobody votes or holds."""
+def free_slot(session: Session, frame: Frame, k: int, user_id: int, now: dt.datetime) -> int | None:
+    """The slot this user may take: their own leased slot, else the lowest slot nobody votes or holds.
+
+    Slots are 0..k-1: the frame's slot rows (the foreign key every vote needs) are kept equal to that range.
+    """
     leases = session.exec(select(Lease).where(Lease.frame_id == frame.id)).all()
     for lease in leases:
         if lease.user_id == user_id:
             return lease.slot
     taken = set(session.exec(select(Vote.slot).where(Vote.frame_id == frame.id)).all())
     taken |= {lease.slot for lease in leases if lease.expires_at > now}
-    slots = session.exec(select(FrameSlot.slot).where(FrameSlot.frame_id == frame.id).order_by(FrameSlot.slot)).all()
-    for slot in slots:
-        if slot not in taken:
-            return slot
-    return None
+    return next((slot for slot in range(k) if slot not in taken), None)
 
 
-def _take_slot(session: Session, frame: Frame, user_id: int, now: dt.datetime) -> int | None:
-    slot = free_slot(session, frame, user_id, now)
+def take_slot(session: Session, frame: Frame, k: int, user_id: int, now: dt.datetime) -> int | None:
+    """free_slot, and the user's leases on the frame and any expired lease on that slot give way."""
+    slot = free_slot(session, frame, k, user_id, now)
     if slot is not None:
-        # An expired lease (or the user's own) on that slot gives way.
-        session.execute(delete(Lease).where(Lease.frame_id == frame.id, Lease.slot == slot))
+        session.execute(
+            delete(Lease).where(Lease.frame_id == frame.id, or_(Lease.slot == slot, Lease.user_id == user_id))
+        )
     return slot
 
 
@@ -123,7 +123,7 @@ def _apply(
         existing.label, existing.mode, existing.updated_at = label, mode, now
         session.add(existing)
         return "changed"
-    slot = _take_slot(session, frame, user_id, now)
+    slot = take_slot(session, frame, project.k, user_id, now)
     if slot is None:
         return "full"
     session.add(
@@ -145,7 +145,8 @@ def cast_vote(db: Database, user_id: int, frame_id: int, label: str, mode: str =
         outcome = _apply(session, frame, project, user_id, value, mode, now)
         if outcome == "full":
             raise Conflict(f"frame {frame_id} has all its {project.k} votes already")
-        session.execute(delete(Lease).where(Lease.frame_id == frame.id, Lease.user_id == user_id))
+        if outcome == "changed":
+            session.execute(delete(Lease).where(Lease.frame_id == frame.id, Lease.user_id == user_id))
         row = refresh_consensus(session, frame, project)
         return VoteResult(frame.id, value, outcome != "same", frame.n_votes, consensus_dict(row, project))
 
@@ -219,8 +220,9 @@ def apply_timeline(db: Database, user_id: int, episode_id: int, segments: Iterab
                 if seg.start <= frame.index <= seg.end:
                     result = _apply(session, frame, project, user_id, label, VoteMode.timeline.value, now)
                     outcome[result].append(frame.id)
-                    if result in ("new", "changed"):
+                    if result == "changed":
                         session.execute(delete(Lease).where(Lease.frame_id == frame.id, Lease.user_id == user_id))
+                    if result in ("new", "changed"):
                         refresh_consensus(session, frame, project)
         return {
             "voted": len(outcome["new"]),

@@ -1,0 +1,79 @@
+"""`dasip import`, `dasip export labels`, `dasip simulate-annotators`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from app.cli.commands_users import open_db
+from app.cli.groups import CliError, export, root
+from app.core.config import get_settings
+from app.services import exports as export_service
+from app.services import imports as import_service
+from app.services.errors import ServiceError
+from app.services.simulate import CONFUSIONS, simulate_annotators
+
+
+@root.command("import")
+def import_cmd(
+    paths: list[Path] = typer.Argument(..., help="datasets: LeRobot v3.0, DP zarr, robomimic HDF5, videos, image folders"),
+    project: str = typer.Option(..., "--project", help="project name (created with the default labels if missing)"),
+    every: int = typer.Option(5, "--every", help="label every n-th step"),
+    adaptive: bool = typer.Option(True, "--adaptive/--no-adaptive", help="also pick steps where something changes"),
+) -> None:
+    """Import episodes and extract the frames to label."""
+    db = open_db()
+    settings = get_settings()
+    for path in paths:
+        if not path.exists():
+            raise CliError(f"{path}: does not exist")
+    for path in paths:
+        try:
+            result = import_service.import_path(
+                db, settings, project, path, every=every, adaptive=adaptive, create=True
+            )
+        except ServiceError as exc:
+            raise CliError(exc.message) from None
+        typer.echo(
+            f"{path}: {result.source_format}, {result.episodes} episodes, {result.frames} frames "
+            f"({result.new_images} new images) -> project {result.project}"
+        )
+
+
+@export.command("labels")
+def export_labels(
+    project: str = typer.Option(..., "--project"),
+    format: str = typer.Option("jsonl", "--format", help="jsonl, csv, parquet or imagefolder"),
+    out: Path = typer.Option(..., "--out", help="output file (imagefolder: a new folder, or a .zip)"),
+) -> None:
+    """Export the project's consensus labels (a snapshot: its id and hash are in every row)."""
+    db = open_db()
+    try:
+        result = export_service.export_labels(db, get_settings(), project, format, out)
+    except ServiceError as exc:
+        raise CliError(exc.message) from None
+    typer.echo(
+        f"{result.rows} frames -> {result.path} (snapshot {result.snapshot.id}, sha256 {result.snapshot.content_hash})"
+    )
+
+
+@root.command("simulate-annotators")
+def simulate_cmd(
+    project: str = typer.Option(..., "--project"),
+    users: int = typer.Option(8, "--users", help="how many simulated annotators (sim-01, sim-02, ...)"),
+    accuracy: float = typer.Option(0.85, "--accuracy", help="mean share of votes equal to the oracle phase"),
+    confusion: str = typer.Option("neighbour", "--confusion", help=f"one of {', '.join(CONFUSIONS)}"),
+    seed: int = typer.Option(0, "--seed"),
+    max_votes: int = typer.Option(None, "--max-votes", help="stop after this many votes"),
+) -> None:
+    """Cast votes as simulated annotators from the frames' oracle phases (marked simulated everywhere)."""
+    db = open_db()
+    try:
+        result = simulate_annotators(
+            db, project, users=users, accuracy=accuracy, confusion=confusion, seed=seed, max_votes=max_votes
+        )
+    except ServiceError as exc:
+        raise CliError(exc.message) from None
+    typer.echo(json.dumps(result))

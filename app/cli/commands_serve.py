@@ -1,0 +1,38 @@
+"""`dasip serve`: first-run bootstrap, then the web app under uvicorn."""
+
+from __future__ import annotations
+
+import typer
+
+from app.cli.groups import CliError, root
+from app.core.config import get_settings
+
+
+@root.command("serve")
+def serve(
+    host: str = typer.Option(None, "--host", help="default DASIP_HOST or 127.0.0.1"),
+    port: int = typer.Option(None, "--port", help="default DASIP_PORT or 8000"),
+    worker: bool = typer.Option(True, "--worker/--no-worker", help="also run the job worker (comes with the job system)"),
+    demo: bool = typer.Option(None, "--demo/--no-demo", help="override DASIP_DEMO for the first run"),
+    access_log: bool = typer.Option(False, "--access-log/--no-access-log"),
+) -> None:
+    """Migrate, create the admin (and on a new data dir the demo project), then serve."""
+    import uvicorn
+
+    from app.bootstrap import BootstrapError, bootstrap
+    from app.main import create_app
+
+    settings = get_settings()
+    try:
+        bootstrap(settings, demo=demo)
+    except BootstrapError as exc:
+        raise CliError(str(exc)) from None
+    app = create_app(settings, run_migrations=False)
+    app.state.run_worker = worker  # the job system reads this
+    uvicorn.run(
+        app,
+        host=host or settings.host,
+        port=port or settings.port,
+        log_level="info",
+        access_log=access_log,
+    )
