@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from classifiers.vlm.errors import Cancelled, VLMError
-from classifiers.vlm.loading import DEFAULT_IMAGE_SIZE
+from classifiers.vlm.loading import DEFAULT_IMAGE_SIZE, check_model_source
 from classifiers.vlm.prompt import as_uint8_rgb, resize
 
 PROGRESS_TAG = "DASIP_PROGRESS "
@@ -53,20 +53,10 @@ def launch_data_parallel(
         raise VLMError(f"nproc must be at least 1, got {nproc}")
     if len(images) != len(targets):
         raise VLMError(f"images: {len(images)} images but {len(targets)} targets")
-    size = int(train_kwargs.get("image_size", DEFAULT_IMAGE_SIZE))
-    stacked = np.stack([resize(as_uint8_rgb(im, f"images[{i}]"), size) for i, im in enumerate(images)])
-    src = model_path if model_path is not None else os.environ.get("DASIP_VLM_PATH")
+    src = check_model_source(model_path).path
     with tempfile.TemporaryDirectory(prefix="dasip-ddp-") as job_str:
         job = Path(job_str)
-        np.savez(job / "data.npz", images=stacked, targets=np.asarray(targets),
-                 split=np.asarray(split if split is not None else ["train"] * len(stacked)).astype(str))
-        spec = {"classes": list(classes), "mapping": dict(mapping), "out": str(Path(out).resolve()),
-                "model_path": str(src) if src is not None else None, "kwargs": train_kwargs,
-                "stop_file": str(job / "stop")}
-        try:
-            (job / "job.json").write_text(json.dumps(spec, default=str))
-        except TypeError as exc:
-            raise VLMError(f"launch_data_parallel: arguments must be JSON-serialisable ({exc})") from None
+        write_job(job, images, targets, split, classes, mapping, out, src, train_kwargs)
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
                "-m", "classifiers.vlm.distributed", str(job)]
         child_env = {**os.environ, **(env or {})}
@@ -100,6 +90,22 @@ def launch_data_parallel(
             tail = (job / "stderr.txt").read_text().strip().splitlines()[-15:]
             raise VLMError(f"data-parallel training failed (torchrun exit {rc}):\n" + "\n".join(tail))
     return Path(out)
+
+
+def write_job(job: Path, images: Sequence[np.ndarray] | np.ndarray, targets: np.ndarray,
+              split: Sequence[str] | None, classes: Sequence[str], mapping: Mapping[str, str],
+              out: str | os.PathLike[str], model_path: str, train_kwargs: Mapping[str, Any]) -> None:
+    """The job folder the workers read: data.npz (frames resized to the training size) and job.json."""
+    size = int(train_kwargs.get("image_size", DEFAULT_IMAGE_SIZE))
+    stacked = np.stack([resize(as_uint8_rgb(im, f"images[{i}]"), size) for i, im in enumerate(images)])
+    np.savez(job / "data.npz", images=stacked, targets=np.asarray(targets),
+             split=np.asarray(split if split is not None else ["train"] * len(stacked)).astype(str))
+    spec = {"classes": list(classes), "mapping": dict(mapping), "out": str(Path(out).resolve()),
+            "model_path": model_path, "kwargs": dict(train_kwargs), "stop_file": str(job / "stop")}
+    try:
+        (job / "job.json").write_text(json.dumps(spec))
+    except TypeError as exc:
+        raise VLMError(f"launch_data_parallel: arguments must be JSON-serialisable ({exc})") from None
 
 
 def _drain(lines: queue.Queue[str], progress: Callable[[float, str], None] | None) -> None:

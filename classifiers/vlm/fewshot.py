@@ -21,8 +21,8 @@ import numpy as np
 
 from classifiers.artifact import Manifest, register_kind, write_artifact
 from classifiers.vlm.endpoint import EndpointClient
-from classifiers.vlm.errors import VLMError
-from classifiers.vlm.evaluation import evaluate, held_out_mask
+from classifiers.vlm.errors import Cancelled, VLMError
+from classifiers.vlm.evaluation import evaluate_frames, held_out_mask, majority_baseline, write_confusion
 from classifiers.vlm.loading import DEFAULT_IMAGE_SIZE, LoadedVLM, ModelRef, load_vlm, pixel_budget
 from classifiers.vlm.prompt import (
     PAPER_INSTRUCTION,
@@ -152,9 +152,10 @@ def build_fewshot(
                                          episodes=episodes)
     clf = FewShotClassifier(spec, ex_images, vlm=vlm, image_size=image_size)
     mask, split_name = held_out_mask(split, len(imgs))
+    hard, _ = hard_labels(targets, len(classes))
+    train_mask = np.ones(len(imgs), bool) if split is None else np.asarray(split).astype(str) == "train"
     metrics: dict[str, Any] = {"held_out_split": split_name}
     held_imgs = [imgs[i] for i in np.flatnonzero(mask)]
-    held_targets = targets[mask]
     studies = sorted(set(int(k) for k in study_shots))
     n_evals = (1 if evaluate_held_out and held_imgs else 0) + (len(studies) if held_imgs else 0)
     done = 0
@@ -163,7 +164,11 @@ def build_fewshot(
         say(0.05 + 0.9 * (done + f) / max(n_evals, 1), m)
 
     if evaluate_held_out and held_imgs:
-        metrics["held_out"] = evaluate(clf, held_imgs, held_targets, classes, progress=sub, should_stop=should_stop)
+        scores, _, latency = evaluate_frames(clf, held_imgs, hard[mask], classes, progress=sub,
+                                             should_stop=should_stop)
+        metrics[split_name] = scores
+        metrics["latency"] = latency
+        metrics["baseline"] = majority_baseline(hard[train_mask], hard[mask], classes)
         done += 1
     if studies and held_imgs:
         metrics["shots_study"] = []
@@ -171,21 +176,16 @@ def build_fewshot(
             ex_k, _ = choose_exemplars(imgs, targets, classes, k, split=split, agreement=agreement,
                                        episodes=episodes)
             clf_k = FewShotClassifier(spec, ex_k, vlm=vlm, image_size=image_size)
-            m = evaluate(clf_k, held_imgs, held_targets, classes, progress=sub, should_stop=should_stop)
-            metrics["shots_study"].append({"shots": k, **_summary(m)})
+            scores_k, _, latency_k = evaluate_frames(clf_k, held_imgs, hard[mask], classes, progress=sub,
+                                                     should_stop=should_stop)
+            metrics["shots_study"].append({"shots": k, "n": scores_k["n"], "accuracy": scores_k["accuracy"],
+                                           "macro_f1": scores_k["macro_f1"], "latency": latency_k})
             done += 1
     if should_stop is not None and should_stop():
-        from classifiers.vlm.errors import Cancelled
-
         raise Cancelled("few-shot build cancelled")
     write_fewshot_artifact(out, clf, picked, vlm.ref, mapping, metrics=metrics, snapshot=snapshot, shots=shots)
     say(1.0, f"wrote {out}")
     return Path(out)
-
-
-def _summary(m: Mapping[str, Any]) -> dict[str, Any]:
-    keys = ("n", "accuracy", "balanced_accuracy", "per_class", "confusion", "latency_ms_per_frame")
-    return {k: m[k] for k in keys if k in m}
 
 
 def write_fewshot_artifact(
@@ -232,6 +232,11 @@ def write_fewshot_artifact(
         prompt = {**clf.spec.to_dict(), "rendered": clf.prompt(blank).text()}
         (tmp / "prompt.json").write_text(json.dumps(prompt, indent=2) + "\n")
         (tmp / "exemplars.json").write_text(json.dumps(records, indent=2) + "\n")
+        split_name = manifest.metrics.get("held_out_split")
+        if split_name in manifest.metrics:
+            scores = manifest.metrics[split_name]
+            write_confusion(tmp, scores, clf.classes,
+                            f"few-shot VLM, {split_name} split: accuracy {scores['accuracy']:.3f}")
     return Path(out)
 
 

@@ -43,7 +43,13 @@ import numpy as np
 
 from classifiers.artifact import Manifest, register_kind, write_artifact
 from classifiers.vlm.errors import Cancelled, VLMError
-from classifiers.vlm.evaluation import classification_metrics, evaluate, held_out_mask
+from classifiers.vlm.evaluation import (
+    evaluate_frames,
+    held_out_mask,
+    majority_baseline,
+    score_probs,
+    write_confusion,
+)
 from classifiers.vlm.fewshot import check_model_hash, resolve_artifact_model
 from classifiers.vlm.loading import (
     DEFAULT_IMAGE_SIZE,
@@ -495,8 +501,12 @@ def train_lora(
         metrics["train_accuracy"] = _accuracy(clf, [imgs[i] for i in train_idx], hard[train_idx], classes)
     metrics["held_out_split"] = held_name
     if held_mask.any():
-        say(1.0, "evaluating the held-out split")
-        metrics["held_out"] = evaluate(clf, [imgs[i] for i in np.flatnonzero(held_mask)], hard[held_mask], classes)
+        say(1.0, f"evaluating the {held_name} split")
+        scores, _, latency = evaluate_frames(clf, [imgs[i] for i in np.flatnonzero(held_mask)], hard[held_mask],
+                                             classes)
+        metrics[held_name] = scores
+        metrics["latency"] = latency
+        metrics["baseline"] = majority_baseline(hard[train_idx], hard[held_mask], classes)
     lo, hi = pixel_budget(vlm.processor.image_processor)
     manifest = Manifest(
         kind=KIND,
@@ -518,9 +528,14 @@ def train_lora(
         blank = np.zeros((p.image_size, p.image_size, 3), np.uint8)
         (tmp / "prompt.json").write_text(
             json.dumps({**spec.to_dict(), "rendered": clf.prompt(blank).text()}, indent=2) + "\n")
+        if held_name in metrics:
+            write_confusion(tmp, metrics[held_name], classes,
+                            f"LoRA VLM, {held_name} split: accuracy {metrics[held_name]['accuracy']:.3f}")
         if export_merged:
             say(1.0, "merging the adapter into the base model")
             _write_merged(ref.path, tmp / "adapter", tmp / "merged", p.image_size)
+    if ckpt is not None:  # the run is complete: its resume state is no longer needed
+        shutil.rmtree(ckpt / "last", ignore_errors=True)
     accelerator.wait_for_everyone()
     say(1.0, f"wrote {out}")
     return Path(out)
@@ -532,7 +547,7 @@ def _accuracy(clf: LoraClassifier, images: Sequence[np.ndarray], hard: np.ndarra
         probs = clf.predict(images)
     finally:
         clf.vlm.model.train(was_training)
-    return float(classification_metrics(hard, probs.argmax(1), classes)["accuracy"])
+    return float(score_probs(probs, hard, classes)["accuracy"])
 
 
 # ------------------------------------------------------------------------------------- merge and loading

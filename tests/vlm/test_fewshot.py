@@ -61,14 +61,18 @@ def test_artifact_holds_prompt_exemplars_and_model_ref(fewshot_artifact: Path, t
 
 def test_metrics_have_held_out_accuracy_confusion_latency_and_the_shots_study(fewshot_artifact: Path) -> None:
     metrics = read_manifest(fewshot_artifact).metrics
-    held = metrics["held_out"]
+    held = metrics["test"]
     assert metrics["held_out_split"] == "test" and held["n"] == 6
     assert 0.0 <= held["accuracy"] <= 1.0
-    assert np.asarray(held["confusion"]).sum() == 6 and len(held["confusion"]) == len(CLASSES)
-    assert held["latency_ms_per_frame"]["mean"] > 0
+    cm = held["confusion_matrix"]
+    assert np.asarray(cm["matrix"]).sum() == 6 and cm["labels"] == CLASSES
+    assert json.loads((fewshot_artifact / "confusion_matrix.json").read_text()) == cm
+    assert (fewshot_artifact / "confusion_matrix.png").read_bytes()[:4] == b"\x89PNG"
+    assert metrics["latency"]["runs"] == 6 and metrics["latency"]["median_ms"] > 0
     assert set(held["per_class"]) == set(CLASSES)
+    assert metrics["baseline"]["label"] == "I"  # S frames were relabelled I: the most common training label
     assert [s["shots"] for s in metrics["shots_study"]] == [1, 2, 3]
-    assert all(s["n"] == 6 and "latency_ms_per_frame" in s for s in metrics["shots_study"])
+    assert all(s["n"] == 6 and s["latency"]["runs"] == 6 for s in metrics["shots_study"])
 
 
 def test_loads_through_the_artifact_registry_and_predicts(fewshot_artifact: Path, tiny_vlm) -> None:
