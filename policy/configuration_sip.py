@@ -49,6 +49,7 @@ class SIPConfig:
     # resolves small differences in t (Diffusion Policy's integer steps 0..99 play the same role).
     time_scale: float = 1000.0
     cond_predict_scale: bool = True
+    activation: str = "silu"  # "mish" (Diffusion Policy's) or "silu" (same shape, ~5x cheaper on CPU)
     # Low-dim observation encoder (MLP).
     state_hidden: int = 256
     state_feature_dim: int = 64
@@ -91,6 +92,8 @@ class SIPConfig:
         for d in self.down_dims:
             if d < 1 or d % self.n_groups:
                 raise bad("down_dims", f"each width must be a positive multiple of n_groups={self.n_groups}, got {d}")
+        if self.activation not in ("mish", "silu"):
+            raise bad("activation", f"{self.activation!r} is not one of mish, silu")
         if self.time_embed_dim % 2:
             raise bad("time_embed_dim", "must be even (sin and cos halves)")
         if not self.time_scale > 0:

@@ -51,6 +51,7 @@ def collect(
     beta: float = 0.0,
     sample_seed: int = 0,
     expert_name: str | None = None,
+    max_steps: int | None = None,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Roll out `policy`, label every visited state with the expert, write the episodes to a new store `out`."""
@@ -69,7 +70,7 @@ def collect(
     gen = torch.Generator().manual_seed(int(sample_seed))
     mix = np.random.default_rng(int(sample_seed))
     n_envs = min(vector, episodes)
-    envs = [make_env(env_name) for _ in range(n_envs)]
+    envs = [make_env(env_name, **({} if max_steps is None else {"max_steps": max_steps})) for _ in range(n_envs)]
     experts = [make_expert(expert_name or env_name, seed) for _ in range(n_envs)]
     successes = 0
     total_steps = 0

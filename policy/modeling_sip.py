@@ -1,6 +1,6 @@
 """The stochastic interpolant policy: observation encoders, a conditional 1-D temporal U-Net, and SIPPolicy.
 
-The U-Net follows Diffusion Policy's ConditionalUnet1D design (residual Conv1d/GroupNorm/Mish blocks, FiLM
+The U-Net follows Diffusion Policy's ConditionalUnet1D design (residual Conv1d/GroupNorm/Mish-or-SiLU blocks, FiLM
 conditioning on [time embedding, observation features], strided down/transposed up sampling, skip
 connections). Time is the interpolant's continuous t in [0, 1]: the sinusoidal embedding takes the float t
 times `time_scale` and never rounds it, because SIP samplers query arbitrary t (Heun midpoints, t_eps ends).
@@ -54,20 +54,29 @@ class SinusoidalTimeEmbedding(nn.Module):
         return torch.cat([args.sin(), args.cos()], dim=-1)
 
 
+def activation(name: str) -> nn.Module:
+    # Diffusion Policy uses Mish; SiLU has the same smooth shape and its CPU kernel is about 5x faster
+    # (fwd+bwd on a (256, 64, 16) tensor: Mish 9.5 ms, SiLU 1.7 ms, one thread here), which matters when
+    # training on CPU. The choice is stored in config.json.
+    return nn.Mish() if name == "mish" else nn.SiLU()
+
+
 class Conv1dBlock(nn.Sequential):
-    def __init__(self, cin: int, cout: int, kernel: int, groups: int) -> None:
-        super().__init__(nn.Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(groups, cout), nn.Mish())
+    def __init__(self, cin: int, cout: int, kernel: int, groups: int, act: str = "mish") -> None:
+        super().__init__(nn.Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(groups, cout),
+                         activation(act))
 
 
 class CondResBlock1d(nn.Module):
     """Two conv blocks; FiLM (per-channel scale and bias from the conditioning vector) between them."""
 
-    def __init__(self, cin: int, cout: int, cond_dim: int, kernel: int, groups: int, predict_scale: bool) -> None:
+    def __init__(self, cin: int, cout: int, cond_dim: int, kernel: int, groups: int, predict_scale: bool,
+                 act: str = "mish") -> None:
         super().__init__()
-        self.block0 = Conv1dBlock(cin, cout, kernel, groups)
-        self.block1 = Conv1dBlock(cout, cout, kernel, groups)
+        self.block0 = Conv1dBlock(cin, cout, kernel, groups, act)
+        self.block1 = Conv1dBlock(cout, cout, kernel, groups, act)
         self.predict_scale = predict_scale
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, cout * (2 if predict_scale else 1)))
+        self.film = nn.Sequential(activation(act), nn.Linear(cond_dim, cout * (2 if predict_scale else 1)))
         self.skip = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
         self.cout = cout
 
@@ -88,8 +97,9 @@ class ConditionalUnet1d(nn.Module):
     def __init__(self, action_dim: int, obs_feature_dim: int, cfg: SIPConfig) -> None:
         super().__init__()
         d = cfg.time_embed_dim
+        a = cfg.activation
         self.time_embed = nn.Sequential(
-            SinusoidalTimeEmbedding(d, cfg.time_scale), nn.Linear(d, 4 * d), nn.Mish(), nn.Linear(4 * d, d)
+            SinusoidalTimeEmbedding(d, cfg.time_scale), nn.Linear(d, 4 * d), activation(a), nn.Linear(4 * d, d)
         )
         cond_dim = d + obs_feature_dim
         k, g, ps = cfg.kernel_size, cfg.n_groups, cfg.cond_predict_scale
@@ -99,22 +109,22 @@ class ConditionalUnet1d(nn.Module):
         for i, (cin, cout) in enumerate(pairs):
             last = i == len(pairs) - 1
             self.down.append(nn.ModuleList([
-                CondResBlock1d(cin, cout, cond_dim, k, g, ps),
-                CondResBlock1d(cout, cout, cond_dim, k, g, ps),
+                CondResBlock1d(cin, cout, cond_dim, k, g, ps, a),
+                CondResBlock1d(cout, cout, cond_dim, k, g, ps, a),
                 nn.Identity() if last else nn.Conv1d(cout, cout, 3, stride=2, padding=1),
             ]))
         mid = cfg.down_dims[-1]
-        self.mid = nn.ModuleList([CondResBlock1d(mid, mid, cond_dim, k, g, ps) for _ in range(2)])
+        self.mid = nn.ModuleList([CondResBlock1d(mid, mid, cond_dim, k, g, ps, a) for _ in range(2)])
         self.up = nn.ModuleList()
         # Every up level doubles the length back: the down path halved it once per level but the last.
         for cin, cout in reversed(pairs[1:]):
             self.up.append(nn.ModuleList([
-                CondResBlock1d(cout * 2, cin, cond_dim, k, g, ps),
-                CondResBlock1d(cin, cin, cond_dim, k, g, ps),
+                CondResBlock1d(cout * 2, cin, cond_dim, k, g, ps, a),
+                CondResBlock1d(cin, cin, cond_dim, k, g, ps, a),
                 nn.ConvTranspose1d(cin, cin, 4, stride=2, padding=1),
             ]))
         first = cfg.down_dims[0]
-        self.final = nn.Sequential(Conv1dBlock(first, first, k, g), nn.Conv1d(first, action_dim, 1))
+        self.final = nn.Sequential(Conv1dBlock(first, first, k, g, a), nn.Conv1d(first, action_dim, 1))
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, obs_features: torch.Tensor) -> torch.Tensor:
         if torch.is_tensor(t) and t.dim() == 0:
@@ -140,10 +150,10 @@ class ConditionalUnet1d(nn.Module):
 class StateEncoder(nn.Module):
     """MLP over the flattened, normalised observation history; the raw history is passed along too."""
 
-    def __init__(self, state_dim: int, n_obs_steps: int, hidden: int, feature_dim: int) -> None:
+    def __init__(self, state_dim: int, n_obs_steps: int, hidden: int, feature_dim: int, act: str = "mish") -> None:
         super().__init__()
         din = state_dim * n_obs_steps
-        self.mlp = nn.Sequential(nn.Linear(din, hidden), nn.Mish(), nn.Linear(hidden, hidden), nn.Mish(),
+        self.mlp = nn.Sequential(nn.Linear(din, hidden), activation(act), nn.Linear(hidden, hidden), activation(act),
                                  nn.Linear(hidden, feature_dim))
         self.out_dim = din + feature_dim
 
@@ -230,7 +240,8 @@ class SIPPolicy(nn.Module):
         self.state_encoder: StateEncoder | None = None
         self.image_encoder: ImageEncoder | None = None
         if cfg.obs_type == "state" or cfg.use_state_with_image:
-            self.state_encoder = StateEncoder(cfg.state_dim, cfg.n_obs_steps, cfg.state_hidden, cfg.state_feature_dim)
+            self.state_encoder = StateEncoder(cfg.state_dim, cfg.n_obs_steps, cfg.state_hidden, cfg.state_feature_dim,
+                                              cfg.activation)
             feat += self.state_encoder.out_dim
         if cfg.obs_type == "image":
             self.image_encoder = ImageEncoder(cfg.image_size, cfg.crop_size, cfg.image_keypoints, cfg.image_feature_dim)

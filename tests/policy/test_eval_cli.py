@@ -1,0 +1,122 @@
+"""`dasip policy train/eval/dagger` end to end on tiny checkpoints and the real Push-T simulator."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from app.cli import commands_policy  # noqa: F401  (registers the commands)
+from app.cli.groups import CliError, root
+from policy.episodes import EpisodeStore
+from policy.evaluate import evaluate, wilson_interval
+from policy.modeling_sip import SIPPolicy
+from policy.train import TrainConfig, train
+from tests.policy.conftest import TINY
+
+runner = CliRunner()
+
+
+def _invoke(args: list[str]):
+    result = runner.invoke(root, args, catch_exceptions=True)
+    return result
+
+
+@pytest.fixture(scope="module")
+def pusht_ckpt(pusht_like_store, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ck") / "pusht_tiny"
+    train(pusht_like_store, out, TrainConfig(epochs=1, batch_size=32, warmup_steps=2, policy=dict(TINY)))
+    return out
+
+
+def test_cli_train_writes_a_checkpoint(synthetic_store, tmp_path) -> None:
+    out = tmp_path / "ck"
+    res = _invoke(["policy", "train", "--data", str(synthetic_store), "--out", str(out), "--interpolant", "gvp",
+                   "--target", "velocity", "--epochs", "1", "--batch-size", "32", "--down-dims", "16,32",
+                   "--kernel-size", "3"])
+    assert res.exit_code == 0, res.output
+    pol = SIPPolicy.from_pretrained(out)
+    assert pol.config.interpolant == "gvp" and pol.config.down_dims == (16, 32)
+    # Continue the same run to 2 epochs.
+    res = _invoke(["policy", "train", "--data", str(synthetic_store), "--out", str(out), "--epochs", "2",
+                   "--resume"])
+    assert res.exit_code == 0, res.output
+    assert "2 epochs" in res.output
+
+
+def test_cli_errors_are_one_line(synthetic_store, tmp_path) -> None:
+    res = _invoke(["policy", "train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
+    assert isinstance(res.exception, CliError) and "no such folder" in str(res.exception)
+    res = _invoke(["policy", "train", "--data", str(synthetic_store), "--out", str(tmp_path / "o"),
+                   "--interpolant", "cosine"])
+    assert isinstance(res.exception, CliError) and "--interpolant" in str(res.exception)
+    res = _invoke(["policy", "eval", "--ckpt", str(tmp_path / "none"), "--env", "pusht", "--json",
+                   str(tmp_path / "r.json")])
+    assert isinstance(res.exception, CliError) and "no such checkpoint" in str(res.exception)
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_cli_eval_runs_pusht_and_writes_json_and_videos(pusht_ckpt, tmp_path) -> None:
+    out = tmp_path / "res.json"
+    res = _invoke(["policy", "eval", "--ckpt", str(pusht_ckpt), "--env", "pusht", "--episodes", "2",
+                   "--seed", "100000", "--triple", "2:heun:ode", "--vector", "2", "--json", str(out),
+                   "--video", str(tmp_path / "vid"), "--max-steps", "20"])
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    assert data["episodes"] == 2 and data["seeds"] == [100000, 100001]
+    assert data["triple"] == "2:heun:ode:none" and data["triple_nfe"] == 4
+    assert data["per_call"]["nfe_median"] == 4 and data["per_call"]["wall_ms_median"] > 0
+    for ep in data["per_episode"]:
+        assert ep["steps"] == 20 and ep["calls"] == 3  # 8 + 8 + 4 steps
+        assert ep["nfe"] == 12
+        assert 0.0 <= ep["max_coverage"] <= 1.0
+        video = tmp_path / "vid" / ep["video"]
+        assert video.is_file() and video.stat().st_size > 1000
+    import av
+
+    with av.open(str(tmp_path / "vid" / data["per_episode"][0]["video"])) as c:
+        assert sum(1 for _ in c.decode(video=0)) == 21  # the first frame and one per step
+
+
+def test_evaluate_is_reproducible_and_batched(pusht_ckpt) -> None:
+    pol = SIPPolicy.from_pretrained(pusht_ckpt)
+    a = evaluate(pol, "pusht", episodes=3, vector=3, triple="1:euler:ode", max_steps=16, sample_seed=5)
+    b = evaluate(pol, "pusht", episodes=3, vector=3, triple="1:euler:ode", max_steps=16, sample_seed=5)
+    assert [e["max_coverage"] for e in a["per_episode"]] == [e["max_coverage"] for e in b["per_episode"]]
+    assert a["per_call"]["batch_median"] == 3 and a["per_call"]["calls"] == 2
+
+
+def test_wilson_interval() -> None:
+    lo, hi = wilson_interval(40, 50)
+    assert lo == pytest.approx(0.670, abs=2e-3) and hi == pytest.approx(0.888, abs=2e-3)
+
+
+def test_dagger_relabels_visited_states_with_the_expert(pusht_ckpt, tmp_path) -> None:
+    from policy.dagger import collect
+    from policy.envs import make_env
+    from policy.experts import make_expert
+
+    pol = SIPPolicy.from_pretrained(pusht_ckpt)
+    info = collect(pol, "pusht", tmp_path / "dg", episodes=2, seed=200000, triple="1:euler:ode", vector=2,
+                   max_steps=24)
+    store = EpisodeStore.open(tmp_path / "dg")
+    assert store.n_episodes == 2 and info["steps"] == store.n_steps == 48
+    assert store.attrs["source"] == "dagger"
+    # Replaying the policy's executed actions is not possible here, so check the labels on the first steps:
+    # the first stored state is the reset state, labelled with what a fresh expert does there.
+    ep = store.episode(0)
+    env = make_env("pusht")
+    obs = env.reset(200000)
+    np.testing.assert_allclose(ep["state"][0], obs["state"])
+    expert = make_expert("pusht", 200000)
+    expert.reset(200000)
+    np.testing.assert_allclose(ep["action"][0], expert.act(env), rtol=1e-5)
+    env.close()
+    # The relabelled store trains together with the original data.
+    res = train([tmp_path / "dg"], tmp_path / "ck2",
+                TrainConfig(epochs=1, batch_size=16, warmup_steps=1), init_from=pusht_ckpt)
+    assert res.steps >= 1 and torch.isfinite(torch.tensor(res.losses)).all()
