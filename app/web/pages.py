@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
@@ -16,12 +17,15 @@ from urllib.parse import quote
 from fastapi import APIRouter, Request
 from fastapi.responses import RedirectResponse, Response
 from fastapi.templating import Jinja2Templates
+from starlette.concurrency import run_in_threadpool
 from starlette.staticfiles import StaticFiles
 from starlette.types import Scope
 
 from app.api.deps import OptionalUser, csrf_token
 from app.core import security
 from app.models import Role
+from app.services import projects as project_service
+from app.services.errors import NotFound
 from app.services.users import AuthUser
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -58,6 +62,24 @@ class CachedStaticFiles(StaticFiles):
         return response
 
 
+@dataclass(frozen=True)
+class NavItem:
+    key: str  # the `active` value of the pages it belongs to
+    label: str
+    href: str
+    role: Role = Role.annotator  # shown only to users with at least this role
+
+
+# Top-level links added by later areas (jobs, artifacts, rollouts); base.html shows them after Import.
+NAV_ITEMS: list[NavItem] = []
+
+
+def register_nav(key: str, label: str, href: str, role: Role = Role.annotator) -> None:
+    """Add a link to the top navigation (idempotent by key): `register_nav("jobs", "Jobs", "/jobs", Role.researcher)`."""
+    if all(item.key != key for item in NAV_ITEMS):
+        NAV_ITEMS.append(NavItem(key, label, href, role))
+
+
 router = APIRouter(include_in_schema=False)
 # Reachable without a login: the login page needs its stylesheet and script.
 router.mount("/static", CachedStaticFiles(directory=str(STATIC_DIR)), name="static")
@@ -89,6 +111,7 @@ def render(
     data = {"project": project, "me": me, **(page_data or {})}
     ctx = {
         "me": me,
+        "nav_items": [item for item in NAV_ITEMS if user is not None and user.has_role(item.role)],
         "csrf_token": csrf_token(request),
         "active": active,
         "project": project,
@@ -122,6 +145,14 @@ def forbidden(request: Request, user: AuthUser, role: Role) -> Response:
 
 def not_found(request: Request, user: AuthUser | None, what: str) -> Response:
     return render(request, "error.html", user, status_code=404, status=404, title="Not found", message=what)
+
+
+async def error_page(request: Request, status: int, message: str) -> Response:
+    """An HTML error page for a browser (the API's error handler may answer unmatched page paths with it)."""
+    user = getattr(request.state, "auth_user", None)
+    titles = {403: "Not allowed", 404: "Not found"}
+    return render(request, "error.html", user, status_code=status, status=status, title=titles.get(status, "Error"),
+                  message=message)
 
 
 def gate(request: Request, user: AuthUser | None, role: Role = Role.annotator) -> Response | None:
@@ -160,40 +191,54 @@ async def projects_page(request: Request, user: OptionalUser) -> Response:
     return render(request, "projects.html", user, active="projects", page_data={"target": "project"})
 
 
-def _project_page(
+def _project_exists(request: Request, name: str) -> bool:
+    if not PROJECT_RE.match(name):
+        return False
+    db = request.app.state.db
+    with db.read() as session:
+        try:
+            project_service.get_project(session, name)
+        except NotFound:
+            return False
+    return True
+
+
+async def _project_page(
     request: Request, user: AuthUser | None, project: str, template: str, active: str, role: Role = Role.annotator,
     **page_data: Any,
 ) -> Response:
     if (denied := gate(request, user, role)) is not None:
         return denied
-    if not PROJECT_RE.match(project):
+    if not await run_in_threadpool(_project_exists, request, project):
         return not_found(request, user, f"There is no project named {project!r}.")
     return render(request, template, user, active=active, project=project, page_data=page_data)
 
 
 @router.get("/projects/{project}")
 async def project_page(request: Request, user: OptionalUser, project: str) -> Response:
-    return _project_page(request, user, project, "project.html", "projects")
+    return await _project_page(request, user, project, "project.html", "projects")
 
 
 @router.get("/projects/{project}/label")
 async def label_page(request: Request, user: OptionalUser, project: str) -> Response:
-    return _project_page(request, user, project, "label.html", "label")
+    return await _project_page(request, user, project, "label.html", "label")
 
 
 @router.get("/projects/{project}/timeline")
-async def timeline_page(request: Request, user: OptionalUser, project: str, episode: int | None = None) -> Response:
-    return _project_page(request, user, project, "timeline.html", "timeline", episode=episode)
+async def timeline_page(request: Request, user: OptionalUser, project: str, episode: str | None = None) -> Response:
+    # A malformed ?episode= opens the first episode that needs votes instead of answering a JSON error.
+    chosen = int(episode) if episode and episode.isdigit() else None
+    return await _project_page(request, user, project, "timeline.html", "timeline", episode=chosen)
 
 
 @router.get("/projects/{project}/agreement")
 async def agreement_page(request: Request, user: OptionalUser, project: str) -> Response:
-    return _project_page(request, user, project, "agreement.html", "agreement", Role.researcher)
+    return await _project_page(request, user, project, "agreement.html", "agreement", Role.researcher)
 
 
 @router.get("/projects/{project}/review")
 async def review_page(request: Request, user: OptionalUser, project: str) -> Response:
-    return _project_page(request, user, project, "review.html", "review", Role.researcher)
+    return await _project_page(request, user, project, "review.html", "review", Role.researcher)
 
 
 @router.get("/review")

@@ -79,28 +79,44 @@
     const every = Number($("every").value);
     if (!Number.isInteger(every) || every < 1) { showError("Every n-th step: a whole number of at least 1."); return; }
     if (!files.length) { showError("Choose at least one file."); return; }
-    const form = new FormData();
-    files.forEach((f) => form.append("files", f, f.name));
-    form.append("every", String(every));
-    form.append("adaptive", $("adaptive").checked ? "true" : "false");
     $("import-error").hidden = true;
     $("import-submit").disabled = true;
     const bar = $("upload-bar");
-    bar.hidden = false;
-    $("import-status").textContent = "Uploading…";
+    const isNew = select.value === NEW;
+    const results = [];
     try {
-      const res = await upload("/api/projects/" + encodeURIComponent(project) + "/import", form, (share) => {
-        bar.firstElementChild.style.width = (100 * share).toFixed(0) + "%";
-        if (share >= 1) $("import-status").textContent = "Extracting frames…";
-      });
+      if (isNew) {
+        $("import-status").textContent = "Creating the project…";
+        try {
+          await api("POST", "/api/projects", { name: project });
+        } catch (err) {
+          if (err.status === 403) throw new DASIP.ApiError(403, "creating a project needs the admin role: ask an admin to create “" + project + "”, or run `dasip import PATH --project " + project + "` on the server", null);
+          if (err.status !== 409) throw err; // 409: it exists already, import into it
+        }
+      }
+      // One request per file: each import is all-or-nothing on the server.
+      for (const [i, f] of files.entries()) {
+        const form = new FormData();
+        form.append("file", f, f.name);
+        form.append("every", String(every));
+        form.append("adaptive", $("adaptive").checked ? "true" : "false");
+        bar.hidden = false;
+        $("import-status").textContent = "Uploading " + f.name + (files.length > 1 ? " (" + (i + 1) + " of " + files.length + ")" : "") + "…";
+        const res = await upload("/api/projects/" + encodeURIComponent(project) + "/imports", form, (share) => {
+          bar.firstElementChild.style.width = (100 * share).toFixed(0) + "%";
+          if (share >= 1) $("import-status").textContent = "Reading " + f.name + " and extracting frames…";
+        });
+        results.push({ file: f, res: res });
+      }
       $("import-status").textContent = "";
       const body = $("import-result-body");
       body.replaceChildren(
-        el("p", {}, "Project ", el("strong", { text: project }), ": ",
-          fmt.int(res.n_episodes !== undefined ? res.n_episodes : res.episodes) + " episodes, ",
-          fmt.int(res.n_frames !== undefined ? res.n_frames : res.frames) + " frames to label."),
-        res.source_format ? el("p", { class: "small muted", text: "Read as " + res.source_format + "." }) : null,
-        el("div", { class: "row" },
+        el("p", {}, "Project ", el("strong", { text: project }), ":"),
+        el("table", { class: "table small" }, el("tbody", {}, results.map((r) => el("tr", {},
+          el("td", { text: r.file.name }), el("td", { text: r.res.source_format || "" }),
+          el("td", { class: "num", text: fmt.int(r.res.episodes) + " episodes" }),
+          el("td", { class: "num", text: fmt.int(r.res.frames) + " frames" }))))),
+        el("div", { class: "row", style: { marginTop: "10px" } },
           el("a", { class: "btn primary", href: "/projects/" + encodeURIComponent(project) + "/label", text: "Start labelling" }),
           el("a", { class: "btn", href: "/projects/" + encodeURIComponent(project), text: "Project overview" })));
       $("import-result").hidden = false;
@@ -110,8 +126,13 @@
       loadProjects().then(() => { select.value = project; $("new-name-field").hidden = true; });
     } catch (err) {
       $("import-status").textContent = "";
-      if (err.status !== 401) showError("Not imported (nothing was stored): " + err.message);
-      $("import-submit").disabled = files.length === 0;
+      const done = results.map((r) => r.file.name);
+      if (err.status !== 401) {
+        showError((done.length ? "Imported " + done.join(", ") + "; then stopped. " : "") +
+          "Not imported (nothing of this file was stored): " + err.message);
+      }
+      files = files.filter((f) => !done.includes(f.name));
+      renderFiles();
     } finally {
       bar.hidden = true;
       bar.firstElementChild.style.width = "0%";

@@ -25,8 +25,7 @@
     $("s-review").textContent = fmt.int(review) + " frames in review";
     const link = $("review-link");
     if (link && review) link.textContent = "Review queue (" + review + ")";
-    const r = p.votes_per_minute || p.rates || {};
-    $("s-rate").textContent = fmt.fixed(r.frame, 0) + " · " + fmt.fixed(r.timeline, 0);
+    if (p.votes_per_minute) showRates(p.votes_per_minute.frame, p.votes_per_minute.timeline);
 
     const body = $("label-table").querySelector("tbody");
     body.replaceChildren();
@@ -35,21 +34,37 @@
       el("td", {}, el("strong", { text: l.name || l.letter }), el("div", { class: "small muted", text: l.description || "" })))));
   }
 
+  function showRates(frame, timeline) {
+    $("s-rate").textContent = fmt.fixed(frame, 0) + " · " + fmt.fixed(timeline, 0);
+    if (frame && timeline) $("s-rate-hint").textContent = "frame mode · timeline mode (" + fmt.fixed(timeline / frame, 1) + "×)";
+  }
+
+  // Researchers: the agreement endpoint has votes per minute by mode (active time only).
+  async function loadRates() {
+    try {
+      const a = await api("GET", "/api/projects/" + P + "/agreement");
+      const m = a.votes_per_minute_by_mode || {};
+      showRates(m.frame ? m.frame.votes_per_minute : null, m.timeline ? m.timeline.votes_per_minute : null);
+    } catch (err) { /* the card keeps its dashes */ }
+  }
+
   async function loadEpisodes() {
     const body = $("ep-table").querySelector("tbody");
     try {
       const raw = await api("GET", "/api/projects/" + P + "/episodes");
       const list = Array.isArray(raw) ? raw : raw.episodes || [];
       body.replaceChildren();
-      if (!list.length) body.appendChild(el("tr", {}, el("td", { colspan: 4, class: "empty", text: "No episodes yet." })));
+      if (!list.length) body.appendChild(el("tr", {}, el("td", { colspan: 5, class: "empty", text: "No episodes yet." })));
       list.slice(0, 200).forEach((e) => body.appendChild(el("tr", {},
         el("td", { text: e.name || "episode " + e.id }),
-        el("td", { class: "num", text: fmt.int(e.n_frames) }),
+        el("td", { class: "num", text: fmt.int(e.frames) }),
+        el("td", {}, el("div", { class: "bar ok", title: fmt.int(e.votes) + " of " + fmt.int(e.votes_needed) + " votes" },
+          el("i", { style: { width: (e.votes_needed ? (100 * e.votes) / e.votes_needed : 0).toFixed(0) + "%" } }))),
         el("td", { class: "num", text: fmt.int(e.my_votes) }),
         el("td", { class: "right" }, el("a", { href: "/projects/" + P + "/timeline?episode=" + encodeURIComponent(e.id), text: "timeline" })))));
-      if (list.length > 200) body.appendChild(el("tr", {}, el("td", { colspan: 4, class: "muted small", text: (list.length - 200) + " more episodes" })));
+      if (list.length > 200) body.appendChild(el("tr", {}, el("td", { colspan: 5, class: "muted small", text: (list.length - 200) + " more episodes" })));
     } catch (err) {
-      if (err.status !== 401) body.replaceChildren(el("tr", {}, el("td", { colspan: 4, class: "muted", text: "Episodes unavailable: " + err.message })));
+      if (err.status !== 401) body.replaceChildren(el("tr", {}, el("td", { colspan: 5, class: "muted", text: "Episodes unavailable: " + err.message })));
     }
   }
 
@@ -69,6 +84,41 @@
       if (err.status !== 401) body.replaceChildren(el("tr", {}, el("td", { colspan: 4, class: "muted", text: "Snapshots unavailable: " + err.message })));
     }
   }
+
+  // Downloads go through fetch, so a failed export shows its message instead of a JSON file download.
+  async function download(format, button) {
+    button.disabled = true;
+    const label = button.textContent;
+    button.textContent = "Preparing…";
+    try {
+      const resp = await fetch("/api/projects/" + P + "/export?format=" + encodeURIComponent(format), { credentials: "same-origin" });
+      if (!resp.ok) {
+        let body = null;
+        try { body = await resp.json(); } catch (e) { body = null; }
+        if (resp.status === 401) { window.location.assign(DASIP.loginUrl(true)); return; }
+        throw new DASIP.ApiError(resp.status, DASIP.messageFrom(resp.status, body), body);
+      }
+      const blob = await resp.blob();
+      const disposition = resp.headers.get("content-disposition") || "";
+      const match = /filename\*?=(?:UTF-8'')?"?([^";]+)"?/i.exec(disposition);
+      const name = match ? decodeURIComponent(match[1]) : page.project + "." + format;
+      const url = URL.createObjectURL(blob);
+      const a = el("a", { href: url, download: name });
+      document.body.appendChild(a);
+      a.click();
+      a.remove();
+      setTimeout(() => URL.revokeObjectURL(url), 10000);
+      const snap = resp.headers.get("x-dasip-snapshot");
+      toast("Exported " + name + (snap ? " (snapshot " + snap + ")" : "") + ".", "ok");
+      loadSnapshots();
+    } catch (err) {
+      toast("Export failed: " + err.message, "error");
+    } finally {
+      button.disabled = false;
+      button.textContent = label;
+    }
+  }
+  document.querySelectorAll("[data-export]").forEach((b) => b.addEventListener("click", () => download(b.dataset.export, b)));
 
   const snapButton = $("snap-create");
   if (snapButton) {
@@ -97,7 +147,7 @@
       return;
     }
     loadEpisodes();
-    if (me.is_researcher) loadSnapshots();
+    if (me.is_researcher) { loadSnapshots(); if ($("s-rate").textContent.trim() === "–") loadRates(); }
   }
   start();
 })();

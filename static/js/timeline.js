@@ -232,6 +232,10 @@
   async function openEpisode(id) {
     try {
       const raw = await api("GET", "/api/episodes/" + encodeURIComponent(id));
+      if (raw.project !== undefined && raw.project !== page.project) {
+        showEmpty("Not an episode of this project", "Episode " + id + " belongs to project " + raw.project + ".");
+        return;
+      }
       state.episode = { id: raw.id !== undefined ? raw.id : id, name: raw.name, length: raw.length, frames: normEpisodeFrames(raw) };
       state.starts = new Map([[0, null]]);
       state.cursor = 0;
@@ -248,7 +252,7 @@
       app.dataset.state = "ready";
       render();
     } catch (err) {
-      if (err.status !== 401) showEmpty("Cannot open the episode", err.message);
+      if (err.status !== 401) showEmpty("Cannot open episode " + id, err.message);
     }
   }
 
@@ -370,7 +374,7 @@
     $("unsure-key").textContent = unsureKey.toUpperCase();
     renderLabels();
     await refreshEpisodes();
-    const wanted = new URL(window.location.href).searchParams.get("episode") || page.episode;
+    const wanted = page.episode;
     const id = wanted || nextEpisodeId(1);
     if (id === null || id === undefined) { showEmpty("No episodes yet", "Import a dataset into this project first."); return; }
     await openEpisode(id);

@@ -40,6 +40,7 @@ class Live:
     tiny: str = "tiny"
     episodes: list[int] = field(default_factory=list)  # episode ids of `project`, in order
     review_frames: list[int] = field(default_factory=list)  # frames put in review by the fixture
+    upload_zip: Path | None = None  # a zipped one-episode episode store, for the import page
 
     def log_tail(self, n: int = 40) -> str:
         try:
@@ -107,6 +108,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
         admin_password=None, host="127.0.0.1", port=0, vlm_path=None, demo=False,
     )
     episode_ids, review = _seed(settings, store, tiny_store)
+    upload_zip = Path(shutil.make_archive(str(root / "upload"), "zip", root_dir=root, base_dir=tiny_store.name))
 
     port = _free_port()
     env = {
@@ -121,7 +123,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
             cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
         )
     live = Live(base_url=f"http://127.0.0.1:{port}", data_dir=data_dir, log_path=log_path, episodes=episode_ids,
-                review_frames=review)
+                review_frames=review, upload_zip=upload_zip)
     try:
         deadline = time.monotonic() + 60
         while True:

@@ -186,6 +186,10 @@ def test_annotator_gets_the_403_page_on_researcher_pages(new_page, live: Live) -
         assert "Not allowed" in page.inner_text("h1")
     page.goto("/projects")
     assert page.locator("nav a", has_text="Agreement").count() == 0
+    for path in ("/projects/no-such-project/label", "/projects/no-such-project/timeline?episode=x"):
+        response = page.goto(path)
+        assert response is not None and response.status == 404, path
+        assert page.is_visible('[data-testid="error-page"]')
 
 
 def test_expired_session_sends_the_labeller_to_login(new_page, live: Live) -> None:
@@ -241,3 +245,25 @@ def test_admin_adds_a_user_who_can_log_in(new_page, live: Live) -> None:
     assert "researcher" in (other.text_content(".user-menu .role-badge") or "")
     other.goto("/login")  # a logged-in user visiting /login goes on to the projects
     assert other.url.endswith("/projects")
+
+
+def test_import_page_uploads_a_dataset_and_shows_api_errors(new_page, live: Live, tmp_path) -> None:
+    page = new_page("admin")
+    page.goto("/import")
+    page.select_option("#project-select", "__new__")
+    page.fill("#new-name", "uploaded")
+    page.set_input_files("#file-input", str(live.upload_zip))
+    assert page.locator("#file-list .file").count() == 1
+    page.click("#import-submit")
+    page.wait_for_selector("#import-result:not([hidden])", timeout=30_000)
+    assert "1 episodes" in page.inner_text("#import-result")
+    assert len(api(page, "/api/projects/uploaded/imports")) == 1
+
+    bad = tmp_path / "notes.txt"
+    bad.write_text("not a dataset")
+    page.set_input_files("#file-input", str(bad))
+    page.click("#import-submit")
+    page.wait_for_selector("#import-error:not([hidden])")
+    assert "notes.txt" in page.inner_text("#import-error")
+    assert len(api(page, "/api/projects/uploaded/imports")) == 1  # nothing stored
+    assert page.js_errors == []
