@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Request
 from starlette.concurrency import run_in_threadpool
 
 from app.core import security
@@ -116,6 +116,12 @@ def csrf_token(request: Request) -> str | None:
         return user.csrf_token
     raw = request.cookies.get(security.SESSION_COOKIE)
     return security.csrf_for(raw) if raw else None
+
+
+# Path ids checked before anything else: a malformed one (e.g. "../x") names nothing, so the answer is 404.
+ProjectName = Annotated[str, Path(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$", description="project name")]
+SnapshotId = Annotated[str, Path(pattern=r"^snap-[0-9a-f]{16}$")]
+RowId = Annotated[int, Path(ge=1, le=2**62)]  # frame, episode, user and token ids
 
 
 def client_ip(request: Request) -> str:

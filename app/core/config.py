@@ -26,6 +26,7 @@ class Settings:
     session_days: int = 14
     login_failures_allowed: int = 10
     login_window_s: int = 15 * 60
+    upload_max_bytes: int = 2 * 1024**3  # DASIP_UPLOAD_MAX_BYTES: largest dataset upload (and its unpacked size)
     extra: dict[str, str] = field(default_factory=dict)
 
     @property
@@ -66,6 +67,7 @@ class Settings:
             port=int(_env("DASIP_PORT", "8000")),
             vlm_path=_env("DASIP_VLM_PATH"),
             demo=_env("DASIP_DEMO", "1") not in ("0", "false", "no"),
+            upload_max_bytes=int(_env("DASIP_UPLOAD_MAX_BYTES", str(2 * 1024**3))),
         )
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 from pydantic import BaseModel
 
-from app.api.deps import CurrentUser, DbDep
+from app.api.deps import CurrentUser, DbDep, RowId
 from app.services import episodes as episode_service
 from app.services import votes as vote_service
 
@@ -23,13 +23,13 @@ class TimelineBody(BaseModel):
 
 
 @router.get("/{episode_id}")
-def get_episode(episode_id: int, user: CurrentUser, db: DbDep) -> dict:
+def get_episode(episode_id: RowId, user: CurrentUser, db: DbDep) -> dict:
     """The episode's sampled frames in order, each with your own vote."""
     return episode_service.episode_detail(db, episode_id, user.id)
 
 
 @router.put("/{episode_id}/timeline")
-def put_timeline(episode_id: int, body: TimelineBody, user: CurrentUser, db: DbDep) -> dict:
+def put_timeline(episode_id: RowId, body: TimelineBody, user: CurrentUser, db: DbDep) -> dict:
     """Episode-timeline mode: every sampled frame inside a segment gets your vote for the segment's label
     (where the frame has a free slot or you voted it before). Segments must not overlap."""
     segments = [vote_service.Segment(s.start, s.end, s.label) for s in body.segments]

@@ -10,7 +10,7 @@ from fastapi import APIRouter
 from fastapi.responses import FileResponse
 from starlette.background import BackgroundTask
 
-from app.api.deps import DbDep, ResearcherUser, SettingsDep
+from app.api.deps import DbDep, ProjectName, ResearcherUser, SettingsDep
 from app.services import exports as export_service
 
 router = APIRouter(prefix="/api/projects", tags=["exports"])
@@ -19,7 +19,7 @@ _SUFFIX = {"jsonl": "jsonl", "csv": "csv", "parquet": "parquet", "imagefolder": 
 
 
 @router.get("/{project}/export", response_class=FileResponse)
-def export(project: str, user: ResearcherUser, db: DbDep, settings: SettingsDep, format: str = "jsonl") -> FileResponse:
+def export(project: ProjectName, user: ResearcherUser, db: DbDep, settings: SettingsDep, format: str = "jsonl") -> FileResponse:
     """The project's resolved frames as a file. The snapshot id and content hash are in every row and in the
     X-DASIP-Snapshot / X-DASIP-Snapshot-Hash headers."""
     export_service.check_format(format)

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import FileResponse, Response
 from pydantic import BaseModel
 
-from app.api.deps import CurrentUser, DbDep, SettingsDep
+from app.api.deps import CurrentUser, DbDep, RowId, SettingsDep
 from app.models import Frame, Role
 from app.services import images
 from app.services import queue as queue_service
@@ -31,13 +31,13 @@ def _vote_dict(result: vote_service.VoteResult) -> dict:
 
 
 @router.get("/{frame_id}")
-def get_frame(frame_id: int, user: CurrentUser, db: DbDep) -> dict:
+def get_frame(frame_id: RowId, user: CurrentUser, db: DbDep) -> dict:
     """Votes count, distribution and consensus; researchers also see who voted what and the history."""
     return queue_service.frame_detail(db, frame_id, user.id, with_voters=user.has_role(Role.researcher))
 
 
 @router.get("/{frame_id}/image", response_class=FileResponse)
-def frame_image(frame_id: int, request: Request, _user: CurrentUser, db: DbDep, settings: SettingsDep) -> Response:
+def frame_image(frame_id: RowId, request: Request, _user: CurrentUser, db: DbDep, settings: SettingsDep) -> Response:
     """The frame's image (PNG or JPEG). Content never changes, so it is cached; ETag is the content hash."""
     with db.read() as session:
         frame = session.get(Frame, frame_id)
@@ -54,19 +54,19 @@ def frame_image(frame_id: int, request: Request, _user: CurrentUser, db: DbDep, 
 
 
 @router.put("/{frame_id}/vote")
-def put_vote(frame_id: int, body: VoteBody, user: CurrentUser, db: DbDep) -> dict:
+def put_vote(frame_id: RowId, body: VoteBody, user: CurrentUser, db: DbDep) -> dict:
     """Cast or change your vote (a project letter or "unsure"). 409 when the frame already has its k votes."""
     return _vote_dict(vote_service.cast_vote(db, user.id, frame_id, body.label))
 
 
 @router.delete("/{frame_id}/vote")
-def delete_vote(frame_id: int, user: CurrentUser, db: DbDep) -> dict:
+def delete_vote(frame_id: RowId, user: CurrentUser, db: DbDep) -> dict:
     """Undo your vote on this frame."""
     return _vote_dict(vote_service.undo_vote(db, user.id, frame_id))
 
 
 @router.post("/{frame_id}/skip")
-def skip(frame_id: int, user: CurrentUser, db: DbDep) -> dict:
+def skip(frame_id: RowId, user: CurrentUser, db: DbDep) -> dict:
     """Pass on this frame: the queue will not give it to you again (revisit it by id if you want)."""
     vote_service.skip_frame(db, user.id, frame_id)
     return {"ok": True}

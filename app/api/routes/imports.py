@@ -2,25 +2,38 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, File, Form, Request, UploadFile
+from typing import Annotated
 
-from app.api.deps import DbDep, ResearcherUser, SettingsDep
+from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
+
+from app.api.deps import DbDep, ProjectName, ResearcherUser, SettingsDep
 from app.services import imports as import_service
 from app.services.errors import TooLarge
+from app.services.projects import get_project
 
 router = APIRouter(prefix="/api/projects", tags=["imports"])
 
 
+def known_project(project: ProjectName, db: DbDep) -> str:
+    # Checked before the upload is parsed, so an unknown project is 404 whatever the body holds.
+    with db.read() as session:
+        get_project(session, project)
+    return project
+
+
+KnownProject = Annotated[str, Depends(known_project)]
+
+
 @router.get("/{project}/imports")
-def list_imports(project: str, _user: ResearcherUser, db: DbDep) -> list[dict]:
+def list_imports(project: ProjectName, _user: ResearcherUser, db: DbDep) -> list[dict]:
     return import_service.list_datasets(db, project)
 
 
 @router.post("/{project}/imports", status_code=201)
 def upload(
-    project: str,
     request: Request,
     user: ResearcherUser,
+    project: KnownProject,
     db: DbDep,
     settings: SettingsDep,
     file: UploadFile = File(..., description=".zip (zarr / LeRobot / image folder), .hdf5 (robomimic) or a video"),
@@ -29,7 +42,7 @@ def upload(
 ) -> dict:
     """Import an uploaded file: its episodes, and frames picked every `every` steps (+ adaptive picks).
     Bad uploads answer 4xx and store nothing."""
-    limit = settings_upload_limit(settings)
+    limit = settings.upload_max_bytes
     declared = request.headers.get("content-length")
     if declared and declared.isdigit() and int(declared) > limit + 1024 * 1024:
         raise TooLarge(f"upload larger than the limit of {limit} bytes")
@@ -39,7 +52,3 @@ def upload(
     )
     return result.as_dict()
 
-
-def settings_upload_limit(settings) -> int:  # type: ignore[no-untyped-def]
-    value = settings.extra.get("upload_max_bytes") if settings.extra else None
-    return int(value) if value else import_service.DEFAULT_UPLOAD_LIMIT

@@ -7,7 +7,7 @@ from typing import Any
 from fastapi import APIRouter, Response
 from pydantic import BaseModel
 
-from app.api.deps import AdminUser, CurrentUser, DbDep, ResearcherUser
+from app.api.deps import AdminUser, CurrentUser, DbDep, ProjectName, ResearcherUser
 from app.services import agreement as agreement_service
 from app.services import projects as project_service
 from app.services import queue as queue_service
@@ -49,7 +49,7 @@ def create_project(body: NewProject, admin: AdminUser, db: DbDep) -> dict:
 
 
 @router.get("/{project}")
-def get_project(project: str, user: CurrentUser, db: DbDep) -> dict:
+def get_project(project: ProjectName, user: CurrentUser, db: DbDep) -> dict:
     """The project's label set (letters, names, descriptions), k, counts, and the caller's progress."""
     with db.read() as session:
         row = project_service.get_project(session, project)
@@ -59,7 +59,7 @@ def get_project(project: str, user: CurrentUser, db: DbDep) -> dict:
 
 
 @router.patch("/{project}")
-def update_project(project: str, body: ProjectPatch, _admin: AdminUser, db: DbDep) -> dict:
+def update_project(project: ProjectName, body: ProjectPatch, _admin: AdminUser, db: DbDep) -> dict:
     row = project_service.update_project(
         db, project, title=body.title, description=body.description, labels=body.labels, k=body.k
     )
@@ -67,7 +67,7 @@ def update_project(project: str, body: ProjectPatch, _admin: AdminUser, db: DbDe
 
 
 @router.get("/{project}/next", responses={204: {"description": "nothing left to label for you"}})
-def next_frame(project: str, user: CurrentUser, db: DbDep) -> Any:
+def next_frame(project: ProjectName, user: CurrentUser, db: DbDep) -> Any:
     """The next frame to label (leased to you for a short while), or 204 when nothing is left for you."""
     frame = queue_service.next_frame(db, user.id, project)
     if frame is None:
@@ -77,20 +77,20 @@ def next_frame(project: str, user: CurrentUser, db: DbDep) -> Any:
 
 
 @router.get("/{project}/progress")
-def progress(project: str, user: CurrentUser, db: DbDep) -> dict:
+def progress(project: ProjectName, user: CurrentUser, db: DbDep) -> dict:
     """Your progress: done today (UTC), done in all, frames still open to you."""
     return queue_service.progress(db, user.id, project)
 
 
 @router.get("/{project}/episodes")
-def list_episodes(project: str, user: CurrentUser, db: DbDep) -> list[dict]:
+def list_episodes(project: ProjectName, user: CurrentUser, db: DbDep) -> list[dict]:
     from app.services.episodes import list_episodes as list_eps
 
     return list_eps(db, project, user.id)
 
 
 @router.get("/{project}/agreement")
-def agreement(project: str, _user: ResearcherUser, db: DbDep) -> dict:
+def agreement(project: ProjectName, _user: ResearcherUser, db: DbDep) -> dict:
     """Fleiss' kappa, Krippendorff's alpha (overall and per label), annotator-vs-annotator confusion,
     per-annotator agreement with consensus and votes per hour, votes per minute by mode, frames in review,
     progress, and the phase-grammar check."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from app.api.deps import DbDep, ResearcherUser
+from app.api.deps import DbDep, ProjectName, ResearcherUser, SnapshotId
 from app.services import snapshots as snapshot_service
 from app.services.errors import NotFound
 
@@ -12,18 +12,18 @@ router = APIRouter(prefix="/api/projects", tags=["snapshots"])
 
 
 @router.post("/{project}/snapshots", status_code=201)
-def create(project: str, user: ResearcherUser, db: DbDep) -> dict:
+def create(project: ProjectName, user: ResearcherUser, db: DbDep) -> dict:
     """Freeze the resolved frames now; unchanged labels give back the existing snapshot (same id and hash)."""
     return snapshot_service.create_snapshot(project, db, created_by=user.id).as_dict()
 
 
 @router.get("/{project}/snapshots")
-def list_snapshots(project: str, _user: ResearcherUser, db: DbDep) -> list[dict]:
+def list_snapshots(project: ProjectName, _user: ResearcherUser, db: DbDep) -> list[dict]:
     return [s.as_dict() for s in snapshot_service.list_snapshots(project, db)]
 
 
 @router.get("/{project}/snapshots/{snapshot_id}")
-def get_snapshot(project: str, snapshot_id: str, _user: ResearcherUser, db: DbDep) -> dict:
+def get_snapshot(project: ProjectName, snapshot_id: SnapshotId, _user: ResearcherUser, db: DbDep) -> dict:
     info = snapshot_service.get_snapshot(snapshot_id, db)
     if info.project != project:
         raise NotFound(f"no snapshot {snapshot_id!r} in project {project!r}")

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 from pydantic import BaseModel
 
-from app.api.deps import CurrentUser, DbDep
+from app.api.deps import CurrentUser, DbDep, RowId
 from app.models import Role
 from app.services import users as user_service
 
@@ -31,7 +31,7 @@ def create_token(body: NewToken, user: CurrentUser, db: DbDep) -> dict:
 
 
 @router.delete("/{token_id}")
-def revoke_token(token_id: int, user: CurrentUser, db: DbDep) -> dict:
+def revoke_token(token_id: RowId, user: CurrentUser, db: DbDep) -> dict:
     owner = None if user.has_role(Role.admin) else user.id
     user_service.revoke_token(db, token_id, owner_id=owner)
     return {"ok": True}

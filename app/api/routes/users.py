@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 from pydantic import BaseModel
 
-from app.api.deps import AdminUser, DbDep
+from app.api.deps import AdminUser, DbDep, RowId
 from app.models import Role
 from app.services import users as user_service
 
@@ -35,7 +35,7 @@ def create_user(body: NewUser, _admin: AdminUser, db: DbDep) -> dict:
 
 
 @router.patch("/{user_id}")
-def update_user(user_id: int, body: UserPatch, _admin: AdminUser, db: DbDep) -> dict:
+def update_user(user_id: RowId, body: UserPatch, _admin: AdminUser, db: DbDep) -> dict:
     """Change a role, (de)activate, or set a new password (ends the user's sessions)."""
     user = user_service.update_user(
         db, user_id, role=body.role, is_active=body.is_active, password=body.password
