@@ -108,11 +108,13 @@ def _train_tokenizer(vocab_size: int):
     return model["vocab"], model["merges"]
 
 
-def build_tiny_qwen25vl(out: str | os.PathLike[str], seed: int = 0, vocab_size: int = 600) -> Path:
+def build_tiny_qwen25vl(out: str | os.PathLike[str], seed: int = 0, vocab_size: int = 600,
+                        pixels: int = 56 * 56) -> Path:
     """Write a tiny random Qwen2.5-VL (config, weights, tokenizer, processor) to ``out``; returns the folder.
 
-    Written to a temporary folder beside ``out`` and renamed, so ``out`` is complete or absent.
-    An existing ``out`` is replaced.
+    ``pixels`` is the image processor's fixed pixel budget: 56*56 (4 tokens an image) keeps tests fast,
+    224*224 (64 tokens) is the paper's training resolution. Written to a temporary folder beside ``out`` and
+    renamed, so ``out`` is complete or absent. An existing ``out`` is replaced.
     """
     import torch
     from transformers import (
@@ -123,7 +125,9 @@ def build_tiny_qwen25vl(out: str | os.PathLike[str], seed: int = 0, vocab_size: 
         Qwen2VLImageProcessor,
         Qwen2VLVideoProcessor,
     )
+    from transformers.utils import logging as hf_logging
 
+    hf_logging.disable_progress_bar()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     vocab, merges = _train_tokenizer(vocab_size)
@@ -137,8 +141,8 @@ def build_tiny_qwen25vl(out: str | os.PathLike[str], seed: int = 0, vocab_size: 
         raise RuntimeError(f"tiny tokenizer lost special tokens: {ids}")
 
     # 56x56 pixels -> a 4x4 grid of 14-pixel patches -> 4 tokens after the 2x2 merge.
-    image_processor = Qwen2VLImageProcessor(min_pixels=56 * 56, max_pixels=56 * 56)
-    video_processor = Qwen2VLVideoProcessor(min_pixels=56 * 56, max_pixels=56 * 56)
+    image_processor = Qwen2VLImageProcessor(min_pixels=pixels, max_pixels=pixels)
+    video_processor = Qwen2VLVideoProcessor(min_pixels=pixels, max_pixels=pixels)
     processor = Qwen2_5_VLProcessor(
         image_processor=image_processor,
         tokenizer=tokenizer,
