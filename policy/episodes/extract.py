@@ -5,6 +5,8 @@ something changes that a fixed stride could skip:
 
 - "image-change":  the picture changes much more than usual between two consecutive steps;
 - "gripper":       the gripper command (or a gripper state dimension) flips between open and closed;
+- "state-change":  state dimensions that are mostly at rest start or stop moving (Push-T: the T starts or
+                   stops moving, i.e. contact begins or ends; Lift: the cube leaves the table);
 - "action-change": the commanded action jumps (a new contact, a new push direction).
 
 Only signals a real robot log has are used: images, actions and states. The oracle `phase` is NEVER read (it
@@ -23,7 +25,7 @@ import numpy as np
 from policy.episodes.store import EpisodeStore
 
 # adaptive reasons in the order they win a tie for the same neighbourhood
-_PRIORITY = {"gripper": 0, "image-change": 1, "action-change": 2}
+_PRIORITY = {"gripper": 0, "state-change": 1, "image-change": 2, "action-change": 3}
 # ignore image changes below this mean absolute grey-level difference (sensor noise, codec noise)
 MIN_IMAGE_CHANGE = 3.0
 # a change is unusual when it lies this many robust standard deviations (1.4826 MAD) above the median
@@ -99,6 +101,58 @@ def _action_picks(action: np.ndarray, skip_dim: int | None) -> list[tuple[int, s
     return [(int(i) + 1, "action-change", float(jumps[i] / thr)) for i in _peaks(jumps, thr)]
 
 
+def _runs_debounced(flags: np.ndarray, min_run: int) -> np.ndarray:
+    """Flags with runs shorter than min_run flipped to their neighbours' value (contact flicker)."""
+    out = flags.copy()
+    changed = True
+    while changed:
+        changed = False
+        edges = np.flatnonzero(np.diff(out.astype(np.int8))) + 1
+        bounds = np.concatenate([[0], edges, [len(out)]])
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            # inner runs only: the first and last run may be short simply because the episode cuts them
+            if b - a < min_run and a > 0 and b < len(out):
+                out[a:b] = ~out[a:b]
+                changed = True
+                break
+    return out
+
+
+def _state_picks(state: np.ndarray, min_run: int = 3, min_still: int = 5) -> list[tuple[int, str, float]]:
+    """Steps where state dimensions that are often at rest start or stop moving: an object starts to be pushed
+    or lifted (contact) or comes to rest (release). Dimensions that move most of the time (the robot itself)
+    or never are left out; a start needs >= min_still still steps before it, a stop >= min_still after it."""
+    x = state.reshape(len(state), -1).astype(np.float64)
+    if len(x) < 2 * min_still + 1:
+        return []
+    speed = np.abs(np.diff(x, axis=0))
+    typical = np.percentile(speed, 95, axis=0)
+    moving = speed > np.maximum(0.05 * typical, 1e-9)
+    share = moving.mean(axis=0)
+    steps: list[int] = []
+    for d in np.flatnonzero((share > 0.02) & (share < 0.75) & (typical > 1e-9)):
+        flags = _runs_debounced(moving[:, d], min_run)
+        edges = np.flatnonzero(np.diff(flags.astype(np.int8))) + 1
+        bounds = np.concatenate([[0], edges, [len(flags)]])
+        for k, e in enumerate(edges):
+            still = (e - bounds[k]) if flags[e] else (bounds[k + 2] - e)
+            if still >= min_still:
+                steps.append(int(e) + 1)  # speed[i] is the change from step i to i + 1
+    if not steps:
+        return []
+    # transitions of several dimensions within a step of each other are one event; support = how many
+    steps.sort()
+    out, group = [], [steps[0]]
+    for t in steps[1:]:
+        if t - group[-1] <= 1:
+            group.append(t)
+        else:
+            out.append((group[0], "state-change", float(len(group))))
+            group = [t]
+    out.append((group[0], "state-change", float(len(group))))
+    return out
+
+
 def _gripper_spec(attrs: Mapping[str, Any], gripper: tuple[str, int] | None | bool) -> tuple[str, int] | None:
     if gripper is False:
         return None
@@ -121,6 +175,7 @@ def pick_steps(
     gripper: tuple[str, int] | None = None,
     min_gap: int | None = None,
     episode_index: int = 0,
+    state_key: str = "state",
 ) -> list[Pick]:
     """The picks of one episode given as arrays (key -> (T, ...))."""
     if every < 1:
@@ -150,6 +205,8 @@ def pick_steps(
             skip = gripper[1] if gripper[0] == "action" else None
         if "action" in episode:
             candidates += _action_picks(np.asarray(episode["action"]), skip)
+        if state_key in episode:
+            candidates += _state_picks(np.asarray(episode[state_key]))
         # strongest first inside each reason, reasons by priority, ties by step: fully deterministic
         candidates.sort(key=lambda c: (_PRIORITY[c[1]], -c[2], c[0]))
         taken = np.array(sorted(chosen))
@@ -183,7 +240,7 @@ def extract_frames(
         if image_key is None and source.image_keys:
             image_key = "img" if "img" in source.image_keys else source.image_keys[0]
         # read only what the signals need; without adaptive picks only the episode length matters
-        keys = [k for k in source.keys if k in (image_key, "action") or (spec is not None and k == spec[0])]
+        keys = [k for k in source.keys if k in (image_key, "action", "state") or (spec is not None and k == spec[0])]
         picks: list[Pick] = []
         for i in range(source.n_episodes) if episodes is None else episodes:
             length = source.episodes[i].length

@@ -139,3 +139,18 @@ def test_image_key_defaults_to_the_only_camera(tmp_path: Path) -> None:
         w.add_episode({"img_top": ep["img"], "action": ep["action"]})
     assert _reasons(extract_frames(EpisodeStore.open(tmp_path / "ds")))[13] == "image-change"
     assert _reasons(extract_frames({"img_top": ep["img"]}))[13] == "image-change"
+
+
+def test_state_change_when_an_object_starts_and_stops_moving() -> None:
+    n = 50
+    t = np.arange(n, dtype=np.float32)
+    state = np.zeros((n, 4), np.float32)
+    state[:, 0], state[:, 1] = np.sin(t / 3), np.cos(t / 4)  # the robot: always moving
+    obj = np.clip(t - 17, 0, 10)  # the object: at rest, pushed during steps 18..27, at rest again
+    state[:, 2], state[:, 3] = obj, 0.5 * obj
+    picks = extract_frames({"state": state, "action": state[:, :2].copy()}, every=25, min_gap=2)
+    changes = [p.index for p in picks if p.reason == "state-change"]
+    assert len(changes) == 2
+    assert abs(changes[0] - 18) <= 1 and abs(changes[1] - 28) <= 1
+    # a robot that never rests gives no state-change picks
+    assert not [p for p in extract_frames({"state": state[:, :2]}, every=25, min_gap=2) if p.reason == "state-change"]
