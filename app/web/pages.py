@@ -8,7 +8,6 @@ a page for a higher role answers a 403 page (the API checks roles again on every
 from __future__ import annotations
 
 import hashlib
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,7 @@ TEMPLATES_DIR = ROOT / "templates"
 STATIC_DIR = ROOT / "static"
 
 # Project names are URL ids; anything else in that path segment names no project (the API says the same).
-PROJECT_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+PROJECT_RE = project_service.PROJECT_NAME_RE
 
 templates = Jinja2Templates(directory=str(TEMPLATES_DIR))
 

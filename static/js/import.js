@@ -6,7 +6,7 @@
   const page = DASIP.pageData();
   const $ = (id) => document.getElementById(id);
   const NEW = "__new__";
-  const NAME_RE = /^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$/;
+  const NAME_RE = /^[a-z0-9][a-z0-9_-]{0,63}$/; // app.services.projects.PROJECT_NAME_RE
   let files = [];
 
   function size(n) {
@@ -75,7 +75,7 @@
   $("import-form").addEventListener("submit", async (ev) => {
     ev.preventDefault();
     const project = select.value === NEW ? $("new-name").value.trim() : select.value;
-    if (!NAME_RE.test(project)) { showError("Project name: use 1–64 letters, digits, “-”, “_” or “.”, starting with a letter or digit."); return; }
+    if (!NAME_RE.test(project)) { showError("Project name: use 1–64 lower-case letters, digits, “-” or “_”, starting with a letter or digit."); return; }
     const every = Number($("every").value);
     if (!Number.isInteger(every) || every < 1) { showError("Every n-th step: a whole number of at least 1."); return; }
     if (!files.length) { showError("Choose at least one file."); return; }

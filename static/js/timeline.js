@@ -74,6 +74,7 @@
 
   function mark(label) {
     if (!state.episode || !state.episode.frames.length) return;
+    $("submit-result").hidden = true;
     state.starts.set(state.cursor, label);
     normalizeStarts();
     state.saved = false;
@@ -119,7 +120,7 @@
     box.replaceChildren();
     state.labels.forEach((l, i) => {
       box.appendChild(el("button", {
-        type: "button", class: "label-btn tight", "data-label": l.letter, style: { "--chip": labelColor(i) },
+        type: "button", class: "label-btn compact", "data-label": l.letter, style: { "--chip": labelColor(i) },
         title: l.description || l.name, onclick: () => mark(l.letter),
       }, el("span", { class: "key", text: l.letter }),
       el("span", { class: "name", text: (l.name || l.letter) + " starts here" }),
@@ -176,6 +177,11 @@
         el("button", { type: "button", class: "btn small ghost", text: "Go", onclick: () => { state.cursor = s.start; render(); } })));
     });
     const button = $("btn-submit");
+    if (state.saved) {
+      button.disabled = state.busy;
+      button.firstChild.textContent = "Saved · next episode ";
+      return;
+    }
     button.disabled = votes === 0 || state.busy;
     button.firstChild.textContent = votes ? "Save " + votes + " vote" + (votes === 1 ? "" : "s") + " " : "Save votes ";
   }
@@ -304,6 +310,7 @@
       const box = $("submit-result");
       box.textContent = "Saved: " + parts.join(", ") + ". Enter opens the next episode.";
       box.hidden = false;
+      toast("Saved " + fmt.int(n) + " votes.", "ok", 2000);
       state.saved = true;
       const fresh = await api("GET", "/api/episodes/" + encodeURIComponent(state.episode.id));
       state.episode.frames = normEpisodeFrames(fresh);

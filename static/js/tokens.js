@@ -64,5 +64,20 @@
       toast("Selected: press Ctrl+C to copy.", "info");
     }
   });
+  $("password-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const box = $("password-error");
+    box.hidden = true;
+    try {
+      const res = await api("POST", "/api/auth/password", { old_password: $("old-password").value, new_password: $("new-password").value });
+      if (res && res.csrf_token) DASIP.setCsrfToken(res.csrf_token); // the new session has a new CSRF token
+      $("password-form").reset();
+      toast("Password changed; your other sessions have ended.", "ok");
+    } catch (err) {
+      if (err.status === 401) return;
+      box.textContent = err.message;
+      box.hidden = false;
+    }
+  });
   load();
 })();
