@@ -503,7 +503,7 @@ def train_lora(
     if held_mask.any():
         say(1.0, f"evaluating the {held_name} split")
         scores, _, latency = evaluate_frames(clf, [imgs[i] for i in np.flatnonzero(held_mask)], hard[held_mask],
-                                             classes)
+                                             classes, should_stop=should_stop)
         metrics[held_name] = scores
         metrics["latency"] = latency
         metrics["baseline"] = majority_baseline(hard[train_idx], hard[held_mask], classes)

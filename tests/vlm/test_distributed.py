@@ -20,7 +20,7 @@ def test_two_gloo_processes_end_with_the_same_adapter(tiny_model: Path, tmp_path
     out, ranks = tmp_path / "ddp", tmp_path / "ranks"
     seen: list[tuple[float, str]] = []
     launch_data_parallel(images, labels, None, CLASSES, MAPPING, out, nproc=2, model_path=str(tiny_model),
-                         max_steps=3, batch_size=4, micro_batch_size=2, lr=1e-2, image_size=56,
+                         max_steps=2, batch_size=8, micro_batch_size=2, lr=1e-2, image_size=56,
                          evaluate_train=False, rank_state_dir=str(ranks), progress=lambda f, m: seen.append((f, m)),
                          timeout=300)
     a, b = load_file(str(ranks / "rank0.safetensors")), load_file(str(ranks / "rank1.safetensors"))
@@ -29,8 +29,10 @@ def test_two_gloo_processes_end_with_the_same_adapter(tiny_model: Path, tmp_path
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert any(np.abs(a[k]).max() > 0 for k in a if "lora_B" in k)  # and they did train
     lora = read_manifest(out).params["lora"]
-    assert lora["processes"] == 2 and lora["effective_batch_size"] == 4 and lora["total_steps"] == 3
-    assert [m for _, m in seen if "step 3/3" in m] and seen[-1][0] == 1.0
+    # 2 processes x micro-batches of 2 x 2 accumulated = 8 frames a step (the first step accumulates without sync)
+    assert lora["processes"] == 2 and lora["accumulation"] == 2 and lora["effective_batch_size"] == 8
+    assert lora["total_steps"] == 2
+    assert [m for _, m in seen if "step 2/2" in m] and seen[-1][0] == 1.0
     saved = load_file(str(out / "adapter" / "adapter_model.safetensors"))
     assert len(saved) == len(a)
     assert load_artifact(out).predict(images[:2]).shape == (2, len(CLASSES))

@@ -149,6 +149,19 @@ def test_quantization_on_cpu_runs_unquantised_and_says_so(tiny_model: Path, tmp_
     assert any("unquantised" in m for m in seen) and "unquantised" in manifest.metrics["notes"][0]
 
 
+def test_soft_targets_train_too(tiny_model: Path, tmp_path: Path) -> None:
+    images, labels = frames(6)
+    soft = np.full((6, 6), 0.02)
+    soft[np.arange(6), labels] = 0.9  # vote distributions: mostly the frame's class
+    out = train_lora(images, soft, None, CLASSES, MAPPING, tmp_path / "soft", model_path=tiny_model, max_steps=2,
+                     micro_batch_size=6, batch_size=6, image_size=56, lr=5e-3)
+    m = read_manifest(out).metrics
+    assert len(m["history"]) == 2 and all(np.isfinite(h["loss"]) for h in m["history"])
+    # the loss of a soft target is its cross-entropy, at least the target's entropy
+    entropy = float(-(soft / soft.sum(1, keepdims=True) * np.log(soft / soft.sum(1, keepdims=True))).sum(1).mean())
+    assert m["history"][0]["loss"] > entropy
+
+
 def test_bad_training_input_is_named(tiny_model: Path, tmp_path: Path) -> None:
     images, labels = frames(4)
     out = tmp_path / "x"
