@@ -94,6 +94,17 @@
     }
     const data = await parse(resp);
     if (resp.ok) return data;
+    // A login in another tab replaces the session cookie, and with it the CSRF token this page holds:
+    // fetch the current token once and send the request again.
+    if (resp.status === 403 && !opts.csrfRetried && /csrf/i.test(messageFrom(403, data)) && init.headers["X-CSRF-Token"] !== undefined) {
+      try {
+        const me = await api("GET", "/api/auth/me", undefined, { noRedirect: true });
+        if (me && me.csrf_token) {
+          setCsrfToken(me.csrf_token);
+          return await api(method, path, body, Object.assign({}, opts, { csrfRetried: true }));
+        }
+      } catch (e) { /* fall through to the original error */ }
+    }
     if (resp.status === 401 && !opts.noRedirect) toLogin();
     throw new ApiError(resp.status, messageFrom(resp.status, data), data);
   }

@@ -27,7 +27,9 @@ CHROMIUM_ARGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
 ]
-PEOPLE = {"admin": "admin", "rita": "researcher", "ann": "annotator", "bob": "annotator", "cleo": "annotator"}
+PEOPLE = {
+    "admin": "admin", "rita": "researcher", "ann": "annotator", "bob": "annotator", "cleo": "annotator", "dave": "annotator",
+}
 SIMULATED = ("sim-a", "sim-b", "sim-c")
 
 

@@ -208,6 +208,16 @@ def test_expired_session_sends_the_labeller_to_login(new_page, live: Live) -> No
     page.wait_for_url(f"**/projects/{live.project}/label")
 
 
+def test_a_stale_csrf_token_is_refreshed_once(new_page, live: Live) -> None:
+    page = new_page("dave")
+    page.goto(f"/projects/{live.project}/label")
+    current_frame(page)
+    page.evaluate("document.querySelector('meta[name=csrf-token]').setAttribute('content', 'stale')")
+    voted = press_and_wait_new_frame(page, "n")
+    assert api(page, f"/api/frames/{voted}")["my_vote"] == "N"
+    assert page.get_attribute('meta[name="csrf-token"]', "content") != "stale"
+
+
 def test_tokens_page_shows_a_token_once_and_revokes_it(new_page, live: Live) -> None:
     page = new_page("bob")
     page.goto("/tokens")
