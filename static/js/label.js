@@ -65,6 +65,8 @@
     $("stage-error").hidden = which !== "error";
     const frame = which === "frame";
     img.hidden = !frame;
+    $("filmstrip").hidden = !frame;
+    $("timeline").hidden = !frame;
     $("frame-info").hidden = !frame;
     if (!frame) $("frame-vote").hidden = true;
     setState(which);
@@ -243,7 +245,14 @@
       if (raw === null || raw === "") {
         state.current = null;
         showOnly("done");
-        $("done-stats").textContent = state.doneToday !== null ? "You cast " + fmt.int(state.doneToday) + " votes today." : "";
+        try { applyProgress(await api("GET", "/api/projects/" + P + "/progress")); } catch (e) { /* keep the old numbers */ }
+        renderProgress();
+        const parts = [];
+        if (state.doneToday !== null) parts.push("You cast " + fmt.int(state.doneToday) + " votes today.");
+        // Frames still open to this annotator but leased to others come back when those leases expire.
+        if (state.remaining) parts.push(fmt.int(state.remaining) + " frame" + (state.remaining === 1 ? " is" : "s are") +
+          " being labelled by others right now; if they leave, " + (state.remaining === 1 ? "it comes" : "they come") + " back to the queue in a few minutes.");
+        $("done-stats").textContent = parts.join(" ");
         return;
       }
       applyProgress(raw.progress);
