@@ -98,6 +98,11 @@ class WindowDataset:
                 starts = np.arange(lo, max(hi, lo) + 1)
                 rows.append(np.stack([np.full_like(starts, si), np.full_like(starts, ei), starts], axis=1))
         self.windows = np.concatenate(rows).astype(np.int64)
+        # Per window: its episode's global start and length (vectorised batch assembly).
+        starts_by_src = [src.ep_starts for src in sources]
+        lengths_by_src = [src.ep_lengths for src in sources]
+        self._win_ep_start = np.array([starts_by_src[s][e] for s, e in self.windows[:, :2]], dtype=np.int64)
+        self._win_ep_len = np.array([lengths_by_src[s][e] for s, e in self.windows[:, :2]], dtype=np.int64)
         self.normalizer: Normalizer | None = None
 
     def __len__(self) -> int:
@@ -110,14 +115,10 @@ class WindowDataset:
     def fit_normalizer(self) -> Normalizer:
         return Normalizer.fit({"state": self.state, "action": self.action})
 
-    def _step_indices(self, rows: np.ndarray, length: int) -> np.ndarray:
-        """Global array indices (N, length) of each window's steps, edge-padded inside its episode."""
-        src = rows[:, 0]
-        ep = rows[:, 1]
-        starts = rows[:, 2]
-        ep_start = np.array([self.sources[s].ep_starts[e] for s, e in zip(src, ep, strict=True)], dtype=np.int64)
-        ep_len = np.array([self.sources[s].ep_lengths[e] for s, e in zip(src, ep, strict=True)], dtype=np.int64)
-        rel = starts[:, None] + np.arange(length)[None, :]
+    def _step_indices(self, index: np.ndarray, length: int) -> np.ndarray:
+        """Global array indices (N, length) of windows `index`' steps, edge-padded inside their episodes."""
+        ep_start, ep_len = self._win_ep_start[index], self._win_ep_len[index]
+        rel = self.windows[index, 2][:, None] + np.arange(length)[None, :]
         rel = np.clip(rel, 0, ep_len[:, None] - 1)
         return ep_start[:, None] + rel
 
@@ -126,8 +127,9 @@ class WindowDataset:
         norm = normalizer or self.normalizer
         if norm is None:
             raise DatasetError("no normaliser: call fit_normalizer() or pass one")
-        rows = self.windows[np.asarray(index, dtype=np.int64)]
-        idx = self._step_indices(rows, self.horizon)
+        index = np.asarray(index, dtype=np.int64)
+        rows = self.windows[index]
+        idx = self._step_indices(index, self.horizon)
         state = norm["state"].normalize(self.state[idx[:, : self.n_obs_steps]])
         action = norm["action"].normalize(self.action[idx])
         out = {"state": torch.from_numpy(np.ascontiguousarray(state, dtype=np.float32)),
