@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -103,12 +104,19 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
+    work = Path(tempfile.mkdtemp(prefix="dasip-bench-vlm-"))
+    try:
+        run(args, work)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def run(args: argparse.Namespace, work: Path) -> None:
     from classifiers.vlm.fewshot import build_fewshot
     from classifiers.vlm.loading import load_vlm
     from classifiers.vlm.lora import train_lora
     from classifiers.vlm.tiny import build_tiny_qwen25vl
 
-    work = Path(tempfile.mkdtemp(prefix="dasip-bench-vlm-"))
     if args.model:
         model_path, model_desc = args.model, f"{args.model}"
     else:
