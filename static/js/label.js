@@ -131,6 +131,13 @@
     $("frame-info").textContent = ep + " · step " + frame.index + (frame.length ? " / " + frame.length : "") +
       (state.revisiting ? " · revisiting" : "");
     showOnly("frame");
+    renderVoteBadge(frame);
+    renderFilmstrip(frame);
+    renderTimeline(frame); // not awaited: a new episode's list must not hold up the next key press
+  }
+
+  // A revisited frame shows the annotator's current vote and highlights its button.
+  function renderVoteBadge(frame) {
     const voteBox = $("frame-vote");
     if (frame.mine) {
       voteBox.replaceChildren(el("span", { text: "your vote" }), chip(frame.mine));
@@ -139,8 +146,6 @@
       voteBox.hidden = true;
     }
     document.querySelectorAll(".label-btn").forEach((b) => b.classList.toggle("selected", b.dataset.label === frame.mine));
-    renderFilmstrip(frame);
-    await renderTimeline(frame);
   }
 
   function renderFilmstrip(frame) {
@@ -198,7 +203,7 @@
     track.replaceChildren();
     let voted = 0;
     ep.frames.forEach((f) => {
-      if (f.id === frame.id && frame.mine === null && f.mine) frame.mine = f.mine;
+      if (f.id === frame.id && !frame.mine && f.mine) { frame.mine = f.mine; renderVoteBadge(frame); }
       const i = f.mine === "unsure" ? -1 : state.letterIndex[f.mine];
       if (f.mine) voted++;
       track.appendChild(el("button", {
@@ -265,13 +270,15 @@
     }
   }
 
+  // Every action holds `busy` until the next frame is on screen: a key pressed meanwhile is dropped rather than
+  // applied to a frame the annotator has not seen yet.
   async function vote(letter) {
     const frame = state.current;
     if (!frame || state.busy) return;
     setBusy(true);
     flash(letter);
     try {
-      const res = await api("PUT", "/api/frames/" + encodeURIComponent(frame.id) + "/vote", { label: letter });
+      await api("PUT", "/api/frames/" + encodeURIComponent(frame.id) + "/vote", { label: letter });
       const previous = frame.mine;
       state.history.push({ frame: frame, previous: previous, label: letter });
       if (state.history.length > 200) state.history.shift();
@@ -279,14 +286,11 @@
         state.doneToday = (state.doneToday || 0) + 1;
         if (state.remaining) state.remaining -= 1;
       }
-      applyProgress(res && res.progress);
       state.voteTimes.push(Date.now());
       frame.mine = letter;
       rememberMine(frame, letter);
-      setBusy(false);
       await loadNext();
     } catch (err) {
-      setBusy(false);
       if (err.status === 401) return;
       if (err.status === 409) {
         toast("Not saved: " + err.message + " Moving on to another frame.", "warn");
@@ -294,22 +298,26 @@
       } else {
         toast("Vote not saved: " + err.message, "error");
       }
+    } finally {
+      setBusy(false);
     }
   }
 
   async function skip() {
     const frame = state.current;
     if (!frame || state.busy) return;
-    if (state.revisiting) { await loadNext(); return; }
     setBusy(true);
     try {
-      await api("POST", "/api/frames/" + encodeURIComponent(frame.id) + "/skip");
-      toast("Skipped: the frame goes to someone else.", "info", 1500);
-      setBusy(false);
+      // A revisited frame was not handed out by the queue: leaving it is not a skip.
+      if (!state.revisiting) {
+        await api("POST", "/api/frames/" + encodeURIComponent(frame.id) + "/skip");
+        toast("Skipped: the frame goes to someone else.", "info", 1500);
+      }
       await loadNext();
     } catch (err) {
-      setBusy(false);
       if (err.status !== 401) toast("Skip failed: " + err.message, "error");
+    } finally {
+      setBusy(false);
     }
   }
 
@@ -330,17 +338,18 @@
       item.frame.mine = item.previous;
       rememberMine(item.frame, item.previous);
       toast(item.previous ? "Vote restored to " + item.previous + "." : "Vote undone: label the frame again.", "ok", 1500);
-      setBusy(false);
       state.revisiting = false;
       await renderFrame(item.frame);
     } catch (err) {
-      setBusy(false);
       if (err.status !== 401) toast("Undo failed: " + err.message, "error");
+    } finally {
+      setBusy(false);
     }
   }
 
   async function revisit(frameId) {
     if (state.busy) return;
+    setBusy(true);
     try {
       const raw = await api("GET", "/api/frames/" + encodeURIComponent(frameId));
       state.revisiting = true;
@@ -349,6 +358,8 @@
       await renderFrame(frame);
     } catch (err) {
       if (err.status !== 401) toast("Cannot open that frame: " + err.message, "error");
+    } finally {
+      setBusy(false);
     }
   }
 
