@@ -8,11 +8,11 @@ read-then-write transaction never fails with "database is locked" halfway (FACTS
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import TypeVar
 
@@ -91,8 +91,14 @@ class Database:
         self.is_sqlite = url.startswith("sqlite")
         # Same pool, but write transactions start with BEGIN IMMEDIATE on SQLite.
         self._write_engine = self.engine.execution_options(**{_IMMEDIATE: True}) if self.is_sqlite else self.engine
+        # SQLite has one writer at a time anyway. Threads of this process queue here (in order) instead of in
+        # SQLite's busy handler, which polls with growing sleeps and starves some waiters for seconds.
+        # busy_timeout still covers writers in other processes (the CLI, a job worker).
+        self._write_lock = threading.Lock() if self.is_sqlite else None
+        # Per-database caches of things that never change once written (e.g. an episode's frame list).
+        self.cache: dict[str, dict] = {}
 
-    @contextmanager
+    @contextlib.contextmanager
     def read(self) -> Iterator[Session]:
         """A session for reads; whatever it changed is rolled back. Loaded objects stay usable afterwards."""
         with Session(self.engine, expire_on_commit=False, autoflush=False) as session:
@@ -102,10 +108,11 @@ class Database:
                 session.expunge_all()  # a rollback would expire them
                 session.rollback()
 
-    @contextmanager
+    @contextlib.contextmanager
     def write(self) -> Iterator[Session]:
         """One transaction: committed when the block ends, rolled back on any exception."""
-        with Session(self._write_engine, expire_on_commit=False) as session:
+        lock = self._write_lock or contextlib.nullcontext()
+        with lock, Session(self._write_engine, expire_on_commit=False) as session:
             try:
                 yield session
                 session.commit()

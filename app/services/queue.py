@@ -17,7 +17,7 @@ from sqlmodel import Session, select
 from app.core.db import Database
 from app.models import Consensus, Episode, Frame, Lease, Project, Skip, Vote, VoteEvent, utcnow
 from app.services.projects import get_project
-from app.services.votes import consensus_dict, lock_frame, take_slot
+from app.services.votes import consensus_dict, load_state, take_slot
 
 LEASE_S = 120
 NEIGHBOURS = 3  # sampled frames each side, for the filmstrip
@@ -65,10 +65,10 @@ def next_frame(db: Database, user_id: int, project_name: str, lease_s: int = LEA
         ).all()
         for lease in mine:
             if lease.expires_at > now:
-                frame = lock_frame(session, lease.frame_id)
+                state = load_state(session, lease.frame_id, project)
                 lease.expires_at = expires
                 session.add(lease)
-                return frame_payload(session, frame, project, user_id, lease_expires_at=expires)
+                return frame_payload(db, session, state.frame, project, user_id, lease_expires_at=expires)
             session.delete(lease)
         session.flush()
         tried: list[int] = []
@@ -76,19 +76,37 @@ def next_frame(db: Database, user_id: int, project_name: str, lease_s: int = LEA
             frame_id = _candidate(session, project, user_id, now, tried)
             if frame_id is None:
                 return None
-            frame = lock_frame(session, frame_id)
-            slot = take_slot(session, frame, project.k, user_id, now)
+            state = load_state(session, frame_id, project)
+            slot = take_slot(session, state, user_id, now)
             if slot is None:  # filled between the query and the lock
                 tried.append(frame_id)
                 continue
-            session.add(Lease(frame_id=frame.id, slot=slot, user_id=user_id, project_id=project.id, expires_at=expires))
-            return frame_payload(session, frame, project, user_id, lease_expires_at=expires)
+            session.add(Lease(frame_id=frame_id, slot=slot, user_id=user_id, project_id=project.id, expires_at=expires))
+            return frame_payload(db, session, state.frame, project, user_id, lease_expires_at=expires)
         return None
 
     return db.run_write(tx)
 
 
+def episode_frames(db: Database, session: Session, episode_id: int) -> tuple[dict[str, Any], list[tuple[int, int]]]:
+    """An episode's facts and its sampled frames [(frame id, step index)] in step order. Both never change once
+    imported, so they are cached per database (the hot path of `next`)."""
+    cache = db.cache.setdefault("episode_frames", {})
+    hit = cache.get(episode_id)
+    if hit is None:
+        episode = session.get(Episode, episode_id)
+        frames = session.exec(
+            select(Frame.id, Frame.index).where(Frame.episode_id == episode_id).order_by(Frame.index)
+        ).all()
+        info = {"id": episode.id, "name": episode.name, "position": episode.position, "length": episode.length}
+        hit = cache[episode_id] = (info, [(fid, idx) for fid, idx in frames])
+        if len(cache) > 20_000:
+            cache.clear()
+    return hit
+
+
 def frame_payload(
+    db: Database,
     session: Session,
     frame: Frame,
     project: Project,
@@ -97,12 +115,7 @@ def frame_payload(
     lease_expires_at: dt.datetime | None = None,
 ) -> dict[str, Any]:
     """What the labelling page needs: the frame, its episode, the filmstrip neighbours and the caller's votes."""
-    episode = session.get(Episode, frame.episode_id)
-    around = session.exec(
-        select(Frame.id, Frame.index)
-        .where(Frame.episode_id == frame.episode_id)
-        .order_by(Frame.index)
-    ).all()
+    episode, around = episode_frames(db, session, frame.episode_id)
     pos = next(i for i, (fid, _) in enumerate(around) if fid == frame.id)
     window = around[max(0, pos - NEIGHBOURS) : pos + NEIGHBOURS + 1]
     my_votes = dict(
@@ -116,7 +129,7 @@ def frame_payload(
         "id": frame.id,
         "project": project.name,
         "image_url": image_url(frame.id),
-        "episode": {"id": episode.id, "name": episode.name, "position": episode.position, "length": episode.length},
+        "episode": dict(episode),
         "index": frame.index,
         "position": pos,  # among the episode's sampled frames
         "n_frames_in_episode": len(around),
@@ -132,40 +145,33 @@ def frame_payload(
 
 
 def progress(db: Database, user_id: int, project_name: str) -> dict[str, Any]:
-    """Done today (UTC) and in all, and how many frames are still open to this annotator."""
+    """Done today (UTC) and in all, frames still open to this annotator, frames skipped. One query."""
     now = utcnow()
     today = now.replace(hour=0, minute=0, second=0, microsecond=0)
     with db.read() as session:
         project = get_project(session, project_name)
-        done = session.exec(
-            select(func.count())
-            .select_from(Vote)
-            .join(Frame, Frame.id == Vote.frame_id)
-            .where(Frame.project_id == project.id, Vote.user_id == user_id)
-        ).one()
-        # Votes first cast today (a change of an old vote is not new work).
-        done_today = session.exec(
-            select(func.count())
-            .select_from(Vote)
-            .join(Frame, Frame.id == Vote.frame_id)
-            .where(Frame.project_id == project.id, Vote.user_id == user_id, Vote.created_at >= today)
-        ).one()
-        remaining = session.exec(
-            select(func.count())
-            .select_from(Frame)
-            .where(
-                Frame.project_id == project.id,
-                Frame.n_votes < project.k,
-                ~exists().where(and_(Vote.frame_id == Frame.id, Vote.user_id == user_id)),
-                ~exists().where(and_(Skip.frame_id == Frame.id, Skip.user_id == user_id)),
+        in_project = Frame.project_id == project.id
+        mine = and_(Vote.frame_id == Frame.id, Vote.user_id == user_id, in_project)
+
+        def count(*where):  # type: ignore[no-untyped-def]
+            return select(func.count()).where(*where).scalar_subquery()
+
+        open_frames = and_(in_project, Frame.n_votes < project.k)
+        my_skip = and_(Skip.frame_id == Frame.id, Skip.user_id == user_id)
+        row = session.exec(
+            select(
+                count(mine),
+                count(mine, Vote.created_at >= today),
+                count(open_frames),
+                count(open_frames, exists().where(and_(Vote.frame_id == Frame.id, Vote.user_id == user_id))),
+                count(open_frames, exists().where(my_skip),
+                      ~exists().where(and_(Vote.frame_id == Frame.id, Vote.user_id == user_id))),
+                count(my_skip, in_project),
             )
         ).one()
-        skipped = session.exec(
-            select(func.count()).select_from(Skip).join(Frame, Frame.id == Skip.frame_id).where(
-                Frame.project_id == project.id, Skip.user_id == user_id
-            )
-        ).one()
-    return {"done_today": done_today, "done": done, "remaining": remaining, "skipped": skipped}
+    done, done_today, n_open, voted_open, skipped_open, skipped = row
+    return {"done_today": done_today, "done": done, "remaining": n_open - voted_open - skipped_open,
+            "skipped": skipped}
 
 
 def frame_detail(db: Database, frame_id: int, user_id: int, *, with_voters: bool) -> dict[str, Any]:
@@ -179,7 +185,7 @@ def frame_detail(db: Database, frame_id: int, user_id: int, *, with_voters: bool
 
             raise NotFound(f"no frame with id {frame_id}")
         project = session.get(Project, frame.project_id)
-        out = frame_payload(session, frame, project, user_id)
+        out = frame_payload(db, session, frame, project, user_id)
         row = session.get(Consensus, frame.id)
         out["k"] = project.k
         out["n_votes"] = frame.n_votes

@@ -43,49 +43,75 @@ class VoteResult:
     consensus: dict[str, Any]
 
 
-def lock_frame(session: Session, frame_id: int) -> Frame:
-    frame = session.exec(select(Frame).where(Frame.id == frame_id).with_for_update()).first()
-    if frame is None:
+@dataclass
+class FrameState:
+    """A locked frame with everything a vote change reads: read once, changed in memory and in the DB together."""
+
+    frame: Frame
+    project: Project
+    consensus: Consensus | None
+    votes: list[Vote]
+    leases: list[Lease]
+
+
+def load_state(session: Session, frame_id: int, project: Project | None = None) -> FrameState:
+    """Lock the frame row (PostgreSQL; SQLite's BEGIN IMMEDIATE already excludes other writers) and read its
+    project, consensus, votes and leases. Every change of a frame's votes or leases holds this lock."""
+    row = session.exec(
+        select(Frame, Project, Consensus)
+        .join(Project, Project.id == Frame.project_id)
+        .join(Consensus, Consensus.frame_id == Frame.id, isouter=True)
+        .where(Frame.id == frame_id)
+        .with_for_update(of=Frame)
+    ).first()
+    if row is None:
         raise NotFound(f"no frame with id {frame_id}")
-    return frame
+    frame, proj, cons = row
+    votes = list(session.exec(select(Vote).where(Vote.frame_id == frame_id)).all())
+    leases = list(session.exec(select(Lease).where(Lease.frame_id == frame_id)).all())
+    return FrameState(frame, project or proj, cons, votes, leases)
 
 
-def free_slot(session: Session, frame: Frame, k: int, user_id: int, now: dt.datetime) -> int | None:
+def free_slot(state: FrameState, user_id: int, now: dt.datetime) -> int | None:
     """The slot this user may take: their own leased slot, else the lowest slot nobody votes or holds.
 
     Slots are 0..k-1: the frame's slot rows (the foreign key every vote needs) are kept equal to that range.
     """
-    leases = session.exec(select(Lease).where(Lease.frame_id == frame.id)).all()
-    for lease in leases:
+    for lease in state.leases:
         if lease.user_id == user_id:
             return lease.slot
-    taken = set(session.exec(select(Vote.slot).where(Vote.frame_id == frame.id)).all())
-    taken |= {lease.slot for lease in leases if lease.expires_at > now}
-    return next((slot for slot in range(k) if slot not in taken), None)
+    taken = {v.slot for v in state.votes} | {lease.slot for lease in state.leases if lease.expires_at > now}
+    return next((slot for slot in range(state.project.k) if slot not in taken), None)
 
 
-def take_slot(session: Session, frame: Frame, k: int, user_id: int, now: dt.datetime) -> int | None:
-    """free_slot, and the user's leases on the frame and any expired lease on that slot give way."""
-    slot = free_slot(session, frame, k, user_id, now)
+def take_slot(session: Session, state: FrameState, user_id: int, now: dt.datetime) -> int | None:
+    """free_slot; the user's leases on the frame and an expired lease on that slot give way."""
+    slot = free_slot(state, user_id, now)
     if slot is not None:
-        session.execute(
-            delete(Lease).where(Lease.frame_id == frame.id, or_(Lease.slot == slot, Lease.user_id == user_id))
-        )
+        release(session, state, user_id, slot)
     return slot
 
 
-def refresh_consensus(session: Session, frame: Frame, project: Project) -> Consensus:
-    """Recompute the frame's consensus and vote count from its vote rows (inside the caller's transaction)."""
-    session.flush()
-    labels = list(session.exec(select(Vote.label).where(Vote.frame_id == frame.id)).all())
-    row = session.get(Consensus, frame.id)
+def release(session: Session, state: FrameState, user_id: int, slot: int | None = None) -> None:
+    """Drop the user's lease on the frame (and any lease on `slot`), if there is one."""
+    gone = [x for x in state.leases if x.user_id == user_id or x.slot == slot]
+    if gone:
+        cond = Lease.user_id == user_id if slot is None else or_(Lease.slot == slot, Lease.user_id == user_id)
+        session.execute(delete(Lease).where(Lease.frame_id == state.frame.id, cond))
+        state.leases = [x for x in state.leases if x not in gone]
+
+
+def refresh_consensus(session: Session, state: FrameState) -> Consensus:
+    """Recompute the frame's consensus and vote count from its votes (inside the caller's transaction)."""
+    frame, project = state.frame, state.project
+    row = state.consensus
     if row is None:
-        row = Consensus(frame_id=frame.id, project_id=frame.project_id)
-    res = consensus_rules.resolve(labels, project.k, row.adjudicated_label)
+        row = state.consensus = Consensus(frame_id=frame.id, project_id=frame.project_id)
+    res = consensus_rules.resolve([v.label for v in state.votes], project.k, row.adjudicated_label)
     row.status, row.label, row.method = res.status, res.label, res.method
     row.counts, row.n_votes, row.n_unsure = res.counts, res.n_votes, res.n_unsure
     row.updated_at = utcnow()
-    frame.n_votes = len(labels)
+    frame.n_votes = len(state.votes)
     session.add(row)
     session.add(frame)
     return row
@@ -111,24 +137,24 @@ def _event(session: Session, frame: Frame, user_id: int, old: str | None, new: s
     )
 
 
-def _apply(
-    session: Session, frame: Frame, project: Project, user_id: int, label: str, mode: str, now: dt.datetime
-) -> str:
+def _apply(session: Session, state: FrameState, user_id: int, label: str, mode: str, now: dt.datetime) -> str:
     """Cast or change one vote; returns "new", "changed", "same" or "full"."""
-    existing = session.exec(select(Vote).where(Vote.frame_id == frame.id, Vote.user_id == user_id)).first()
+    frame = state.frame
+    existing = next((v for v in state.votes if v.user_id == user_id), None)
     if existing is not None:
         if existing.label == label:
             return "same"
         _event(session, frame, user_id, existing.label, label, mode, now)
         existing.label, existing.mode, existing.updated_at = label, mode, now
         session.add(existing)
+        release(session, state, user_id)
         return "changed"
-    slot = take_slot(session, frame, project.k, user_id, now)
+    slot = take_slot(session, state, user_id, now)
     if slot is None:
         return "full"
-    session.add(
-        Vote(frame_id=frame.id, slot=slot, user_id=user_id, label=label, mode=mode, created_at=now, updated_at=now)
-    )
+    vote = Vote(frame_id=frame.id, slot=slot, user_id=user_id, label=label, mode=mode, created_at=now, updated_at=now)
+    session.add(vote)
+    state.votes.append(vote)
     _event(session, frame, user_id, None, label, mode, now)
     return "new"
 
@@ -139,16 +165,13 @@ def cast_vote(db: Database, user_id: int, frame_id: int, label: str, mode: str =
 
     def tx(session: Session) -> VoteResult:
         now = utcnow()
-        frame = lock_frame(session, frame_id)
-        project = session.get(Project, frame.project_id)
-        value = check_label(project, label)
-        outcome = _apply(session, frame, project, user_id, value, mode, now)
+        state = load_state(session, frame_id)
+        value = check_label(state.project, label)
+        outcome = _apply(session, state, user_id, value, mode, now)
         if outcome == "full":
-            raise Conflict(f"frame {frame_id} has all its {project.k} votes already")
-        if outcome == "changed":
-            session.execute(delete(Lease).where(Lease.frame_id == frame.id, Lease.user_id == user_id))
-        row = refresh_consensus(session, frame, project)
-        return VoteResult(frame.id, value, outcome != "same", frame.n_votes, consensus_dict(row, project))
+            raise Conflict(f"frame {frame_id} has all its {state.project.k} votes already")
+        row = refresh_consensus(session, state) if outcome != "same" else state.consensus
+        return VoteResult(frame_id, value, outcome != "same", len(state.votes), consensus_dict(row, state.project))
 
     return db.run_write(tx)
 
@@ -156,15 +179,15 @@ def cast_vote(db: Database, user_id: int, frame_id: int, label: str, mode: str =
 def undo_vote(db: Database, user_id: int, frame_id: int) -> VoteResult:
     def tx(session: Session) -> VoteResult:
         now = utcnow()
-        frame = lock_frame(session, frame_id)
-        project = session.get(Project, frame.project_id)
-        vote = session.exec(select(Vote).where(Vote.frame_id == frame.id, Vote.user_id == user_id)).first()
+        state = load_state(session, frame_id)
+        vote = next((v for v in state.votes if v.user_id == user_id), None)
         if vote is None:
             raise NotFound(f"you have no vote on frame {frame_id}")
-        _event(session, frame, user_id, vote.label, None, vote.mode, now)
+        _event(session, state.frame, user_id, vote.label, None, vote.mode, now)
         session.delete(vote)
-        row = refresh_consensus(session, frame, project)
-        return VoteResult(frame.id, None, True, frame.n_votes, consensus_dict(row, project))
+        state.votes.remove(vote)
+        row = refresh_consensus(session, state)
+        return VoteResult(frame_id, None, True, len(state.votes), consensus_dict(row, state.project))
 
     return db.run_write(tx)
 
@@ -173,10 +196,10 @@ def skip_frame(db: Database, user_id: int, frame_id: int) -> None:
     """Remember the skip (the queue gives the frame to someone else) and let go of the user's lease on it."""
 
     def tx(session: Session) -> None:
-        frame = lock_frame(session, frame_id)
-        if session.get(Skip, (user_id, frame.id)) is None:
-            session.add(Skip(user_id=user_id, frame_id=frame.id))
-        session.execute(delete(Lease).where(Lease.frame_id == frame.id, Lease.user_id == user_id))
+        state = load_state(session, frame_id)
+        if session.get(Skip, (user_id, frame_id)) is None:
+            session.add(Skip(user_id=user_id, frame_id=frame_id))
+        release(session, state, user_id)
 
     db.run_write(tx)
 
@@ -210,20 +233,18 @@ def apply_timeline(db: Database, user_id: int, episode_id: int, segments: Iterab
         project = session.get(Project, episode.project_id)
         labels = [check_label(project, seg.label) for seg in segs]
         # Lock in id order, so two timelines over the same frames cannot deadlock.
-        frames = session.exec(
-            select(Frame).where(Frame.episode_id == episode.id).order_by(Frame.id).with_for_update()
+        frame_ids = session.exec(
+            select(Frame.id).where(Frame.episode_id == episode.id).order_by(Frame.id).with_for_update()
         ).all()
-        by_index = sorted(frames, key=lambda f: f.index)
+        states = sorted((load_state(session, fid, project) for fid in frame_ids), key=lambda st: st.frame.index)
         outcome: dict[str, list[int]] = {"new": [], "changed": [], "same": [], "full": []}
         for seg, label in zip(segs, labels, strict=True):
-            for frame in by_index:
-                if seg.start <= frame.index <= seg.end:
-                    result = _apply(session, frame, project, user_id, label, VoteMode.timeline.value, now)
-                    outcome[result].append(frame.id)
-                    if result == "changed":
-                        session.execute(delete(Lease).where(Lease.frame_id == frame.id, Lease.user_id == user_id))
+            for state in states:
+                if seg.start <= state.frame.index <= seg.end:
+                    result = _apply(session, state, user_id, label, VoteMode.timeline.value, now)
+                    outcome[result].append(state.frame.id)
                     if result in ("new", "changed"):
-                        refresh_consensus(session, frame, project)
+                        refresh_consensus(session, state)
         return {
             "voted": len(outcome["new"]),
             "changed": len(outcome["changed"]),
@@ -238,18 +259,18 @@ def adjudicate(db: Database, researcher_id: int, frame_id: int, label: str | Non
     """A researcher's decision for a frame (usually one in review); None withdraws it."""
 
     def tx(session: Session) -> dict[str, Any]:
-        frame = lock_frame(session, frame_id)
-        project = session.get(Project, frame.project_id)
-        row = session.get(Consensus, frame.id) or Consensus(frame_id=frame.id, project_id=frame.project_id)
+        state = load_state(session, frame_id)
+        if state.consensus is None:
+            state.consensus = Consensus(frame_id=frame_id, project_id=state.frame.project_id)
+        row = state.consensus
         if label is None:
             row.adjudicated_label, row.adjudicated_by, row.adjudicated_at = None, None, None
         else:
-            value = check_label(project, label)
+            value = check_label(state.project, label)
             if value == "unsure":
                 raise Invalid("label: an adjudication must be one of the project's letters")
             row.adjudicated_label, row.adjudicated_by, row.adjudicated_at = value, researcher_id, utcnow()
-        session.add(row)
-        return consensus_dict(refresh_consensus(session, frame, project), project)
+        return consensus_dict(refresh_consensus(session, state), state.project)
 
     return db.run_write(tx)
 
@@ -259,10 +280,12 @@ def recompute_project_consensus(db: Database, project_id: int) -> int:
 
     def tx(session: Session) -> int:
         project = session.get(Project, project_id)
-        frames = session.exec(select(Frame).where(Frame.project_id == project_id).with_for_update()).all()
-        for frame in frames:
-            refresh_consensus(session, frame, project)
-        return len(frames)
+        ids = session.exec(
+            select(Frame.id).where(Frame.project_id == project_id).order_by(Frame.id).with_for_update()
+        ).all()
+        for fid in ids:
+            refresh_consensus(session, load_state(session, fid, project))
+        return len(ids)
 
     return db.run_write(tx)
 

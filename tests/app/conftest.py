@@ -91,6 +91,7 @@ def settings(backend: str, _databases: dict[str, str], tmp_path: Path) -> Iterat
     if "postgres" not in _databases:
         pytest.fail(f"PostgreSQL is not usable: {_databases.get('postgres_error')}")
     url = PG_URL.format(name=_databases["postgres"])
+    forget_databases()  # a fresh Database object: no pooled state or caches from the previous test
     _empty_postgres(url)
     yield base_settings(data_dir, url)
 

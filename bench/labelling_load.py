@@ -1,0 +1,320 @@
+"""Load test of the labelling API: N concurrent simulated annotators doing next + vote round trips against a real
+`dasip serve` subprocess, on SQLite and on PostgreSQL.
+
+    .venv/bin/python bench/labelling_load.py [--annotators 50] [--frames 600] [--think 0.0] [--db sqlite,postgres]
+
+Each annotator is a thread with its own HTTP connection and API token: GET /api/projects/P/next, then
+PUT /api/frames/{id}/vote, until the queue answers 204; `--think` seconds pass between a frame arriving and the
+vote (a person needs a second or more; 0 is a closed loop, the worst case). Reports requests/s, votes/s and
+p50/p99 latency per request kind, checks that every frame ended with exactly k distinct annotators, and writes
+bench/out/labelling_load.json + .md. One uvicorn worker; the server and the annotators share this machine.
+The concurrency test (tests/app/test_concurrency.py) drives the same code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import random
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+# `dasip serve` with this session's command modules registered (the same entry point as the console script).
+SERVE = (
+    "import app.cli.commands_serve, app.cli.commands_users, app.cli.commands_labels; "
+    "from app.cli import main; main()"
+)
+PG_ADMIN_DSN = "postgresql://postgres@127.0.0.1:5432/postgres"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def live_server(env: dict[str, str], port: int | None = None, timeout: float = 90.0) -> Iterator[str]:
+    """`dasip serve --no-worker --no-demo` in a subprocess; yields its base URL, stops it afterwards."""
+    import httpx
+
+    port = port or free_port()
+    url = f"http://127.0.0.1:{port}"
+    with tempfile.NamedTemporaryFile(prefix="dasip-serve-", suffix=".log") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", SERVE, "serve", "--host", "127.0.0.1", "--port", str(port), "--no-worker",
+             "--no-demo"],
+            env={**os.environ, **env}, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+        )
+        try:
+            deadline = time.monotonic() + timeout
+            while True:
+                if proc.poll() is not None:
+                    tail = Path(log.name).read_text()[-2000:]
+                    raise RuntimeError(f"dasip serve exited with {proc.returncode}: {tail}")
+                try:
+                    if httpx.get(f"{url}/api/auth/me", timeout=2).status_code == 401:
+                        break
+                except httpx.HTTPError:
+                    pass
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"dasip serve did not answer within {timeout} s")
+                time.sleep(0.2)
+            yield url
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+@dataclass
+class AnnotatorLog:
+    name: str
+    frames: list[int] = field(default_factory=list)  # in the order `next` handed them out
+    votes: dict[int, str] = field(default_factory=dict)  # frame id -> label, for every 200 answer
+    latencies: dict[str, list[float]] = field(default_factory=lambda: {"next": [], "vote": []})
+    errors: list[str] = field(default_factory=list)
+
+
+def annotate(url: str, project: str, name: str, token: str, letters: str, seed: int, think: float,
+             start: threading.Event, log: AnnotatorLog, max_votes: int | None = None) -> None:
+    """One annotator: next + vote until the queue is empty for them."""
+    import httpx
+
+    rng = random.Random(seed)
+    with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=60) as client:
+        start.wait()
+        while max_votes is None or len(log.votes) < max_votes:
+            t0 = time.perf_counter()
+            r = client.get(f"/api/projects/{project}/next")
+            log.latencies["next"].append(time.perf_counter() - t0)
+            if r.status_code == 204:
+                return
+            if r.status_code != 200:
+                log.errors.append(f"next {r.status_code} {r.text[:200]}")
+                return
+            frame = r.json()["id"]
+            log.frames.append(frame)
+            if think:
+                time.sleep(rng.uniform(0.5, 1.5) * think)
+            label = rng.choice(letters)
+            t0 = time.perf_counter()
+            r = client.put(f"/api/frames/{frame}/vote", json={"label": label})
+            log.latencies["vote"].append(time.perf_counter() - t0)
+            if r.status_code == 200:
+                log.votes[frame] = label
+            else:
+                log.errors.append(f"vote {frame} {r.status_code} {r.text[:200]}")
+
+
+def run_annotators(url: str, project: str, tokens: dict[str, str], letters: str = "INGCE", think: float = 0.0,
+                   seed: int = 0, max_votes: int | None = None) -> tuple[list[AnnotatorLog], float]:
+    """All annotators at once (threads); returns their logs and the wall time."""
+    start = threading.Event()
+    logs = [AnnotatorLog(name) for name in tokens]
+    threads = [
+        threading.Thread(target=annotate, args=(url, project, log.name, tokens[log.name], letters, seed + i, think,
+                                                start, log, max_votes), daemon=True)
+        for i, log in enumerate(logs)
+    ]
+    for t in threads:
+        t.start()
+    time.sleep(0.2)
+    t0 = time.perf_counter()
+    start.set()
+    for t in threads:
+        t.join()
+    return logs, time.perf_counter() - t0
+
+
+def write_store(path: Path, episodes: int, steps: int, size: int = 32) -> Path:
+    """A synthetic episode store (distinct images, oracle phases)."""
+    from policy.episodes import EpisodeWriter
+
+    rng = np.random.default_rng(0)
+    cut = np.linspace(0, steps, 5).astype(int)
+    phase = np.zeros(steps, np.uint8)
+    for code, (a, b) in zip([0, 1, 4, 5], zip(cut[:-1], cut[1:], strict=True), strict=True):
+        phase[a:b] = code
+    with EpisodeWriter(path, attrs={"env": "bench", "fps": 10, "phase_letters": "INGSCE"}) as w:
+        for e in range(episodes):
+            img = rng.integers(0, 255, size=(steps, size, size, 3), dtype=np.uint8)
+            w.add_episode({"img": img, "action": np.zeros((steps, 2), np.float32), "phase": phase},
+                          info={"seed": e})
+    return path
+
+
+def prepare(settings, store: Path, project: str, annotators: int, every: int = 1, k: int = 3) -> dict[str, str]:  # type: ignore[no-untyped-def]
+    """Migrate, import the store into `project`, create annotators with API tokens (no argon2 on the hot path)."""
+    from app.core.db import get_database, migrate
+    from app.services import users
+    from app.services.imports import import_path
+    from app.services.projects import create_project
+
+    migrate(settings)
+    db = get_database(settings)
+    create_project(db, project, k=k)
+    import_path(db, settings, project, store, every=every, adaptive=False)
+    tokens = {}
+    for i in range(annotators):
+        user = users.create_user(db, f"load-{i:03d}", "annotator", None)
+        tokens[user.name] = users.create_token(db, user.id, "load")[0]
+    return tokens
+
+
+def check(db, project: str, logs: list[AnnotatorLog], k: int) -> dict[str, int]:  # type: ignore[no-untyped-def]
+    """Exactly-k and no lost or duplicated votes: the DB against what the clients were told."""
+    from sqlmodel import select
+
+    from app.models import Frame, User, Vote
+    from app.services.projects import get_project
+    from app.services.votes import consensus_mismatches
+
+    with db.read() as s:
+        proj = get_project(s, project)
+        rows = s.exec(
+            select(Vote.frame_id, User.name, Vote.label, Vote.slot).join(User, User.id == Vote.user_id)
+            .join(Frame, Frame.id == Vote.frame_id).where(Frame.project_id == proj.id)
+        ).all()
+        frames = s.exec(select(Frame.id, Frame.n_votes).where(Frame.project_id == proj.id)).all()
+    told = {(log.name, fid, label) for log in logs for fid, label in log.votes.items()}
+    stored = {(name, fid, label) for fid, name, label, _slot in rows}
+    per_frame: dict[int, list[tuple[str, int]]] = {}
+    for fid, name, _label, slot in rows:
+        per_frame.setdefault(fid, []).append((name, slot))
+    return {
+        "frames": len(frames),
+        "votes_stored": len(rows),
+        "votes_acknowledged": len(told),
+        "lost": len(told - stored),
+        "unacknowledged": len(stored - told),
+        "frames_not_exactly_k": sum(
+            1 for fid, _n in frames
+            if len(per_frame.get(fid, [])) != k or len({u for u, _ in per_frame.get(fid, [])}) != k
+            or sorted(s for _, s in per_frame.get(fid, [])) != list(range(k))
+        ),
+        "counter_mismatches": sum(1 for fid, n in frames if n != len(per_frame.get(fid, []))),
+        "consensus_mismatches": len(consensus_mismatches(db, proj.id)),
+        "repeat_frames": sum(len(log.frames) - len(set(log.frames)) for log in logs),
+        "errors": sum(len(log.errors) for log in logs),
+    }
+
+
+def percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"n": 0, "p50_ms": float("nan"), "p99_ms": float("nan")}
+    arr = np.asarray(values) * 1000
+    return {"n": len(values), "p50_ms": round(float(np.percentile(arr, 50)), 2),
+            "p99_ms": round(float(np.percentile(arr, 99)), 2)}
+
+
+@contextlib.contextmanager
+def database(kind: str, data_dir: Path) -> Iterator[str]:
+    """A throwaway database URL of the given kind."""
+    if kind == "sqlite":
+        yield f"sqlite:///{data_dir / 'dasip.db'}"
+        return
+    import psycopg
+
+    name = f"dasip_load_{uuid.uuid4().hex[:10]}"
+    with psycopg.connect(PG_ADMIN_DSN, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    try:
+        yield f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
+    finally:
+        from app.core.db import forget_databases
+
+        forget_databases()
+        with psycopg.connect(PG_ADMIN_DSN, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def bench_one(kind: str, annotators: int, frames: int, think: float, k: int = 3) -> dict:
+    import dataclasses
+
+    from app.core.config import Settings
+    from app.core.db import get_database
+
+    tmp = Path(tempfile.mkdtemp(prefix="dasip-load-"))
+    try:
+        steps = 100
+        episodes = max(1, frames // steps)
+        store = write_store(tmp / "store", episodes, steps)
+        with database(kind, tmp / "data") as url:
+            settings = dataclasses.replace(Settings.from_env(), data_dir=tmp / "data", database_url=url, demo=False)
+            tokens = prepare(settings, store, "load", annotators, every=1, k=k)
+            env = {"DASIP_DATA_DIR": str(settings.data_dir), "DASIP_DATABASE_URL": url, "DASIP_DEMO": "0",
+                   "DASIP_ADMIN_PASSWORD": "bench-admin-pw"}
+            with live_server(env) as base:
+                logs, wall = run_annotators(base, "load", tokens, think=think)
+            result = check(get_database(settings), "load", logs, k)
+        nexts = [x for log in logs for x in log.latencies["next"]]
+        vote_lat = [x for log in logs for x in log.latencies["vote"]]
+        n_votes = sum(len(log.votes) for log in logs)
+        return {
+            "db": kind, "annotators": annotators, "frames": episodes * steps, "k": k, "think_s": think,
+            "wall_s": round(wall, 2), "requests_per_s": round((len(nexts) + len(vote_lat)) / wall, 1),
+            "votes_per_s": round(n_votes / wall, 1), "next": percentiles(nexts), "vote": percentiles(vote_lat),
+            "all": percentiles(nexts + vote_lat), "check": result,
+        }
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--annotators", type=int, default=50)
+    ap.add_argument("--frames", type=int, default=600, help="frames in the project (each needs k=3 votes)")
+    ap.add_argument("--think", type=str, default="0,1", help="comma-separated think times in seconds")
+    ap.add_argument("--db", default="sqlite,postgres")
+    args = ap.parse_args()
+    rows = []
+    for kind in args.db.split(","):
+        for think in (float(x) for x in args.think.split(",")):
+            print(f"{kind}: {args.annotators} annotators, think {think} s ...", flush=True)
+            rows.append(bench_one(kind, args.annotators, args.frames, think))
+    out = ROOT / "bench" / "out"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "labelling_load.json").write_text(json.dumps(rows, indent=2))
+    lines = [
+        f"Labelling load: {args.annotators} concurrent annotators (threads), next + vote round trips against "
+        f"`dasip serve` (1 uvicorn worker), k=3, on this machine ({os.cpu_count()} cores, shared).",
+        "",
+        "| DB | think s | votes | wall s | req/s | votes/s | next p50/p99 ms | vote p50/p99 ms | all p50/p99 ms "
+        "| exactly-k | lost | errors |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        c = r["check"]
+        lines.append(
+            f"| {r['db']} | {r['think_s']} | {c['votes_stored']} | {r['wall_s']} | {r['requests_per_s']} "
+            f"| {r['votes_per_s']} | {r['next']['p50_ms']}/{r['next']['p99_ms']} "
+            f"| {r['vote']['p50_ms']}/{r['vote']['p99_ms']} | {r['all']['p50_ms']}/{r['all']['p99_ms']} "
+            f"| {'yes' if c['frames_not_exactly_k'] == 0 else 'NO'} | {c['lost']} | {c['errors']} |"
+        )
+    table = "\n".join(lines) + "\n"
+    (out / "labelling_load.md").write_text(table)
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
