@@ -7,8 +7,10 @@ from __future__ import annotations
 
 from sqlmodel import SQLModel
 
+from app.models.artifact import Artifact
 from app.models.base import NAMING_CONVENTION, utcnow
 from app.models.frame import Frame, FrameSlot
+from app.models.job import Job, JobLog, JobStatus, JobWorker
 from app.models.project import Dataset, Episode, Project
 from app.models.snapshot import Snapshot, SnapshotRow
 from app.models.user import ROLE_RANK, ApiToken, AuthSession, LoginFailure, Role, User
@@ -31,6 +33,7 @@ __all__ = [
     "ROLE_RANK",
     "UNSURE",
     "ApiToken",
+    "Artifact",
     "AuthSession",
     "Consensus",
     "ConsensusMethod",
@@ -39,6 +42,10 @@ __all__ = [
     "Episode",
     "Frame",
     "FrameSlot",
+    "Job",
+    "JobLog",
+    "JobStatus",
+    "JobWorker",
     "Lease",
     "LoginFailure",
     "Project",

@@ -1,0 +1,238 @@
+"""The job worker: threads that take "run job N" messages off the huey queues, plus heartbeat and reaper.
+
+    worker = Worker(settings, queues=("cpu",), threads=1)
+    worker.start()          # registers itself in job_worker, starts its threads
+    ...
+    worker.stop()           # running jobs stop at their next check and go back to the queue
+
+Each thread polls its queues in order (gpu before cpu when it serves both) and runs one job at a time through
+huey's ``execute`` (the task body is app.jobs.executor.execute_job). One more thread writes the heartbeat of the
+worker and of its running jobs every DASIP_JOB_HEARTBEAT_S and runs the reaper (app.jobs.service.reap), so any
+live worker puts the jobs of a dead one back in the queue.
+
+`dasip serve` runs the same code in a child process (`python -m app.jobs worker --parent-pid PID`), so training
+never shares the web server's interpreter; its own process also runs a Reaper thread.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import socket
+import threading
+import time
+import uuid
+from collections.abc import Sequence
+
+from app.core.config import Settings
+from app.core.db import get_database
+from app.jobs import queues, service
+from app.jobs.config import job_config
+from app.jobs.executor import execute_job
+from app.models import JobWorker
+
+log = logging.getLogger(__name__)
+
+_current = threading.local()  # the Worker of a job thread (huey's execute() only passes the job id)
+
+
+def _run_message(job_id: int) -> None:
+    worker: Worker | None = getattr(_current, "worker", None)
+    if worker is None:
+        raise RuntimeError("job message executed outside a dasip worker thread")
+    worker.run_job(job_id)
+
+
+queues.set_runner(_run_message)
+
+
+def detect_gpus() -> int:
+    try:
+        import torch
+
+        return int(torch.cuda.device_count()) if torch.cuda.is_available() else 0
+    except Exception:  # noqa: BLE001 - no torch, no GPU
+        return 0
+
+
+def default_queues() -> list[str]:
+    return ["gpu", "cpu"] if detect_gpus() else ["cpu"]
+
+
+def parse_queues(text: str | Sequence[str] | None) -> list[str]:
+    """"cpu,gpu" -> ["gpu", "cpu"] (gpu first: a thread that serves both takes GPU work first)."""
+    if text is None or text == "auto" or text == ["auto"]:
+        return default_queues()
+    names = [q.strip() for q in (text.split(",") if isinstance(text, str) else text) if q.strip()]
+    bad = [q for q in names if q not in queues.QUEUES]
+    if bad or not names:
+        raise ValueError(f"--queues: {', '.join(bad) or 'nothing'} is not a queue (use cpu, gpu or cpu,gpu)")
+    return [q for q in ("gpu", "cpu") if q in names]
+
+
+class Reaper:
+    """A thread that runs app.jobs.service.reap every heartbeat period (`dasip serve` has one)."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.db = get_database(settings)
+        self.cfg = job_config(settings)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def run_once(self) -> dict[str, list[int]]:
+        out = service.reap(self.db, self.settings)
+        for what, ids in out.items():
+            if ids:
+                log.warning("reaper: %s jobs %s", what, ids)
+        return out
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.cfg.heartbeat_s):
+            try:
+                self.run_once()
+            except Exception:  # noqa: BLE001 - a DB hiccup must not end the reaper
+                log.exception("reaper round failed")
+
+    def start(self) -> Reaper:
+        self._thread = threading.Thread(target=self._loop, name="dasip-reaper", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+
+
+class Worker:
+    def __init__(self, settings: Settings, queues: Sequence[str] | None = None, threads: int = 1,
+                 worker_id: str | None = None, reaper: bool = True) -> None:
+        if threads < 1:
+            raise ValueError(f"--workers: must be at least 1, got {threads}")
+        self.settings = settings
+        self.db = get_database(settings)
+        self.cfg = job_config(settings)
+        self.queues = parse_queues(list(queues) if queues is not None else None)
+        self.threads = threads
+        self.id = worker_id or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+        self.gpus = detect_gpus() if "gpu" in self.queues else 0
+        self.stopping = threading.Event()
+        self.running: set[int] = set()
+        self._threads: list[threading.Thread] = []
+        self._reaper = Reaper(settings) if reaper else None
+        self.finished: list[tuple[int, str | None]] = []  # (job id, final status) in order, for logs and tests
+
+    # ---------------------------------------------------------------------------------------------- life
+
+    def start(self) -> Worker:
+        for q in self.queues:
+            queues.get_queue(self.settings, q)  # a bad DASIP_QUEUE_URL fails here, not in a thread
+        service.register_worker(self.db, JobWorker(id=self.id, host=socket.gethostname(), pid=os.getpid(),
+                                                   queues=list(self.queues), threads=self.threads, gpus=self.gpus))
+        for i in range(self.threads):
+            t = threading.Thread(target=self._loop, name=f"dasip-job-{i + 1}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        beat = threading.Thread(target=self._beat, name="dasip-heartbeat", daemon=True)
+        beat.start()
+        self._threads.append(beat)
+        log.info("worker %s started: queues %s, %d thread(s), %d GPU(s)", self.id, ",".join(self.queues),
+                 self.threads, self.gpus)
+        return self
+
+    def stop(self, timeout: float | None = 60.0) -> None:
+        """Stop taking messages; running jobs stop at their next check and go back to the queue."""
+        self.stopping.set()
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for t in self._threads:
+            t.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
+        try:
+            service.worker_stopped(self.db, self.id)
+        except Exception:  # noqa: BLE001 - the reaper marks it gone later anyway
+            log.exception("could not mark worker %s stopped", self.id)
+        log.info("worker %s stopped", self.id)
+
+    def alive(self) -> bool:
+        return any(t.is_alive() for t in self._threads)
+
+    # ---------------------------------------------------------------------------------------------- threads
+
+    def run_job(self, job_id: int) -> None:
+        status = execute_job(self.db, self.settings, job_id, self.id, stopping=self.stopping, running=self.running)
+        self.finished.append((job_id, status))
+        if status is not None:
+            log.info("job %s: %s", job_id, status)
+
+    def _loop(self) -> None:
+        _current.worker = self
+        hueys = [queues.get_queue(self.settings, q) for q in self.queues]
+        delay = 0.05
+        while not self.stopping.is_set():
+            took = False
+            for h in hueys:
+                if self.stopping.is_set():
+                    break
+                try:
+                    task = h.dequeue()
+                except Exception:  # noqa: BLE001 - queue storage unreachable: wait and poll again
+                    log.exception("cannot read the %s queue", h.name)
+                    self.stopping.wait(min(5.0, self.cfg.poll_s * 5))
+                    continue
+                if task is None:
+                    continue
+                took = True
+                try:
+                    h.execute(task)
+                except Exception:  # noqa: BLE001 - huey logs it; the job row says what happened
+                    log.exception("job message %s failed", task.id)
+                break  # after a job, look at the first (gpu) queue again
+            if took:
+                delay = 0.05
+            else:
+                self.stopping.wait(delay)
+                delay = min(delay * 1.5, self.cfg.poll_s)
+
+    def _beat(self) -> None:
+        last_reap = 0.0
+        while not self.stopping.wait(self.cfg.heartbeat_s):
+            try:
+                service.heartbeat(self.db, self.id, sorted(self.running))
+            except Exception:  # noqa: BLE001 - a missed beat is survivable; the next one may pass
+                log.exception("heartbeat of worker %s failed", self.id)
+            if self._reaper is not None and time.monotonic() - last_reap >= self.cfg.heartbeat_s:
+                last_reap = time.monotonic()
+                try:
+                    self._reaper.run_once()
+                except Exception:  # noqa: BLE001
+                    log.exception("reaper round failed")
+        # One last beat so running jobs look alive until they are handed back.
+        with contextlib.suppress(Exception):
+            service.heartbeat(self.db, self.id, sorted(self.running))
+
+
+def run_worker(settings: Settings, queues_arg: str | None = None, threads: int = 1,
+               parent_pid: int | None = None) -> None:
+    """Run a worker in this process until SIGINT/SIGTERM (or until ``parent_pid`` exits); the CLI's body."""
+    import signal
+
+    from app.core.db import migrate
+
+    migrate(settings)
+    worker = Worker(settings, parse_queues(queues_arg), threads=threads).start()
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:  # type: ignore[no-untyped-def]
+        if stop.is_set():  # a second signal: leave now (the reaper requeues what was running)
+            os._exit(1)
+        log.warning("signal %s: stopping worker %s (running jobs go back to the queue)", signum, worker.id)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    while not stop.wait(1.0):
+        if parent_pid is not None and os.getppid() != parent_pid:
+            log.warning("the parent process %s is gone: stopping worker %s", parent_pid, worker.id)
+            break
+    worker.stop()
