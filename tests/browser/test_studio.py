@@ -33,6 +33,17 @@ def press_and_wait_new_frame(page, key: str) -> str:  # type: ignore[no-untyped-
     return old
 
 
+PAGES = ["/projects", "/projects/pusht", "/projects/pusht/label", "/projects/pusht/timeline", "/projects/pusht/agreement",
+         "/projects/pusht/review", "/review", "/agreement", "/import", "/users", "/tokens"]
+
+
+@pytest.mark.parametrize("path", PAGES)
+def test_every_page_redirects_to_login_without_a_session(live: Live, path: str) -> None:
+    response = httpx.get(live.base_url + path, headers={"Accept": "text/html"}, follow_redirects=False)
+    assert response.status_code == 303
+    assert response.headers["location"] == f"/login?next={path}"
+
+
 def test_logged_out_page_redirects_to_login_then_back(new_page, live: Live) -> None:
     page = new_page()
     page.goto(f"/projects/{live.project}/label")
@@ -162,6 +173,25 @@ def test_agreement_page(new_page, live: Live) -> None:
     assert page.js_errors == []
 
 
+def test_project_page_exports_a_file(new_page, live: Live) -> None:
+    page = new_page("rita")
+    page.goto(f"/projects/{live.project}")
+    page.wait_for_selector('#project-app[data-state="ready"]')
+    counts = api(page, f"/api/projects/{live.project}")["counts"]
+    complete = counts["resolved"] + counts["review"]
+    assert page.inner_text("#s-complete") == f"{complete} / {counts['frames']}"
+    with page.expect_download() as info:
+        page.click('[data-export="csv"]')
+    download = info.value
+    assert download.suggested_filename.endswith(".csv")
+    with open(download.path(), encoding="utf-8") as f:
+        header = f.readline().strip().split(",")
+        rows = sum(1 for _ in f)
+    assert {"snapshot_id", "frame_id", "episode", "index", "split", "label"} <= set(header)
+    assert rows == counts["resolved"]  # one row per frame with a consensus label
+    assert page.js_errors == []
+
+
 def test_review_adjudication(new_page, live: Live) -> None:
     page = new_page("rita")
     page.goto(f"/projects/{live.project}/review")
@@ -235,6 +265,12 @@ def test_tokens_page_shows_a_token_once_and_revokes_it(new_page, live: Live) -> 
     page.reload()
     assert token not in page.content()
 
+    page.click('[data-testid="user-menu"]')
+    page.click("[data-logout]")
+    page.wait_for_url("**/login")
+    page.goto("/tokens")
+    assert "/login?next=/tokens" in page.url
+
 
 def test_admin_adds_a_user_who_can_log_in(new_page, live: Live) -> None:
     page = new_page("admin")
@@ -255,6 +291,17 @@ def test_admin_adds_a_user_who_can_log_in(new_page, live: Live) -> None:
     assert "researcher" in (other.text_content(".user-menu .role-badge") or "")
     other.goto("/login")  # a logged-in user visiting /login goes on to the projects
     assert other.url.endswith("/projects")
+
+    # Role change and deactivation (confirmed in a dialog) end with dana unable to log in.
+    row = page.locator('#users-table tr[data-user="dana"]')
+    row.locator("select").select_option("annotator")
+    page.wait_for_function("() => document.querySelector('#users-table tr[data-user=\"dana\"] select').value === 'annotator'")
+    page.once("dialog", lambda dialog: dialog.accept())
+    row.locator("button", has_text="Deactivate").click()
+    page.wait_for_selector('#users-table tr[data-user="dana"] .badge.bad')
+    assert page.request.get("/api/users").json()[[u["name"] for u in page.request.get("/api/users").json()].index("dana")]["role"] == "annotator"
+    other.reload()
+    assert "/login" in other.url  # deactivation ended dana's session
 
 
 def test_import_page_uploads_a_dataset_and_shows_api_errors(new_page, live: Live, tmp_path) -> None:
