@@ -161,6 +161,9 @@
   }
 
   async function load() {
+    const refresh = $("refresh");
+    refresh.disabled = true;
+    refresh.textContent = "Computing…";
     try {
       const [project, a] = await Promise.all([api("GET", "/api/projects/" + P), api("GET", "/api/projects/" + P + "/agreement")]);
       render(a, project);
@@ -170,6 +173,9 @@
       if (err.status === 401) return;
       $("a-error").textContent = "Cannot load the agreement: " + err.message;
       $("a-error").hidden = false;
+    } finally {
+      refresh.disabled = false;
+      refresh.textContent = "Refresh";
     }
   }
   $("refresh").addEventListener("click", load);
