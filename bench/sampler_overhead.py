@@ -1,6 +1,6 @@
 """Sampler overhead: policy.sip.sample vs the bare network calls and vs torchdiffeq, at equal NFE.
 
-    .venv/bin/python bench/sampler_overhead.py [--batch 1,8] [--rounds 10] [--threads 1]
+    .venv/bin/python bench/sampler_overhead.py [--batch 1,8] [--rounds 10] [--threads 1] [--clock cpu|wall]
 
 The network is the policy's conditional 1-D U-Net (policy/modeling_sip.py, Push-T state defaults: horizon 16,
 2 action dims) with random weights; the condition is a fixed random feature vector. For each triple:
@@ -11,7 +11,9 @@ The network is the policy's conditional 1-D U-Net (policy/modeling_sip.py, Push-
 - sampler alone: `sample` with a model that returns its input (no network): the sampler's own cost.
 Runs are interleaved in rounds so that outside load hits all alike; the table shows the minimum over
 rounds (load only adds time) and the overhead is min(sample) / min(bare) - 1; the JSON also has the median
-of the per-round ratios. CPU, `--threads` torch threads (default 1).
+of the per-round ratios and the wall-clock minima. The clock is this thread's CPU time by default
+(`--clock wall` for wall time): with one torch thread all work runs on the calling thread, and on a shared
+machine wall time mostly measures the other processes. CPU, `--threads` torch threads (default 1).
 Writes bench/out/sampler_overhead.json and .md and prints the table.
 """
 
@@ -105,10 +107,12 @@ def make_runs(
     return runs, counter
 
 
-def timed(fn: Callable[[], object]) -> float:
-    start = time.perf_counter()
+def timed(fn: Callable[[], object]) -> tuple[float, float]:
+    """(wall seconds, this thread's CPU seconds). With one torch thread every op runs on this thread, so the
+    CPU time leaves out the time other processes held the core (the machine is shared)."""
+    wall, cpu = time.perf_counter(), time.thread_time()
     fn()
-    return time.perf_counter() - start
+    return time.perf_counter() - wall, time.thread_time() - cpu
 
 
 def main() -> None:
@@ -116,6 +120,9 @@ def main() -> None:
     ap.add_argument("--batch", default="1,8", help="comma-separated batch sizes")
     ap.add_argument("--rounds", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument(
+        "--clock", choices=("cpu", "wall"), default="cpu", help="thread CPU time (default) or wall"
+    )
     ap.add_argument("--out", default=str(ROOT / "bench" / "out"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -138,9 +145,12 @@ def main() -> None:
                     if fn is not runs["bare"]:
                         assert counter["n"] == nfe, (text, counter["n"], nfe)
                 times: dict[str, list[float]] = {k: [] for k in runs}
+                walls: dict[str, list[float]] = {k: [] for k in runs}
                 for _ in range(args.rounds):
                     for key, fn in runs.items():
-                        times[key].append(timed(fn))
+                        wall, cpu = timed(fn)
+                        walls[key].append(wall)
+                        times[key].append(cpu if args.clock == "cpu" else wall)
                 # Minimum over rounds: outside load only ever adds time, so the minimum is the best estimate
                 # of the uncontended cost; the median of per-round ratios is kept as a cross-check.
                 med = {k: min(v) for k, v in times.items()}
@@ -159,6 +169,7 @@ def main() -> None:
                     "per_call_ms": 1e3 * med["bare"] / nfe,
                     "sampler_only_ms": 1e3 * med["free"],
                     "sampler_only_pct": 100.0 * med["free"] / med["bare"],
+                    "wall_min_ms": {k: 1e3 * min(v) for k, v in walls.items()},
                 }
                 if "torchdiffeq" in med:
                     row["torchdiffeq_ms"] = 1e3 * med["torchdiffeq"]
@@ -169,6 +180,7 @@ def main() -> None:
     meta = {
         "network": desc,
         "threads": args.threads,
+        "clock": args.clock,
         "rounds": args.rounds,
         "torch": torch.__version__,
         "cpu": platform.processor() or platform.machine(),
@@ -176,7 +188,8 @@ def main() -> None:
         "command": "bench/sampler_overhead.py " + " ".join(sys.argv[1:]),
     }
     lines = [
-        f"Sampler overhead at equal NFE, {args.threads} thread(s), minimum of {args.rounds} interleaved rounds. "
+        f"Sampler overhead at equal NFE, {args.threads} thread(s), {args.clock} time, minimum of {args.rounds} "
+        "interleaved rounds. "
         f"Network: {desc}. Load average at the end: {', '.join(f'{v:.1f}' for v in meta['load_average'])}.",
         "",
         "| batch | triple | NFE | per call (ms) | bare (ms) | sample (ms) | overhead | sampler alone (ms, %) "

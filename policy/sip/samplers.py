@@ -14,8 +14,9 @@ dtype (never cast to an integer). Integration runs on a uniform grid from t_star
 - Last step (one more call): none (stop at t_stop), euler (one ODE Euler step from t_stop to 0), tweedie
   (the data estimate E[x* | X_{t_stop}] = (x - sigma e) / alpha).
 Every drift evaluation is ONE network call: v, e and the data estimate are affine in the network output
-with coefficients that depend on t only (policy/sip/targets.py); they are computed once per call of
-`sample` for the whole grid, so a step costs the network call plus a few tensor operations.
+with coefficients that depend on t only (policy/sip/targets.py); they are computed once for the whole grid and
+cached per configuration (with batch size, dtype, device), so a step costs the network call plus a few tensor
+operations. The cached (B,) time tensors go to the model as they are: a model must not modify t in place.
 
 Grid ends (see `grid_ends`), with SAMPLE_EPS = 1e-3:
 - t_start = 1 - SAMPLE_EPS for Linear / GVP when the drift divides by alpha (alpha_1 = 0): a score or noise
@@ -36,7 +37,7 @@ import torch
 
 from policy.sip.diffusion import Diffusion
 from policy.sip.errors import SIPError
-from policy.sip.interpolants import Interpolant, get_interpolant
+from policy.sip.interpolants import GVP, VP, Interpolant, Linear, get_interpolant
 from policy.sip.targets import check_target, conversion
 from policy.triple import Triple, TripleError
 
@@ -128,10 +129,32 @@ def sample(
     interp = get_interpolant(interpolant)
     target = check_target(target)
     diff = Diffusion.parse(diffusion)
-    ends = grid_ends(interp, target, triple.mode, triple.last, diff, last_step_size)
-    plan = _Plan(interp, target, triple, diff, ends, x_init)
+    # A policy calls sample with the same few configurations over and over: reuse their plans.
+    ident = repr(interp) if type(interp) in (Linear, VP, GVP) else id(interp)
+    key = (
+        type(interp),
+        ident,
+        target,
+        triple,
+        diff,
+        float(last_step_size),
+        x_init.dtype,
+        x_init.device,
+        x_init.shape[0],
+    )
+    plan = _PLANS.get(key)
+    if plan is None:
+        ends = grid_ends(interp, target, triple.mode, triple.last, diff, last_step_size)
+        plan = _Plan(interp, target, triple, diff, ends, x_init)
+        _PLANS[key] = plan
+        while len(_PLANS) > _MAX_PLANS:
+            _PLANS.pop(next(iter(_PLANS)))
     with torch.no_grad():
         return plan.run(model, x_init, generator, cond)
+
+
+_PLANS: dict[tuple[Any, ...], _Plan] = {}
+_MAX_PLANS = 256
 
 
 class _Plan:
@@ -140,6 +163,7 @@ class _Plan:
     def __init__(
         self, interp: Interpolant, target: str, triple: Triple, diff: Diffusion, ends: GridEnds, x: Tensor
     ) -> None:
+        self.interp = interp  # keeps id()-keyed custom interpolants alive while their plan is cached
         self.triple = triple
         grid = time_grid(ends, triple.steps)
         h = grid[1:] - grid[:-1]  # negative: t decreases

@@ -157,3 +157,39 @@ def test_bad_input_is_one_clear_error() -> None:
         sample(ok, x, "1:euler:sde", "linear", "velocity", diffusion="brownian")
     with pytest.raises(SIPError, match=r"the model returned shape \(2, 4\), expected \(2, 3\)"):
         sample(lambda y, t, c: torch.zeros(2, 4), x, "1:euler:ode", "linear", "velocity")
+
+
+def test_cached_plans_follow_the_configuration() -> None:
+    """Plans are reused per configuration: other VP betas, a custom interpolant or another batch size
+    must not pick up a stale plan."""
+    from policy.sip import VP, Interpolant
+
+    x = torch.linspace(-2, 2, 9, dtype=torch.float64)[:, None]
+    a = sample(MIXTURE_1D.model(VP(), "noise"), x, "8:heun:ode", VP(), "noise").x
+    b = sample(MIXTURE_1D.model(VP(), "noise"), x, "8:heun:ode", "vp", "noise").x
+    other = VP(beta_min=0.5, beta_max=10.0)
+    c = sample(MIXTURE_1D.model(other, "noise"), x, "8:heun:ode", other, "noise").x
+    assert torch.equal(a, b) and not torch.allclose(a, c)
+    fine = sample(MIXTURE_1D.model(other, "noise"), x, "64:rk4:ode", other, "noise").x
+    torch.testing.assert_close(fine, MIXTURE_1D.flow(other, x, 1.0, SAMPLE_EPS), rtol=0, atol=1e-5)
+
+    class Slow(Interpolant):  # alpha = 1 - t^2, sigma = t (not built in: keyed by identity)
+        name = "slow"
+
+        def alpha(self, t: torch.Tensor) -> torch.Tensor:
+            return 1 - t * t
+
+        def sigma(self, t: torch.Tensor) -> torch.Tensor:
+            return t.clone()
+
+        def d_alpha(self, t: torch.Tensor) -> torch.Tensor:
+            return -2 * t
+
+        def d_sigma(self, t: torch.Tensor) -> torch.Tensor:
+            return torch.ones_like(t)
+
+    slow = Slow()
+    got = sample(MIXTURE_1D.model(slow, "velocity"), x, "64:rk4:ode", slow, "velocity").x
+    torch.testing.assert_close(got, MIXTURE_1D.flow(slow, x, 1.0, 0.0), rtol=0, atol=1e-6)
+    half = sample(MIXTURE_1D.model(slow, "velocity"), x[:4], "64:rk4:ode", slow, "velocity").x
+    torch.testing.assert_close(half, got[:4])
