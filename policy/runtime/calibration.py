@@ -1,0 +1,183 @@
+"""Mapping calibration: the cheapest triple per label that keeps success within a tolerance of all-max.
+
+For each label L of the base mapping, the candidate triples (the ablation grid, cheapest first) are tried
+with L mapped to the candidate and every other label at the max triple; the first candidate whose success on
+the VALIDATION seeds is at least (all-max success - tolerance) is L's new triple. Labels are taken from the
+classifier that will use the mapping (or the oracle phase when no classifier is given), through the same
+controller as an adaptive rollout. Validation seeds must not overlap the test seeds (100000.. by default).
+
+A label the label source never produced during the all-max validation run keeps its base triple (nothing
+was learned about it), and a label for which no cheaper candidate passes keeps the max triple. With
+`verify`, the calibrated mapping is finally run as a whole (all labels at once) on the same seeds: the
+per-label test does not promise that the savings add up without a success loss, this run shows whether they do.
+
+The library returns the mapping and the evidence; writing it as a new mapping version of the artifact
+(`classifiers.artifact.update_mapping`) is the app's job (`dasip calibrate`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from policy.runtime.controller import ClassifierSource, Controller, OracleSource
+from policy.runtime.errors import RuntimeConfigError
+from policy.runtime.modes import ABLATION_GRID, label_histogram
+from policy.runtime.protocol import ClassifierSpec
+from policy.runtime.results import code_version, now_iso
+from policy.runtime.rollout import RolloutConfig, _check, _int, _make_envs, _triple, run_episodes
+from policy.triple import Triple
+
+Progress = Callable[[float, str], None]
+ShouldStop = Callable[[], bool]
+
+
+@dataclass
+class CalibrationConfig:
+    env: str = "pusht"
+    ckpt: str | None = None
+    policy: Any = None
+    classifier: ClassifierSpec | None = None  # None: oracle labels
+    mapping: dict[str, str] | None = None  # base mapping (default: the classifier's)
+    max_triple: str | None = None  # default: the base mapping's most expensive triple
+    grid: list[str] | None = None  # candidate triples (default: the ablation grid)
+    seed: int = 300000  # validation seeds: seed .. seed + episodes - 1
+    episodes: int = 50
+    sample_seeds: list[int] = field(default_factory=lambda: [0])
+    tolerance: float = 0.02  # allowed success loss against all-max, as a fraction (0.02 = 2 points)
+    test_seed: int = 100000  # the test seeds the validation seeds must avoid
+    test_episodes: int = 50
+    verify: bool = True
+    vector: int = 8
+    confidence_threshold: float | None = None
+    smoothing: str = "none"
+    hold: int = 2
+    hold_up: int | None = None
+    frame_size: int = 96
+    max_steps: int | None = None
+    threads: int | None = None
+    device: str = "cpu"
+    env_factory: Callable[[], Any] | None = None
+
+
+def _candidates(grid: list[Triple], base: Triple, max_triple: Triple) -> list[Triple]:
+    lasts = {"none": 0, "euler": 1, "tweedie": 2}
+    pool = {t for t in [*grid, base] if t.nfe < max_triple.nfe}
+    return sorted(pool, key=lambda t: (t.nfe, t.mode == "sde", lasts[t.last], str(t)))
+
+
+def calibrate(config: CalibrationConfig, progress: Progress | None = None,
+              should_stop: ShouldStop | None = None) -> dict[str, Any]:
+    """Search every label's cheapest triple within `tolerance` of all-max success; returns mapping + evidence."""
+    c = config
+    if not isinstance(c.tolerance, int | float) or isinstance(c.tolerance, bool) or not 0 <= c.tolerance < 1:
+        raise RuntimeConfigError(f"tolerance: a success fraction in [0, 1), got {c.tolerance!r}")
+    _int(c.seed, "seed", 0)
+    _int(c.episodes, "episodes", 1)
+    _int(c.test_seed, "test_seed", 0)
+    _int(c.test_episodes, "test_episodes", 0)
+    val = range(c.seed, c.seed + c.episodes)
+    test = range(c.test_seed, c.test_seed + c.test_episodes)
+    if val.start < test.stop and test.start < val.stop:
+        raise RuntimeConfigError(f"seeds: validation seeds {val.start}..{val.stop - 1} overlap the test seeds "
+                                 f"{test.start}..{test.stop - 1}; calibrate on other seeds")
+    if c.classifier is None and c.mapping is None:
+        raise RuntimeConfigError("mapping: give a base mapping (or a classifier, whose mapping is the base)")
+    rc = RolloutConfig(env=c.env, ckpt=c.ckpt, policy=c.policy, classifiers=[c.classifier] if c.classifier else [],
+                       modes="max", episodes=c.episodes, seed=c.seed, sample_seeds=list(c.sample_seeds),
+                       vector=c.vector, mapping=c.mapping, max_triple=c.max_triple,
+                       confidence_threshold=c.confidence_threshold, smoothing=c.smoothing, hold=c.hold,
+                       hold_up=c.hold_up, frame_size=c.frame_size, max_steps=c.max_steps, device=c.device,
+                       env_factory=c.env_factory)
+    plan = _check(rc)
+    if c.threads is not None:
+        torch.set_num_threads(_int(c.threads, "threads", 1))
+    base = dict(plan.clf_mappings[c.classifier.name]) if c.classifier else dict(plan.run_mapping)
+    max_t = plan.max_triple
+    grid = [_triple(t, f"grid[{i}]") for i, t in enumerate(c.grid)] if c.grid is not None else list(ABLATION_GRID)
+    if not grid:
+        raise RuntimeConfigError("grid: give at least one candidate triple")
+    tell = progress or (lambda fraction, message: None)
+    seeds = list(val)
+    envs = _make_envs(rc, plan.policy, min(c.vector, c.episodes))
+    labels = list(base)
+    plan_runs = 1 + sum(len(_candidates(grid, base[lab], max_t)) for lab in labels) + int(c.verify)
+    runs_done = 0
+    started = time.perf_counter()
+
+    def run(mapping: Mapping[str, Triple], what: str) -> dict[str, Any]:
+        nonlocal runs_done
+        if c.classifier is not None:
+            source: Any = ClassifierSource(c.classifier.classifier, c.frame_size)
+        else:
+            source = OracleSource()
+        ctl = Controller(plan.policy, source=source, mapping=mapping, max_triple=max_t,
+                         confidence_threshold=c.confidence_threshold, smoothing=c.smoothing, hold=c.hold,
+                         hold_up=c.hold_up, record_phase=False)
+        episodes = []
+        for s in plan.sample_seeds:
+            episodes += run_episodes(ctl, envs, seeds, s, title=what, should_stop=should_stop)
+        runs_done += 1
+        n = len(episodes)
+        k = sum(e["success"] for e in episodes)
+        calls = sum(e["calls"] for e in episodes)
+        out = {"success_rate": k / n, "n_success": int(k), "episodes": n,
+               "nfe_per_call": sum(e["nfe"] for e in episodes) / max(calls, 1),
+               "label_calls": label_histogram(lab for e in episodes for lab in e["log"]["label"])}
+        tell(min(runs_done / plan_runs, 0.999), f"{what}: success {k}/{n}")
+        return out
+
+    try:
+        all_max = {lab: max_t for lab in labels}
+        baseline = run(all_max, "all labels at max")
+        floor = baseline["success_rate"] - c.tolerance
+        evidence: dict[str, Any] = {}
+        chosen: dict[str, Triple] = {}
+        for lab in labels:
+            observed = int(baseline["label_calls"].get(lab, 0))
+            entry: dict[str, Any] = {"base": str(base[lab]), "observed_calls": observed, "tried": []}
+            if observed == 0:
+                chosen[lab] = base[lab]
+                entry["reason"] = "never produced on the validation seeds at max: the base triple is kept"
+            else:
+                pick = None
+                for cand in _candidates(grid, base[lab], max_t):
+                    r = run({**all_max, lab: cand}, f"{lab} -> {cand}")
+                    ok = r["success_rate"] >= floor - 1e-12
+                    entry["tried"].append({"triple": str(cand), "nfe": cand.nfe, "success_rate": r["success_rate"],
+                                           "n_success": r["n_success"], "episodes": r["episodes"],
+                                           "within_tolerance": ok})
+                    if ok:
+                        pick = cand
+                        break
+                chosen[lab] = pick or max_t
+                entry["reason"] = (f"cheapest candidate within {c.tolerance:g} of all-max success" if pick
+                                   else "no cheaper candidate stayed within the tolerance: the max triple is kept")
+            entry["chosen"] = str(chosen[lab])
+            evidence[lab] = entry
+        combined = run(chosen, "calibrated mapping, all labels") if c.verify else None
+    finally:
+        for env in envs:
+            with contextlib.suppress(Exception):
+                env.close()
+    tell(1.0, "done")
+    return {
+        "format": "dasip-calibration", "format_version": 1, "created_at": now_iso(), "code_version": code_version(),
+        "env": c.env, "checkpoint": str(c.ckpt) if c.ckpt else None,
+        "classifier": c.classifier.describe() if c.classifier else None,
+        "label_source": "classifier" if c.classifier else "oracle",
+        "seeds": {"validation": seeds, "sample_seeds": plan.sample_seeds,
+                  "test_avoided": [test.start, test.stop - 1] if len(test) else []},
+        "tolerance": c.tolerance, "base_mapping": {k: str(v) for k, v in base.items()}, "max_triple": str(max_t),
+        "grid": [str(t) for t in grid],
+        "mapping": {k: str(v) for k, v in chosen.items()},
+        "baseline": baseline, "labels": evidence, "combined": combined,
+        "options": {"confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing, "hold": c.hold,
+                    "hold_up": c.hold_up, "frame_size": c.frame_size},
+        "runs": runs_done, "wall_s": time.perf_counter() - started,
+    }

@@ -1,0 +1,128 @@
+"""Rollout modes and the triples they use.
+
+    max                every step the most expensive triple of the mapping (or the run's max_triple)
+    min                every step 1 Euler ODE step (1:euler:ode:none)
+    fixed:T            every step triple T (e.g. fixed:10:heun:ode)
+    adaptive           one mode per classifier: its labels pick the triple (adaptive:NAME)
+    oracle             the privileged phase from the simulator picks the triple
+    random             one per reference: labels drawn from the reference run's label histogram (random:NAME)
+    matched            one per reference: the single grid triple whose NFE is closest to the reference run's
+                       mean NFE per call (matched:NAME)
+
+The reference of random/matched is each adaptive classifier, or the oracle run when no classifier is given.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+
+from policy.runtime.errors import RuntimeConfigError
+from policy.triple import MIN_TRIPLE, Triple, TripleError
+
+KINDS: tuple[str, ...] = ("max", "min", "fixed", "adaptive", "oracle", "random", "matched")
+
+# The SIP ablation grid (bench/sip_ablation.py): steps x {Euler, Heun} x {ODE, SDE} x last step.
+GRID_STEPS: tuple[int, ...] = (1, 5, 10, 25, 50, 100)
+GRID_METHODS: tuple[tuple[str, str], ...] = (("euler", "ode"), ("heun", "ode"), ("euler", "sde"), ("heun", "sde"))
+GRID_LASTS: tuple[str, ...] = ("none", "euler", "tweedie")
+ABLATION_GRID: tuple[Triple, ...] = tuple(
+    Triple(s, solver, mode, last)  # type: ignore[arg-type]
+    for s in GRID_STEPS for solver, mode in GRID_METHODS for last in GRID_LASTS
+)
+
+
+@dataclass(frozen=True)
+class ModeSpec:
+    name: str  # unique key in the results (e.g. "adaptive:cnn")
+    kind: str  # one of KINDS
+    triple: Triple | None = None  # max / min / fixed (matched: set once its reference ran)
+    classifier: str | None = None  # adaptive: the classifier's name
+    reference: str | None = None  # random / matched: the mode whose labels or NFE they follow
+
+    @property
+    def title(self) -> str:
+        if self.kind == "adaptive":
+            return f"Adaptive ({self.classifier})"
+        if self.kind in ("random", "matched"):
+            ref = (self.reference or "").partition(":")[2] or self.reference
+            return f"{self.kind.capitalize()} ({ref})"
+        if self.kind == "fixed":
+            return f"Fixed {self.triple}"
+        return {"max": "Max compute", "min": "Min compute", "oracle": "Oracle labels"}[self.kind]
+
+
+def parse_modes(modes: str | Sequence[str], classifiers: Sequence[str]) -> list[ModeSpec]:
+    """'max,min,adaptive,oracle,random,matched,fixed:10:heun:ode' -> ModeSpecs in run order.
+
+    Adaptive modes run first (random and matched need their label histograms and NFE), then the oracle, the
+    fixed budgets, and last random/matched.
+    """
+    items = [m.strip() for m in (modes.split(",") if isinstance(modes, str) else modes) if m and m.strip()]
+    if not items:
+        raise RuntimeConfigError("modes: give at least one of " + ", ".join(KINDS))
+    seen: dict[str, ModeSpec] = {}
+    wants = {k: False for k in ("adaptive", "oracle", "random", "matched")}
+    fixed: list[ModeSpec] = []
+    simple: list[ModeSpec] = []
+    for item in items:
+        kind, _, rest = item.partition(":")
+        kind = kind.lower()
+        if kind not in KINDS:
+            raise RuntimeConfigError(f"modes: unknown mode {item!r} (choose from {', '.join(KINDS)}, fixed:TRIPLE)")
+        if kind == "fixed":
+            try:
+                t = Triple.parse(rest)
+            except TripleError as exc:
+                raise RuntimeConfigError(f"modes: {item!r}: {exc}") from None
+            fixed.append(ModeSpec(f"fixed:{t}", "fixed", t))
+        elif rest:
+            raise RuntimeConfigError(f"modes: {item!r}: only fixed takes an argument")
+        elif kind in wants:
+            wants[kind] = True
+        else:
+            simple.append(ModeSpec(kind, kind, MIN_TRIPLE if kind == "min" else None))
+    if wants["adaptive"] and not classifiers:
+        raise RuntimeConfigError("modes: adaptive needs at least one classifier")
+    refs: list[str] = []
+    out: list[ModeSpec] = []
+    if wants["adaptive"] or ((wants["random"] or wants["matched"]) and classifiers):
+        for c in classifiers:
+            out.append(ModeSpec(f"adaptive:{c}", "adaptive", classifier=c))
+            refs.append(f"adaptive:{c}")
+    if wants["oracle"] or ((wants["random"] or wants["matched"]) and not classifiers):
+        out.append(ModeSpec("oracle", "oracle"))
+        if not classifiers:
+            refs.append("oracle")
+    out += simple + fixed
+    for kind in ("random", "matched"):
+        if wants[kind]:
+            for r in refs:
+                ref_name = r.partition(":")[2] or r
+                out.append(ModeSpec(f"{kind}:{ref_name}", kind, reference=r))
+    for m in out:
+        if m.name in seen:
+            raise RuntimeConfigError(f"modes: {m.name!r} given twice")
+        seen[m.name] = m
+    return out
+
+
+def matched_triple(mean_nfe: float, candidates: Iterable[Triple] = ABLATION_GRID) -> Triple:
+    """The candidate whose NFE is closest to `mean_nfe` (ties: the cheaper, then ODE, then no last step)."""
+    pool = sorted(set(candidates))
+    if not pool:
+        raise RuntimeConfigError("matched mode: no candidate triples")
+    lasts = {"none": 0, "euler": 1, "tweedie": 2}
+    return min(pool, key=lambda t: (abs(t.nfe - mean_nfe), t.nfe, t.mode == "sde", lasts[t.last], str(t)))
+
+
+def label_histogram(labels: Iterable[str | None]) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for label in labels:
+        if label is not None:
+            counts[label] = counts.get(label, 0) + 1
+    return dict(sorted(counts.items()))
+
+
+def max_triple_of(mapping: Mapping[str, Triple]) -> Triple:
+    return max(mapping.values(), key=lambda t: (t.nfe, t))

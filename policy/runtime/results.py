@@ -1,0 +1,319 @@
+"""Summaries, paper-shaped tables and CSV of a rollout result (the dict `run_rollouts` returns).
+
+Compute of a mode = policy wall time + classifier wall time + the time to render the classifier's frames
+(what adaptivity costs on top of the policy); simulation time is reported apart. Totals are sums over the
+episodes of one inference seed (the paper's "computation time" of a run), then averaged over inference
+seeds, with their standard deviation across seeds as the spread.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import io
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+RESULT_FORMAT = "dasip-rollouts"
+RESULT_VERSION = 1
+TASK_TITLES = {"pusht": "Push T", "lift": "Lift", "can": "Can"}
+
+
+def now_iso() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+def code_version() -> str:
+    """Package version plus the git commit when run from a checkout (and '-dirty' is not checked: cheap)."""
+    from importlib import metadata
+
+    try:
+        version = metadata.version("dasip-studio")
+    except metadata.PackageNotFoundError:
+        version = "0+unknown"
+    head = Path(__file__).resolve().parents[2] / ".git" / "HEAD"
+    try:
+        ref = head.read_text().strip()
+        if ref.startswith("ref: "):
+            target = head.parent / ref[5:]
+            ref = target.read_text().strip() if target.exists() else ""
+        if ref:
+            version += f"+g{ref[:10]}"
+    except OSError:
+        pass
+    return version
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _sd(values: Sequence[float]) -> float | None:
+    return float(np.std(values, ddof=1)) if len(values) > 1 else None
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    if a is None or b is None or b == 0:
+        return None
+    return float(a / b)
+
+
+def _mode_summary(mode: Mapping[str, Any]) -> dict[str, Any]:
+    episodes = mode["episodes"]
+    by_seed: dict[int, list[Mapping[str, Any]]] = {}
+    for e in episodes:
+        by_seed.setdefault(int(e["sample_seed"]), []).append(e)
+    per_seed = []
+    for s, eps in sorted(by_seed.items()):
+        covs = [e["max_coverage"] for e in eps if e["max_coverage"] is not None]
+        row = {
+            "sample_seed": s, "episodes": len(eps), "n_success": int(sum(e["success"] for e in eps)),
+            "success_rate": float(np.mean([e["success"] for e in eps])),
+            "mean_max_coverage": float(np.mean(covs)) if covs else None,
+            "calls": int(sum(e["calls"] for e in eps)), "nfe_total": int(sum(e["nfe"] for e in eps)),
+        }
+        for k in ("policy_s", "classifier_s", "frame_s", "sim_s"):
+            row[f"{k}_total"] = float(sum(e[k] for e in eps))
+        row["compute_s_total"] = row["policy_s_total"] + row["classifier_s_total"] + row["frame_s_total"]
+        per_seed.append(row)
+
+    def mean_of(key: str) -> float | None:
+        vals = [r[key] for r in per_seed if r[key] is not None]
+        return float(np.mean(vals)) if vals else None
+
+    def sd_of(key: str) -> float | None:
+        return _sd([r[key] for r in per_seed if r[key] is not None])
+
+    n_eps = len(episodes)
+    n_success = int(sum(e["success"] for e in episodes))
+    calls = int(sum(e["calls"] for e in episodes))
+    nfe = int(sum(e["nfe"] for e in episodes))
+    sums = {k: float(sum(e[k] for e in episodes)) for k in ("policy_s", "classifier_s", "frame_s", "sim_s")}
+    cycle = sum(sums.values())
+    labels: dict[str, int] = {}
+    triples: dict[str, int] = {}
+    agree = raw_agree = compared = fallbacks = 0
+    for e in episodes:
+        log = e["log"]
+        for lab, raw, ph, tri, fb in zip(log["label"], log["raw_label"], log["phase"], log["triple"],
+                                         log["fallback"], strict=True):
+            triples[tri] = triples.get(tri, 0) + 1
+            if lab is not None:
+                labels[lab] = labels.get(lab, 0) + 1
+            fallbacks += bool(fb)
+            if lab is not None and ph is not None:
+                compared += 1
+                agree += lab == ph
+                raw_agree += raw == ph
+    lo, hi = wilson_interval(n_success, n_eps)
+    out = {
+        "name": mode["name"], "kind": mode["kind"], "title": mode["title"], "triple": mode.get("triple"),
+        "episodes": n_eps, "inference_seeds": len(per_seed), "n_success": n_success,
+        "success_rate": n_success / n_eps if n_eps else None, "success_sd": sd_of("success_rate"),
+        "success_ci95": [lo, hi],
+        "mean_max_coverage": mean_of("mean_max_coverage"), "mean_max_coverage_sd": sd_of("mean_max_coverage"),
+        "mean_steps": float(np.mean([e["steps"] for e in episodes])) if episodes else None,
+        "calls": calls, "calls_per_episode": calls / n_eps if n_eps else None,
+        "nfe_total": mean_of("nfe_total"), "nfe_total_sd": sd_of("nfe_total"),
+        "nfe_per_episode": nfe / n_eps if n_eps else None, "nfe_per_call": nfe / calls if calls else None,
+        "policy_s_total": mean_of("policy_s_total"), "policy_s_total_sd": sd_of("policy_s_total"),
+        "classifier_s_total": mean_of("classifier_s_total"), "frame_s_total": mean_of("frame_s_total"),
+        "sim_s_total": mean_of("sim_s_total"),
+        "compute_s_total": mean_of("compute_s_total"), "compute_s_total_sd": sd_of("compute_s_total"),
+        "compute_s_per_episode": (sums["policy_s"] + sums["classifier_s"] + sums["frame_s"]) / n_eps if n_eps
+        else None,
+        "policy_ms_per_call": 1000 * sums["policy_s"] / calls if calls else None,
+        "classifier_share": (sums["classifier_s"] + sums["frame_s"]) / cycle if cycle else None,
+        "classifier_share_of_compute": _ratio(sums["classifier_s"] + sums["frame_s"],
+                                              sums["policy_s"] + sums["classifier_s"] + sums["frame_s"]),
+        "label_histogram": dict(sorted(labels.items())), "triple_histogram": dict(sorted(triples.items())),
+        "oracle_agreement": agree / compared if compared else None,
+        "raw_oracle_agreement": raw_agree / compared if compared and mode["kind"] == "adaptive" else None,
+        "fallback_rate": fallbacks / calls if calls and mode["kind"] == "adaptive" else None,
+        "per_seed": per_seed,
+    }
+    return out
+
+
+def summarise(result: Mapping[str, Any]) -> dict[str, Any]:
+    """Per mode: success, coverage, NFE and time totals, shares, and the comparisons against max and oracle."""
+    modes = {name: _mode_summary(m) for name, m in result["modes"].items()}
+    ref_max = modes.get("max")
+    ref_oracle = modes.get("oracle")
+    for s in modes.values():
+        if ref_max is not None:
+            s["fold_vs_max"] = {
+                "nfe": _ratio(ref_max["nfe_total"], s["nfe_total"]),
+                "nfe_per_call": _ratio(ref_max["nfe_per_call"], s["nfe_per_call"]),
+                "policy_s": _ratio(ref_max["policy_s_total"], s["policy_s_total"]),
+                "compute_s": _ratio(ref_max["compute_s_total"], s["compute_s_total"]),
+            }
+            s["success_diff_vs_max"] = (None if s["success_rate"] is None or ref_max["success_rate"] is None
+                                        else 100.0 * (s["success_rate"] - ref_max["success_rate"]))
+        if ref_oracle is not None:
+            s["vs_oracle"] = {"nfe": _ratio(s["nfe_total"], ref_oracle["nfe_total"]),
+                              "compute_s": _ratio(s["compute_s_total"], ref_oracle["compute_s_total"])}
+    return {"modes": modes, "order": list(result.get("order", modes))}
+
+
+# ------------------------------------------------------------------------------------------------ tables
+
+
+def _f(x: float | None, fmt: str = "{:.2f}") -> str:
+    return "-" if x is None else fmt.format(x)
+
+
+def _pm(x: float | None, sd: float | None, fmt: str = "{:.2f}") -> str:
+    if x is None:
+        return "-"
+    return fmt.format(x) + ("" if sd is None else " ± " + fmt.format(sd))
+
+
+def _fold(x: float | None) -> str:
+    return "-" if x is None else f"-{x:.2f}x"
+
+
+def time_table(result: Mapping[str, Any]) -> str:
+    """Computation time per mode (the paper's time table, one row per mode, with NFE beside the seconds)."""
+    summ = result["summary"]
+    lines = [
+        "| Mode | Compute (s) | Policy (s) | Classifier + frames (s) | Fold vs max (time) | NFE / episode "
+        "| NFE / call | Fold vs max (NFE) | Policy ms / call | Classifier share of cycle |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name in summ["order"]:
+        s = summ["modes"][name]
+        fold = s.get("fold_vs_max") or {}
+        clf = None if s["classifier_s_total"] is None else s["classifier_s_total"] + (s["frame_s_total"] or 0)
+        lines.append(
+            f"| {s['title']} | {_pm(s['compute_s_total'], s['compute_s_total_sd'])} | {_f(s['policy_s_total'])} "
+            f"| {_f(clf, '{:.3f}')} | {_fold(fold.get('compute_s'))} | {_f(s['nfe_per_episode'], '{:.0f}')} "
+            f"| {_f(s['nfe_per_call'], '{:.1f}')} | {_fold(fold.get('nfe'))} | {_f(s['policy_ms_per_call'], '{:.1f}')} "
+            f"| {_f(None if s['classifier_share'] is None else 100 * s['classifier_share'], '{:.1f}%')} |")
+    return "\n".join(lines) + "\n"
+
+
+def success_table(result: Mapping[str, Any]) -> str:
+    """Success per mode with the difference to max (the paper's performance table), coverage and agreement."""
+    summ = result["summary"]
+    push_t = result.get("env") == "pusht"
+    head = "| Mode | Success | 95% CI (pooled) | Diff vs max (points) |"
+    sep = "|---|---:|---:|---:|"
+    if push_t:
+        head += " Mean max coverage |"
+        sep += "---:|"
+    head += " Labels = oracle phase | Labels used |"
+    sep += "---:|---|"
+    lines = [head, sep]
+    for name in summ["order"]:
+        s = summ["modes"][name]
+        sr = None if s["success_rate"] is None else 100 * s["success_rate"]
+        sd = None if s["success_sd"] is None else 100 * s["success_sd"]
+        diff = s.get("success_diff_vs_max")
+        row = (f"| {s['title']} | {_pm(sr, sd, '{:.1f}')}% | {100 * s['success_ci95'][0]:.0f}-"
+               f"{100 * s['success_ci95'][1]:.0f}% | {'-' if diff is None else f'{diff:+.1f}'} |")
+        if push_t:
+            row += f" {_pm(s['mean_max_coverage'], s['mean_max_coverage_sd'], '{:.3f}')} |"
+        hist = s["label_histogram"]
+        total = sum(hist.values())
+        used = ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in hist.items()) if total else "-"
+        agree = s["oracle_agreement"]
+        row += f" {_f(None if agree is None else 100 * agree, '{:.0f}%')} | {used} |"
+        lines.append(row)
+    return "\n".join(lines) + "\n"
+
+
+def paper_tables(results: Sequence[Mapping[str, Any]]) -> str:
+    """The paper's two tables (one row per task): Min | Max | each adaptive classifier (and oracle)."""
+    cols: list[str] = []
+    for r in results:
+        for name in r["summary"]["order"]:
+            if (name in ("min", "max", "oracle") or name.startswith("adaptive:")) and name not in cols:
+                cols.append(name)
+    order = {"min": 0, "max": 1, "oracle": 3}
+    cols.sort(key=lambda c: order.get(c, 2))
+    titles = []
+    for c in cols:
+        for r in results:
+            if c in r["summary"]["modes"]:
+                titles.append(r["summary"]["modes"][c]["title"])
+                break
+    head = "| Simulation | " + " | ".join(titles) + " |"
+    sep = "|---|" + "---:|" * len(cols)
+    t_lines = ["Computation time (s, policy + classifier), fold reduction against max in parentheses", "",
+               head, sep]
+    s_lines = ["Success rate, difference to max in parentheses", "", head, sep]
+    for r in results:
+        modes = r["summary"]["modes"]
+        trow, srow = [], []
+        for c in cols:
+            s = modes.get(c)
+            if s is None:
+                trow.append("-")
+                srow.append("-")
+                continue
+            fold = (s.get("fold_vs_max") or {}).get("compute_s")
+            t = _f(s["compute_s_total"])
+            trow.append(t if c in ("max", "min") or fold is None else f"{t} (**{_fold(fold)}**)")
+            sr = 100 * s["success_rate"]
+            diff = s.get("success_diff_vs_max")
+            srow.append(f"{sr:.0f}%" if c == "max" or diff is None else f"{sr:.0f}% (**{diff:+.0f}%**)")
+        title = TASK_TITLES.get(r.get("env", ""), r.get("env", ""))
+        t_lines.append(f"| {title} | " + " | ".join(trow) + " |")
+        s_lines.append(f"| {title} | " + " | ".join(srow) + " |")
+    return "\n".join(t_lines) + "\n\n" + "\n".join(s_lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------------------- CSV
+
+MODE_COLUMNS = ("name", "title", "kind", "triple", "episodes", "inference_seeds", "n_success", "success_rate",
+                "success_sd", "success_diff_vs_max", "mean_max_coverage", "nfe_total", "nfe_total_sd",
+                "nfe_per_episode", "nfe_per_call", "policy_s_total", "classifier_s_total", "frame_s_total",
+                "sim_s_total", "compute_s_total", "compute_s_total_sd", "policy_ms_per_call", "classifier_share",
+                "fold_nfe", "fold_compute_s", "compute_vs_oracle", "oracle_agreement", "fallback_rate")
+EPISODE_COLUMNS = ("mode", "sample_seed", "seed", "success", "steps", "max_coverage", "final_coverage", "calls",
+                   "nfe", "policy_s", "classifier_s", "frame_s", "sim_s", "labels", "video")
+
+
+def modes_csv(result: Mapping[str, Any]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(MODE_COLUMNS)
+    for name in result["summary"]["order"]:
+        s = dict(result["summary"]["modes"][name])
+        s["fold_nfe"] = (s.get("fold_vs_max") or {}).get("nfe")
+        s["fold_compute_s"] = (s.get("fold_vs_max") or {}).get("compute_s")
+        s["compute_vs_oracle"] = (s.get("vs_oracle") or {}).get("compute_s")
+        w.writerow(["" if s.get(c) is None else s.get(c) for c in MODE_COLUMNS])
+    return buf.getvalue()
+
+
+def episodes_csv(result: Mapping[str, Any]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(EPISODE_COLUMNS)
+    for name in result["order"]:
+        for e in result["modes"][name]["episodes"]:
+            row = {**e, "mode": name,
+                   "labels": " ".join(f"{k}:{v}" for k, v in e["labels"].items())}
+            w.writerow(["" if row.get(c) is None else row.get(c) for c in EPISODE_COLUMNS])
+    return buf.getvalue()
+
+
+def steps_along_episode(result: Mapping[str, Any], mode: str, seed: int, sample_seed: int | None = None,
+                        ) -> dict[str, list[Any]]:
+    """The per-control-step log of one episode (for the compute-per-step plot coloured by label)."""
+    for e in result["modes"][mode]["episodes"]:
+        if e["seed"] == seed and (sample_seed is None or e["sample_seed"] == sample_seed):
+            return e["log"]
+    raise KeyError(f"mode {mode!r} has no episode with seed {seed}")
