@@ -56,8 +56,11 @@ class RecordSummary:
 
 
 def _check_int(value: Any, name: str, low: int, high: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low or (
-        high is not None and value > high
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, np.integer))
+        or value < low
+        or (high is not None and value > high)
     ):
         span = f"from {low} to {high}" if high is not None else f">= {low}"
         raise RecordError(f"{name} must be an integer {span}, got {value!r}")

@@ -43,7 +43,9 @@ def make_env(name: str, image_size: int | None = None, **kw: Any) -> Task:
     raise TaskError(f"unknown task {name!r} (known: {', '.join(TASKS)})")
 
 
-def make_vector_env(name: str, n: int, image_size: int | None = None, asynchronous: bool = False, **kw: Any) -> Any:
+def make_vector_env(
+    name: str, n: int, image_size: int | None = None, asynchronous: bool = False, **kw: Any
+) -> Any:
     from policy.envs.vector import make_vector_env as _make
 
     return _make(name, n, image_size=image_size, asynchronous=asynchronous, **kw)

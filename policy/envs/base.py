@@ -67,7 +67,9 @@ def _layout(task_name: str) -> list[tuple[str, int]]:
     try:
         return PRIVILEGED_LAYOUT[task_name]
     except KeyError:
-        raise TaskError(f"unknown task {task_name!r} (known: {', '.join(sorted(PRIVILEGED_LAYOUT))})") from None
+        raise TaskError(
+            f"unknown task {task_name!r} (known: {', '.join(sorted(PRIVILEGED_LAYOUT))})"
+        ) from None
 
 
 def pack_privileged(task_name: str, priv: Mapping[str, Any]) -> np.ndarray:

@@ -81,7 +81,9 @@ def smooth(letters: Iterable[str], min_len: int = MIN_SEGMENT) -> str:
         raise TaskError(f"oracle.smooth: min_len must be a positive integer, got {min_len!r}")
     bad = set(seq) - set(PHASE_LETTERS)
     if bad:
-        raise TaskError(f"oracle.smooth: letters must be from {PHASE_LETTERS!r}, got {''.join(sorted(bad))!r}")
+        raise TaskError(
+            f"oracle.smooth: letters must be from {PHASE_LETTERS!r}, got {''.join(sorted(bad))!r}"
+        )
     runs = _runs(seq)
     while len(runs) > 1:
         short = [i for i, (_, n) in enumerate(runs) if n < min_len]
@@ -103,7 +105,9 @@ def smooth(letters: Iterable[str], min_len: int = MIN_SEGMENT) -> str:
     return "".join(ch * n for ch, n in runs)
 
 
-def label(task_name: str, privileged_seq: Iterable[Mapping[str, Any] | np.ndarray], min_len: int = MIN_SEGMENT) -> str:
+def label(
+    task_name: str, privileged_seq: Iterable[Mapping[str, Any] | np.ndarray], min_len: int = MIN_SEGMENT
+) -> str:
     """Smoothed phase letters of a whole episode (one privileged dict or sim_state vector per step)."""
     return smooth((phase(task_name, p) for p in privileged_seq), min_len)
 

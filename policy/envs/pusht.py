@@ -43,7 +43,16 @@ BAR = np.array([(-60.0, 0.0), (60.0, 0.0), (60.0, 30.0), (-60.0, 30.0)])
 STEM = np.array([(-15.0, 30.0), (15.0, 30.0), (15.0, 120.0), (-15.0, 120.0)])
 # outline of the union of the two rectangles
 OUTLINE = np.array(
-    [(-60.0, 0.0), (60.0, 0.0), (60.0, 30.0), (15.0, 30.0), (15.0, 120.0), (-15.0, 120.0), (-15.0, 30.0), (-60.0, 30.0)]
+    [
+        (-60.0, 0.0),
+        (60.0, 0.0),
+        (60.0, 30.0),
+        (15.0, 30.0),
+        (15.0, 120.0),
+        (-15.0, 120.0),
+        (-15.0, 30.0),
+        (-60.0, 30.0),
+    ]
 )
 
 register_layout(
@@ -132,7 +141,9 @@ def render_scene(
         cv2.line(img, tuple(pa), tuple(pb), _COLORS["wall"], line, cv2.LINE_AA, shift)
     centre = tuple(px(np.asarray(agent_pos, float))[0, 0])
     cv2.circle(img, centre, round(AGENT_RADIUS * scale * one), _COLORS["agent"], -1, cv2.LINE_AA, shift)
-    cv2.circle(img, centre, round((AGENT_RADIUS - 4) * scale * one), _COLORS["agent_light"], -1, cv2.LINE_AA, shift)
+    cv2.circle(
+        img, centre, round((AGENT_RADIUS - 4) * scale * one), _COLORS["agent_light"], -1, cv2.LINE_AA, shift
+    )
     block_pts = [px(to_world(r, block_pos, block_angle)) for r in (BAR, STEM)]
     cv2.fillPoly(img, block_pts, _COLORS["block_light"], cv2.LINE_AA, shift)
     cv2.polylines(img, block_pts, True, _COLORS["block"], line, cv2.LINE_AA, shift)
@@ -156,7 +167,9 @@ class PushTTask:
     state_dim = 18
     fps = 10
 
-    def __init__(self, image_size: int | None = None, max_steps: int = 300, render_backend: str = "fast") -> None:
+    def __init__(
+        self, image_size: int | None = None, max_steps: int = 300, render_backend: str = "fast"
+    ) -> None:
         if render_backend not in ("fast", "pygame"):
             raise TaskError(f"pusht: render_backend must be 'fast' or 'pygame', got {render_backend!r}")
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
@@ -175,7 +188,9 @@ class PushTTask:
 
     # -- protocol --------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+        if seed is not None and (
+            isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0
+        ):
             raise TaskError(f"pusht: seed must be a non-negative integer or None, got {seed!r}")
         self._env.reset(seed=None if seed is None else int(seed))
         self._t = 0
@@ -196,7 +211,12 @@ class PushTTask:
         self._last_action = a
         success = self.success
         done = success or self._t >= self.max_steps
-        out = {"success": success, "coverage": self._coverage, "t": self._t, "truncated": not success and done}
+        out = {
+            "success": success,
+            "coverage": self._coverage,
+            "t": self._t,
+            "truncated": not success and done,
+        }
         return self._obs(), float(reward), done, out
 
     def render(self, size: int) -> np.ndarray:
@@ -208,7 +228,9 @@ class PushTTask:
             img = np.transpose(np.array(__import__("pygame").surfarray.pixels3d(screen)), (1, 0, 2))
             return np.ascontiguousarray(cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA))
         e = self._env
-        return render_scene(size, np.asarray(e.agent.position), np.asarray(e.block.position), float(e.block.angle))
+        return render_scene(
+            size, np.asarray(e.agent.position), np.asarray(e.block.position), float(e.block.angle)
+        )
 
     def privileged(self) -> dict[str, np.ndarray]:
         if not self._ready:

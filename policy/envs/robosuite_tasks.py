@@ -51,14 +51,16 @@ for _name in _ENV_CLASS:
             ("eef_yaw", 1),
             ("gripper_qpos", 2),
             ("gripper_cmd", 1),  # last gripper action, -1 open .. +1 close
-            ("gripper_act", 2),  # the gripper model's rate-limited finger command (robosuite state outside MuJoCo)
+            # the gripper model's rate-limited finger command (robosuite state outside MuJoCo)
+            ("gripper_act", 2),
             ("ctrl_rest_qpos", 7),  # the arm controller's nullspace posture (the episode's initial joints)
             ("obj_pos", 3),
             ("obj_quat", 4),
             ("obj_yaw", 1),
             ("grasp", 1),  # robosuite's _check_grasp: both finger pads touch the object
             ("table_z", 1),
-            ("target_pos", 3),  # lift: 4 cm above where the cube lies; can: a reachable point in its bin quadrant
+            # lift: 4 cm above where the cube lies; can: a reachable point in its bin quadrant
+            ("target_pos", 3),
             ("success", 1),
             ("mj_state", _MJ_STATE_SIZE[_name]),
         ],
@@ -109,7 +111,9 @@ class RobosuiteTask:
             import robosuite
             from robosuite.controllers import load_composite_controller_config
         except ImportError as exc:  # pragma: no cover - robosuite is part of the test install
-            raise TaskError(f"{name} needs robosuite and mujoco==3.3.7 (pip install '.[lift]'): {exc}") from None
+            raise TaskError(
+                f"{name} needs robosuite and mujoco==3.3.7 (pip install '.[lift]'): {exc}"
+            ) from None
         logging.getLogger("robosuite_logs").setLevel(logging.WARNING)
         self._env = robosuite.make(
             _ENV_CLASS[name],
@@ -146,7 +150,9 @@ class RobosuiteTask:
 
     # -- protocol --------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+        if seed is not None and (
+            isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0
+        ):
             raise TaskError(f"{self.name}: seed must be a non-negative integer or None, got {seed!r}")
         # robosuite draws placements and joint noise from env.rng, shared by reference with its samplers:
         # re-seed that one generator in place
@@ -190,7 +196,9 @@ class RobosuiteTask:
             "eef_pos": np.asarray(sim.data.site_xpos[site], float).copy(),
             "eef_quat": np.asarray(self._obs_raw[f"{self._robot.robot_model.naming_prefix}eef_quat"], float),
             "eef_yaw": np.array([yaw_of_matrix(sim.data.site_xmat[site])]),
-            "gripper_qpos": np.asarray(self._obs_raw[f"{self._robot.robot_model.naming_prefix}gripper_qpos"], float),
+            "gripper_qpos": np.asarray(
+                self._obs_raw[f"{self._robot.robot_model.naming_prefix}gripper_qpos"], float
+            ),
             "gripper_cmd": np.array([self._gripper_cmd]),
             "ctrl_rest_qpos": np.asarray(self._arm_controller().initial_joint, float).copy(),
             "gripper_act": np.broadcast_to(np.asarray(self._gripper().current_action, float), (2,)).copy(),

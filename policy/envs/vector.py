@@ -33,7 +33,9 @@ class TaskEnv(gym.Env):
         if image_size is not None:
             obs_spaces["image"] = spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
         self.observation_space = spaces.Dict(obs_spaces)
-        self.action_space = spaces.Box(self.task.action_low, self.task.action_high, (self.task.action_dim,), np.float32)
+        self.action_space = spaces.Box(
+            self.task.action_low, self.task.action_high, (self.task.action_dim,), np.float32
+        )
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)

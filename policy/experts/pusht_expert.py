@@ -211,7 +211,9 @@ class PushTExpert:
                 continue
             travel = _length(path) / (0.5 * carrot) + (0 if start_here else 3)
             rate = gain / (steps + travel)
-            push = Push(start.copy(), direction, speed, steps, int(_EDGE_IDS[idx]), _LOCAL_PTS[idx].copy(), gain)
+            push = Push(
+                start.copy(), direction, speed, steps, int(_EDGE_IDS[idx]), _LOCAL_PTS[idx].copy(), gain
+            )
             best.append((rate, push, path))
         if not best:
             return self._explore(p, graph, carrot)
@@ -226,7 +228,9 @@ class PushTExpert:
             path = graph.varied(agent, path, push.p0, self.rng)
         if self.first_contact is None:
             self.first_contact = (push.edge, push.contact_local)
-        plan = Plan(push, [np.asarray(w, float) for w in path[1:]] or [push.p0], carrot, block.copy(), angle, graph)
+        plan = Plan(
+            push, [np.asarray(w, float) for w in path[1:]] or [push.p0], carrot, block.copy(), angle, graph
+        )
         if len(path) == 1:  # already behind the contact: push from here
             plan.mode = "push"
             plan.origin = agent.copy()
@@ -277,7 +281,13 @@ class PushTExpert:
         return picked
 
     def _simulate(
-        self, start: np.ndarray, direction: np.ndarray, speed: float, block: np.ndarray, angle: float, err0: float
+        self,
+        start: np.ndarray,
+        direction: np.ndarray,
+        speed: float,
+        block: np.ndarray,
+        angle: float,
+        err0: float,
     ) -> tuple[float, int]:
         """Push from `start` in the scratch env; best (error reduction, steps)."""
         e = self._scratch
@@ -346,7 +356,9 @@ def _along(start: np.ndarray, path: list[np.ndarray], dist: float) -> np.ndarray
 
 
 def _length(path: list[np.ndarray]) -> float:
-    return float(sum(np.linalg.norm(np.asarray(b) - np.asarray(a)) for a, b in zip(path[:-1], path[1:], strict=False)))
+    return float(
+        sum(np.linalg.norm(np.asarray(b) - np.asarray(a)) for a, b in zip(path[:-1], path[1:], strict=False))
+    )
 
 
 class _Graph:
@@ -426,8 +438,12 @@ class _Graph:
 
     def _dijkstra(self, a: np.ndarray, b: np.ndarray) -> list[np.ndarray] | None:
         n = len(self.nodes)
-        da = np.array([np.linalg.norm(self.nodes[i] - a) if self.free(a, self.nodes[i]) else np.inf for i in range(n)])
-        db = np.array([np.linalg.norm(self.nodes[i] - b) if self.free(self.nodes[i], b) else np.inf for i in range(n)])
+        da = np.array(
+            [np.linalg.norm(self.nodes[i] - a) if self.free(a, self.nodes[i]) else np.inf for i in range(n)]
+        )
+        db = np.array(
+            [np.linalg.norm(self.nodes[i] - b) if self.free(self.nodes[i], b) else np.inf for i in range(n)]
+        )
         dist = da.copy()
         prev = np.full(n, -1)
         heap = [(dist[i], i) for i in range(n) if np.isfinite(dist[i])]
@@ -454,7 +470,9 @@ class _Graph:
             k = int(prev[k])
         return out[::-1]
 
-    def varied(self, start: np.ndarray, path: list[np.ndarray], goal: np.ndarray, rng: np.random.Generator) -> list[np.ndarray]:
+    def varied(
+        self, start: np.ndarray, path: list[np.ndarray], goal: np.ndarray, rng: np.random.Generator
+    ) -> list[np.ndarray]:
         """Sometimes route through a random via point near the T, if the detour stays short."""
         if rng.random() < 0.5 or len(self.nodes) == 0:
             return path

@@ -51,7 +51,9 @@ class RobosuiteExpert:
         self.speed_noise = float(r.uniform(0.05, 0.15))
 
     # -- control helpers -------------------------------------------------------------------------------
-    def _move(self, p: dict[str, np.ndarray], target: np.ndarray, gripper: float, gain: float | None = None) -> np.ndarray:
+    def _move(
+        self, p: dict[str, np.ndarray], target: np.ndarray, gripper: float, gain: float | None = None
+    ) -> np.ndarray:
         g = self.gain if gain is None else gain
         delta = (np.asarray(target) - p["eef_pos"]) / POS_SCALE * g
         delta *= 1.0 + self.speed_noise * self.rng.standard_normal()
@@ -80,7 +82,9 @@ class RobosuiteExpert:
         grasp = p["grasp"][0] > 0.5
         success = p["success"][0] > 0.5
         xy_err = float(np.linalg.norm((obj - eef)[:2]))
-        yaw_ok = self.task != "lift" or abs(_wrap(float(p["obj_yaw"][0] - p["eef_yaw"][0]), math.pi / 2)) < 0.12
+        yaw_ok = (
+            self.task != "lift" or abs(_wrap(float(p["obj_yaw"][0] - p["eef_yaw"][0]), math.pi / 2)) < 0.12
+        )
 
         if self.task == "lift":
             if success or (grasp and closed):
@@ -99,7 +103,12 @@ class RobosuiteExpert:
             return self._move(p, grasp_point, 1.0, gain=0.5)
         self.closing_steps = 0
         hover = obj + np.array([0.0, 0.0, self.hover_h])
-        if xy_err < (0.012 if closed or eef[2] < hover[2] - 0.02 else 0.007) and yaw_ok and eef[2] < hover[2] + 0.03 and not closed:
+        if (
+            xy_err < (0.012 if closed or eef[2] < hover[2] - 0.02 else 0.007)
+            and yaw_ok
+            and eef[2] < hover[2] + 0.03
+            and not closed
+        ):
             self.detour_done = True
             if abs(eef[2] - grasp_point[2]) < 0.006 and xy_err < 0.006:
                 return self._move(p, grasp_point, 1.0)  # start closing next step

@@ -103,3 +103,17 @@ def test_make_env_gives_independent_simulators() -> None:
     b.reset(1)
     a.step([0.0, 0.0])
     assert b.t == 0
+
+
+def test_pusht_expert_is_deterministic_per_seed() -> None:
+    runs = []
+    for _ in range(2):
+        env, expert = make_env("pusht"), make_expert("pusht", 0)
+        env.reset(12)
+        expert.reset(5)
+        acts = []
+        for _ in range(30):
+            acts.append(expert.act(env))
+            env.step(acts[-1])
+        runs.append(np.stack(acts))
+    np.testing.assert_array_equal(runs[0], runs[1])

@@ -25,8 +25,16 @@ def _pusht(gap: float, coverage: float) -> dict[str, np.ndarray]:
 
 @pytest.mark.parametrize(
     "gap, coverage, letter",
-    [(200.0, 0.1, "I"), (40.5, 0.0, "I"), (39.0, 0.3, "N"), (5.0, 0.9, "N"), (0.9, 0.5, "C"), (-0.3, 0.2, "C"),
-     (0.0, 0.96, "E"), (120.0, 0.951, "E")],
+    [
+        (200.0, 0.1, "I"),
+        (40.5, 0.0, "I"),
+        (39.0, 0.3, "N"),
+        (5.0, 0.9, "N"),
+        (0.9, 0.5, "C"),
+        (-0.3, 0.2, "C"),
+        (0.0, 0.96, "E"),
+        (120.0, 0.951, "E"),
+    ],
 )
 def test_pusht_phase_from_state(gap: float, coverage: float, letter: str) -> None:
     assert oracle.phase("pusht", _pusht(gap, coverage)) == letter
@@ -36,8 +44,15 @@ def test_pusht_phase_from_state(gap: float, coverage: float, letter: str) -> Non
 
 @pytest.mark.parametrize(
     "dist, grasp, cmd, success, letter",
-    [(0.3, 0, -1, 0, "I"), (0.11, 0, 1, 0, "I"), (0.09, 0, -1, 0, "N"), (0.02, 0, 1, 0, "G"),
-     (0.05, 1, 1, 0, "G"), (0.0, 1, 1, 1, "E"), (0.5, 0, -1, 1, "E")],
+    [
+        (0.3, 0, -1, 0, "I"),
+        (0.11, 0, 1, 0, "I"),
+        (0.09, 0, -1, 0, "N"),
+        (0.02, 0, 1, 0, "G"),
+        (0.05, 1, 1, 0, "G"),
+        (0.0, 1, 1, 1, "E"),
+        (0.5, 0, -1, 1, "E"),
+    ],
 )
 def test_lift_phase_from_state(dist: float, grasp: int, cmd: float, success: int, letter: str) -> None:
     p = _zeros("lift")

@@ -10,7 +10,13 @@ from policy.envs.pusht import AGENT_RADIUS, distance_to_t, keypoints
 
 
 def test_reset_step_shapes_and_protocol(pusht) -> None:
-    assert (pusht.name, pusht.max_steps, pusht.action_dim, pusht.state_dim, pusht.fps) == ("pusht", 300, 2, 18, 10)
+    assert (pusht.name, pusht.max_steps, pusht.action_dim, pusht.state_dim, pusht.fps) == (
+        "pusht",
+        300,
+        2,
+        18,
+        10,
+    )
     obs = pusht.reset(0)
     assert set(obs) == {"state"}
     assert obs["state"].dtype == np.float32 and obs["state"].shape == (18,)
@@ -57,7 +63,9 @@ def test_render_is_upright_and_matches_gym_pusht_drawing(pusht) -> None:
     blue = _blue(img)
     rows, cols = np.nonzero(blue)
     assert blue.sum() > 20
-    assert rows.mean() == pytest.approx(60 * 128 / 512, abs=2) and cols.mean() == pytest.approx(100 * 128 / 512, abs=2)
+    assert rows.mean() == pytest.approx(60 * 128 / 512, abs=2) and cols.mean() == pytest.approx(
+        100 * 128 / 512, abs=2
+    )
     # the goal T (LightGreen) covers the middle of the picture; the corners are white background
     r, g, b = img[64, 64].astype(int)
     assert g > 200 and r < 170 and b < 170

@@ -26,8 +26,20 @@ def dasip(*args: str) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def pusht_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("rec") / "pusht"
-    res = dasip("demo", "record", "--env", "pusht", "--episodes", "2", "--out", str(out), "--seed", "7",
-                "--image-size", "32")
+    res = dasip(
+        "demo",
+        "record",
+        "--env",
+        "pusht",
+        "--episodes",
+        "2",
+        "--out",
+        str(out),
+        "--seed",
+        "7",
+        "--image-size",
+        "32",
+    )
     assert res.returncode == 0, res.stderr
     assert "2 episodes" in res.stdout and "2/2 successful" in res.stdout
     assert "record pusht" in res.stderr  # the tqdm progress bar
@@ -53,7 +65,7 @@ def test_recorded_store_layout(pusht_dataset: Path) -> None:
         info = store.episodes[i]
         # ends with at least oracle.MIN_SEGMENT success steps, success never before success_step
         succ = data["success"][sl]
-        assert succ[-oracle.MIN_SEGMENT:].all()
+        assert succ[-oracle.MIN_SEGMENT :].all()
         assert not succ[: info.extra["success_step"]].any()
         assert info.length == info.extra["success_step"] + oracle.MIN_SEGMENT + 1
         # the first frame is the reset state of seed 7 + i
@@ -111,7 +123,9 @@ def test_cli_refuses_an_existing_out(tmp_path: Path) -> None:
     out.mkdir()
     (out / "keep.txt").write_text("mine")
     res = dasip("demo", "record", "--env", "pusht", "--episodes", "1", "--out", str(out))
-    assert res.returncode == 2 and "already exists" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert (
+        res.returncode == 2 and "already exists" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    )
     assert [p.name for p in out.iterdir()] == ["keep.txt"]
 
 
