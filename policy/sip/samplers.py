@@ -92,7 +92,7 @@ def grid_ends(
         stop = SAMPLE_EPS
 
     if last != "none":
-        size = float(last_step_size)
+        size = _number(last_step_size, "last_step_size")
         if not (stop <= size < start):
             raise SIPError(
                 f"last_step_size must lie in [{stop:g}, {start:g}) for this configuration, got {last_step_size!r}"
@@ -137,7 +137,7 @@ def sample(
         target,
         triple,
         diff,
-        float(last_step_size),
+        _number(last_step_size, "last_step_size"),
         x_init.dtype,
         x_init.device,
         x_init.shape[0],
@@ -253,6 +253,13 @@ class _Plan:
         elif self.triple.last == "tweedie":
             x = field(x, self.last[:2])
         return SampleResult(x=x, nfe=nfe)
+
+
+def _number(value: Any, name: str) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise SIPError(f"{name} must be a number, got {value!r}") from None
 
 
 def _randn(x: Tensor, generator: torch.Generator | None) -> Tensor:

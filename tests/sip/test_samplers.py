@@ -193,3 +193,12 @@ def test_cached_plans_follow_the_configuration() -> None:
     torch.testing.assert_close(got, MIXTURE_1D.flow(slow, x, 1.0, 0.0), rtol=0, atol=1e-6)
     half = sample(MIXTURE_1D.model(slow, "velocity"), x[:4], "64:rk4:ode", slow, "velocity").x
     torch.testing.assert_close(half, got[:4])
+
+
+def test_bad_last_step_size() -> None:
+    x = torch.zeros(2, 3)
+    ok = CountingModel(lambda y, t, c: torch.zeros_like(y))
+    with pytest.raises(SIPError, match="last_step_size must be a number, got 'big'"):
+        sample(ok, x, "1:euler:ode:tweedie", "linear", "velocity", last_step_size="big")  # type: ignore[arg-type]
+    with pytest.raises(SIPError, match="last_step_size must lie in"):
+        sample(ok, x, "1:euler:ode:tweedie", "linear", "velocity", last_step_size=1.0)
