@@ -49,9 +49,20 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@dataclass
+class Server:
+    url: str
+    pid: int
+
+    def cpu_seconds(self) -> float:
+        """User + system CPU time the server process has used so far (Linux /proc)."""
+        fields = Path(f"/proc/{self.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 @contextlib.contextmanager
-def live_server(env: dict[str, str], port: int | None = None, timeout: float = 90.0) -> Iterator[str]:
-    """`dasip serve --no-worker --no-demo` in a subprocess; yields its base URL, stops it afterwards."""
+def live_server(env: dict[str, str], port: int | None = None, timeout: float = 90.0) -> Iterator[Server]:
+    """`dasip serve --no-worker --no-demo` in a subprocess; yields it (base URL, pid), stops it afterwards."""
     import httpx
 
     port = port or free_port()
@@ -76,7 +87,7 @@ def live_server(env: dict[str, str], port: int | None = None, timeout: float = 9
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"dasip serve did not answer within {timeout} s")
                 time.sleep(0.2)
-            yield url
+            yield Server(url, proc.pid)
         finally:
             proc.terminate()
             try:
@@ -103,6 +114,8 @@ def annotate(url: str, project: str, name: str, token: str, letters: str, seed: 
     rng = random.Random(seed)
     with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=60) as client:
         start.wait()
+        if think:
+            time.sleep(rng.uniform(0, think))  # people do not all start in the same millisecond
         while max_votes is None or len(log.votes) < max_votes:
             t0 = time.perf_counter()
             r = client.get(f"/api/projects/{project}/next")
@@ -264,8 +277,10 @@ def bench_one(kind: str, annotators: int, frames: int, think: float, k: int = 3)
             tokens = prepare(settings, store, "load", annotators, every=1, k=k)
             env = {"DASIP_DATA_DIR": str(settings.data_dir), "DASIP_DATABASE_URL": url, "DASIP_DEMO": "0",
                    "DASIP_ADMIN_PASSWORD": "bench-admin-pw"}
-            with live_server(env) as base:
-                logs, wall = run_annotators(base, "load", tokens, think=think)
+            with live_server(env) as server:
+                cpu0 = server.cpu_seconds()
+                logs, wall = run_annotators(server.url, "load", tokens, think=think)
+                cpu = server.cpu_seconds() - cpu0
             result = check(get_database(settings), "load", logs, k)
         nexts = [x for log in logs for x in log.latencies["next"]]
         vote_lat = [x for log in logs for x in log.latencies["vote"]]
@@ -274,6 +289,7 @@ def bench_one(kind: str, annotators: int, frames: int, think: float, k: int = 3)
             "db": kind, "annotators": annotators, "frames": episodes * steps, "k": k, "think_s": think,
             "wall_s": round(wall, 2), "requests_per_s": round((len(nexts) + len(vote_lat)) / wall, 1),
             "votes_per_s": round(n_votes / wall, 1), "next": percentiles(nexts), "vote": percentiles(vote_lat),
+            "server_cpu_ms_per_request": round(1000 * cpu / max(1, len(nexts) + len(vote_lat)), 2),
             "all": percentiles(nexts + vote_lat), "check": result,
         }
     finally:
@@ -300,8 +316,8 @@ def main() -> None:
         f"`dasip serve` (1 uvicorn worker), k=3, on this machine ({os.cpu_count()} cores, shared).",
         "",
         "| DB | think s | votes | wall s | req/s | votes/s | next p50/p99 ms | vote p50/p99 ms | all p50/p99 ms "
-        "| exactly-k | lost | errors |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| server CPU ms/req | exactly-k | lost | errors |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         c = r["check"]
@@ -309,7 +325,7 @@ def main() -> None:
             f"| {r['db']} | {r['think_s']} | {c['votes_stored']} | {r['wall_s']} | {r['requests_per_s']} "
             f"| {r['votes_per_s']} | {r['next']['p50_ms']}/{r['next']['p99_ms']} "
             f"| {r['vote']['p50_ms']}/{r['vote']['p99_ms']} | {r['all']['p50_ms']}/{r['all']['p99_ms']} "
-            f"| {'yes' if c['frames_not_exactly_k'] == 0 else 'NO'} | {c['lost']} | {c['errors']} |"
+            f"| {r['server_cpu_ms_per_request']} | {'yes' if c['frames_not_exactly_k'] == 0 else 'NO'} | {c['lost']} | {c['errors']} |"
         )
     table = "\n".join(lines) + "\n"
     (out / "labelling_load.md").write_text(table)

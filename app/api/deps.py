@@ -8,7 +8,7 @@ Route and page code uses:
     csrf_token(request) -> str | None  the session's CSRF token, to put in pages (send back as X-CSRF-Token)
 
 A request with a session cookie that changes state (POST, PUT, PATCH, DELETE) must carry the session's CSRF token
-in the X-CSRF-Token header (or a `csrf_token` form field), else 403. Bearer-token requests are exempt: a browser
+in the X-CSRF-Token header, else 403. Bearer-token requests are exempt: a browser
 never adds the Authorization header by itself.
 """
 
@@ -17,7 +17,6 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import Depends, Path, Request
-from starlette.concurrency import run_in_threadpool
 
 from app.core import security
 from app.core.config import Settings
@@ -30,11 +29,12 @@ from app.services.users import AuthUser
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
 
-def get_settings_dep(request: Request) -> Settings:
+# Trivial dependencies are `async`: a plain function would cost a thread-pool round trip per request.
+async def get_settings_dep(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_db(request: Request) -> Database:
+async def get_db(request: Request) -> Database:
     return request.app.state.db
 
 
@@ -50,18 +50,10 @@ def _bearer(request: Request) -> str | None:
     return None
 
 
-async def _form_csrf(request: Request) -> str | None:
-    ctype = request.headers.get("content-type", "")
-    if ctype.startswith(("application/x-www-form-urlencoded", "multipart/form-data")):
-        form = await request.form()
-        value = form.get("csrf_token")
-        return value if isinstance(value, str) else None
-    return None
-
-
-async def resolve_user(request: Request) -> AuthUser | None:
+def resolve_user(request: Request) -> AuthUser | None:
     """Who is asking, from a Bearer token or the session cookie; checks CSRF for cookie writes.
 
+    A plain function: FastAPI runs it in the thread pool, so the DB lookup never blocks the event loop.
     Cached on the request, so pages and routes can depend on it several times.
     """
     if hasattr(request.state, "auth_user"):
@@ -70,17 +62,16 @@ async def resolve_user(request: Request) -> AuthUser | None:
     user: AuthUser | None = None
     bearer = _bearer(request)
     if bearer is not None:
-        user = await run_in_threadpool(user_service.user_for_token, db, bearer)
+        user = user_service.user_for_token(db, bearer)
         if user is None:
             raise NotAuthenticated("invalid or revoked API token")
     else:
         raw = request.cookies.get(security.SESSION_COOKIE)
         if raw:
-            user = await run_in_threadpool(user_service.user_for_session, db, raw)
-        if user is not None and request.method not in SAFE_METHODS:
-            sent = request.headers.get(security.CSRF_HEADER) or await _form_csrf(request)
-            if not security.same(sent, user.csrf_token):
-                raise Forbidden("missing or wrong CSRF token (send the X-CSRF-Token header)")
+            user = user_service.user_for_session(db, raw)
+        unsafe = request.method not in SAFE_METHODS
+        if user is not None and unsafe and not security.same(request.headers.get(security.CSRF_HEADER), user.csrf_token):
+            raise Forbidden("missing or wrong CSRF token (send the X-CSRF-Token header)")
     request.state.auth_user = user
     return user
 

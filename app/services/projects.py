@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from typing import Any
 
-from sqlalchemy import func
+from sqlalchemy import bindparam, func
 from sqlmodel import Session, select
 
 from app.core.db import Database
@@ -108,11 +108,12 @@ def check_label(project: Project, label: str) -> str:
     raise Invalid(f"label: {label!r} is not one of {', '.join(letters(project))} or {UNSURE!r}")
 
 
+_BY_NAME = select(Project).where(Project.name == bindparam("name"))
+
+
 def get_project(session: Session, name: str) -> Project:
     # Only a well-formed name reaches the query; anything else (e.g. "../x") is simply unknown.
-    project = (
-        session.exec(select(Project).where(Project.name == name)).first() if PROJECT_NAME_RE.match(name or "") else None
-    )
+    project = session.exec(_BY_NAME, params={"name": name}).first() if PROJECT_NAME_RE.match(name or "") else None
     if project is None:
         raise NotFound(f"no project named {name!r}")
     return project

@@ -11,7 +11,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import and_, delete, exists, func
+from sqlalchemy import and_, bindparam, delete, exists, func, text
 from sqlmodel import Session, select
 
 from app.core.db import Database
@@ -27,48 +27,69 @@ def image_url(frame_id: int) -> str:
     return f"/api/frames/{frame_id}/image"
 
 
+# Built once with bind parameters: building a statement costs more CPU than running it on this hot path.
+_OTHERS_LEASING = (
+    select(func.count())
+    .select_from(Lease)
+    .where(Lease.frame_id == Frame.id, Lease.expires_at > bindparam("now"), Lease.user_id != bindparam("user"))
+    .scalar_subquery()
+)
+_CANDIDATE = (
+    select(Frame.id)
+    .where(
+        Frame.project_id == bindparam("project"),
+        Frame.n_votes < bindparam("k"),
+        ~exists().where(and_(Vote.frame_id == Frame.id, Vote.user_id == bindparam("user"))),
+        ~exists().where(and_(Skip.frame_id == Frame.id, Skip.user_id == bindparam("user"))),
+        Frame.n_votes + _OTHERS_LEASING < bindparam("k"),
+        Frame.id.not_in(bindparam("tried", expanding=True)),
+    )
+    .order_by(Frame.n_votes, Frame.seq)
+    .limit(1)
+    # PostgreSQL: frames another transaction is leasing or voting right now are passed over, not waited for.
+    .with_for_update(skip_locked=True, of=Frame)
+)
+_MY_LEASES = (
+    select(Lease)
+    .where(Lease.user_id == bindparam("user"), Lease.project_id == bindparam("project"))
+    .order_by(Lease.expires_at)
+)
+_MY_VOTES_AMONG = select(Vote.frame_id, Vote.label).where(
+    Vote.user_id == bindparam("user"), Vote.frame_id.in_(bindparam("frames", expanding=True))
+)
+
+
 def _candidate(session: Session, project: Project, user_id: int, now: dt.datetime, tried: list[int]) -> int | None:
-    others_leasing = (
-        select(func.count())
-        .select_from(Lease)
-        .where(Lease.frame_id == Frame.id, Lease.expires_at > now, Lease.user_id != user_id)
-        .scalar_subquery()
-    )
-    stmt = (
-        select(Frame.id)
-        .where(
-            Frame.project_id == project.id,
-            Frame.n_votes < project.k,
-            ~exists().where(and_(Vote.frame_id == Frame.id, Vote.user_id == user_id)),
-            ~exists().where(and_(Skip.frame_id == Frame.id, Skip.user_id == user_id)),
-            Frame.n_votes + others_leasing < project.k,
-        )
-        .order_by(Frame.n_votes, Frame.seq)
-        .limit(1)
-        # PostgreSQL: frames another transaction is leasing or voting right now are passed over, not waited for.
-        .with_for_update(skip_locked=True, of=Frame)
-    )
-    if tried:
-        stmt = stmt.where(Frame.id.not_in(tried))
-    return session.exec(stmt).first()
+    return session.execute(
+        _CANDIDATE, {"project": project.id, "k": project.k, "user": user_id, "now": now, "tried": tried or [-1]}
+    ).scalar()
 
 
-def next_frame(db: Database, user_id: int, project_name: str, lease_s: int = LEASE_S) -> dict[str, Any] | None:
-    """The next frame for this annotator (a dict for the API), or None when nothing is left for them."""
+def next_frame(
+    db: Database, user_id: int, project_name: str, lease_s: int = LEASE_S, *, with_progress: bool = False
+) -> dict[str, Any] | None:
+    """The next frame for this annotator (a dict for the API), or None when nothing is left for them.
+    `with_progress` adds the annotator's progress (counted inside the same transaction)."""
 
     def tx(session: Session) -> dict[str, Any] | None:
         now = utcnow()
         project = get_project(session, project_name)
         expires = now + dt.timedelta(seconds=lease_s)
-        mine = session.exec(
-            select(Lease).where(Lease.user_id == user_id, Lease.project_id == project.id).order_by(Lease.expires_at)
-        ).all()
+
+        def _payload(frame: Frame) -> dict[str, Any]:
+            out = frame_payload(db, session, frame, project, user_id, lease_expires_at=expires)
+            if with_progress:
+                session.flush()
+                out["progress"] = progress_in(session, project, user_id)
+            return out
+
+        mine = session.exec(_MY_LEASES, params={"user": user_id, "project": project.id}).all()
         for lease in mine:
             if lease.expires_at > now:
                 state = load_state(session, lease.frame_id, project)
                 lease.expires_at = expires
                 session.add(lease)
-                return frame_payload(db, session, state.frame, project, user_id, lease_expires_at=expires)
+                return _payload(state.frame)
             session.delete(lease)
         session.flush()
         tried: list[int] = []
@@ -82,7 +103,7 @@ def next_frame(db: Database, user_id: int, project_name: str, lease_s: int = LEA
                 tried.append(frame_id)
                 continue
             session.add(Lease(frame_id=frame_id, slot=slot, user_id=user_id, project_id=project.id, expires_at=expires))
-            return frame_payload(db, session, state.frame, project, user_id, lease_expires_at=expires)
+            return _payload(state.frame)
         return None
 
     return db.run_write(tx)
@@ -118,13 +139,7 @@ def frame_payload(
     episode, around = episode_frames(db, session, frame.episode_id)
     pos = next(i for i, (fid, _) in enumerate(around) if fid == frame.id)
     window = around[max(0, pos - NEIGHBOURS) : pos + NEIGHBOURS + 1]
-    my_votes = dict(
-        session.exec(
-            select(Vote.frame_id, Vote.label).where(
-                Vote.user_id == user_id, Vote.frame_id.in_([fid for fid, _ in window])
-            )
-        ).all()
-    )
+    my_votes = dict(session.execute(_MY_VOTES_AMONG, {"user": user_id, "frames": [fid for fid, _ in window]}).all())
     return {
         "id": frame.id,
         "project": project.name,
@@ -145,33 +160,32 @@ def frame_payload(
 
 
 def progress(db: Database, user_id: int, project_name: str) -> dict[str, Any]:
-    """Done today (UTC) and in all, frames still open to this annotator, frames skipped. One query."""
-    now = utcnow()
-    today = now.replace(hour=0, minute=0, second=0, microsecond=0)
+    """Done today (UTC) and in all, frames still open to this annotator, frames skipped."""
     with db.read() as session:
-        project = get_project(session, project_name)
-        in_project = Frame.project_id == project.id
-        mine = and_(Vote.frame_id == Frame.id, Vote.user_id == user_id, in_project)
+        return progress_in(session, get_project(session, project_name), user_id)
 
-        def count(*where):  # type: ignore[no-untyped-def]
-            return select(func.count()).where(*where).scalar_subquery()
 
-        open_frames = and_(in_project, Frame.n_votes < project.k)
-        my_skip = and_(Skip.frame_id == Frame.id, Skip.user_id == user_id)
-        row = session.exec(
-            select(
-                count(mine),
-                count(mine, Vote.created_at >= today),
-                count(open_frames),
-                count(open_frames, exists().where(and_(Vote.frame_id == Frame.id, Vote.user_id == user_id))),
-                count(open_frames, exists().where(my_skip),
-                      ~exists().where(and_(Vote.frame_id == Frame.id, Vote.user_id == user_id))),
-                count(my_skip, in_project),
-            )
-        ).one()
-    done, done_today, n_open, voted_open, skipped_open, skipped = row
-    return {"done_today": done_today, "done": done, "remaining": n_open - voted_open - skipped_open,
-            "skipped": skipped}
+_PROGRESS = text(
+    """
+    SELECT
+      (SELECT count(*) FROM vote v JOIN frame f ON f.id = v.frame_id WHERE v.user_id = :user AND f.project_id = :project),
+      (SELECT count(*) FROM vote v JOIN frame f ON f.id = v.frame_id
+         WHERE v.user_id = :user AND f.project_id = :project AND v.created_at >= :today),
+      (SELECT count(*) FROM frame f WHERE f.project_id = :project AND f.n_votes < :k
+         AND NOT EXISTS (SELECT 1 FROM vote v WHERE v.frame_id = f.id AND v.user_id = :user)
+         AND NOT EXISTS (SELECT 1 FROM skip s WHERE s.frame_id = f.id AND s.user_id = :user)),
+      (SELECT count(*) FROM skip s JOIN frame f ON f.id = s.frame_id WHERE s.user_id = :user AND f.project_id = :project)
+    """
+).bindparams(bindparam("today", type_=Vote.__table__.c.created_at.type))
+
+
+def progress_in(session: Session, project: Project, user_id: int) -> dict[str, Any]:
+    """`progress` inside the caller's session (one query)."""
+    today = utcnow().replace(hour=0, minute=0, second=0, microsecond=0)
+    done, done_today, remaining, skipped = session.execute(
+        _PROGRESS, {"user": user_id, "project": project.id, "k": project.k, "today": today}
+    ).one()
+    return {"done_today": done_today, "done": done, "remaining": remaining, "skipped": skipped}
 
 
 def frame_detail(db: Database, frame_id: int, user_id: int, *, with_voters: bool) -> dict[str, Any]:

@@ -6,7 +6,7 @@ import datetime as dt
 import re
 from dataclasses import dataclass
 
-from sqlalchemy import delete, func, update
+from sqlalchemy import bindparam, delete, func, update
 from sqlmodel import Session, select
 
 from app.core import security
@@ -223,42 +223,56 @@ def _auth_user(user: User, via: str, session_id: int | None = None, csrf: str | 
     )
 
 
+_USER_COLUMNS = (User.id, User.name, User.role, User.is_simulated, User.is_active)
+
+
+def _auth_from_row(row, via: str, session_id: int | None = None, csrf: str | None = None) -> AuthUser:  # type: ignore[no-untyped-def]
+    uid, name, role, simulated = row[:4]
+    return AuthUser(id=uid, name=name, role=Role(role), is_simulated=simulated, via=via, session_id=session_id,
+                    csrf_token=csrf)
+
+
+_SESSION_LOOKUP = (
+    select(*_USER_COLUMNS, AuthSession.id, AuthSession.revoked_at, AuthSession.expires_at)
+    .join(User, User.id == AuthSession.user_id)
+    .where(AuthSession.token_hash == bindparam("hash"))
+)
+_TOKEN_LOOKUP = (
+    select(*_USER_COLUMNS, ApiToken.id, ApiToken.revoked_at, ApiToken.last_used_at)
+    .join(User, User.id == ApiToken.user_id)
+    .where(ApiToken.token_hash == bindparam("hash"))
+)
+
+
 def user_for_session(db: Database, raw: str) -> AuthUser | None:
+    """The user of a live session cookie (plain columns, no ORM objects: this runs on every request)."""
     now = utcnow()
     with db.read() as session:
-        row = session.exec(
-            select(AuthSession, User)
-            .join(User, User.id == AuthSession.user_id)
-            .where(AuthSession.token_hash == security.token_hash(raw))
-        ).first()
+        row = session.execute(_SESSION_LOOKUP, {"hash": security.token_hash(raw)}).first()
     if row is None:
         return None
-    auth, user = row
-    if auth.revoked_at is not None or auth.expires_at <= now or not user.is_active:
+    active, session_id, revoked_at, expires_at = row[4:]
+    if revoked_at is not None or expires_at <= now or not active:
         return None
-    return _auth_user(user, "session", auth.id, security.csrf_for(raw))
+    return _auth_from_row(row, "session", session_id, security.csrf_for(raw))
 
 
 def user_for_token(db: Database, raw: str) -> AuthUser | None:
     now = utcnow()
     with db.read() as session:
-        row = session.exec(
-            select(ApiToken, User)
-            .join(User, User.id == ApiToken.user_id)
-            .where(ApiToken.token_hash == security.token_hash(raw))
-        ).first()
+        row = session.execute(_TOKEN_LOOKUP, {"hash": security.token_hash(raw)}).first()
     if row is None:
         return None
-    token, user = row
-    if token.revoked_at is not None or not user.is_active:
+    active, token_id, revoked_at, last_used_at = row[4:]
+    if revoked_at is not None or not active:
         return None
-    if token.last_used_at is None or (now - token.last_used_at).total_seconds() > TOKEN_TOUCH_S:
+    if last_used_at is None or (now - last_used_at).total_seconds() > TOKEN_TOUCH_S:
 
         def touch(session: Session) -> None:
-            session.execute(update(ApiToken).where(ApiToken.id == token.id).values(last_used_at=now))
+            session.execute(update(ApiToken).where(ApiToken.id == token_id).values(last_used_at=now))
 
         db.run_write(touch)
-    return _auth_user(user, "token")
+    return _auth_from_row(row, "token")
 
 
 def logout(db: Database, session_id: int) -> None:

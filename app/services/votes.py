@@ -13,7 +13,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import delete, or_
+from sqlalchemy import bindparam, delete, or_
 from sqlmodel import Session, select
 
 from app.core.db import Database
@@ -54,21 +54,27 @@ class FrameState:
     leases: list[Lease]
 
 
+_LOCK_FRAME = (
+    select(Frame, Project, Consensus)
+    .join(Project, Project.id == Frame.project_id)
+    .join(Consensus, Consensus.frame_id == Frame.id, isouter=True)
+    .where(Frame.id == bindparam("frame"))
+    .with_for_update(of=Frame)
+)
+_FRAME_VOTES = select(Vote).where(Vote.frame_id == bindparam("frame"))
+_FRAME_LEASES = select(Lease).where(Lease.frame_id == bindparam("frame"))
+
+
 def load_state(session: Session, frame_id: int, project: Project | None = None) -> FrameState:
     """Lock the frame row (PostgreSQL; SQLite's BEGIN IMMEDIATE already excludes other writers) and read its
     project, consensus, votes and leases. Every change of a frame's votes or leases holds this lock."""
-    row = session.exec(
-        select(Frame, Project, Consensus)
-        .join(Project, Project.id == Frame.project_id)
-        .join(Consensus, Consensus.frame_id == Frame.id, isouter=True)
-        .where(Frame.id == frame_id)
-        .with_for_update(of=Frame)
-    ).first()
+    params = {"frame": frame_id}
+    row = session.exec(_LOCK_FRAME, params=params).first()
     if row is None:
         raise NotFound(f"no frame with id {frame_id}")
     frame, proj, cons = row
-    votes = list(session.exec(select(Vote).where(Vote.frame_id == frame_id)).all())
-    leases = list(session.exec(select(Lease).where(Lease.frame_id == frame_id)).all())
+    votes = list(session.exec(_FRAME_VOTES, params=params).all())
+    leases = list(session.exec(_FRAME_LEASES, params=params).all())
     return FrameState(frame, project or proj, cons, votes, leases)
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Request
-from fastapi.responses import FileResponse, Response
+from fastapi.responses import FileResponse, JSONResponse, Response
 from pydantic import BaseModel
 
 from app.api.deps import CurrentUser, DbDep, RowId, SettingsDep
@@ -54,9 +54,9 @@ def frame_image(frame_id: RowId, request: Request, _user: CurrentUser, db: DbDep
 
 
 @router.put("/{frame_id}/vote")
-def put_vote(frame_id: RowId, body: VoteBody, user: CurrentUser, db: DbDep) -> dict:
+def put_vote(frame_id: RowId, body: VoteBody, user: CurrentUser, db: DbDep) -> JSONResponse:
     """Cast or change your vote (a project letter or "unsure"). 409 when the frame already has its k votes."""
-    return _vote_dict(vote_service.cast_vote(db, user.id, frame_id, body.label))
+    return JSONResponse(_vote_dict(vote_service.cast_vote(db, user.id, frame_id, body.label)))
 
 
 @router.delete("/{frame_id}/vote")

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, Response
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 
 from app.api.deps import AdminUser, CurrentUser, DbDep, ProjectName, ResearcherUser
@@ -69,11 +70,10 @@ def update_project(project: ProjectName, body: ProjectPatch, _admin: AdminUser, 
 @router.get("/{project}/next", responses={204: {"description": "nothing left to label for you"}})
 def next_frame(project: ProjectName, user: CurrentUser, db: DbDep) -> Any:
     """The next frame to label (leased to you for a short while), or 204 when nothing is left for you."""
-    frame = queue_service.next_frame(db, user.id, project)
+    frame = queue_service.next_frame(db, user.id, project, with_progress=True)
     if frame is None:
         return Response(status_code=204)
-    frame["progress"] = queue_service.progress(db, user.id, project)
-    return frame
+    return JSONResponse(frame)
 
 
 @router.get("/{project}/progress")

@@ -1,0 +1,74 @@
+"""Background jobs (researchers): start one, list them, follow one (progress + log), cancel (owner or admin)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Path, Query
+from pydantic import BaseModel, ConfigDict
+
+from app.api.deps import DbDep, ResearcherUser, SettingsDep
+from app.jobs import service as job_service
+from app.jobs.registry import all_kinds, get_kind
+from app.services.errors import Forbidden
+
+router = APIRouter(prefix="/api/jobs", tags=["jobs"])
+
+JobId = Path(ge=1, le=2**62, description="job id")
+
+
+class NewJob(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    kind: str
+    params: dict[str, Any] = {}
+    max_attempts: int | None = None  # default DASIP_JOB_MAX_ATTEMPTS
+
+
+@router.get("/kinds")
+def kinds(_user: ResearcherUser) -> list[dict]:
+    """The job kinds and their parameters (what the new-job form shows)."""
+    return [k.describe() for k in all_kinds()]
+
+
+@router.get("/workers")
+def workers(_user: ResearcherUser, db: DbDep, settings: SettingsDep) -> list[dict]:
+    """Workers that have not stopped: queues, GPUs, heartbeat, running jobs."""
+    return job_service.workers(db, settings)
+
+
+@router.get("")
+def list_jobs(
+    _user: ResearcherUser, db: DbDep, status: str | None = None, kind: str | None = None,
+    project: str | None = None, mine: bool = False, limit: int = Query(50, ge=1, le=500),
+    before: int | None = Query(None, ge=1),
+) -> list[dict]:
+    """Newest first; `before=<id>` pages back."""
+    return job_service.list_jobs(db, status=status, kind=kind, project=project,
+                                 owner_id=_user.id if mine else None, limit=limit, before=before)
+
+
+@router.post("", status_code=201)
+def create_job(body: NewJob, user: ResearcherUser, db: DbDep, settings: SettingsDep) -> dict:
+    """Check the params and queue the job; 422 names the bad parameter, 503 when the queue is unreachable."""
+    kind = get_kind(body.kind)
+    if not user.has_role(kind.role):
+        raise Forbidden(f"starting a {kind.name} job needs the {kind.role.value} role")
+    job_id = job_service.submit_job(db, settings, body.kind, body.params, owner_id=user.id, via="api",
+                                    max_attempts=body.max_attempts)
+    return job_service.get_job(db, job_id)
+
+
+@router.get("/{job_id}")
+def get_job(
+    _user: ResearcherUser, db: DbDep, job_id: int = JobId, log_after: int = Query(0, ge=0),
+    log_limit: int = Query(500, ge=1, le=2000),
+) -> dict:
+    """The job with its log lines after id `log_after` (poll with the last `log_next` for a live log)."""
+    return job_service.get_job(db, job_id, log_after=log_after, log_limit=log_limit)
+
+
+@router.post("/{job_id}/cancel")
+def cancel_job(user: ResearcherUser, db: DbDep, job_id: int = JobId) -> dict:
+    """A queued job is cancelled at once; a running one stops at its next check (within seconds)."""
+    job_service.cancel_job(db, job_id, user.id, user.role)
+    return job_service.get_job(db, job_id, log_after=None)
