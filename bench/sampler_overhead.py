@@ -4,7 +4,8 @@
 
 The network is the policy's conditional 1-D U-Net (policy/modeling_sip.py, Push-T state defaults: horizon 16,
 2 action dims) with random weights; the condition is a fixed random feature vector. For each triple:
-- bare:   the same number of `net(x, t, cond)` calls on the same inputs, in a plain loop (the floor);
+- bare:   the same `net(x, t, cond)` calls on the same inputs (the (x, t) the sampler passed, recorded once),
+          in a plain loop (the floor);
 - sample: `policy.sip.sample(net, x, triple, "linear", "velocity", ...)` (NFE checked);
 - torchdiffeq: `odeint(f, x, linspace(1, 0, N + 1), method="euler" | "rk4")` with the same network, for
   Euler and RK4 ODE triples (torchdiffeq's fixed-grid rk4 is the 3/8 rule: 4 calls a step, NFE checked).
@@ -73,15 +74,23 @@ def make_runs(
 ) -> tuple[dict[str, Callable[[], None]], dict[str, int]]:
     """The timed callables for one (inputs, triple): bare calls, policy.sip.sample, torchdiffeq."""
     counter = {"n": 0}
-    t_fixed = torch.full((x.shape[0],), 0.5)
+    # The bare loop replays exactly the (x, t) the sampler hands the network (recorded once).
+    recorded: list[tuple[torch.Tensor, torch.Tensor]] = []
 
     def counted(y: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         counter["n"] += 1
         return net(y, t, c)
 
+    def recording(y: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        recorded.append((y.clone(), t.clone()))
+        return net(y, t, c)
+
+    sample(recording, x, triple, "linear", "velocity", generator=torch.Generator().manual_seed(1), cond=cond)
+    assert len(recorded) == triple.nfe
+
     def bare() -> None:
-        for _ in range(triple.nfe):
-            counted(x, t_fixed, cond)
+        for y, t in recorded:
+            counted(y, t, cond)
 
     def free(y: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         counter["n"] += 1
@@ -146,8 +155,11 @@ def main() -> None:
                         assert counter["n"] == nfe, (text, counter["n"], nfe)
                 times: dict[str, list[float]] = {k: [] for k in runs}
                 walls: dict[str, list[float]] = {k: [] for k in runs}
-                for _ in range(args.rounds):
-                    for key, fn in runs.items():
+                for r in range(args.rounds):
+                    order = list(runs.items())
+                    for key, fn in (
+                        order[::-1] if r % 2 else order
+                    ):  # alternate the order: no run always first
                         wall, cpu = timed(fn)
                         walls[key].append(wall)
                         times[key].append(cpu if args.clock == "cpu" else wall)
