@@ -42,9 +42,24 @@ def _randn_rows(shape: tuple[int, ...], generators: Sequence[torch.Generator], d
     return torch.cat(rows).to(device)
 
 
-def _sde_sample(model: Callable[[Tensor, Tensor, Any], Tensor], x: Tensor, triple: Triple, interpolant: Any,
-                target: str, diffusion: Any, generators: Sequence[torch.Generator], cond: Any) -> Tensor:
-    """Reverse-time SDE integration with row j's Brownian increments drawn from generators[j]."""
+@dataclass(frozen=True)
+class _SdeCoefficients:
+    grid: Tensor  # float64 times of the integration steps
+    times: Tensor  # float64 time of every network call, in call order
+    drift: list[tuple[float, float]]  # (c_out, c_x) of the SDE drift v + k e at every call
+    noise_std: list[float]  # sqrt(w(t_i) |h_i|) of step i
+    last: tuple[float, float] | None  # (c_out, c_x) of the last step's quantity
+
+
+_COEFFS: dict[tuple[Any, ...], _SdeCoefficients] = {}
+
+
+def _sde_coefficients(triple: Triple, interpolant: Any, target: str, diffusion: Any) -> _SdeCoefficients:
+    # a policy asks for the same few SDE triples over and over: compute each grid once
+    key = (triple, repr(interpolant), target, str(diffusion))
+    hit = _COEFFS.get(key)
+    if hit is not None:
+        return hit
     ends = sip_lib.grid_ends(interpolant, target, triple.mode, triple.last, diffusion, LAST_STEP_SIZE)
     grid = sip_lib.time_grid(ends, triple.steps)
     h = grid[1:] - grid[:-1]
@@ -56,16 +71,33 @@ def _sde_sample(model: Callable[[Tensor, Tensor, Any], Tensor], x: Tensor, tripl
         mid = grid[:-1] + 0.5 * h
         stage_t = torch.stack([grid[:-1], mid, mid, grid[1:]], dim=1)
     times = stage_t.reshape(-1)
-    if triple.last != "none":
-        times = torch.cat([times, grid[-1:]])
     v_out, v_x = sip_lib.conversion(interpolant, target, "velocity", times)
     e_out, e_x = sip_lib.conversion(interpolant, target, "noise", times)
     k = diffusion.k(interpolant, times)
-    a_out, a_x = (v_out + k * e_out).tolist(), (v_x + k * e_x).tolist()
+    drift = list(zip((v_out + k * e_out).tolist(), (v_x + k * e_x).tolist(), strict=True))
     noise_std = torch.sqrt(diffusion.w(interpolant, grid[:-1]) * h.abs()).tolist()
+    last = None
+    if triple.last != "none":
+        quantity = "velocity" if triple.last == "euler" else "data"
+        lo, lx = sip_lib.conversion(interpolant, target, quantity, grid[-1:])
+        last = (lo.item(), lx.item())
+        times = torch.cat([times, grid[-1:]])
+    out = _SdeCoefficients(grid, times, drift, noise_std, last)
+    if len(_COEFFS) > 128:
+        _COEFFS.clear()
+    _COEFFS[key] = out
+    return out
+
+
+def _sde_sample(model: Callable[[Tensor, Tensor, Any], Tensor], x: Tensor, triple: Triple, interpolant: Any,
+                target: str, diffusion: Any, generators: Sequence[torch.Generator], cond: Any) -> Tensor:
+    """Reverse-time SDE integration with row j's Brownian increments drawn from generators[j]."""
+    co = _sde_coefficients(triple, interpolant, target, diffusion)
+    grid, times, noise_std = co.grid, co.times, co.noise_std
+    h = grid[1:] - grid[:-1]
     batch = x.shape[0]
     t_model = iter(times.to(x.dtype).to(x.device)[:, None].repeat(1, batch).unbind(0))
-    coeff = iter(zip(a_out, a_x, strict=True))
+    coeff = iter(co.drift)
 
     def field(y: Tensor, c: tuple[float, float] | None = None) -> Tensor:
         out = model(y, next(t_model), cond)
@@ -91,15 +123,10 @@ def _sde_sample(model: Callable[[Tensor, Tensor, Any], Tensor], x: Tensor, tripl
             k3 = field(torch.add(x, k2, alpha=0.5 * h_i))
             k4 = field(torch.add(x, k3, alpha=h_i))
             x = torch.add(x, torch.add(k1 + k4, k2 + k3, alpha=2.0), alpha=h_i / 6.0)
-    last_t = grid[-1:]
-    if triple.last == "euler":
-        next(coeff)  # the last stage's drift pair belongs to the SDE drift; the last step is an ODE step
-        lo, lx = sip_lib.conversion(interpolant, target, "velocity", last_t)
-        x = torch.add(x, field(x, (lo.item(), lx.item())), alpha=-float(last_t))
-    elif triple.last == "tweedie":
-        next(coeff)
-        lo, lx = sip_lib.conversion(interpolant, target, "data", last_t)
-        x = field(x, (lo.item(), lx.item()))
+    if co.last is not None and triple.last == "euler":  # one ODE Euler step from t_stop to 0
+        x = torch.add(x, field(x, co.last), alpha=-float(grid[-1]))
+    elif co.last is not None:  # tweedie: the data estimate at t_stop
+        x = field(x, co.last)
     return x
 
 

@@ -1,0 +1,237 @@
+"""Rollout runs on real Push-T with a tiny policy and a tiny CNN artifact: every mode behaves as defined."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from policy.runtime import (
+    ABLATION_GRID,
+    ClassifierSpec,
+    Controller,
+    RolloutCancelled,
+    RolloutConfig,
+    RuntimeConfigError,
+    episodes_csv,
+    matched_triple,
+    modes_csv,
+    paper_tables,
+    run_rollouts,
+    success_table,
+    time_table,
+)
+from policy.runtime.controller import ClassifierSource
+from policy.triple import MIN_TRIPLE, Triple, parse_mapping
+from tests.runtime.conftest import CLASSES, MAPPING, Scripted
+
+MAX = Triple.parse(MAPPING["C"])
+
+
+@pytest.fixture(scope="module")
+def result(ckpt: Path, cnn_spec: ClassifierSpec, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    videos = tmp_path_factory.mktemp("videos")
+    progress: list[tuple[float, str]] = []
+    res = run_rollouts(RolloutConfig(env="pusht", ckpt=str(ckpt), classifiers=[cnn_spec],
+                                     modes="max,min,adaptive,oracle,random,matched,fixed:2:heun:ode",
+                                     episodes=3, seed=100000, sample_seeds=[0, 1], vector=2, max_steps=24,
+                                     video_dir=str(videos), video_episodes=1, video_size=64),
+                       progress=lambda f, m: progress.append((f, m)))
+    res["_progress"] = progress
+    return res
+
+
+def _steps(result: dict, mode: str) -> list[dict]:
+    rows = []
+    for e in result["modes"][mode]["episodes"]:
+        log = e["log"]
+        rows += [dict(zip(log, vals, strict=True)) for vals in zip(*log.values(), strict=True)]
+    return rows
+
+
+def test_every_mode_runs_the_same_seeds(result: dict) -> None:
+    assert result["order"] == ["adaptive:cnn", "oracle", "max", "min", "fixed:2:heun:ode:none", "random:cnn",
+                               "matched:cnn"]
+    for mode in result["modes"].values():
+        pairs = [(e["sample_seed"], e["seed"]) for e in mode["episodes"]]
+        assert pairs == [(s, 100000 + i) for s in (0, 1) for i in range(3)]
+        for e in mode["episodes"]:
+            assert 1 <= e["steps"] <= 24 and e["calls"] == len(e["log"]["nfe"]) and e["nfe"] == sum(e["log"]["nfe"])
+    assert result["seeds"] == {"env": [100000, 100001, 100002], "sample_seeds": [0, 1]}
+    assert result["code_version"] and result["config"]["episodes"] == 3
+    fractions = [f for f, _ in result["_progress"]]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+
+
+def test_fixed_budget_modes(result: dict) -> None:
+    for mode, triple in (("max", MAX), ("min", MIN_TRIPLE), ("fixed:2:heun:ode:none", Triple.parse("2:heun:ode"))):
+        steps = _steps(result, mode)
+        assert steps and all(s["triple"] == str(triple) and s["nfe"] == triple.nfe for s in steps)
+        assert all(s["label"] is None for s in steps)
+        assert result["modes"][mode]["triple"] == str(triple)
+    assert result["max_triple"] == str(MAX)
+
+
+def test_adaptive_labels_pick_the_mapped_triple(result: dict, cnn_spec: ClassifierSpec) -> None:
+    mapping = parse_mapping(cnn_spec.mapping)
+    steps = _steps(result, "adaptive:cnn")
+    for s in steps:
+        assert s["label"] in CLASSES and s["label"] == s["raw_label"]  # no fallback, no smoothing asked for
+        assert s["triple"] == str(mapping[s["label"]]) and s["nfe"] == mapping[s["label"]].nfe
+        assert 0 < s["confidence"] <= 1 and s["classifier_s"] > 0 and s["policy_s"] > 0
+        assert s["phase"] in "INGSCE"
+
+
+def test_controller_label_is_the_classifiers_argmax(policy, cnn_spec: ClassifierSpec) -> None:
+    from policy.envs import make_env
+
+    env = make_env("pusht")
+    ctl = Controller(policy, source=ClassifierSource(cnn_spec.classifier, 96), mapping=parse_mapping(MAPPING))
+    ep = ctl.start(env, 100003, 0)
+    for _ in range(3):
+        probs = cnn_spec.classifier.predict(env.render(96)[None])[0]
+        (chunk,) = ctl.step([ep])
+        assert ep.log["raw_label"][-1] == CLASSES[int(np.argmax(probs))]
+        assert ep.log["confidence"][-1] == pytest.approx(float(probs.max()), abs=1e-4)
+        for a in chunk:
+            ep.push(env.step(a)[0])
+    env.close()
+
+
+def test_oracle_labels_are_the_phase(result: dict) -> None:
+    mapping = parse_mapping(MAPPING)
+    steps = _steps(result, "oracle")
+    assert all(s["label"] == s["phase"] and s["triple"] == str(mapping[s["label"]]) for s in steps)
+    assert result["summary"]["modes"]["oracle"]["oracle_agreement"] == 1.0
+
+
+def test_random_follows_the_adaptive_histogram_and_matched_its_nfe(result: dict) -> None:
+    adaptive = result["summary"]["modes"]["adaptive:cnn"]
+    rnd = result["modes"]["random:cnn"]
+    assert rnd["label_histogram"] == adaptive["label_histogram"]
+    mapping = parse_mapping(MAPPING)
+    for s in _steps(result, "random:cnn"):
+        assert s["label"] in adaptive["label_histogram"] and s["triple"] == str(mapping[s["label"]])
+    mean = adaptive["nfe_per_call"]
+    assert result["modes"]["matched:cnn"]["reference_mean_nfe_per_call"] == pytest.approx(mean)
+    pool = [t for t in [*ABLATION_GRID, *mapping.values(), MIN_TRIPLE, MAX] if t.nfe <= MAX.nfe]
+    assert result["modes"]["matched:cnn"]["triple"] == str(matched_triple(mean, pool))
+
+
+def test_summary_comparisons(result: dict) -> None:
+    modes = result["summary"]["modes"]
+    mx = modes["max"]
+    for s in modes.values():
+        assert s["fold_vs_max"]["nfe"] == pytest.approx(mx["nfe_total"] / s["nfe_total"])
+        assert s["fold_vs_max"]["compute_s"] == pytest.approx(mx["compute_s_total"] / s["compute_s_total"])
+        assert s["success_diff_vs_max"] == pytest.approx(100 * (s["success_rate"] - mx["success_rate"]))
+        assert s["vs_oracle"]["nfe"] == pytest.approx(s["nfe_total"] / modes["oracle"]["nfe_total"])
+        assert len(s["per_seed"]) == 2 and s["episodes"] == 6
+        assert s["mean_max_coverage"] is not None
+    assert modes["min"]["nfe_per_call"] == 1 and modes["max"]["nfe_per_call"] == MAX.nfe
+    assert modes["max"]["classifier_s_total"] == 0 and modes["adaptive:cnn"]["classifier_s_total"] > 0
+    assert 0 < modes["adaptive:cnn"]["classifier_share"] < 1
+
+
+def test_tables_csv_json_and_videos(result: dict) -> None:
+    payload = {k: v for k, v in result.items() if k != "_progress"}
+    again = json.loads(json.dumps(payload))
+    assert again["summary"]["order"] == result["order"]
+    for text in (time_table(result), success_table(result), paper_tables([result])):
+        assert "Max compute" in text and "Adaptive (cnn)" in text
+    assert len(modes_csv(result).strip().splitlines()) == 1 + 7
+    assert len(episodes_csv(result).strip().splitlines()) == 1 + 7 * 6
+    videos = [e["video"] for m in result["modes"].values() for e in m["episodes"] if e["video"]]
+    assert len(videos) == 7  # first episode of the first inference seed, every mode
+    import av
+
+    with av.open(str(Path(result["video_dir"]) / videos[0])) as c:
+        assert sum(1 for _ in c.decode(video=0)) >= 2
+
+
+def test_same_configuration_repeats_exactly(ckpt: Path, cnn_spec: ClassifierSpec) -> None:
+    cfg = {"env": "pusht", "ckpt": str(ckpt), "classifiers": [cnn_spec], "modes": "adaptive", "episodes": 2,
+           "vector": 2, "max_steps": 16, "sample_seeds": [5]}
+    a, b = run_rollouts(cfg), run_rollouts(cfg)
+    for ea, eb in zip(a["modes"]["adaptive:cnn"]["episodes"], b["modes"]["adaptive:cnn"]["episodes"], strict=True):
+        assert ea["log"]["triple"] == eb["log"]["triple"] and ea["max_coverage"] == eb["max_coverage"]
+
+
+def test_confidence_fallback_and_mapping_override(policy) -> None:
+    # I 0.45 is the top label, C 0.40 the second: below a 0.5 threshold the costlier C triple is used
+    clf = Scripted(CLASSES, [[0.45, 0.05, 0.40, 0.10]])
+    spec = ClassifierSpec("scripted", clf, MAPPING)
+    base = {"policy": policy, "classifiers": [spec], "modes": "adaptive", "episodes": 1, "vector": 1,
+            "max_steps": 16}
+    fell = run_rollouts({**base, "confidence_threshold": 0.5})["modes"]["adaptive:scripted"]["episodes"][0]["log"]
+    assert set(fell["label"]) == {"C"} and set(fell["raw_label"]) == {"I"} and all(fell["fallback"])
+    assert set(fell["triple"]) == {str(MAX)}
+    kept = run_rollouts({**base, "confidence_threshold": 0.4})["modes"]["adaptive:scripted"]["episodes"][0]["log"]
+    assert set(kept["label"]) == {"I"} and not any(kept["fallback"])
+    override = {**MAPPING, "I": "3:euler:ode:none"}
+    res = run_rollouts({**base, "mapping": override})
+    assert set(res["modes"]["adaptive:scripted"]["episodes"][0]["log"]["triple"]) == {"3:euler:ode:none"}
+    assert res["mapping"]["I"] == "3:euler:ode:none"
+
+
+def test_smoothing_in_closed_loop(policy) -> None:
+    # the classifier jumps I -> C -> I: with the grammar the budget goes through N, with hysteresis it holds
+    clf = Scripted(CLASSES, [[1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 1, 0], [1, 0, 0, 0]])
+    base = {"policy": policy, "classifiers": [ClassifierSpec("s", clf, MAPPING)], "modes": "adaptive",
+            "episodes": 1, "vector": 1, "max_steps": 32, "smoothing": "grammar"}
+    log = run_rollouts(base)["modes"]["adaptive:s"]["episodes"][0]["log"]
+    assert log["raw_label"] == ["I", "C", "C", "I"] and log["label"] == ["I", "N", "C", "N"]
+
+
+def test_cancel(policy) -> None:
+    calls = []
+
+    def stop() -> bool:
+        calls.append(1)
+        return len(calls) > 2
+
+    with pytest.raises(RolloutCancelled):
+        run_rollouts({"policy": policy, "modes": "min", "episodes": 2, "vector": 1, "max_steps": 40},
+                     should_stop=stop)
+
+
+@pytest.mark.parametrize("change,match", [
+    ({"episodes": 0}, "episodes"),
+    ({"modes": "max,best"}, "unknown mode 'best'"),
+    ({"modes": "adaptive"}, "adaptive needs at least one classifier"),
+    ({"modes": "fixed:ten:euler:ode"}, "steps"),
+    ({"sample_seeds": [1, 1]}, "repeated"),
+    ({"smoothing": "median"}, "smoothing"),
+    ({"mapping": {"I": "1:euler"}}, "mapping"),
+    ({"policy": None, "ckpt": "/nonexistent/ckpt"}, "no such checkpoint"),
+    ({"env": "lift"}, "trained on 'pusht'"),
+])
+def test_bad_configuration_is_one_clear_error(policy, change: dict, match: str) -> None:
+    cfg = {"policy": policy, "modes": "max", "episodes": 1, **change}
+    with pytest.raises(RuntimeConfigError, match=match):
+        run_rollouts(cfg)
+
+
+def test_lift_oracle_mode_runs() -> None:
+    """The same runtime on robosuite Lift: oracle phases from its privileged state, no coverage."""
+    import torch
+
+    from policy.envs import make_env
+    from policy.modeling_sip import SIPConfig, SIPPolicy
+    from policy.normalize import MinMax, Normalizer
+    from tests.runtime.conftest import TINY
+
+    env = make_env("lift")
+    state_dim, action_dim = env.state_dim, env.action_dim
+    env.close()
+    torch.manual_seed(0)
+    cfg = SIPConfig(task="lift", state_dim=state_dim, action_dim=action_dim, **TINY)
+    pol = SIPPolicy(cfg, Normalizer({"state": MinMax(-np.ones(state_dim), np.ones(state_dim)),
+                                     "action": MinMax(-np.ones(action_dim), np.ones(action_dim))})).eval()
+    res = run_rollouts({"env": "lift", "policy": pol, "modes": "oracle,min", "episodes": 1, "vector": 1,
+                        "max_steps": 16, "mapping": {k: MAPPING.get(k, "5:euler:ode") for k in "INGSCE"}})
+    oracle = res["modes"]["oracle"]["episodes"][0]
+    assert oracle["max_coverage"] is None and oracle["steps"] == 16
+    assert all(lab == ph for lab, ph in zip(oracle["log"]["label"], oracle["log"]["phase"], strict=True))
