@@ -6,7 +6,7 @@
 See docs/runtime.md (options, modes, the result schema, calibration).
 """
 
-from policy.runtime.calibration import CalibrationConfig, calibrate
+from policy.runtime.calibration import CalibrationConfig, calibrate, search_label
 from policy.runtime.controller import ClassifierSource, Controller, EpisodeState, OracleSource, RandomSource
 from policy.runtime.errors import RolloutCancelled, RuntimeConfigError
 from policy.runtime.grouping import GroupResult, episode_generator, group_by_triple, sample_group
@@ -21,7 +21,7 @@ __all__ = [
     "CalibrationConfig", "Classifier", "ClassifierSource", "ClassifierSpec", "Controller", "EpisodeState",
     "GroupResult", "LabelSmoother", "ModeSpec", "OracleSource", "RandomSource", "RolloutCancelled",
     "RolloutConfig", "RuntimeConfigError",
-    "calibrate", "episode_generator", "episodes_csv", "grammar_allows", "group_by_triple", "matched_triple",
+    "calibrate", "search_label", "episode_generator", "episodes_csv", "grammar_allows", "group_by_triple", "matched_triple",
     "modes_csv", "paper_tables", "parse_modes", "run_episodes", "run_rollouts", "sample_group", "success_table",
     "summarise", "time_table",
 ]

@@ -71,6 +71,20 @@ def _candidates(grid: list[Triple], base: Triple, max_triple: Triple) -> list[Tr
     return sorted(pool, key=lambda t: (t.nfe, t.mode == "sde", lasts[t.last], str(t)))
 
 
+def search_label(candidates: list[Triple], evaluate: Callable[[Triple], Mapping[str, Any]], floor: float,
+                 ) -> tuple[Triple | None, list[dict[str, Any]]]:
+    """Try `candidates` in order; the first whose success_rate reaches `floor` wins (None: none did)."""
+    tried: list[dict[str, Any]] = []
+    for cand in candidates:
+        r = evaluate(cand)
+        ok = r["success_rate"] >= floor - 1e-12
+        tried.append({"triple": str(cand), "nfe": cand.nfe, "success_rate": r["success_rate"],
+                      "n_success": r["n_success"], "episodes": r["episodes"], "within_tolerance": ok})
+        if ok:
+            return cand, tried
+    return None, tried
+
+
 def calibrate(config: CalibrationConfig, progress: Progress | None = None,
               should_stop: ShouldStop | None = None) -> dict[str, Any]:
     """Search every label's cheapest triple within `tolerance` of all-max success; returns mapping + evidence."""
@@ -145,16 +159,9 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
                 chosen[lab] = base[lab]
                 entry["reason"] = "never produced on the validation seeds at max: the base triple is kept"
             else:
-                pick = None
-                for cand in _candidates(grid, base[lab], max_t):
-                    r = run({**all_max, lab: cand}, f"{lab} -> {cand}")
-                    ok = r["success_rate"] >= floor - 1e-12
-                    entry["tried"].append({"triple": str(cand), "nfe": cand.nfe, "success_rate": r["success_rate"],
-                                           "n_success": r["n_success"], "episodes": r["episodes"],
-                                           "within_tolerance": ok})
-                    if ok:
-                        pick = cand
-                        break
+                pick, entry["tried"] = search_label(
+                    _candidates(grid, base[lab], max_t),
+                    lambda cand, lab=lab: run({**all_max, lab: cand}, f"{lab} -> {cand}"), floor)
                 chosen[lab] = pick or max_t
                 entry["reason"] = (f"cheapest candidate within {c.tolerance:g} of all-max success" if pick
                                    else "no cheaper candidate stayed within the tolerance: the max triple is kept")

@@ -1,0 +1,80 @@
+"""`dasip rollout` and `dasip calibrate` end to end: real checkpoint folder, real CNN artifact, real Push-T."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from app.cli import commands_rollout  # noqa: F401  (registers the commands)
+from app.cli.groups import CliError, root
+
+runner = CliRunner()
+
+
+def test_rollout_writes_json_and_csv(ckpt: Path, cnn_artifact: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run" / "result.json"
+    res = runner.invoke(root, ["rollout", "--ckpt", str(ckpt), "--classifier", f"small={cnn_artifact}",
+                               "--env", "pusht", "--modes", "max,min,adaptive", "--episodes", "2", "--seed", "100000",
+                               "--vector", "2", "--max-steps", "16", "--json", str(out), "--smoothing", "grammar",
+                               "--sample-seeds", "0,1", "--quiet"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    assert data["order"] == ["adaptive:small", "max", "min"]
+    assert data["classifiers"][0]["source"] == str(cnn_artifact) and data["classifiers"][0]["kind"] == "cnn"
+    assert data["config"]["smoothing"] == "grammar" and data["seeds"]["sample_seeds"] == [0, 1]
+    rows = list(csv.DictReader((tmp_path / "run" / "result.csv").open()))
+    assert [r["name"] for r in rows] == data["order"]
+    eps = list(csv.DictReader((tmp_path / "run" / "result.episodes.csv").open()))
+    assert len(eps) == 3 * 2 * 2
+    assert not [p for p in (tmp_path / "run").iterdir() if ".tmp-" in p.name]
+
+
+def test_rollout_errors_are_one_line(ckpt: Path, cnn_artifact: Path, tmp_path: Path) -> None:
+    base = ["rollout", "--ckpt", str(ckpt), "--json", str(tmp_path / "r.json"), "--episodes", "1"]
+    for extra, match in ((["--modes", "adaptive"], "adaptive needs at least one classifier"),
+                         (["--classifier", str(tmp_path / "none")], "no such artifact folder"),
+                         (["--modes", "max", "--env", "lift"], "trained on 'pusht'"),
+                         (["--modes", "max", "--mapping", "{bad"], "--mapping"),
+                         (["--modes", "max", "--sample-seeds", "a,b"], "--sample-seeds")):
+        res = runner.invoke(root, base + extra)
+        assert isinstance(res.exception, CliError) and match in str(res.exception), (extra, res.exception)
+        assert "\n" not in str(res.exception)
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_calibrate_writes_a_new_mapping_version(ckpt: Path, cnn_artifact: Path, tmp_path: Path) -> None:
+    from classifiers.artifact import load_artifact, read_manifest
+    from policy.triple import parse_mapping
+
+    art = tmp_path / "cnn"
+    shutil.copytree(cnn_artifact, art)
+    before = read_manifest(art)
+    evidence = tmp_path / "calib.json"
+    args = ["calibrate", "--ckpt", str(ckpt), "--classifier", str(art), "--env", "pusht", "--seeds", "300000:2",
+            "--tolerance", "0.05", "--grid", "1:euler:ode,2:heun:ode", "--vector", "2", "--max-steps", "12",
+            "--no-verify", "--json", str(evidence), "--quiet"]
+    res = runner.invoke(root, [*args, "--dry-run"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert read_manifest(art).mapping_version == before.mapping_version
+    res = runner.invoke(root, args, catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    out = json.loads(evidence.read_text())
+    after = read_manifest(art)
+    assert after.mapping_version == before.mapping_version + 1 and after.mapping == out["mapping"]
+    parse_mapping(after.mapping)
+    assert after.metrics["mapping_history"][-1]["mapping"] == before.mapping
+    load_artifact(art)  # still a valid artifact
+    res = runner.invoke(root, ["calibrate", "--ckpt", str(ckpt), "--classifier", str(art), "--seeds", "100000:5"])
+    assert isinstance(res.exception, CliError) and "overlap the test seeds" in str(res.exception)
+    res = runner.invoke(root, ["calibrate", "--ckpt", str(ckpt), "--classifier", str(art), "--seeds", "x"])
+    assert isinstance(res.exception, CliError) and "START:COUNT" in str(res.exception)
+
+
+@pytest.mark.parametrize("text,expected", [("300000:50", (300000, 50)), ("300000-300049", (300000, 50))])
+def test_seed_ranges(text: str, expected: tuple[int, int]) -> None:
+    assert commands_rollout._seed_range(text, "--seeds") == expected
