@@ -31,6 +31,7 @@ ADMIN_NAME = "admin"
 DEMO_PROJECT = "demo"
 DEMO_EPISODES = 4
 DEMO_SEED = 0
+DEMO_IMAGE_SIZE = 256  # large enough to label comfortably; stored as PNG
 
 
 class BootstrapError(Exception):
@@ -71,7 +72,8 @@ def record_demo(dest: Path, episodes: int = DEMO_EPISODES, seed: int = DEMO_SEED
     """Record Push-T expert episodes into an episode store at `dest` (policy.record)."""
     from policy.record import record
 
-    return Path(record("pusht", episodes=episodes, out=dest, seed=seed) or dest)
+    record("pusht", episodes, dest, seed=seed, image_size=DEMO_IMAGE_SIZE, progress=False)
+    return dest
 
 
 def make_demo(settings: Settings, out=sys.stdout) -> str:  # type: ignore[no-untyped-def]

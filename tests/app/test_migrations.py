@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import inspect, text
@@ -21,9 +22,8 @@ def test_migrations_match_models(settings) -> None:
     assert "alembic_version" in tables
 
 
-def test_sqlite_connection_settings(settings, backend) -> None:
-    if backend != "sqlite":
-        return
+@pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
+def test_sqlite_connection_settings(settings) -> None:
     db = get_database(settings)
     with db.engine.connect() as conn:
         assert conn.execute(text("PRAGMA journal_mode")).scalar() == "wal"
