@@ -78,6 +78,7 @@ def train_command(
     resume: bool = typer.Option(False, "--resume", help="Continue the run saved in --out."),
     init_from: Path | None = typer.Option(None, help="Start from another checkpoint's weights (new schedule)."),
     batch_size: int = typer.Option(256),
+    lr: float = typer.Option(1e-4, help="AdamW learning rate."),
     checkpoint_every: int = typer.Option(50, help="Save a resumable checkpoint every N epochs."),
     seed: int = typer.Option(0),
     down_dims: str | None = typer.Option(None, help="U-Net widths, e.g. 64,128,256."),
@@ -107,7 +108,7 @@ def train_command(
         raise CliError(f"--out {out}: exists and is not empty (use --resume to continue it)")
     cfg = TrainConfig(interpolant=_choice(interpolant, _INTERPOLANTS, "--interpolant"),
                       target=_choice(target, _TARGETS, "--target"), obs_type=_choice(obs, ("state", "image"), "--obs"),
-                      epochs=epochs, batch_size=batch_size, checkpoint_every=checkpoint_every, seed=seed,
+                      epochs=epochs, batch_size=batch_size, lr=lr, checkpoint_every=checkpoint_every, seed=seed,
                       policy=overrides)
     bar = _Bar("train")
     try:
