@@ -6,12 +6,14 @@ from fastapi import FastAPI
 
 from app.api.errors import install_error_handlers
 from app.api.routes import (
+    artifacts,
     auth,
     docs,
     episodes,
     exports,
     frames,
     imports,
+    jobs,
     projects,
     review,
     snapshots,
@@ -62,6 +64,8 @@ def _routers() -> list:
         imports.router,
         exports.router,
         snapshots.router,
+        jobs.router,
+        artifacts.router,
         docs.router,
     ]
 
@@ -83,7 +87,9 @@ def create_app(settings: Settings | None = None, *, run_migrations: bool = True)
     for router in _routers():
         app.include_router(router)
     from app.web.pages import router as pages_router
+    from app.web.pages_jobs import router as jobs_pages_router
 
     app.include_router(pages_router)
+    app.include_router(jobs_pages_router)
     app.add_middleware(SecurityHeaders)
     return app

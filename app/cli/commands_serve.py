@@ -12,7 +12,7 @@ from app.core.config import get_settings
 def serve(
     host: str = typer.Option(None, "--host", help="default DASIP_HOST or 127.0.0.1"),
     port: int = typer.Option(None, "--port", help="default DASIP_PORT or 8000"),
-    worker: bool = typer.Option(True, "--worker/--no-worker", help="also run the job worker (comes with the job system)"),
+    worker: bool = typer.Option(True, "--worker/--no-worker", help="also run a job worker (a child process)"),
     demo: bool = typer.Option(None, "--demo/--no-demo", help="override DASIP_DEMO for the first run"),
     access_log: bool = typer.Option(False, "--access-log/--no-access-log"),
 ) -> None:
@@ -28,11 +28,14 @@ def serve(
     except BootstrapError as exc:
         raise CliError(str(exc)) from None
     app = create_app(settings, run_migrations=False)
-    app.state.run_worker = worker  # the job system reads this
-    uvicorn.run(
-        app,
-        host=host or settings.host,
-        port=port or settings.port,
-        log_level="info",
-        access_log=access_log,
-    )
+    app.state.run_worker = worker
+    from app.jobs.worker import serve_jobs
+
+    with serve_jobs(settings, worker=worker):  # the reaper, and the job worker in a child process
+        uvicorn.run(
+            app,
+            host=host or settings.host,
+            port=port or settings.port,
+            log_level="info",
+            access_log=access_log,
+        )

@@ -113,6 +113,7 @@ class JobKind:
 
 _KINDS: dict[str, JobKind] = {}
 _lock = threading.Lock()
+_load_lock = threading.Lock()
 _loaded = False
 
 
@@ -127,9 +128,13 @@ def register_kind(kind: JobKind, *, replace: bool = False) -> JobKind:
 
 def _load_builtin() -> None:
     global _loaded
-    if not _loaded:
-        _loaded = True
-        import app.jobs.kinds  # noqa: F401  (registers the built-in kinds)
+    if _loaded:
+        return
+    with _load_lock:  # two job threads asking at once must both see the whole registry
+        if not _loaded:
+            import app.jobs.kinds  # noqa: F401  (registers the built-in kinds)
+
+            _loaded = True
 
 
 def get_kind(name: str) -> JobKind:

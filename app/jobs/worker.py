@@ -236,3 +236,41 @@ def run_worker(settings: Settings, queues_arg: str | None = None, threads: int =
             log.warning("the parent process %s is gone: stopping worker %s", parent_pid, worker.id)
             break
     worker.stop()
+
+
+def start_embedded_worker(settings: Settings, queues_arg: str = "auto", threads: int = 1):  # type: ignore[no-untyped-def]
+    """The worker of `dasip serve`: a child process (`python -m app.jobs worker`) on the same settings."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "DASIP_DATA_DIR": str(settings.data_dir), "DASIP_DATABASE_URL": settings.database_url,
+           "DASIP_QUEUE_URL": settings.queue_url}
+    cmd = [sys.executable, "-m", "app.jobs", "worker", "--queues", queues_arg, "--workers", str(threads),
+           "--parent-pid", str(os.getpid())]
+    return subprocess.Popen(cmd, env=env)
+
+
+def stop_embedded_worker(proc, timeout: float = 60.0) -> None:  # type: ignore[no-untyped-def]
+    """SIGTERM (running jobs go back to the queue), then SIGKILL if it does not leave in time."""
+    import subprocess
+
+    if proc is None or proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
+
+
+@contextlib.contextmanager
+def serve_jobs(settings: Settings, *, worker: bool = True):  # type: ignore[no-untyped-def]
+    """What `dasip serve` runs beside the web app: a reaper thread and, unless --no-worker, the embedded worker."""
+    reaper = Reaper(settings).start()
+    proc = start_embedded_worker(settings) if worker else None
+    try:
+        yield proc
+    finally:
+        stop_embedded_worker(proc)
+        reaper.stop()
