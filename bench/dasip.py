@@ -1,0 +1,352 @@
+"""DASIP compute benchmark: every rollout mode on Push-T (and Lift) with the paper's two tables.
+
+    .venv/bin/python bench/dasip.py [--env pusht[,lift]] [--ckpt CKPT] [--classifier ARTIFACT] [--episodes 50]
+                                    [--sample-seeds 0,1,2] [--vector 25] [--quick] [--fresh]
+
+Trains nothing new when given (or when it finds committed) checkpoints and artifacts: checkpoints/<env>_lowdim
+and checkpoints/<env>_cnn. When one is absent it builds a SMALL one under bench/out/dasip_assets/ and says so
+in the report: scripted-expert demonstrations (policy.record), a short policy training run (policy.train) and
+a CNN trained on the demonstration frames with their oracle phases as labels (classifiers.training).
+
+Then, per task:
+1. calibration (policy.runtime.calibrate) of the classifier's mapping on VALIDATION seeds 300000.. (never the
+   test seeds), tolerance 2 success points, over a compact subset of the ablation grid; --mapping or
+   --no-calibrate skip it;
+2. one rollout run (policy.runtime.run_rollouts) with the modes max (the artifact's own mapping's costliest
+   triple, the paper's 100-step Heun SDE), min, adaptive (CNN, calibrated mapping), oracle labels (the same
+   mapping), random labels and matched-NFE, on test seeds 100000.. for every inference seed.
+Results are cached per step in bench/out/dasip_<env>_*.json (--fresh recomputes). Writes bench/out/dasip.json
+and bench/out/dasip.md (tables + goal checks) and prints the markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from policy.runtime import (  # noqa: E402
+    CalibrationConfig,
+    ClassifierSpec,
+    RolloutConfig,
+    calibrate,
+    paper_tables,
+    run_rollouts,
+    success_table,
+    time_table,
+)
+from policy.triple import PAPER_MAPPING, most_expensive, parse_mapping  # noqa: E402
+
+OUT = ROOT / "bench" / "out"
+ASSETS = OUT / "dasip_assets"
+# A subset of the ablation grid (bench/sip_ablation.py): every step count with Euler/Heun ODE (no last step)
+# and Euler/Heun SDE with Tweedie's last step.
+COMPACT_GRID = [f"{s}:{solver}:{mode}:{'none' if mode == 'ode' else 'tweedie'}"
+                for s in (1, 5, 10, 25, 50, 100) for solver, mode in
+                (("euler", "ode"), ("heun", "ode"), ("euler", "sde"), ("heun", "sde"))]
+FRAME_SIZE = {"pusht": 96, "lift": 84, "can": 84}
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def progress_printer(label: str):
+    last = [-1.0]
+
+    def report(fraction: float, message: str) -> None:
+        if fraction - last[0] >= 0.05 or fraction >= 1.0:
+            last[0] = fraction
+            log(f"{label}: {100 * fraction:.0f}% {message}")
+    return report
+
+
+# ------------------------------------------------------------------------------------------------ assets
+
+
+def demos(env: str, episodes: int, notes: list[str]) -> Path:
+    from policy.record import record
+
+    path = ASSETS / f"{env}_demos_{episodes}"
+    if not path.exists():
+        t0 = time.time()
+        log(f"recording {episodes} {env} expert episodes with {FRAME_SIZE[env]} px frames")
+        s = record(env, episodes, path, seed=0, image_size=FRAME_SIZE[env], progress=False)
+        notes.append(f"{env}: recorded {s.episodes} scripted-expert episodes (seeds 0..{episodes - 1}, "
+                     f"{s.successes} successes) in {time.time() - t0:.0f} s")
+    return path
+
+
+def resolve_policy(env: str, given: str | None, args: argparse.Namespace, notes: list[str]) -> Path:
+    if given:
+        notes.append(f"{env}: policy checkpoint given: {given}")
+        return Path(given)
+    committed = ROOT / "checkpoints" / f"{env}_lowdim"
+    if (committed / "config.json").is_file():
+        notes.append(f"{env}: committed policy checkpoint {committed.relative_to(ROOT)}")
+        return committed
+    built = ASSETS / f"{env}_policy"
+    if (built / "config.json").is_file():
+        notes.append(f"{env}: NO committed checkpoint; using the small one this benchmark built earlier "
+                     f"({built.relative_to(ROOT)}, see its train_log.json)")
+        return built
+    from policy.train import TrainConfig, train
+
+    data = demos(env, args.build_demos, notes)
+    cfg = TrainConfig(epochs=args.build_epochs, checkpoint_every=max(1, args.build_epochs),
+                      policy={"down_dims": [32, 64, 128], "kernel_size": 5})
+    log(f"training a small {env} policy: {args.build_epochs} epochs on {data.name}")
+    t0 = time.time()
+    res = train(data, built, cfg, progress=progress_printer(f"{env} policy training"))
+    (built / "train_state.pt").unlink(missing_ok=True)
+    write_text(built / "train_log.json", json.dumps({"data": str(data), "config": cfg.to_dict(),
+                                                     "steps": res.steps, "final_loss": res.final_loss,
+                                                     "seconds": res.elapsed_s}, indent=1))
+    notes.append(f"{env}: NO committed checkpoint: BUILT a small one ({res.steps} training steps, "
+                 f"{time.time() - t0:.0f} s, down_dims 32-64-128) at {built.relative_to(ROOT)}: expect low success")
+    return built
+
+
+def resolve_classifier(env: str, given: str | None, args: argparse.Namespace, notes: list[str]) -> Path:
+    if given:
+        notes.append(f"{env}: classifier artifact given: {given}")
+        return Path(given)
+    committed = ROOT / "checkpoints" / f"{env}_cnn"
+    if (committed / "manifest.json").is_file():
+        notes.append(f"{env}: committed classifier artifact {committed.relative_to(ROOT)}")
+        return committed
+    built = ASSETS / f"{env}_cnn"
+    if (built / "manifest.json").is_file():
+        notes.append(f"{env}: NO committed CNN artifact; using the one this benchmark built earlier "
+                     f"({built.relative_to(ROOT)})")
+        return built
+    from classifiers.training import train_classifier
+    from policy.episodes import EpisodeStore
+
+    store = EpisodeStore.open(demos(env, args.build_demos, notes))
+    letters = store.attrs.get("phase_letters", "INGSCE")
+    phases = np.asarray(store.array("phase")[:])
+    keep = np.arange(0, store.n_steps, 2)  # every other step: neighbours are near duplicates
+    present = sorted({letters[i] for i in phases[keep]}, key=letters.index)
+    classes = present
+    labels = np.array([classes.index(letters[i]) for i in phases[keep]])
+    images = np.asarray(store.array("img")[:])[keep]
+    # episode-level split (train 70%, val 15%, test 15%) so no episode leaks across splits
+    ep_of_step = np.zeros(store.n_steps, dtype=np.int64)
+    for i in range(store.n_episodes):
+        ep_of_step[store.episode_slice(i)] = i
+    rng = np.random.default_rng(0)
+    ep_split = rng.choice(["train", "val", "test"], size=store.n_episodes, p=[0.7, 0.15, 0.15])
+    split = ep_split[ep_of_step[keep]]
+    mapping = {c: PAPER_MAPPING[c] for c in classes}
+    log(f"training a {env} CNN on {len(labels)} frames, classes {classes}")
+    t0 = time.time()
+    train_classifier(images, labels, split, classes, mapping, built, kind="cnn", seed=0, epochs=40, patience=8,
+                     latency_runs=50, device="cpu", snapshot={"id": "oracle-phases", "hash": store.attrs.get(
+                         "source", "expert demos")})
+    from classifiers.artifact import read_manifest
+
+    acc = read_manifest(built).metrics["test"]["accuracy"]
+    notes.append(f"{env}: NO committed CNN artifact: BUILT one on {len(labels)} expert frames labelled with the oracle "
+                 f"phase ({time.time() - t0:.0f} s, test accuracy {acc:.3f}) at {built.relative_to(ROOT)}")
+    return built
+
+
+def load_spec(path: Path) -> ClassifierSpec:
+    from classifiers.artifact import load_artifact, read_manifest
+
+    manifest = read_manifest(path)
+    return ClassifierSpec("cnn", load_artifact(path), dict(manifest.mapping), source=str(path), kind=manifest.kind,
+                          info={"mapping_version": manifest.mapping_version,
+                                "test_accuracy": manifest.metrics.get("test", {}).get("accuracy")})
+
+
+# ------------------------------------------------------------------------------------------------- steps
+
+
+def cached(path: Path, key: dict[str, Any], fresh: bool, make) -> dict[str, Any]:
+    if path.is_file() and not fresh:
+        data = json.loads(path.read_text())
+        if data.get("_key") == key:
+            log(f"reusing {path.relative_to(ROOT)}")
+            return data
+    data = make()
+    data["_key"] = key
+    write_text(path, json.dumps(data) + "\n")
+    return data
+
+
+def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, Any]:
+    ckpt = resolve_policy(env, args.ckpt if len(args.envs) == 1 else None, args, notes)
+    art = resolve_classifier(env, args.classifier if len(args.envs) == 1 else None, args, notes)
+    spec = load_spec(art)
+    base = parse_mapping(spec.mapping)
+    max_t = most_expensive(base)
+    seeds = [int(s) for s in args.sample_seeds.split(",")]
+    opts = {"smoothing": args.smoothing, "hold": args.hold, "confidence_threshold": args.confidence}
+    calib = None
+    if args.mapping:
+        mapping = json.loads(Path(args.mapping).read_text()) if Path(args.mapping).is_file() else json.loads(
+            args.mapping)
+        mapping = mapping.get("mapping", mapping)
+        notes.append(f"{env}: mapping given: {mapping}")
+    elif args.no_calibrate:
+        mapping = dict(spec.mapping)
+        notes.append(f"{env}: the artifact's own mapping (no calibration): {mapping}")
+    else:
+        key = {"ckpt": str(ckpt), "artifact": str(art), "seed": args.val_seed, "episodes": args.val_episodes,
+               "tolerance": args.tolerance, "grid": args.grid, "sample_seeds": [seeds[0]], "vector": args.vector,
+               **opts}
+
+        def make_calibration() -> dict[str, Any]:
+            log(f"{env}: calibrating on validation seeds {args.val_seed}..{args.val_seed + args.val_episodes - 1}")
+            return calibrate(CalibrationConfig(
+                env=env, ckpt=str(ckpt), classifier=spec, grid=None if args.grid == "ablation" else COMPACT_GRID,
+                seed=args.val_seed, episodes=args.val_episodes, sample_seeds=[seeds[0]], tolerance=args.tolerance,
+                test_seed=args.seed, test_episodes=args.episodes, vector=args.vector, frame_size=FRAME_SIZE[env],
+                **opts), progress=progress_printer(f"{env} calibration"))
+
+        calib = cached(OUT / f"dasip_{env}_calibration.json", key, args.fresh, make_calibration)
+        mapping = calib["mapping"]
+    spec_run = ClassifierSpec(spec.name, spec.classifier, mapping, source=spec.source, kind=spec.kind, info=spec.info)
+    key = {"ckpt": str(ckpt), "artifact": str(art), "mapping": mapping, "max": str(max_t), "episodes": args.episodes,
+           "seed": args.seed, "sample_seeds": seeds, "vector": args.vector, "modes": args.modes, **opts}
+
+    def make_rollouts() -> dict[str, Any]:
+        log(f"{env}: rollouts {args.modes} x {args.episodes} episodes x inference seeds {seeds}")
+        return run_rollouts(RolloutConfig(
+            env=env, ckpt=str(ckpt), classifiers=[spec_run], modes=args.modes, episodes=args.episodes,
+            seed=args.seed, sample_seeds=seeds, vector=args.vector, max_triple=str(max_t),
+            frame_size=FRAME_SIZE[env], **opts), progress=progress_printer(f"{env} rollouts"))
+
+    result = cached(OUT / f"dasip_{env}_rollouts.json", key, args.fresh, make_rollouts)
+    return {"env": env, "ckpt": str(ckpt), "artifact": str(art), "base_mapping": spec.mapping,
+            "classifier_test_accuracy": spec.info.get("test_accuracy"), "mapping": mapping,
+            "max_triple": str(max_t), "calibration": calib, "result": result}
+
+
+def goals(run: dict[str, Any]) -> list[str]:
+    modes = run["result"]["summary"]["modes"]
+    a = modes.get("adaptive:cnn")
+    if a is None or "max" not in modes:
+        return ["(goals need the max and adaptive modes)"]
+    fold = a["fold_vs_max"]
+    diff = a["success_diff_vs_max"]
+    lines = [
+        f"- adaptive (CNN) NFE {fold['nfe']:.2f}x less than max (goal >= 5x): "
+        f"{'met' if fold['nfe'] >= 5 else 'NOT met'}",
+        f"- adaptive (CNN) compute (policy + classifier + frames, wall time) {fold['compute_s']:.2f}x less than max "
+        f"(goal >= 5x): {'met' if fold['compute_s'] >= 5 else 'NOT met'}",
+        f"- adaptive (CNN) success {100 * a['success_rate']:.1f}% vs max {100 * modes['max']['success_rate']:.1f}%: "
+        f"{diff:+.1f} points (goal >= -2): {'met' if diff >= -2 else 'NOT met'}"
+        f" (pooled 95% CI of adaptive {100 * a['success_ci95'][0]:.0f}-{100 * a['success_ci95'][1]:.0f}%)",
+    ]
+    if "oracle" in modes:
+        r = a["vs_oracle"]["compute_s"]
+        lines.append(f"- adaptive compute / oracle-label compute = {r:.2f} (goal <= 1.5): "
+                     f"{'met' if r <= 1.5 else 'NOT met'}; NFE ratio {a['vs_oracle']['nfe']:.2f}")
+    return lines
+
+
+def calibration_table(calib: dict[str, Any]) -> str:
+    lines = [f"Calibration on validation seeds {calib['seeds']['validation'][0]}..{calib['seeds']['validation'][-1]}"
+             f" (tolerance {100 * calib['tolerance']:.0f} points; all-max success "
+             f"{100 * calib['baseline']['success_rate']:.0f}%):", "",
+             "| Label | Base triple | Calls at max | Tried (NFE: success) | Chosen |", "|---|---|---:|---|---|"]
+    for label, ev in calib["labels"].items():
+        tried = ", ".join(f"{r['nfe']}: {100 * r['success_rate']:.0f}%" for r in ev["tried"]) or "-"
+        lines.append(f"| {label} | {ev['base']} | {ev['observed_calls']} | {tried} | {ev['chosen']} |")
+    if calib.get("combined"):
+        c = calib["combined"]
+        lines += ["", f"Whole calibrated mapping on the validation seeds: success {100 * c['success_rate']:.0f}%, "
+                      f"{c['nfe_per_call']:.1f} NFE per call."]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--env", default="pusht", help="pusht, lift or pusht,lift")
+    ap.add_argument("--ckpt", help="policy checkpoint (single env only)")
+    ap.add_argument("--classifier", help="classifier artifact (single env only)")
+    ap.add_argument("--modes", default="max,min,adaptive,oracle,random,matched")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=100000)
+    ap.add_argument("--sample-seeds", default="0,1,2")
+    ap.add_argument("--vector", type=int, default=25)
+    ap.add_argument("--val-seed", type=int, default=300000)
+    ap.add_argument("--val-episodes", type=int, default=50)
+    ap.add_argument("--tolerance", type=float, default=0.02)
+    ap.add_argument("--grid", choices=("compact", "ablation"), default="compact")
+    ap.add_argument("--mapping", help="use this mapping (JSON or file) instead of calibrating")
+    ap.add_argument("--no-calibrate", action="store_true", help="use the artifact's own mapping")
+    ap.add_argument("--smoothing", default="none")
+    ap.add_argument("--hold", type=int, default=2)
+    ap.add_argument("--confidence", type=float, default=None)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--build-demos", type=int, default=100)
+    ap.add_argument("--build-epochs", type=int, default=60)
+    ap.add_argument("--quick", action="store_true", help="10 episodes, one inference seed, 10 validation episodes")
+    ap.add_argument("--fresh", action="store_true", help="recompute cached calibration and rollouts")
+    args = ap.parse_args()
+    args.envs = [e.strip() for e in args.env.split(",") if e.strip()]
+    if args.quick:
+        args.episodes, args.val_episodes, args.sample_seeds = 10, 10, args.sample_seeds.split(",")[0]
+        args.vector = min(args.vector, 10)
+    torch.set_num_threads(args.threads)
+    OUT.mkdir(parents=True, exist_ok=True)
+    notes: list[str] = []
+    runs = []
+    t0 = time.time()
+    for env in args.envs:
+        try:
+            runs.append(run_env(env, args, notes))
+        except Exception as exc:  # one task failing (no checkpoint for Lift ...) still reports the other
+            notes.append(f"{env}: not run: {type(exc).__name__}: {exc}")
+            log(notes[-1])
+    load = os.getloadavg()
+    head = (f"DASIP benchmark: modes {args.modes}, {args.episodes} test episodes on seeds {args.seed}.."
+            f"{args.seed + args.episodes - 1} per inference seed ({args.sample_seeds}), {args.vector} environments "
+            f"side by side (grouped batched policy calls), {args.threads} torch thread(s), CPU; load average at the "
+            f"end {load[0]:.1f} (2 shared cores). Compute = policy + classifier + classifier-frame rendering wall "
+            f"time, summed over the episodes of one inference seed; ± is the spread (sd) across inference seeds.")
+    md = [f"# DASIP benchmark\n\n`{' '.join(['.venv/bin/python', 'bench/dasip.py', *sys.argv[1:]])}`\n", head, "",
+          "Assets:", *[f"- {n}" for n in notes], ""]
+    if runs:
+        md += [paper_tables([r["result"] for r in runs]), ""]
+    for r in runs:
+        res = r["result"]
+        md += [f"## {r['env']}", "", f"Checkpoint `{r['ckpt']}`, classifier `{r['artifact']}` (test accuracy "
+               f"{r['classifier_test_accuracy']}), max triple `{r['max_triple']}`; mapping used by adaptive, oracle "
+               f"and random: `{json.dumps(r['mapping'])}`.", ""]
+        if r["calibration"]:
+            md += [calibration_table(r["calibration"]), ""]
+        md += ["Computation time:", "", time_table(res), "Success:", "", success_table(res), "Goals:", "",
+               *goals(r), ""]
+    md.append(f"Total benchmark wall time {time.time() - t0:.0f} s.")
+    text = "\n".join(md) + "\n"
+    summary = [{k: v for k, v in r.items() if k != "result"} | {"summary": r["result"]["summary"],
+                                                                 "goals": goals(r)} for r in runs]
+    write_text(OUT / "dasip.json", json.dumps({"command": sys.argv, "notes": notes, "runs": summary}, indent=1) + "\n")
+    write_text(OUT / "dasip.md", text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
