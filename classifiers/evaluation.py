@@ -50,12 +50,13 @@ def evaluate(probs: np.ndarray, y_true: np.ndarray, classes: Sequence[str]) -> d
     y_pred = np.asarray(probs).argmax(axis=1)
     cm = confusion_matrix(y_true, y_pred, len(classes))
     scores = per_class(cm, classes)
-    present = [s["f1"] for s in scores.values() if s["support"]]
+    # macro scores over the classes that occur in this split: an absent class has no recall to average
+    present = [s for s in scores.values() if s["support"]]
     return {
         "n": int(n),
         "accuracy": round(float((y_pred == y_true).mean()), 6),
-        # macro over the classes that occur in this split: an absent class has no recall to average
-        "macro_f1": round(float(np.mean(present)), 6) if present else 0.0,
+        "balanced_accuracy": round(float(np.mean([s["recall"] for s in present])), 6) if present else 0.0,
+        "macro_f1": round(float(np.mean([s["f1"] for s in present])), 6) if present else 0.0,
         "per_class": scores,
         "confusion_matrix": {"labels": list(classes), "rows": "given", "columns": "predicted",
                              "matrix": cm.tolist()},
@@ -67,8 +68,11 @@ def majority_baseline(train_labels: np.ndarray, test_labels: np.ndarray, classes
     counts = np.bincount(np.asarray(train_labels, dtype=np.int64), minlength=len(classes))
     majority = int(counts.argmax())
     test_labels = np.asarray(test_labels, dtype=np.int64)
-    acc = float((test_labels == majority).mean()) if len(test_labels) else None
-    return {"label": classes[majority], "accuracy": None if acc is None else round(acc, 6)}
+    if not len(test_labels):
+        return {"label": classes[majority], "accuracy": None, "balanced_accuracy": None}
+    scores = evaluate(np.eye(len(classes))[np.full(len(test_labels), majority)], test_labels, classes)
+    return {"label": classes[majority], "accuracy": scores["accuracy"],
+            "balanced_accuracy": scores["balanced_accuracy"], "macro_f1": scores["macro_f1"]}
 
 
 def measure_latency(predict: Callable[[np.ndarray], Any], images: np.ndarray | Sequence[np.ndarray],

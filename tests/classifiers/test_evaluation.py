@@ -34,8 +34,10 @@ def test_scores_on_a_hand_checked_example() -> None:
                                    "f1": pytest.approx(0.8, abs=1e-6), "support": 3, "predicted": 2}
     assert r["per_class"]["b"]["precision"] == 0.5 and r["per_class"]["c"]["recall"] == 1.0
     assert r["confusion_matrix"]["rows"] == "given"
-    assert majority_baseline(np.array([2, 2, 1]), y_true, ["a", "b", "c"]) == {"label": "c",
-                                                                               "accuracy": pytest.approx(1 / 6, abs=1e-6)}
+    assert r["balanced_accuracy"] == pytest.approx((2 / 3 + 1 / 2 + 1) / 3, abs=1e-6)
+    base = majority_baseline(np.array([2, 2, 1]), y_true, ["a", "b", "c"])
+    assert base["label"] == "c" and base["accuracy"] == pytest.approx(1 / 6, abs=1e-6)
+    assert base["balanced_accuracy"] == pytest.approx(1 / 3, abs=1e-6)
     assert evaluate(np.zeros((0, 3)), np.zeros(0), ["a", "b", "c"])["accuracy"] is None
 
 
