@@ -9,6 +9,7 @@ from app.cli.groups import CliError, root
 # Each module attaches its commands to the groups in app.cli.groups.
 from app.cli import commands_demo  # noqa: E402,F401  (imported for its commands)
 from app.cli import commands_policy  # noqa: E402,F401
+from app.cli import commands_rollout  # noqa: E402,F401
 
 
 def main() -> None:

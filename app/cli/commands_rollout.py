@@ -125,14 +125,17 @@ def write_result_files(result: dict[str, Any], json_path: Path) -> list[Path]:
 
 
 class _Bar:
-    def __init__(self, desc: str, quiet: bool) -> None:
-        self.bar = None
-        if not quiet:
-            from tqdm import tqdm
+    """A tqdm bar made on the first report (a configuration error then prints no empty bar)."""
 
-            self.bar = tqdm(total=1000, desc=desc, unit="‰", dynamic_ncols=True, leave=True)
+    def __init__(self, desc: str, quiet: bool) -> None:
+        self.bar: Any = None
+        self.desc, self.quiet = desc, quiet
 
     def __call__(self, fraction: float, message: str) -> None:
+        if self.bar is None and not self.quiet:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=1000, desc=self.desc, unit="‰", dynamic_ncols=True, leave=True)
         if self.bar is not None:
             self.bar.update(max(0, int(round(fraction * 1000)) - self.bar.n))
             self.bar.set_postfix_str(message[-60:], refresh=False)
