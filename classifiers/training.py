@@ -46,6 +46,7 @@ from classifiers.evaluation import (
 from classifiers.preprocess import ImageError, Preprocessing, add_noise, channel_stats, prepare
 
 SPLITS = ("train", "val", "test")
+MONITORS = ("val_loss", "val_accuracy", "val_balanced_accuracy")
 CHECKPOINT = "train_state.pt"
 STUDIES = "studies.json"
 Progress = Callable[[float, str], None]
@@ -66,7 +67,8 @@ class TrainParams:
 
     image_size: int | None = None  # None: 32 for cnn (the paper), 96 for resnet18
     epochs: int = 100
-    patience: int = 15  # early stopping on the validation loss; best weights are kept
+    patience: int = 15  # early stopping; the best epoch's weights are kept
+    monitor: str = "val_loss"  # what early stopping watches: val_loss, val_accuracy or val_balanced_accuracy
     batch_size: int = 64
     lr: float = 1e-3  # Adam
     weight_decay: float = 0.0
@@ -127,6 +129,7 @@ class TrainParams:
              and self.color_jitter[3] <= 0.5, "color_jitter",
              "must be [brightness, contrast, saturation, hue], each >= 0, hue <= 0.5")
         self.color_jitter = [float(v) for v in self.color_jitter]
+        need(self.monitor in MONITORS, "monitor", f"must be one of {', '.join(MONITORS)}")
         need(self.device in ("auto", "cpu", "cuda") or str(self.device).startswith("cuda:"), "device",
              "must be auto, cpu or cuda[:N]")
         if self.data_efficiency is True:
@@ -422,7 +425,8 @@ def _fit(prepared: torch.Tensor, soft: np.ndarray, train_idx: np.ndarray, val_id
                 seen += len(rows)
             epoch += 1
             entry: dict[str, float | None] = {"epoch": epoch, "train_loss": round(total / max(seen, 1), 6),
-                                              "val_loss": None, "val_accuracy": None}
+                                              "val_loss": None, "val_accuracy": None,
+                                              "val_balanced_accuracy": None}
             if x_val is not None:
                 model.eval()
                 with torch.inference_mode():
@@ -430,9 +434,14 @@ def _fit(prepared: torch.Tensor, soft: np.ndarray, train_idx: np.ndarray, val_id
                                         for i in range(0, len(x_val), 256)])
                 val_loss = float(_soft_cross_entropy(logits, y_val, None))
                 entry["val_loss"] = round(val_loss, 6)
-                entry["val_accuracy"] = round(float((logits.argmax(1) == y_val.argmax(1)).float().mean()), 6)
-                if val_loss < state["best_val"]:
-                    state["best_val"], state["best_epoch"], state["bad_epochs"] = val_loss, epoch, 0
+                pred, given = logits.argmax(1), y_val.argmax(1)
+                entry["val_accuracy"] = round(float((pred == given).float().mean()), 6)
+                recalls = [float((pred[given == c] == c).float().mean()) for c in given.unique()]
+                entry["val_balanced_accuracy"] = round(float(np.mean(recalls)), 6)
+                # lower is better for all three: accuracies enter negated
+                score = val_loss if params.monitor == "val_loss" else -float(entry[params.monitor] or 0.0)
+                if score < state["best_val"]:
+                    state["best_val"], state["best_epoch"], state["bad_epochs"] = score, epoch, 0
                     state["best_state"] = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
                 else:
                     state["bad_epochs"] += 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -196,6 +197,26 @@ def test_same_seed_same_model_different_seed_different_model(tmp_path: Path) -> 
     assert not all(torch.equal(w[0][k], w[2][k]) for k in w[0])
 
 
+@pytest.mark.parametrize("monitor", ["val_accuracy", "val_balanced_accuracy"])
+def test_early_stopping_keeps_the_best_epoch_of_the_monitored_score(tmp_path: Path, monitor: str) -> None:
+    images, labels = shapes(120, seed=12)
+    out = train_classifier(images, labels, splits(120, val=0.3), CLASSES, MAPPING, tmp_path / monitor, epochs=4,
+                           patience=1, monitor=monitor, batch_size=16, **FAST)
+    m = read_manifest(out)
+    hist = json.loads((out / "history.json").read_text())["history"]
+    scores = [h[monitor] for h in hist]
+    best = int(np.argmax(scores)) + 1  # the first best epoch
+    assert m.metrics["training"]["best_epoch"] == best
+    # patience 1: training ends at the first epoch that does not improve on the best so far
+    assert m.metrics["training"]["epochs_run"] == min(4, next(
+        (i + 1 for i in range(1, len(scores)) if scores[i] <= max(scores[:i])), 4))
+    # the kept weights are that epoch's: the validation score recomputed from the artifact matches
+    val = np.flatnonzero(splits(120, val=0.3) == "val")
+    pred = load_artifact(out).predict(images[val]).argmax(1)
+    if monitor == "val_accuracy":
+        assert float((pred == labels[val]).mean()) == pytest.approx(scores[best - 1], abs=1e-6)
+
+
 def test_training_leaves_the_callers_rng_alone(tmp_path: Path) -> None:
     images, labels = shapes(64, seed=9)
     torch.manual_seed(123)
@@ -246,6 +267,7 @@ def _args(**change: object) -> dict[str, object]:
         ({"kind": "vit"}, "kind: unknown classifier kind 'vit'"),
         ({"epochz": 3}, r"params: unknown parameter\(s\) \['epochz'\]"),
         ({"epochs": 0}, "params.epochs: must be an integer >= 1"),
+        ({"monitor": "loss"}, "params.monitor: must be one of val_loss, val_accuracy"),
         ({"color_jitter": [0.1]}, "params.color_jitter"),
         ({"pretrained_weights": "/nowhere.pth"}, "params.pretrained_weights: only the resnet18"),
         ({"kind": "resnet18", "pretrained_weights": "/nowhere.pth"}, "/nowhere.pth: no such file"),
