@@ -29,6 +29,7 @@ Grid ends (see `grid_ends`), with SAMPLE_EPS = 1e-3:
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -146,15 +147,17 @@ def sample(
     if plan is None:
         ends = grid_ends(interp, target, triple.mode, triple.last, diff, last_step_size)
         plan = _Plan(interp, target, triple, diff, ends, x_init)
-        _PLANS[key] = plan
-        while len(_PLANS) > _MAX_PLANS:
-            _PLANS.pop(next(iter(_PLANS)))
+        with _PLANS_LOCK:  # the runtime may sample from several threads
+            _PLANS[key] = plan
+            while len(_PLANS) > _MAX_PLANS:
+                _PLANS.pop(next(iter(_PLANS)))
     with torch.no_grad():
         return plan.run(model, x_init, generator, cond)
 
 
 _PLANS: dict[tuple[Any, ...], _Plan] = {}
-_MAX_PLANS = 256
+_PLANS_LOCK = threading.Lock()
+_MAX_PLANS = 64  # oldest first out; a plan holds (stages, B) times
 
 
 class _Plan:
