@@ -2,14 +2,22 @@
 
 from __future__ import annotations
 
+import importlib
 import sys
 
 from app.cli.groups import CliError, root
 
-# Each module attaches its commands to the groups in app.cli.groups.
-from app.cli import commands_demo  # noqa: E402,F401  (imported for its commands)
-from app.cli import commands_policy  # noqa: E402,F401
-from app.cli import commands_rollout  # noqa: E402,F401
+# Each module attaches its commands to the groups in app.cli.groups when imported.
+COMMAND_MODULES = (
+    "commands_demo",
+    "commands_labels",
+    "commands_users",
+    "commands_serve",
+    "commands_policy",
+    "commands_rollout",
+)
+for _name in COMMAND_MODULES:
+    importlib.import_module(f"app.cli.{_name}")
 
 
 def main() -> None:
