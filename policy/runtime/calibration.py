@@ -2,7 +2,9 @@
 
 For each label L of the base mapping, the candidate triples (the ablation grid, cheapest first) are tried
 with L mapped to the candidate and every other label at the max triple; the first candidate whose success on
-the VALIDATION seeds is at least (all-max success - tolerance) is L's new triple. Labels are taken from the
+the VALIDATION seeds is at least (all-max success - tolerance) is L's new triple. A candidate's run stops as
+soon as its verdict is certain (enough successes, or too many failures), which gives the same verdict as the
+full run at a fraction of its cost; its evidence then lists the episodes it ran. Labels are taken from the
 classifier that will use the mapping (or the oracle phase when no classifier is given), through the same
 controller as an adaptive rollout. Validation seeds must not overlap the test seeds (100000.. by default).
 
@@ -18,6 +20,7 @@ The library returns the mapping and the evidence; writing it as a new mapping ve
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -77,9 +80,10 @@ def search_label(candidates: list[Triple], evaluate: Callable[[Triple], Mapping[
     tried: list[dict[str, Any]] = []
     for cand in candidates:
         r = evaluate(cand)
-        ok = r["success_rate"] >= floor - 1e-12
-        tried.append({"triple": str(cand), "nfe": cand.nfe, "success_rate": r["success_rate"],
-                      "n_success": r["n_success"], "episodes": r["episodes"], "within_tolerance": ok})
+        # a run stopped as soon as its verdict was certain says so itself ("passed")
+        ok = bool(r["passed"]) if "passed" in r else r["success_rate"] >= floor - 1e-12
+        tried.append({"triple": str(cand), "nfe": cand.nfe, **{k: v for k, v in r.items() if k != "label_calls"},
+                      "within_tolerance": ok})
         if ok:
             return cand, tried
     return None, tried
@@ -124,7 +128,10 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
     runs_done = 0
     started = time.perf_counter()
 
-    def run(mapping: Mapping[str, Triple], what: str) -> dict[str, Any]:
+    total = len(seeds) * len(plan.sample_seeds)
+
+    def run(mapping: Mapping[str, Triple], what: str, floor: float | None = None) -> dict[str, Any]:
+        """All validation episodes; with `floor`, stop as soon as success >= floor is certain either way."""
         nonlocal runs_done
         if c.classifier is not None:
             source: Any = ClassifierSource(c.classifier.classifier, c.frame_size)
@@ -133,17 +140,32 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         ctl = Controller(plan.policy, source=source, mapping=mapping, max_triple=max_t,
                          confidence_threshold=c.confidence_threshold, smoothing=c.smoothing, hold=c.hold,
                          hold_up=c.hold_up, record_phase=False)
-        episodes = []
+        need = None if floor is None else max(0, math.ceil(floor * total - 1e-9))
+        episodes: list[dict[str, Any]] = []
+
+        def decided(records: list[dict[str, Any]]) -> bool:
+            if need is None:
+                return False
+            k = sum(e["success"] for e in episodes) + sum(e["success"] for e in records)
+            n = len(episodes) + len(records)
+            return k >= need or (n - k) > total - need
+
         for s in plan.sample_seeds:
-            episodes += run_episodes(ctl, envs, seeds, s, title=what, should_stop=should_stop)
+            episodes += run_episodes(ctl, envs, seeds, s, title=what, should_stop=should_stop, decided=decided)
+            if decided([]):
+                break
         runs_done += 1
         n = len(episodes)
-        k = sum(e["success"] for e in episodes)
+        k = int(sum(e["success"] for e in episodes))
         calls = sum(e["calls"] for e in episodes)
-        out = {"success_rate": k / n, "n_success": int(k), "episodes": n,
-               "nfe_per_call": sum(e["nfe"] for e in episodes) / max(calls, 1),
-               "label_calls": label_histogram(lab for e in episodes for lab in e["log"]["label"])}
-        tell(min(runs_done / plan_runs, 0.999), f"{what}: success {k}/{n}")
+        out: dict[str, Any] = {"success_rate": k / n if n == total else None, "n_success": k, "episodes": n,
+                               "nfe_per_call": sum(e["nfe"] for e in episodes) / max(calls, 1),
+                               "label_calls": label_histogram(lab for e in episodes for lab in e["log"]["label"])}
+        if need is not None:
+            out["passed"] = k >= need
+            out["needed_successes"] = need
+        tell(min(runs_done / plan_runs, 0.999), f"{what}: {k}/{n} successes" +
+             ("" if need is None else f" (needed {need} of {total}: {'pass' if k >= need else 'fail'})"))
         return out
 
     try:
@@ -161,7 +183,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
             else:
                 pick, entry["tried"] = search_label(
                     _candidates(grid, base[lab], max_t),
-                    lambda cand, lab=lab: run({**all_max, lab: cand}, f"{lab} -> {cand}"), floor)
+                    lambda cand, lab=lab: run({**all_max, lab: cand}, f"{lab} -> {cand}", floor), floor)
                 chosen[lab] = pick or max_t
                 entry["reason"] = (f"cheapest candidate within {c.tolerance:g} of all-max success" if pick
                                    else "no cheaper candidate stayed within the tolerance: the max triple is kept")

@@ -240,8 +240,13 @@ def run_episodes(controller: Controller, envs: Sequence[Any], seeds: Sequence[in
                  title: str = "", video_dir: Path | None = None, video_size: int = 256,
                  video_episodes: int | None = None, video_prefix: str = "",
                  on_episode: Callable[[dict[str, Any]], None] | None = None,
-                 should_stop: ShouldStop | None = None) -> list[dict[str, Any]]:
-    """Run one episode per env seed with `controller`, `len(envs)` at a time; episode records in seed order."""
+                 should_stop: ShouldStop | None = None,
+                 decided: Callable[[list[dict[str, Any]]], bool] | None = None) -> list[dict[str, Any]]:
+    """Run one episode per env seed with `controller`, `len(envs)` at a time; episode records in seed order.
+
+    `decided(records so far)` is asked after every finished episode: True ends the run there (the episodes
+    still running are dropped; only finished ones are returned, in seed order).
+    """
     pending = deque(int(s) for s in seeds)
     video_seeds = set(list(seeds)[: len(seeds) if video_episodes is None else video_episodes]) if video_dir else set()
     running: list[EpisodeState | None] = [None] * len(envs)
@@ -276,52 +281,61 @@ def run_episodes(controller: Controller, envs: Sequence[Any], seeds: Sequence[in
         running[slot] = None
         if on_episode is not None:
             on_episode(rec)
+        if decided is not None and decided(list(records.values())):
+            raise _Decided
 
-    while True:
-        for slot, env in enumerate(envs):
-            while running[slot] is None and pending:
-                seed = pending.popleft()
-                ep = controller.start(env, seed, sample_seed)
-                running[slot] = ep
-                cov = coverage(env)
-                meta[slot] = {"success": bool(env.success), "max_cov": cov, "final_cov": cov}
-                if seed in video_seeds:
-                    frames[slot] = [env.render(video_size)]
-                if env.success:  # solved at reset: nothing to do
-                    finish(slot)
-        active = [(slot, ep) for slot, ep in enumerate(running) if ep is not None]
-        if not active:
-            break
-        if should_stop is not None and should_stop():
-            raise RolloutCancelled(f"{title}: cancelled")
-        chunks = controller.step([ep for _, ep in active])
-        for (slot, ep), chunk in zip(active, chunks, strict=True):
-            env, m, log = ep.env, meta[slot], ep.log
-            lines = None
-            if slot in frames:
-                conf = log["confidence"][-1]
-                lines = caption(title, log["label"][-1], conf, log["triple"][-1], log["nfe"][-1], int(env.t))
-                colour = LABEL_COLOURS.get(log["label"][-1] or "", (60, 60, 60))
-            sim = 0.0
-            done = False
-            for a in chunk:
-                t0 = time.perf_counter()
-                obs, _, done, info = env.step(a)
-                sim += time.perf_counter() - t0
-                ep.push(obs)
-                if "coverage" in info:
-                    c = float(info["coverage"])
-                    m["final_cov"] = c
-                    m["max_cov"] = c if m["max_cov"] is None else max(m["max_cov"], c)
-                if lines is not None:
-                    frames[slot].append(overlay(env.render(video_size), lines, colour))
+    try:
+        while True:
+            for slot, env in enumerate(envs):
+                while running[slot] is None and pending:
+                    seed = pending.popleft()
+                    ep = controller.start(env, seed, sample_seed)
+                    running[slot] = ep
+                    cov = coverage(env)
+                    meta[slot] = {"success": bool(env.success), "max_cov": cov, "final_cov": cov}
+                    if seed in video_seeds:
+                        frames[slot] = [env.render(video_size)]
+                    if env.success:  # solved at reset: nothing to do
+                        finish(slot)
+            active = [(slot, ep) for slot, ep in enumerate(running) if ep is not None]
+            if not active:
+                break
+            if should_stop is not None and should_stop():
+                raise RolloutCancelled(f"{title}: cancelled")
+            chunks = controller.step([ep for _, ep in active])
+            for (slot, ep), chunk in zip(active, chunks, strict=True):
+                env, m, log = ep.env, meta[slot], ep.log
+                lines = None
+                if slot in frames:
+                    conf = log["confidence"][-1]
+                    lines = caption(title, log["label"][-1], conf, log["triple"][-1], log["nfe"][-1], int(env.t))
+                    colour = LABEL_COLOURS.get(log["label"][-1] or "", (60, 60, 60))
+                sim = 0.0
+                done = False
+                for a in chunk:
+                    t0 = time.perf_counter()
+                    obs, _, done, info = env.step(a)
+                    sim += time.perf_counter() - t0
+                    ep.push(obs)
+                    if "coverage" in info:
+                        c = float(info["coverage"])
+                        m["final_cov"] = c
+                        m["max_cov"] = c if m["max_cov"] is None else max(m["max_cov"], c)
+                    if lines is not None:
+                        frames[slot].append(overlay(env.render(video_size), lines, colour))
+                    if done:
+                        m["success"] = bool(info.get("success", env.success))
+                        break
+                log["sim_s"][-1] = sim
                 if done:
-                    m["success"] = bool(info.get("success", env.success))
-                    break
-            log["sim_s"][-1] = sim
-            if done:
-                finish(slot)
-    return [records[int(s)] for s in seeds]
+                    finish(slot)
+    except _Decided:
+        pass  # the caller has what it needs: the episodes still running are dropped
+    return [records[int(s)] for s in seeds if int(s) in records]
+
+
+class _Decided(Exception):
+    """Internal: the caller's `decided` answered True."""
 
 
 def _controller(plan: _Plan, mode: ModeSpec, triple: Triple | None = None,
