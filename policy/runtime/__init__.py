@@ -12,7 +12,17 @@ from policy.runtime.errors import RolloutCancelled, RuntimeConfigError
 from policy.runtime.grouping import GroupResult, episode_generator, group_by_triple, sample_group
 from policy.runtime.modes import ABLATION_GRID, KINDS, ModeSpec, matched_triple, parse_modes
 from policy.runtime.protocol import Classifier, ClassifierSpec
-from policy.runtime.results import episodes_csv, modes_csv, paper_tables, success_table, summarise, time_table
+from policy.runtime.results import (
+    episodes_csv,
+    modes_csv,
+    paper_tables,
+    plot_compute_along_episode,
+    plot_success_vs_compute,
+    steps_along_episode,
+    success_table,
+    summarise,
+    time_table,
+)
 from policy.runtime.rollout import RolloutConfig, run_episodes, run_rollouts
 from policy.runtime.smoothing import GRAMMAR_LEVEL, SMOOTHING, LabelSmoother, grammar_allows
 
@@ -21,7 +31,8 @@ __all__ = [
     "CalibrationConfig", "Classifier", "ClassifierSource", "ClassifierSpec", "Controller", "EpisodeState",
     "GroupResult", "LabelSmoother", "ModeSpec", "OracleSource", "RandomSource", "RolloutCancelled",
     "RolloutConfig", "RuntimeConfigError",
-    "calibrate", "search_label", "episode_generator", "episodes_csv", "grammar_allows", "group_by_triple", "matched_triple",
-    "modes_csv", "paper_tables", "parse_modes", "run_episodes", "run_rollouts", "sample_group", "success_table",
+    "calibrate", "episode_generator", "episodes_csv", "grammar_allows", "group_by_triple", "matched_triple",
+    "modes_csv", "paper_tables", "parse_modes", "plot_compute_along_episode", "plot_success_vs_compute",
+    "run_episodes", "run_rollouts", "sample_group", "search_label", "steps_along_episode", "success_table",
     "summarise", "time_table",
 ]

@@ -317,3 +317,60 @@ def steps_along_episode(result: Mapping[str, Any], mode: str, seed: int, sample_
         if e["seed"] == seed and (sample_seed is None or e["sample_seed"] == sample_seed):
             return e["log"]
     raise KeyError(f"mode {mode!r} has no episode with seed {seed}")
+
+
+# ------------------------------------------------------------------------------------------------- plots
+
+
+def plot_compute_along_episode(result: Mapping[str, Any], mode: str, seed: int, path: str | Path,
+                               sample_seed: int | None = None) -> Path:
+    """NFE of every control step of one episode, each bar coloured by the step's label (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from policy.runtime.video import LABEL_COLOURS
+
+    log = steps_along_episode(result, mode, seed, sample_seed)
+    labels = [lab or "-" for lab in log["label"]]
+    colours = [tuple(c / 255 for c in LABEL_COLOURS.get(lab, (90, 90, 90))) for lab in labels]
+    fig, ax = plt.subplots(figsize=(8, 3), dpi=110)
+    ax.bar(log["t"], log["nfe"], width=6, color=colours, align="edge")
+    for lab in dict.fromkeys(labels):
+        ax.bar([], [], color=tuple(c / 255 for c in LABEL_COLOURS.get(lab, (90, 90, 90))), label=lab)
+    ax.set_xlabel("environment step")
+    ax.set_ylabel("NFE of the policy call")
+    ax.set_title(f"{result['summary']['modes'][mode]['title']}: episode seed {seed}")
+    ax.legend(title="label", ncols=6, fontsize=8)
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def plot_success_vs_compute(result: Mapping[str, Any], path: str | Path) -> Path:
+    """Success rate against compute (policy + classifier seconds) of every mode, log x axis (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.2), dpi=110)
+    for name in result["summary"]["order"]:
+        s = result["summary"]["modes"][name]
+        x, y = s["compute_s_total"], 100 * s["success_rate"]
+        xerr = s["compute_s_total_sd"] or 0.0
+        yerr = 100 * (s["success_sd"] or 0.0)
+        ax.errorbar([x], [y], xerr=[xerr], yerr=[yerr], fmt="o", capsize=3, label=s["title"])
+    ax.set_xscale("log")
+    ax.set_xlabel("compute per run of episodes (s, policy + classifier)")
+    ax.set_ylabel("success (%)")
+    ax.set_title(f"{TASK_TITLES.get(result.get('env', ''), result.get('env', ''))}: success vs compute")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out)
+    plt.close(fig)
+    return out

@@ -151,6 +151,18 @@ def test_tables_csv_json_and_videos(result: dict) -> None:
         assert sum(1 for _ in c.decode(video=0)) >= 2
 
 
+def test_plots(result: dict, tmp_path: Path) -> None:
+    from policy.runtime import plot_compute_along_episode, plot_success_vs_compute, steps_along_episode
+
+    log = steps_along_episode(result, "adaptive:cnn", 100001, 1)
+    assert len(log["nfe"]) == len(log["label"]) >= 1
+    for p in (plot_compute_along_episode(result, "adaptive:cnn", 100001, tmp_path / "a.png", 1),
+              plot_success_vs_compute(result, tmp_path / "b.png")):
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(KeyError, match="no episode"):
+        steps_along_episode(result, "max", 5)
+
+
 def test_same_configuration_repeats_exactly(ckpt: Path, cnn_spec: ClassifierSpec) -> None:
     cfg = {"env": "pusht", "ckpt": str(ckpt), "classifiers": [cnn_spec], "modes": "adaptive", "episodes": 2,
            "vector": 2, "max_steps": 16, "sample_seeds": [5]}
