@@ -86,9 +86,14 @@ def make_demo(settings: Settings, out=sys.stdout) -> str:  # type: ignore[no-unt
             store = record_demo(tmp / "pusht-demo")
         except ImportError as exc:
             return f"skipped: the Push-T recorder is not available ({exc})"
-        result = import_path(
-            get_database(settings), settings, DEMO_PROJECT, store, create=True, display_name="pusht-demo"
+        from app.services.projects import create_project
+
+        db = get_database(settings)
+        create_project(
+            db, DEMO_PROJECT, title="Push-T demo", exist_ok=True,
+            description=f"{DEMO_EPISODES} episodes of the scripted Push-T expert, recorded on first start.",
         )
+        result = import_path(db, settings, DEMO_PROJECT, store, display_name="pusht-demo")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     msg = (
