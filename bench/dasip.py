@@ -41,6 +41,8 @@ from policy.runtime import (  # noqa: E402
     RolloutConfig,
     calibrate,
     paper_tables,
+    plot_compute_along_episode,
+    plot_success_vs_compute,
     run_rollouts,
     success_table,
     time_table,
@@ -237,9 +239,15 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
             frame_size=FRAME_SIZE[env], **opts), progress=progress_printer(f"{env} rollouts"))
 
     result = cached(OUT / f"dasip_{env}_rollouts.json", key, args.fresh, make_rollouts)
+    plots = [str(plot_success_vs_compute(result, OUT / f"dasip_{env}_success_vs_compute.png").relative_to(ROOT))]
+    if "adaptive:cnn" in result["modes"]:
+        ep = max(result["modes"]["adaptive:cnn"]["episodes"], key=lambda e: (e["success"], e["calls"]))
+        plots.append(str(plot_compute_along_episode(result, "adaptive:cnn", ep["seed"],
+                                                    OUT / f"dasip_{env}_adaptive_steps.png",
+                                                    ep["sample_seed"]).relative_to(ROOT)))
     return {"env": env, "ckpt": str(ckpt), "artifact": str(art), "base_mapping": spec.mapping,
             "classifier_test_accuracy": spec.info.get("test_accuracy"), "mapping": mapping,
-            "max_triple": str(max_t), "calibration": calib, "result": result}
+            "max_triple": str(max_t), "calibration": calib, "plots": plots, "result": result}
 
 
 def goals(run: dict[str, Any]) -> list[str]:
@@ -338,7 +346,7 @@ def main() -> None:
         if r["calibration"]:
             md += [calibration_table(r["calibration"]), ""]
         md += ["Computation time:", "", time_table(res), "Success:", "", success_table(res), "Goals:", "",
-               *goals(r), ""]
+               *goals(r), "", "Plots: " + ", ".join(f"`{p}`" for p in r["plots"]), ""]
     md.append(f"Total benchmark wall time {time.time() - t0:.0f} s.")
     text = "\n".join(md) + "\n"
     summary = [{k: v for k, v in r.items() if k != "result"} | {"summary": r["result"]["summary"],
