@@ -11,7 +11,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import and_, bindparam, delete, exists, func, text
+from sqlalchemy import and_, bindparam, exists, func, text
 from sqlmodel import Session, select
 
 from app.core.db import Database
@@ -227,10 +227,3 @@ def frame_detail(db: Database, frame_id: int, user_id: int, *, with_voters: bool
                 adj = session.get(User, row.adjudicated_by)
                 out["consensus"]["adjudicated_by"] = adj.name if adj else None
     return out
-
-
-def release_leases(db: Database, user_id: int) -> None:
-    def tx(session: Session) -> None:
-        session.execute(delete(Lease).where(Lease.user_id == user_id))
-
-    db.run_write(tx)

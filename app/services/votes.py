@@ -23,7 +23,6 @@ from app.models import (
     Lease,
     Project,
     Skip,
-    User,
     Vote,
     VoteEvent,
     VoteMode,
@@ -324,10 +323,3 @@ def consensus_mismatches(db: Database, project_id: int) -> list[int]:
         ):
             bad.append(frame.id)
     return bad
-
-
-def user_names(session: Session, ids: Iterable[int]) -> dict[int, User]:
-    ids = sorted(set(ids))
-    if not ids:
-        return {}
-    return {u.id: u for u in session.exec(select(User).where(User.id.in_(ids))).all()}
