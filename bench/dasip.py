@@ -70,11 +70,11 @@ def write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def progress_printer(label: str):
+def progress_printer(label: str, every: float = 0.05):
     last = [-1.0]
 
     def report(fraction: float, message: str) -> None:
-        if fraction - last[0] >= 0.05 or fraction >= 1.0:
+        if fraction - last[0] >= every or fraction >= 1.0:
             last[0] = fraction
             log(f"{label}: {100 * fraction:.0f}% {message}")
     return report
@@ -223,7 +223,7 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
                 env=env, ckpt=str(ckpt), classifier=spec, grid=None if args.grid == "ablation" else COMPACT_GRID,
                 seed=args.val_seed, episodes=args.val_episodes, sample_seeds=[seeds[0]], tolerance=args.tolerance,
                 test_seed=args.seed, test_episodes=args.episodes, vector=args.vector, frame_size=FRAME_SIZE[env],
-                **opts), progress=progress_printer(f"{env} calibration"))
+                **opts), progress=progress_printer(f"{env} calibration", every=0.0))
 
         calib = cached(OUT / f"dasip_{env}_calibration.json", key, args.fresh, make_calibration)
         mapping = calib["mapping"]

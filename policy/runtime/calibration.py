@@ -142,6 +142,11 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
                          hold_up=c.hold_up, record_phase=False)
         need = None if floor is None else max(0, math.ceil(floor * total - 1e-9))
         episodes: list[dict[str, Any]] = []
+        if need == 0:  # all-max success is within the tolerance of zero: every candidate passes unseen
+            runs_done += 1
+            tell(min(runs_done / plan_runs, 0.999), f"{what}: passes without a run (needs 0 successes)")
+            return {"success_rate": None, "n_success": 0, "episodes": 0, "nfe_per_call": None, "label_calls": {},
+                    "passed": True, "needed_successes": 0}
 
         def decided(records: list[dict[str, Any]]) -> bool:
             if need is None:

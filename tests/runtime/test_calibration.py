@@ -65,14 +65,14 @@ def test_calibration_returns_a_valid_mapping(ckpt: Path, cnn_spec: ClassifierSpe
 
 def test_trials_stop_once_their_verdict_is_certain(policy) -> None:
     """Oracle labels, 4 validation episodes: a random tiny policy never succeeds, so S = 0 and any candidate
-    passes after its first episode; the all-max baseline and the final check run every episode."""
+    passes without a single episode; the all-max baseline and the final check run every episode."""
     out = calibrate(CalibrationConfig(env="pusht", policy=policy, mapping=MAPPING, grid=GRID[:2], seed=500000,
                                       episodes=4, vector=2, max_steps=8))
     assert out["baseline"]["episodes"] == 4 and out["baseline"]["success_rate"] == 0.0
     assert out["combined"]["episodes"] == 4
     for ev in out["labels"].values():
         for r in ev["tried"]:
-            assert r["episodes"] < 4 and r["success_rate"] is None and r["within_tolerance"]
+            assert r["episodes"] == 0 and r["success_rate"] is None and r["within_tolerance"]
 
 
 def test_calibration_with_oracle_labels_and_seed_checks(policy) -> None:

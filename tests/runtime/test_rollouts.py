@@ -247,3 +247,19 @@ def test_lift_oracle_mode_runs() -> None:
     oracle = res["modes"]["oracle"]["episodes"][0]
     assert oracle["max_coverage"] is None and oracle["steps"] == 16
     assert all(lab == ph for lab, ph in zip(oracle["log"]["label"], oracle["log"]["phase"], strict=True))
+
+
+def test_run_episodes_stops_when_decided(policy) -> None:
+    from policy.envs import make_env
+    from policy.runtime import run_episodes
+
+    envs = [make_env("pusht", max_steps=8) for _ in range(2)]
+    ctl = Controller(policy, fixed=MIN_TRIPLE)
+    seen: list[int] = []
+    recs = run_episodes(ctl, envs, [10, 11, 12, 13, 14], 0, on_episode=lambda r: seen.append(r["seed"]),
+                        decided=lambda records: len(records) >= 3)
+    assert len(recs) == 3 and [r["seed"] for r in recs] == sorted(seen) and set(seen) < {10, 11, 12, 13, 14}
+    full = run_episodes(ctl, envs, [10, 11, 12], 0)
+    assert [r["seed"] for r in full] == [10, 11, 12] and all(r["steps"] == 8 for r in full)
+    for env in envs:
+        env.close()
