@@ -263,3 +263,24 @@ def test_run_episodes_stops_when_decided(policy) -> None:
     assert [r["seed"] for r in full] == [10, 11, 12] and all(r["steps"] == 8 for r in full)
     for env in envs:
         env.close()
+
+
+def test_image_policy_reuses_the_observation_frame(cnn_spec: ClassifierSpec) -> None:
+    """An image-observation policy: the env renders obs images, and the classifier reads the same frame when
+    it asks for that size (no second render)."""
+    from tests.runtime.conftest import tiny_policy
+
+    pol = tiny_policy(obs_type="image")
+    res = run_rollouts({"policy": pol, "classifiers": [cnn_spec], "modes": "adaptive,min", "episodes": 1,
+                        "vector": 1, "max_steps": 16, "frame_size": 24})
+    ep = res["modes"]["adaptive:cnn"]["episodes"][0]
+    assert ep["steps"] == 16 and ep["calls"] == 2
+    assert res["checkpoint"]["obs_type"] == "image"
+    from policy.envs import make_env
+
+    env = make_env("pusht", image_size=24)
+    obs = env.reset(0)
+    src = ClassifierSource(cnn_spec.classifier, 24)
+    assert src.frame(env, obs) is obs["image"]
+    assert ClassifierSource(cnn_spec.classifier, 32).frame(env, obs).shape == (32, 32, 3)
+    env.close()
