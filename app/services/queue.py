@@ -15,9 +15,9 @@ from sqlalchemy import and_, bindparam, exists, func, text
 from sqlmodel import Session, select
 
 from app.core.db import Database
-from app.models import Consensus, Episode, Frame, Lease, Project, Skip, Vote, VoteEvent, utcnow
+from app.models import Consensus, Episode, Frame, Lease, Project, Skip, Vote, VoteEvent, VoteMode, utcnow
 from app.services.projects import get_project
-from app.services.votes import consensus_dict, load_state, take_slot
+from app.services.votes import VoteResult, cast_vote_in, consensus_dict, load_state, skip_in, take_slot
 
 LEASE_S = 120
 NEIGHBOURS = 3  # sampled frames each side, for the filmstrip
@@ -72,39 +72,72 @@ def next_frame(
     `with_progress` adds the annotator's progress (counted inside the same transaction)."""
 
     def tx(session: Session) -> dict[str, Any] | None:
-        now = utcnow()
         project = get_project(session, project_name)
-        expires = now + dt.timedelta(seconds=lease_s)
+        return lease_next(db, session, project, user_id, lease_s, with_progress=with_progress)
 
-        def _payload(frame: Frame) -> dict[str, Any]:
-            out = frame_payload(db, session, frame, project, user_id, lease_expires_at=expires)
-            if with_progress:
-                session.flush()
-                out["progress"] = progress_in(session, project, user_id)
-            return out
+    return db.run_write(tx)
 
-        mine = session.exec(_MY_LEASES, params={"user": user_id, "project": project.id}).all()
-        for lease in mine:
-            if lease.expires_at > now:
-                state = load_state(session, lease.frame_id, project)
-                lease.expires_at = expires
-                session.add(lease)
-                return _payload(state.frame)
-            session.delete(lease)
-        session.flush()
-        tried: list[int] = []
-        for _ in range(20):
-            frame_id = _candidate(session, project, user_id, now, tried)
-            if frame_id is None:
-                return None
-            state = load_state(session, frame_id, project)
-            slot = take_slot(session, state, user_id, now)
-            if slot is None:  # filled between the query and the lock
-                tried.append(frame_id)
-                continue
-            session.add(Lease(frame_id=frame_id, slot=slot, user_id=user_id, project_id=project.id, expires_at=expires))
+
+def lease_next(
+    db: Database, session: Session, project: Project, user_id: int, lease_s: int = LEASE_S, *,
+    with_progress: bool = False,
+) -> dict[str, Any] | None:
+    """`next_frame` inside the caller's write transaction (a vote or a skip may come first in the same one)."""
+    now = utcnow()
+    expires = now + dt.timedelta(seconds=lease_s)
+
+    def _payload(frame: Frame) -> dict[str, Any]:
+        out = frame_payload(db, session, frame, project, user_id, lease_expires_at=expires)
+        if with_progress:
+            session.flush()
+            out["progress"] = progress_in(session, project, user_id)
+        return out
+
+    session.flush()  # a vote or skip earlier in this transaction must be seen by the queries below
+    mine = session.exec(_MY_LEASES, params={"user": user_id, "project": project.id}).all()
+    for lease in mine:
+        if lease.expires_at > now:
+            state = load_state(session, lease.frame_id, project)
+            lease.expires_at = expires
+            session.add(lease)
             return _payload(state.frame)
-        return None
+        session.delete(lease)
+    session.flush()
+    tried: list[int] = []
+    for _ in range(20):
+        frame_id = _candidate(session, project, user_id, now, tried)
+        if frame_id is None:
+            return None
+        state = load_state(session, frame_id, project)
+        slot = take_slot(session, state, user_id, now)
+        if slot is None:  # filled between the query and the lock
+            tried.append(frame_id)
+            continue
+        session.add(Lease(frame_id=frame_id, slot=slot, user_id=user_id, project_id=project.id, expires_at=expires))
+        return _payload(state.frame)
+    return None
+
+
+def vote_then_next(
+    db: Database, user_id: int, frame_id: int, label: str, lease_s: int = LEASE_S
+) -> tuple[VoteResult, dict[str, Any] | None]:
+    """Cast or change a vote and lease the annotator's next frame of the same project, in ONE transaction (one
+    round trip for the labelling page). The vote's rules are `cast_vote`'s; a refused vote (409, 422) leases
+    nothing, since the whole transaction rolls back."""
+
+    def tx(session: Session) -> tuple[VoteResult, dict[str, Any] | None]:
+        result, state = cast_vote_in(session, user_id, frame_id, label, VoteMode.frame.value)
+        return result, lease_next(db, session, state.project, user_id, lease_s, with_progress=True)
+
+    return db.run_write(tx)
+
+
+def skip_then_next(db: Database, user_id: int, frame_id: int, lease_s: int = LEASE_S) -> dict[str, Any] | None:
+    """`skip_frame` and the next frame in one transaction."""
+
+    def tx(session: Session) -> dict[str, Any] | None:
+        state = skip_in(session, user_id, frame_id)
+        return lease_next(db, session, state.project, user_id, lease_s, with_progress=True)
 
     return db.run_write(tx)
 

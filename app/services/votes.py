@@ -166,19 +166,23 @@ def _apply(session: Session, state: FrameState, user_id: int, label: str, mode: 
 
 def cast_vote(db: Database, user_id: int, frame_id: int, label: str, mode: str = VoteMode.frame.value) -> VoteResult:
     """One vote per (annotator, frame): cast it, or change it (the change goes to the audit log)."""
+    return db.run_write(lambda session: cast_vote_in(session, user_id, frame_id, label, mode)[0])
+
+
+def cast_vote_in(
+    session: Session, user_id: int, frame_id: int, label: str, mode: str = VoteMode.frame.value
+) -> tuple[VoteResult, FrameState]:
+    """`cast_vote` inside the caller's write transaction; also returns the locked frame's state."""
     mode = VoteMode(mode).value
-
-    def tx(session: Session) -> VoteResult:
-        now = utcnow()
-        state = load_state(session, frame_id)
-        value = check_label(state.project, label)
-        outcome = _apply(session, state, user_id, value, mode, now)
-        if outcome == "full":
-            raise Conflict(f"frame {frame_id} has all its {state.project.k} votes already")
-        row = refresh_consensus(session, state) if outcome != "same" else state.consensus
-        return VoteResult(frame_id, value, outcome != "same", len(state.votes), consensus_dict(row, state.project))
-
-    return db.run_write(tx)
+    now = utcnow()
+    state = load_state(session, frame_id)
+    value = check_label(state.project, label)
+    outcome = _apply(session, state, user_id, value, mode, now)
+    if outcome == "full":
+        raise Conflict(f"frame {frame_id} has all its {state.project.k} votes already")
+    row = refresh_consensus(session, state) if outcome != "same" else state.consensus
+    result = VoteResult(frame_id, value, outcome != "same", len(state.votes), consensus_dict(row, state.project))
+    return result, state
 
 
 def undo_vote(db: Database, user_id: int, frame_id: int) -> VoteResult:
@@ -199,14 +203,16 @@ def undo_vote(db: Database, user_id: int, frame_id: int) -> VoteResult:
 
 def skip_frame(db: Database, user_id: int, frame_id: int) -> None:
     """Remember the skip (the queue gives the frame to someone else) and let go of the user's lease on it."""
+    db.run_write(lambda session: skip_in(session, user_id, frame_id))
 
-    def tx(session: Session) -> None:
-        state = load_state(session, frame_id)
-        if session.get(Skip, (user_id, frame_id)) is None:
-            session.add(Skip(user_id=user_id, frame_id=frame_id))
-        release(session, state, user_id)
 
-    db.run_write(tx)
+def skip_in(session: Session, user_id: int, frame_id: int) -> FrameState:
+    """`skip_frame` inside the caller's write transaction."""
+    state = load_state(session, frame_id)
+    if session.get(Skip, (user_id, frame_id)) is None:
+        session.add(Skip(user_id=user_id, frame_id=frame_id))
+    release(session, state, user_id)
+    return state
 
 
 @dataclass(frozen=True)

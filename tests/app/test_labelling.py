@@ -242,3 +242,76 @@ def test_resolve_rules() -> None:
     assert resolve(["I", "N", "G"], 3, adjudicated="G").method == "adjudicated"
     assert resolve(["I", "I", "N", "N", "E"], 5).status == "review"
     assert soft_labels({"I": 2, "N": 1}, list("INE")) == {"I": 2 / 3, "N": 1 / 3, "E": 0.0}
+
+
+def _my_leases(db, token: str) -> list[int]:  # type: ignore[no-untyped-def]
+    from app.models import Lease
+    from app.services.users import user_for_token
+
+    uid = user_for_token(db, token).id
+    with db.read() as s:
+        return sorted(s.exec(select(Lease.frame_id).where(Lease.user_id == uid)).all())
+
+
+def test_vote_with_next_is_one_round_trip_with_the_queue_rules(app, db, toy_project, tokens) -> None:
+    a1, a2, a3 = (client_for(app, tokens[n]) for n in ("a1", "a2", "a3"))
+    a4_token = make_user(db, "a4")
+    a4 = client_for(app, a4_token)
+    first = _next(a1)
+    assert _next(a2)["id"] == first["id"] and _next(a3)["id"] == first["id"]
+    held = _next(a4)  # frame 0's three slots are leased, so a4 holds the next frame
+    r = a1.put(f"/api/frames/{first['id']}/vote?next=1", json={"label": "I"})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert (body["frame_id"], body["label"], body["n_votes"]) == (first["id"], "I", 1)
+    following = body["next"]
+    # The same frame GET /next would hand out (fewest votes, then episode order), leased to a1 already.
+    assert following["id"] == held["id"] and following["lease_expires_at"] is not None
+    assert following["progress"] == {"done_today": 1, "done": 1, "remaining": 17, "skipped": 0}
+    assert "phase" not in following and following["neighbours"][0]["image_url"].startswith("/api/frames/")
+    assert _my_leases(db, tokens["a1"]) == [held["id"]]
+    assert _next(a1)["id"] == held["id"]  # asking again gives the leased frame
+    # A refused vote leases nothing: the transaction rolls back as a whole.
+    late = make_user(db, "late")
+    for c in (a2, a3):
+        assert c.put(f"/api/frames/{first['id']}/vote?next=1", json={"label": "I"}).status_code == 200
+    r = client_for(app, late).put(f"/api/frames/{first['id']}/vote?next=1", json={"label": "I"})
+    assert r.status_code == 409 and _my_leases(db, late) == []
+    r = a4.put(f"/api/frames/{held['id']}/vote?next=1", json={"label": "Q"})
+    assert r.status_code == 422 and _my_leases(db, a4_token) == [held["id"]]
+    # Changing an earlier vote (a revisit) also answers with the next frame.
+    r = a1.put(f"/api/frames/{first['id']}/vote?next=1", json={"label": "N"}).json()
+    assert r["changed"] and r["next"]["id"] == held["id"]
+    # Skip with next: the skipped frame is not handed out again.
+    r = a1.post(f"/api/frames/{held['id']}/skip?next=1")
+    assert r.status_code == 200 and r.json()["next"]["id"] not in (first["id"], held["id"])
+    # Without ?next the answers keep their old shape.
+    assert "next" not in a4.put(f"/api/frames/{held['id']}/vote", json={"label": "I"}).json()
+    assert a2.post(f"/api/frames/{held['id']}/skip").json() == {"ok": True}
+
+
+def test_vote_with_next_until_the_queue_is_empty_keeps_exactly_k(app, db, toy_project, tokens) -> None:
+    clients = {n: client_for(app, tokens[n]) for n in ("a1", "a2", "a3", "researcher")}
+    current = {n: _next(c) for n, c in clients.items()}
+    seen: dict[str, list[int]] = defaultdict(list)
+    while any(current.values()):
+        for name, c in clients.items():
+            frame = current[name]
+            if frame is None:
+                continue
+            seen[name].append(frame["id"])
+            r = c.put(f"/api/frames/{frame['id']}/vote?next=1", json={"label": "C"})
+            assert r.status_code == 200, r.text
+            current[name] = r.json()["next"]
+    assert all(len(ids) == len(set(ids)) for ids in seen.values())
+    assert sum(len(ids) for ids in seen.values()) == 18 * 3
+    with db.read() as s:
+        frames = s.exec(select(Frame)).all()
+        rows = s.exec(select(Vote.frame_id, Vote.user_id, Vote.slot)).all()
+    per_frame = defaultdict(list)
+    for fid, uid, slot in rows:
+        per_frame[fid].append((uid, slot))
+    assert all(len({u for u, _ in per_frame[f.id]}) == 3 and sorted(s for _, s in per_frame[f.id]) == [0, 1, 2]
+               for f in frames)
+    assert votes.consensus_mismatches(db, frames[0].project_id) == []
+    assert all(_my_leases(db, tokens[n]) == [] for n in clients)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import FileResponse, JSONResponse, Response
 from pydantic import BaseModel
 
@@ -18,6 +20,14 @@ router = APIRouter(prefix="/api/frames", tags=["frames"])
 
 class VoteBody(BaseModel):
     label: str  # one of the project's letters, or "unsure"
+
+
+# `?next=1`: the answer also carries the next frame, leased in the same transaction (one round trip a vote).
+ThenNext = Annotated[
+    bool, Query(alias="next", description="also answer with your next frame of the project (`next`: the "
+                "payload of GET /api/projects/{project}/next, or null when nothing is left), leased in the same "
+                "transaction")
+]
 
 
 def _vote_dict(result: vote_service.VoteResult) -> dict:
@@ -54,9 +64,13 @@ def frame_image(frame_id: RowId, request: Request, _user: CurrentUser, db: DbDep
 
 
 @router.put("/{frame_id}/vote")
-def put_vote(frame_id: RowId, body: VoteBody, user: CurrentUser, db: DbDep) -> JSONResponse:
-    """Cast or change your vote (a project letter or "unsure"). 409 when the frame already has its k votes."""
-    return JSONResponse(_vote_dict(vote_service.cast_vote(db, user.id, frame_id, body.label)))
+def put_vote(frame_id: RowId, body: VoteBody, user: CurrentUser, db: DbDep, then_next: ThenNext = False) -> JSONResponse:
+    """Cast or change your vote (a project letter or "unsure"). 409 when the frame already has its k votes.
+    With `?next=1` the answer adds `next` (a refused vote leases nothing)."""
+    if not then_next:
+        return JSONResponse(_vote_dict(vote_service.cast_vote(db, user.id, frame_id, body.label)))
+    result, following = queue_service.vote_then_next(db, user.id, frame_id, body.label)
+    return JSONResponse({**_vote_dict(result), "next": following})
 
 
 @router.delete("/{frame_id}/vote")
@@ -66,7 +80,10 @@ def delete_vote(frame_id: RowId, user: CurrentUser, db: DbDep) -> dict:
 
 
 @router.post("/{frame_id}/skip")
-def skip(frame_id: RowId, user: CurrentUser, db: DbDep) -> dict:
-    """Pass on this frame: the queue will not give it to you again (revisit it by id if you want)."""
-    vote_service.skip_frame(db, user.id, frame_id)
-    return {"ok": True}
+def skip(frame_id: RowId, user: CurrentUser, db: DbDep, then_next: ThenNext = False) -> dict:
+    """Pass on this frame: the queue will not give it to you again (revisit it by id if you want).
+    With `?next=1` the answer adds `next`, as for a vote."""
+    if not then_next:
+        vote_service.skip_frame(db, user.id, frame_id)
+        return {"ok": True}
+    return {"ok": True, "next": queue_service.skip_then_next(db, user.id, frame_id)}
