@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from urllib.parse import quote
 
@@ -38,6 +39,19 @@ def _validation_message(exc: RequestValidationError) -> tuple[int, str]:
     return 422, "; ".join(parts) or "invalid request"
 
 
+async def _not_found_page(request: Request) -> Response:
+    from starlette.concurrency import run_in_threadpool
+
+    from app.api.deps import resolve_user
+    from app.web.pages import error_page
+
+    # No route ran, so nobody looked at the session yet: the page's header shows who is logged in
+    # (a revoked token or the like: the page is shown without a user).
+    with contextlib.suppress(ServiceError):
+        await run_in_threadpool(resolve_user, request)
+    return await error_page(request, 404, f"There is no page at {request.url.path[:200]}.")
+
+
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError) -> Response:
@@ -54,9 +68,12 @@ def install_error_handlers(app: FastAPI) -> None:
         return JSONResponse({"detail": message}, status_code=status)
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http_error(_request: Request, exc: StarletteHTTPException) -> Response:
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
         detail = exc.detail if isinstance(exc.detail, str) else "error"
         if exc.status_code == 404 and detail == "Not Found":
+            if _wants_page(request):
+                # A browser asked for a page path that matches no route: the studio's 404 page, not JSON.
+                return await _not_found_page(request)
             detail = "not found"
         return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=getattr(exc, "headers", None))
 

@@ -5,7 +5,8 @@ nominal) over every frame with at least two label votes; both also per label, on
 annotator confusion matrix counts, for every frame, each ordered pair of different annotators' answers (so it is
 symmetric; the paper's N vs G boundary shows as a large N/G cell). Per annotator: votes, agreement with the
 consensus, agreement with the oracle phase where the source had one, votes per hour. Votes per minute by mode
-(frame vs episode-timeline). The phase-grammar check flags episodes whose consensus sequence breaks
+(frame vs episode-timeline; `mode_rates`, which GET /api/projects/{project} also serves to annotators). The
+phase-grammar check flags episodes whose consensus sequence breaks
 I -> N -> G/S/C -> E and says where.
 """
 
@@ -16,7 +17,8 @@ from collections import Counter, defaultdict
 from typing import Any
 
 import numpy as np
-from sqlmodel import select
+from sqlalchemy import text
+from sqlmodel import Session, select
 
 from app.core.db import Database
 from app.models import UNSURE, Consensus, ConsensusStatus, Episode, Frame, User, Vote, VoteEvent
@@ -25,7 +27,8 @@ from app.services.projects import get_project, letters, project_counts
 # Expected order of the paper's phases; G, S and C are one stage (a task uses one or several of them).
 PHASE_RANK = {"I": 0, "N": 1, "G": 2, "S": 2, "C": 2, "E": 3}
 ACTIVE_GAP_CAP_S = 120.0  # a longer pause between two votes counts as a break, not as labelling time
-MIN_ACTIVE_S = 1.0  # each vote costs at least this much (votes cast in one request: a timeline)
+MIN_ACTIVE_S = 1.0  # what an annotator's first action costs (no earlier event to measure from)
+MODES = ("frame", "timeline")
 
 
 def _num(x: float) -> float | None:
@@ -57,6 +60,60 @@ def active_seconds(times: list[float]) -> float:
         return 0.0
     gaps = np.diff(np.asarray(times)) if len(times) > 1 else np.zeros(0)
     return float(np.minimum(gaps, ACTIVE_GAP_CAP_S).sum()) + MIN_ACTIVE_S
+
+
+_RATES_SQL = """
+WITH e AS (
+  SELECT ve.mode AS mode,
+         CASE WHEN ve.old_label IS NULL AND ve.new_label IS NOT NULL THEN 1 ELSE 0 END AS is_new,
+         {gap} AS gap
+  FROM vote_event ve {join}
+  WHERE ve.project_id = :project {where}
+)
+SELECT mode, SUM(is_new),
+       SUM(CASE WHEN gap IS NULL THEN :first WHEN gap > :cap THEN :cap WHEN gap < 0 THEN 0 ELSE gap END)
+FROM e GROUP BY mode ORDER BY mode
+"""
+_WINDOW = "OVER (PARTITION BY ve.user_id ORDER BY ve.at, ve.id)"
+_GAP = {
+    "sqlite": f"(julianday(ve.at) - LAG(julianday(ve.at)) {_WINDOW}) * 86400.0",
+    "postgresql": f"EXTRACT(EPOCH FROM (ve.at - LAG(ve.at) {_WINDOW}))",
+}
+
+
+def mode_rates(session: Session, project_id: int, user_id: int | None = None) -> dict[str, dict[str, Any]]:
+    """Votes per minute of active labelling time by mode: every person's (simulated annotators vote at machine
+    speed, so they are left out), or only `user_id`'s.
+
+    Each vote event is charged the time since the same annotator's previous event (capped at ACTIVE_GAP_CAP_S:
+    a longer pause is a break), in the mode of the event that ends the gap; so the minutes spent marking an
+    episode's timeline count for the timeline save that follows them, even right after frame-by-frame votes.
+    The events of one request (a timeline save) share one time: only the first carries the gap. An annotator's
+    first event costs MIN_ACTIVE_S. Only new votes count as votes; changes and undos take time but add none.
+    One SQL query (a window function): the project page and the timeline page call it on every load."""
+    dialect = session.get_bind().dialect.name
+    if user_id is None:
+        join, where, params = 'JOIN "user" u ON u.id = ve.user_id', "AND NOT u.is_simulated", {}
+    else:
+        join, where, params = "", "AND ve.user_id = :user", {"user": user_id}
+    sql = _RATES_SQL.format(gap=_GAP.get(dialect, _GAP["postgresql"]), join=join, where=where)
+    rows = session.execute(
+        text(sql), {"project": project_id, "first": MIN_ACTIVE_S, "cap": ACTIVE_GAP_CAP_S, **params}
+    ).all()
+    out: dict[str, dict[str, Any]] = {}
+    for mode, votes, seconds in rows:
+        seconds = float(seconds or 0.0)
+        out[mode] = {
+            "votes": int(votes or 0),
+            "active_minutes": _num(seconds / 60),
+            "votes_per_minute": _num(int(votes or 0) / (seconds / 60)) if seconds > 0 else None,
+        }
+    return out
+
+
+def votes_per_minute(rates: dict[str, dict[str, Any]]) -> dict[str, float | None]:
+    """{"frame": x, "timeline": y} (None where a mode has no votes yet), from `mode_rates`."""
+    return {mode: (rates.get(mode) or {}).get("votes_per_minute") for mode in MODES}
 
 
 def grammar_breaks(sequence: list[tuple[int, int, str]]) -> list[dict[str, Any]]:
@@ -99,6 +156,7 @@ def agreement(db: Database, project_name: str) -> dict[str, Any]:
             .order_by(VoteEvent.at, VoteEvent.id)
         ).all()
         users = {u.id: u for u in session.exec(select(User).where(User.id.in_({v[1] for v in votes} | {e[0] for e in events}))).all()}
+        by_mode = mode_rates(session, project.id)
 
     cats = letter_list + [UNSURE]
     col = {c: i for i, c in enumerate(cats)}
@@ -156,14 +214,8 @@ def agreement(db: Database, project_name: str) -> dict[str, Any]:
                 c["with_oracle"] += 1
                 c["oracle_agree"] += label == phase
     times: dict[int, list[float]] = defaultdict(list)
-    mode_times: dict[tuple[int, str], list[float]] = defaultdict(list)
-    mode_votes: Counter = Counter()
-    for uid, mode, at, old, new in events:
-        t = at.timestamp()
-        times[uid].append(t)
-        mode_times[(uid, mode)].append(t)
-        if old is None and new is not None:
-            mode_votes[mode] += 1
+    for uid, _mode, at, _old, _new in events:
+        times[uid].append(at.timestamp())
     annotators = []
     for uid, c in sorted(per_user.items(), key=lambda kv: users[kv[0]].name if kv[0] in users else ""):
         user = users.get(uid)
@@ -179,15 +231,6 @@ def agreement(db: Database, project_name: str) -> dict[str, Any]:
                 "votes_per_hour": _num(c["votes"] / hours) if hours > 0 else None,
             }
         )
-    by_mode = {}
-    for mode in sorted({m for _u, m in mode_times}):
-        seconds = sum(active_seconds(ts) for (u, m), ts in mode_times.items() if m == mode)
-        by_mode[mode] = {
-            "votes": mode_votes[mode],
-            "active_minutes": _num(seconds / 60),
-            "votes_per_minute": _num(mode_votes[mode] / (seconds / 60)) if seconds > 0 else None,
-        }
-
     # --- phase grammar and oracle accuracy of the consensus ---
     seqs: dict[int, list[tuple[int, int, str]]] = defaultdict(list)
     oracle_total = oracle_agree = 0

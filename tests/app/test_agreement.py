@@ -111,3 +111,73 @@ def test_simulated_annotators_fill_the_queue_and_are_marked(app, db, toy_project
         assert r.exit_code != 0
     finally:
         reset_settings_cache()
+
+
+def test_mode_rates_charge_each_gap_to_the_action_that_ends_it(db, toy_project, tokens) -> None:
+    import datetime as dt
+
+    from app.models import VoteEvent
+    from app.services.agreement import ACTIVE_GAP_CAP_S, MIN_ACTIVE_S, mode_rates
+
+    frame = _frames(db)[0]
+    u1, u2 = (user_for_token(db, tokens[n]).id for n in ("a1", "a2"))
+    t0 = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)
+    events = [
+        (u1, "frame", 0, "I"), (u1, "frame", 5, "I"), (u1, "frame", 10, None),  # an undo: time, no vote
+        *[(u1, "timeline", 40, "N") for _ in range(6)],  # one save: 30 s of marking, six votes
+        (u1, "frame", 1000, "C"),  # after a break: the gap is capped
+        (u2, "timeline", 7, "E"),  # another annotator: their first action
+    ]
+    with db.write() as s:
+        for uid, mode, sec, new in events:
+            s.add(VoteEvent(project_id=frame.project_id, frame_id=frame.id, user_id=uid, mode=mode,
+                            old_label=None if new else "I", new_label=new, at=t0 + dt.timedelta(seconds=sec)))
+    with db.read() as s:
+        r = mode_rates(s, frame.project_id)
+        mine = mode_rates(s, frame.project_id, u2)
+    frame_s = MIN_ACTIVE_S + 5 + 5 + ACTIVE_GAP_CAP_S
+    timeline_s = 30 + MIN_ACTIVE_S
+    assert r["frame"]["votes"] == 3 and r["timeline"]["votes"] == 7
+    assert r["frame"]["votes_per_minute"] == round(3 / (frame_s / 60), 4)
+    assert r["timeline"]["votes_per_minute"] == round(7 / (timeline_s / 60), 4)
+    assert r["timeline"]["active_minutes"] == round(timeline_s / 60, 4)
+    assert mine == {"timeline": {"votes": 1, "active_minutes": round(MIN_ACTIVE_S / 60, 4),
+                                 "votes_per_minute": round(1 / (MIN_ACTIVE_S / 60), 4)}}
+
+
+def test_votes_per_minute_by_mode_for_annotators(app, db, toy_project, tokens) -> None:
+    import datetime as dt
+
+    from sqlalchemy import update
+
+    from app.models import VoteEvent
+    from app.services import users
+
+    a1, a2 = client_for(app, tokens["a1"]), client_for(app, tokens["a2"])
+    empty = a1.get("/api/projects/toy").json()
+    assert empty["votes_per_minute"] == {"frame": None, "timeline": None}
+    assert empty["progress"]["votes_per_minute"] == {"frame": None, "timeline": None}
+    frame = a1.get("/api/projects/toy/next").json()
+    for _ in range(4):  # four votes 6 s apart
+        frame = a1.put(f"/api/frames/{frame['id']}/vote?next=1", json={"label": "I"}).json()["next"]
+    episode = a1.get("/api/projects/toy/episodes").json()[1]["id"]
+    assert a1.put(f"/api/episodes/{episode}/timeline", json={"segments": [{"start": 0, "end": 39, "label": "I"}]}
+                  ).json()["voted"] == 9  # 30 s after the last frame vote
+    a1_id = user_for_token(db, tokens["a1"]).id
+    with db.write() as s:  # the events' times as if a person had taken them
+        ids = s.exec(select(VoteEvent.id).where(VoteEvent.user_id == a1_id).order_by(VoteEvent.id)).all()
+        t0 = s.get(VoteEvent, ids[0]).at
+        for n, eid in enumerate(ids):
+            seconds = 6 * min(n, 3) + (30 if n >= 4 else 0)
+            s.execute(update(VoteEvent).where(VoteEvent.id == eid).values(at=t0 + dt.timedelta(seconds=seconds)))
+    # A simulated annotator votes at machine speed: left out of the project-wide numbers.
+    sim = users.create_user(db, "sim-z", "annotator", None, simulated=True)
+    for f in _frames(db)[9:12]:
+        votes.cast_vote(db, sim.id, f.id, "N")
+    expect = {"frame": round(4 / (19 / 60), 4), "timeline": round(9 / (30 / 60), 4)}
+    assert a1.get("/api/projects/toy").json()["progress"]["votes_per_minute"] == expect
+    other = a2.get("/api/projects/toy").json()  # an annotator reads the project-wide numbers too
+    assert other["votes_per_minute"] == expect
+    assert other["progress"]["votes_per_minute"] == {"frame": None, "timeline": None}
+    by_mode = client_for(app, tokens["researcher"]).get("/api/projects/toy/agreement").json()["votes_per_minute_by_mode"]
+    assert {m: v["votes_per_minute"] for m, v in by_mode.items()} == expect  # the agreement page says the same

@@ -198,3 +198,21 @@ def test_errors_are_json_with_a_message(app, tokens) -> None:
         assert r.status_code == 404 and set(r.json()) == {"detail"}
     r = c.put("/api/frames/1/vote", content=b"{not json", headers={"content-type": "application/json"})
     assert r.status_code in (404, 422) and isinstance(r.json()["detail"], str)
+
+
+def test_unmatched_page_paths_get_the_html_404_page_and_the_api_keeps_json(app, tokens) -> None:
+    html = {"Accept": "text/html,application/xhtml+xml,*/*;q=0.8"}
+    c = client_for(app, tokens["a1"])
+    for path in ("/nope", "/projects/a/b/c"):
+        r = c.get(path, headers=html)
+        assert r.status_code == 404 and r.headers["content-type"].startswith("text/html"), path
+        assert 'data-testid="error-page"' in r.text and path in r.text
+        assert '<span class="user-name">a1</span>' in r.text  # the layout shows who is logged in
+    anonymous = client_for(app)
+    r = anonymous.get("/nope", headers=html)
+    assert r.status_code == 404 and 'data-testid="error-page"' in r.text
+    # API paths, other methods and non-browser clients keep the JSON answer.
+    for client, method, path, headers in ((c, "GET", "/api/nope", html), (c, "GET", "/nope", {}),
+                                          (c, "POST", "/nope", html), (anonymous, "GET", "/api/frames/x/y", html)):
+        r = client.request(method, path, headers=headers)
+        assert r.status_code in (404, 405) and r.json()["detail"], (method, path)

@@ -51,11 +51,15 @@ def create_project(body: NewProject, admin: AdminUser, db: DbDep) -> dict:
 
 @router.get("/{project}")
 def get_project(project: ProjectName, user: CurrentUser, db: DbDep) -> dict:
-    """The project's label set (letters, names, descriptions), k, counts, and the caller's progress."""
+    """The project's label set (letters, names, descriptions), k, counts, votes per minute by mode (everyone's,
+    simulated annotators left out), and the caller's progress with their own votes per minute by mode."""
     with db.read() as session:
         row = project_service.get_project(session, project)
         out = project_service.project_dict(row, project_service.project_counts(session, row))
-    out["progress"] = queue_service.progress(db, user.id, project)
+        out["votes_per_minute"] = agreement_service.votes_per_minute(agreement_service.mode_rates(session, row.id))
+        out["progress"] = queue_service.progress_in(session, row, user.id)
+        mine = agreement_service.mode_rates(session, row.id, user.id)
+        out["progress"]["votes_per_minute"] = agreement_service.votes_per_minute(mine)
     return out
 
 
