@@ -266,6 +266,9 @@ def goals(run: dict[str, Any]) -> list[str]:
         f"{diff:+.1f} points (goal >= -2): {'met' if diff >= -2 else 'NOT met'}"
         f" (pooled 95% CI of adaptive {100 * a['success_ci95'][0]:.0f}-{100 * a['success_ci95'][1]:.0f}%)",
     ]
+    if modes["max"]["success_rate"] < 0.2:
+        lines.append(f"- CAVEAT: max succeeds in only {100 * modes['max']['success_rate']:.0f}% of episodes: the "
+                     "checkpoint is too weak for the success goal to mean anything (any budget 'keeps' ~0%).")
     if "oracle" in modes:
         r = a["vs_oracle"]["compute_s"]
         lines.append(f"- adaptive compute / oracle-label compute = {r:.2f} (goal <= 1.5): "
@@ -277,9 +280,11 @@ def calibration_table(calib: dict[str, Any]) -> str:
     lines = [f"Calibration on validation seeds {calib['seeds']['validation'][0]}..{calib['seeds']['validation'][-1]}"
              f" (tolerance {100 * calib['tolerance']:.0f} points; all-max success "
              f"{100 * calib['baseline']['success_rate']:.0f}%):", "",
-             "| Label | Base triple | Calls at max | Tried (NFE: success) | Chosen |", "|---|---|---:|---|---|"]
+             "| Label | Base triple | Calls at max | Tried (NFE: successes / episodes run, pass or fail) | Chosen |",
+             "|---|---|---:|---|---|"]
     for label, ev in calib["labels"].items():
-        tried = ", ".join(f"{r['nfe']}: {100 * r['success_rate']:.0f}%" for r in ev["tried"]) or "-"
+        tried = ", ".join(f"{r['nfe']}: {r['n_success']}/{r['episodes']} {'pass' if r['within_tolerance'] else 'fail'}"
+                          for r in ev["tried"]) or "-"
         lines.append(f"| {label} | {ev['base']} | {ev['observed_calls']} | {tried} | {ev['chosen']} |")
     if calib.get("combined"):
         c = calib["combined"]
