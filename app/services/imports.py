@@ -5,6 +5,9 @@ to label (`extract_frames`: every n-th step plus adaptive picks, with reasons), 
 (content-addressed) with the oracle phase when the store has one, and adds dataset, episodes, frames, slots and
 empty consensus rows in ONE transaction. On any error nothing stays behind: no rows, no store, no new images.
 
+With `create` a missing project is made (default label set, k = 3) inside that same transaction, so a failed
+import leaves no empty project either.
+
 Uploads (`import_upload`): the file is saved under a generated name in uploads/, size-limited, unpacked (zip)
 with every member checked, imported as above, and removed afterwards, whatever happened.
 """
@@ -27,8 +30,8 @@ from app.core.config import Settings
 from app.core.db import Database
 from app.models import Consensus, Dataset, Episode, Frame, FrameSlot, Project
 from app.services import images
-from app.services.errors import BadRequest, Invalid, ServiceError, TooLarge, UnsupportedType
-from app.services.projects import create_project, get_project
+from app.services.errors import BadRequest, Invalid, NotFound, ServiceError, TooLarge, UnsupportedType
+from app.services.projects import DEFAULT_LABELS, check_project_name, get_project
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +80,7 @@ def import_path(
         raise Invalid(f"every: must be at least 1, not {every}")
     source = Path(source)
     if create:
-        create_project(db, project_name, created_by=created_by, exist_ok=True)
+        check_project_name(project_name)  # the project itself is created inside the import's transaction
     else:
         with db.read() as session:
             get_project(session, project_name)
@@ -116,7 +119,7 @@ def import_path(
         name = display_name or source.name
 
         def tx(session: Session) -> ImportResult:
-            project = get_project(session, project_name)
+            project = _project_for_import(session, project_name, create, created_by)
             dataset = Dataset(
                 project_id=project.id, name=name[:255], store_dir=store_dir, source_format=fmt, every=every,
                 adaptive=adaptive, created_by=created_by,
@@ -162,12 +165,27 @@ def import_path(
             session.flush()
             return ImportResult(project.name, dataset.id, name, fmt, len(episode_ids), len(frames), len(new_files))
 
-        return db.run_write(tx, attempts=1)
+        # With `create`, two imports may race to create the same project: the loser runs again and finds it.
+        return db.run_write(tx, attempts=3 if create else 1)
     except BaseException:
         shutil.rmtree(dest, ignore_errors=True)
         for path in new_files:
             path.unlink(missing_ok=True)
         raise
+
+
+def _project_for_import(session: Session, name: str, create: bool, created_by: int | None) -> Project:
+    """The project to import into; with `create`, a missing one is made here (default label set, k = 3), so a
+    failed import rolls it back too and leaves no empty project."""
+    try:
+        return get_project(session, name)
+    except NotFound:
+        if not create:
+            raise
+    project = Project(name=name, title=name, labels=[dict(x) for x in DEFAULT_LABELS], k=3, created_by=created_by)
+    session.add(project)
+    session.flush()
+    return project
 
 
 def _unique_stem(session: Session, project: Project, stem: str) -> str:
@@ -243,8 +261,10 @@ def import_upload(
     adaptive: bool = True,
     created_by: int | None = None,
     limit: int = DEFAULT_UPLOAD_LIMIT,
+    create: bool = False,
 ) -> ImportResult:
-    """Save an uploaded file under a generated name, check it, import it; the upload is always removed after."""
+    """Save an uploaded file under a generated name, check it, import it; the upload is always removed after.
+    `create`: a missing project is created in the import's transaction (nothing of it stays if the import fails)."""
     display = PurePosixPath((filename or "upload").replace("\\", "/")).name[:255] or "upload"
     suffix = PurePosixPath(display).suffix.lower()
     if suffix not in UPLOAD_SUFFIXES:
@@ -252,8 +272,11 @@ def import_upload(
             f"{display}: unsupported file type {suffix or '(none)'!r}; upload one of {', '.join(sorted(UPLOAD_SUFFIXES))}"
             " (a folder dataset or image folder goes in a .zip)"
         )
-    with db.read() as session:
-        get_project(session, project_name)
+    if create:
+        check_project_name(project_name)
+    else:
+        with db.read() as session:
+            get_project(session, project_name)
     settings.uploads_dir.mkdir(parents=True, exist_ok=True)
     work = settings.uploads_dir / f"up-{uuid.uuid4().hex}"
     work.mkdir()
@@ -273,7 +296,7 @@ def import_upload(
             source = _safe_unzip(saved, work / "unpacked", limit, display)
             saved.unlink()
         return import_path(
-            db, settings, project_name, source, every=every, adaptive=adaptive, created_by=created_by,
+            db, settings, project_name, source, every=every, adaptive=adaptive, created_by=created_by, create=create,
             display_name=display.removesuffix(".zip") if suffix == ".zip" else display,
         )
     except ServiceError as exc:

@@ -1,5 +1,6 @@
 /* The import page: choose or name a project, drop files, upload them with progress; the API's error is shown
- * as it comes (bad uploads store nothing). */
+ * as it comes (bad uploads store nothing). A new project name is sent with create=true: the import creates the
+ * project (the paper's label set, k = 3) in its own transaction, so researchers can start a project here. */
 (function () {
   "use strict";
   const { api, upload, el, fmt, toast } = DASIP;
@@ -85,21 +86,14 @@
     const isNew = select.value === NEW;
     const results = [];
     try {
-      if (isNew) {
-        $("import-status").textContent = "Creating the project…";
-        try {
-          await api("POST", "/api/projects", { name: project });
-        } catch (err) {
-          if (err.status === 403) throw new DASIP.ApiError(403, "creating a project needs the admin role: ask an admin to create “" + project + "”, or run `dasip import PATH --project " + project + "` on the server", null);
-          if (err.status !== 409) throw err; // 409: it exists already, import into it
-        }
-      }
       // One request per file: each import is all-or-nothing on the server.
       for (const [i, f] of files.entries()) {
         const form = new FormData();
         form.append("file", f, f.name);
         form.append("every", String(every));
         form.append("adaptive", $("adaptive").checked ? "true" : "false");
+        // A new name: the server creates the project inside the import's transaction (a bad file leaves none).
+        if (isNew) form.append("create", "true");
         bar.hidden = false;
         $("import-status").textContent = "Uploading " + f.name + (files.length > 1 ? " (" + (i + 1) + " of " + files.length + ")" : "") + "…";
         const res = await upload("/api/projects/" + encodeURIComponent(project) + "/imports", form, (share) => {

@@ -1,8 +1,10 @@
 /* The labelling page: one frame at a time from the project's queue, keys for labels, no page reloads.
  *
- * Flow: GET project (label set, my progress) -> GET next -> show the frame; a key or a click casts the vote
- * (PUT), then the next frame replaces it. Undo (Backspace) takes back the last vote of this page and shows that
- * frame again. The neighbours' images are preloaded by the filmstrip, so the next frame usually comes from cache.
+ * Flow: GET project (label set, my progress) -> GET next -> show the frame; a key or a click casts the vote with
+ * PUT .../vote?next=1, whose answer carries the next frame (leased in the vote's transaction: one round trip),
+ * which replaces it. Undo (Backspace) takes back the last vote of this page and shows that frame again. The
+ * filmstrip loads the neighbours' images, which are the frames the breadth-first queue usually hands out next,
+ * so the next frame's image normally comes from the browser cache.
  */
 (function () {
   "use strict";
@@ -243,31 +245,37 @@
   }
 
   // ---- actions ----
+  // The queue's answer (a frame, or null when nothing is left) comes from GET next, or with a vote or a skip
+  // sent with ?next=1 (the vote and the next frame's lease in one round trip).
   async function loadNext() {
     state.revisiting = false;
     try {
-      const raw = await api("GET", "/api/projects/" + P + "/next");
-      if (raw === null || raw === "") {
-        state.current = null;
-        showOnly("done");
-        try { applyProgress(await api("GET", "/api/projects/" + P + "/progress")); } catch (e) { /* keep the old numbers */ }
-        renderProgress();
-        const parts = [];
-        if (state.doneToday !== null) parts.push("You cast " + fmt.int(state.doneToday) + " votes today.");
-        // Frames still open to this annotator but leased to others come back when those leases expire.
-        if (state.remaining) parts.push(fmt.int(state.remaining) + " frame" + (state.remaining === 1 ? " is" : "s are") +
-          " being labelled by others right now; if they leave, " + (state.remaining === 1 ? "it comes" : "they come") + " back to the queue in a few minutes.");
-        $("done-stats").textContent = parts.join(" ");
-        return;
-      }
-      applyProgress(raw.progress);
-      renderProgress();
-      await renderFrame(normFrame(raw));
+      await showQueued(await api("GET", "/api/projects/" + P + "/next"));
     } catch (err) {
       if (err.status === 401) return;
       $("stage-error-text").textContent = err.message;
       showOnly("error");
     }
+  }
+
+  async function showQueued(raw) {
+    state.revisiting = false;
+    if (raw === null || raw === undefined || raw === "") {
+      state.current = null;
+      showOnly("done");
+      try { applyProgress(await api("GET", "/api/projects/" + P + "/progress")); } catch (e) { /* keep the old numbers */ }
+      renderProgress();
+      const parts = [];
+      if (state.doneToday !== null) parts.push("You cast " + fmt.int(state.doneToday) + " votes today.");
+      // Frames still open to this annotator but leased to others come back when those leases expire.
+      if (state.remaining) parts.push(fmt.int(state.remaining) + " frame" + (state.remaining === 1 ? " is" : "s are") +
+        " being labelled by others right now; if they leave, " + (state.remaining === 1 ? "it comes" : "they come") + " back to the queue in a few minutes.");
+      $("done-stats").textContent = parts.join(" ");
+      return;
+    }
+    applyProgress(raw.progress);
+    renderProgress();
+    await renderFrame(normFrame(raw));
   }
 
   // Every action holds `busy` until the next frame is on screen: a key pressed meanwhile is dropped rather than
@@ -278,7 +286,7 @@
     setBusy(true);
     flash(letter);
     try {
-      await api("PUT", "/api/frames/" + encodeURIComponent(frame.id) + "/vote", { label: letter });
+      const res = await api("PUT", "/api/frames/" + encodeURIComponent(frame.id) + "/vote?next=1", { label: letter });
       const previous = frame.mine;
       state.history.push({ frame: frame, previous: previous, label: letter });
       if (state.history.length > 200) state.history.shift();
@@ -289,7 +297,8 @@
       state.voteTimes.push(Date.now());
       frame.mine = letter;
       rememberMine(frame, letter);
-      await loadNext();
+      // The answer's progress (counted after this vote) replaces the local guess above.
+      await showQueued(res ? res.next : null);
     } catch (err) {
       if (err.status === 401) return;
       if (err.status === 409) {
@@ -310,10 +319,12 @@
     try {
       // A revisited frame was not handed out by the queue: leaving it is not a skip.
       if (!state.revisiting) {
-        await api("POST", "/api/frames/" + encodeURIComponent(frame.id) + "/skip");
+        const res = await api("POST", "/api/frames/" + encodeURIComponent(frame.id) + "/skip?next=1");
         toast("Skipped: the frame goes to someone else.", "info", 1500);
+        await showQueued(res ? res.next : null);
+      } else {
+        await loadNext();
       }
-      await loadNext();
     } catch (err) {
       if (err.status !== 401) toast("Skip failed: " + err.message, "error");
     } finally {

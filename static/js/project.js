@@ -25,6 +25,7 @@
     $("s-review").textContent = fmt.int(review) + " frames in review";
     const link = $("review-link");
     if (link && review) link.textContent = "Review queue (" + review + ")";
+    // Everyone's votes per minute by mode (people only, active time): GET /api/projects/{p} gives it to annotators too.
     if (p.votes_per_minute) showRates(p.votes_per_minute.frame, p.votes_per_minute.timeline);
 
     const body = $("label-table").querySelector("tbody");
@@ -37,15 +38,6 @@
   function showRates(frame, timeline) {
     $("s-rate").textContent = fmt.fixed(frame, 0) + " · " + fmt.fixed(timeline, 0);
     if (frame && timeline) $("s-rate-hint").textContent = "frame mode · timeline mode (" + fmt.fixed(timeline / frame, 1) + "×)";
-  }
-
-  // Researchers: the agreement endpoint has votes per minute by mode (active time only).
-  async function loadRates() {
-    try {
-      const a = await api("GET", "/api/projects/" + P + "/agreement");
-      const m = a.votes_per_minute_by_mode || {};
-      showRates(m.frame ? m.frame.votes_per_minute : null, m.timeline ? m.timeline.votes_per_minute : null);
-    } catch (err) { /* the card keeps its dashes */ }
   }
 
   async function loadEpisodes() {
@@ -147,7 +139,7 @@
       return;
     }
     loadEpisodes();
-    if (me.is_researcher) { loadSnapshots(); if ($("s-rate").textContent.trim() === "–") loadRates(); }
+    if (me.is_researcher) loadSnapshots();
   }
   start();
 })();

@@ -38,16 +38,10 @@
     return { id: e.id, name: e.name || ("episode " + e.id), nFrames: e.frames, myVotes: e.my_votes,
       votes: e.votes, votesNeeded: e.votes_needed };
   }
-  // Project-wide votes per minute by mode: GET /api/projects/{p} "votes_per_minute" when the API gives it,
-  // else (researchers) the agreement endpoint's "votes_per_minute_by_mode".
-  function ratesFrom(p) {
-    const r = p.votes_per_minute;
-    if (r) return { frame: r.frame, timeline: r.timeline };
-    if (p.votes_per_minute_by_mode) {
-      const m = p.votes_per_minute_by_mode;
-      return { frame: m.frame ? m.frame.votes_per_minute : null, timeline: m.timeline ? m.timeline.votes_per_minute : null };
-    }
-    return null;
+  // Votes per minute by mode from GET /api/projects/{p}: "votes_per_minute" (every person in the project, active
+  // time only) and "progress.votes_per_minute" (the caller's own).
+  function ratesFrom(r) {
+    return r ? { frame: r.frame === undefined ? null : r.frame, timeline: r.timeline === undefined ? null : r.timeline } : null;
   }
 
   // ---- segments ----
@@ -327,12 +321,19 @@
   async function loadRates() {
     try {
       const p = await api("GET", "/api/projects/" + P);
-      let r = ratesFrom(p);
-      if (!r && (page.me || {}).is_researcher) r = ratesFrom(await api("GET", "/api/projects/" + P + "/agreement"));
+      const r = ratesFrom(p.votes_per_minute);
       if (r) {
         $("rate-timeline").textContent = fmt.fixed(r.timeline, 0);
         $("rate-frame").textContent = fmt.fixed(r.frame, 0);
-        if (r.frame && r.timeline) $("rate-note").textContent = "Timeline mode: " + fmt.fixed(r.timeline / r.frame, 1) + "× the votes per minute of frame-by-frame labelling (everyone's votes in this project).";
+        $("rate-note").textContent = r.frame && r.timeline
+          ? "Timeline mode: " + fmt.fixed(r.timeline / r.frame, 1) + "× the votes per minute of frame-by-frame labelling (everyone's votes in this project, active time only)."
+          : "Measured over everyone's votes in this project (active time only) once both modes have votes.";
+      }
+      const mine = ratesFrom((p.progress || {}).votes_per_minute);
+      if (mine && (mine.frame || mine.timeline)) {
+        $("rate-mine").textContent = "You: " + fmt.fixed(mine.timeline, 0) + " votes / min in timeline mode, " +
+          fmt.fixed(mine.frame, 0) + " frame by frame.";
+        $("rate-mine").hidden = false;
       }
       return p;
     } catch (err) {

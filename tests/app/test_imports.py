@@ -71,3 +71,38 @@ def test_images_by_id_with_caching_headers(app, db, settings, toy_project, token
     assert len(list(settings.frames_dir.rglob("*.png"))) == before
     names = [e["name"] for e in a1.get("/api/projects/toy/episodes").json()]
     assert names == ["toy-store/ep0000", "toy-store/ep0001", "again/ep0000", "again/ep0001"]
+
+
+def test_upload_with_create_makes_the_project_in_the_same_transaction(app, db, settings, tokens, toy_store) -> None:
+    from tests.app.test_security import _stored, _zip, _zip_folder
+
+    res = client_for(app, tokens["researcher"])
+
+    def upload(name: str, data: bytes, project: str, client=res):  # type: ignore[no-untyped-def]
+        return client.post(f"/api/projects/{project}/imports", files={"file": (name, io.BytesIO(data))},
+                           data={"every": "5", "adaptive": "false", "create": "true"})
+
+    before = _stored(db, settings)
+    # Bad uploads for a new name: the error, and neither the project nor anything of the upload stays.
+    for name, data, status in (("notes.txt", b"hello", 415), ("broken.zip", b"PK\x03\x04 nope", 400),
+                               ("nothing.zip", _zip({"readme.md": b"no data here"}), 422)):
+        r = upload(name, data, "fresh")
+        assert r.status_code == status, (name, r.text)
+        assert res.get("/api/projects/fresh").status_code == 404, name
+        assert _stored(db, settings) == before, name
+    # Annotators may not import, whether or not the project would be new.
+    r = upload("toy.zip", _zip_folder(toy_store), "fresh", client=client_for(app, tokens["a1"]))
+    assert r.status_code == 403 and res.get("/api/projects/fresh").status_code == 404
+    # A good upload creates the project with the paper's label set and k = 3, then imports into it.
+    r = upload("toy.zip", _zip_folder(toy_store), "fresh")
+    assert r.status_code == 201, r.text
+    assert (r.json()["project"], r.json()["episodes"], r.json()["frames"]) == ("fresh", 2, 18)
+    project = res.get("/api/projects/fresh").json()
+    assert [x["letter"] for x in project["labels"]] == list("INGSCE") and project["k"] == 3
+    assert project["counts"]["frames"] == 18
+    # create=true on an existing project imports into it; without create an unknown name stays 404.
+    assert upload("toy.zip", _zip_folder(toy_store), "fresh").status_code == 201
+    assert len(res.get("/api/projects/fresh/imports").json()) == 2
+    r = res.post("/api/projects/other/imports", files={"file": ("toy.zip", io.BytesIO(_zip_folder(toy_store)))})
+    assert r.status_code == 404
+    assert upload("toy.zip", b"x", "Bad Name").status_code == 404  # not a project name

@@ -68,9 +68,15 @@ def test_label_five_frames_with_keys_undo_and_skip(new_page, live: Live, output_
     page.evaluate("window.__sameDocument = true")  # survives only if no vote reloads the page
     before = api(page, f"/api/projects/{live.project}/progress")
 
+    requests: list[str] = []
+    page.on("request", lambda r: requests.append(f"{r.method} {r.url}") if "/api/" in r.url else None)
     letters = ["i", "n", "n", "c", "e"]
     voted = [press_and_wait_new_frame(page, key) for key in letters]
     assert len(set(voted)) == 5, "each key press labels a different frame"
+    # One round trip a vote: the vote's answer carries the next frame, so the page never asks GET next.
+    votes_sent = [r for r in requests if r.startswith("PUT ")]
+    assert len(votes_sent) == 5 and all(r.endswith("/vote?next=1") for r in votes_sent), requests
+    assert not [r for r in requests if r.startswith("GET ") and r.endswith("/next")], requests
     for frame_id, letter in zip(voted, letters, strict=True):
         assert api(page, f"/api/frames/{frame_id}")["my_vote"] == letter.upper()
     progress = api(page, f"/api/projects/{live.project}/progress")
@@ -141,6 +147,12 @@ def test_timeline_mode_votes_every_sampled_frame_of_each_segment(new_page, live:
     after = api(page, f"/api/episodes/{episode}")["frames"]
     expected = ["I"] * 2 + ["N"] * 3 + ["C"] * (n - 7) + ["E"] * 2
     assert [f["my_vote"] for f in after] == expected
+    # What timeline mode saves, for an annotator: the project's votes per minute in timeline mode, and their own.
+    page.wait_for_selector('[data-testid="rate-mine"]:not([hidden])')
+    rates = api(page, f"/api/projects/{live.project}")["votes_per_minute"]
+    assert rates["timeline"] is not None
+    assert page.inner_text("#rate-timeline") == str(round(rates["timeline"]))
+    assert "timeline mode" in page.inner_text("#rate-mine")
     # Removing a boundary merges two segments (nothing is saved until Enter).
     page.keyboard.press("Home")
     page.keyboard.press("ArrowRight")
@@ -216,10 +228,14 @@ def test_annotator_gets_the_403_page_on_researcher_pages(new_page, live: Live) -
         assert "Not allowed" in page.inner_text("h1")
     page.goto("/projects")
     assert page.locator("nav a", has_text="Agreement").count() == 0
-    for path in ("/projects/no-such-project/label", "/projects/no-such-project/timeline?episode=x"):
+    for path in ("/projects/no-such-project/label", "/projects/no-such-project/timeline?episode=x", "/nope",
+                 f"/projects/{live.project}/a/b/c"):
         response = page.goto(path)
         assert response is not None and response.status == 404, path
         assert page.is_visible('[data-testid="error-page"]')
+        assert "Not found" in page.inner_text("h1")
+    assert page.inner_text(".user-name") == "ann"  # an unmatched path still shows the studio's layout
+    assert page.request.get("/api/nope", headers={"Accept": "text/html"}).json() == {"detail": "not found"}
 
 
 def test_expired_session_sends_the_labeller_to_login(new_page, live: Live) -> None:
@@ -305,19 +321,28 @@ def test_admin_adds_a_user_who_can_log_in(new_page, live: Live) -> None:
 
 
 def test_import_page_uploads_a_dataset_and_shows_api_errors(new_page, live: Live, tmp_path) -> None:
-    page = new_page("admin")
+    page = new_page("rita")  # a researcher, not an admin: the import creates the project
     page.goto("/import")
+    bad = tmp_path / "notes.txt"
+    bad.write_text("not a dataset")
+    # A bad first file for a new name: the API's error, and no empty project left behind.
     page.select_option("#project-select", "__new__")
     page.fill("#new-name", "uploaded")
+    page.set_input_files("#file-input", str(bad))
+    page.click("#import-submit")
+    page.wait_for_selector("#import-error:not([hidden])")
+    assert "notes.txt" in page.inner_text("#import-error")
+    assert page.request.get("/api/projects/uploaded").status == 404
+    page.locator("#file-list .file", has_text="notes.txt").locator("button", has_text="remove").click()
+
     page.set_input_files("#file-input", str(live.upload_zip))
     assert page.locator("#file-list .file").count() == 1
     page.click("#import-submit")
     page.wait_for_selector("#import-result:not([hidden])", timeout=30_000)
     assert "1 episodes" in page.inner_text("#import-result")
     assert len(api(page, "/api/projects/uploaded/imports")) == 1
+    assert [x["letter"] for x in api(page, "/api/projects/uploaded")["labels"]] == list("INGSCE")
 
-    bad = tmp_path / "notes.txt"
-    bad.write_text("not a dataset")
     page.set_input_files("#file-input", str(bad))
     page.click("#import-submit")
     page.wait_for_selector("#import-error:not([hidden])")
