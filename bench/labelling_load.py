@@ -1,14 +1,18 @@
-"""Load test of the labelling API: N concurrent simulated annotators doing next + vote round trips against a real
-`dasip serve` subprocess, on SQLite and on PostgreSQL.
+"""Load test of the labelling API: N concurrent simulated annotators labelling frames the way the labelling page
+does, against a real `dasip serve` subprocess, on SQLite and on PostgreSQL.
 
-    .venv/bin/python bench/labelling_load.py [--annotators 50] [--frames 600] [--think 0.0] [--db sqlite,postgres]
+    .venv/bin/python bench/labelling_load.py [--annotators 50] [--frames 600] [--think 0,1,2]
+                                             [--db sqlite,postgres] [--flow page,two-step]
 
-Each annotator is a thread with its own HTTP connection and API token: GET /api/projects/P/next, then
-PUT /api/frames/{id}/vote, until the queue answers 204; `--think` seconds pass between a frame arriving and the
-vote (a person needs a second or more; 0 is a closed loop, the worst case). Reports requests/s, votes/s and
-p50/p99 latency per request kind, checks that every frame ended with exactly k distinct annotators, and writes
-bench/out/labelling_load.json + .md. One uvicorn worker; the server and the annotators share this machine.
-The concurrency test (tests/app/test_concurrency.py) drives the same code.
+Each annotator is a thread with its own HTTP connection and API token. Flow "page" (the default, what
+static/js/label.js does): GET /api/projects/P/next once, then PUT /api/frames/{id}/vote?next=1 whose answer
+carries the next frame, until that is null. Flow "two-step" (the page before ?next=1): PUT vote, then GET next.
+`--think` seconds pass between a frame arriving and the vote (a person needs a second or more; 0 is a closed
+loop, the worst case). Reports requests/s, votes/s, p50/p99 latency per request kind and of the wait from a vote
+to the next frame, the server's CPU per request and per vote, the machine's load average, checks that every
+frame ended with exactly k distinct annotators, and writes bench/out/labelling_load.json + .md. One uvicorn
+worker; the server and the annotators share this machine. The concurrency test (tests/app/test_concurrency.py)
+drives the same code.
 """
 
 from __future__ import annotations
@@ -100,53 +104,64 @@ def live_server(env: dict[str, str], port: int | None = None, timeout: float = 9
 @dataclass
 class AnnotatorLog:
     name: str
-    frames: list[int] = field(default_factory=list)  # in the order `next` handed them out
+    frames: list[int] = field(default_factory=list)  # in the order the queue handed them out
     votes: dict[int, str] = field(default_factory=dict)  # frame id -> label, for every 200 answer
-    latencies: dict[str, list[float]] = field(default_factory=lambda: {"next": [], "vote": []})
+    # next: GET next; vote: PUT vote (with ?next=1 in the page flow); wait: from sending a vote to holding the
+    # next frame (what the annotator waits for: one request in the page flow, two in the two-step flow).
+    latencies: dict[str, list[float]] = field(default_factory=lambda: {"next": [], "vote": [], "wait": []})
     errors: list[str] = field(default_factory=list)
 
 
+FLOWS = ("page", "two-step")
+
+
 def annotate(url: str, project: str, name: str, token: str, letters: str, seed: int, think: float,
-             start: threading.Event, log: AnnotatorLog, max_votes: int | None = None) -> None:
-    """One annotator: next + vote until the queue is empty for them."""
+             start: threading.Event, log: AnnotatorLog, max_votes: int | None = None, flow: str = "page") -> None:
+    """One annotator until the queue is empty for them. flow "page" is what the labelling page does: GET next
+    once, then PUT vote?next=1, whose answer carries the next frame. "two-step": PUT vote, then GET next."""
     import httpx
 
     rng = random.Random(seed)
     with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=60) as client:
-        start.wait()
-        if think:
-            time.sleep(rng.uniform(0, think))  # people do not all start in the same millisecond
-        while max_votes is None or len(log.votes) < max_votes:
+
+        def get_next() -> dict | None:
             t0 = time.perf_counter()
             r = client.get(f"/api/projects/{project}/next")
             log.latencies["next"].append(time.perf_counter() - t0)
-            if r.status_code == 204:
-                return
-            if r.status_code != 200:
+            if r.status_code not in (200, 204):
                 log.errors.append(f"next {r.status_code} {r.text[:200]}")
-                return
-            frame = r.json()["id"]
-            log.frames.append(frame)
+            return r.json() if r.status_code == 200 else None
+
+        start.wait()
+        if think:
+            time.sleep(rng.uniform(0, think))  # people do not all start in the same millisecond
+        frame = get_next()
+        while frame is not None and (max_votes is None or len(log.votes) < max_votes):
+            log.frames.append(frame["id"])
             if think:
                 time.sleep(rng.uniform(0.5, 1.5) * think)
             label = rng.choice(letters)
+            query = "?next=1" if flow == "page" else ""
             t0 = time.perf_counter()
-            r = client.put(f"/api/frames/{frame}/vote", json={"label": label})
+            r = client.put(f"/api/frames/{frame['id']}/vote{query}", json={"label": label})
             log.latencies["vote"].append(time.perf_counter() - t0)
             if r.status_code == 200:
-                log.votes[frame] = label
+                log.votes[frame["id"]] = label
             else:
-                log.errors.append(f"vote {frame} {r.status_code} {r.text[:200]}")
+                log.errors.append(f"vote {frame['id']} {r.status_code} {r.text[:200]}")
+            # A refused vote (the page: a 409 toast) goes on with GET next in either flow.
+            frame = r.json()["next"] if flow == "page" and r.status_code == 200 else get_next()
+            log.latencies["wait"].append(time.perf_counter() - t0)
 
 
 def run_annotators(url: str, project: str, tokens: dict[str, str], letters: str = "INGCE", think: float = 0.0,
-                   seed: int = 0, max_votes: int | None = None) -> tuple[list[AnnotatorLog], float]:
+                   seed: int = 0, max_votes: int | None = None, flow: str = "page") -> tuple[list[AnnotatorLog], float]:
     """All annotators at once (threads); returns their logs and the wall time."""
     start = threading.Event()
     logs = [AnnotatorLog(name) for name in tokens]
     threads = [
         threading.Thread(target=annotate, args=(url, project, log.name, tokens[log.name], letters, seed + i, think,
-                                                start, log, max_votes), daemon=True)
+                                                start, log, max_votes, flow), daemon=True)
         for i, log in enumerate(logs)
     ]
     for t in threads:
@@ -261,7 +276,12 @@ def database(kind: str, data_dir: Path) -> Iterator[str]:
             conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
-def bench_one(kind: str, annotators: int, frames: int, think: float, k: int = 3) -> dict:
+def load_average() -> list[float]:
+    """The machine's 1, 5 and 15 minute load averages (what `uptime` prints)."""
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def bench_one(kind: str, annotators: int, frames: int, think: float, k: int = 3, flow: str = "page") -> dict:
     import dataclasses
 
     from app.core.config import Settings
@@ -278,19 +298,23 @@ def bench_one(kind: str, annotators: int, frames: int, think: float, k: int = 3)
             env = {"DASIP_DATA_DIR": str(settings.data_dir), "DASIP_DATABASE_URL": url, "DASIP_DEMO": "0",
                    "DASIP_ADMIN_PASSWORD": "bench-admin-pw"}
             with live_server(env) as server:
+                load_before = load_average()
                 cpu0 = server.cpu_seconds()
-                logs, wall = run_annotators(server.url, "load", tokens, think=think)
+                logs, wall = run_annotators(server.url, "load", tokens, think=think, flow=flow)
                 cpu = server.cpu_seconds() - cpu0
+                load_after = load_average()
             result = check(get_database(settings), "load", logs, k)
-        nexts = [x for log in logs for x in log.latencies["next"]]
-        vote_lat = [x for log in logs for x in log.latencies["vote"]]
+        lat = {kind_: [x for log in logs for x in log.latencies[kind_]] for kind_ in ("next", "vote", "wait")}
+        n_requests = len(lat["next"]) + len(lat["vote"])
         n_votes = sum(len(log.votes) for log in logs)
         return {
-            "db": kind, "annotators": annotators, "frames": episodes * steps, "k": k, "think_s": think,
-            "wall_s": round(wall, 2), "requests_per_s": round((len(nexts) + len(vote_lat)) / wall, 1),
-            "votes_per_s": round(n_votes / wall, 1), "next": percentiles(nexts), "vote": percentiles(vote_lat),
-            "server_cpu_ms_per_request": round(1000 * cpu / max(1, len(nexts) + len(vote_lat)), 2),
-            "all": percentiles(nexts + vote_lat), "check": result,
+            "db": kind, "flow": flow, "annotators": annotators, "frames": episodes * steps, "k": k, "think_s": think,
+            "wall_s": round(wall, 2), "requests": n_requests, "requests_per_s": round(n_requests / wall, 1),
+            "votes_per_s": round(n_votes / wall, 1), "next": percentiles(lat["next"]), "vote": percentiles(lat["vote"]),
+            "wait": percentiles(lat["wait"]), "all": percentiles(lat["next"] + lat["vote"]),
+            "server_cpu_ms_per_request": round(1000 * cpu / max(1, n_requests), 2),
+            "server_cpu_ms_per_vote": round(1000 * cpu / max(1, n_votes), 2),
+            "load_average_before": load_before, "load_average_after": load_after, "check": result,
         }
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -300,35 +324,50 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--annotators", type=int, default=50)
     ap.add_argument("--frames", type=int, default=600, help="frames in the project (each needs k=3 votes)")
-    ap.add_argument("--think", type=str, default="0,1", help="comma-separated think times in seconds")
+    ap.add_argument("--think", type=str, default="0,1,2", help="comma-separated think times in seconds")
     ap.add_argument("--db", default="sqlite,postgres")
+    ap.add_argument("--flow", default="page", help="comma-separated: page (vote?next=1, what the labelling page "
+                    "does) and/or two-step (vote, then GET next: the flow before ?next=1)")
     args = ap.parse_args()
+    flows = args.flow.split(",")
+    for flow in flows:
+        if flow not in FLOWS:
+            ap.error(f"--flow: {flow!r} is not one of {', '.join(FLOWS)}")
     rows = []
     for kind in args.db.split(","):
         for think in (float(x) for x in args.think.split(",")):
-            print(f"{kind}: {args.annotators} annotators, think {think} s ...", flush=True)
-            rows.append(bench_one(kind, args.annotators, args.frames, think))
+            for flow in flows:
+                print(f"{kind}: {args.annotators} annotators, think {think} s, flow {flow} ...", flush=True)
+                rows.append(bench_one(kind, args.annotators, args.frames, think, flow=flow))
     out = ROOT / "bench" / "out"
     out.mkdir(parents=True, exist_ok=True)
-    (out / "labelling_load.json").write_text(json.dumps(rows, indent=2))
+    tmp_json = out / "labelling_load.json.tmp"
+    tmp_json.write_text(json.dumps(rows, indent=2))
+    tmp_json.replace(out / "labelling_load.json")
     lines = [
-        f"Labelling load: {args.annotators} concurrent annotators (threads), next + vote round trips against "
-        f"`dasip serve` (1 uvicorn worker), k=3, on this machine ({os.cpu_count()} cores, shared).",
+        f"Labelling load: {args.annotators} concurrent annotators (threads), against `dasip serve` (1 uvicorn "
+        f"worker), k=3, on this machine ({os.cpu_count()} cores, shared). wait = from sending a vote to holding the "
+        "next frame; load = the 1-minute load average before/after the run.",
         "",
-        "| DB | think s | votes | wall s | req/s | votes/s | next p50/p99 ms | vote p50/p99 ms | all p50/p99 ms "
-        "| server CPU ms/req | exactly-k | lost | errors |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| DB | flow | think s | votes | wall s | req/s | votes/s | wait p50/p99 ms | next p50/p99 ms "
+        "| vote p50/p99 ms | all req p50/p99 ms | server CPU ms/req | ms/vote | load | exactly-k | lost | errors |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         c = r["check"]
         lines.append(
-            f"| {r['db']} | {r['think_s']} | {c['votes_stored']} | {r['wall_s']} | {r['requests_per_s']} "
-            f"| {r['votes_per_s']} | {r['next']['p50_ms']}/{r['next']['p99_ms']} "
+            f"| {r['db']} | {r['flow']} | {r['think_s']} | {c['votes_stored']} | {r['wall_s']} | {r['requests_per_s']} "
+            f"| {r['votes_per_s']} | {r['wait']['p50_ms']}/{r['wait']['p99_ms']} "
+            f"| {r['next']['p50_ms']}/{r['next']['p99_ms']} "
             f"| {r['vote']['p50_ms']}/{r['vote']['p99_ms']} | {r['all']['p50_ms']}/{r['all']['p99_ms']} "
-            f"| {r['server_cpu_ms_per_request']} | {'yes' if c['frames_not_exactly_k'] == 0 else 'NO'} | {c['lost']} | {c['errors']} |"
+            f"| {r['server_cpu_ms_per_request']} | {r['server_cpu_ms_per_vote']} "
+            f"| {r['load_average_before'][0]}/{r['load_average_after'][0]} "
+            f"| {'yes' if c['frames_not_exactly_k'] == 0 else 'NO'} | {c['lost']} | {c['errors']} |"
         )
     table = "\n".join(lines) + "\n"
-    (out / "labelling_load.md").write_text(table)
+    tmp_md = out / "labelling_load.md.tmp"
+    tmp_md.write_text(table)
+    tmp_md.replace(out / "labelling_load.md")
     print(table)
 
 
