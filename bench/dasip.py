@@ -239,6 +239,22 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
             frame_size=FRAME_SIZE[env], **opts), progress=progress_printer(f"{env} rollouts"))
 
     result = cached(OUT / f"dasip_{env}_rollouts.json", key, args.fresh, make_rollouts)
+    grouping = None
+    if "adaptive:cnn" in result["modes"] and not args.no_grouping_check:
+        def make_ungrouped() -> dict[str, Any]:
+            log(f"{env}: adaptive again with one policy call per environment (grouping check)")
+            r = run_rollouts(RolloutConfig(
+                env=env, ckpt=str(ckpt), classifiers=[spec_run], modes="adaptive", episodes=args.episodes,
+                seed=args.seed, sample_seeds=seeds[:1], vector=args.vector, max_triple=str(max_t),
+                frame_size=FRAME_SIZE[env], batched=False, record_phase=False, **opts))
+            return {"summary": r["summary"]["modes"]["adaptive:cnn"]}
+
+        grouped = result["summary"]["modes"]["adaptive:cnn"]["per_seed"][0]
+        ungrouped = cached(OUT / f"dasip_{env}_ungrouped.json", {**key, "sample_seeds": seeds[:1]}, args.fresh,
+                           make_ungrouped)["summary"]["per_seed"][0]
+        grouping = {"grouped_policy_s": grouped["policy_s_total"], "ungrouped_policy_s": ungrouped["policy_s_total"],
+                    "grouped_success": grouped["success_rate"], "ungrouped_success": ungrouped["success_rate"],
+                    "sample_seed": seeds[0]}
     plots = [str(plot_success_vs_compute(result, OUT / f"dasip_{env}_success_vs_compute.png").relative_to(ROOT))]
     if "adaptive:cnn" in result["modes"]:
         ep = max(result["modes"]["adaptive:cnn"]["episodes"], key=lambda e: (e["success"], e["calls"]))
@@ -247,7 +263,7 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
                                                     ep["sample_seed"]).relative_to(ROOT)))
     return {"env": env, "ckpt": str(ckpt), "artifact": str(art), "base_mapping": spec.mapping,
             "classifier_test_accuracy": spec.info.get("test_accuracy"), "mapping": mapping,
-            "max_triple": str(max_t), "calibration": calib, "plots": plots, "result": result}
+            "max_triple": str(max_t), "calibration": calib, "plots": plots, "grouping": grouping, "result": result}
 
 
 def goals(run: dict[str, Any]) -> list[str]:
@@ -315,6 +331,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--build-demos", type=int, default=100)
     ap.add_argument("--build-epochs", type=int, default=60)
+    ap.add_argument("--no-grouping-check", action="store_true", help="skip the ungrouped adaptive run")
     ap.add_argument("--quick", action="store_true", help="10 episodes, one inference seed, 10 validation episodes")
     ap.add_argument("--fresh", action="store_true", help="recompute cached calibration and rollouts")
     args = ap.parse_args()
@@ -351,7 +368,16 @@ def main() -> None:
         if r["calibration"]:
             md += [calibration_table(r["calibration"]), ""]
         md += ["Computation time:", "", time_table(res), "Success:", "", success_table(res), "Goals:", "",
-               *goals(r), "", "Plots: " + ", ".join(f"`{p}`" for p in r["plots"]), ""]
+               *goals(r), ""]
+        if r["grouping"]:
+            g = r["grouping"]
+            md += [f"Batched grouping (adaptive, inference seed {g['sample_seed']}): policy time "
+                   f"{g['grouped_policy_s']:.2f} s with one batched call per triple group vs "
+                   f"{g['ungrouped_policy_s']:.2f} s with one call per environment "
+                   f"({g['ungrouped_policy_s'] / max(g['grouped_policy_s'], 1e-9):.2f}x); success "
+                   f"{100 * g['grouped_success']:.0f}% vs {100 * g['ungrouped_success']:.0f}% (same per-episode "
+                   "noise; float32 rounding of batched calls may still move a trajectory).", ""]
+        md += ["Plots: " + ", ".join(f"`{p}`" for p in r["plots"]), ""]
     md.append(f"Total benchmark wall time {time.time() - t0:.0f} s.")
     text = "\n".join(md) + "\n"
     summary = [{k: v for k, v in r.items() if k != "result"} | {"summary": r["result"]["summary"],
