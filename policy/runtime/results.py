@@ -335,14 +335,18 @@ def plot_compute_along_episode(result: Mapping[str, Any], mode: str, seed: int, 
     log = steps_along_episode(result, mode, seed, sample_seed)
     labels = [lab or "-" for lab in log["label"]]
     colours = [tuple(c / 255 for c in LABEL_COLOURS.get(lab, (90, 90, 90))) for lab in labels]
+    from matplotlib.patches import Patch
+
     fig, ax = plt.subplots(figsize=(8, 3), dpi=110)
     ax.bar(log["t"], log["nfe"], width=6, color=colours, align="edge")
-    for lab in dict.fromkeys(labels):
-        ax.bar([], [], color=tuple(c / 255 for c in LABEL_COLOURS.get(lab, (90, 90, 90))), label=lab)
+    if log["nfe"] and max(log["nfe"]) >= 20 * max(1, min(log["nfe"])):
+        ax.set_yscale("log")
+    handles = [Patch(color=tuple(c / 255 for c in LABEL_COLOURS.get(lab, (90, 90, 90))), label=lab)
+               for lab in dict.fromkeys(labels)]
     ax.set_xlabel("environment step")
     ax.set_ylabel("NFE of the policy call")
     ax.set_title(f"{result['summary']['modes'][mode]['title']}: episode seed {seed}")
-    ax.legend(title="label", ncols=6, fontsize=8)
+    ax.legend(handles=handles, title="label", ncols=6, fontsize=8)
     fig.tight_layout()
     out = Path(path)
     fig.savefig(out)
