@@ -109,12 +109,14 @@ def resolve_policy(env: str, given: str | None, args: argparse.Namespace, notes:
         notes.append(f"{env}: NO committed checkpoint; using the small one this benchmark built earlier "
                      f"({built.relative_to(ROOT)}, see its train_log.json)")
         return built
+    from policy.episodes import EpisodeStore
     from policy.train import TrainConfig, train
 
     data = demos(env, args.build_demos, notes)
-    cfg = TrainConfig(epochs=args.build_epochs, checkpoint_every=max(1, args.build_epochs),
-                      policy={"down_dims": [32, 64, 128], "kernel_size": 5})
-    log(f"training a small {env} policy: {args.build_epochs} epochs on {data.name}")
+    # about --build-steps optimiser steps of batch 256, whatever the demonstrations' length
+    epochs = max(1, round(args.build_steps * 256 / EpisodeStore.open(data).n_steps))
+    cfg = TrainConfig(epochs=epochs, checkpoint_every=epochs, policy={"down_dims": [32, 64, 128], "kernel_size": 5})
+    log(f"training a small {env} policy: {epochs} epochs on {data.name}")
     t0 = time.time()
     res = train(data, built, cfg, progress=progress_printer(f"{env} policy training"))
     (built / "train_state.pt").unlink(missing_ok=True)
@@ -330,7 +332,7 @@ def main() -> None:
     ap.add_argument("--confidence", type=float, default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--build-demos", type=int, default=100)
-    ap.add_argument("--build-epochs", type=int, default=60)
+    ap.add_argument("--build-steps", type=int, default=3000, help="optimiser steps of a policy built here")
     ap.add_argument("--no-grouping-check", action="store_true", help="skip the ungrouped adaptive run")
     ap.add_argument("--quick", action="store_true", help="10 episodes, one inference seed, 10 validation episodes")
     ap.add_argument("--fresh", action="store_true", help="recompute cached calibration and rollouts")
