@@ -147,7 +147,7 @@ def resolve_classifier(env: str, given: str | None, args: argparse.Namespace, no
     store = EpisodeStore.open(demos(env, args.build_demos, notes))
     letters = store.attrs.get("phase_letters", "INGSCE")
     phases = np.asarray(store.array("phase")[:])
-    keep = np.arange(0, store.n_steps, 2)  # every other step: neighbours are near duplicates
+    keep = np.arange(0, store.n_steps, args.cnn_every)  # neighbouring steps are near duplicates
     present = sorted({letters[i] for i in phases[keep]}, key=letters.index)
     classes = present
     labels = np.array([classes.index(letters[i]) for i in phases[keep]])
@@ -163,13 +163,14 @@ def resolve_classifier(env: str, given: str | None, args: argparse.Namespace, no
     log(f"training a {env} CNN on {len(labels)} frames, classes {classes}")
     t0 = time.time()
     train_classifier(images, labels, split, classes, mapping, built, kind="cnn", seed=0, epochs=40, patience=8,
-                     latency_runs=50, device="cpu", snapshot={"id": "oracle-phases", "hash": store.attrs.get(
+                     latency_runs=50, device="cpu", image_size=args.cnn_size, snapshot={"id": "oracle-phases", "hash": store.attrs.get(
                          "source", "expert demos")})
     from classifiers.artifact import read_manifest
 
     acc = read_manifest(built).metrics["test"]["accuracy"]
-    notes.append(f"{env}: NO committed CNN artifact: BUILT one on {len(labels)} expert frames labelled with the oracle "
-                 f"phase ({time.time() - t0:.0f} s, test accuracy {acc:.3f}) at {built.relative_to(ROOT)}")
+    notes.append(f"{env}: NO committed CNN artifact: BUILT one ({args.cnn_size} px input) on {len(labels)} expert "
+                 f"frames labelled with the oracle phase ({time.time() - t0:.0f} s, test accuracy {acc:.3f}) at "
+                 f"{built.relative_to(ROOT)}")
     return built
 
 
@@ -332,6 +333,8 @@ def main() -> None:
     ap.add_argument("--confidence", type=float, default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--build-demos", type=int, default=100)
+    ap.add_argument("--cnn-size", type=int, default=64, help="input size of a CNN built here (multiple of 8)")
+    ap.add_argument("--cnn-every", type=int, default=3, help="a CNN built here sees every k-th demo frame")
     ap.add_argument("--build-steps", type=int, default=3000, help="optimiser steps of a policy built here")
     ap.add_argument("--no-grouping-check", action="store_true", help="skip the ungrouped adaptive run")
     ap.add_argument("--quick", action="store_true", help="10 episodes, one inference seed, 10 validation episodes")
