@@ -17,7 +17,16 @@ from sqlmodel import Session, select
 from app.core.db import Database
 from app.models import Consensus, Episode, Frame, Lease, Project, Skip, Vote, VoteEvent, VoteMode, utcnow
 from app.services.projects import get_project
-from app.services.votes import VoteResult, cast_vote_in, consensus_dict, load_state, skip_in, take_slot
+from app.services.votes import (
+    FrameRow,
+    VoteResult,
+    add_lease,
+    cast_vote_in,
+    consensus_dict,
+    load_state,
+    skip_in,
+    take_slot,
+)
 
 LEASE_S = 120
 NEIGHBOURS = 3  # sampled frames each side, for the filmstrip
@@ -27,40 +36,55 @@ def image_url(frame_id: int) -> str:
     return f"/api/frames/{frame_id}/image"
 
 
-# Built once with bind parameters: building a statement costs more CPU than running it on this hot path.
+# Built once with bind parameters, on the tables (not the ORM classes): building a statement, and the ORM's
+# compile and load steps, cost more CPU than running the statement on this hot path.
+_frame_t = Frame.__table__
+_lease_t = Lease.__table__
+_vote_t = Vote.__table__
+_skip_t = Skip.__table__
 _OTHERS_LEASING = (
     select(func.count())
-    .select_from(Lease)
-    .where(Lease.frame_id == Frame.id, Lease.expires_at > bindparam("now"), Lease.user_id != bindparam("user"))
+    .select_from(_lease_t)
+    .where(
+        _lease_t.c.frame_id == _frame_t.c.id,
+        _lease_t.c.expires_at > bindparam("now", type_=_lease_t.c.expires_at.type),
+        _lease_t.c.user_id != bindparam("user"),
+    )
     .scalar_subquery()
 )
 _CANDIDATE = (
-    select(Frame.id)
+    select(_frame_t.c.id)
     .where(
-        Frame.project_id == bindparam("project"),
-        Frame.n_votes < bindparam("k"),
-        ~exists().where(and_(Vote.frame_id == Frame.id, Vote.user_id == bindparam("user"))),
-        ~exists().where(and_(Skip.frame_id == Frame.id, Skip.user_id == bindparam("user"))),
-        Frame.n_votes + _OTHERS_LEASING < bindparam("k"),
-        Frame.id.not_in(bindparam("tried", expanding=True)),
+        _frame_t.c.project_id == bindparam("project"),
+        _frame_t.c.n_votes < bindparam("k"),
+        ~exists().where(and_(_vote_t.c.frame_id == _frame_t.c.id, _vote_t.c.user_id == bindparam("user"))),
+        ~exists().where(and_(_skip_t.c.frame_id == _frame_t.c.id, _skip_t.c.user_id == bindparam("user"))),
+        _frame_t.c.n_votes + _OTHERS_LEASING < bindparam("k"),
+        _frame_t.c.id.not_in(bindparam("tried", expanding=True)),
     )
-    .order_by(Frame.n_votes, Frame.seq)
+    .order_by(_frame_t.c.n_votes, _frame_t.c.seq)
     .limit(1)
     # PostgreSQL: frames another transaction is leasing or voting right now are passed over, not waited for.
-    .with_for_update(skip_locked=True, of=Frame)
+    .with_for_update(skip_locked=True, of=_frame_t)
 )
 _MY_LEASES = (
-    select(Lease)
-    .where(Lease.user_id == bindparam("user"), Lease.project_id == bindparam("project"))
-    .order_by(Lease.expires_at)
+    select(_lease_t.c.frame_id, _lease_t.c.expires_at)
+    .where(_lease_t.c.user_id == bindparam("user"), _lease_t.c.project_id == bindparam("project"))
+    .order_by(_lease_t.c.expires_at)
 )
-_MY_VOTES_AMONG = select(Vote.frame_id, Vote.label).where(
-    Vote.user_id == bindparam("user"), Vote.frame_id.in_(bindparam("frames", expanding=True))
+_EXTEND_LEASE = (
+    _lease_t.update()
+    .where(_lease_t.c.frame_id == bindparam("f"), _lease_t.c.user_id == bindparam("u"))
+    .values(expires_at=bindparam("until", type_=_lease_t.c.expires_at.type))
+)
+_DROP_LEASE = _lease_t.delete().where(_lease_t.c.frame_id == bindparam("f"), _lease_t.c.user_id == bindparam("u"))
+_MY_VOTES_AMONG = select(_vote_t.c.frame_id, _vote_t.c.label).where(
+    _vote_t.c.user_id == bindparam("user"), _vote_t.c.frame_id.in_(bindparam("frames", expanding=True))
 )
 
 
 def _candidate(session: Session, project: Project, user_id: int, now: dt.datetime, tried: list[int]) -> int | None:
-    return session.execute(
+    return session.connection().execute(
         _CANDIDATE, {"project": project.id, "k": project.k, "user": user_id, "now": now, "tried": tried or [-1]}
     ).scalar()
 
@@ -86,23 +110,20 @@ def lease_next(
     now = utcnow()
     expires = now + dt.timedelta(seconds=lease_s)
 
-    def _payload(frame: Frame) -> dict[str, Any]:
+    def _payload(frame: FrameRow) -> dict[str, Any]:
         out = frame_payload(db, session, frame, project, user_id, lease_expires_at=expires)
         if with_progress:
-            session.flush()
             out["progress"] = progress_in(session, project, user_id)
         return out
 
-    session.flush()  # a vote or skip earlier in this transaction must be seen by the queries below
-    mine = session.exec(_MY_LEASES, params={"user": user_id, "project": project.id}).all()
-    for lease in mine:
-        if lease.expires_at > now:
-            state = load_state(session, lease.frame_id, project)
-            lease.expires_at = expires
-            session.add(lease)
+    session.flush()  # anything an ORM caller left pending must be seen by the queries below (usually nothing)
+    conn = session.connection()
+    for frame_id, until in conn.execute(_MY_LEASES, {"user": user_id, "project": project.id}).all():
+        if until > now:
+            state = load_state(session, frame_id, project)
+            conn.execute(_EXTEND_LEASE, {"f": frame_id, "u": user_id, "until": expires})
             return _payload(state.frame)
-        session.delete(lease)
-    session.flush()
+        conn.execute(_DROP_LEASE, {"f": frame_id, "u": user_id})
     tried: list[int] = []
     for _ in range(20):
         frame_id = _candidate(session, project, user_id, now, tried)
@@ -113,7 +134,7 @@ def lease_next(
         if slot is None:  # filled between the query and the lock
             tried.append(frame_id)
             continue
-        session.add(Lease(frame_id=frame_id, slot=slot, user_id=user_id, project_id=project.id, expires_at=expires))
+        add_lease(session, state, user_id, slot, expires)
         return _payload(state.frame)
     return None
 
@@ -162,7 +183,7 @@ def episode_frames(db: Database, session: Session, episode_id: int) -> tuple[dic
 def frame_payload(
     db: Database,
     session: Session,
-    frame: Frame,
+    frame: Frame | FrameRow,
     project: Project,
     user_id: int,
     *,
@@ -172,7 +193,9 @@ def frame_payload(
     episode, around = episode_frames(db, session, frame.episode_id)
     pos = next(i for i, (fid, _) in enumerate(around) if fid == frame.id)
     window = around[max(0, pos - NEIGHBOURS) : pos + NEIGHBOURS + 1]
-    my_votes = dict(session.execute(_MY_VOTES_AMONG, {"user": user_id, "frames": [fid for fid, _ in window]}).all())
+    my_votes = dict(
+        session.connection().execute(_MY_VOTES_AMONG, {"user": user_id, "frames": [fid for fid, _ in window]}).all()
+    )
     return {
         "id": frame.id,
         "project": project.name,
@@ -215,7 +238,7 @@ _PROGRESS = text(
 def progress_in(session: Session, project: Project, user_id: int) -> dict[str, Any]:
     """`progress` inside the caller's session (one query)."""
     today = utcnow().replace(hour=0, minute=0, second=0, microsecond=0)
-    done, done_today, remaining, skipped = session.execute(
+    done, done_today, remaining, skipped = session.connection().execute(
         _PROGRESS, {"user": user_id, "project": project.id, "k": project.k, "today": today}
     ).one()
     return {"done_today": done_today, "done": done, "remaining": remaining, "skipped": skipped}

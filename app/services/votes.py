@@ -13,7 +13,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import bindparam, delete, or_
+from sqlalchemy import bindparam, or_
 from sqlmodel import Session, select
 
 from app.core.db import Database
@@ -42,39 +42,133 @@ class VoteResult:
     consensus: dict[str, Any]
 
 
+# The hot path runs plain SQL statements on the tables (built once, with bind parameters) and keeps the rows in
+# small dataclasses: the ORM's unit of work and result loading cost more CPU than the statements themselves, and a
+# session with nothing pending never flushes.
+_frame_t = Frame.__table__
+_vote_t = Vote.__table__
+_lease_t = Lease.__table__
+_cons_t = Consensus.__table__
+_event_t = VoteEvent.__table__
+_skip_t = Skip.__table__
+
+
+@dataclass
+class FrameRow:
+    id: int
+    project_id: int
+    episode_id: int
+    index: int
+    width: int
+    height: int
+    n_votes: int
+
+
+@dataclass
+class VoteRow:
+    user_id: int
+    slot: int
+    label: str
+    mode: str
+
+
+@dataclass
+class LeaseRow:
+    user_id: int
+    slot: int
+    expires_at: dt.datetime
+
+
+@dataclass
+class ConsensusRow:
+    status: str
+    label: str | None
+    method: str | None
+    counts: dict[str, Any]
+    n_votes: int
+    n_unsure: int
+    adjudicated_label: str | None
+    adjudicated_by: int | None
+    adjudicated_at: dt.datetime | None
+
+
+_CONSENSUS_COLS = [c.name for c in (
+    _cons_t.c.status, _cons_t.c.label, _cons_t.c.method, _cons_t.c.counts, _cons_t.c.n_votes, _cons_t.c.n_unsure,
+    _cons_t.c.adjudicated_label, _cons_t.c.adjudicated_by, _cons_t.c.adjudicated_at,
+)]
+
+
 @dataclass
 class FrameState:
     """A locked frame with everything a vote change reads: read once, changed in memory and in the DB together."""
 
-    frame: Frame
+    frame: FrameRow
     project: Project
-    consensus: Consensus | None
-    votes: list[Vote]
-    leases: list[Lease]
+    consensus: ConsensusRow | None
+    votes: list[VoteRow]
+    leases: list[LeaseRow]
 
 
 _LOCK_FRAME = (
-    select(Frame, Project, Consensus)
-    .join(Project, Project.id == Frame.project_id)
-    .join(Consensus, Consensus.frame_id == Frame.id, isouter=True)
-    .where(Frame.id == bindparam("frame"))
-    .with_for_update(of=Frame)
+    select(
+        _frame_t.c.id, _frame_t.c.project_id, _frame_t.c.episode_id, _frame_t.c.index, _frame_t.c.width,
+        _frame_t.c.height, _frame_t.c.n_votes, _cons_t.c.frame_id.label("has_consensus"),
+        *[_cons_t.c[name].label(f"c_{name}") for name in _CONSENSUS_COLS],
+    )
+    .select_from(_frame_t.outerjoin(_cons_t, _cons_t.c.frame_id == _frame_t.c.id))
+    .where(_frame_t.c.id == bindparam("frame"))
+    .with_for_update(of=_frame_t)
 )
-_FRAME_VOTES = select(Vote).where(Vote.frame_id == bindparam("frame"))
-_FRAME_LEASES = select(Lease).where(Lease.frame_id == bindparam("frame"))
+_FRAME_VOTES = select(_vote_t.c.user_id, _vote_t.c.slot, _vote_t.c.label, _vote_t.c.mode).where(
+    _vote_t.c.frame_id == bindparam("frame")
+)
+_FRAME_LEASES = select(_lease_t.c.user_id, _lease_t.c.slot, _lease_t.c.expires_at).where(
+    _lease_t.c.frame_id == bindparam("frame")
+)
+_INSERT_VOTE = _vote_t.insert()
+_CHANGE_VOTE = (
+    _vote_t.update()
+    .where(_vote_t.c.frame_id == bindparam("f"), _vote_t.c.user_id == bindparam("u"))
+    .values(label=bindparam("new_label"), mode=bindparam("new_mode"),
+            updated_at=bindparam("at", type_=_vote_t.c.updated_at.type))
+)
+_DELETE_VOTE = _vote_t.delete().where(_vote_t.c.frame_id == bindparam("f"), _vote_t.c.user_id == bindparam("u"))
+_INSERT_EVENT = _event_t.insert()
+_INSERT_LEASE = _lease_t.insert()
+_DELETE_MY_LEASE = _lease_t.delete().where(_lease_t.c.frame_id == bindparam("f"), _lease_t.c.user_id == bindparam("u"))
+_DELETE_MY_LEASE_OR_SLOT = _lease_t.delete().where(
+    _lease_t.c.frame_id == bindparam("f"), or_(_lease_t.c.user_id == bindparam("u"), _lease_t.c.slot == bindparam("s"))
+)
+_UPDATE_CONSENSUS = (
+    _cons_t.update()
+    .where(_cons_t.c.frame_id == bindparam("f"))
+    .values(
+        **{name: bindparam(f"v_{name}", type_=_cons_t.c[name].type) for name in _CONSENSUS_COLS},
+        updated_at=bindparam("v_updated_at", type_=_cons_t.c.updated_at.type),
+    )
+)
+_INSERT_CONSENSUS = _cons_t.insert()
+_SET_FRAME_VOTES = _frame_t.update().where(_frame_t.c.id == bindparam("f")).values(n_votes=bindparam("n"))
+_HAS_SKIP = select(_skip_t.c.user_id).where(_skip_t.c.user_id == bindparam("u"), _skip_t.c.frame_id == bindparam("f"))
+_INSERT_SKIP = _skip_t.insert()
 
 
 def load_state(session: Session, frame_id: int, project: Project | None = None) -> FrameState:
     """Lock the frame row (PostgreSQL; SQLite's BEGIN IMMEDIATE already excludes other writers) and read its
     project, consensus, votes and leases. Every change of a frame's votes or leases holds this lock."""
+    conn = session.connection()
     params = {"frame": frame_id}
-    row = session.exec(_LOCK_FRAME, params=params).first()
+    row = conn.execute(_LOCK_FRAME, params).first()
     if row is None:
         raise NotFound(f"no frame with id {frame_id}")
-    frame, proj, cons = row
-    votes = list(session.exec(_FRAME_VOTES, params=params).all())
-    leases = list(session.exec(_FRAME_LEASES, params=params).all())
-    return FrameState(frame, project or proj, cons, votes, leases)
+    m = row._mapping
+    frame = FrameRow(m["id"], m["project_id"], m["episode_id"], m["index"], m["width"], m["height"], m["n_votes"])
+    cons = ConsensusRow(*(m[f"c_{name}"] for name in _CONSENSUS_COLS)) if m["has_consensus"] is not None else None
+    if project is None or project.id != frame.project_id:
+        project = session.get(Project, frame.project_id)
+    votes = [VoteRow(*r) for r in conn.execute(_FRAME_VOTES, params)]
+    leases = [LeaseRow(*r) for r in conn.execute(_FRAME_LEASES, params)]
+    return FrameState(frame, project, cons, votes, leases)
 
 
 def free_slot(state: FrameState, user_id: int, now: dt.datetime) -> int | None:
@@ -101,28 +195,52 @@ def release(session: Session, state: FrameState, user_id: int, slot: int | None 
     """Drop the user's lease on the frame (and any lease on `slot`), if there is one."""
     gone = [x for x in state.leases if x.user_id == user_id or x.slot == slot]
     if gone:
-        cond = Lease.user_id == user_id if slot is None else or_(Lease.slot == slot, Lease.user_id == user_id)
-        session.execute(delete(Lease).where(Lease.frame_id == state.frame.id, cond))
+        if slot is None:
+            session.connection().execute(_DELETE_MY_LEASE, {"f": state.frame.id, "u": user_id})
+        else:
+            session.connection().execute(_DELETE_MY_LEASE_OR_SLOT, {"f": state.frame.id, "u": user_id, "s": slot})
         state.leases = [x for x in state.leases if x not in gone]
 
 
-def refresh_consensus(session: Session, state: FrameState) -> Consensus:
+def add_lease(session: Session, state: FrameState, user_id: int, slot: int, expires_at: dt.datetime) -> None:
+    session.connection().execute(
+        _INSERT_LEASE,
+        {"frame_id": state.frame.id, "slot": slot, "user_id": user_id, "project_id": state.frame.project_id,
+         "expires_at": expires_at},
+    )
+    state.leases.append(LeaseRow(user_id, slot, expires_at))
+
+
+def refresh_consensus(session: Session, state: FrameState) -> ConsensusRow:
     """Recompute the frame's consensus and vote count from its votes (inside the caller's transaction)."""
     frame, project = state.frame, state.project
     row = state.consensus
+    adjudicated = row.adjudicated_label if row is not None else None
+    res = consensus_rules.resolve([v.label for v in state.votes], project.k, adjudicated)
+    now = utcnow()
+    conn = session.connection()
     if row is None:
-        row = state.consensus = Consensus(frame_id=frame.id, project_id=frame.project_id)
-    res = consensus_rules.resolve([v.label for v in state.votes], project.k, row.adjudicated_label)
-    row.status, row.label, row.method = res.status, res.label, res.method
-    row.counts, row.n_votes, row.n_unsure = res.counts, res.n_votes, res.n_unsure
-    row.updated_at = utcnow()
-    frame.n_votes = len(state.votes)
-    session.add(row)
-    session.add(frame)
+        row = state.consensus = ConsensusRow(res.status, res.label, res.method, res.counts, res.n_votes, res.n_unsure,
+                                             None, None, None)
+        conn.execute(
+            _INSERT_CONSENSUS,
+            {"frame_id": frame.id, "project_id": frame.project_id, "updated_at": now,
+             **{name: getattr(row, name) for name in _CONSENSUS_COLS}},
+        )
+    else:
+        row.status, row.label, row.method = res.status, res.label, res.method
+        row.counts, row.n_votes, row.n_unsure = res.counts, res.n_votes, res.n_unsure
+        conn.execute(
+            _UPDATE_CONSENSUS,
+            {"f": frame.id, "v_updated_at": now, **{f"v_{name}": getattr(row, name) for name in _CONSENSUS_COLS}},
+        )
+    if frame.n_votes != len(state.votes):
+        frame.n_votes = len(state.votes)
+        conn.execute(_SET_FRAME_VOTES, {"f": frame.id, "n": frame.n_votes})
     return row
 
 
-def consensus_dict(row: Consensus | None, project: Project) -> dict[str, Any]:
+def consensus_dict(row: Consensus | ConsensusRow | None, project: Project) -> dict[str, Any]:
     if row is None:
         return {"status": "open", "label": None, "method": None, "counts": {}, "unsure": 0, "soft": {}}
     return {
@@ -135,10 +253,11 @@ def consensus_dict(row: Consensus | None, project: Project) -> dict[str, Any]:
     }
 
 
-def _event(session: Session, frame: Frame, user_id: int, old: str | None, new: str | None, mode: str, at) -> None:
-    session.add(
-        VoteEvent(project_id=frame.project_id, frame_id=frame.id, user_id=user_id, old_label=old, new_label=new,
-                  mode=mode, at=at)
+def _event(session: Session, frame: FrameRow, user_id: int, old: str | None, new: str | None, mode: str, at) -> None:
+    session.connection().execute(
+        _INSERT_EVENT,
+        {"project_id": frame.project_id, "frame_id": frame.id, "user_id": user_id, "old_label": old,
+         "new_label": new, "mode": mode, "at": at},
     )
 
 
@@ -150,16 +269,21 @@ def _apply(session: Session, state: FrameState, user_id: int, label: str, mode: 
         if existing.label == label:
             return "same"
         _event(session, frame, user_id, existing.label, label, mode, now)
-        existing.label, existing.mode, existing.updated_at = label, mode, now
-        session.add(existing)
+        session.connection().execute(
+            _CHANGE_VOTE, {"f": frame.id, "u": user_id, "new_label": label, "new_mode": mode, "at": now}
+        )
+        existing.label, existing.mode = label, mode
         release(session, state, user_id)
         return "changed"
     slot = take_slot(session, state, user_id, now)
     if slot is None:
         return "full"
-    vote = Vote(frame_id=frame.id, slot=slot, user_id=user_id, label=label, mode=mode, created_at=now, updated_at=now)
-    session.add(vote)
-    state.votes.append(vote)
+    session.connection().execute(
+        _INSERT_VOTE,
+        {"frame_id": frame.id, "slot": slot, "user_id": user_id, "label": label, "mode": mode, "created_at": now,
+         "updated_at": now},
+    )
+    state.votes.append(VoteRow(user_id, slot, label, mode))
     _event(session, frame, user_id, None, label, mode, now)
     return "new"
 
@@ -193,7 +317,7 @@ def undo_vote(db: Database, user_id: int, frame_id: int) -> VoteResult:
         if vote is None:
             raise NotFound(f"you have no vote on frame {frame_id}")
         _event(session, state.frame, user_id, vote.label, None, vote.mode, now)
-        session.delete(vote)
+        session.connection().execute(_DELETE_VOTE, {"f": frame_id, "u": user_id})
         state.votes.remove(vote)
         row = refresh_consensus(session, state)
         return VoteResult(frame_id, None, True, len(state.votes), consensus_dict(row, state.project))
@@ -209,8 +333,9 @@ def skip_frame(db: Database, user_id: int, frame_id: int) -> None:
 def skip_in(session: Session, user_id: int, frame_id: int) -> FrameState:
     """`skip_frame` inside the caller's write transaction."""
     state = load_state(session, frame_id)
-    if session.get(Skip, (user_id, frame_id)) is None:
-        session.add(Skip(user_id=user_id, frame_id=frame_id))
+    conn = session.connection()
+    if conn.execute(_HAS_SKIP, {"u": user_id, "f": frame_id}).first() is None:
+        conn.execute(_INSERT_SKIP, {"user_id": user_id, "frame_id": frame_id, "at": utcnow()})
     release(session, state, user_id)
     return state
 
@@ -271,8 +396,8 @@ def adjudicate(db: Database, researcher_id: int, frame_id: int, label: str | Non
 
     def tx(session: Session) -> dict[str, Any]:
         state = load_state(session, frame_id)
-        if state.consensus is None:
-            state.consensus = Consensus(frame_id=frame_id, project_id=state.frame.project_id)
+        if state.consensus is None:  # every imported frame has one; written by refresh_consensus below
+            refresh_consensus(session, state)
         row = state.consensus
         if label is None:
             row.adjudicated_label, row.adjudicated_by, row.adjudicated_at = None, None, None
