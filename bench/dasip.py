@@ -45,6 +45,7 @@ from policy.runtime import (  # noqa: E402
     plot_success_vs_compute,
     run_rollouts,
     success_table,
+    summarise,
     time_table,
 )
 from policy.triple import PAPER_MAPPING, most_expensive, parse_mapping  # noqa: E402
@@ -242,6 +243,20 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
             frame_size=FRAME_SIZE[env], **opts), progress=progress_printer(f"{env} rollouts"))
 
     result = cached(OUT / f"dasip_{env}_rollouts.json", key, args.fresh, make_rollouts)
+    if args.with_artifact_mapping and mapping != spec.mapping:
+        # the same classifier with its artifact's own (uncalibrated) mapping, on the same seeds, merged in
+        def make_own() -> dict[str, Any]:
+            log(f"{env}: adaptive with the artifact's own mapping")
+            own = ClassifierSpec("cnn-own-mapping", spec.classifier, spec.mapping, source=spec.source, kind=spec.kind)
+            return run_rollouts(RolloutConfig(
+                env=env, ckpt=str(ckpt), classifiers=[own], modes="adaptive", episodes=args.episodes,
+                seed=args.seed, sample_seeds=seeds, vector=args.vector, max_triple=str(max_t),
+                frame_size=FRAME_SIZE[env], **opts), progress=progress_printer(f"{env} own-mapping rollouts"))
+
+        own = cached(OUT / f"dasip_{env}_own_mapping.json", {**key, "mapping": spec.mapping}, args.fresh, make_own)
+        result["modes"]["adaptive:cnn-own-mapping"] = own["modes"]["adaptive:cnn-own-mapping"]
+        result["order"].insert(result["order"].index("adaptive:cnn") + 1, "adaptive:cnn-own-mapping")
+        result["summary"] = summarise(result)
     grouping = None
     if "adaptive:cnn" in result["modes"] and not args.no_grouping_check:
         def make_ungrouped() -> dict[str, Any]:
@@ -336,6 +351,8 @@ def main() -> None:
     ap.add_argument("--cnn-size", type=int, default=32, help="input size of a CNN built here (multiple of 8)")
     ap.add_argument("--cnn-every", type=int, default=2, help="a CNN built here sees every k-th demo frame")
     ap.add_argument("--build-steps", type=int, default=3000, help="optimiser steps of a policy built here")
+    ap.add_argument("--with-artifact-mapping", action="store_true",
+                    help="also run adaptive with the artifact's own (uncalibrated) mapping")
     ap.add_argument("--no-grouping-check", action="store_true", help="skip the ungrouped adaptive run")
     ap.add_argument("--quick", action="store_true", help="10 episodes, one inference seed, 10 validation episodes")
     ap.add_argument("--fresh", action="store_true", help="recompute cached calibration and rollouts")
