@@ -85,15 +85,20 @@ def progress_printer(label: str, every: float = 0.05):
 
 
 def demos(env: str, episodes: int, notes: list[str]) -> Path:
-    from policy.record import record
+    import subprocess
 
     path = ASSETS / f"{env}_demos_{episodes}"
     if not path.exists():
         t0 = time.time()
         log(f"recording {episodes} {env} expert episodes with {FRAME_SIZE[env]} px frames")
-        s = record(env, episodes, path, seed=0, image_size=FRAME_SIZE[env], progress=False)
-        notes.append(f"{env}: recorded {s.episodes} scripted-expert episodes (seeds 0..{episodes - 1}, "
-                     f"{s.successes} successes) in {time.time() - t0:.0f} s")
+        # in a child process: here a process that had recorded Lift (MuJoCo + OSMesa) segfaulted in libc later on
+        code = ("import json, sys; from policy.record import record; "
+                f"s = record({env!r}, {episodes}, {str(path)!r}, seed=0, image_size={FRAME_SIZE[env]}, progress=False);"
+                " print(json.dumps([s.episodes, s.successes]))")
+        out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, capture_output=True, text=True)
+        n, k = json.loads(out.stdout.strip().splitlines()[-1])
+        notes.append(f"{env}: recorded {n} scripted-expert episodes (seeds 0..{episodes - 1}, {k} successes) in "
+                     f"{time.time() - t0:.0f} s")
     return path
 
 
