@@ -5,8 +5,8 @@ does, against a real `dasip serve` subprocess, on SQLite and on PostgreSQL.
                                              [--db sqlite,postgres] [--flow page,two-step]
 
 Each annotator is a thread with its own HTTP connection and API token. Flow "page" (the default, what
-static/js/label.js does): GET /api/projects/P/next once, then PUT /api/frames/{id}/vote?next=1 whose answer
-carries the next frame, until that is null. Flow "two-step" (the page before ?next=1): PUT vote, then GET next.
+static/js/label.js does): GET /api/projects/P, GET /api/projects/P/next once, then PUT /api/frames/{id}/vote?next=1
+whose answer carries the next frame, until that is null. Flow "two-step" (the page before ?next=1): PUT vote, then GET next.
 `--think` seconds pass between a frame arriving and the vote (a person needs a second or more; 0 is a closed
 loop, the worst case). Reports requests/s, votes/s, p50/p99 latency per request kind and of the wait from a vote
 to the next frame, the server's CPU per request and per vote, the machine's load average, checks that every
@@ -106,9 +106,12 @@ class AnnotatorLog:
     name: str
     frames: list[int] = field(default_factory=list)  # in the order the queue handed them out
     votes: dict[int, str] = field(default_factory=dict)  # frame id -> label, for every 200 answer
-    # next: GET next; vote: PUT vote (with ?next=1 in the page flow); wait: from sending a vote to holding the
-    # next frame (what the annotator waits for: one request in the page flow, two in the two-step flow).
-    latencies: dict[str, list[float]] = field(default_factory=lambda: {"next": [], "vote": [], "wait": []})
+    # project: GET the project (the page's first request); next: GET next; vote: PUT vote (with ?next=1 in the
+    # page flow); wait: from sending a vote to holding the next frame (what the annotator waits for: one request
+    # in the page flow, two in the two-step flow).
+    latencies: dict[str, list[float]] = field(
+        default_factory=lambda: {"project": [], "next": [], "vote": [], "wait": []}
+    )
     errors: list[str] = field(default_factory=list)
 
 
@@ -118,7 +121,8 @@ FLOWS = ("page", "two-step")
 def annotate(url: str, project: str, name: str, token: str, letters: str, seed: int, think: float,
              start: threading.Event, log: AnnotatorLog, max_votes: int | None = None, flow: str = "page") -> None:
     """One annotator until the queue is empty for them. flow "page" is what the labelling page does: GET next
-    once, then PUT vote?next=1, whose answer carries the next frame. "two-step": PUT vote, then GET next."""
+    once (after GET project, as the page does), then PUT vote?next=1, whose answer carries the next frame.
+    "two-step": GET next, then PUT vote and GET next for each frame."""
     import httpx
 
     rng = random.Random(seed)
@@ -135,6 +139,12 @@ def annotate(url: str, project: str, name: str, token: str, letters: str, seed: 
         start.wait()
         if think:
             time.sleep(rng.uniform(0, think))  # people do not all start in the same millisecond
+        if flow == "page":  # the page reads the project (label set, progress) before its first GET next
+            t0 = time.perf_counter()
+            r = client.get(f"/api/projects/{project}")
+            log.latencies["project"].append(time.perf_counter() - t0)
+            if r.status_code != 200:
+                log.errors.append(f"project {r.status_code} {r.text[:200]}")
         frame = get_next()
         while frame is not None and (max_votes is None or len(log.votes) < max_votes):
             log.frames.append(frame["id"])
@@ -304,14 +314,15 @@ def bench_one(kind: str, annotators: int, frames: int, think: float, k: int = 3,
                 cpu = server.cpu_seconds() - cpu0
                 load_after = load_average()
             result = check(get_database(settings), "load", logs, k)
-        lat = {kind_: [x for log in logs for x in log.latencies[kind_]] for kind_ in ("next", "vote", "wait")}
-        n_requests = len(lat["next"]) + len(lat["vote"])
+        lat = {kind_: [x for log in logs for x in log.latencies[kind_]] for kind_ in ("project", "next", "vote", "wait")}
+        n_requests = len(lat["project"]) + len(lat["next"]) + len(lat["vote"])
         n_votes = sum(len(log.votes) for log in logs)
         return {
             "db": kind, "flow": flow, "annotators": annotators, "frames": episodes * steps, "k": k, "think_s": think,
             "wall_s": round(wall, 2), "requests": n_requests, "requests_per_s": round(n_requests / wall, 1),
             "votes_per_s": round(n_votes / wall, 1), "next": percentiles(lat["next"]), "vote": percentiles(lat["vote"]),
-            "wait": percentiles(lat["wait"]), "all": percentiles(lat["next"] + lat["vote"]),
+            "wait": percentiles(lat["wait"]), "project": percentiles(lat["project"]),
+            "all": percentiles(lat["project"] + lat["next"] + lat["vote"]),
             "server_cpu_ms_per_request": round(1000 * cpu / max(1, n_requests), 2),
             "server_cpu_ms_per_vote": round(1000 * cpu / max(1, n_votes), 2),
             "load_average_before": load_before, "load_average_after": load_after, "check": result,
@@ -349,16 +360,17 @@ def main() -> None:
         f"worker), k=3, on this machine ({os.cpu_count()} cores, shared). wait = from sending a vote to holding the "
         "next frame; load = the 1-minute load average before/after the run.",
         "",
-        "| DB | flow | think s | votes | wall s | req/s | votes/s | wait p50/p99 ms | next p50/p99 ms "
-        "| vote p50/p99 ms | all req p50/p99 ms | server CPU ms/req | ms/vote | load | exactly-k | lost | errors |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| DB | flow | think s | votes | wall s | req/s | votes/s | wait p50/p99 ms | project p50/p99 ms "
+        "| next p50/p99 ms | vote p50/p99 ms | all req p50/p99 ms | server CPU ms/req | ms/vote | load | exactly-k "
+        "| lost | errors |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         c = r["check"]
         lines.append(
             f"| {r['db']} | {r['flow']} | {r['think_s']} | {c['votes_stored']} | {r['wall_s']} | {r['requests_per_s']} "
             f"| {r['votes_per_s']} | {r['wait']['p50_ms']}/{r['wait']['p99_ms']} "
-            f"| {r['next']['p50_ms']}/{r['next']['p99_ms']} "
+            f"| {r['project']['p50_ms']}/{r['project']['p99_ms']} | {r['next']['p50_ms']}/{r['next']['p99_ms']} "
             f"| {r['vote']['p50_ms']}/{r['vote']['p99_ms']} | {r['all']['p50_ms']}/{r['all']['p99_ms']} "
             f"| {r['server_cpu_ms_per_request']} | {r['server_cpu_ms_per_vote']} "
             f"| {r['load_average_before'][0]}/{r['load_average_after'][0]} "
