@@ -168,8 +168,10 @@ def resolve_classifier(env: str, given: str | None, args: argparse.Namespace, no
     mapping = {c: PAPER_MAPPING[c] for c in classes}
     log(f"training a {env} CNN on {len(labels)} frames, classes {classes}")
     t0 = time.time()
+    # balanced sampling alone: with the inverse-frequency loss weights on top, the majority class (Push-T's C,
+    # hard to tell from N at 32 px) was under-weighted twice and never predicted (test accuracy 0.17)
     train_classifier(images, labels, split, classes, mapping, built, kind="cnn", seed=0, epochs=40, patience=8,
-                     latency_runs=50, device="cpu", image_size=args.cnn_size, snapshot={"id": "oracle-phases", "hash": store.attrs.get(
+                     latency_runs=50, device="cpu", image_size=args.cnn_size, class_weighting=False, snapshot={"id": "oracle-phases", "hash": store.attrs.get(
                          "source", "expert demos")})
     from classifiers.artifact import read_manifest
 
