@@ -212,6 +212,17 @@ class Worker:
             service.heartbeat(self.db, self.id, sorted(self.running))
 
 
+def preload_triton() -> None:
+    """Import triton (through torchvision.ops) before any job renders with MuJoCo.
+
+    Seen here: importing triton after MuJoCo's OSMesa renderer was loaded crashes the process (segfault in
+    triton/knobs.py; both bring their own LLVM). A worker runs classifier jobs (torchvision imports triton) and,
+    later, rollout jobs (MuJoCo) in one process, so it takes triton first; the other order is safe.
+    """
+    with contextlib.suppress(Exception):  # no torchvision: nothing to protect
+        import torchvision.ops  # noqa: F401
+
+
 def run_worker(settings: Settings, queues_arg: str | None = None, threads: int = 1,
                parent_pid: int | None = None) -> None:
     """Run a worker in this process until SIGINT/SIGTERM (or until ``parent_pid`` exits); the CLI's body."""
@@ -219,6 +230,7 @@ def run_worker(settings: Settings, queues_arg: str | None = None, threads: int =
 
     from app.core.db import migrate
 
+    preload_triton()
     migrate(settings)
     worker = Worker(settings, parse_queues(queues_arg), threads=threads).start()
     stop = threading.Event()

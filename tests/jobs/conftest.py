@@ -22,6 +22,7 @@ import pytest
 
 from app.core.config import Settings
 from app.core.db import Database, forget_databases, get_database
+from app.jobs.worker import preload_triton
 from tests.app.conftest import (  # noqa: F401
     PG_URL,
     _databases,
@@ -33,6 +34,9 @@ from tests.app.conftest import (  # noqa: F401
 )
 
 ROOT = Path(__file__).resolve().parents[2]
+# Conftests load at collection, before any test renders with MuJoCo: triton imported after OSMesa segfaults
+# (app.jobs.worker.preload_triton), and these tests import torchvision.
+preload_triton()
 REDIS_URL = os.environ.get("DASIP_TEST_REDIS", "redis://127.0.0.1:6379/0")
 TIMINGS = {"job_heartbeat_s": "0.5", "job_stale_s": "5", "job_poll_s": "0.2"}
 ENV_OF = {"job_heartbeat_s": "DASIP_JOB_HEARTBEAT_S", "job_stale_s": "DASIP_JOB_STALE_S", "job_poll_s": "DASIP_JOB_POLL_S",
@@ -69,7 +73,7 @@ def settings(backend: str, _databases: dict[str, str], tmp_path: Path) -> Iterat
         url = PG_URL.format(name=_databases["postgres"])
         _empty_postgres(url)
         s = dataclasses.replace(base_settings(data_dir, url), queue_url=REDIS_URL)
-    s = dataclasses.replace(s, extra=extra)
+    s = dataclasses.replace(s, extra=extra, vlm_path=None)  # tests name their model; DASIP_VLM_PATH is ignored
     yield s
     if backend != "sqlite":
         from app.jobs.queues import QUEUES, get_queue

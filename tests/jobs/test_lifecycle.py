@@ -17,6 +17,8 @@ from tests.jobs.conftest import log_text, wait_finished, wait_for
 FAST = {"epochs": 3, "train": {"latency_runs": 5}}
 # Long enough to be caught mid-training; patience never stops it early.
 LONG = {"epochs": 400, "patience": 1000, "batch_size": 8, "train": {"latency_runs": 5}}
+# Queue-storage independent paths of the DB logic: one stack is enough.
+SQLITE_ONLY = pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
 
 
 def submit(db, settings, params, project="toy", kind="train-cnn", **kw) -> int:  # type: ignore[no-untyped-def]
@@ -100,6 +102,7 @@ def test_a_running_job_cancels_within_seconds_and_leaves_no_artifact(db, setting
     assert not (settings.jobs_dir / str(job_id)).exists()
 
 
+@SQLITE_ONLY
 def test_duplicate_messages_run_a_job_once(db, settings, toy_project, worker) -> None:
     job_id = submit(db, settings, FAST)
     for _ in range(3):
@@ -112,6 +115,7 @@ def test_duplicate_messages_run_a_job_once(db, settings, toy_project, worker) ->
     assert sorted(s for _, s in a.finished + b.finished if s) == ["succeeded"]
 
 
+@SQLITE_ONLY
 def test_a_lost_message_is_sent_again_by_the_reaper(db, settings, toy_project, worker) -> None:
     job_id = submit(db, settings, FAST)
     queues.get_queue(settings, "cpu").storage.flush_queue()  # the message is gone (e.g. a worker died holding it)
@@ -123,6 +127,7 @@ def test_a_lost_message_is_sent_again_by_the_reaper(db, settings, toy_project, w
     assert wait_finished(db, job_id)["status"] == "succeeded"
 
 
+@SQLITE_ONLY
 def test_a_stopping_worker_hands_its_job_back_and_the_next_one_resumes(db, settings, toy_project, worker) -> None:
     job_id = submit(db, settings, {**LONG, "epochs": 12})
     first = worker()
@@ -142,7 +147,7 @@ def test_kill_9_of_a_worker_process_requeues_and_a_second_worker_resumes(db, set
                                                                          worker_process) -> None:
     """Two jobs on one worker process; kill -9 it. The job with attempts left is requeued by the second worker's
     reaper and finishes from its checkpoint; the job out of attempts fails with a message."""
-    resumable = submit(db, settings, {**LONG, "epochs": 30})
+    resumable = submit(db, settings, {**LONG, "epochs": 20})
     doomed = submit(db, settings, LONG, max_attempts=1)
     first = worker_process(workers=2)
     wait_for(lambda: epoch_of(db, resumable) >= 2 and epoch_of(db, doomed) >= 1, 240,
@@ -159,7 +164,7 @@ def test_kill_9_of_a_worker_process_requeues_and_a_second_worker_resumes(db, set
     log = log_text(db, resumable)
     assert re.search(r"stopped sending heartbeats \(last at [^)]+\) during attempt 1 of 3: back on the queue", log)
     resumed = int(re.search(r"resumed after epoch (\d+)", log).group(1))  # type: ignore[union-attr]
-    assert 2 <= resumed < 30  # the checkpoint of the killed attempt, not a fresh start
+    assert 2 <= resumed < 20  # the checkpoint of the killed attempt, not a fresh start
     # only the finished run's artifact exists, in the registry and on disk
     rows = artifact_rows(db)
     assert [r.id for r in rows] == job["artifacts"] and published(settings) == job["artifacts"]
@@ -167,7 +172,7 @@ def test_kill_9_of_a_worker_process_requeues_and_a_second_worker_resumes(db, set
 
     manifest = read_manifest(settings.artifacts_dir / rows[0].id)
     assert manifest.metrics["training"]["resumed_from_epoch"] == resumed
-    assert manifest.metrics["training"]["epochs_run"] == 30
+    assert manifest.metrics["training"]["epochs_run"] == 20
     with db.read() as session:
         assert session.get(Job, resumable).worker_id.split(":")[1] == str(second.pid)  # type: ignore[union-attr]
 

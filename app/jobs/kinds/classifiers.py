@@ -193,7 +193,7 @@ def _load(params: dict[str, Any], ctx: JobContext) -> tuple[snapshot_service.Loa
             ctx.check_stop()
             ctx.progress(0.02 * i / max(n, 1), "")
         try:
-            images.append(snap.images[i])
+            images.append(np.array(snap.images[i]))  # writable: torch.from_numpy warns on read-only arrays
         except FileNotFoundError as exc:
             raise JobInputError(f"frame image missing from the frames store: {exc.filename} (episode "
                                 f"{row.episode!r}, step {row.index} of snapshot {snap.info.id})") from None
