@@ -365,13 +365,15 @@ def main() -> None:
         "| lost | errors |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    def pp(stats: dict) -> str:
+        return f"{stats['p50_ms']}/{stats['p99_ms']}" if stats["n"] else "–"
+
     for r in rows:
         c = r["check"]
         lines.append(
             f"| {r['db']} | {r['flow']} | {r['think_s']} | {c['votes_stored']} | {r['wall_s']} | {r['requests_per_s']} "
-            f"| {r['votes_per_s']} | {r['wait']['p50_ms']}/{r['wait']['p99_ms']} "
-            f"| {r['project']['p50_ms']}/{r['project']['p99_ms']} | {r['next']['p50_ms']}/{r['next']['p99_ms']} "
-            f"| {r['vote']['p50_ms']}/{r['vote']['p99_ms']} | {r['all']['p50_ms']}/{r['all']['p99_ms']} "
+            f"| {r['votes_per_s']} | {pp(r['wait'])} | {pp(r['project'])} | {pp(r['next'])} | {pp(r['vote'])} "
+            f"| {pp(r['all'])} "
             f"| {r['server_cpu_ms_per_request']} | {r['server_cpu_ms_per_vote']} "
             f"| {r['load_average_before'][0]}/{r['load_average_after'][0]} "
             f"| {'yes' if c['frames_not_exactly_k'] == 0 else 'NO'} | {c['lost']} | {c['errors']} |"
