@@ -20,7 +20,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import func, update
+from sqlalchemy import delete, func, update
 from sqlmodel import Session, col, select
 
 from app.core.config import Settings
@@ -455,10 +455,11 @@ def reap(db: Database, settings: Settings, now: dt.datetime | None = None) -> di
                     f"{lost} during attempt {job.attempts} of {job.max_attempts}: back on the queue; the next "
                     "attempt resumes from the job's checkpoint", "warn")])
                 out["requeued"].append(job.id)
-        # Workers that stopped heartbeating are gone (they never said so themselves).
+        # Workers that stopped heartbeating are gone (they never said so themselves); forget old ones.
         session.exec(update(JobWorker).where(col(JobWorker.heartbeat_at) < cutoff,
                                              JobWorker.stopped_at.is_(None))  # type: ignore[union-attr]
                      .values(stopped_at=now))
+        session.exec(delete(JobWorker).where(col(JobWorker.stopped_at) < now - dt.timedelta(days=7)))
 
     db.run_write(tx)
     for job_id in out["requeued"]:

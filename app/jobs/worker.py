@@ -255,8 +255,11 @@ def start_embedded_worker(settings: Settings, queues_arg: str = "auto", threads:
     import subprocess
     import sys
 
+    cfg = job_config(settings)
     env = {**os.environ, "DASIP_DATA_DIR": str(settings.data_dir), "DASIP_DATABASE_URL": settings.database_url,
-           "DASIP_QUEUE_URL": settings.queue_url}
+           "DASIP_QUEUE_URL": settings.queue_url, "DASIP_QUEUE_NAME": cfg.queue_name,
+           "DASIP_JOB_HEARTBEAT_S": str(cfg.heartbeat_s), "DASIP_JOB_STALE_S": str(cfg.stale_s),
+           "DASIP_JOB_POLL_S": str(cfg.poll_s), "DASIP_JOB_MAX_ATTEMPTS": str(cfg.max_attempts)}
     cmd = [sys.executable, "-m", "app.jobs", "worker", "--queues", queues_arg, "--workers", str(threads),
            "--parent-pid", str(os.getpid())]
     return subprocess.Popen(cmd, env=env)

@@ -96,7 +96,7 @@
       try {
         kinds = await api("GET", "/api/jobs/kinds");
       } catch (err) { showError(err.message); return; }
-      kinds.forEach((k) => kindSel.appendChild(el("option", { value: k.kind, text: k.title + " (" + k.kind + ")" })));
+      kinds.forEach((k) => kindSel.appendChild(el("option", { value: k.kind, text: k.title + " (" + k.kind + ")", selected: k.kind === "train-cnn" })));
       kindSel.addEventListener("change", showKind);
       showKind();
       try {

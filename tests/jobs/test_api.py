@@ -123,6 +123,9 @@ def test_other_request_errors(clients) -> None:
     assert r.status_code == 422 and "must be a plain name" in r.json()["detail"]
     r = clients["res"].post("/api/jobs", json={"kind": "train-cnn", "params": {"project": "toy"}, "max_attempts": 0})
     assert r.status_code == 422 and "max_attempts" in r.json()["detail"]
+    r = clients["res"].post("/api/jobs", json={"kind": "train-resnet18",
+                                               "params": {"project": "toy", "pretrained_weights": "imagenet.pth"}})
+    assert r.status_code == 422 and "params.pretrained_weights: no file 'imagenet.pth'" in r.json()["detail"]
     assert clients["res"].get("/api/jobs/999").status_code == 404
     assert clients["res"].get("/api/jobs/../etc").status_code == 404
     assert clients["res"].get("/api/artifacts/art-0123456789abcdef").status_code == 404
@@ -211,13 +214,18 @@ def test_train_inline_runs_in_the_foreground(db, settings) -> None:
            "DASIP_QUEUE_URL": settings.queue_url}
     reset_settings_cache()
     try:
-        res = CliRunner().invoke(root, ["train", "cnn", "--project", "toy", "--inline", "-p", "epochs=2",
-                                        "--params", json.dumps({"train": {"latency_runs": 3}})], env=env)
+        res = CliRunner().invoke(root, ["train", "resnet18", "--project", "toy", "--inline", "-p", "epochs=1",
+                                        "-p", "image_size=32", "--params", json.dumps({"train": {"latency_runs": 3}})],
+                                 env=env)
     finally:
         reset_settings_cache()
     assert res.exit_code == 0, res.output
     job = service.list_jobs(db, limit=1)[0]
+    assert job["kind"] == "train-resnet18" and job["worker_id"].startswith("inline:")
     assert job["status"] == "succeeded" and job["owner"] is None and len(job["artifacts"]) == 1
+    from classifiers.artifact import read_manifest
+
+    assert read_manifest(settings.artifacts_dir / job["artifacts"][0]).kind == "resnet18"
     assert f"job {job['id']} succeeded: artifact {job['artifacts'][0]}" in res.output
 
 
@@ -235,6 +243,24 @@ def test_pages(app, clients, finished_job) -> None:
     anon = client_for(app)
     r = anon.get("/jobs", follow_redirects=False, headers={"accept": "text/html"})
     assert r.status_code == 303 and r.headers["location"].startswith("/login")
+
+
+def test_serve_runs_a_reaper_and_an_embedded_worker_process(clients, db, settings) -> None:
+    """What `dasip serve` runs beside uvicorn (app.jobs.worker.serve_jobs): the worker is a child process."""
+    import os
+
+    from app.jobs.worker import serve_jobs
+    from tests.jobs.conftest import wait_for
+
+    with serve_jobs(settings) as proc:
+        assert proc is not None and proc.pid != os.getpid()
+        wait_for(lambda: any(w["pid"] == proc.pid and w["alive"] for w in service.workers(db, settings)), 120,
+                 what="the embedded worker to register")
+        r = clients["res"].post("/api/jobs", json={"kind": "train-cnn", "params": {"project": "toy", **FAST}})
+        job = wait_finished(db, r.json()["id"])
+        assert job["status"] == "succeeded" and job["worker_id"].split(":")[1] == str(proc.pid)
+    assert proc.poll() is not None  # stopped with the server
+    assert all(w["pid"] != proc.pid for w in service.workers(db, settings))
 
 
 def test_a_damaged_artifact_is_reported_not_served(clients, finished_job, settings) -> None:

@@ -154,8 +154,6 @@ def _train_params(params: dict[str, Any]) -> dict[str, Any]:
 
 def _prepare_cnn(kind: str):  # type: ignore[no-untyped-def]
     def prepare(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
-        from classifiers.training import TrainingError, TrainParams
-
         out, prep = _base_prepare(params, ctx)
         train = _train_params(out)
         if out.get("pretrained_weights"):
@@ -164,11 +162,18 @@ def _prepare_cnn(kind: str):  # type: ignore[no-untyped-def]
                 raise Invalid(f"params.pretrained_weights: no file {out['pretrained_weights']!r} in the data dir's "
                               f"{MODELS_DIR}/")
             train["pretrained_weights"] = str(path)
-        try:
-            checked = TrainParams.from_mapping(train)
-        except TrainingError as exc:
-            raise Invalid(str(exc)) from None
-        out["train"] = {k: v for k, v in checked.to_dict().items() if k in train}  # what was asked, checked
+        if kind == "cnn" and train.get("image_size") and train["image_size"] % 8:
+            raise Invalid(f"params.image_size: the cnn needs a multiple of 8, got {train['image_size']}")
+        extra = set(train) - set(CNN_FIELDS)
+        if extra:  # only then: classifiers.training imports torch, which a web process need not load for this
+            from classifiers.training import TrainingError, TrainParams
+
+            try:
+                checked = TrainParams.from_mapping(train).to_dict()
+            except TrainingError as exc:
+                raise Invalid(str(exc)) from None
+            train = {k: v for k, v in checked.items() if k in train}  # what was asked, checked
+        out["train"] = train
         for name in CNN_FIELDS:
             out.pop(name, None)
         out.pop("pretrained_weights", None)
