@@ -221,16 +221,24 @@ def progress(db: Database, user_id: int, project_name: str) -> dict[str, Any]:
         return progress_in(session, get_project(session, project_name), user_id)
 
 
+# Each count is driven by the annotator's own rows (EXISTS on the frame), and "remaining" is the project's open
+# frames (a covering-index count) minus the ones this annotator voted or skipped: written as joins, SQLite's
+# planner scanned every frame of the project instead, ~20 ms a call at 20,000 frames on this machine.
 _PROGRESS = text(
     """
     SELECT
-      (SELECT count(*) FROM vote v JOIN frame f ON f.id = v.frame_id WHERE v.user_id = :user AND f.project_id = :project),
-      (SELECT count(*) FROM vote v JOIN frame f ON f.id = v.frame_id
-         WHERE v.user_id = :user AND f.project_id = :project AND v.created_at >= :today),
-      (SELECT count(*) FROM frame f WHERE f.project_id = :project AND f.n_votes < :k
-         AND NOT EXISTS (SELECT 1 FROM vote v WHERE v.frame_id = f.id AND v.user_id = :user)
-         AND NOT EXISTS (SELECT 1 FROM skip s WHERE s.frame_id = f.id AND s.user_id = :user)),
-      (SELECT count(*) FROM skip s JOIN frame f ON f.id = s.frame_id WHERE s.user_id = :user AND f.project_id = :project)
+      (SELECT count(*) FROM vote v WHERE v.user_id = :user
+         AND EXISTS (SELECT 1 FROM frame f WHERE f.id = v.frame_id AND f.project_id = :project)),
+      (SELECT count(*) FROM vote v WHERE v.user_id = :user AND v.created_at >= :today
+         AND EXISTS (SELECT 1 FROM frame f WHERE f.id = v.frame_id AND f.project_id = :project)),
+      (SELECT count(*) FROM frame f WHERE f.project_id = :project AND f.n_votes < :k)
+      - (SELECT count(*) FROM vote v WHERE v.user_id = :user
+           AND EXISTS (SELECT 1 FROM frame f WHERE f.id = v.frame_id AND f.project_id = :project AND f.n_votes < :k))
+      - (SELECT count(*) FROM skip s WHERE s.user_id = :user
+           AND EXISTS (SELECT 1 FROM frame f WHERE f.id = s.frame_id AND f.project_id = :project AND f.n_votes < :k)
+           AND NOT EXISTS (SELECT 1 FROM vote v WHERE v.frame_id = s.frame_id AND v.user_id = :user)),
+      (SELECT count(*) FROM skip s WHERE s.user_id = :user
+         AND EXISTS (SELECT 1 FROM frame f WHERE f.id = s.frame_id AND f.project_id = :project))
     """
 ).bindparams(bindparam("today", type_=Vote.__table__.c.created_at.type))
 
