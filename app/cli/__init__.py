@@ -15,6 +15,7 @@ COMMAND_MODULES = (
     "commands_serve",
     "commands_policy",
     "commands_rollout",
+    "commands_jobs",
 )
 for _name in COMMAND_MODULES:
     importlib.import_module(f"app.cli.{_name}")

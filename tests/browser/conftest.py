@@ -23,10 +23,6 @@ from tests.browser.dataset import PHASE_LETTERS, build_pusht_store
 ROOT = Path(__file__).resolve().parents[2]
 OUTPUT_DIR = ROOT / "test-output"
 PASSWORD = "browser-test-pw"
-CHROMIUM_ARGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-]
 PEOPLE = {
     "admin": "admin", "rita": "researcher", "ann": "annotator", "bob": "annotator", "cleo": "annotator", "dave": "annotator",
 }
@@ -150,16 +146,8 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
 
 
 @pytest.fixture(scope="session")
-def browser() -> Iterator[object]:
-    from playwright.sync_api import sync_playwright
-
-    executable = shutil.which("chromium")
-    if executable is None:
-        pytest.fail("Debian's chromium is not on the PATH: `make sysdeps` (apt-get install chromium) installs it")
-    with sync_playwright() as pw:
-        chromium = pw.chromium.launch(executable_path=executable, args=CHROMIUM_ARGS)
-        yield chromium
-        chromium.close()
+def browser(chromium):  # type: ignore[no-untyped-def]
+    return chromium  # the suite's one Chromium (tests/conftest.py)
 
 
 @pytest.fixture

@@ -7,7 +7,6 @@ A live stack: uvicorn (app.main:create_app) and a worker process (`python -m app
 from __future__ import annotations
 
 import os
-import shutil
 import socket
 import subprocess
 import sys
@@ -23,8 +22,6 @@ from tests.jobs.conftest import ROOT, TIMINGS, base_settings, labelled_project
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 PASSWORD = "jobs-browser-pw"
 OUTPUT = ROOT / "test-output"  # screenshots (git-ignored)
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync"]
 
 
 def _port() -> int:
@@ -83,26 +80,19 @@ def live(tmp_path_factory: pytest.TempPathFactory, toy_store: Path) -> Iterator[
 
 
 @pytest.fixture(scope="module")
-def page(live: str):  # type: ignore[no-untyped-def]
-    from playwright.sync_api import sync_playwright
-
-    executable = shutil.which("chromium")
-    if executable is None:
-        pytest.fail("Debian's chromium is not on the PATH (apt-get install chromium)")
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=executable, args=CHROMIUM_ARGS)
-        context = browser.new_context(viewport={"width": 1280, "height": 800}, base_url=live)
-        pg = context.new_page()
-        pg.set_default_timeout(20_000)
-        pg.js_errors = []  # type: ignore[attr-defined]
-        pg.on("pageerror", lambda exc: pg.js_errors.append(str(exc)))  # type: ignore[attr-defined]
-        pg.goto("/login?next=/jobs")
-        pg.fill("#username", "rita")
-        pg.fill("#password", PASSWORD)
-        pg.click("#login-form button[type=submit]")
-        pg.wait_for_url(lambda url: url.endswith("/jobs"))
-        yield pg
-        browser.close()
+def page(live: str, chromium):  # type: ignore[no-untyped-def]
+    context = chromium.new_context(viewport={"width": 1280, "height": 800}, base_url=live)
+    pg = context.new_page()
+    pg.set_default_timeout(20_000)
+    pg.js_errors = []  # type: ignore[attr-defined]
+    pg.on("pageerror", lambda exc: pg.js_errors.append(str(exc)))  # type: ignore[attr-defined]
+    pg.goto("/login?next=/jobs")
+    pg.fill("#username", "rita")
+    pg.fill("#password", PASSWORD)
+    pg.click("#login-form button[type=submit]")
+    pg.wait_for_url(lambda url: url.endswith("/jobs"))
+    yield pg
+    context.close()
 
 
 def test_start_a_job_from_the_form_and_follow_it_to_its_artifact(page) -> None:  # type: ignore[no-untyped-def]
