@@ -47,6 +47,12 @@ from classifiers.preprocess import ImageError, Preprocessing, add_noise, channel
 
 SPLITS = ("train", "val", "test")
 MONITORS = ("val_loss", "val_accuracy", "val_balanced_accuracy")
+# Named starting points (``params={"preset": NAME, ...}``); measured in bench/classifier_study.py, see
+# docs/classifiers.md. "paper": the appendix's recipe as written, both balancing corrections at once.
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "paper": {"balanced_sampling": True, "class_weighting": True, "equalize": True, "image_size": None},
+}
 CHECKPOINT = "train_state.pt"
 STUDIES = "studies.json"
 Progress = Callable[[float, str], None]
@@ -63,7 +69,9 @@ class Cancelled(Exception):
 
 @dataclass
 class TrainParams:
-    """Training parameters; defaults follow the paper's appendix table where it gives one."""
+    """Training parameters; defaults follow the paper's appendix table where it gives one, except that class
+    balance is corrected once (sampling), not twice (sampling and loss weights): see ``PRESETS["paper"]`` and
+    docs/classifiers.md. ``from_mapping({"preset": NAME, ...})`` starts from a named preset."""
 
     image_size: int | None = None  # None: 32 for cnn (the paper), 96 for resnet18
     epochs: int = 100
@@ -74,8 +82,14 @@ class TrainParams:
     weight_decay: float = 0.0
     dropout: float | None = None  # None: 0.5 for cnn (the paper), none for resnet18 (torchvision's head)
     balanced_sampling: bool = True  # draw samples with weight n / (n_classes x class_count)
-    class_weighting: bool = True  # the same inverse-frequency weights on each class's loss term
+    # the same inverse-frequency weights on each class's loss term; off by default: together with the
+    # sampling it corrects the imbalance twice (rare classes end up over-predicted; the paper lists both)
+    class_weighting: bool = False
     soft_labels: bool = True  # (N, C) targets train against the vote distribution; False: its argmax
+    # undo the balancing at the end: add log(training prior) - log(prior the balancing trained under) to the
+    # output bias (logit adjustment), so argmax answers for the label frequencies of the data, not a uniform
+    # prior; validation (early stopping) scores the adjusted outputs. No effect without balancing.
+    prior_correction: bool = False
     augment: bool = True
     flip: bool = True  # horizontal, p = 0.5
     rotation: float = 15.0  # degrees, uniform in [-r, r]
@@ -89,14 +103,29 @@ class TrainParams:
     latency_runs: int = 200
     device: str = "auto"  # auto: cuda when available
     check_every: int = 5  # batches between should_stop() calls
+    preset: str | None = None  # the PRESETS entry these parameters started from (recorded; see from_mapping)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any] | TrainParams | None, **overrides: Any) -> TrainParams:
-        base = data.to_dict() if isinstance(data, TrainParams) else dict(data or {})
-        base.update(overrides)
+        """Parameters from a dict of fields (or a TrainParams) and keyword overrides. A ``preset`` key sets
+        the fields of ``PRESETS[preset]`` first; fields given beside it win."""
+        if isinstance(data, TrainParams):
+            given = dict(overrides)
+            base = data.to_dict()
+        else:
+            if data is not None and not isinstance(data, Mapping):
+                raise TrainingError(f"params: expected an object of training parameters, got {type(data).__name__}")
+            given = {**dict(data or {}), **overrides}
+            base = {}
+        if given.get("preset") is not None:
+            name = given["preset"]
+            if not isinstance(name, str) or name not in PRESETS:
+                raise TrainingError(f"params.preset: unknown preset {name!r} (known: {', '.join(PRESETS)})")
+            base.update(PRESETS[name])
+        base.update(given)
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(base) - names)
         if unknown:
@@ -130,6 +159,7 @@ class TrainParams:
              "must be [brightness, contrast, saturation, hue], each >= 0, hue <= 0.5")
         self.color_jitter = [float(v) for v in self.color_jitter]
         need(self.monitor in MONITORS, "monitor", f"must be one of {', '.join(MONITORS)}")
+        need(self.preset is None or self.preset in PRESETS, "preset", f"must be one of {', '.join(PRESETS)} or null")
         need(self.device in ("auto", "cpu", "cuda") or str(self.device).startswith("cuda:"), "device",
              "must be auto, cpu or cuda[:N]")
         if self.data_efficiency is True:
@@ -146,8 +176,8 @@ class TrainParams:
         need(self.noise_robustness is None or (isinstance(self.noise_robustness, list | tuple)
              and all(isinstance(v, int | float) and v >= 0 for v in self.noise_robustness)), "noise_robustness",
              "must be a list of sigmas >= 0, true (the paper's) or null")
-        for name in ("balanced_sampling", "class_weighting", "soft_labels", "augment", "flip", "equalize",
-                     "normalize"):
+        for name in ("balanced_sampling", "class_weighting", "soft_labels", "prior_correction", "augment", "flip",
+                     "equalize", "normalize"):
             need(isinstance(getattr(self, name), bool), name, "must be true or false")
 
 
@@ -168,6 +198,27 @@ def class_balance_weights(targets: np.ndarray) -> np.ndarray:
 def sample_weights(targets: np.ndarray) -> np.ndarray:
     """Per-sample draw weight: its target's expected class weight (the paper's formula for hard labels)."""
     return np.asarray(targets, dtype=np.float64) @ class_balance_weights(targets)
+
+
+def prior_adjustment(targets: np.ndarray, balanced_sampling: bool, class_weighting: bool) -> np.ndarray:
+    """log p(c) - log pi(c) per class: p the class mass of the (N, C) training targets, pi the class mass the
+    loss sees under the balancing (sampling draws with ``sample_weights``, weighting multiplies each class's
+    term). Added to a model's logits it turns answers for pi into answers for p (Bayes' rule: p(x | c) is the
+    same under both). 0 for classes without mass, and everywhere when nothing is balanced."""
+    t = np.asarray(targets, dtype=np.float64)
+    mass = t.sum(axis=0)
+    seen = (sample_weights(t) @ t) if balanced_sampling else mass.copy()
+    if class_weighting:
+        seen = seen * class_balance_weights(t)
+    out = np.zeros(t.shape[1])
+    present = mass > 0
+    out[present] = np.log(mass[present] / mass[present].sum()) - np.log(seen[present] / seen[present].sum())
+    return out
+
+
+def _output_layer(model: nn.Module) -> nn.Linear:
+    # the classification layer is the last Linear registered (PaperCNN's head[-1], ResNet-18's fc)
+    return [m for m in model.modules() if isinstance(m, nn.Linear)][-1]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -288,23 +339,45 @@ def _device(name: str) -> torch.device:
 
 
 def _augmenter(params: TrainParams) -> Callable[[torch.Tensor], torch.Tensor] | None:
-    from torchvision.transforms import v2
-
-    steps: list[Any] = []
-    if params.flip:
-        steps.append(v2.RandomHorizontalFlip(p=0.5))
-    if params.rotation > 0:
-        steps.append(v2.RandomRotation(params.rotation, interpolation=v2.InterpolationMode.BILINEAR))
+    """Batched augmentation of uint8 (B, 3, S, S) frames with parameters drawn per image from torch's
+    (seeded) RNG: horizontal flip (p = 0.5), rotation uniform in [-r, r] (bilinear, black fill) and colour
+    jitter (brightness, contrast, saturation factors uniform in [1 - v, 1 + v], hue shift in [-h, h], applied
+    in that order), the operations of torchvision's RandomHorizontalFlip, RandomRotation and ColorJitter.
+    One batched pass instead of a per-image loop of torchvision transforms: a quarter of a CPU epoch saved."""
     b, c, s, h = params.color_jitter
-    if any(v > 0 for v in (b, c, s, h)):
-        steps.append(v2.ColorJitter(brightness=b or None, contrast=c or None, saturation=s or None, hue=h or None))
-    if not params.augment or not steps:
+    if not params.augment or not (params.flip or params.rotation > 0 or any(v > 0 for v in (b, c, s, h))):
         return None
-    compose = v2.Compose(steps)
+    from torchvision.transforms.v2 import functional as TF
+
+    def uniform(n: int, half_width: float, centre: float) -> torch.Tensor:
+        return centre + (torch.rand(n) * 2 - 1) * half_width
 
     def apply(batch: torch.Tensor) -> torch.Tensor:
-        # one draw of the random parameters per image (v2 would share them across a batch tensor)
-        return torch.stack([compose(img) for img in batch])
+        n = batch.shape[0]
+        x = batch.to(torch.float32) / 255.0
+        if params.flip:
+            flip = torch.rand(n) < 0.5
+            x = torch.where(flip.view(n, 1, 1, 1), x.flip(-1), x)
+        if params.rotation > 0:
+            angle = torch.deg2rad(uniform(n, params.rotation, 0.0))
+            cos, sin = torch.cos(angle), torch.sin(angle)
+            theta = torch.stack([torch.stack([cos, -sin, torch.zeros(n)], 1),
+                                 torch.stack([sin, cos, torch.zeros(n)], 1)], 1)
+            grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+            x = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        view = (n, 1, 1, 1)
+        if b > 0:
+            x = (x * uniform(n, b, 1.0).clamp_min(0).view(view)).clamp(0, 1)
+        if c > 0:
+            mean = TF.rgb_to_grayscale(x).mean(dim=(1, 2, 3), keepdim=True)
+            x = (mean + (x - mean) * uniform(n, c, 1.0).clamp_min(0).view(view)).clamp(0, 1)
+        if s > 0:
+            grey = TF.rgb_to_grayscale(x)
+            x = (grey + (x - grey) * uniform(n, s, 1.0).clamp_min(0).view(view)).clamp(0, 1)
+        if h > 0:
+            x = torch.stack([TF.adjust_hue(img, float(shift)) for img, shift in zip(x, uniform(n, h, 0.0),
+                                                                                     strict=True)])
+        return (x * 255.0).round().to(torch.uint8)
 
     return apply
 
@@ -328,6 +401,7 @@ class _FitResult:
     class_weights: list[float]
     resumed_from_epoch: int
     pretrained: dict[str, Any] | None
+    prior_adjustment: list[float]
 
 
 def _rng_state(device: torch.device) -> dict[str, Any]:
@@ -367,12 +441,15 @@ def _fit(prepared: torch.Tensor, soft: np.ndarray, train_idx: np.ndarray, val_id
     with _own_rng(seed, device):
         model = build_model(spec)
         pretrained = load_backbone_weights(model, params.pretrained_weights) if params.pretrained_weights else None
-        model.to(device)
+        # channels-last: about a third faster on CPU for these small convolutions (and max-pooling)
+        model.to(device, memory_format=torch.channels_last)
         opt = torch.optim.Adam(model.parameters(), lr=params.lr, weight_decay=params.weight_decay)
         train_soft = soft[train_idx]
         cw = class_balance_weights(train_soft)
         weight = torch.tensor(cw, dtype=torch.float32, device=device) if params.class_weighting else None
         draw = torch.tensor(sample_weights(train_soft), dtype=torch.float64)
+        adjust = torch.tensor(prior_adjustment(train_soft, params.balanced_sampling, params.class_weighting)
+                              if params.prior_correction else np.zeros(train_soft.shape[1]), dtype=torch.float32)
         augment = _augmenter(params)
         y_all = torch.tensor(soft, dtype=torch.float32)
         x_val = pre.normalize(prepared[val_idx]) if len(val_idx) else None
@@ -415,7 +492,7 @@ def _fit(prepared: torch.Tensor, soft: np.ndarray, train_idx: np.ndarray, val_id
                 xb = prepared[torch.from_numpy(rows)]
                 if augment is not None:
                     xb = augment(xb)
-                xb = pre.normalize(xb).to(device)
+                xb = pre.normalize(xb).to(device).contiguous(memory_format=torch.channels_last)
                 yb = y_all[torch.from_numpy(rows)].to(device)
                 loss = _soft_cross_entropy(model(xb), yb, weight)
                 opt.zero_grad(set_to_none=True)
@@ -430,8 +507,9 @@ def _fit(prepared: torch.Tensor, soft: np.ndarray, train_idx: np.ndarray, val_id
             if x_val is not None:
                 model.eval()
                 with torch.inference_mode():
-                    logits = torch.cat([model(x_val[i:i + 256].to(device)).float().cpu()
-                                        for i in range(0, len(x_val), 256)])
+                    logits = torch.cat([model(x_val[i:i + 256].to(device).contiguous(
+                                            memory_format=torch.channels_last)).float().cpu()
+                                        for i in range(0, len(x_val), 256)]) + adjust
                 val_loss = float(_soft_cross_entropy(logits, y_val, None))
                 entry["val_loss"] = round(val_loss, 6)
                 pred, given = logits.argmax(1), y_val.argmax(1)
@@ -465,12 +543,16 @@ def _fit(prepared: torch.Tensor, soft: np.ndarray, train_idx: np.ndarray, val_id
             report(1.0 if state["done"] else epoch / params.epochs, msg)
 
     model.eval()
+    if params.prior_correction:  # folded in after the loop: a resumed finished run must not add it twice
+        with torch.no_grad():
+            _output_layer(model).bias.add_(adjust.to(device))
     history = list(state["history"])
     return _FitResult(model=model.cpu(), history=history, epochs_run=int(state["epoch"]),
                       best_epoch=int(state["best_epoch"]),
                       stopped_early=bool(state["done"]) and int(state["epoch"]) < params.epochs,
                       seconds=round(time.perf_counter() - t0, 3), class_weights=[round(float(w), 6) for w in cw],
-                      resumed_from_epoch=resumed, pretrained=pretrained)
+                      resumed_from_epoch=resumed, pretrained=pretrained,
+                      prior_adjustment=[round(float(v), 6) for v in adjust])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -580,7 +662,8 @@ def train_classifier(
     metrics["training"] = {"epochs_run": fit.epochs_run, "best_epoch": fit.best_epoch,
                            "stopped_early": fit.stopped_early, "seconds": fit.seconds,
                            "resumed_from_epoch": fit.resumed_from_epoch, "device": device.type,
-                           "class_weights": dict(zip(classes, fit.class_weights, strict=True))}
+                           "class_weights": dict(zip(classes, fit.class_weights, strict=True)),
+                           "prior_adjustment": dict(zip(classes, fit.prior_adjustment, strict=True))}
 
     # the paper's two optional studies
     if p.data_efficiency:
@@ -700,5 +783,5 @@ def remove_checkpoints(checkpoint_dir: str | os.PathLike[str]) -> None:
             f.unlink(missing_ok=True)
 
 
-__all__ = ["Cancelled", "TrainParams", "TrainingError", "class_balance_weights", "remove_checkpoints",
-           "sample_weights", "train_classifier"]
+__all__ = ["PRESETS", "Cancelled", "TrainParams", "TrainingError", "class_balance_weights", "prior_adjustment",
+           "remove_checkpoints", "sample_weights", "train_classifier"]

@@ -15,8 +15,10 @@ from classifiers.training import (
     CHECKPOINT,
     Cancelled,
     TrainingError,
+    TrainParams,
     _soft_cross_entropy,
     class_balance_weights,
+    prior_adjustment,
     sample_weights,
     train_classifier,
 )
@@ -284,3 +286,72 @@ def test_existing_out_is_refused_before_training(tmp_path: Path) -> None:
     (tmp_path / "taken").mkdir()
     with pytest.raises(ArtifactError, match="already exists"):
         train_classifier(out=tmp_path / "taken", should_stop=lambda: pytest.fail("training started"), **_args())
+
+
+def test_presets_set_their_fields_and_given_fields_win() -> None:
+    paper = TrainParams.from_mapping({"preset": "paper"})
+    assert paper.balanced_sampling and paper.class_weighting and paper.preset == "paper"
+    # the default corrects the imbalance once (sampling only)
+    default = TrainParams.from_mapping({})
+    assert default.balanced_sampling and not default.class_weighting and default.preset is None
+    mixed = TrainParams.from_mapping({"preset": "paper", "class_weighting": False}, epochs=3)
+    assert not mixed.class_weighting and mixed.epochs == 3
+    with pytest.raises(TrainingError, match="params.preset: unknown preset 'fast'"):
+        TrainParams.from_mapping({"preset": "fast"})
+    with pytest.raises(TrainingError, match="params: expected an object"):
+        TrainParams.from_mapping(["paper"])  # type: ignore[arg-type]
+
+
+def test_prior_adjustment_undoes_each_balancing() -> None:
+    onehot = np.eye(2)[[0] * 9 + [1]]  # 90 % / 10 %
+    assert prior_adjustment(onehot, False, False) == pytest.approx([0.0, 0.0])
+    # sampling trains under 50 / 50: back to 90 / 10
+    assert prior_adjustment(onehot, True, False) == pytest.approx([np.log(0.9 / 0.5), np.log(0.1 / 0.5)])
+    assert prior_adjustment(onehot, False, True) == pytest.approx([np.log(0.9 / 0.5), np.log(0.1 / 0.5)])
+    # both: the rare class carries 90 % of the loss
+    assert prior_adjustment(onehot, True, True) == pytest.approx([np.log(0.9 / 0.1), np.log(0.1 / 0.9)])
+    # a class without training mass gets no adjustment
+    assert prior_adjustment(np.eye(3)[[0, 0, 1]], True, False)[2] == 0.0
+
+
+def test_prior_correction_gives_back_the_data_prior(tmp_path: Path) -> None:
+    # the setting of the balancing test above: only the prior can be learned
+    frame = np.random.default_rng(0).integers(0, 256, (16, 16, 3)).astype(np.uint8)
+    x = np.repeat(frame[None], 100, axis=0)
+    y = (np.arange(100) % 10 == 0).astype(np.int64)
+    two, mapping = ["a", "b"], {"a": "1:euler:ode", "b": "10:euler:ode"}
+    for name, cw in [("sampling", False), ("both", True)]:
+        out = train_classifier(x, y, np.array(["train"] * 100), two, mapping, tmp_path / name, epochs=15,
+                               batch_size=50, class_weighting=cw, prior_correction=True, **FAST)
+        m = read_manifest(out)
+        adj = m.metrics["training"]["prior_adjustment"]
+        assert adj["b"] < 0 < adj["a"]
+        # balanced training alone learns 50 % (sampling) or 90 % (both); corrected it answers the data's 10 %
+        assert float(load_artifact(out).predict(frame[None])[0, 1]) < 0.2, name
+
+
+def test_batched_augmentation_flips_rotates_and_jitters_per_image() -> None:
+    from classifiers.training import _augmenter
+
+    batch = torch.from_numpy(shapes(64, seed=2, size=16)[0]).permute(0, 3, 1, 2).contiguous()
+    off = {"flip": False, "rotation": 0.0, "color_jitter": [0.0, 0.0, 0.0, 0.0]}
+    assert _augmenter(TrainParams.from_mapping(off)) is None
+    torch.manual_seed(0)
+    flipped = _augmenter(TrainParams.from_mapping({**off, "flip": True}))(batch)
+    same = (flipped == batch).flatten(1).all(1)
+    mirrored = (flipped == batch.flip(-1)).flatten(1).all(1)
+    assert flipped.dtype == torch.uint8 and bool((same | mirrored).all())
+    assert 10 < int(mirrored.sum()) < 54  # drawn per image, p = 0.5
+    torch.manual_seed(0)
+    bright = _augmenter(TrainParams.from_mapping({**off, "color_jitter": [0.5, 0, 0, 0]}))(batch)
+    ratio = bright.float().sum((1, 2, 3)) / batch.float().sum((1, 2, 3))
+    assert float(ratio.std()) > 0.1  # each image its own factor
+    torch.manual_seed(0)
+    turned = _augmenter(TrainParams.from_mapping({**off, "rotation": 30.0}))(batch)
+    assert not torch.equal(turned, batch)
+    # a rotation about the centre keeps the centre pixel (up to interpolation)
+    centre = (turned[:, :, 7:9, 7:9].float() - batch[:, :, 7:9, 7:9].float()).abs().mean()
+    assert float(centre) < float((turned.float() - batch.float()).abs().mean())
+    torch.manual_seed(0)
+    again = _augmenter(TrainParams.from_mapping({**off, "rotation": 30.0}))(batch)
+    assert torch.equal(turned, again)  # seeded: training stays deterministic
