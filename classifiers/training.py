@@ -35,6 +35,7 @@ from classifiers.cnn import (
     load_backbone_weights,
 )
 from classifiers.cnn import save_weights as _save_weights
+from classifiers.errors import Cancelled
 from classifiers.evaluation import (
     PAPER_NOISE_SIGMAS,
     PAPER_TRAIN_SIZES,
@@ -61,10 +62,6 @@ ShouldStop = Callable[[], bool]
 
 class TrainingError(ValueError):
     """Bad input to training; the message names the argument or parameter and the problem."""
-
-
-class Cancelled(Exception):
-    """``should_stop()`` answered True; nothing was written at ``out`` (the checkpoint stays)."""
 
 
 @dataclass

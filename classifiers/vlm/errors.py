@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+# one Cancelled for every classifier kind (re-exported here for the VLM modules)
+from classifiers.errors import Cancelled
+
 
 class VLMError(Exception):
     """A missing or incompatible model folder, bad training input or a bad artifact for the VLM classifiers."""
@@ -11,5 +14,4 @@ class EndpointError(VLMError):
     """The chat endpoint could not be reached, answered with an HTTP error or sent something that is not a label."""
 
 
-class Cancelled(Exception):
-    """Raised when ``should_stop()`` asked a training run to stop; nothing was written at ``out``."""
+__all__ = ["Cancelled", "EndpointError", "VLMError"]

@@ -355,3 +355,11 @@ def test_batched_augmentation_flips_rotates_and_jitters_per_image() -> None:
     torch.manual_seed(0)
     again = _augmenter(TrainParams.from_mapping({**off, "rotation": 30.0}))(batch)
     assert torch.equal(turned, again)  # seeded: training stays deterministic
+
+
+def test_one_cancelled_class_for_every_classifier_kind() -> None:
+    from classifiers.errors import Cancelled as Shared
+    from classifiers.vlm.errors import Cancelled as FromVLM
+
+    # app/jobs catches a cancel by one name whatever the kind raised it
+    assert Cancelled is Shared is FromVLM
