@@ -14,8 +14,10 @@ from app.api.routes import (
     frames,
     imports,
     jobs,
+    policies,
     projects,
     review,
+    rollouts,
     snapshots,
     tokens,
     users,
@@ -66,6 +68,8 @@ def _routers() -> list:
         snapshots.router,
         jobs.router,
         artifacts.router,
+        policies.router,
+        rollouts.router,
         docs.router,
     ]
 
@@ -88,8 +92,10 @@ def create_app(settings: Settings | None = None, *, run_migrations: bool = True)
         app.include_router(router)
     from app.web.pages import router as pages_router
     from app.web.pages_jobs import router as jobs_pages_router
+    from app.web.pages_rollouts import router as rollouts_pages_router
 
     app.include_router(pages_router)
     app.include_router(jobs_pages_router)
+    app.include_router(rollouts_pages_router)
     app.add_middleware(SecurityHeaders)
     return app

@@ -14,6 +14,7 @@ COMMAND_MODULES = (
     "commands_users",
     "commands_serve",
     "commands_policy",
+    "commands_policies",
     "commands_rollout",
     "commands_jobs",
 )

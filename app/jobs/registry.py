@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 
 # Parameter types. "project" is a project name, "snapshot" a snapshot id; the kind's prepare() resolves them.
 TYPES = ("str", "int", "float", "bool", "choice", "object", "int-list", "float-list", "project", "snapshot",
-         "mapping", "int-list-or-bool", "float-list-or-bool")
+         "mapping", "int-list-or-bool", "float-list-or-bool", "str-list")
 
 
 @dataclass(frozen=True)
@@ -207,6 +207,15 @@ def check_value(p: Param, value: Any, where: str) -> Any:
         if isinstance(value, str | Mapping):
             return value if isinstance(value, str) else dict(value)
         raise Invalid(f"{where}: must be a preset name or an object of label -> triple, got {value!r}")
+    if t == "str-list":  # ids (artifacts, datasets): each a non-empty string
+        if not isinstance(value, list | tuple) or len(value) > 100:
+            raise Invalid(f"{where}: must be a list of strings, got {value!r}")
+        items = []
+        for i, item in enumerate(value):
+            if not isinstance(item, str) or not item.strip() or len(item) > 500:
+                raise Invalid(f"{where}[{i}]: must be a non-empty string, got {item!r}")
+            items.append(item.strip())
+        return items
     if t in ("int-list-or-bool", "float-list-or-bool") and isinstance(value, bool):
         return value
     if t in ("int-list", "float-list", "int-list-or-bool", "float-list-or-bool"):

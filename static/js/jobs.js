@@ -40,7 +40,8 @@
       const id = "f-" + p.name;
       let input;
       if (p.type === "choice") {
-        input = el("select", { id: id, name: p.name }, p.choices.map((c) => el("option", { value: c, text: c, selected: c === p.default })));
+        input = el("select", { id: id, name: p.name }, p.default === null ? el("option", { value: "", text: "default" }) : null,
+          p.choices.map((c) => el("option", { value: c, text: c, selected: c === p.default })));
       } else if (p.type === "bool") {
         input = el("input", { id: id, name: p.name, type: "checkbox", checked: p.default === true });
       } else if (p.type.endsWith("-or-bool")) {
@@ -62,6 +63,9 @@
       box.replaceChildren();
       if (!k) return;
       $("job-kind-help").textContent = k.description + (k.queue === "gpu" ? " Runs on a GPU worker when one is up, else on the CPU (slowly)." : "");
+      // kinds without a project/snapshot/mapping (policy-train, rollout, calibrate) hide those controls
+      const has = (name) => k.params.some((p) => p.name === name);
+      FIXED.forEach((name) => { $("job-" + name).closest("label").hidden = !(name === "mapping" ? FIXED.every(has) : has(name)); });
       k.params.filter((p) => p.form && !FIXED.includes(p.name)).forEach((p) => box.appendChild(fieldInput(p)));
     }
 
@@ -76,7 +80,12 @@
         else if (p.type === "int" || p.type === "float") {
           if (node.value === "") { if (p.nullable) v = null; else return; }
           else v = Number(node.value);
-        } else if (p.type === "choice") v = node.value;
+        } else if (p.type === "choice") { if (node.value === "") return; v = node.value; }
+        else if (p.type === "str-list" || p.type === "int-list") {
+          v = node.value.split(",").map((x) => x.trim()).filter(Boolean);
+          if (!v.length) return; // the default
+          if (p.type === "int-list") v = v.map(Number);
+        }
         else { if (node.value.trim() === "") return; v = node.value.trim(); }
         if (JSON.stringify(v) !== JSON.stringify(p.default)) out[p.name] = v;
       });
@@ -115,8 +124,10 @@
       const k = kinds.find((x) => x.kind === kindSel.value);
       if (!k) return;
       const params = readFields(k);
-      if (snapSel.value) params.snapshot = snapSel.value; else if (projSel.value) params.project = projSel.value;
-      params.mapping = $("job-mapping").value;
+      const has = (name) => k.params.some((p) => p.name === name);
+      if (has("snapshot") && snapSel.value) params.snapshot = snapSel.value;
+      else if (has("project") && projSel.value) params.project = projSel.value;
+      if (has("mapping") && FIXED.every(has)) params.mapping = $("job-mapping").value;
       const extra = $("job-extra").value.trim();
       if (extra) {
         let obj;

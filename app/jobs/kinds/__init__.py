@@ -4,4 +4,6 @@ Later kinds (policy-train, rollout, calibrate) live in their own module here or 
 ``app.jobs.registry.register_kind`` at import; add the import below so workers and the web app know them.
 """
 
-from app.jobs.kinds import classifiers  # noqa: F401  (registers train-cnn, train-resnet18, fewshot-vlm, lora-vlm)
+# Each module registers its kinds at import: classifiers (train-cnn, train-resnet18, fewshot-vlm, lora-vlm),
+# policy (policy-train), rollout (rollout, calibrate).
+from app.jobs.kinds import classifiers, policy, rollout  # noqa: F401

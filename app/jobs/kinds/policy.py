@@ -1,0 +1,164 @@
+"""The ``policy-train`` job kind: the trainer of ``dasip policy train`` (policy.train.train) as a background job.
+
+Training data are episode stores of the data dir's ``datasets/``: named directly (``datasets``: folder names,
+e.g. the ``store_dir`` of an import) or through a project (``project``: every store imported into it). They are
+checked on submission (a store without state/action arrays cannot train a policy: 422 naming the parameter).
+
+Resumable state lives in the job's checkpoint folder (``ctx.checkpoint_dir``), so a requeued job (lost worker,
+graceful stop) continues where it stopped; cancel is checked before every optimiser step. The finished
+checkpoint is written in the attempt's work folder and renamed into ``policies/<id>/`` as the runner's last
+step (app.jobs.policies), listed once the job is succeeded.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+from sqlmodel import select
+
+from app.jobs.context import JobContext
+from app.jobs.policies import publish_policy
+from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, register_kind
+from app.models import Dataset, Project
+from app.services.errors import Invalid
+
+STORE_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,254}$")
+
+
+def training_stores(db: Any, settings: Any) -> list[dict[str, Any]]:
+    """Episode stores under datasets/ that can train a policy (state + action), with their project if imported."""
+    from policy.episodes import EpisodeFormatError, EpisodeStore
+
+    with db.read() as session:
+        owners = {d.store_dir: p for d, p in session.exec(
+            select(Dataset, Project.name).join(Project, Project.id == Dataset.project_id)).all()}  # type: ignore[arg-type]
+    out = []
+    root = settings.datasets_dir
+    if not root.is_dir():
+        return out
+    for folder in sorted(root.iterdir()):
+        if not folder.is_dir() or not STORE_NAME_RE.match(folder.name):
+            continue
+        try:
+            store = EpisodeStore.open(folder)
+        except (EpisodeFormatError, OSError, ValueError):
+            continue
+        out.append({"name": folder.name, "project": owners.get(folder.name), "env": store.attrs.get("env"),
+                    "episodes": store.n_episodes, "steps": store.n_steps,
+                    "trainable": "state" in store.keys and "action" in store.keys})
+    return out
+
+
+def _check_store(settings: Any, name: str, where: str) -> None:
+    from policy.episodes import EpisodeFormatError, EpisodeStore
+
+    if not STORE_NAME_RE.match(name):
+        raise Invalid(f"{where}: {name!r} must be the plain name of an episode store in the data dir's datasets/")
+    folder = settings.datasets_dir / name
+    try:
+        store = EpisodeStore.open(folder)
+    except (EpisodeFormatError, OSError, ValueError):
+        raise Invalid(f"{where}: no episode store {name!r} in the data dir's datasets/") from None
+    missing = [k for k in ("state", "action") if k not in store.keys]
+    if missing:
+        raise Invalid(f"{where}: episode store {name!r} has no {' or '.join(missing)} array (a policy learns "
+                      "from states and actions; image-only imports cannot train one)")
+
+
+def _prepare(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
+    out = dict(params)
+    stores = list(out.get("datasets") or [])
+    project_id = None
+    for i, name in enumerate(stores):
+        _check_store(ctx.settings, name, f"params.datasets[{i}]")
+    if out.get("project"):
+        with ctx.db.read() as session:
+            project = session.exec(select(Project).where(Project.name == out["project"])).first()
+            if project is None:
+                raise Invalid(f"params.project: no project {out['project']!r}")
+            project_id = project.id
+            dirs = [d.store_dir for d in session.exec(select(Dataset).where(Dataset.project_id == project.id)
+                                                      .order_by(Dataset.id)).all()]
+        if not dirs:
+            raise Invalid(f"params.project: project {out['project']!r} has no imported episodes")
+        for name in dirs:
+            _check_store(ctx.settings, name, "params.project")
+            if name not in stores:
+                stores.append(name)
+    if not stores:
+        raise Invalid("params: give datasets (episode stores of the data dir) or a project whose episodes to use")
+    if out.get("down_dims") is not None and (not out["down_dims"] or any(d < 1 for d in out["down_dims"])):
+        raise Invalid("params.down_dims: a non-empty list of positive widths, e.g. [64, 128, 256]")
+    out["datasets"] = stores
+    notes = [f"training on {len(stores)} episode store(s): {', '.join(stores)}"]
+    return Prepared(out, "cpu", project_id=project_id, notes=notes)
+
+
+def _run(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
+    from policy.configuration_sip import SIPConfigError
+    from policy.dataset import DatasetError
+    from policy.normalize import NormalizerError
+    from policy.train import TRAIN_STATE_NAME, TrainConfig, TrainingError, train
+
+    if params.get("threads"):
+        import torch
+
+        torch.set_num_threads(int(params["threads"]))
+    overrides: dict[str, Any] = {}
+    if params.get("down_dims"):
+        overrides["down_dims"] = list(params["down_dims"])
+    if params.get("kernel_size"):
+        overrides["kernel_size"] = int(params["kernel_size"])
+    cfg = TrainConfig(interpolant=params["interpolant"], target=params["target"], obs_type=params["obs"],
+                      epochs=int(params["epochs"]), batch_size=int(params["batch_size"]), lr=float(params["lr"]),
+                      checkpoint_every=int(params["checkpoint_every"]), seed=int(params["seed"]), policy=overrides)
+    data = [str(ctx.settings.datasets_dir / name) for name in params["datasets"]]
+    for path in data:
+        if not Path(path).is_dir():
+            raise FileNotFoundError(f"episode store {Path(path).name!r} is gone from the data dir's datasets/")
+    resume = (ctx.checkpoint_dir / TRAIN_STATE_NAME).is_file()
+    if resume:
+        ctx.log("resuming the training run saved in the job's checkpoint folder")
+    out = ctx.work_dir / "policy"
+    try:
+        result = train(data, out, cfg, progress=lambda f, m: ctx.progress(0.98 * f, m), should_stop=ctx.should_stop,
+                       checkpoint_dir=ctx.checkpoint_dir, resume=resume)
+    except (DatasetError, SIPConfigError, NormalizerError) as exc:
+        raise TrainingError(str(exc)) from None
+    name = params.get("name") or (f"{params['obs']} {params['interpolant']}/{params['target']} · "
+                                  f"{', '.join(params['datasets'])[:80]} · job {ctx.job_id}")
+    train_info = {"epochs": result.epochs, "steps": result.steps, "final_loss": result.final_loss,
+                  "parameters": result.n_parameters, "seconds": result.elapsed_s, "datasets": params["datasets"],
+                  "seed": params["seed"]}
+    policy_id = publish_policy(ctx.settings, out, name=name, source="job", job_id=ctx.job_id,
+                               extra={"train": train_info})
+    ctx.progress(1.0, f"checkpoint {policy_id}: {result.epochs} epochs, final loss {result.final_loss:.4f}")
+    return {"policy": policy_id, "train": train_info}
+
+
+register_kind(JobKind(
+    name="policy-train", title="SIP policy training",
+    description="Trains a stochastic interpolant policy on episode stores (the trainer of `dasip policy train`); "
+                "the checkpoint appears under Rollouts once the job succeeds.",
+    params=(
+        Param("project", "project", help="use every episode store imported into this project"),
+        Param("datasets", "str-list", default=[], help="episode store folder names in the data dir's datasets/"),
+        Param("name", "str", help="a name for the checkpoint (default: obs, interpolant, data, job)"),
+        Param("obs", "choice", default="state", choices=("state", "image")),
+        Param("interpolant", "choice", default="linear", choices=("linear", "vp", "gvp")),
+        Param("target", "choice", default="velocity", choices=("velocity", "score", "noise")),
+        Param("epochs", "int", default=100, minimum=1, maximum=100000),
+        Param("batch_size", "int", default=256, minimum=1, maximum=65536),
+        Param("lr", "float", default=1e-4, minimum=1e-9, maximum=1.0),
+        Param("checkpoint_every", "int", default=10, minimum=1, maximum=100000,
+              help="epochs between resumable checkpoints (a requeued job resumes from the last one)"),
+        Param("seed", "int", default=0, minimum=0, maximum=2**31 - 1),
+        Param("down_dims", "int-list", default=None, nullable=True, minimum=1, maximum=4096,
+              help="U-Net widths (default 64,128,256)"),
+        Param("kernel_size", "int", default=None, nullable=True, minimum=1, maximum=31),
+        Param("threads", "int", default=None, nullable=True, minimum=1, maximum=256, help="torch threads"),
+    ),
+    prepare=_prepare, runner=_run,
+))

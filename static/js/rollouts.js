@@ -1,0 +1,242 @@
+/* The runtime pages: /rollouts (start a rollout, a calibration or a policy training; runs; checkpoints) and
+ * /rollouts/{job id} (progress until done, then the paper's two tables, NFE, classifier share, plots, videos,
+ * seeds/config/code version and downloads; a calibration's evidence). Everything comes from the JSON API. */
+(function () {
+  "use strict";
+  const { api, el, fmt, toast } = DASIP;
+  const page = DASIP.pageData();
+  const $ = (id) => document.getElementById(id);
+  const BADGE = { queued: "", running: "warn", succeeded: "ok", failed: "bad", cancelled: "" };
+  const MODES = ["max", "min", "adaptive", "oracle", "random", "matched"];
+  const dash = (x) => x === null || x === undefined;
+  const num = (x, d) => (dash(x) ? "–" : fmt.fixed(x, d));
+  const pct = (x, d) => (dash(x) ? "–" : fmt.pct(x, d === undefined ? 1 : d));
+  const fold = (x) => (dash(x) ? "–" : fmt.fixed(x, 2) + "×");
+
+  function showError(id, text) { $(id).textContent = text || ""; $(id).hidden = !text; }
+  function badge(status) {
+    return el("span", { class: "badge " + (BADGE[status] || ""), text: status, dataset: { status: status } });
+  }
+  function intOrNull(id) { const v = $(id).value.trim(); return v === "" ? null : Number(v); }
+  function intList(text) { return text.split(",").map((s) => s.trim()).filter(Boolean).map(Number); }
+  function strList(text) { return text.split(",").map((s) => s.trim()).filter(Boolean); }
+
+  // ------------------------------------------------------------------------------------------ /rollouts
+  function listPage() {
+    async function submit(kind, params, errId, go) {
+      showError(errId, "");
+      try {
+        const job = await api("POST", "/api/jobs", { kind: kind, params: params });
+        window.location.assign(go(job.id));
+      } catch (err) { showError(errId, err.message); }
+    }
+
+    function policyOptions(sel, policies) {
+      sel.replaceChildren();
+      if (!policies.length) sel.appendChild(el("option", { value: "", text: "no checkpoint yet: train or import one" }));
+      policies.forEach((p) => sel.appendChild(el("option", { value: p.id,
+        text: p.id + " · " + (p.config.task || "?") + " " + (p.config.obs_type || "") + " · " + p.name })));
+    }
+
+    async function setup() {
+      let policies = [], artifacts = [], stores = [];
+      try {
+        [policies, artifacts, stores] = await Promise.all([api("GET", "/api/policies"), api("GET", "/api/artifacts"),
+          api("GET", "/api/policies/datasets")]);
+      } catch (err) { toast(err.message, "error"); }
+      policyOptions($("r-policy"), policies);
+      policyOptions($("c-policy"), policies);
+      const box = $("r-classifiers");
+      box.replaceChildren();
+      if (!artifacts.length) box.appendChild(el("span", { class: "small muted", text: "no classifier artifacts yet (Jobs page)" }));
+      artifacts.forEach((a, i) => box.appendChild(el("label", {}, el("input", { type: "checkbox", value: a.id, checked: i === 0, dataset: { artifact: a.id } }),
+        " " + a.kind + " " + a.id + (a.metrics && !dash(a.metrics.accuracy) ? " (" + pct(a.metrics.accuracy, 0) + ")" : ""))));
+      const csel = $("c-classifier");
+      csel.replaceChildren();
+      artifacts.forEach((a) => csel.appendChild(el("option", { value: a.id, text: a.kind + " " + a.id + " · mapping v" + a.mapping_version })));
+      $("r-modes").replaceChildren(...MODES.map((m) => el("label", {}, el("input", { type: "checkbox", value: m, checked: true }), " " + m)));
+      const tbox = $("t-datasets");
+      tbox.replaceChildren();
+      const usable = stores.filter((s) => s.trainable);
+      if (!usable.length) tbox.appendChild(el("span", { class: "small muted", text: "no episode store with states and actions in the data dir" }));
+      usable.forEach((s, i) => tbox.appendChild(el("label", {}, el("input", { type: "checkbox", value: s.name, checked: i === 0 }),
+        " " + s.name + " (" + (s.env || "?") + ", " + fmt.int(s.episodes) + " episodes" + (s.project ? ", " + s.project : "") + ")")));
+      const tb = $("ro-policies").querySelector("tbody");
+      tb.replaceChildren();
+      if (!policies.length) tb.appendChild(el("tr", {}, el("td", { colspan: 7, class: "empty", text: "No checkpoints: train one here, or `dasip policy import PATH`." })));
+      policies.forEach((p) => tb.appendChild(el("tr", { dataset: { policy: p.id } },
+        el("td", { class: "mono", text: p.id }), el("td", { text: p.name }), el("td", { text: p.config.task || "–" }),
+        el("td", { text: p.config.obs_type || "–" }), el("td", { text: (p.config.interpolant || "?") + " / " + (p.config.target || "?") }),
+        el("td", {}, p.job_id ? el("a", { href: "/jobs/" + p.job_id, text: "job " + p.job_id }) : el("span", { text: p.source + (p.read_only ? " (read-only)" : "") })),
+        el("td", { class: "small", text: fmt.date(p.created_at) }))));
+    }
+
+    $("rollout-form").addEventListener("submit", (ev) => {
+      ev.preventDefault();
+      const classifiers = [...$("r-classifiers").querySelectorAll("input:checked")].map((i) => i.value);
+      const modes = [...$("r-modes").querySelectorAll("input:checked")].map((i) => i.value)
+        .filter((m) => classifiers.length || m !== "adaptive");
+      strList($("r-fixed").value).forEach((t) => modes.push("fixed:" + t));
+      const params = { policy: $("r-policy").value, classifiers: classifiers, modes: modes.join(","),
+        episodes: Number($("r-episodes").value), seed: Number($("r-seed").value), sample_seeds: intList($("r-sample-seeds").value),
+        vector: Number($("r-vector").value), smoothing: $("r-smoothing").value, hold: Number($("r-hold").value),
+        video: $("r-video").checked };
+      const conf = intOrNull("r-confidence"); if (conf !== null) params.confidence_threshold = conf;
+      const steps = intOrNull("r-max-steps"); if (steps !== null) params.max_steps = steps;
+      const vids = intOrNull("r-video-episodes"); params.video_episodes = vids;
+      if ($("r-mapping").value) params.mapping = $("r-mapping").value;
+      submit("rollout", params, "r-error", (id) => "/rollouts/" + id);
+    });
+    $("calibrate-form").addEventListener("submit", (ev) => {
+      ev.preventDefault();
+      const params = { policy: $("c-policy").value, classifier: $("c-classifier").value, seed: Number($("c-seed").value),
+        episodes: Number($("c-episodes").value), tolerance: Number($("c-tolerance").value), vector: Number($("c-vector").value),
+        dry_run: $("c-dry-run").checked };
+      const steps = intOrNull("c-max-steps"); if (steps !== null) params.max_steps = steps;
+      const grid = strList($("c-grid").value); if (grid.length) params.grid = grid;
+      submit("calibrate", params, "c-error", (id) => "/rollouts/" + id);
+    });
+    $("train-form").addEventListener("submit", (ev) => {
+      ev.preventDefault();
+      const params = { datasets: [...$("t-datasets").querySelectorAll("input:checked")].map((i) => i.value),
+        obs: $("t-obs").value, interpolant: $("t-interpolant").value, target: $("t-target").value,
+        epochs: Number($("t-epochs").value), seed: Number($("t-seed").value) };
+      if ($("t-name").value.trim()) params.name = $("t-name").value.trim();
+      submit("policy-train", params, "t-error", (id) => "/jobs/" + id);
+    });
+
+    async function refresh() {
+      let runs;
+      try { runs = await api("GET", "/api/rollouts?limit=100"); } catch (err) { if (err.status !== 401) toast(err.message, "error"); return; }
+      const body = $("ro-runs").querySelector("tbody");
+      body.replaceChildren();
+      if (!runs.length) body.appendChild(el("tr", {}, el("td", { colspan: 8, class: "empty", text: "No runs yet." })));
+      runs.forEach((j) => {
+        const href = j.kind === "policy-train" ? "/jobs/" + j.id : "/rollouts/" + j.id;
+        body.appendChild(el("tr", { dataset: { job: j.id } },
+          el("td", {}, el("a", { href: href, text: "#" + j.id })), el("td", { text: j.kind }), el("td", {}, badge(j.status)),
+          el("td", {}, el("div", { class: "bar" + (j.status === "succeeded" ? " ok" : "") }, el("i", { style: { width: (100 * (j.progress || 0)).toFixed(1) + "%" } }))),
+          el("td", { class: "small", text: j.status === "failed" ? (j.error || "").split("\n")[0] : j.message }),
+          el("td", { text: j.owner || "cli" }), el("td", { class: "small", text: fmt.date(j.created_at) }),
+          el("td", {}, j.status === "succeeded" ? el("a", { class: "btn small", href: href, text: j.kind === "policy-train" ? "Job" : "Result" }) : null)));
+      });
+    }
+
+    setup();
+    refresh();
+    setInterval(() => { if (!document.hidden) refresh(); }, 1000 * (page.refresh_s || 3));
+  }
+
+  // ------------------------------------------------------------------------------------------ /rollouts/{id}
+  function table(head, rows, opts) {
+    return el("table", Object.assign({ class: "table small" }, opts || {}),
+      el("thead", {}, el("tr", {}, head.map((h, i) => el("th", { class: i ? "num" : null, text: h })))),
+      el("tbody", {}, rows.map((r) => el("tr", { dataset: r.dataset || {} }, r.cells.map((c, i) => el("td", { class: i ? "num" : null, text: c }))))));
+  }
+  function pm(x, sd, d) { return dash(x) ? "–" : fmt.fixed(x, d) + (dash(sd) ? "" : " ± " + fmt.fixed(sd, d)); }
+  function card(title, ...children) { return el("div", { class: "card", style: { marginTop: "16px" } }, el("h2", { text: title }), ...children); }
+  function kv(rows) {
+    return el("table", { class: "table small kv" }, el("tbody", {}, rows.map(([k, v]) => el("tr", {}, el("td", { text: k }),
+      el("td", {}, typeof v === "string" ? v : el("pre", { class: "mono small", style: { margin: 0, whiteSpace: "pre-wrap" }, text: JSON.stringify(v, null, 1) }))))));
+  }
+  function labelChips(hist) {
+    const total = Object.values(hist || {}).reduce((a, b) => a + b, 0);
+    return Object.entries(hist || {}).map(([k, v]) => k + " " + (total ? Math.round(100 * v / total) : 0) + "%").join(", ") || "–";
+  }
+
+  function renderRollout(v, id) {
+    const s = v.summary.modes;
+    const order = v.summary.order;
+    const box = $("ro-result");
+    $("ro-sub").textContent = [v.env, "policy " + v.policy, v.classifiers.map((c) => c.name + " = " + c.artifact).join(", ") || "no classifier",
+      fmt.int(v.seeds.env.length) + " episodes × " + v.seeds.sample_seeds.length + " inference seed(s)", "code " + v.code_version].join(" · ");
+    const time = table(["Mode", "Compute (s)", "Policy (s)", "Classifier + frames (s)", "Fold vs max (time)", "NFE / episode", "NFE / call",
+      "Fold vs max (NFE)", "Policy ms / call", "Classifier share of cycle"], order.map((n) => {
+      const m = s[n], f = m.fold_vs_max || {};
+      const clf = dash(m.classifier_s_total) ? null : m.classifier_s_total + (m.frame_s_total || 0);
+      return { dataset: { mode: n }, cells: [m.title, pm(m.compute_s_total, m.compute_s_total_sd, 2), num(m.policy_s_total, 2), num(clf, 3),
+        n === "max" ? "1×" : fold(f.compute_s), num(m.nfe_per_episode, 0), num(m.nfe_per_call, 1), n === "max" ? "1×" : fold(f.nfe),
+        num(m.policy_ms_per_call, 1), pct(m.classifier_share)] };
+    }), { id: "ro-time-table", "data-testid": "time-table" });
+    const pusht = v.env === "pusht";
+    const succ = table(["Mode", "Success", "95% CI", "Diff vs max (points)"].concat(pusht ? ["Mean max coverage"] : [], ["Labels = oracle phase", "Labels used"]),
+      order.map((n) => {
+        const m = s[n];
+        const diff = m.success_diff_vs_max;
+        return { dataset: { mode: n }, cells: [m.title, pm(dash(m.success_rate) ? null : 100 * m.success_rate, dash(m.success_sd) ? null : 100 * m.success_sd, 1) + "%",
+          Math.round(100 * m.success_ci95[0]) + "–" + Math.round(100 * m.success_ci95[1]) + "%",
+          n === "max" || dash(diff) ? "–" : (diff >= 0 ? "+" : "") + fmt.fixed(diff, 1)].concat(
+          pusht ? [num(m.mean_max_coverage, 3)] : [], [pct(m.oracle_agreement, 0), labelChips(m.label_histogram)]) };
+      }), { id: "ro-success-table", "data-testid": "success-table" });
+    const nfe = table(["Mode", "Triple", "Calls / episode", "NFE / call", "NFE / episode", "NFE total", "Fallback rate", "Triples used"], order.map((n) => {
+      const m = s[n];
+      return { dataset: { mode: n }, cells: [m.title, v.modes[n].triple || "by label", num(m.calls_per_episode, 1), num(m.nfe_per_call, 1),
+        num(m.nfe_per_episode, 0), pm(m.nfe_total, m.nfe_total_sd, 0), pct(m.fallback_rate), labelChips(m.triple_histogram)] };
+    }), { id: "ro-nfe-table" });
+    box.replaceChildren(
+      card("Computation time per mode", el("p", { class: "small muted", text: "Compute = policy + classifier + rendering its frames, summed over one inference seed's episodes (the paper's computation time), mean ± sd across inference seeds. Fold = max's total / this mode's." }), time),
+      card("Success per mode", success),
+      card("NFE per call and per episode", nfe),
+      card("Plots", el("div", { class: "ro-plots", id: "ro-plots" }, v.plots.map((p, i) => el("figure", { dataset: { plot: p.kind } },
+        el("img", { src: "/api/rollouts/" + id + "/plots/" + i + ".png", alt: p.title, loading: "lazy" }), el("figcaption", { text: p.title }))))),
+      card("Episode videos", v.videos.length ? el("div", { class: "ro-videos", id: "ro-videos" }, v.videos.map((vid, i) => el("figure", { dataset: { mode: vid.mode } },
+        el("video", { src: "/api/rollouts/" + id + "/videos/" + i + ".mp4", controls: true, preload: "metadata", muted: true }),
+        el("figcaption", { text: vid.title + " · seed " + vid.seed + " · " + (vid.success ? "success" : "failure") + " · NFE " + fmt.int(vid.nfe) + " · labels " + labelChips(vid.labels) }))))
+        : el("p", { class: "muted", text: "No videos in this run (start it with videos on)." })),
+      card("Seeds, configuration, code version", kv([
+        ["code version", v.code_version], ["created", fmt.date(v.created_at)], ["env seeds", v.seeds.env[0] + " … " + v.seeds.env[v.seeds.env.length - 1] + " (" + v.seeds.env.length + ")"],
+        ["inference seeds", v.seeds.sample_seeds.join(", ")], ["mapping", v.mapping], ["max triple", v.max_triple], ["options", v.options],
+        ["checkpoint", v.checkpoint], ["classifiers", v.classifiers], ["device / threads / vector", v.device + " / " + v.torch_threads + " / " + v.vector],
+        ["wall time", num(v.wall_s, 1) + " s"], ["configuration", v.config]])));
+  }
+
+  function renderCalibration(v) {
+    const e = v.evidence;
+    $("ro-sub").textContent = [v.env, "policy " + v.policy, "artifact " + v.artifact, "tolerance " + e.tolerance, "code " + e.code_version].join(" · ");
+    const b = e.baseline;
+    const rows = Object.entries(e.labels).map(([lab, ev]) => ({ dataset: { label: lab }, cells: [lab, ev.base, ev.chosen, fmt.int(ev.observed_calls),
+      ev.tried.map((t) => t.triple + " (" + t.n_success + "/" + t.episodes + (t.within_tolerance ? " ✓" : " ✗") + ")").join("; ") || "–", ev.reason] }));
+    const written = e.written ? "written as mapping version " + e.written.mapping_version + " of " + e.written.artifact + " (was " + e.written.previous_version + ")" : "dry run: not written";
+    $("ro-result").replaceChildren(
+      card("New mapping", el("p", { id: "ro-written", text: written }), kv([["mapping", e.mapping], ["base mapping", e.base_mapping], ["max triple", e.max_triple]])),
+      card("Evidence per label", el("p", { class: "small muted", text: "All labels at max on the validation seeds: " + b.n_success + "/" + b.episodes + " successes (" + pct(b.success_rate) + "). Each candidate ran with the other labels at max; the first within the tolerance was chosen (✓ within, ✗ not)." }),
+        table(["Label", "Base", "Chosen", "Calls at max", "Tried (successes / episodes)", "Why"], rows, { id: "ro-evidence" })),
+      card("Whole new mapping", e.combined ? el("p", { text: "success " + pct(e.combined.success_rate) + " (" + e.combined.n_success + "/" + e.combined.episodes + "), NFE per call " + num(e.combined.nfe_per_call, 1) }) : el("p", { class: "muted", text: "not verified" })),
+      card("Seeds and configuration", kv([["validation seeds", e.seeds.validation[0] + " … " + e.seeds.validation[e.seeds.validation.length - 1]],
+        ["test seeds avoided", e.seeds.test_avoided.join(" … ") || "–"], ["inference seeds", e.seeds.sample_seeds.join(", ")], ["grid", e.grid.join(", ")],
+        ["options", e.options], ["runs", String(e.runs)], ["wall time", num(e.wall_s, 1) + " s"]])));
+  }
+
+  function detailPage() {
+    const id = page.job_id;
+    async function poll() {
+      let j;
+      try { j = await api("GET", "/api/jobs/" + id + "?log_after=0&log_limit=1"); } catch (err) {
+        if (err.status !== 401) showError("ro-error", err.message);
+        setTimeout(poll, 4000);
+        return;
+      }
+      const st = $("ro-status");
+      st.className = "badge " + (BADGE[j.status] || "");
+      st.textContent = j.status;
+      st.dataset.status = j.status;
+      $("ro-message").textContent = j.message || j.status;
+      $("ro-percent").textContent = fmt.pct(j.progress || 0, 1);
+      $("ro-bar").style.width = (100 * (j.progress || 0)).toFixed(1) + "%";
+      if (j.status === "failed") showError("ro-error", "Failed: " + (j.error || ""));
+      if (!j.finished) { setTimeout(poll, 1500); return; }
+      if (j.status !== "succeeded") { $("rollout-app").dataset.state = j.status; return; }
+      let v;
+      try { v = await api("GET", "/api/rollouts/" + id); } catch (err) { showError("ro-error", err.message); return; }
+      $("ro-progress").hidden = true;
+      $("ro-downloads").replaceChildren(...v.downloads.map((name) => el("a", { class: "btn small", href: "/api/rollouts/" + id + "/files/" + name, text: name, dataset: { download: name } })));
+      if (v.kind === "calibrate") renderCalibration(v); else renderRollout(v, id);
+      $("ro-result").hidden = false;
+      $("rollout-app").dataset.state = "ready";
+    }
+    poll();
+  }
+
+  if ($("rollouts-app")) listPage();
+  if ($("rollout-app")) detailPage();
+})();
