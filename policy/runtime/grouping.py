@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from policy import sip as sip_lib
-from policy.sip.samplers import LAST_STEP_SIZE
+from policy.sip.samplers import LAST_STEP_SIZE, stage_times
 from policy.triple import Triple
 
 Tensor = torch.Tensor
@@ -63,13 +63,7 @@ def _sde_coefficients(triple: Triple, interpolant: Any, target: str, diffusion: 
     ends = sip_lib.grid_ends(interpolant, target, triple.mode, triple.last, diffusion, LAST_STEP_SIZE)
     grid = sip_lib.time_grid(ends, triple.steps)
     h = grid[1:] - grid[:-1]
-    if triple.solver == "euler":
-        stage_t = grid[:-1, None]
-    elif triple.solver == "heun":
-        stage_t = torch.stack([grid[:-1], grid[1:]], dim=1)
-    else:
-        mid = grid[:-1] + 0.5 * h
-        stage_t = torch.stack([grid[:-1], mid, mid, grid[1:]], dim=1)
+    stage_t = stage_times(grid, triple.solver)
     times = stage_t.reshape(-1)
     v_out, v_x = sip_lib.conversion(interpolant, target, "velocity", times)
     e_out, e_x = sip_lib.conversion(interpolant, target, "noise", times)

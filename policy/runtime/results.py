@@ -11,12 +11,13 @@ from __future__ import annotations
 import csv
 import datetime as _dt
 import io
-import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from policy.evaluate import wilson_interval
 
 RESULT_FORMAT = "dasip-rollouts"
 RESULT_VERSION = 1
@@ -46,16 +47,6 @@ def code_version() -> str:
     except OSError:
         pass
     return version
-
-
-def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def _sd(values: Sequence[float]) -> float | None:

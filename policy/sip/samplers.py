@@ -109,6 +109,17 @@ def time_grid(ends: GridEnds, steps: int) -> Tensor:
     return torch.linspace(ends.start, ends.stop, steps + 1, dtype=torch.float64)
 
 
+def stage_times(grid: Tensor, solver: str) -> Tensor:
+    """(steps, stages) times at which `solver` evaluates the field on `grid` (RK4: its two middle stages share
+    the midpoint)."""
+    if solver == "euler":
+        return grid[:-1, None]
+    if solver == "heun":
+        return torch.stack([grid[:-1], grid[1:]], dim=1)
+    mid = grid[:-1] + 0.5 * (grid[1:] - grid[:-1])
+    return torch.stack([grid[:-1], mid, mid, grid[1:]], dim=1)
+
+
 def sample(
     model: Model,
     x_init: Tensor,
@@ -170,13 +181,7 @@ class _Plan:
         self.triple = triple
         grid = time_grid(ends, triple.steps)
         h = grid[1:] - grid[:-1]  # negative: t decreases
-        if triple.solver == "euler":
-            stage_t = grid[:-1, None]
-        elif triple.solver == "heun":
-            stage_t = torch.stack([grid[:-1], grid[1:]], dim=1)
-        else:
-            mid = grid[:-1] + 0.5 * h
-            stage_t = torch.stack([grid[:-1], mid, mid, grid[1:]], dim=1)
+        stage_t = stage_times(grid, triple.solver)
         times = stage_t.reshape(-1)
         if triple.last != "none":
             times = torch.cat([times, grid[-1:]])
