@@ -1,0 +1,126 @@
+"""policy-train, rollout and calibrate jobs through the queue (a real in-process worker on SQLite + SqliteHuey):
+a trained checkpoint is listed, a calibration writes a new mapping version that still passes its sha256 checks,
+a running rollout is cancelled, bad parameters are 422 naming the parameter, annotators get 403."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from app.core.config import Settings
+from app.core.db import Database
+from tests.app.conftest import client_for, make_user
+from tests.jobs.conftest import wait_for
+from tests.rollouts.conftest import MAX_STEPS, wait_finished
+
+
+def _submit(client, kind: str, params: dict) -> dict:  # type: ignore[no-untyped-def]
+    r = client.post("/api/jobs", json={"kind": kind, "params": params})
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def test_policy_train_job_lists_its_checkpoint(app, db: Database, settings: Settings, researcher: str, worker,
+                                               toy_store: Path) -> None:
+    shutil.copytree(toy_store, settings.datasets_dir / "toy-store")
+    client = client_for(app, researcher)
+    stores = client.get("/api/policies/datasets").json()
+    assert [(s["name"], s["trainable"]) for s in stores] == [("toy-store", True)]
+    r = client.post("/api/jobs", json={"kind": "policy-train", "params": {"datasets": ["nope"]}})
+    assert r.status_code == 422 and "params.datasets[0]" in r.json()["detail"], r.text
+    job = _submit(client, "policy-train", {"datasets": ["toy-store"], "epochs": 2, "batch_size": 16,
+                                           "down_dims": [8, 16], "kernel_size": 3, "name": "toy policy"})
+    assert client.get("/api/policies").json() == []  # nothing listed before the job succeeded
+    worker()
+    done = wait_finished(db, job["id"])
+    assert done["status"] == "succeeded", done
+    pid = done["result"]["policy"]
+    listed = client.get("/api/policies").json()
+    assert [(p["id"], p["name"], p["job_id"], p["source"]) for p in listed] == [(pid, "toy policy", job["id"], "job")]
+    assert listed[0]["config"]["task"] == "toy" and listed[0]["train"]["epochs"] == 2
+    folder = settings.data_dir / "policies" / pid
+    assert (folder / "model.safetensors").is_file() and not (folder / "train_state.pt").exists()
+    detail = client.get(f"/api/policies/{pid}").json()
+    assert "model.safetensors" in detail["files"] and detail["has_loss_png"]
+    assert client.get(f"/api/policies/{pid}/loss.png").headers["content-type"] == "image/png"
+    assert not (settings.jobs_dir / str(job["id"])).exists()  # the job's checkpoint folder went with the job
+
+
+def test_calibrate_job_writes_a_new_mapping_version(app, db: Database, settings: Settings, researcher: str,
+                                                    worker, policy_id: str, artifact_id: str) -> None:
+    from app.models import Artifact
+    from classifiers.artifact import read_manifest
+
+    client = client_for(app, researcher)
+    before = read_manifest(settings.artifacts_dir / artifact_id).mapping
+    job = _submit(client, "calibrate", {"policy": policy_id, "classifier": artifact_id, "episodes": 2, "vector": 2,
+                                        "max_steps": MAX_STEPS, "grid": ["1:euler:ode:none"], "tolerance": 0.5,
+                                        "verify": False})
+    worker()
+    done = wait_finished(db, job["id"])
+    assert done["status"] == "succeeded", done
+    assert done["result"]["written"] == {"artifact": artifact_id, "mapping_version": 2, "previous_version": 1}
+    manifest = read_manifest(settings.artifacts_dir / artifact_id)  # verify=True: every sha256 still holds
+    assert manifest.mapping_version == 2 and manifest.mapping == done["result"]["mapping"]
+    assert manifest.metrics["mapping_history"][0]["mapping"] == before
+    with db.read() as session:
+        assert session.get(Artifact, artifact_id).mapping_version == 2
+    art = client.get(f"/api/artifacts/{artifact_id}").json()
+    assert art["damaged"] is False and art["mapping_version"] == 2
+    view = client.get(f"/api/rollouts/{job['id']}").json()
+    assert view["kind"] == "calibrate" and set(view["evidence"]["labels"]) == set(manifest.classes)
+    evidence = json.loads(client.get(f"/api/rollouts/{job['id']}/files/calibration.json").content)
+    assert evidence["mapping"] == manifest.mapping and evidence["checkpoint"] == policy_id
+    assert str(settings.data_dir) not in json.dumps(evidence)
+
+
+def test_rollout_cancel_leaves_no_result(app, db: Database, settings: Settings, researcher: str, worker,
+                                         policy_id: str) -> None:
+    client = client_for(app, researcher)
+    job = _submit(client, "rollout", {"policy": policy_id, "modes": "max", "episodes": 200, "vector": 1})
+    worker()
+    wait_for(lambda: client.get(f"/api/jobs/{job['id']}").json()["status"] == "running", 60, what="running")
+    assert client.post(f"/api/jobs/{job['id']}/cancel").status_code == 200
+    done = wait_finished(db, job["id"], timeout=60)
+    assert done["status"] == "cancelled", done
+    assert not (settings.data_dir / "rollouts" / str(job["id"])).exists()
+    r = client.get(f"/api/rollouts/{job['id']}")
+    assert r.status_code == 409 and "cancelled" in r.json()["detail"]
+
+
+def test_bad_params_are_422_and_annotators_403(app, db: Database, settings: Settings, researcher: str,
+                                               policy_id: str, artifact_id: str) -> None:
+    client = client_for(app, researcher)
+    cases = [
+        ("rollout", {"policy": "pol-0000000000000000"}, "params.policy"),
+        ("rollout", {"policy": policy_id, "modes": "max,fastest"}, "params.modes"),
+        ("rollout", {"policy": policy_id, "modes": "max,adaptive"}, "params.modes"),  # adaptive needs a classifier
+        ("rollout", {"policy": policy_id, "classifiers": ["art-0000000000000000"]}, "params.classifiers[0]"),
+        ("rollout", {"policy": policy_id, "modes": "fixed:3:leapfrog:ode"}, "params.modes"),
+        ("rollout", {"policy": policy_id, "env": "lift"}, "params.env"),
+        ("rollout", {"policy": policy_id, "episodes": 0}, "params.episodes"),
+        ("rollout", {"policy": policy_id, "classifiers": [artifact_id], "mapping": {"I": "1:euler:ode"}},
+         "params.mapping"),
+        ("calibrate", {"policy": policy_id, "classifier": artifact_id, "seed": 100010}, "params.seed"),
+        ("calibrate", {"policy": policy_id, "classifier": artifact_id, "grid": ["7:nope:ode"]}, "params.grid[0]"),
+        ("calibrate", {"policy": policy_id}, "params.classifier"),
+        ("policy-train", {}, "params"),
+        ("policy-train", {"project": "nope"}, "params.project"),
+    ]
+    for kind, params, where in cases:
+        r = client.post("/api/jobs", json={"kind": kind, "params": params})
+        assert r.status_code == 422 and r.json()["detail"].startswith(where), (kind, params, r.text)
+    with db.read() as session:
+        from app.models import Job
+
+        assert session.exec(__import__("sqlmodel").select(Job)).all() == []  # no job from a bad request
+    annotator = client_for(app, make_user(db, "ann"))
+    r = annotator.post("/api/jobs", json={"kind": "rollout", "params": {"policy": policy_id}})
+    assert r.status_code == 403
+    for path in ("/api/policies", "/api/rollouts", f"/api/policies/{policy_id}", "/api/rollouts/1"):
+        assert annotator.get(path).status_code == 403, path
+    page = annotator.get("/rollouts", headers={"accept": "text/html"})
+    assert page.status_code == 403 and "researcher" in page.text
+    assert client.get("/api/rollouts/1/files/../../dasip.db").status_code == 404
+    assert client.get("/api/policies/..%2F..%2Fdasip.db").status_code == 404
