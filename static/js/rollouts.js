@@ -175,7 +175,7 @@
     }), { id: "ro-nfe-table" });
     box.replaceChildren(
       card("Computation time per mode", el("p", { class: "small muted", text: "Compute = policy + classifier + rendering its frames, summed over one inference seed's episodes (the paper's computation time), mean ± sd across inference seeds. Fold = max's total / this mode's." }), time),
-      card("Success per mode", success),
+      card("Success per mode", succ),
       card("NFE per call and per episode", nfe),
       card("Plots", el("div", { class: "ro-plots", id: "ro-plots" }, v.plots.map((p, i) => el("figure", { dataset: { plot: p.kind } },
         el("img", { src: "/api/rollouts/" + id + "/plots/" + i + ".png", alt: p.title, loading: "lazy" }), el("figcaption", { text: p.title }))))),

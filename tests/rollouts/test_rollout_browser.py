@@ -1,0 +1,120 @@
+"""A rollout job through the queue, then its result page in Chromium: the two tables with a row per mode, the
+plots, the videos (served by id), the downloads; and a second rollout started from the /rollouts form.
+
+The app runs in this process (uvicorn in a thread, the same database as the in-process worker); the browser is
+the session's shared Chromium (tests/conftest.py)."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from app.core.config import Settings
+from app.core.db import Database
+from tests.app.conftest import client_for, make_user
+from tests.jobs.conftest import ROOT
+from tests.rollouts.conftest import MAX_STEPS, wait_finished
+
+pytestmark = [pytest.mark.browser]
+PASSWORD = "rollout-browser-pw"
+OUTPUT = ROOT / "test-output"  # screenshots (git-ignored)
+
+
+@pytest.fixture
+def server(app) -> Iterator[str]:  # type: ignore[no-untyped-def]
+    import uvicorn
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=srv.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not srv.started:
+        assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
+        time.sleep(0.05)
+    yield f"http://127.0.0.1:{port}"
+    srv.should_exit = True
+    thread.join(10)
+
+
+def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, policy_id: str, artifact_id: str,
+                                 server: str, chromium) -> None:  # type: ignore[no-untyped-def]
+    client = client_for(app, make_user(db, "rita", "researcher", PASSWORD))
+    r = client.post("/api/jobs", json={"kind": "rollout", "params": {
+        "policy": policy_id, "classifiers": [artifact_id], "modes": "max,min,adaptive,oracle,random,matched",
+        "episodes": 2, "vector": 2, "max_steps": MAX_STEPS, "video": True, "video_episodes": 1, "video_size": 64}})
+    assert r.status_code == 201, r.text
+    job_id = r.json()["id"]
+    worker()
+    done = wait_finished(db, job_id)
+    assert done["status"] == "succeeded", done
+    view = client.get(f"/api/rollouts/{job_id}").json()
+    modes = view["order"]
+    assert modes[0].startswith("adaptive:cnn-") and {"max", "min", "oracle"} <= set(modes)
+    assert any(m.startswith("random:") for m in modes) and any(m.startswith("matched:") for m in modes)
+    assert len(view["videos"]) == len(modes)  # one video per mode (video_episodes=1)
+    assert len(view["plots"]) == 1 + len(modes)
+    # the stored result names things by id and holds no server path
+    raw = client.get(f"/api/rollouts/{job_id}/files/result.json")
+    assert raw.status_code == 200 and str(settings.data_dir) not in raw.text
+    result = json.loads(raw.text)
+    assert result["checkpoint"]["policy"] == policy_id and result["classifiers"][0]["source"] == artifact_id
+    csv = client.get(f"/api/rollouts/{job_id}/files/result.csv").text.splitlines()
+    assert len(csv) == 1 + len(modes)
+    assert client.get(f"/api/rollouts/{job_id}/videos/0.mp4").headers["content-type"] == "video/mp4"
+    assert client.get(f"/api/rollouts/{job_id}/videos/{len(modes)}.mp4").status_code == 404
+    assert client.get(f"/api/rollouts/{job_id}/files/view.json").status_code == 404
+
+    ctx = chromium.new_context(base_url=server, viewport={"width": 1280, "height": 900})
+    try:
+        assert ctx.request.post("/api/auth/login", data={"username": "rita", "password": PASSWORD}).ok
+        page = ctx.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        page.goto(f"/rollouts/{job_id}")
+        try:
+            page.wait_for_selector("#rollout-app[data-state=ready]", timeout=30000)
+        except Exception:
+            pytest.fail(f"result page not ready: {errors} {page.locator('#ro-error').inner_text()!r}")
+        for table in ("time-table", "success-table"):
+            rows = page.locator(f"[data-testid={table}] tbody tr")
+            assert rows.count() == len(modes)
+            assert sorted(rows.evaluate_all("rs => rs.map(r => r.dataset.mode)")) == sorted(modes)
+        max_row = page.locator("[data-testid=time-table] tbody tr[data-mode=max] td")
+        assert max_row.nth(4).inner_text() == "1×"
+        page.wait_for_function("() => [...document.querySelectorAll('#ro-plots img')].every(i => i.complete && "
+                               "i.naturalWidth > 0)", timeout=30000)
+        assert page.locator("#ro-plots img").count() == 1 + len(modes)
+        assert page.locator("#ro-videos video").count() == len(modes)
+        src = page.locator("#ro-videos video").first.get_attribute("src")
+        assert src == f"/api/rollouts/{job_id}/videos/0.mp4"
+        assert page.locator("[data-download]").count() == 3
+        assert view["code_version"] in page.locator("#ro-result").inner_text()
+        OUTPUT.mkdir(exist_ok=True)
+        page.screenshot(path=str(OUTPUT / "rollout.png"), full_page=True)
+
+        # the Rollouts nav link, the run in the list, and a second run started from the form
+        page.goto("/jobs")
+        page.get_by_role("link", name="Rollouts").click()
+        page.wait_for_selector(f"#ro-runs tr[data-job='{job_id}']", timeout=15000)
+        page.wait_for_selector(f"#r-policy option[value='{policy_id}']", state="attached", timeout=15000)
+        for mode in ("min", "adaptive", "oracle", "random", "matched"):
+            page.locator(f"#r-modes input[value={mode}]").uncheck()
+        page.fill("#r-episodes", "1")
+        page.fill("#r-max-steps", str(MAX_STEPS))
+        page.click("[data-testid=rollout-submit]")
+        page.wait_for_url("**/rollouts/*", timeout=15000)
+        second = int(page.url.rsplit("/", 1)[1])
+        assert second != job_id
+        page.wait_for_selector("#rollout-app[data-state=ready]", timeout=60000)
+        assert page.locator("[data-testid=time-table] tbody tr").count() == 1
+        assert client.get(f"/api/jobs/{second}").json()["params"]["classifiers"] == [artifact_id]
+    finally:
+        ctx.close()
