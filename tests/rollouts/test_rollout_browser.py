@@ -95,6 +95,9 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
         assert page.locator("#ro-videos video").count() == len(modes)
         src = page.locator("#ro-videos video").first.get_attribute("src")
         assert src == f"/api/rollouts/{job_id}/videos/0.mp4"
+        # the browser decodes the H.264 file (its first frame has the video's size)
+        page.wait_for_function("() => { const v = document.querySelector('#ro-videos video'); "
+                               "return v.readyState >= 1 && v.videoWidth > 0; }", timeout=15000)
         assert page.locator("[data-download]").count() == 3
         assert view["code_version"] in page.locator("#ro-result").inner_text()
         OUTPUT.mkdir(exist_ok=True)

@@ -124,3 +124,26 @@ def test_bad_params_are_422_and_annotators_403(app, db: Database, settings: Sett
     assert page.status_code == 403 and "researcher" in page.text
     assert client.get("/api/rollouts/1/files/../../dasip.db").status_code == 404
     assert client.get("/api/policies/..%2F..%2Fdasip.db").status_code == 404
+
+
+def test_policy_train_resumes_after_a_graceful_worker_stop(app, db: Database, settings: Settings, researcher: str,
+                                                           worker, toy_store: Path) -> None:
+    from tests.jobs.conftest import log_text
+
+    shutil.copytree(toy_store, settings.datasets_dir / "toy-store")
+    client = client_for(app, researcher)
+    job = _submit(client, "policy-train", {"datasets": ["toy-store"], "epochs": 30, "batch_size": 8,
+                                           "checkpoint_every": 1000, "down_dims": [8, 16], "kernel_size": 3})
+    first = worker()
+    wait_for(lambda: client.get(f"/api/jobs/{job['id']}").json()["progress"] > 0.05, 120, what="training")
+    first.stop()
+    state = client.get(f"/api/jobs/{job['id']}").json()
+    assert state["status"] == "queued" and state["attempts"] == 0, state
+    assert (settings.jobs_dir / str(job["id"]) / "checkpoint" / "train_state.pt").is_file()
+    assert client.get("/api/policies").json() == []
+    worker()
+    done = wait_finished(db, job["id"])
+    assert done["status"] == "succeeded", done
+    assert "resuming the training run" in log_text(db, job["id"])
+    assert done["result"]["train"]["epochs"] == 30
+    assert [p["id"] for p in client.get("/api/policies").json()] == [done["result"]["policy"]]
