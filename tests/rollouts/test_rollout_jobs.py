@@ -147,3 +147,28 @@ def test_policy_train_resumes_after_a_graceful_worker_stop(app, db: Database, se
     assert "resuming the training run" in log_text(db, job["id"])
     assert done["result"]["train"]["epochs"] == 30
     assert [p["id"] for p in client.get("/api/policies").json()] == [done["result"]["policy"]]
+
+
+def test_repo_checkpoints_are_listed_read_only_and_imports_are_checked(db: Database, settings: Settings,
+                                                                       tiny_ckpt: Path, tmp_path: Path) -> None:
+    import pytest
+
+    from app.jobs.policies import PolicyDamaged, import_policy, list_policies, policy_folder
+    from app.services.errors import Invalid
+
+    repo = tmp_path / "checkpoints"
+    shutil.copytree(tiny_ckpt, repo / "pusht_tiny")
+    (repo / "notes").mkdir()  # no config.json: not a checkpoint, not listed
+    listed = list_policies(db, settings, repo_dir=repo)
+    assert [(p["id"], p["read_only"], p["config"]["task"]) for p in listed] == [("repo-pusht_tiny", True, "pusht")]
+    assert policy_folder(db, settings, "repo-pusht_tiny", repo_dir=repo) == repo / "pusht_tiny"
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_ckpt, broken)
+    (broken / "model.safetensors").write_bytes(b"not weights")
+    with pytest.raises(Invalid, match="model.safetensors"):
+        import_policy(settings, broken)
+    assert not any((settings.data_dir / "policies").glob("pol-*"))  # nothing half-imported
+    pid = import_policy(settings, tiny_ckpt)
+    (settings.data_dir / "policies" / pid / "normalizer.json").write_text("{}")
+    with pytest.raises(PolicyDamaged, match="normalizer.json has changed"):
+        policy_folder(db, settings, pid)
