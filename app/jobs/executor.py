@@ -68,15 +68,16 @@ def execute_job(
         running.add(job_id)
     final: str | None = None
     try:
-        # Scratch of earlier attempts (killed mid-way) is never reused: only the checkpoint folder carries over.
-        if ctx.job_dir.is_dir():
-            for old in ctx.job_dir.glob("attempt-*"):
-                shutil.rmtree(old, ignore_errors=True)
-        ctx.work_dir.mkdir(parents=True, exist_ok=True)
-        ctx.checkpoint_dir.mkdir(parents=True, exist_ok=True)
-        if ctx.attempt > 1:
-            ctx.log(f"attempt {ctx.attempt}: resuming from {ctx.checkpoint_dir.name}/ where the last attempt left it")
         try:
+            # Scratch of earlier attempts (killed mid-way) is never reused: only the checkpoint folder carries over.
+            if ctx.job_dir.is_dir():
+                for old in ctx.job_dir.glob("attempt-*"):
+                    shutil.rmtree(old, ignore_errors=True)
+            ctx.work_dir.mkdir(parents=True, exist_ok=True)
+            ctx.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+            if ctx.attempt > 1:
+                ctx.log(f"attempt {ctx.attempt}: resuming from {ctx.checkpoint_dir.name}/ where the last attempt "
+                        "left it")
             kind = get_kind(job.kind)
             result = kind.runner(dict(job.params), ctx) or {}
         except BaseException as exc:  # noqa: BLE001 - every ending is recorded, none is lost
