@@ -80,7 +80,13 @@ def _params(project: str | None, snapshot: str | None, mapping: str | None, mode
         out["snapshot"] = snapshot
     if mapping:
         mp = Path(mapping)
-        out["mapping"] = _param_value(mp.read_text()) if mp.suffix == ".json" and mp.is_file() else mapping
+        if mp.suffix == ".json" and mp.is_file():
+            try:
+                out["mapping"] = json.loads(mp.read_text())
+            except json.JSONDecodeError as exc:
+                raise CliError(f"--mapping {mapping}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
+        else:
+            out["mapping"] = mapping
     if model:
         if kind not in ("fewshot-vlm", "lora-vlm"):
             raise CliError("--model: only the fewshot and lora kinds take a model")
@@ -204,6 +210,10 @@ def _train(kind_short: str, project: str | None, snapshot: str | None, mapping: 
     except (JobConfigError, QueueConfigError) as exc:
         raise CliError(str(exc)) from None
     job = service.get_job(db, job_id, log_after=None)
+    if not inline and not any(w["alive"] and job["queue"] in w["queues"] for w in service.workers(db, settings)):
+        # otherwise --wait would sit at "queued" with no sign why
+        typer.echo(f"note: no worker is listening on the {job['queue']} queue now; start `dasip serve` or "
+                   f"`dasip worker --queues {job['queue']}` (or use --inline)", err=True)
     if not (wait or inline):
         typer.echo(f"job {job_id} queued on the {job['queue']} queue ({kind}, snapshot {job['snapshot_id']}); "
                    f"follow it on /jobs/{job_id} or with --wait")

@@ -9,7 +9,7 @@ from typing import Any
 
 import typer
 
-from app.cli.groups import CliError, policy
+from app.cli.groups import CliError, check_output_dir, check_output_file, policy
 
 _INTERPOLANTS = ("linear", "vp", "gvp")
 _TARGETS = ("velocity", "score", "noise")
@@ -44,20 +44,25 @@ def _int_list(text: str | None, option: str) -> list[int] | None:
 
 
 class _Bar:
-    """A tqdm bar fed by progress(fraction, message) callbacks."""
+    """A tqdm bar fed by progress(fraction, message) callbacks, made on the first report (so an argument
+    error found by the library prints no empty bar above it)."""
 
     def __init__(self, desc: str) -> None:
-        from tqdm import tqdm
-
-        self.bar = tqdm(total=1000, desc=desc, unit="‰", dynamic_ncols=True, leave=True)
+        self.desc = desc
+        self.bar: Any = None
 
     def __call__(self, fraction: float, message: str) -> None:
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=1000, desc=self.desc, unit="‰", dynamic_ncols=True, leave=True)
         n = int(round(fraction * 1000))
         self.bar.update(max(0, n - self.bar.n))
         self.bar.set_postfix_str(message, refresh=False)
 
     def close(self) -> None:
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _write_json(path: Path, data: Any) -> None:
@@ -104,6 +109,7 @@ def train_command(
     for d in data:
         if not d.exists():
             raise CliError(f"--data {d}: no such folder")
+    check_output_dir(out, "--out")
     if out.exists() and not resume and any(out.iterdir()):
         raise CliError(f"--out {out}: exists and is not empty (use --resume to continue it)")
     cfg = TrainConfig(interpolant=_choice(interpolant, _INTERPOLANTS, "--interpolant"),
@@ -124,7 +130,7 @@ def train_command(
 @policy.command("eval")
 def eval_command(
     ckpt: Path = typer.Option(..., "--ckpt", help="Checkpoint folder."),
-    env: str = typer.Option(..., "--env", help="pusht | lift"),
+    env: str = typer.Option(..., "--env", help="pusht | lift | can"),
     episodes: int = typer.Option(50),
     seed: int = typer.Option(100000, help="First env seed (episode i uses seed + i)."),
     triple: str = typer.Option("10:heun:ode", help="steps:solver:ode|sde[:none|euler|tweedie]"),
@@ -147,6 +153,9 @@ def eval_command(
         raise CliError(f"--triple: {exc}") from None
     if env not in ("pusht", "lift", "can"):
         raise CliError(f"--env {env!r}: choose from pusht, lift, can")
+    check_output_file(json_out, "--json")  # before the run, not after it
+    if video is not None:
+        check_output_dir(video, "--video")
     try:
         pol = SIPPolicy.from_pretrained(ckpt)
     except CheckpointError as exc:
@@ -188,6 +197,7 @@ def dagger_command(
     from policy.train import TrainingError
 
     _set_threads(threads)
+    check_output_dir(out, "--out")
     if out.exists() and any(out.iterdir()):
         raise CliError(f"--out {out}: exists and is not empty")
     bar = _Bar("dagger")

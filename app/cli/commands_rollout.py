@@ -14,7 +14,7 @@ from typing import Any
 
 import typer
 
-from app.cli.groups import CliError, root
+from app.cli.groups import CliError, check_output_dir, check_output_file, root
 
 
 def _parse_classifier(text: str) -> tuple[str | None, Path]:
@@ -185,6 +185,9 @@ def rollout_command(
     from policy.runtime import RolloutConfig, RuntimeConfigError, run_rollouts, success_table, time_table
 
     _threads(threads)
+    check_output_file(json_out, "--json")  # before the run, not after it
+    if video is not None:
+        check_output_dir(video, "--video")
     specs = classifier_specs(classifier)
     cfg = RolloutConfig(env=env, ckpt=str(ckpt), classifiers=specs, modes=modes, episodes=episodes, seed=seed,
                         sample_seeds=_ints(sample_seeds, "--sample-seeds"), vector=vector,
@@ -236,6 +239,8 @@ def calibrate_command(
     from policy.runtime import CalibrationConfig, RuntimeConfigError, calibrate
 
     _threads(threads)
+    if json_out is not None:
+        check_output_file(json_out, "--json")
     (spec,) = classifier_specs([classifier])
     start, count = _seed_range(seeds, "--seeds")
     t_start, t_count = _seed_range(test_seeds, "--test-seeds")

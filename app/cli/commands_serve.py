@@ -2,10 +2,27 @@
 
 from __future__ import annotations
 
+import socket
+
 import typer
 
 from app.cli.groups import CliError, root
 from app.core.config import get_settings
+
+
+def _check_bind(host: str, port: int) -> None:
+    """Bind once before the slow start (migrations, demo), so a taken port or a bad host is one clear line."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as exc:
+        raise CliError(f"--host {host}: {exc.strerror}") from None
+    family, _, _, _, address = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does
+        try:
+            sock.bind(address)
+        except OSError as exc:
+            raise CliError(f"cannot listen on {host}:{port}: {exc.strerror}") from None
 
 
 @root.command("serve")
@@ -23,6 +40,10 @@ def serve(
     from app.main import create_app
 
     settings = get_settings()
+    host, port = host or settings.host, port or settings.port
+    if not 1 <= port <= 65535:
+        raise CliError(f"--port: {port} is not a TCP port (1-65535)")
+    _check_bind(host, port)
     try:
         bootstrap(settings, demo=demo)
     except BootstrapError as exc:
@@ -34,8 +55,8 @@ def serve(
     with serve_jobs(settings, worker=worker):  # the reaper, and the job worker in a child process
         uvicorn.run(
             app,
-            host=host or settings.host,
-            port=port or settings.port,
+            host=host,
+            port=port,
             log_level="info",
             access_log=access_log,
         )

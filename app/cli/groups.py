@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
 root = typer.Typer(
@@ -29,3 +31,28 @@ root.add_typer(policy, name="policy")
 
 class CliError(Exception):
     """A problem the user can fix: printed as one line, exit status 2, no traceback."""
+
+
+def _first_existing_parent(path: Path) -> Path:
+    parent = path.absolute().parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    return parent
+
+
+def check_output_file(path: Path, option: str) -> None:
+    """Fail before a long run when its result file could not be written (a folder there, or a file on the way)."""
+    if path.is_dir():
+        raise CliError(f"{option} {path}: is a folder (give a file name)")
+    parent = _first_existing_parent(path)
+    if not parent.is_dir():
+        raise CliError(f"{option} {path}: {parent} is a file, not a folder")
+
+
+def check_output_dir(path: Path, option: str) -> None:
+    """Fail before a long run when its output folder could not be made (a file there, or on the way)."""
+    if path.exists() and not path.is_dir():
+        raise CliError(f"{option} {path}: is a file, not a folder")
+    parent = _first_existing_parent(path)
+    if not parent.is_dir():
+        raise CliError(f"{option} {path}: {parent} is a file, not a folder")

@@ -8,9 +8,25 @@ from functools import lru_cache
 from pathlib import Path
 
 
+class SettingsError(ValueError):
+    """An environment variable holds a value the studio cannot use (the CLI prints it as one line)."""
+
+
 def _env(name: str, default: str | None = None) -> str | None:
     value = os.environ.get(name)
     return value if value not in (None, "") else default
+
+
+def _env_int(name: str, default: int, minimum: int, maximum: int | None = None) -> int:
+    text = _env(name, str(default))
+    try:
+        value = int(str(text))
+    except ValueError:
+        raise SettingsError(f"{name}: {text!r} is not an integer") from None
+    if value < minimum or (maximum is not None and value > maximum):
+        upper = f" to {maximum}" if maximum is not None else " or more"
+        raise SettingsError(f"{name}: {value} is out of range ({minimum}{upper})")
+    return value
 
 
 @dataclass(frozen=True)
@@ -64,10 +80,10 @@ class Settings:
             queue_url=queue_url,
             admin_password=_env("DASIP_ADMIN_PASSWORD"),
             host=_env("DASIP_HOST", "127.0.0.1"),
-            port=int(_env("DASIP_PORT", "8000")),
+            port=_env_int("DASIP_PORT", 8000, 1, 65535),
             vlm_path=_env("DASIP_VLM_PATH"),
             demo=_env("DASIP_DEMO", "1") not in ("0", "false", "no"),
-            upload_max_bytes=int(_env("DASIP_UPLOAD_MAX_BYTES", str(2 * 1024**3))),
+            upload_max_bytes=_env_int("DASIP_UPLOAD_MAX_BYTES", 2 * 1024**3, 1),
         )
 
 

@@ -1,0 +1,113 @@
+"""The `dasip` console script answers bad input with one `error: ...` line and exit 2, never a traceback."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from app.core.config import reset_settings_cache
+
+
+def run_main(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
+    from app.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["dasip", *args])
+    reset_settings_cache()
+    try:
+        with pytest.raises(SystemExit) as exit_info:
+            main()
+    finally:
+        reset_settings_cache()
+    return int(exit_info.value.code or 0), capsys.readouterr().err
+
+
+def assert_one_line(err: str, *fragments: str) -> None:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert "Traceback" not in err
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
+@pytest.fixture
+def data_env(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    monkeypatch.setenv("DASIP_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.delenv("DASIP_DATABASE_URL", raising=False)
+    monkeypatch.delenv("DASIP_PORT", raising=False)
+    return tmp_path
+
+
+@pytest.mark.parametrize(("args", "fragment"), [
+    (["nosuchcommand"], "No such command"),
+    (["user", "add"], "Missing argument"),
+    (["user", "list", "--bogus"], "--bogus"),
+    (["token", "revoke", "abc"], "token_id"),
+    (["demo", "record", "--env", "pusht", "--episodes", "abc", "--out", "x"], "--episodes"),
+    (["policy", "eval", "--ckpt", "x", "--env", "pusht"], "--json"),
+])
+def test_usage_errors_are_one_line(args: list[str], fragment: str, data_env: Path, monkeypatch: pytest.MonkeyPatch,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    code, err = run_main(monkeypatch, capsys, *args)
+    assert code == 2
+    assert_one_line(err, fragment, "--help")
+
+
+def test_help_still_exits_zero(data_env: Path, monkeypatch: pytest.MonkeyPatch,
+                               capsys: pytest.CaptureFixture[str]) -> None:
+    code, _ = run_main(monkeypatch, capsys, "user", "--help")
+    assert code == 0
+
+
+def test_bad_port_setting(data_env: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setenv("DASIP_PORT", "abc")
+    code, err = run_main(monkeypatch, capsys, "user", "list")
+    assert code == 2
+    assert_one_line(err, "DASIP_PORT", "'abc'")
+
+
+def test_serve_port_out_of_range_and_taken(data_env: Path, monkeypatch: pytest.MonkeyPatch,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    code, err = run_main(monkeypatch, capsys, "serve", "--port", "99999", "--no-worker")
+    assert code == 2
+    assert_one_line(err, "99999")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        code, err = run_main(monkeypatch, capsys, "serve", "--host", "127.0.0.1", "--port", str(port), "--no-worker")
+    assert code == 2
+    assert_one_line(err, f"127.0.0.1:{port}")
+    assert not (data_env / "data" / "dasip.db").exists()  # refused before migrating or making the demo
+
+
+def test_train_mapping_file_not_json(data_env: Path, monkeypatch: pytest.MonkeyPatch,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    bad = data_env / "mapping.json"
+    bad.write_text("{not json")
+    code, err = run_main(monkeypatch, capsys, "train", "cnn", "--project", "p", "--mapping", str(bad))
+    assert code == 2
+    assert_one_line(err, "--mapping", "not valid JSON")
+
+
+def _dasip(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    # a child process: these commands import torch and the simulators, kept out of the app tests' process
+    return subprocess.run([sys.executable, "-c", "from app.cli import main; main()", *args], capture_output=True,
+                          text=True, timeout=300, cwd=cwd)
+
+
+def test_output_paths_checked_before_the_run(data_env: Path) -> None:
+    blocker = data_env / "afile"
+    blocker.write_text("x")
+    res = _dasip("policy", "eval", "--ckpt", "nope", "--env", "pusht", "--json", "afile/out.json", cwd=data_env)
+    assert res.returncode == 2
+    assert_one_line(res.stderr, "--json", "is a file")
+    res = _dasip("rollout", "--ckpt", "nope", "--json", "out.json", "--video", "afile", cwd=data_env)
+    assert res.returncode == 2
+    assert_one_line(res.stderr, "--video", "is a file")
+    res = _dasip("policy", "train", "--data", str(data_env), "--out", "afile", cwd=data_env)
+    assert res.returncode == 2
+    assert_one_line(res.stderr, "--out", "is a file")
