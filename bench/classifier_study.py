@@ -18,9 +18,10 @@ Each configuration is trained with classifiers.training.train_classifier for the
 Reported per configuration (mean over seeds, with the spread): test accuracy, the majority-class baseline of
 the same split, validation accuracy, balanced accuracy (mean recall over the classes present), macro F1,
 recall per class, epochs run, seconds per run, artifact size. The default set is sized to finish in about 20
-minutes on one idle thread (recording included; ~25 minutes on this shared machine under a load of 3); --full
-adds the secondary rows (paper + prior correction, no balancing, Lift at 64 px) and the costly ones (Push-T
-at 96 px, ResNet-18 on Push-T).
+minutes on one thread of this shared machine (recording included, load average 2-3.6 on 2 cores): the recipe
+rows (paper, default, prior correction; 2 seeds), the legacy labels and ResNet-18 on Lift. --full adds the
+secondary rows (paper + prior correction, no balancing) and the costly ones (64 px and 96 px inputs, ResNet-18
+on Push-T), about 25 minutes more.
 
 --export copies, for each task, the run with the best VALIDATION accuracy among the CNN configurations on
 oracle labels whose input is at most --export-max-size px (never chosen by test accuracy) to
@@ -197,22 +198,20 @@ PRIOR = (("prior_correction", True),)
 
 
 def configs() -> list[Config]:
-    """The default set: about 20 minutes on one idle thread (two seeds where a recommendation rests on the
+    """The default set: about 20 minutes on one thread here (two seeds where a recommendation rests on the
     row); --full adds the secondary and the costly rows."""
     c: list[Config] = []
     for task, tag in (("pusht", "P"), ("lift", "L")):
         c += [
             Config(f"{tag}-paper", "recipe", task, params=PAPER, seeds=2,
                    note="the appendix recipe: both balancing corrections"),
-            Config(f"{tag}-default", "recipe", task, params=SAMPLING, seeds=2 if task == "lift" else 1,
-                   note="TrainParams' default"),
+            Config(f"{tag}-default", "recipe", task, params=SAMPLING, seeds=2, note="TrainParams' default"),
             Config(f"{tag}-prior", "recipe", task, params=SAMPLING + PRIOR, seeds=2),
             Config(f"{tag}-paper-prior", "recipe", task, params=PAPER + PRIOR, full=True),
             Config(f"{tag}-none", "recipe", task, params=NONE, full=True),
             Config(f"{tag}-legacy-prior", "labels", task, "legacy", params=SAMPLING + PRIOR,
                    note="the oracle before this work (1 px contact / grab from the close command)"),
-            Config(f"{tag}-prior-64", "input", task, params=SAMPLING + PRIOR + (("image_size", 64),),
-                   full=task == "lift"),
+            Config(f"{tag}-prior-64", "input", task, params=SAMPLING + PRIOR + (("image_size", 64),), full=True),
             Config(f"{tag}-resnet18-64", "network", task, kind="resnet18", full=task == "pusht",
                    params=SAMPLING + PRIOR + (("image_size", 64), ("epochs", 10), ("patience", 4))),
         ]

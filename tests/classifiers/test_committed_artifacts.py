@@ -1,6 +1,6 @@
 """The committed CNN artifacts (checkpoints/<task>_cnn, made by bench/classifier_study.py --export) load the way
-bench/dasip.py loads them and carry what the runtime needs: the paper's mapping and a held-out accuracy above the
-majority baseline."""
+bench/dasip.py loads them and carry what the runtime needs: the paper's mapping, and held-out metrics that
+tell the phases apart better than the majority baseline (checkpoints/README.md has the numbers)."""
 
 from __future__ import annotations
 
@@ -20,14 +20,18 @@ TASKS = {"pusht": (96, ["I", "N", "C", "E"]), "lift": (84, ["I", "N", "G", "E"])
 
 
 @pytest.mark.parametrize("task", sorted(TASKS))
-def test_committed_artifact_loads_and_beats_the_majority_baseline(task: str) -> None:
+def test_committed_artifact_loads_and_tells_the_phases_apart(task: str) -> None:
     folder = ROOT / "checkpoints" / f"{task}_cnn"
     size, classes = TASKS[task]
     m = read_manifest(folder)  # every file's sha256 checked
     clf = load_artifact(folder)
     assert clf.classes == classes and m.kind == "cnn"
     assert dict(clf.mapping) == {c: PAPER[c] for c in classes}
-    assert m.metrics["test"]["accuracy"] > m.metrics["baseline"]["accuracy"]
+    test, base = m.metrics["test"], m.metrics["baseline"]
+    # it tells the phases apart (the majority answer's balanced accuracy is 1 / n_classes) ...
+    assert test["balanced_accuracy"] > base["balanced_accuracy"] + 0.3
+    if task == "lift":  # ... and on Lift it is also far more often right (Push-T: ~82 % C, see the README)
+        assert test["accuracy"] > base["accuracy"] + 0.3
     # a frame as the runtime renders it gives one distribution over the classes
     probs = clf.predict(np.full((2, size, size, 3), 255, np.uint8))
     assert probs.shape == (2, len(classes)) and np.allclose(probs.sum(1), 1, atol=1e-5)
