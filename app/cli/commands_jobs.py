@@ -21,7 +21,7 @@ from typing import Any
 import typer
 
 from app.cli.commands_users import open_db
-from app.cli.groups import CliError, export, root, train
+from app.cli.groups import CliError, check_output_dir, check_output_file, export, root, train
 from app.core.config import get_settings
 from app.services.errors import ServiceError
 
@@ -265,6 +265,10 @@ def export_model(
     """Copy a classifier artifact out of the registry (verified first)."""
     from app.jobs import artifacts as artifact_service
 
+    if format == "zip" or (format == "auto" and out.suffix == ".zip"):
+        check_output_file(out, "--out")
+    else:
+        check_output_dir(out, "--out")
     db = open_db()
     try:
         path = artifact_service.export_artifact(db, get_settings(), artifact_id, out, format)

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from app.cli.commands_users import open_db
-from app.cli.groups import CliError, export, root
+from app.cli.groups import CliError, check_output_dir, check_output_file, export, root
 from app.core.config import get_settings
 from app.services import exports as export_service
 from app.services import imports as import_service
@@ -49,6 +49,10 @@ def export_labels(
     out: Path = typer.Option(..., "--out", help="output file (imagefolder: a new folder, or a .zip)"),
 ) -> None:
     """Export the project's consensus labels (a snapshot: its id and hash are in every row)."""
+    if format == "imagefolder" and out.suffix != ".zip":
+        check_output_dir(out, "--out")
+    else:
+        check_output_file(out, "--out")
     db = open_db()
     try:
         result = export_service.export_labels(db, get_settings(), project, format, out)

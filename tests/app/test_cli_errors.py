@@ -111,3 +111,17 @@ def test_output_paths_checked_before_the_run(data_env: Path) -> None:
     res = _dasip("policy", "train", "--data", str(data_env), "--out", "afile", cwd=data_env)
     assert res.returncode == 2
     assert_one_line(res.stderr, "--out", "is a file")
+
+
+@pytest.mark.parametrize("args", [
+    ["export", "labels", "--project", "p", "--out", "afile/labels.jsonl"],
+    ["export", "labels", "--project", "p", "--format", "imagefolder", "--out", "afile"],
+    ["export", "model", "art-0", "--out", "afile/model.zip"],
+])
+def test_export_paths_blocked_by_a_file(args: list[str], data_env: Path, monkeypatch: pytest.MonkeyPatch,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    (data_env / "afile").write_text("x")
+    monkeypatch.chdir(data_env)
+    code, err = run_main(monkeypatch, capsys, *args)
+    assert code == 2
+    assert_one_line(err, "--out", "is a file")
