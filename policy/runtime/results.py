@@ -362,6 +362,7 @@ def plot_success_vs_compute(result: Mapping[str, Any], path: str | Path) -> Path
     ax.set_xscale("log")
     ax.set_xlabel("compute per run of episodes (s, policy + classifier)")
     ax.set_ylabel("success (%)")
+    ax.set_ylim(-5, 105)  # a fixed 0-100 scale: equal successes otherwise get an axis like -0.04..0.04
     ax.set_title(f"{TASK_TITLES.get(result.get('env', ''), result.get('env', ''))}: success vs compute")
     ax.legend(fontsize=7)
     fig.tight_layout()

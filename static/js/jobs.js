@@ -169,6 +169,7 @@
           el("td", { class: "mono", text: w.id }), el("td", { text: w.queues.join(", ") }), el("td", { class: "num", text: w.gpus }),
           el("td", { class: "num", text: w.running }),
           el("td", {}, el("span", { class: "badge " + (w.alive ? "ok" : "bad"), text: w.alive ? "alive" : "silent" })))));
+        $("worker-hint").hidden = workers.some((w) => w.alive);  // how to start one, only while none is alive
         const gpu = workers.some((w) => w.alive && w.gpus > 0 && w.queues.includes("gpu"));
         $("queue-note").textContent = gpu ? "VLM jobs go to the GPU queue" : "no GPU worker: VLM jobs run on the CPU";
       } catch (err) {
@@ -212,6 +213,14 @@
       box.replaceChildren();
       $("j-result").hidden = false;
       if (!j.artifacts.length) {
+        // rollout and calibration results have their own page: lead with it, the raw JSON stays below
+        const target = j.result && j.result.page;
+        if (typeof target === "string" && target.startsWith("/") && !target.startsWith("//")) {
+          box.appendChild(el("p", {}, el("a", { class: "btn primary", href: target, dataset: { testid: "result-page" }, text: "Open the results page" })));
+        }
+        if (j.result && j.result.policy && j.kind === "policy-train") {
+          box.appendChild(el("p", {}, el("a", { class: "btn", href: "/rollouts", text: "Checkpoint " + j.result.policy + " on the Rollouts page" })));
+        }
         box.appendChild(el("pre", { class: "mono small", text: JSON.stringify(j.result, null, 1) }));
         return;
       }

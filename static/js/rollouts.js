@@ -50,7 +50,7 @@
       box.replaceChildren();
       if (!artifacts.length) box.appendChild(el("span", { class: "small muted", text: "no classifier artifacts yet (Jobs page)" }));
       artifacts.forEach((a, i) => box.appendChild(el("label", {}, el("input", { type: "checkbox", value: a.id, checked: i === 0, dataset: { artifact: a.id } }),
-        " " + a.kind + " " + a.id + (a.metrics && !dash(a.metrics.accuracy) ? " (" + pct(a.metrics.accuracy, 0) + ")" : ""))));
+        " " + a.kind + " " + a.id + (a.metrics && !dash(a.metrics.accuracy) ? " (test accuracy " + pct(a.metrics.accuracy, 0) + ")" : ""))));
       const csel = $("c-classifier");
       csel.replaceChildren();
       artifacts.forEach((a) => csel.appendChild(el("option", { value: a.id, text: a.kind + " " + a.id + " · mapping v" + a.mapping_version })));

@@ -148,5 +148,8 @@ def test_cancel_a_running_job_from_its_page(page) -> None:  # type: ignore[no-un
     page.wait_for_selector("[data-testid=job-table] tr[data-job] .status-badge")
     statuses = page.locator("[data-testid=job-table] tr[data-job] .status-badge").all_inner_texts()
     assert statuses == ["cancelled", "succeeded"]
+    # a worker is alive: the "how to start a worker" hint stays hidden (it showed whatever the workers were)
+    page.wait_for_selector("#worker-table tbody tr .badge.ok")
+    assert page.locator("#worker-hint").count() == 1 and page.locator("#worker-hint").is_hidden()
     page.screenshot(path=str(OUTPUT / "jobs.png"), full_page=True)
     assert page.js_errors == []  # type: ignore[attr-defined]

@@ -103,6 +103,12 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
         OUTPUT.mkdir(exist_ok=True)
         page.screenshot(path=str(OUTPUT / "rollout.png"), full_page=True)
 
+        # the job's own page leads to the result page (not only raw JSON)
+        page.goto(f"/jobs/{job_id}")
+        link = page.locator("[data-testid=result-page]")
+        link.wait_for(timeout=15000)
+        assert link.get_attribute("href") == f"/rollouts/{job_id}"
+
         # the Rollouts nav link, the run in the list, and a second run started from the form
         page.goto("/jobs")
         page.get_by_role("link", name="Rollouts").click()
