@@ -87,6 +87,11 @@ def _resize(chw: torch.Tensor, size: int) -> torch.Tensor:
     return TF.resize(chw, [size, size], interpolation=TF.InterpolationMode.BILINEAR, antialias=True)
 
 
+def _own(a: np.ndarray) -> np.ndarray:
+    # torch warns on read-only arrays (zarr reads, np.broadcast_to): copy those, reuse the rest
+    return a if a.flags.writeable and a.flags.c_contiguous else np.array(a, order="C")
+
+
 def prepare(
     images: np.ndarray | Sequence[np.ndarray] | torch.Tensor, size: int, equalize: bool = True
 ) -> torch.Tensor:
@@ -100,13 +105,13 @@ def prepare(
             raise ImageError(f"images: expected shape (B, H, W, 3), got {tuple(images.shape)}")
         if images.shape[0] == 0:
             raise ImageError("images: empty batch")
-        batch = _resize(torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2), size)
+        batch = _resize(torch.from_numpy(_own(images)).permute(0, 3, 1, 2), size)
     else:
         items = list(images)
         if not items:
             raise ImageError("images: empty batch")
         arrs = [_check_image(img, f"image {i}") for i, img in enumerate(items)]
-        batch = torch.stack([_resize(torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1), size) for a in arrs])
+        batch = torch.stack([_resize(torch.from_numpy(_own(a)).permute(2, 0, 1), size) for a in arrs])
     batch = batch.contiguous()
     return TF.equalize(batch) if equalize else batch
 
