@@ -53,6 +53,7 @@
         " " + a.kind + " " + a.id + (a.metrics && !dash(a.metrics.accuracy) ? " (test accuracy " + pct(a.metrics.accuracy, 0) + ")" : ""))));
       const csel = $("c-classifier");
       csel.replaceChildren();
+      if (!artifacts.length) csel.appendChild(el("option", { value: "", text: "no classifier artifact yet: train one on the Jobs page" }));
       artifacts.forEach((a) => csel.appendChild(el("option", { value: a.id, text: a.kind + " " + a.id + " · mapping v" + a.mapping_version })));
       $("r-modes").replaceChildren(...MODES.map((m) => el("label", {}, el("input", { type: "checkbox", value: m, checked: true }), " " + m)));
       const tbox = $("t-datasets");
@@ -73,6 +74,7 @@
 
     $("rollout-form").addEventListener("submit", (ev) => {
       ev.preventDefault();
+      if (!$("r-policy").value) { showError("r-error", "Choose a policy checkpoint first: train one here (Train a policy) or `dasip policy import PATH`."); return; }
       const classifiers = [...$("r-classifiers").querySelectorAll("input:checked")].map((i) => i.value);
       const modes = [...$("r-modes").querySelectorAll("input:checked")].map((i) => i.value)
         .filter((m) => classifiers.length || m !== "adaptive");
@@ -89,6 +91,8 @@
     });
     $("calibrate-form").addEventListener("submit", (ev) => {
       ev.preventDefault();
+      if (!$("c-policy").value) { showError("c-error", "Choose a policy checkpoint first: train one (Train a policy) or `dasip policy import PATH`."); return; }
+      if (!$("c-classifier").value) { showError("c-error", "Choose a classifier artifact first: train one on the Jobs page."); return; }
       const params = { policy: $("c-policy").value, classifier: $("c-classifier").value, seed: Number($("c-seed").value),
         episodes: Number($("c-episodes").value), tolerance: Number($("c-tolerance").value), vector: Number($("c-vector").value),
         dry_run: $("c-dry-run").checked };
