@@ -33,6 +33,11 @@ def _validation_message(exc: RequestValidationError) -> tuple[int, str]:
             return 404, f"no such {loc[-1]}"
     parts = []
     for err in errors[:5]:
+        if err.get("type") == "json_invalid":  # its loc is (body, character offset): say what it means
+            loc = err.get("loc") or ()
+            at = f" at character {loc[-1]}" if len(loc) > 1 else ""
+            parts.append(f"body: not valid JSON{at}")
+            continue
         loc = [str(p) for p in (err.get("loc") or ()) if p not in ("body", "query")]
         where = ".".join(loc) or "request"
         parts.append(f"{where}: {err.get('msg', 'invalid')}")
