@@ -2,9 +2,9 @@
 through the queue -> an artifact in the registry; round trip through classifiers.artifact.load_artifact.
 
 Lift's phases (far, near, grasping/lifting, lifted) are visible at the CNN's 32 px, so its artifact must clearly
-beat the majority-class baseline on the held-out episodes. Push-T's near/contact boundary is a 1-pixel gap in the
-oracle (policy/envs/oracle.py) that 32 px frames cannot show; its run checks the pipeline and the round trip, and
-bench/cnn.py reports its accuracy (docs/jobs.md).
+beat the majority-class baseline on the held-out episodes. Push-T is four fifths C (pushing in contact, see
+docs/envs.md) and its agent is a few pixels at 32 px: no recipe measured in bench/classifier_study.py reliably beats
+always answering C, so its run checks the pipeline and the round trip; docs/classifiers.md has the numbers.
 """
 
 from __future__ import annotations
