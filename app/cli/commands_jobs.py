@@ -36,16 +36,17 @@ def worker_cmd(
     """Run a job worker until Ctrl-C / SIGTERM (running jobs then go back to the queue and resume later)."""
     import logging
 
-    from app.jobs.config import JobConfigError
+    from app.jobs.config import JobConfigError, job_config
     from app.jobs.queues import QueueConfigError
     from app.jobs.worker import parse_queues, run_worker
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if workers < 1:
         raise CliError(f"--workers must be at least 1, got {workers}")
     try:
         chosen = parse_queues(None if queues == "auto" else queues)
+        job_config(get_settings())  # a bad setting or database is the only line printed, not the last of a log
         open_db()
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
         run_worker(get_settings(), ",".join(chosen), workers)
     except (ValueError, JobConfigError, QueueConfigError) as exc:
         raise CliError(str(exc)) from None

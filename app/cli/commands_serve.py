@@ -37,12 +37,21 @@ def serve(
     import uvicorn
 
     from app.bootstrap import BootstrapError, bootstrap
+    from app.jobs.config import JobConfigError, job_config
+    from app.jobs.queues import QueueConfigError, get_queue
     from app.main import create_app
 
     settings = get_settings()
     host, port = host or settings.host, port or settings.port
     if not 1 <= port <= 65535:
         raise CliError(f"--port: {port} is not a TCP port (1-65535)")
+    if settings.data_dir.exists() and not settings.data_dir.is_dir():
+        raise CliError(f"DASIP_DATA_DIR {settings.data_dir}: is a file, not a folder")
+    try:  # the job settings and queue URL, before anything starts (the reaper would die on them in a thread)
+        job_config(settings)
+        get_queue(settings, "cpu")
+    except (JobConfigError, QueueConfigError) as exc:
+        raise CliError(str(exc)) from None
     _check_bind(host, port)
     try:
         bootstrap(settings, demo=demo)

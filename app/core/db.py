@@ -171,12 +171,19 @@ def migrate(settings: Settings) -> None:
     """Bring the database to the newest migration (idempotent; run on every start)."""
     from alembic import command
 
+    if settings.data_dir.exists() and not settings.data_dir.is_dir():
+        raise DatabaseError(f"DASIP_DATA_DIR {settings.data_dir}: is a file, not a folder")
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    db = get_database(settings)
+    try:
+        db = get_database(settings)
+    except sa.exc.ArgumentError as exc:  # also NoSuchModuleError: an unknown dialect or driver
+        raise DatabaseError(f"DASIP_DATABASE_URL {settings.database_url!r}: not a database URL the studio can use "
+                            f"(sqlite:///PATH or postgresql+psycopg://...): {exc}") from None
     try:
         with db.engine.begin() as conn:
             cfg = alembic_config(settings.database_url)
             cfg.attributes["connection"] = conn
             command.upgrade(cfg, "head")
     except OperationalError as exc:
-        raise DatabaseError(f"cannot open the database {settings.database_url!r}: {exc.orig}") from exc
+        reason = " ".join(str(exc.orig).split())  # drivers put hints on extra lines: keep the message one line
+        raise DatabaseError(f"cannot open the database {settings.database_url!r}: {reason}") from exc

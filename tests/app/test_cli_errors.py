@@ -125,3 +125,28 @@ def test_export_paths_blocked_by_a_file(args: list[str], data_env: Path, monkeyp
     code, err = run_main(monkeypatch, capsys, *args)
     assert code == 2
     assert_one_line(err, "--out", "is a file")
+
+
+@pytest.mark.parametrize(("env", "args", "fragment"), [
+    ({"DASIP_DATABASE_URL": "garbage"}, ["user", "list"], "DASIP_DATABASE_URL"),
+    ({"DASIP_JOB_STALE_S": "abc"}, ["serve", "--no-worker"], "DASIP_JOB_STALE_S"),
+    ({"DASIP_JOB_STALE_S": "abc"}, ["worker"], "DASIP_JOB_STALE_S"),
+])
+def test_bad_settings_are_one_line(env: dict[str, str], args: list[str], fragment: str, data_env: Path,
+                                   monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    code, err = run_main(monkeypatch, capsys, *args)
+    assert code == 2
+    assert_one_line(err, fragment)
+
+
+@pytest.mark.parametrize("args", [["user", "list"], ["serve", "--no-worker"]])
+def test_data_dir_that_is_a_file(args: list[str], data_env: Path, monkeypatch: pytest.MonkeyPatch,
+                                 capsys: pytest.CaptureFixture[str]) -> None:
+    blocker = data_env / "not-a-dir"
+    blocker.write_text("x")
+    monkeypatch.setenv("DASIP_DATA_DIR", str(blocker))
+    code, err = run_main(monkeypatch, capsys, *args)
+    assert code == 2
+    assert_one_line(err, "DASIP_DATA_DIR", "is a file")
