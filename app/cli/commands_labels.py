@@ -40,6 +40,10 @@ def import_cmd(
             f"{path}: {result.source_format}, {result.episodes} episodes, {result.frames} frames "
             f"({result.new_images} new images) -> project {result.project}"
         )
+        if result.frames and not result.new_images:
+            # every import adds episodes, even of a source imported before: say so, the labelling work doubles
+            typer.echo(f"note: every image of {path} was already stored (imported before, into this or another "
+                       "project?); its episodes were added again", err=True)
 
 
 @export.command("labels")

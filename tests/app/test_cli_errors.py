@@ -150,3 +150,22 @@ def test_data_dir_that_is_a_file(args: list[str], data_env: Path, monkeypatch: p
     code, err = run_main(monkeypatch, capsys, *args)
     assert code == 2
     assert_one_line(err, "DASIP_DATA_DIR", "is a file")
+
+
+def test_reimport_says_the_episodes_were_added_again(data_env: Path, toy_store: Path, monkeypatch: pytest.MonkeyPatch,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    from app.cli import main
+
+    def dasip_import() -> str:
+        monkeypatch.setattr(sys, "argv", ["dasip", "import", str(toy_store), "--project", "twice"])
+        reset_settings_cache()
+        try:
+            main()
+        except SystemExit as exc:  # main() exits 0 on success
+            assert not exc.code, capsys.readouterr().err
+        finally:
+            reset_settings_cache()
+        return capsys.readouterr().err
+
+    assert "note:" not in dasip_import()
+    assert "added again" in dasip_import()
