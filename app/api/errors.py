@@ -17,8 +17,9 @@ log = logging.getLogger("app.api")
 
 
 def _wants_page(request: Request) -> bool:
+    # /api/docs is a page a browser opens from the user menu: it gets the login redirect too
     return (
-        not request.url.path.startswith("/api/")
+        (not request.url.path.startswith("/api/") or request.url.path == "/api/docs")
         and request.method == "GET"
         and "text/html" in request.headers.get("accept", "")
     )

@@ -31,8 +31,10 @@ def docs_page(request: Request, _user: CurrentUser) -> HTMLResponse:
             )
     body = (
         "<!doctype html><html><head><meta charset='utf-8'><title>DASIP studio API</title>"
+        "<link rel='icon' href='/static/img/favicon.svg' type='image/svg+xml'>"
         "<style>body{font-family:sans-serif;margin:2em}td{border-bottom:1px solid #ddd;padding:4px 8px;"
-        "vertical-align:top}</style></head><body><h1>DASIP studio API</h1>"
+        "vertical-align:top}</style></head><body><p><a href='/projects'>&larr; back to the studio</a></p>"
+        "<h1>DASIP studio API</h1>"
         "<p>JSON schema: <a href='/api/openapi.json'>/api/openapi.json</a>. Scripts send "
         "<code>Authorization: Bearer &lt;token&gt;</code>; browser sessions send <code>X-CSRF-Token</code> on writes. "
         "Errors: <code>{\"detail\": \"message\"}</code>.</p>"
