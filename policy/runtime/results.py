@@ -171,7 +171,8 @@ def _pm(x: float | None, sd: float | None, fmt: str = "{:.2f}") -> str:
 
 
 def _fold(x: float | None) -> str:
-    return "-" if x is None else f"-{x:.2f}x"
+    # "14.87x" = max needs 14.87 times this mode's compute (the result page writes it the same way)
+    return "-" if x is None else f"{x:.2f}x"
 
 
 def time_table(result: Mapping[str, Any]) -> str:
