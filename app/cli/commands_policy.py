@@ -96,7 +96,7 @@ def train_command(
     from policy.configuration_sip import SIPConfigError
     from policy.dataset import DatasetError
     from policy.normalize import NormalizerError
-    from policy.train import TrainConfig, TrainingError, train
+    from policy.train import TRAIN_STATE_NAME, TrainConfig, TrainingError, train
 
     _set_threads(threads)
     overrides: dict[str, Any] = {}
@@ -112,6 +112,8 @@ def train_command(
     check_output_dir(out, "--out")
     if out.exists() and not resume and any(out.iterdir()):
         raise CliError(f"--out {out}: exists and is not empty (use --resume to continue it)")
+    if resume and not (out / TRAIN_STATE_NAME).is_file():
+        typer.echo(f"note: --resume: no {TRAIN_STATE_NAME} in {out}, so this is a new run", err=True)
     cfg = TrainConfig(interpolant=_choice(interpolant, _INTERPOLANTS, "--interpolant"),
                       target=_choice(target, _TARGETS, "--target"), obs_type=_choice(obs, ("state", "image"), "--obs"),
                       epochs=epochs, batch_size=batch_size, lr=lr, checkpoint_every=checkpoint_every, seed=seed,
