@@ -49,7 +49,7 @@ def test_no_route_answers_without_login(app, toy_project) -> None:
         if (method, path) in PUBLIC:
             continue
         r = anonymous.request(method, _fill(path), follow_redirects=False, headers={"accept": "text/html"})
-        if path.startswith("/api/"):
+        if path.startswith("/api/") and path != "/api/docs":  # /api/docs is a page: browsers go to the login
             assert r.status_code == 401, (method, path, r.status_code)
             assert r.json() == {"detail": r.json()["detail"]} and isinstance(r.json()["detail"], str)
         else:
