@@ -297,7 +297,9 @@ def goals(run: dict[str, Any]) -> list[str]:
     if a is None or "max" not in modes:
         return ["(goals need the max and adaptive modes)"]
     fold = a["fold_vs_max"]
-    diff = a["success_diff_vs_max"]
+    # success_diff_vs_max is 100 * (a - b) in floats: one episode of 50 below max gives -2.0000000000000036,
+    # which must count as -2 points (the goal's boundary), so compare whole-episode differences rounded
+    diff = round(a["success_diff_vs_max"], 6)
     lines = [
         f"- adaptive (CNN) NFE {fold['nfe']:.2f}x less than max (goal >= 5x): "
         f"{'met' if fold['nfe'] >= 5 else 'NOT met'}",
