@@ -90,7 +90,8 @@ def page(live: str, chromium):  # type: ignore[no-untyped-def]
     pg.fill("#username", "rita")
     pg.fill("#password", PASSWORD)
     pg.click("#login-form button[type=submit]")
-    pg.wait_for_url(lambda url: url.endswith("/jobs"))
+    # not url.endswith("/jobs"): "/login?next=/jobs" ends so too, before the login has gone through
+    pg.wait_for_url(lambda url: "/login" not in url and url.endswith("/jobs"))
     yield pg
     context.close()
 
@@ -134,6 +135,7 @@ def test_cancel_a_running_job_from_its_page(page) -> None:  # type: ignore[no-un
     page.wait_for_selector("#job-kind option[value=train-cnn]", state="attached")
     page.select_option("#job-kind", "train-cnn")
     page.wait_for_selector("#job-project option[value=toy]", state="attached")
+    page.select_option("#job-project", "toy")
     page.fill("#f-epochs", "2000")
     page.fill("#f-patience", "2000")
     page.click("[data-testid=job-submit]")
@@ -147,7 +149,7 @@ def test_cancel_a_running_job_from_its_page(page) -> None:  # type: ignore[no-un
     page.goto("/jobs")
     page.wait_for_selector("[data-testid=job-table] tr[data-job] .status-badge")
     statuses = page.locator("[data-testid=job-table] tr[data-job] .status-badge").all_inner_texts()
-    assert statuses == ["cancelled", "succeeded"]
+    assert statuses[0] == "cancelled"  # newest first; the other test's job (if it ran first) follows
     # a worker is alive: the "how to start a worker" hint stays hidden (it showed whatever the workers were)
     page.wait_for_selector("#worker-table tbody tr .badge.ok")
     assert page.locator("#worker-hint").count() == 1 and page.locator("#worker-hint").is_hidden()
