@@ -21,7 +21,7 @@ from typing import Any
 import typer
 
 from app.cli.commands_users import open_db
-from app.cli.groups import CliError, check_output_dir, check_output_file, export, root, train
+from app.cli.groups import CliError, artifact, check_output_dir, check_output_file, export, root, train
 from app.core.config import get_settings
 from app.services.errors import ServiceError
 
@@ -276,3 +276,37 @@ def export_model(
     except ServiceError as exc:
         raise CliError(exc.message) from None
     typer.echo(f"{artifact_id} -> {path}")
+
+
+@artifact.command("import")
+def artifact_import(
+    path: Path = typer.Argument(..., help="an artifact folder (manifest.json + files), e.g. checkpoints/pusht_cnn"),
+    name: str = typer.Option(None, "--name", help="the name the registry shows"),
+    project: str = typer.Option(None, "--project", help="the project it belongs to (optional)"),
+) -> None:
+    """Register an artifact made elsewhere (verified, copied into the data dir): rollouts and calibration can
+    then name it from the web app."""
+    from app.jobs import artifacts as artifact_service
+    from app.services.projects import get_project
+
+    db = open_db()
+    try:
+        project_id = None
+        if project:
+            with db.read() as session:
+                project_id = get_project(session, project).id
+        row = artifact_service.import_artifact(db, get_settings(), path, name=name, project_id=project_id)
+    except ServiceError as exc:
+        raise CliError(exc.message) from None
+    typer.echo(f"{row['id']}  {row['kind']}  {row['name']}")
+
+
+@artifact.command("list")
+def artifact_list(project: str = typer.Option(None, "--project")) -> None:
+    """The registry, newest first: id, kind, mapping version, held-out accuracy, name."""
+    from app.jobs import artifacts as artifact_service
+
+    for row in artifact_service.list_artifacts(open_db(), project=project):
+        acc = (row.get("metrics") or {}).get("accuracy")
+        acc_text = "-" if acc is None else f"{acc:.3f}"
+        typer.echo(f"{row['id']}  {row['kind']:<12} v{row['mapping_version']}  {acc_text}  {row['name']}")

@@ -20,6 +20,7 @@ token = typer.Typer(help="Personal API tokens.", no_args_is_help=True)
 export = typer.Typer(help="Export labels, models and datasets.", no_args_is_help=True)
 train = typer.Typer(help="Train difficulty classifiers (enqueued as jobs unless --inline).", no_args_is_help=True)
 policy = typer.Typer(help="Stochastic interpolant policies: train and evaluate.", no_args_is_help=True)
+artifact = typer.Typer(help="The classifier artifact registry.", no_args_is_help=True)
 
 root.add_typer(demo, name="demo")
 root.add_typer(user, name="user")
@@ -27,6 +28,7 @@ root.add_typer(token, name="token")
 root.add_typer(export, name="export")
 root.add_typer(train, name="train")
 root.add_typer(policy, name="policy")
+root.add_typer(artifact, name="artifact")
 
 
 class CliError(Exception):

@@ -122,6 +122,44 @@ def unstage(staged: Sequence[tuple[Artifact, Path]]) -> None:
         shutil.rmtree(dest, ignore_errors=True)
 
 
+def import_artifact(db: Database, settings: Settings, src: Path, *, name: str | None = None,
+                    project_id: int | None = None, user_id: int | None = None) -> dict[str, Any]:
+    """Register an artifact folder made elsewhere (e.g. the repo's checkpoints/pusht_cnn): verified, copied to
+    artifacts/<new id> under a temporary name, renamed, and its row inserted; a failed insert removes the copy."""
+    from classifiers.artifact import ArtifactError, read_manifest
+
+    src = Path(src)
+    if not src.is_dir():
+        raise Invalid(f"{src}: not a folder (an artifact is a folder with manifest.json)")
+    try:
+        manifest = read_manifest(src)
+    except ArtifactError as exc:
+        raise Invalid(str(exc)) from None
+    settings.artifacts_dir.mkdir(parents=True, exist_ok=True)
+    art_id = new_artifact_id()
+    dest = settings.artifacts_dir / art_id
+    tmp = Path(tempfile.mkdtemp(prefix=f".{art_id}.tmp-", dir=settings.artifacts_dir))
+    shutil.rmtree(tmp)
+    shutil.copytree(src, tmp)
+    tmp.rename(dest)
+    snap = manifest.snapshot or {}
+    # a snapshot of another studio (or a benchmark's labels) is not one of ours: the manifest keeps it, the row not
+    snap_id = snap.get("id") if str(snap.get("id") or "").startswith("snap-") and len(str(snap["id"])) <= 32 else None
+    row = Artifact(
+        id=art_id, kind=manifest.kind, name=name or f"{manifest.kind} · imported from {src.name}",
+        path=f"{settings.artifacts_dir.name}/{art_id}", project_id=project_id, snapshot_id=snap_id,
+        snapshot_hash=snap.get("hash"), classes=list(manifest.classes), metrics=summarize_metrics(manifest.metrics),
+        mapping_version=manifest.mapping_version, size_bytes=_size(dest), created_by=user_id,
+    )
+    try:
+        with db.write() as session:
+            session.add(row)
+    except BaseException:
+        shutil.rmtree(dest, ignore_errors=True)
+        raise
+    return artifact_dict(row)
+
+
 # ------------------------------------------------------------------------------------------- reading
 
 
