@@ -94,6 +94,7 @@ def make_demo(settings: Settings, out=sys.stdout) -> str:  # type: ignore[no-unt
             description=f"{DEMO_EPISODES} episodes of the scripted Push-T expert, recorded on first start.",
         )
         result = import_path(db, settings, DEMO_PROJECT, store, display_name="pusht-demo")
+        imported = _import_repo_artifacts(db, settings)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     msg = (
@@ -101,7 +102,27 @@ def make_demo(settings: Settings, out=sys.stdout) -> str:  # type: ignore[no-unt
         f"({time.perf_counter() - start:.1f} s)"
     )
     print(f"Created the {msg}.", file=out)
+    if imported:
+        print(f"Registered the committed classifier artifacts {', '.join(imported)} (checkpoints/): the Rollouts "
+              "page can run them with the committed policies right away.", file=out)
     return msg
+
+
+def _import_repo_artifacts(db, settings: Settings) -> list[str]:  # type: ignore[no-untyped-def]
+    """The repo's committed CNN artifacts (checkpoints/*_cnn) into the registry, so a newcomer's Rollouts page has
+    a classifier beside the committed policies; one that fails its checks is skipped (the demo never fails)."""
+    from app.jobs.artifacts import import_artifact
+    from app.jobs.policies import REPO_CHECKPOINTS
+    from app.services.errors import ServiceError
+
+    names = []
+    for folder in sorted(REPO_CHECKPOINTS.glob("*_cnn")) if REPO_CHECKPOINTS.is_dir() else []:
+        try:
+            import_artifact(db, settings, folder, name=f"{folder.name} (committed, checkpoints/{folder.name})")
+            names.append(folder.name)
+        except (ServiceError, OSError):
+            continue
+    return names
 
 
 def bootstrap(settings: Settings, *, demo: bool | None = None, out=sys.stdout) -> BootstrapReport:  # type: ignore[no-untyped-def]
