@@ -15,6 +15,11 @@ from tests.jobs.conftest import wait_for
 from tests.rollouts.conftest import MAX_STEPS, wait_finished
 
 
+def _from_jobs(client) -> list[dict]:  # type: ignore[no-untyped-def]
+    # the repo's committed checkpoints (checkpoints/*_lowdim) are listed too, read-only: not what these tests count
+    return [p for p in client.get("/api/policies").json() if p["source"] != "repo"]
+
+
 def _submit(client, kind: str, params: dict) -> dict:  # type: ignore[no-untyped-def]
     r = client.post("/api/jobs", json={"kind": kind, "params": params})
     assert r.status_code == 201, r.text
@@ -31,12 +36,12 @@ def test_policy_train_job_lists_its_checkpoint(app, db: Database, settings: Sett
     assert r.status_code == 422 and "params.datasets[0]" in r.json()["detail"], r.text
     job = _submit(client, "policy-train", {"datasets": ["toy-store"], "epochs": 2, "batch_size": 16,
                                            "down_dims": [8, 16], "kernel_size": 3, "name": "toy policy"})
-    assert client.get("/api/policies").json() == []  # nothing listed before the job succeeded
+    assert _from_jobs(client) == []  # nothing listed before the job succeeded
     worker()
     done = wait_finished(db, job["id"])
     assert done["status"] == "succeeded", done
     pid = done["result"]["policy"]
-    listed = client.get("/api/policies").json()
+    listed = _from_jobs(client)
     assert [(p["id"], p["name"], p["job_id"], p["source"]) for p in listed] == [(pid, "toy policy", job["id"], "job")]
     assert listed[0]["config"]["task"] == "toy" and listed[0]["train"]["epochs"] == 2
     folder = settings.data_dir / "policies" / pid
@@ -140,13 +145,13 @@ def test_policy_train_resumes_after_a_graceful_worker_stop(app, db: Database, se
     state = client.get(f"/api/jobs/{job['id']}").json()
     assert state["status"] == "queued" and state["attempts"] == 0, state
     assert (settings.jobs_dir / str(job["id"]) / "checkpoint" / "train_state.pt").is_file()
-    assert client.get("/api/policies").json() == []
+    assert _from_jobs(client) == []
     worker()
     done = wait_finished(db, job["id"])
     assert done["status"] == "succeeded", done
     assert "resuming the training run" in log_text(db, job["id"])
     assert done["result"]["train"]["epochs"] == 30
-    assert [p["id"] for p in client.get("/api/policies").json()] == [done["result"]["policy"]]
+    assert [p["id"] for p in _from_jobs(client)] == [done["result"]["policy"]]
 
 
 def test_repo_checkpoints_are_listed_read_only_and_imports_are_checked(db: Database, settings: Settings,
