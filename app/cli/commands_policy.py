@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 from typing import Any
 
 import typer
 
 from app.cli.groups import CliError, check_output_dir, check_output_file, policy
+from app.core.files import write_json_atomic
 
 _INTERPOLANTS = ("linear", "vp", "gvp")
 _TARGETS = ("velocity", "score", "noise")
@@ -63,13 +62,6 @@ class _Bar:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
-
-
-def _write_json(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp, path)
 
 
 @policy.command("train")
@@ -171,7 +163,7 @@ def eval_command(
     finally:
         bar.close()
     result["ckpt"] = str(ckpt)
-    _write_json(json_out, result)
+    write_json_atomic(json_out, result, indent=2)
     cov = result["mean_max_coverage"]
     typer.echo(f"{env} {t}: success {result['n_success']}/{result['episodes']} ({result['success_rate']:.0%})"
                + (f", mean max coverage {cov:.3f}" if cov is not None else "")

@@ -15,6 +15,7 @@ from typing import Any
 import typer
 
 from app.cli.groups import CliError, check_output_dir, check_output_file, root
+from app.core.files import write_text_atomic
 
 
 def _parse_classifier(text: str) -> tuple[str | None, Path]:
@@ -101,26 +102,15 @@ def _seed_range(text: str, option: str) -> tuple[int, int]:
     return start, count
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def write_result_files(result: dict[str, Any], json_path: Path) -> list[Path]:
     """OUT.json plus OUT.csv (one row per mode) and OUT.episodes.csv, each written atomically."""
     from policy.runtime import episodes_csv, modes_csv
 
     stem = json_path.with_suffix("")
     paths = [json_path, stem.with_name(stem.name + ".csv"), stem.with_name(stem.name + ".episodes.csv")]
-    _atomic_write(paths[0], json.dumps(result, indent=1) + "\n")
-    _atomic_write(paths[1], modes_csv(result))
-    _atomic_write(paths[2], episodes_csv(result))
+    write_text_atomic(paths[0], json.dumps(result, indent=1) + "\n")
+    write_text_atomic(paths[1], modes_csv(result))
+    write_text_atomic(paths[2], episodes_csv(result))
     return paths
 
 
@@ -266,7 +256,7 @@ def calibrate_command(
             raise CliError(str(exc)) from None
         out["written"] = {"artifact": spec.source, "mapping_version": manifest.mapping_version}
     if json_out is not None:
-        _atomic_write(json_out, json.dumps(out, indent=1) + "\n")
+        write_text_atomic(json_out, json.dumps(out, indent=1) + "\n")
     if not quiet:
         base = out["base_mapping"]
         typer.echo(f"all-max success on validation seeds: {out['baseline']['success_rate']:.3f} "

@@ -20,6 +20,7 @@ from sqlmodel import col, select
 
 from app.core.config import Settings
 from app.core.db import Database
+from app.core.files import copy_folder, move_folder
 from app.jobs.context import PendingArtifact
 from app.models import Artifact, Job, Project
 from app.services.errors import Conflict, Invalid, NotFound
@@ -77,15 +78,15 @@ def _size(folder: Path) -> int:
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
 
 
-def _move(src: Path, dest: Path) -> None:
-    try:
-        src.rename(dest)
-    except OSError:  # another filesystem (a separate mount for artifacts/): copy under a temporary name first
-        tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
-        shutil.rmtree(tmp)
-        shutil.copytree(src, tmp)
-        tmp.rename(dest)
-        shutil.rmtree(src, ignore_errors=True)
+def _new_row(settings: Settings, art_id: str, manifest: Any, dest: Path, name: str, project_id: int | None,
+         snapshot_id: str | None, created_by: int | None = None) -> Artifact:
+    """The registry row of the artifact folder `dest` (artifacts/<art_id>) from its manifest."""
+    return Artifact(
+        id=art_id, kind=manifest.kind, name=name, path=f"{settings.artifacts_dir.name}/{art_id}",
+        project_id=project_id, snapshot_id=snapshot_id, snapshot_hash=(manifest.snapshot or {}).get("hash"),
+        classes=list(manifest.classes), metrics=summarize_metrics(manifest.metrics),
+        mapping_version=manifest.mapping_version, size_bytes=_size(dest), created_by=created_by,
+    )
 
 
 def stage(settings: Settings, pending: Sequence[PendingArtifact], job_id: int) -> list[tuple[Artifact, Path]]:
@@ -99,17 +100,10 @@ def stage(settings: Settings, pending: Sequence[PendingArtifact], job_id: int) -
             manifest = read_manifest(p.folder)
             art_id = new_artifact_id()
             dest = settings.artifacts_dir / art_id
-            _move(p.folder, dest)
-            snap = manifest.snapshot or {}
-            row = Artifact(
-                id=art_id, kind=manifest.kind,
-                name=p.name or f"{manifest.kind} · {snap.get('id') or 'no snapshot'} · job {job_id}",
-                path=f"{settings.artifacts_dir.name}/{art_id}", project_id=p.project_id,
-                snapshot_id=snap.get("id"), snapshot_hash=snap.get("hash"), classes=list(manifest.classes),
-                metrics=summarize_metrics(manifest.metrics), mapping_version=manifest.mapping_version,
-                size_bytes=_size(dest),
-            )
-            staged.append((row, dest))
+            move_folder(p.folder, dest)
+            snap_id = (manifest.snapshot or {}).get("id")
+            name = p.name or f"{manifest.kind} · {snap_id or 'no snapshot'} · job {job_id}"
+            staged.append((_new_row(settings, art_id, manifest, dest, name, p.project_id, snap_id), dest))
     except BaseException:
         unstage(staged)
         raise
@@ -138,19 +132,12 @@ def import_artifact(db: Database, settings: Settings, src: Path, *, name: str | 
     settings.artifacts_dir.mkdir(parents=True, exist_ok=True)
     art_id = new_artifact_id()
     dest = settings.artifacts_dir / art_id
-    tmp = Path(tempfile.mkdtemp(prefix=f".{art_id}.tmp-", dir=settings.artifacts_dir))
-    shutil.rmtree(tmp)
-    shutil.copytree(src, tmp)
-    tmp.rename(dest)
-    snap = manifest.snapshot or {}
+    copy_folder(src, dest)
+    snap_id = (manifest.snapshot or {}).get("id")
     # a snapshot of another studio (or a benchmark's labels) is not one of ours: the manifest keeps it, the row not
-    snap_id = snap.get("id") if str(snap.get("id") or "").startswith("snap-") and len(str(snap["id"])) <= 32 else None
-    row = Artifact(
-        id=art_id, kind=manifest.kind, name=name or f"{manifest.kind} · imported from {src.name}",
-        path=f"{settings.artifacts_dir.name}/{art_id}", project_id=project_id, snapshot_id=snap_id,
-        snapshot_hash=snap.get("hash"), classes=list(manifest.classes), metrics=summarize_metrics(manifest.metrics),
-        mapping_version=manifest.mapping_version, size_bytes=_size(dest), created_by=user_id,
-    )
+    snap_id = snap_id if str(snap_id or "").startswith("snap-") and len(str(snap_id)) <= 32 else None
+    row = _new_row(settings, art_id, manifest, dest, name or f"{manifest.kind} · imported from {src.name}", project_id,
+               snap_id, created_by=user_id)
     try:
         with db.write() as session:
             session.add(row)

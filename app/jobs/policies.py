@@ -17,9 +17,7 @@ No database table: the folder is the record, the job row decides visibility, and
 from __future__ import annotations
 
 import datetime as dt
-import hashlib
 import json
-import os
 import re
 import secrets
 import shutil
@@ -31,8 +29,10 @@ from sqlmodel import col, select
 
 from app.core.config import Settings
 from app.core.db import Database
+from app.core.files import move_folder, write_json_atomic
 from app.models import Job, JobStatus
 from app.services.errors import Conflict, Invalid, NotFound
+from classifiers.artifact import sha256_file
 
 POLICY_ID_RE = re.compile(r"^(pol-[0-9a-f]{16}|repo-[a-z0-9][a-z0-9_.-]{0,62})$")
 ENTRY = "policy.json"
@@ -53,16 +53,8 @@ def new_policy_id() -> str:
     return f"pol-{secrets.token_hex(8)}"
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _files(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): _sha256(p) for p in sorted(folder.rglob("*"))
+    return {str(p.relative_to(folder)): sha256_file(p) for p in sorted(folder.rglob("*"))
             if p.is_file() and p.name != ENTRY and not p.name.startswith(".")}
 
 
@@ -87,12 +79,6 @@ def _now() -> str:
     return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
 
 
-def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp, path)
-
-
 # ------------------------------------------------------------------------------------------- writing
 
 
@@ -106,18 +92,11 @@ def publish_policy(settings: Settings, folder: Path, *, name: str, source: str, 
     entry = {"format": ENTRY_FORMAT, "format_version": 1, "id": policy_id, "name": name[:200], "source": source,
              "job_id": job_id, "created_at": _now(), "config": _describe_config(_config(folder)),
              "files": _files(folder), **(extra or {})}
-    _write_json(folder / ENTRY, entry)
+    write_json_atomic(folder / ENTRY, entry)
     root = policies_dir(settings)
     root.mkdir(parents=True, exist_ok=True)
     dest = root / policy_id
-    try:
-        folder.rename(dest)
-    except OSError:  # another filesystem: copy under a hidden name, then one rename
-        tmp = Path(tempfile.mkdtemp(prefix=f".{policy_id}.tmp-", dir=root))
-        shutil.rmtree(tmp)
-        shutil.copytree(folder, tmp)
-        tmp.rename(dest)
-        shutil.rmtree(folder, ignore_errors=True)
+    move_folder(folder, dest)
     return policy_id
 
 
@@ -246,7 +225,7 @@ def policy_folder(db: Database, settings: Settings, policy_id: str, *, verify: b
             path = folder / rel
             if not path.is_file():
                 raise PolicyDamaged(f"policy {policy_id}: {rel} is missing")
-            if _sha256(path) != digest:
+            if sha256_file(path) != digest:
                 raise PolicyDamaged(f"policy {policy_id}: {rel} has changed since it was registered (sha256)")
     return folder
 

@@ -233,6 +233,22 @@ def check_value(p: Param, value: Any, where: str) -> Any:
     raise AssertionError(t)  # pragma: no cover - Param checks the type
 
 
+def parse_mapping_param(value: Any, where: str = "params.mapping") -> tuple[dict[str, Any], str | None]:
+    """A "mapping" parameter's value (preset name or label -> triple) as parsed triples and the preset's name
+    (None for an object); the kind checks it against its labels. Imports policy lazily (submission stays light)."""
+    from policy.triple import MAPPING_PRESETS, TripleError, parse_mapping
+
+    preset = None
+    if isinstance(value, str):
+        if value not in MAPPING_PRESETS:
+            raise Invalid(f"{where}: unknown preset {value!r} (choose from {', '.join(MAPPING_PRESETS)})")
+        preset, value = value, MAPPING_PRESETS[value]
+    try:
+        return parse_mapping(value), preset
+    except TripleError as exc:
+        raise Invalid(f"{where}: {exc}") from None
+
+
 def check_params(kind: JobKind, raw: Any, via: str = "api") -> dict[str, Any]:
     """The kind's parameters from a request: unknown names refused, defaults filled, values checked."""
     if raw is None:

@@ -22,6 +22,7 @@ from typing import Any
 
 from app.core.config import Settings
 from app.core.db import Database
+from app.core.files import move_folder
 from app.models import Job, JobStatus
 from app.services.errors import Conflict, NotFound
 
@@ -39,17 +40,6 @@ def rollouts_dir(settings: Settings) -> Path:
     return settings.data_dir / "rollouts"
 
 
-def write_json(path: Path, data: Any, indent: int | None = 1) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(data, indent=indent) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def publish(settings: Settings, folder: Path, job_id: int) -> Path:
     """Rename a finished output folder to rollouts/<job id> (an earlier attempt's folder is replaced)."""
     root = rollouts_dir(settings)
@@ -59,13 +49,7 @@ def publish(settings: Settings, folder: Path, job_id: int) -> Path:
     if dest.exists():
         old = root / f".{job_id}.old-{os.getpid()}"
         dest.rename(old)
-    try:
-        folder.rename(dest)
-    except OSError:  # another filesystem: copy under a hidden name first
-        tmp = root / f".{job_id}.tmp-{os.getpid()}"
-        shutil.copytree(folder, tmp)
-        tmp.rename(dest)
-        shutil.rmtree(folder, ignore_errors=True)
+    move_folder(folder, dest)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
     return dest

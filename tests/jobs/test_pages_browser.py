@@ -96,15 +96,20 @@ def page(live: str, chromium):  # type: ignore[no-untyped-def]
     context.close()
 
 
-def test_start_a_job_from_the_form_and_follow_it_to_its_artifact(page) -> None:  # type: ignore[no-untyped-def]
+def _submit_cnn_job(page, fields: dict[str, str]) -> None:  # type: ignore[no-untyped-def]
+    """Fill the new-job form for a train-cnn job on the toy project, submit it and wait for its page."""
     page.wait_for_selector("#job-kind option[value=train-cnn]", state="attached")
     page.select_option("#job-kind", "train-cnn")
     page.wait_for_selector("#job-project option[value=toy]", state="attached")
     page.select_option("#job-project", "toy")
-    page.fill("#f-epochs", "3")
-    page.fill("#job-extra", '{"train": {"latency_runs": 5}}')
+    for selector, value in fields.items():
+        page.fill(selector, value)
     page.click("[data-testid=job-submit]")
     page.wait_for_url(lambda url: "/jobs/" in url, timeout=120_000)
+
+
+def test_start_a_job_from_the_form_and_follow_it_to_its_artifact(page) -> None:  # type: ignore[no-untyped-def]
+    _submit_cnn_job(page, {"#f-epochs": "3", "#job-extra": '{"train": {"latency_runs": 5}}'})
     status = page.locator("[data-testid=job-status]")
     page.wait_for_function("document.querySelector('[data-testid=job-status]').dataset.status === 'succeeded'",
                            timeout=180_000)
@@ -132,14 +137,7 @@ def test_start_a_job_from_the_form_and_follow_it_to_its_artifact(page) -> None: 
 
 def test_cancel_a_running_job_from_its_page(page) -> None:  # type: ignore[no-untyped-def]
     page.goto("/jobs")
-    page.wait_for_selector("#job-kind option[value=train-cnn]", state="attached")
-    page.select_option("#job-kind", "train-cnn")
-    page.wait_for_selector("#job-project option[value=toy]", state="attached")
-    page.select_option("#job-project", "toy")
-    page.fill("#f-epochs", "2000")
-    page.fill("#f-patience", "2000")
-    page.click("[data-testid=job-submit]")
-    page.wait_for_url(lambda url: "/jobs/" in url, timeout=120_000)
+    _submit_cnn_job(page, {"#f-epochs": "2000", "#f-patience": "2000"})
     page.wait_for_function("document.querySelector('[data-testid=job-log]').innerText.includes('epoch 1/')",
                            timeout=120_000)
     page.click("[data-testid=job-cancel]")

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from app.jobs.context import JobContext
-from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, register_kind
+from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, parse_mapping_param, register_kind
 from app.models import Project
 from app.services import snapshots as snapshot_service
 from app.services.errors import Invalid, NotFound
@@ -45,17 +45,9 @@ def _common() -> tuple[Param, ...]:
 
 
 def _mapping(value: Any, classes: list[str]) -> tuple[dict[str, str], str | None]:
-    from policy.triple import MAPPING_PRESETS, TripleError, format_mapping, parse_mapping
+    from policy.triple import format_mapping
 
-    preset = None
-    if isinstance(value, str):
-        if value not in MAPPING_PRESETS:
-            raise Invalid(f"params.mapping: unknown preset {value!r} (choose from {', '.join(MAPPING_PRESETS)})")
-        preset, value = value, MAPPING_PRESETS[value]
-    try:
-        parsed = parse_mapping(value)
-    except TripleError as exc:
-        raise Invalid(f"params.mapping: {exc}") from None
+    parsed, preset = parse_mapping_param(value)
     missing = [c for c in classes if c not in parsed]
     if missing:
         raise Invalid(f"params.mapping: no triple for labels {missing} of the snapshot (its labels: {classes})")

@@ -24,9 +24,10 @@ from typing import Any
 
 from sqlmodel import select
 
+from app.core.files import write_json_atomic
 from app.jobs import rollouts as store
 from app.jobs.context import JobContext
-from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, register_kind
+from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, parse_mapping_param, register_kind
 from app.models import Artifact
 from app.services.errors import Invalid, NotFound
 
@@ -77,18 +78,11 @@ def _names(rows: list[Artifact]) -> list[str]:
 
 
 def _mapping(value: Any, classes: list[list[str]], where: str = "params.mapping") -> dict[str, str] | None:
-    from policy.triple import MAPPING_PRESETS, TripleError, format_mapping, parse_mapping
+    from policy.triple import format_mapping
 
     if value is None:
         return None
-    if isinstance(value, str):
-        if value not in MAPPING_PRESETS:
-            raise Invalid(f"{where}: unknown preset {value!r} (choose from {', '.join(MAPPING_PRESETS)})")
-        value = MAPPING_PRESETS[value]
-    try:
-        parsed = parse_mapping(value)
-    except TripleError as exc:
-        raise Invalid(f"{where}: {exc}") from None
+    parsed, _preset = parse_mapping_param(value, where)
     for cls in classes:
         missing = [c for c in cls if c not in parsed]
         if missing:
@@ -124,6 +118,11 @@ def _modes(text: str, n_classifiers: int) -> str:
     return ",".join(items)
 
 
+def _check_sample_seeds(seeds: list[int]) -> None:
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise Invalid("params.sample_seeds: give one or more different inference seeds")
+
+
 def _env(params: dict[str, Any], pol: dict[str, Any]) -> str:
     task = (pol.get("config") or {}).get("task")
     env = params.get("env") or task
@@ -146,8 +145,7 @@ def _prepare_rollout(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
     out["mapping"] = _mapping(out.get("mapping"), [list(m.classes) for _, m in found])
     out["max_triple"] = _triple(out.get("max_triple"), "params.max_triple")
     out["modes"] = _modes(out["modes"], len(ids))
-    if len(set(out["sample_seeds"])) != len(out["sample_seeds"]) or not out["sample_seeds"]:
-        raise Invalid("params.sample_seeds: give one or more different inference seeds")
+    _check_sample_seeds(out["sample_seeds"])
     if out.get("hold_up") is not None and out["hold_up"] < 1:
         raise Invalid("params.hold_up: must be at least 1")
     notes = [f"policy {pol['id']} ({pol.get('name')}), {out['env']}, classifiers "
@@ -172,8 +170,7 @@ def _prepare_calibrate(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
     if len(test) and val.start < test.stop and test.start < val.stop:
         raise Invalid(f"params.seed: validation seeds {val.start}..{val.stop - 1} overlap the test seeds "
                       f"{test.start}..{test.stop - 1}; calibrate on other seeds")
-    if len(set(out["sample_seeds"])) != len(out["sample_seeds"]) or not out["sample_seeds"]:
-        raise Invalid("params.sample_seeds: give one or more different inference seeds")
+    _check_sample_seeds(out["sample_seeds"])
     notes = [f"calibrating artifact {row.id} (mapping version {row.mapping_version}) with policy {pol['id']} on "
              f"{out['env']} validation seeds {val.start}..{val.stop - 1}"]
     return Prepared(out, "cpu", project_id=row.project_id, notes=notes)
@@ -276,7 +273,7 @@ def _run_rollout(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
     ctx.progress(0.97, "writing the result files, plots and tables")
     _scrub(result, params["policy"])
     write_result_files(result, out / "result.json")
-    store.write_json(out / store.VIEW, _view(result, params, params["policy"], out), indent=None)
+    write_json_atomic(out / store.VIEW, _view(result, params, params["policy"], out), indent=None)
     store.publish(ctx.settings, out, ctx.job_id)
     summ = result["summary"]["modes"]
     brief = {name: {k: summ[name].get(k) for k in ("title", "success_rate", "compute_s_total", "nfe_per_call",
@@ -333,8 +330,8 @@ def _run_calibrate(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
         ctx.log(f"artifact {params['classifier']}: mapping version {before} -> {after}")
     evidence["written"] = written
     out = ctx.work_dir / "out"
-    store.write_json(out / "calibration.json", evidence)
-    store.write_json(out / store.VIEW, {"kind": "calibrate", "env": params["env"], "policy": params["policy"],
+    write_json_atomic(out / "calibration.json", evidence)
+    write_json_atomic(out / store.VIEW, {"kind": "calibrate", "env": params["env"], "policy": params["policy"],
                                         "artifact": params["classifier"], "evidence": evidence,
                                         "downloads": ["calibration.json"], "plots": [], "videos": []}, indent=None)
     store.publish(ctx.settings, out, ctx.job_id)
