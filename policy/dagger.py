@@ -135,17 +135,20 @@ def dagger(
     triple: str | Triple = "10:euler:ode",
     beta: float = 0.0,
     vector: int = 16,
+    lr: float = 1e-4,
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
 ) -> list[DaggerRound]:
     """Alternate collection and training; round r's checkpoint is work_dir/round_r/ckpt, data work_dir/round_r/data.
 
     Training of each round starts from the previous checkpoint's weights (`train(init_from=...)`) on the
-    original data plus every DAgger store so far, with a fresh warm-up and cosine schedule.
+    original data plus every DAgger store so far, with a fresh warm-up and cosine schedule peaking at `lr`.
     """
     from policy.modeling_sip import SIPPolicy
     from policy.train import TrainConfig, load_train_state, train
 
+    if not lr > 0:  # checked before the rollouts, not after minutes of them
+        raise DaggerError(f"lr must be > 0 (got {lr})")
     work = Path(work_dir)
     all_data = [Path(d) for d in data]
     current = Path(checkpoint)
@@ -160,7 +163,7 @@ def dagger(
                        sample_seed=r, progress=progress)
         all_data.append(rdir / "data")
         cfg = TrainConfig(interpolant=policy.config.interpolant, target=policy.config.target,
-                          obs_type=policy.config.obs_type, epochs=epochs_per_round,
+                          obs_type=policy.config.obs_type, epochs=epochs_per_round, lr=lr,
                           seed=(base.seed if base else 0) + r,
                           checkpoint_every=max(1, epochs_per_round // 2))
         train(all_data, rdir / "ckpt", cfg, init_from=current, progress=progress, should_stop=should_stop)

@@ -183,6 +183,7 @@ def dagger_command(
     triple: str = typer.Option("10:euler:ode"),
     beta: float = typer.Option(0.0, help="Probability per chunk of executing the expert instead."),
     vector: int = typer.Option(16),
+    lr: float = typer.Option(1e-4, help="Peak learning rate of each round's fine-tuning (cosine, 500 warm-up steps)."),
     threads: int | None = typer.Option(None),
 ) -> None:
     """Roll out the policy, relabel visited states with the scripted expert, append, train further."""
@@ -198,7 +199,7 @@ def dagger_command(
     try:
         rounds_done = dagger(ckpt, data, env, out, rounds=rounds, episodes_per_round=episodes,
                              epochs_per_round=epochs, seed=seed, triple=triple, beta=beta, vector=vector,
-                             progress=bar)
+                             lr=lr, progress=bar)
     except (DaggerError, TrainingError, CheckpointError) as exc:
         raise CliError(str(exc)) from None
     finally:

@@ -120,3 +120,22 @@ def test_dagger_relabels_visited_states_with_the_expert(pusht_ckpt, tmp_path) ->
     res = train([tmp_path / "dg"], tmp_path / "ck2",
                 TrainConfig(epochs=1, batch_size=16, warmup_steps=1), init_from=pusht_ckpt)
     assert res.steps >= 1 and torch.isfinite(torch.tensor(res.losses)).all()
+
+
+def test_dagger_rejects_a_bad_learning_rate_before_any_rollout(pusht_ckpt, pusht_like_store, tmp_path) -> None:
+    out = tmp_path / "dg"
+    result = _invoke(["policy", "dagger", "--ckpt", str(pusht_ckpt), "--data", str(pusht_like_store),
+                      "--env", "pusht", "--out", str(out), "--rounds", "1", "--episodes", "1", "--lr", "0"])
+    assert result.exit_code != 0
+    assert isinstance(result.exception, CliError) and "lr must be > 0" in str(result.exception)
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_dagger_round_trains_at_the_given_learning_rate(pusht_ckpt, pusht_like_store, tmp_path) -> None:
+    from policy.dagger import dagger
+    from policy.train import load_train_state
+
+    rounds = dagger(pusht_ckpt, [pusht_like_store], "pusht", tmp_path / "dg", rounds=1, episodes_per_round=1,
+                    epochs_per_round=1, vector=1, lr=3e-4, triple="1:euler:ode")
+    saved = load_train_state(rounds[0].checkpoint)
+    assert saved is not None and saved["train_config"]["lr"] == pytest.approx(3e-4)
