@@ -1,6 +1,6 @@
 """The committed CNN artifacts (checkpoints/<task>_cnn, made by bench/classifier_study.py --export) load the way
 bench/dasip.py loads them and carry what the runtime needs: the paper's mapping, and held-out metrics that
-tell the phases apart better than the majority baseline (checkpoints/README.md has the numbers)."""
+beat the majority baseline and tell the phases apart (checkpoints/README.md has the numbers)."""
 
 from __future__ import annotations
 
@@ -30,8 +30,9 @@ def test_committed_artifact_loads_and_tells_the_phases_apart(task: str) -> None:
     test, base = m.metrics["test"], m.metrics["baseline"]
     # it tells the phases apart (the majority answer's balanced accuracy is 1 / n_classes) ...
     assert test["balanced_accuracy"] > base["balanced_accuracy"] + 0.3
-    if task == "lift":  # ... and on Lift it is also far more often right (Push-T: ~82 % C, see the README)
-        assert test["accuracy"] > base["accuracy"] + 0.3
+    # ... and is more often right than always answering the commonest phase (Push-T: 82 % of frames are C, so
+    # the margin there is smaller; tests/runtime/test_committed_classifier.py checks it on fresh episodes)
+    assert test["accuracy"] > base["accuracy"] + (0.3 if task == "lift" else 0.05)
     # a frame as the runtime renders it gives one distribution over the classes
     probs = clf.predict(np.full((2, size, size, 3), 255, np.uint8))
     assert probs.shape == (2, len(classes)) and np.allclose(probs.sum(1), 1, atol=1e-5)

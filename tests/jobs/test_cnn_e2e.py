@@ -3,8 +3,10 @@ through the queue -> an artifact in the registry; round trip through classifiers
 
 Lift's phases (far, near, grasping/lifting, lifted) are visible at the CNN's 32 px, so its artifact must clearly
 beat the majority-class baseline on the held-out episodes. Push-T is four fifths C (pushing in contact, see
-docs/envs.md) and its agent is a few pixels at 32 px: no recipe measured in bench/classifier_study.py reliably beats
-always answering C, so its run checks the pipeline and the round trip; docs/classifiers.md has the numbers.
+docs/envs.md) and its agent is a few pixels at 32 px: beating always answering C takes about 200 episodes
+(bench/classifier_study.py, bench/cnn.py: minutes of training), so the Push-T run here checks the pipeline and
+the round trip on 4 episodes, and tests/runtime/test_committed_classifier.py checks the committed Push-T
+artifact against the majority answer on freshly recorded episodes.
 """
 
 from __future__ import annotations
