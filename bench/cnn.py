@@ -1,6 +1,6 @@
 """Benchmark of the CNN difficulty classifier through the whole studio pipeline, per task (Push-T, Lift).
 
-    .venv/bin/python bench/cnn.py [--tasks pusht,lift] [--pusht-episodes 20] [--lift-episodes 8] [--every 1]
+    .venv/bin/python bench/cnn.py [--tasks pusht,lift] [--pusht-episodes 200] [--lift-episodes 8] [--every N]
                                   [--annotators 5] [--votes-per-frame 3] [--accuracy 0.85] [--epochs 100]
                                   [--image-size 32] [--threads 1] [--quick]
 
@@ -34,6 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 OUT = Path(__file__).resolve().parent / "out"
 SIZES = (100, 200, 300, 500, 2000)
 SIGMAS = (0.0, 0.05, 0.15, 0.30, 2.0)
+# frame stride per task: a Push-T episode is ~150 steps at 10 Hz (neighbouring frames are near duplicates), Lift ~40
+EVERY = {"pusht": 5, "lift": 1}
 
 
 def recorded(task: str, episodes: int, seed: int) -> Path:
@@ -69,7 +71,8 @@ def run_task(task: str, args: argparse.Namespace, work: Path) -> dict[str, Any]:
     db = get_database(settings)
     create_project(db, task, k=args.votes_per_frame)
     t0 = time.perf_counter()
-    imported = import_path(db, settings, task, store, every=args.every, adaptive=True)
+    every = args.every or EVERY[task]
+    imported = import_path(db, settings, task, store, every=every, adaptive=True)
     sim = simulate_annotators(db, task, users=args.annotators, accuracy=args.accuracy, seed=args.seed)
     t_label = time.perf_counter() - t0
     print(f"[{task}] {imported.episodes} episodes, {imported.frames} frames, {sim['votes']} simulated votes",
@@ -115,7 +118,7 @@ def run_task(task: str, args: argparse.Namespace, work: Path) -> dict[str, Any]:
     lat_full = latency(clf, images[0]) if images else None
     cm = m["test"].get("confusion_matrix") or {}
     return {
-        "task": task, "episodes": imported.episodes, "frames": imported.frames, "votes": sim["votes"],
+        "task": task, "episodes": imported.episodes, "every": every, "frames": imported.frames, "votes": sim["votes"],
         "label_counts": counts, "splits": snap.info.splits, "snapshot": snap.info.id,
         "consensus_vs_oracle": float(np.mean([r.label == r.phase for r in snap.rows if r.phase])),
         "test_n": len(test),
@@ -195,7 +198,7 @@ def markdown(results: list[dict[str, Any]], timing: dict[str, Any] | None, meta:
     for r in results:
         l32, lf = r["latency_32px_ms"], r["latency_stored_ms"] or {}
         lines.append(
-            f"| {r['task']} | {r['episodes']} | {r['frames']} | {r['test_n']} | {r['image_size']} px | "
+            f"| {r['task']} | {r['episodes']} | {r['frames']} (every {r['every']}) | {r['test_n']} | {r['image_size']} px | "
             f"{pct(r['accuracy_vs_consensus'])} | {pct(r['accuracy_vs_oracle'])} | "
             f"{pct(r['majority_vs_consensus'])} ({r['majority_label']}) | {pct(r['majority_vs_oracle'])} | "
             f"{r['macro_f1']:.3f} | {l32['median_ms']:.3f} / {l32['p95_ms']:.3f} ms | "
@@ -227,9 +230,10 @@ def markdown(results: list[dict[str, Any]], timing: dict[str, Any] | None, meta:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tasks", default="pusht,lift")
-    ap.add_argument("--pusht-episodes", type=int, default=20)
+    ap.add_argument("--pusht-episodes", type=int, default=200)
     ap.add_argument("--lift-episodes", type=int, default=8)
-    ap.add_argument("--every", type=int, default=1, help="label every n-th step (plus the adaptive picks)")
+    ap.add_argument("--every", type=int, default=None,
+                    help="label every n-th step (plus the adaptive picks); default Push-T 5, Lift 1")
     ap.add_argument("--annotators", type=int, default=5)
     ap.add_argument("--votes-per-frame", type=int, default=3)
     ap.add_argument("--accuracy", type=float, default=0.85)
@@ -251,8 +255,11 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     OUT.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="cnn-bench-", dir=OUT))
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    for t in tasks:  # every recording before any training: a task that cannot record fails in minutes, not hours
+        recorded(t, args.pusht_episodes if t == "pusht" else args.lift_episodes, args.seed)
     try:
-        results = [run_task(t.strip(), args, work) for t in args.tasks.split(",") if t.strip()]
+        results = [run_task(t, args, work) for t in tasks]
         timing = None if args.no_timing else train_time_2000(args, work)
     finally:
         shutil.rmtree(work, ignore_errors=True)
