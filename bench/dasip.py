@@ -226,7 +226,7 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
     else:
         key = {"ckpt": str(ckpt), "artifact": str(art), "seed": args.val_seed, "episodes": args.val_episodes,
                "tolerance": args.tolerance, "grid": args.grid, "sample_seeds": [seeds[0]], "vector": args.vector,
-               **opts}
+               "whole_mapping": "back-off", **opts}  # calibrations made before the back-off are not reused
 
         def make_calibration() -> dict[str, Any]:
             log(f"{env}: calibrating on validation seeds {args.val_seed}..{args.val_seed + args.val_episodes - 1}")
@@ -329,6 +329,9 @@ def calibration_table(calib: dict[str, Any]) -> str:
         tried = ", ".join(f"{r['nfe']}: {r['n_success']}/{r['episodes']} {'pass' if r['within_tolerance'] else 'fail'}"
                           for r in ev["tried"]) or "-"
         lines.append(f"| {label} | {ev['base']} | {ev['observed_calls']} | {tried} | {ev['chosen']} |")
+    for step in calib.get("backoff") or []:
+        lines += ["", f"Back-off (the whole mapping was below the floor): {step['label']} {step['from']} -> "
+                      f"{step['to']}: {100 * step['success_rate']:.0f}% ({'pass' if step['passed'] else 'fail'})."]
     if calib.get("combined"):
         c = calib["combined"]
         lines += ["", f"Whole calibrated mapping on the validation seeds: success {100 * c['success_rate']:.0f}%, "

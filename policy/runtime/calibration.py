@@ -11,7 +11,11 @@ controller as an adaptive rollout. Validation seeds must not overlap the test se
 A label the label source never produced during the all-max validation run keeps its base triple (nothing
 was learned about it), and a label for which no cheaper candidate passes keeps the max triple. With
 `verify`, the calibrated mapping is finally run as a whole (all labels at once) on the same seeds: the
-per-label test does not promise that the savings add up without a success loss, this run shows whether they do.
+per-label test does not promise that the savings add up without a success loss. When the whole mapping falls
+below the floor, it backs off: one label at a time goes up its ladder (chosen -> base -> max triple), always
+the step that adds the least compute (calls seen at max x added NFE), and the whole mapping runs again,
+until it passes. All labels at max is the all-max run itself, so the back-off ends with a mapping that
+passed on the validation seeds; `evidence["backoff"]` lists every step and its result.
 
 The library returns the mapping and the evidence; writing it as a new mapping version of the artifact
 (`classifiers.artifact.update_mapping`) is the app's job (`dasip calibrate`).
@@ -87,6 +91,38 @@ def search_label(candidates: list[Triple], evaluate: Callable[[Triple], Mapping[
         if ok:
             return cand, tried
     return None, tried
+
+
+def _backoff_step(chosen: Mapping[str, Triple], base: Mapping[str, Triple], max_t: Triple,
+                  calls_at_max: Mapping[str, int]) -> tuple[str, Triple] | None:
+    """The (label, next triple) up the ladder chosen -> base -> max that adds the least compute."""
+    steps = []
+    for lab, cur in chosen.items():
+        up = next((t for t in (base[lab], max_t) if t.nfe > cur.nfe), None)
+        if up is not None:
+            steps.append((int(calls_at_max.get(lab, 0)) * (up.nfe - cur.nfe), lab, up))
+    if not steps:
+        return None
+    _, lab, up = min(steps, key=lambda s: (s[0], s[1]))
+    return lab, up
+
+
+def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Triple, calls_at_max: Mapping[str, int],
+             whole: Callable[[Mapping[str, Triple], str], Mapping[str, Any]],
+             ) -> tuple[Mapping[str, Any], list[dict[str, Any]]]:
+    """Run the whole mapping; while it fails, take the cheapest `_backoff_step` (in place) and run it again."""
+    result = whole(chosen, "calibrated mapping, all labels")
+    steps: list[dict[str, Any]] = []
+    while not result["passed"]:
+        step = _backoff_step(chosen, base, max_t, calls_at_max)
+        if step is None:  # everything at max: nothing left to give back
+            break
+        lab, to = step
+        steps.append({"label": lab, "from": str(chosen[lab]), "to": str(to)})
+        chosen[lab] = to
+        result = whole(chosen, f"back-off {lab} -> {to}, all labels")
+        steps[-1].update({k: v for k, v in result.items() if k != "label_calls"})
+    return result, steps
 
 
 def calibrate(config: CalibrationConfig, progress: Progress | None = None,
@@ -194,7 +230,17 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
                                    else "no cheaper candidate stayed within the tolerance: the max triple is kept")
             entry["chosen"] = str(chosen[lab])
             evidence[lab] = entry
-        combined = run(chosen, "calibrated mapping, all labels") if c.verify else None
+        combined = backoff = None
+        if c.verify:
+            def whole(mapping: Mapping[str, Triple], what: str) -> dict[str, Any]:
+                r = run(mapping, what)  # every episode: the whole mapping's success is reported, not just a verdict
+                return {**r, "passed": r["success_rate"] >= floor - 1e-12}
+
+            combined, backoff = back_off(chosen, base, max_t, baseline["label_calls"], whole)
+            for step in backoff:
+                evidence[step["label"]]["chosen"] = step["to"]
+                evidence[step["label"]]["reason"] = ("backed off: the whole mapping fell below the floor on the "
+                                                     "validation seeds")
     finally:
         for env in envs:
             with contextlib.suppress(Exception):
@@ -210,7 +256,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         "tolerance": c.tolerance, "base_mapping": {k: str(v) for k, v in base.items()}, "max_triple": str(max_t),
         "grid": [str(t) for t in grid],
         "mapping": {k: str(v) for k, v in chosen.items()},
-        "baseline": baseline, "labels": evidence, "combined": combined,
+        "baseline": baseline, "labels": evidence, "combined": combined, "backoff": backoff,
         "options": {"confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing, "hold": c.hold,
                     "hold_up": c.hold_up, "frame_size": c.frame_size},
         "runs": runs_done, "wall_s": time.perf_counter() - started,

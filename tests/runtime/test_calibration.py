@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from policy.runtime import CalibrationConfig, ClassifierSpec, RuntimeConfigError, calibrate, search_label
-from policy.runtime.calibration import _candidates
+from policy.runtime.calibration import _candidates, back_off
 from policy.triple import Triple, parse_mapping
 from tests.runtime.conftest import MAPPING
 
@@ -60,6 +60,9 @@ def test_calibration_returns_a_valid_mapping(ckpt: Path, cnn_spec: ClassifierSpe
             assert all(r["episodes"] <= 2 for r in ev["tried"])
     assert sum(ev["observed_calls"] for ev in out["labels"].values()) > 0
     assert out["combined"] is not None and out["seeds"]["validation"] == [300000, 300001]
+    # the whole mapping that is returned passed (after any back-off steps) on the validation seeds
+    assert out["combined"]["passed"] and out["combined"]["success_rate"] >= floor - 1e-9
+    assert isinstance(out["backoff"], list)
     assert progress[-1] == 1.0
 
 
@@ -79,9 +82,43 @@ def test_calibration_with_oracle_labels_and_seed_checks(policy) -> None:
     base = {"env": "pusht", "policy": policy, "mapping": MAPPING, "grid": GRID[:2], "episodes": 1, "vector": 1,
             "max_steps": 8, "verify": False}
     out = calibrate(CalibrationConfig(**base, seed=400000))
-    assert out["label_source"] == "oracle" and out["combined"] is None
+    assert out["label_source"] == "oracle" and out["combined"] is None and out["backoff"] is None
     parse_mapping(out["mapping"])
     with pytest.raises(RuntimeConfigError, match="overlap the test seeds"):
         calibrate(CalibrationConfig(**base, seed=100010))
     with pytest.raises(RuntimeConfigError, match="tolerance"):
         calibrate(CalibrationConfig(**base, seed=400000, tolerance=1.5))
+
+
+def test_back_off_gives_back_the_least_compute_until_the_whole_mapping_passes() -> None:
+    """The per-label search can choose savings that fail together: the back-off raises one label at a time
+    (chosen -> base -> max), cheapest added compute first, and stops at the first whole mapping that passes."""
+    t = Triple.parse
+    max_t = t("100:heun:sde:tweedie")
+    base = {"I": t("1:euler:ode"), "N": t("5:euler:ode"), "C": max_t, "E": t("1:euler:ode")}
+    chosen = {"I": t("1:euler:ode"), "N": t("1:euler:ode"), "C": t("5:euler:ode"), "E": t("1:euler:ode")}
+    calls = {"I": 58, "N": 27, "C": 1451, "E": 9}
+    runs: list[dict[str, str]] = []
+
+    def whole(mapping, what):  # success needs N at >= 5 NFE and E at max: two steps of the ladder
+        runs.append({k: str(v) for k, v in mapping.items()})
+        ok = mapping["N"].nfe >= 5 and mapping["E"] == max_t
+        return {"success_rate": 0.5 if ok else 0.3, "passed": ok, "label_calls": {}}
+
+    result, steps = back_off(chosen, base, max_t, calls, whole)
+    # N 1 -> 5 adds 27 x 4 NFE, the least; then E 1 -> max (9 x 200) before I (58 x 200) or C (1451 x 196)
+    assert [(s["label"], s["to"]) for s in steps] == [("N", "5:euler:ode:none"), ("E", str(max_t))]
+    assert result["passed"] and len(runs) == 3 and steps[-1]["passed"] and not steps[0]["passed"]
+    assert chosen["N"] == t("5:euler:ode") and chosen["E"] == max_t and chosen["C"] == t("5:euler:ode")
+
+
+def test_back_off_keeps_a_mapping_that_passes_and_ends_at_all_max() -> None:
+    t = Triple.parse
+    max_t = t("10:heun:ode")
+    base = {"A": t("1:euler:ode"), "B": max_t}
+    never = back_off({"A": t("1:euler:ode"), "B": t("1:euler:ode")}, base, max_t, {"A": 1, "B": 1},
+                     lambda m, w: {"success_rate": 0.0, "passed": False})
+    assert [s["to"] for s in never[1]] == [str(max_t), str(max_t)]  # A: base = chosen, so straight to max
+    kept = back_off({"A": t("1:euler:ode"), "B": max_t}, base, max_t, {"A": 1, "B": 1},
+                    lambda m, w: {"success_rate": 1.0, "passed": True})
+    assert kept[1] == [] and kept[0]["passed"]
