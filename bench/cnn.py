@@ -49,6 +49,10 @@ def recorded(task: str, episodes: int, seed: int) -> Path:
     return cache
 
 
+def episodes_of(task: str, args: argparse.Namespace) -> int:
+    return args.pusht_episodes if task == "pusht" else args.lift_episodes
+
+
 def run_task(task: str, args: argparse.Namespace, work: Path) -> dict[str, Any]:
     from app.core.config import Settings
     from app.core.db import get_database, migrate
@@ -61,8 +65,7 @@ def run_task(task: str, args: argparse.Namespace, work: Path) -> dict[str, Any]:
     from classifiers.artifact import load_artifact, read_manifest
 
     t0 = time.perf_counter()
-    episodes = args.pusht_episodes if task == "pusht" else args.lift_episodes
-    store = recorded(task, episodes, args.seed)
+    store = recorded(task, episodes_of(task, args), args.seed)
     t_record = time.perf_counter() - t0
     data_dir = work / task
     settings = dataclasses.replace(Settings.from_env(), data_dir=data_dir, database_url=f"sqlite:///{data_dir}/dasip.db",
@@ -257,7 +260,7 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="cnn-bench-", dir=OUT))
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     for t in tasks:  # every recording before any training: a task that cannot record fails in minutes, not hours
-        recorded(t, args.pusht_episodes if t == "pusht" else args.lift_episodes, args.seed)
+        recorded(t, episodes_of(t, args), args.seed)
     try:
         results = [run_task(t, args, work) for t in tasks]
         timing = None if args.no_timing else train_time_2000(args, work)

@@ -78,6 +78,10 @@ def _candidates(grid: list[Triple], base: Triple, max_triple: Triple) -> list[Tr
     return sorted(pool, key=lambda t: (t.nfe, t.mode == "sde", lasts[t.last], str(t)))
 
 
+def _reaches(success_rate: float, floor: float) -> bool:
+    return success_rate >= floor - 1e-12  # a rate of k / n equal to the floor passes despite float rounding
+
+
 def search_label(candidates: list[Triple], evaluate: Callable[[Triple], Mapping[str, Any]], floor: float,
                  ) -> tuple[Triple | None, list[dict[str, Any]]]:
     """Try `candidates` in order; the first whose success_rate reaches `floor` wins (None: none did)."""
@@ -85,7 +89,7 @@ def search_label(candidates: list[Triple], evaluate: Callable[[Triple], Mapping[
     for cand in candidates:
         r = evaluate(cand)
         # a run stopped as soon as its verdict was certain says so itself ("passed")
-        ok = bool(r["passed"]) if "passed" in r else r["success_rate"] >= floor - 1e-12
+        ok = bool(r["passed"]) if "passed" in r else _reaches(r["success_rate"], floor)
         tried.append({"triple": str(cand), "nfe": cand.nfe, **{k: v for k, v in r.items() if k != "label_calls"},
                       "within_tolerance": ok})
         if ok:
@@ -234,7 +238,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         if c.verify:
             def whole(mapping: Mapping[str, Triple], what: str) -> dict[str, Any]:
                 r = run(mapping, what)  # every episode: the whole mapping's success is reported, not just a verdict
-                return {**r, "passed": r["success_rate"] >= floor - 1e-12}
+                return {**r, "passed": _reaches(r["success_rate"], floor)}
 
             combined, backoff = back_off(chosen, base, max_t, baseline["label_calls"], whole)
             for step in backoff:
