@@ -213,7 +213,10 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
     base = parse_mapping(spec.mapping)
     max_t = most_expensive(base)
     seeds = [int(s) for s in args.sample_seeds.split(",")]
-    opts = {"smoothing": args.smoothing, "hold": args.hold, "confidence_threshold": args.confidence}
+    opts = {"smoothing": args.smoothing, "hold": args.hold, "confidence_threshold": args.confidence,
+            "action_steps": args.action_steps}
+    if args.action_steps is not None:
+        notes.append(f"{env}: {args.action_steps} actions executed per policy call (--action-steps)")
     calib = None
     if args.mapping:
         mapping = json.loads(Path(args.mapping).read_text()) if Path(args.mapping).is_file() else json.loads(
@@ -226,7 +229,7 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
     else:
         key = {"ckpt": str(ckpt), "artifact": str(art), "seed": args.val_seed, "episodes": args.val_episodes,
                "tolerance": args.tolerance, "grid": args.grid, "sample_seeds": [seeds[0]], "vector": args.vector,
-               "whole_mapping": "back-off", **opts}  # calibrations made before the back-off are not reused
+               "whole_mapping": "back-off ladder", **opts}  # older calibrations (no or coarse back-off) are not reused
 
         def make_calibration() -> dict[str, Any]:
             log(f"{env}: calibrating on validation seeds {args.val_seed}..{args.val_seed + args.val_episodes - 1}")
@@ -358,6 +361,8 @@ def main() -> None:
     ap.add_argument("--smoothing", default="none")
     ap.add_argument("--hold", type=int, default=2)
     ap.add_argument("--confidence", type=float, default=None)
+    ap.add_argument("--action-steps", type=int, default=None,
+                    help="actions executed per policy call (default: each checkpoint's n_action_steps)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--build-demos", type=int, default=100)
     ap.add_argument("--cnn-size", type=int, default=32, help="input size of a CNN built here (multiple of 8)")

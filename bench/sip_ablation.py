@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
+from bench.common import add_eval_args  # noqa: E402
 from policy.evaluate import evaluate  # noqa: E402
 from policy.modeling_sip import SIPPolicy  # noqa: E402
 from policy.triple import Triple  # noqa: E402
@@ -98,16 +99,11 @@ def plot(cells: list[dict], path: Path, title: str) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--ckpt", default="checkpoints/pusht_lowdim")
-    ap.add_argument("--env", default="pusht")
-    ap.add_argument("--episodes", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=100000)
+    add_eval_args(ap, vector=50)
     ap.add_argument("--steps", default=",".join(map(str, STEPS)))
     ap.add_argument("--methods", default=",".join(f"{s}:{m}" for s, m in METHODS), help="solver:mode list")
     ap.add_argument("--last", default=",".join(LASTS))
-    ap.add_argument("--vector", type=int, default=50, help="envs per batched policy call")
     ap.add_argument("--sample-seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="10 episodes, steps 1,10,100, last none/tweedie")
     ap.add_argument("--name", default="sip_ablation", help="output file stem under bench/out/")
     ap.add_argument("--fresh", action="store_true", help="ignore cached cells")

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from policy.modeling_sip import with_action_steps
 from policy.triple import Triple
 
 Progress = Callable[[float, str], None]
@@ -116,8 +117,12 @@ def evaluate(
     max_steps: int | None = None,
     progress: Progress | None = None,
     env_factory: Callable[[], Any] | None = None,
+    action_steps: int | None = None,
 ) -> dict[str, Any]:
-    """Roll out `policy` (a SIPPolicy or anything with .config and .act) and return the results as a dict."""
+    """Roll out `policy` (a SIPPolicy or anything with .config and .act) and return the results as a dict.
+
+    `action_steps`: actions executed per policy call (default: the checkpoint's n_action_steps).
+    """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise EvaluationError(f"episodes must be an integer >= 1, got {episodes!r}")
     if isinstance(vector, bool) or not isinstance(vector, int) or vector < 1:
@@ -125,6 +130,7 @@ def evaluate(
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise EvaluationError(f"seed must be a non-negative integer, got {seed!r}")
     triple = Triple.parse(triple)
+    policy = with_action_steps(policy, action_steps, EvaluationError)
     cfg = policy.config
     if cfg.task not in ("unknown", env_name):
         raise EvaluationError(f"the checkpoint was trained on {cfg.task!r}, not {env_name!r}")
@@ -228,6 +234,7 @@ def evaluate(
         "env": env_name,
         "triple": str(triple),
         "triple_nfe": triple.nfe,
+        "action_steps": cfg.n_action_steps,
         "episodes": len(records),
         "seeds": [seed, seed + episodes - 1],
         "vector": n_envs,

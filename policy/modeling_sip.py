@@ -12,6 +12,8 @@ aligned with the observation window and execution starts at the current step (Di
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 import os
 import shutil
@@ -349,6 +351,19 @@ class SIPPolicy(nn.Module):
         start = self.config.first_action
         return chunk[:, start : start + self.config.n_action_steps], nfe
 
+    def with_action_steps(self, n: int | None) -> SIPPolicy:
+        """This network executing `n` actions per call (None: as trained); shares the weights, never copies them.
+
+        The execution horizon is an inference choice: the chunk's horizon is what training fixed, and any
+        n <= horizon - n_obs_steps + 1 reads a prefix of it (fewer actions: more calls, a more reactive policy).
+        """
+        if n is None or n == self.config.n_action_steps:
+            return self
+        config = dataclasses.replace(self.config, n_action_steps=n)  # validated on construction
+        view = copy.copy(self)  # a shallow copy: same parameters and normaliser, its own config
+        view.config = config
+        return view
+
     # -- checkpoint folder -------------------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path, extra_files: Mapping[str, Any] | None = None) -> Path:
         """Write config.json, model.safetensors (this module's weights: pass the EMA copy) and normalizer.json.
@@ -413,6 +428,20 @@ class SIPPolicy(nn.Module):
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
+
+
+def with_action_steps(policy: Any, n: int | None, error: type[Exception] = ValueError) -> Any:
+    """`policy` executing `n` actions per call (None: unchanged); a bad `n` raises `error` naming the range."""
+    if n is None:
+        return policy
+    cfg = policy.config
+    most = cfg.horizon - cfg.n_obs_steps + 1
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= most:
+        raise error(f"action_steps: must be an integer in 1..{most} for this checkpoint (horizon {cfg.horizon}, "
+                    f"{cfg.n_obs_steps} observed steps), got {n!r}")
+    if not hasattr(policy, "with_action_steps"):
+        raise error("action_steps: this policy cannot change how many actions it executes")
+    return policy.with_action_steps(n)
 
 
 def _swap_in(tmp: Path, directory: Path) -> None:

@@ -7,7 +7,7 @@ from typing import Any
 
 import typer
 
-from app.cli.groups import CliError, check_output_dir, check_output_file, policy
+from app.cli.groups import ACTION_STEPS_HELP, CliError, check_output_dir, check_output_file, policy
 from app.core.files import write_json_atomic
 
 _INTERPOLANTS = ("linear", "vp", "gvp")
@@ -133,6 +133,7 @@ def eval_command(
     video: Path | None = typer.Option(None, "--video", help="Folder for one mp4 per episode."),
     sample_seed: int = typer.Option(0, help="Seed of the sampler's noise."),
     max_steps: int | None = typer.Option(None, help="Episode step limit (default: the task's)."),
+    action_steps: int | None = typer.Option(None, help=ACTION_STEPS_HELP),
     threads: int | None = typer.Option(None),
 ) -> None:
     """Closed-loop rollouts at one fixed triple: success, coverage, NFE and wall time per call and per episode."""
@@ -157,7 +158,7 @@ def eval_command(
     bar = _Bar(f"eval {t}")
     try:
         result = evaluate(pol, env, episodes=episodes, seed=seed, triple=t, vector=vector, sample_seed=sample_seed,
-                          video_dir=video, max_steps=max_steps, progress=bar)
+                          video_dir=video, max_steps=max_steps, progress=bar, action_steps=action_steps)
     except EvaluationError as exc:
         raise CliError(str(exc)) from None
     finally:

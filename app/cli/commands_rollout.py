@@ -14,7 +14,7 @@ from typing import Any
 
 import typer
 
-from app.cli.groups import CliError, check_output_dir, check_output_file, root
+from app.cli.groups import ACTION_STEPS_HELP, CliError, check_output_dir, check_output_file, root
 from app.core.files import write_text_atomic
 
 
@@ -167,6 +167,7 @@ def rollout_command(
     frame_size: int = typer.Option(96, help="Size the classifier's frame is rendered at."),
     no_batch: bool = typer.Option(False, "--no-batch", help="One policy call per environment (no grouping)."),
     max_steps: int | None = typer.Option(None, help="Override the task's step limit."),
+    action_steps: int | None = typer.Option(None, help=ACTION_STEPS_HELP),
     threads: int | None = typer.Option(None, help="torch threads."),
     device: str = typer.Option("cpu", help="cpu | cuda | auto"),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar and no tables."),
@@ -183,7 +184,7 @@ def rollout_command(
                         sample_seeds=_ints(sample_seeds, "--sample-seeds"), vector=vector,
                         mapping=_mapping_option(mapping), max_triple=max_triple, confidence_threshold=confidence,
                         smoothing=smoothing, hold=hold, hold_up=hold_up, frame_size=frame_size,
-                        batched=not no_batch, max_steps=max_steps, video_dir=str(video) if video else None,
+                        batched=not no_batch, max_steps=max_steps, action_steps=action_steps, video_dir=str(video) if video else None,
                         video_episodes=video_episodes, threads=threads, device=device)
     bar = _Bar("rollout", quiet)
     try:
@@ -217,6 +218,7 @@ def calibrate_command(
     hold: int = typer.Option(2),
     frame_size: int = typer.Option(96),
     max_steps: int | None = typer.Option(None),
+    action_steps: int | None = typer.Option(None, help=ACTION_STEPS_HELP),
     no_verify: bool = typer.Option(False, "--no-verify", help="Skip the final run of the whole new mapping."),
     json_out: Path | None = typer.Option(None, "--json", help="Write the evidence here."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Do not write the new mapping into the artifact."),
@@ -239,7 +241,8 @@ def calibrate_command(
                             seed=start, episodes=count, sample_seeds=_ints(sample_seeds, "--sample-seeds"),
                             tolerance=tolerance, test_seed=t_start, test_episodes=t_count, verify=not no_verify,
                             vector=vector, confidence_threshold=confidence, smoothing=smoothing, hold=hold,
-                            frame_size=frame_size, max_steps=max_steps, device=device)
+                            frame_size=frame_size, max_steps=max_steps, action_steps=action_steps,
+                            device=device)
     bar = _Bar("calibrate", quiet)
     try:
         out = calibrate(cfg, progress=bar)

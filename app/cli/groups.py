@@ -30,6 +30,9 @@ root.add_typer(train, name="train")
 root.add_typer(policy, name="policy")
 root.add_typer(artifact, name="artifact")
 
+# shared by `policy eval`, `rollout` and `calibrate`
+ACTION_STEPS_HELP = "Actions executed per policy call (default: the checkpoint's n_action_steps)."
+
 
 class CliError(Exception):
     """A problem the user can fix: printed as one line, exit status 2, no traceback."""

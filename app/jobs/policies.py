@@ -71,7 +71,8 @@ def _config(folder: Path) -> dict[str, Any]:
 
 
 def _describe_config(cfg: dict[str, Any]) -> dict[str, Any]:
-    keys = ("task", "obs_type", "interpolant", "target", "state_dim", "action_dim", "down_dims", "image_size")
+    keys = ("task", "obs_type", "interpolant", "target", "state_dim", "action_dim", "down_dims", "image_size",
+            "horizon", "n_obs_steps", "n_action_steps")
     return {k: cfg.get(k) for k in keys}
 
 

@@ -12,10 +12,13 @@ A label the label source never produced during the all-max validation run keeps 
 was learned about it), and a label for which no cheaper candidate passes keeps the max triple. With
 `verify`, the calibrated mapping is finally run as a whole (all labels at once) on the same seeds: the
 per-label test does not promise that the savings add up without a success loss. When the whole mapping falls
-below the floor, it backs off: one label at a time goes up its ladder (chosen -> base -> max triple), always
-the step that adds the least compute (calls seen at max x added NFE), and the whole mapping runs again,
-until it passes. All labels at max is the all-max run itself, so the back-off ends with a mapping that
-passed on the validation seeds; `evidence["backoff"]` lists every step and its result.
+below the floor, it backs off: one label at a time goes up one rung of its ladder, always the step that adds
+the least compute (calls seen at max x added NFE), and the whole mapping runs again, until it passes. A
+label's ladder climbs from its chosen triple through the grid's step counts of the same solver, mode and
+last step, with its base triple and the max triple as rungs too (1 -> 5 -> 10 -> ... Euler steps, not 1 ->
+max in one jump: a rarely seen label would otherwise buy the most expensive triple to win back one
+episode). All labels at max is the all-max run itself, so the back-off ends with a mapping that passed on
+the validation seeds; `evidence["backoff"]` lists every step and its result.
 
 The library returns the mapping and the evidence; writing it as a new mapping version of the artifact
 (`classifiers.artifact.update_mapping`) is the app's job (`dasip calibrate`).
@@ -26,7 +29,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -67,6 +70,7 @@ class CalibrationConfig:
     hold_up: int | None = None
     frame_size: int = 96
     max_steps: int | None = None
+    action_steps: int | None = None  # actions executed per policy call (default: the checkpoint's)
     threads: int | None = None
     device: str = "cpu"
     env_factory: Callable[[], Any] | None = None
@@ -97,12 +101,19 @@ def search_label(candidates: list[Triple], evaluate: Callable[[Triple], Mapping[
     return None, tried
 
 
+def _next_rung(cur: Triple, base: Triple, max_t: Triple, grid: Sequence[Triple]) -> Triple | None:
+    """The cheapest rung above `cur`: more steps of its own solver, mode and last step, its base, or max."""
+    family = [t for t in grid if (t.solver, t.mode, t.last) == (cur.solver, cur.mode, cur.last)]
+    above = [t for t in [*family, base, max_t] if cur.nfe < t.nfe <= max_t.nfe]
+    return min(above, key=lambda t: (t.nfe, t != base, str(t)), default=None)
+
+
 def _backoff_step(chosen: Mapping[str, Triple], base: Mapping[str, Triple], max_t: Triple,
-                  calls_at_max: Mapping[str, int]) -> tuple[str, Triple] | None:
-    """The (label, next triple) up the ladder chosen -> base -> max that adds the least compute."""
+                  calls_at_max: Mapping[str, int], grid: Sequence[Triple] = ()) -> tuple[str, Triple] | None:
+    """The (label, next rung) that adds the least compute; without a grid the ladder is chosen -> base -> max."""
     steps = []
     for lab, cur in chosen.items():
-        up = next((t for t in (base[lab], max_t) if t.nfe > cur.nfe), None)
+        up = _next_rung(cur, base[lab], max_t, grid)
         if up is not None:
             steps.append((int(calls_at_max.get(lab, 0)) * (up.nfe - cur.nfe), lab, up))
     if not steps:
@@ -112,13 +123,13 @@ def _backoff_step(chosen: Mapping[str, Triple], base: Mapping[str, Triple], max_
 
 
 def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Triple, calls_at_max: Mapping[str, int],
-             whole: Callable[[Mapping[str, Triple], str], Mapping[str, Any]],
+             whole: Callable[[Mapping[str, Triple], str], Mapping[str, Any]], grid: Sequence[Triple] = (),
              ) -> tuple[Mapping[str, Any], list[dict[str, Any]]]:
     """Run the whole mapping; while it fails, take the cheapest `_backoff_step` (in place) and run it again."""
     result = whole(chosen, "calibrated mapping, all labels")
     steps: list[dict[str, Any]] = []
     while not result["passed"]:
-        step = _backoff_step(chosen, base, max_t, calls_at_max)
+        step = _backoff_step(chosen, base, max_t, calls_at_max, grid)
         if step is None:  # everything at max: nothing left to give back
             break
         lab, to = step
@@ -150,7 +161,8 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
                        modes="max", episodes=c.episodes, seed=c.seed, sample_seeds=list(c.sample_seeds),
                        vector=c.vector, mapping=c.mapping, max_triple=c.max_triple,
                        confidence_threshold=c.confidence_threshold, smoothing=c.smoothing, hold=c.hold,
-                       hold_up=c.hold_up, frame_size=c.frame_size, max_steps=c.max_steps, device=c.device,
+                       hold_up=c.hold_up, frame_size=c.frame_size, max_steps=c.max_steps,
+                       action_steps=c.action_steps, device=c.device,
                        env_factory=c.env_factory)
     plan = _check(rc)
     if c.threads is not None:
@@ -240,7 +252,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
                 r = run(mapping, what)  # every episode: the whole mapping's success is reported, not just a verdict
                 return {**r, "passed": _reaches(r["success_rate"], floor)}
 
-            combined, backoff = back_off(chosen, base, max_t, baseline["label_calls"], whole)
+            combined, backoff = back_off(chosen, base, max_t, baseline["label_calls"], whole, grid)
             for step in backoff:
                 evidence[step["label"]]["chosen"] = step["to"]
                 evidence[step["label"]]["reason"] = ("backed off: the whole mapping fell below the floor on the "
@@ -262,6 +274,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         "mapping": {k: str(v) for k, v in chosen.items()},
         "baseline": baseline, "labels": evidence, "combined": combined, "backoff": backoff,
         "options": {"confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing, "hold": c.hold,
-                    "hold_up": c.hold_up, "frame_size": c.frame_size},
+                    "hold_up": c.hold_up, "frame_size": c.frame_size,
+                    "action_steps": plan.policy.config.n_action_steps},
         "runs": runs_done, "wall_s": time.perf_counter() - started,
     }

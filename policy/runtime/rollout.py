@@ -69,6 +69,7 @@ class RolloutConfig:
     batched: bool = True  # group episodes by triple (False: one policy call per episode)
     matched_candidates: list[str] | None = None  # default: the ablation grid plus the mapping's triples
     max_steps: int | None = None  # override the task's step limit
+    action_steps: int | None = None  # actions executed per policy call (default: the checkpoint's n_action_steps)
     video_dir: str | None = None
     video_size: int = 256
     video_episodes: int | None = None  # per mode, first inference seed only; None: all of them
@@ -200,7 +201,9 @@ def _check(cfg: RolloutConfig) -> _Plan:
         raise RuntimeConfigError(f"device: {cfg.device!r} is not cpu, cuda or auto")
     if str(device).startswith("cuda") and not torch.cuda.is_available():
         raise RuntimeConfigError("device: cuda asked for but no GPU is available")
-    policy = policy.to(device).eval()
+    from policy.modeling_sip import with_action_steps
+
+    policy = with_action_steps(policy.to(device).eval(), cfg.action_steps, RuntimeConfigError)
     return _Plan(cfg, policy, modes, run_mapping, max_triple, clf_mappings,
                  {c.name: c for c in cfg.classifiers}, seeds)
 
@@ -442,6 +445,7 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], progress: Progress |
         "config": cfg.to_dict(),
         "checkpoint": {"path": str(cfg.ckpt) if cfg.ckpt else None, "task": pcfg.task, "obs_type": pcfg.obs_type,
                        "interpolant": pcfg.interpolant, "target": pcfg.target,
+                       "action_steps": pcfg.n_action_steps, "horizon": pcfg.horizon,
                        "parameters": int(sum(p.numel() for p in plan.policy.parameters()))},
         "classifiers": [c.describe() for c in cfg.classifiers],
         "seeds": {"env": seeds, "sample_seeds": plan.sample_seeds},

@@ -85,6 +85,7 @@
         video: $("r-video").checked };
       const conf = intOrNull("r-confidence"); if (conf !== null) params.confidence_threshold = conf;
       const steps = intOrNull("r-max-steps"); if (steps !== null) params.max_steps = steps;
+      const act = intOrNull("r-action-steps"); if (act !== null) params.action_steps = act;
       const vids = intOrNull("r-video-episodes"); params.video_episodes = vids;
       if ($("r-mapping").value) params.mapping = $("r-mapping").value;
       submit("rollout", params, "r-error", (id) => "/rollouts/" + id);
@@ -97,6 +98,7 @@
         episodes: Number($("c-episodes").value), tolerance: Number($("c-tolerance").value), vector: Number($("c-vector").value),
         dry_run: $("c-dry-run").checked };
       const steps = intOrNull("c-max-steps"); if (steps !== null) params.max_steps = steps;
+      const act = intOrNull("c-action-steps"); if (act !== null) params.action_steps = act;
       const grid = strList($("c-grid").value); if (grid.length) params.grid = grid;
       submit("calibrate", params, "c-error", (id) => "/rollouts/" + id);
     });

@@ -139,3 +139,29 @@ def test_dagger_round_trains_at_the_given_learning_rate(pusht_ckpt, pusht_like_s
                     epochs_per_round=1, vector=1, lr=3e-4, triple="1:euler:ode")
     saved = load_train_state(rounds[0].checkpoint)
     assert saved is not None and saved["train_config"]["lr"] == pytest.approx(3e-4)
+
+
+def test_action_steps_sets_how_many_actions_a_call_executes(pusht_ckpt, tmp_path) -> None:
+    """The execution horizon is an inference choice: the same weights, fewer actions per call, more calls."""
+    pol = SIPPolicy.from_pretrained(pusht_ckpt)
+    view = pol.with_action_steps(4)
+    assert view.config.n_action_steps == 4 and pol.config.n_action_steps == 8
+    assert next(view.parameters()) is next(pol.parameters())  # a view, not a copy of the weights
+    obs = np.zeros((2, pol.config.n_obs_steps, pol.config.state_dim), np.float32)
+    gen = torch.Generator().manual_seed(0)
+    full, _ = pol.act(obs, "1:euler:ode", torch.Generator().manual_seed(0))
+    part, _ = view.act(obs, "1:euler:ode", gen)
+    assert part.shape == (2, 4, 2) and np.allclose(part, full[:, :4])  # a prefix of the same chunk
+    r = evaluate(pol, "pusht", episodes=1, vector=1, triple="1:euler:ode", max_steps=20, action_steps=4)
+    assert r["action_steps"] == 4 and r["per_episode"][0]["calls"] == 5  # 20 steps / 4
+    assert pol.config.n_action_steps == 8  # the caller's policy is untouched
+    out = tmp_path / "r.json"
+    res = _invoke(["policy", "eval", "--ckpt", str(pusht_ckpt), "--env", "pusht", "--episodes", "1", "--json",
+                   str(out), "--max-steps", "12", "--action-steps", "3", "--triple", "1:euler:ode"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(out.read_text())["per_episode"][0]["calls"] == 4
+    for bad in ("0", "16"):  # horizon 16, 2 observed steps: 1..15
+        res = _invoke(["policy", "eval", "--ckpt", str(pusht_ckpt), "--env", "pusht", "--json",
+                       str(tmp_path / "bad.json"), "--action-steps", bad])
+        assert isinstance(res.exception, CliError) and "action_steps: must be an integer in 1..15" in str(res.exception)
+    assert not (tmp_path / "bad.json").exists()

@@ -105,6 +105,8 @@ def test_bad_params_are_422_and_annotators_403(app, db: Database, settings: Sett
         ("rollout", {"policy": policy_id, "modes": "fixed:3:leapfrog:ode"}, "params.modes"),
         ("rollout", {"policy": policy_id, "env": "lift"}, "params.env"),
         ("rollout", {"policy": policy_id, "episodes": 0}, "params.episodes"),
+        ("rollout", {"policy": policy_id, "action_steps": 16}, "params.action_steps"),  # horizon 16
+        ("calibrate", {"policy": policy_id, "classifier": artifact_id, "action_steps": 0}, "params.action_steps"),
         ("rollout", {"policy": policy_id, "classifiers": [artifact_id], "mapping": {"I": "1:euler:ode"}},
          "params.mapping"),
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "seed": 100010}, "params.seed"),

@@ -112,6 +112,33 @@ def test_back_off_gives_back_the_least_compute_until_the_whole_mapping_passes() 
     assert chosen["N"] == t("5:euler:ode") and chosen["E"] == max_t and chosen["C"] == t("5:euler:ode")
 
 
+def test_back_off_climbs_the_grid_one_rung_at_a_time() -> None:
+    """With the grid, a label climbs through more steps of its own solver (1 -> 5 -> 10 Euler steps) before
+    the max triple: a rarely seen label must not jump to the 201-NFE max to win back one episode."""
+    t = Triple.parse
+    max_t = t("100:heun:sde:tweedie")
+    grid = [t(f"{n}:{m}") for n in (1, 5, 10, 25) for m in ("euler:ode", "heun:ode", "euler:sde:tweedie")]
+    base = {"I": t("1:euler:ode"), "N": t("5:euler:ode"), "C": max_t, "E": t("1:euler:ode")}
+    chosen = {"I": t("1:euler:ode"), "N": t("1:euler:ode"), "C": t("5:euler:ode"), "E": t("1:euler:ode")}
+    calls = {"I": 58, "N": 27, "C": 1451, "E": 9}
+
+    def whole(mapping, what):  # success needs N at >= 5 NFE and E at >= 10
+        ok = mapping["N"].nfe >= 5 and mapping["E"].nfe >= 10
+        return {"success_rate": 0.5 if ok else 0.3, "passed": ok}
+
+    result, steps = back_off(chosen, base, max_t, calls, whole, grid)
+    # added NFE x calls: E 1 -> 5 (36), E 5 -> 10 (45), then N 1 -> 5 (108) before E 10 -> 25 (135)
+    assert [(s["label"], s["to"]) for s in steps] == [
+        ("E", "5:euler:ode:none"), ("E", "10:euler:ode:none"), ("N", "5:euler:ode:none")]
+    assert result["passed"] and chosen["E"] == t("10:euler:ode") and chosen["I"] == t("1:euler:ode")
+    assert chosen["C"] == t("5:euler:ode")  # 1451 calls: raising C is the costliest step, never needed
+    # a triple outside the grid's families climbs straight to its base, then max
+    assert back_off({"X": t("3:heun:sde:tweedie")}, {"X": t("7:heun:sde:tweedie")}, max_t, {"X": 1},
+                    lambda m, w: {"passed": m["X"] == max_t}, grid)[1] == [
+        {"label": "X", "from": "3:heun:sde:tweedie", "to": "7:heun:sde:tweedie", "passed": False},
+        {"label": "X", "from": "7:heun:sde:tweedie", "to": str(max_t), "passed": True}]
+
+
 def test_back_off_keeps_a_mapping_that_passes_and_ends_at_all_max() -> None:
     t = Triple.parse
     max_t = t("10:heun:ode")

@@ -209,6 +209,14 @@ def test_cancel(policy) -> None:
                      should_stop=stop)
 
 
+def test_action_steps_changes_the_calls_not_the_callers_policy(policy) -> None:
+    res = run_rollouts({"policy": policy, "modes": "min", "episodes": 1, "vector": 1, "max_steps": 24,
+                        "action_steps": 3})
+    assert res["checkpoint"]["action_steps"] == 3 and res["config"]["action_steps"] == 3
+    assert res["modes"]["min"]["episodes"][0]["calls"] == 8  # 24 steps / 3
+    assert policy.config.n_action_steps == 8
+
+
 @pytest.mark.parametrize("change,match", [
     ({"episodes": 0}, "episodes"),
     ({"modes": "max,best"}, "unknown mode 'best'"),
@@ -219,6 +227,7 @@ def test_cancel(policy) -> None:
     ({"mapping": {"I": "1:euler"}}, "mapping"),
     ({"policy": None, "ckpt": "/nonexistent/ckpt"}, "no such checkpoint"),
     ({"env": "lift"}, "trained on 'pusht'"),
+    ({"action_steps": 16}, r"action_steps: must be an integer in 1\.\.15"),
 ])
 def test_bad_configuration_is_one_clear_error(policy, change: dict, match: str) -> None:
     cfg = {"policy": policy, "modes": "max", "episodes": 1, **change}

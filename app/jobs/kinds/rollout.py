@@ -133,10 +133,22 @@ def _env(params: dict[str, Any], pol: dict[str, Any]) -> str:
     return env
 
 
+def _check_action_steps(params: dict[str, Any], pol: dict[str, Any]) -> None:
+    """The execution horizon must fit the checkpoint's chunk (checked here, so the job does not fail later)."""
+    n, cfg = params.get("action_steps"), pol.get("config") or {}
+    if n is None or not {"horizon", "n_obs_steps"} <= set(cfg):
+        return
+    most = int(cfg["horizon"]) - int(cfg["n_obs_steps"]) + 1
+    if n > most:
+        raise Invalid(f"params.action_steps: the checkpoint {pol['id']} predicts {cfg['horizon']} actions from "
+                      f"{cfg['n_obs_steps']} observed steps, so at most {most} can be executed per call, not {n}")
+
+
 def _prepare_rollout(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
     out = dict(params)
     pol = _policy(out, ctx)
     out["env"] = _env(out, pol)
+    _check_action_steps(out, pol)
     ids = list(out.get("classifiers") or [])
     if len(set(ids)) != len(ids):
         raise Invalid("params.classifiers: an artifact is named twice")
@@ -157,6 +169,7 @@ def _prepare_calibrate(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
     out = dict(params)
     pol = _policy(out, ctx)
     out["env"] = _env(out, pol)
+    _check_action_steps(out, pol)
     row, manifest = _artifact(ctx, out["classifier"], "params.classifier")
     out["classifier_name"] = _names([row])[0]
     out["mapping"] = _mapping(out.get("mapping"), [list(manifest.classes)])
@@ -265,8 +278,8 @@ def _run_rollout(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
         mapping=params.get("mapping"), max_triple=params.get("max_triple"),
         confidence_threshold=params.get("confidence_threshold"), smoothing=params["smoothing"], hold=params["hold"],
         hold_up=params.get("hold_up"), frame_size=params["frame_size"], batched=params["batched"],
-        max_steps=params.get("max_steps"), video_dir=str(out / "videos") if params["video"] else None,
-        video_size=params["video_size"], video_episodes=params.get("video_episodes"), threads=_threads(params),
+        max_steps=params.get("max_steps"), action_steps=params.get("action_steps"),
+        video_dir=str(out / "videos") if params["video"] else None, video_size=params["video_size"], video_episodes=params.get("video_episodes"), threads=_threads(params),
         device=params["device"])
     result = run_rollouts(cfg, progress=lambda f, m: ctx.progress(0.97 * f, m), should_stop=ctx.should_stop)
     ctx.check_stop()
@@ -316,7 +329,8 @@ def _run_calibrate(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
         test_seed=params["test_seed"], test_episodes=params["test_episodes"], verify=params["verify"],
         vector=params["vector"], confidence_threshold=params.get("confidence_threshold"),
         smoothing=params["smoothing"], hold=params["hold"], frame_size=params["frame_size"],
-        max_steps=params.get("max_steps"), threads=_threads(params), device=params["device"])
+        max_steps=params.get("max_steps"), action_steps=params.get("action_steps"), threads=_threads(params),
+        device=params["device"])
     evidence = calibrate(cfg, progress=lambda f, m: ctx.progress(0.97 * f, m), should_stop=ctx.should_stop)
     ctx.check_stop()
     evidence["checkpoint"] = params["policy"]
@@ -363,6 +377,8 @@ def _shared() -> tuple[Param, ...]:
         Param("frame_size", "int", default=96, minimum=8, maximum=1024),
         Param("max_steps", "int", default=None, nullable=True, minimum=1, maximum=100000,
               help="override the task's step limit"),
+        Param("action_steps", "int", default=None, nullable=True, minimum=1, maximum=64,
+              help="actions executed per policy call (default: the checkpoint's n_action_steps)"),
         Param("device", "choice", default="cpu", choices=("cpu", "cuda", "auto")),
         Param("threads", "int", default=None, nullable=True, minimum=1, maximum=256, help="torch threads"),
     )
