@@ -25,6 +25,11 @@ class SIPConfigError(ValueError):
     """A policy configuration (or its config.json) that cannot be used."""
 
 
+def max_action_steps(horizon: int, n_obs_steps: int) -> int:
+    """The most actions one call can execute: the chunk's indices from the current step to its end."""
+    return horizon - n_obs_steps + 1
+
+
 @dataclass
 class SIPConfig:
     task: str = "pusht"
@@ -81,7 +86,7 @@ class SIPConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise bad(name, f"must be an integer >= 1, got {value!r}")
-        if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
+        if self.n_action_steps > max_action_steps(self.horizon, self.n_obs_steps):
             raise bad("n_action_steps", f"n_obs_steps - 1 + n_action_steps = "
                       f"{self.n_obs_steps - 1 + self.n_action_steps} exceeds horizon {self.horizon}")
         if not self.down_dims:

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from policy.configuration_sip import SIPConfig, SIPConfigError
+from policy.configuration_sip import SIPConfig, SIPConfigError, max_action_steps
 from policy.normalize import Normalizer, NormalizerError
 
 WEIGHTS_NAME = "model.safetensors"
@@ -435,7 +435,7 @@ def with_action_steps(policy: Any, n: int | None, error: type[Exception] = Value
     if n is None:
         return policy
     cfg = policy.config
-    most = cfg.horizon - cfg.n_obs_steps + 1
+    most = max_action_steps(cfg.horizon, cfg.n_obs_steps)
     if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= most:
         raise error(f"action_steps: must be an integer in 1..{most} for this checkpoint (horizon {cfg.horizon}, "
                     f"{cfg.n_obs_steps} observed steps), got {n!r}")

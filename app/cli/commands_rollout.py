@@ -184,8 +184,9 @@ def rollout_command(
                         sample_seeds=_ints(sample_seeds, "--sample-seeds"), vector=vector,
                         mapping=_mapping_option(mapping), max_triple=max_triple, confidence_threshold=confidence,
                         smoothing=smoothing, hold=hold, hold_up=hold_up, frame_size=frame_size,
-                        batched=not no_batch, max_steps=max_steps, action_steps=action_steps, video_dir=str(video) if video else None,
-                        video_episodes=video_episodes, threads=threads, device=device)
+                        batched=not no_batch, max_steps=max_steps, action_steps=action_steps,
+                        video_dir=str(video) if video else None, video_episodes=video_episodes, threads=threads,
+                        device=device)
     bar = _Bar("rollout", quiet)
     try:
         result = run_rollouts(cfg, progress=bar)

@@ -138,7 +138,9 @@ def _check_action_steps(params: dict[str, Any], pol: dict[str, Any]) -> None:
     n, cfg = params.get("action_steps"), pol.get("config") or {}
     if n is None or not {"horizon", "n_obs_steps"} <= set(cfg):
         return
-    most = int(cfg["horizon"]) - int(cfg["n_obs_steps"]) + 1
+    from policy.configuration_sip import max_action_steps  # plain data, no torch in the web process
+
+    most = max_action_steps(int(cfg["horizon"]), int(cfg["n_obs_steps"]))
     if n > most:
         raise Invalid(f"params.action_steps: the checkpoint {pol['id']} predicts {cfg['horizon']} actions from "
                       f"{cfg['n_obs_steps']} observed steps, so at most {most} can be executed per call, not {n}")
@@ -279,8 +281,8 @@ def _run_rollout(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
         confidence_threshold=params.get("confidence_threshold"), smoothing=params["smoothing"], hold=params["hold"],
         hold_up=params.get("hold_up"), frame_size=params["frame_size"], batched=params["batched"],
         max_steps=params.get("max_steps"), action_steps=params.get("action_steps"),
-        video_dir=str(out / "videos") if params["video"] else None, video_size=params["video_size"], video_episodes=params.get("video_episodes"), threads=_threads(params),
-        device=params["device"])
+        video_dir=str(out / "videos") if params["video"] else None, video_size=params["video_size"],
+        video_episodes=params.get("video_episodes"), threads=_threads(params), device=params["device"])
     result = run_rollouts(cfg, progress=lambda f, m: ctx.progress(0.97 * f, m), should_stop=ctx.should_stop)
     ctx.check_stop()
     ctx.progress(0.97, "writing the result files, plots and tables")
