@@ -229,7 +229,7 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
     else:
         key = {"ckpt": str(ckpt), "artifact": str(art), "seed": args.val_seed, "episodes": args.val_episodes,
                "tolerance": args.tolerance, "grid": args.grid, "sample_seeds": [seeds[0]], "vector": args.vector,
-               "whole_mapping": "back-off ladder", **opts}  # older calibrations (no or coarse back-off) are not reused
+               "whole_mapping": "greedy back-off", **opts}  # older calibrations (no or coarse back-off) are not reused
 
         def make_calibration() -> dict[str, Any]:
             log(f"{env}: calibrating on validation seeds {args.val_seed}..{args.val_seed + args.val_episodes - 1}")
@@ -332,9 +332,14 @@ def calibration_table(calib: dict[str, Any]) -> str:
         tried = ", ".join(f"{r['nfe']}: {r['n_success']}/{r['episodes']} {'pass' if r['within_tolerance'] else 'fail'}"
                           for r in ev["tried"]) or "-"
         lines.append(f"| {label} | {ev['base']} | {ev['observed_calls']} | {tried} | {ev['chosen']} |")
-    for step in calib.get("backoff") or []:
-        lines += ["", f"Back-off (the whole mapping was below the floor): {step['label']} {step['from']} -> "
-                      f"{step['to']}: {100 * step['success_rate']:.0f}% ({'pass' if step['passed'] else 'fail'})."]
+    steps = calib.get("backoff") or []
+    if steps:
+        lines += ["", "Back-off (the whole mapping was below the floor), step by step:", "",
+                  "| Round | Step | Successes | Verdict | Kept |", "|---:|---|---:|---|---|"]
+    for step in steps:
+        lines.append(f"| {step.get('round', '-')} | {step['label']} {step['from']} -> {step['to']} | "
+                     f"{step['n_success']}/{step['episodes']} | {'pass' if step['passed'] else 'fail'} | "
+                     f"{'yes' if step.get('kept', True) else 'no'} |")
     if calib.get("combined"):
         c = calib["combined"]
         lines += ["", f"Whole calibrated mapping on the validation seeds: success {100 * c['success_rate']:.0f}%, "

@@ -12,13 +12,15 @@ A label the label source never produced during the all-max validation run keeps 
 was learned about it), and a label for which no cheaper candidate passes keeps the max triple. With
 `verify`, the calibrated mapping is finally run as a whole (all labels at once) on the same seeds: the
 per-label test does not promise that the savings add up without a success loss. When the whole mapping falls
-below the floor, it backs off: one label at a time goes up one rung of its ladder, always the step that adds
-the least compute (calls seen at max x added NFE), and the whole mapping runs again, until it passes. A
-label's ladder climbs from its chosen triple through the grid's step counts of the same solver, mode and
-last step, with its base triple and the max triple as rungs too (1 -> 5 -> 10 -> ... Euler steps, not 1 ->
-max in one jump: a rarely seen label would otherwise buy the most expensive triple to win back one
-episode). All labels at max is the all-max run itself, so the back-off ends with a mapping that passed on
-the validation seeds; `evidence["backoff"]` lists every step and its result.
+below the floor, it backs off in rounds: each label's next rung is tried in turn, the step that adds the least
+compute (calls seen at max x added NFE) first, and the first whole mapping that passes is kept. When none
+passes, the step that won back the most successes is kept (ties: the cheaper) and the next round starts from
+it: a climb that buys no success is not paid for (the earlier rule kept the cheapest step blindly, and a
+rarely seen label climbed to 25 Euler steps while its climbs changed nothing). A label's ladder climbs from
+its chosen triple through the grid's step counts of the same solver, mode and last step, with its base
+triple and the max triple as rungs too (1 -> 5 -> 10 -> ... Euler steps, not 1 -> max in one jump). All
+labels at max is the all-max run itself, so the back-off ends with a mapping that passed on the validation
+seeds; `evidence["backoff"]` lists every step tried, its round, its result and whether it was kept.
 
 The library returns the mapping and the evidence; writing it as a new mapping version of the artifact
 (`classifiers.artifact.update_mapping`) is the app's job (`dasip calibrate`).
@@ -108,35 +110,44 @@ def _next_rung(cur: Triple, base: Triple, max_t: Triple, grid: Sequence[Triple])
     return min(above, key=lambda t: (t.nfe, t != base, str(t)), default=None)
 
 
-def _backoff_step(chosen: Mapping[str, Triple], base: Mapping[str, Triple], max_t: Triple,
-                  calls_at_max: Mapping[str, int], grid: Sequence[Triple] = ()) -> tuple[str, Triple] | None:
-    """The (label, next rung) that adds the least compute; without a grid the ladder is chosen -> base -> max."""
+def _backoff_steps(chosen: Mapping[str, Triple], base: Mapping[str, Triple], max_t: Triple,
+                   calls_at_max: Mapping[str, int], grid: Sequence[Triple] = ()) -> list[tuple[int, str, Triple]]:
+    """Every label's next rung as (added compute, label, rung), the least added compute first; without a grid
+    the ladder is chosen -> base -> max."""
     steps = []
     for lab, cur in chosen.items():
         up = _next_rung(cur, base[lab], max_t, grid)
         if up is not None:
             steps.append((int(calls_at_max.get(lab, 0)) * (up.nfe - cur.nfe), lab, up))
-    if not steps:
-        return None
-    _, lab, up = min(steps, key=lambda s: (s[0], s[1]))
-    return lab, up
+    return sorted(steps, key=lambda s: (s[0], s[1]))
 
 
 def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Triple, calls_at_max: Mapping[str, int],
              whole: Callable[[Mapping[str, Triple], str], Mapping[str, Any]], grid: Sequence[Triple] = (),
              ) -> tuple[Mapping[str, Any], list[dict[str, Any]]]:
-    """Run the whole mapping; while it fails, take the cheapest `_backoff_step` (in place) and run it again."""
+    """Run the whole mapping; while it fails, one round of `_backoff_steps` (in place, see the module doc)."""
     result = whole(chosen, "calibrated mapping, all labels")
     steps: list[dict[str, Any]] = []
+    rounds = 0
     while not result["passed"]:
-        step = _backoff_step(chosen, base, max_t, calls_at_max, grid)
-        if step is None:  # everything at max: nothing left to give back
+        options = _backoff_steps(chosen, base, max_t, calls_at_max, grid)
+        if not options:  # everything at max: nothing left to give back
             break
-        lab, to = step
-        steps.append({"label": lab, "from": str(chosen[lab]), "to": str(to)})
-        chosen[lab] = to
-        result = whole(chosen, f"back-off {lab} -> {to}, all labels")
-        steps[-1].update({k: v for k, v in result.items() if k != "label_calls"})
+        rounds += 1
+        tried: list[tuple[dict[str, Any], Mapping[str, Any], str, Triple]] = []
+        for added, lab, up in options:
+            r = whole({**chosen, lab: up}, f"back-off round {rounds}: {lab} -> {up}, all labels")
+            step = {"round": rounds, "label": lab, "from": str(chosen[lab]), "to": str(up), "added_compute": added,
+                    **{k: v for k, v in r.items() if k != "label_calls"}, "kept": False}
+            steps.append(step)
+            tried.append((step, r, lab, up))
+            if r["passed"]:
+                break
+        # the first that passed, else the most successes won back; min over the cost order breaks ties
+        step, result, lab, up = tried[-1] if tried[-1][1]["passed"] else max(
+            tried, key=lambda x: x[1].get("n_success", x[1].get("success_rate") or 0))
+        step["kept"] = True
+        chosen[lab] = up
     return result, steps
 
 
@@ -254,6 +265,8 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
 
             combined, backoff = back_off(chosen, base, max_t, baseline["label_calls"], whole, grid)
             for step in backoff:
+                if not step["kept"]:
+                    continue
                 evidence[step["label"]]["chosen"] = step["to"]
                 evidence[step["label"]]["reason"] = ("backed off: the whole mapping fell below the floor on the "
                                                      "validation seeds")

@@ -202,12 +202,17 @@
     const b = e.baseline;
     const rows = Object.entries(e.labels).map(([lab, ev]) => ({ dataset: { label: lab }, cells: [lab, ev.base, ev.chosen, fmt.int(ev.observed_calls),
       ev.tried.map((t) => t.triple + " (" + t.n_success + "/" + t.episodes + (t.within_tolerance ? " ✓" : " ✗") + ")").join("; ") || "–", ev.reason] }));
+    const backoff = (e.backoff || []).map((s) => ({ dataset: { kept: String(s.kept) }, cells: [String(s.round), s.label + " " + s.from + " → " + s.to,
+      s.n_success + "/" + s.episodes, s.passed ? "pass" : "fail", s.kept ? "yes" : "no"] }));
     const written = e.written ? "written as mapping version " + e.written.mapping_version + " of " + e.written.artifact + " (was " + e.written.previous_version + ")" : "dry run: not written";
     $("ro-result").replaceChildren(
       card("New mapping", el("p", { id: "ro-written", text: written }), kv([["mapping", e.mapping], ["base mapping", e.base_mapping], ["max triple", e.max_triple]])),
       card("Evidence per label", el("p", { class: "small muted", text: "All labels at max on the validation seeds: " + b.n_success + "/" + b.episodes + " successes (" + pct(b.success_rate) + "). Each candidate ran with the other labels at max; the first within the tolerance was chosen (✓ within, ✗ not)." }),
         table(["Label", "Base", "Chosen", "Calls at max", "Tried (successes / episodes)", "Why"], rows, { id: "ro-evidence" })),
       card("Whole new mapping", e.combined ? el("p", { text: "success " + pct(e.combined.success_rate) + " (" + e.combined.n_success + "/" + e.combined.episodes + "), NFE per call " + num(e.combined.nfe_per_call, 1) }) : el("p", { class: "muted", text: "not verified" })),
+      card("Back-off", ...(backoff.length ? [el("p", { class: "small muted", text: "The whole mapping was below the floor: each round tried every label's next rung, least added compute first, and kept the first that passed, else the one that won back the most successes." }),
+        table(["Round", "Step", "Successes", "Verdict", "Kept"], backoff, { id: "ro-backoff" })]
+        : [el("p", { class: "muted", id: "ro-backoff-none", text: e.combined ? "not needed: the whole mapping passed" : "not verified" })])),
       card("Seeds and configuration", kv([["validation seeds", e.seeds.validation[0] + " … " + e.seeds.validation[e.seeds.validation.length - 1]],
         ["test seeds avoided", e.seeds.test_avoided.join(" … ") || "–"], ["inference seeds", e.seeds.sample_seeds.join(", ")], ["grid", e.grid.join(", ")],
         ["options", e.options], ["runs", String(e.runs)], ["wall time", num(e.wall_s, 1) + " s"]])));

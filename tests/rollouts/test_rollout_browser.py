@@ -127,3 +127,59 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
         assert client.get(f"/api/jobs/{second}").json()["params"]["classifiers"] == [artifact_id]
     finally:
         ctx.close()
+
+
+def test_calibration_page_shows_evidence_and_back_off(app, db: Database, settings: Settings, worker, policy_id: str,
+                                                      artifact_id: str, server: str, chromium) -> None:  # type: ignore[no-untyped-def]
+    client = client_for(app, make_user(db, "cara", "researcher", PASSWORD))
+    r = client.post("/api/jobs", json={"kind": "calibrate", "params": {
+        "policy": policy_id, "classifier": artifact_id, "episodes": 2, "vector": 2, "max_steps": MAX_STEPS,
+        "grid": ["1:euler:ode:none"], "tolerance": 0.5, "dry_run": True}})
+    assert r.status_code == 201, r.text
+    job_id = r.json()["id"]
+    worker()
+    done = wait_finished(db, job_id)
+    assert done["status"] == "succeeded", done
+    evidence = client.get(f"/api/rollouts/{job_id}").json()["evidence"]
+
+    ctx = chromium.new_context(base_url=server, viewport={"width": 1280, "height": 900})
+    try:
+        assert ctx.request.post("/api/auth/login", data={"username": "cara", "password": PASSWORD}).ok
+        page = ctx.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+
+        def ready() -> None:
+            page.goto(f"/rollouts/{job_id}")
+            try:
+                page.wait_for_selector("#rollout-app[data-state=ready]", timeout=30000)
+            except Exception:
+                pytest.fail(f"calibration page not ready: {errors} {page.locator('#ro-error').inner_text()!r}")
+
+        ready()
+        assert page.locator("#ro-evidence tbody tr").count() == len(evidence["labels"])
+        assert page.locator("#ro-backoff tbody tr").count() == len(evidence["backoff"] or [])
+        if not evidence["backoff"]:  # the tiny policy rarely needs one: the card says why there is none
+            assert page.locator("#ro-backoff-none").inner_text() in (
+                "not needed: the whole mapping passed", "not verified")
+
+        # the table a back-off writes, from evidence shaped as calibrate() returns it
+        folder = settings.data_dir / "rollouts" / str(job_id)
+        view = json.loads((folder / "view.json").read_text())
+        view["evidence"]["backoff"] = [
+            {"round": 1, "label": "E", "from": "1:euler:ode:none", "to": "5:euler:ode:none", "n_success": 15,
+             "episodes": 50, "success_rate": 0.3, "passed": False, "kept": False},
+            {"round": 1, "label": "N", "from": "1:euler:ode:none", "to": "5:euler:ode:none", "n_success": 22,
+             "episodes": 50, "success_rate": 0.44, "passed": False, "kept": True},
+            {"round": 2, "label": "E", "from": "1:euler:ode:none", "to": "5:euler:ode:none", "n_success": 23,
+             "episodes": 50, "success_rate": 0.46, "passed": True, "kept": True}]
+        (folder / "view.json").write_text(json.dumps(view))
+        ready()
+        rows = page.locator("#ro-backoff tbody tr")
+        assert rows.count() == 3
+        assert rows.evaluate_all("rs => rs.map(r => r.dataset.kept)") == ["false", "true", "true"]
+        assert rows.nth(1).locator("td").nth(2).inner_text() == "22/50"
+        assert rows.nth(2).locator("td").nth(3).inner_text() == "pass"
+        assert not errors
+    finally:
+        ctx.close()

@@ -90,9 +90,13 @@ def test_calibration_with_oracle_labels_and_seed_checks(policy) -> None:
         calibrate(CalibrationConfig(**base, seed=400000, tolerance=1.5))
 
 
-def test_back_off_gives_back_the_least_compute_until_the_whole_mapping_passes() -> None:
-    """The per-label search can choose savings that fail together: the back-off raises one label at a time
-    (chosen -> base -> max), cheapest added compute first, and stops at the first whole mapping that passes."""
+def _kept(steps):
+    return [(s["label"], s["to"]) for s in steps if s["kept"]]
+
+
+def test_back_off_keeps_the_cheapest_step_that_passes() -> None:
+    """The per-label search can choose savings that fail together: a back-off round tries each label's next
+    rung (chosen -> base -> max without a grid), least added compute first, and keeps the first that passes."""
     t = Triple.parse
     max_t = t("100:heun:sde:tweedie")
     base = {"I": t("1:euler:ode"), "N": t("5:euler:ode"), "C": max_t, "E": t("1:euler:ode")}
@@ -100,21 +104,21 @@ def test_back_off_gives_back_the_least_compute_until_the_whole_mapping_passes() 
     calls = {"I": 58, "N": 27, "C": 1451, "E": 9}
     runs: list[dict[str, str]] = []
 
-    def whole(mapping, what):  # success needs N at >= 5 NFE and E at max: two steps of the ladder
+    def whole(mapping, what):  # passes once N is at >= 5 NFE
         runs.append({k: str(v) for k, v in mapping.items()})
-        ok = mapping["N"].nfe >= 5 and mapping["E"] == max_t
-        return {"success_rate": 0.5 if ok else 0.3, "passed": ok, "label_calls": {}}
+        ok = mapping["N"].nfe >= 5
+        return {"success_rate": 0.5 if ok else 0.3, "n_success": 25 if ok else 15, "passed": ok, "label_calls": {}}
 
     result, steps = back_off(chosen, base, max_t, calls, whole)
-    # N 1 -> 5 adds 27 x 4 NFE, the least; then E 1 -> max (9 x 200) before I (58 x 200) or C (1451 x 196)
-    assert [(s["label"], s["to"]) for s in steps] == [("N", "5:euler:ode:none"), ("E", str(max_t))]
-    assert result["passed"] and len(runs) == 3 and steps[-1]["passed"] and not steps[0]["passed"]
-    assert chosen["N"] == t("5:euler:ode") and chosen["E"] == max_t and chosen["C"] == t("5:euler:ode")
+    # added compute: N 1 -> 5 (27 x 4) is the least, passes, and ends the round: E, I and C are never tried
+    assert [(s["label"], s["to"], s["kept"]) for s in steps] == [("N", "5:euler:ode:none", True)]
+    assert result["passed"] and len(runs) == 2 and steps[0]["added_compute"] == 27 * 4
+    assert chosen == {"I": t("1:euler:ode"), "N": t("5:euler:ode"), "C": t("5:euler:ode"), "E": t("1:euler:ode")}
 
 
-def test_back_off_climbs_the_grid_one_rung_at_a_time() -> None:
-    """With the grid, a label climbs through more steps of its own solver (1 -> 5 -> 10 Euler steps) before
-    the max triple: a rarely seen label must not jump to the 201-NFE max to win back one episode."""
+def test_back_off_pays_only_for_climbs_that_win_back_successes() -> None:
+    """When no step of a round passes, the one that won back the most successes is kept, not the cheapest:
+    a rarely seen label whose climbs change nothing stays cheap (the old rule sent E to 25 Euler steps)."""
     t = Triple.parse
     max_t = t("100:heun:sde:tweedie")
     grid = [t(f"{n}:{m}") for n in (1, 5, 10, 25) for m in ("euler:ode", "heun:ode", "euler:sde:tweedie")]
@@ -122,21 +126,23 @@ def test_back_off_climbs_the_grid_one_rung_at_a_time() -> None:
     chosen = {"I": t("1:euler:ode"), "N": t("1:euler:ode"), "C": t("5:euler:ode"), "E": t("1:euler:ode")}
     calls = {"I": 58, "N": 27, "C": 1451, "E": 9}
 
-    def whole(mapping, what):  # success needs N at >= 5 NFE and E at >= 10
-        ok = mapping["N"].nfe >= 5 and mapping["E"].nfe >= 10
-        return {"success_rate": 0.5 if ok else 0.3, "passed": ok}
+    def whole(mapping, what):  # N >= 5 NFE wins back 7 successes, C >= 10 one more; E's NFE never matters
+        k = 15 + 7 * (mapping["N"].nfe >= 5) + (mapping["C"].nfe >= 10)
+        return {"success_rate": k / 50, "n_success": k, "passed": k >= 23}
 
     result, steps = back_off(chosen, base, max_t, calls, whole, grid)
-    # added NFE x calls: E 1 -> 5 (36), E 5 -> 10 (45), then N 1 -> 5 (108) before E 10 -> 25 (135)
-    assert [(s["label"], s["to"]) for s in steps] == [
-        ("E", "5:euler:ode:none"), ("E", "10:euler:ode:none"), ("N", "5:euler:ode:none")]
-    assert result["passed"] and chosen["E"] == t("10:euler:ode") and chosen["I"] == t("1:euler:ode")
-    assert chosen["C"] == t("5:euler:ode")  # 1451 calls: raising C is the costliest step, never needed
+    # round 1 tries E 1 -> 5 (36), I 1 -> 5 (232), N 1 -> 5 (108) ... in cost order: E, N, I, C; none passes, N
+    # won back the most; round 2 tries E 1 -> 5, I 1 -> 5, N 5 -> 10, then C 5 -> 10 passes
+    assert [(s["round"], s["label"]) for s in steps] == [
+        (1, "E"), (1, "N"), (1, "I"), (1, "C"), (2, "E"), (2, "N"), (2, "I"), (2, "C")]
+    assert _kept(steps) == [("N", "5:euler:ode:none"), ("C", "10:euler:ode:none")]
+    assert result["passed"] and result["n_success"] == 23
+    assert chosen["E"] == t("1:euler:ode") and chosen["I"] == t("1:euler:ode")
     # a triple outside the grid's families climbs straight to its base, then max
-    assert back_off({"X": t("3:heun:sde:tweedie")}, {"X": t("7:heun:sde:tweedie")}, max_t, {"X": 1},
-                    lambda m, w: {"passed": m["X"] == max_t}, grid)[1] == [
-        {"label": "X", "from": "3:heun:sde:tweedie", "to": "7:heun:sde:tweedie", "passed": False},
-        {"label": "X", "from": "7:heun:sde:tweedie", "to": str(max_t), "passed": True}]
+    out = back_off({"X": t("3:heun:sde:tweedie")}, {"X": t("7:heun:sde:tweedie")}, max_t, {"X": 1},
+                   lambda m, w: {"passed": m["X"] == max_t, "n_success": int(m["X"] == max_t)}, grid)[1]
+    assert [(s["from"], s["to"], s["passed"], s["kept"]) for s in out] == [
+        ("3:heun:sde:tweedie", "7:heun:sde:tweedie", False, True), ("7:heun:sde:tweedie", str(max_t), True, True)]
 
 
 def test_back_off_keeps_a_mapping_that_passes_and_ends_at_all_max() -> None:
@@ -145,7 +151,9 @@ def test_back_off_keeps_a_mapping_that_passes_and_ends_at_all_max() -> None:
     base = {"A": t("1:euler:ode"), "B": max_t}
     never = back_off({"A": t("1:euler:ode"), "B": t("1:euler:ode")}, base, max_t, {"A": 1, "B": 1},
                      lambda m, w: {"success_rate": 0.0, "passed": False})
-    assert [s["to"] for s in never[1]] == [str(max_t), str(max_t)]  # A: base = chosen, so straight to max
+    # A: base = chosen, so straight to max; round 1 tries A then B, keeps A (a tie: the first); round 2 B
+    assert [(s["round"], s["label"], s["kept"]) for s in never[1]] == [(1, "A", True), (1, "B", False), (2, "B", True)]
+    assert all(s["to"] == str(max_t) for s in never[1])
     kept = back_off({"A": t("1:euler:ode"), "B": max_t}, base, max_t, {"A": 1, "B": 1},
                     lambda m, w: {"success_rate": 1.0, "passed": True})
     assert kept[1] == [] and kept[0]["passed"]
