@@ -34,11 +34,10 @@ def worker_cmd(
     workers: int = typer.Option(1, "--workers", help="jobs this worker runs at the same time"),
 ) -> None:
     """Run a job worker until Ctrl-C / SIGTERM (running jobs then go back to the queue and resume later)."""
-    import logging
 
     from app.jobs.config import JobConfigError, job_config
     from app.jobs.queues import QueueConfigError
-    from app.jobs.worker import parse_queues, run_worker
+    from app.jobs.worker import parse_queues, run_worker, setup_logging
 
     if workers < 1:
         raise CliError(f"--workers must be at least 1, got {workers}")
@@ -46,7 +45,7 @@ def worker_cmd(
         chosen = parse_queues(None if queues == "auto" else queues)
         job_config(get_settings())  # a bad setting or database is the only line printed, not the last of a log
         open_db()
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        setup_logging()
         run_worker(get_settings(), ",".join(chosen), workers)
     except (ValueError, JobConfigError, QueueConfigError) as exc:
         raise CliError(str(exc)) from None

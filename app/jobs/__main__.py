@@ -6,7 +6,6 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
 from app.core.config import get_settings
@@ -20,8 +19,9 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--workers", type=int, default=1, help="jobs run at the same time")
     w.add_argument("--parent-pid", type=int, default=None, help="stop when this process is gone")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from app.jobs.worker import run_worker
+    from app.jobs.worker import run_worker, setup_logging
+
+    setup_logging()
 
     try:
         run_worker(get_settings(), None if args.queues == "auto" else args.queues, args.workers, args.parent_pid)

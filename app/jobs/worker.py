@@ -34,6 +34,13 @@ from app.models import JobWorker
 
 log = logging.getLogger(__name__)
 
+
+def setup_logging() -> None:
+    """A worker's log: its own lines and the jobs' at INFO; alembic's plugin and context chatter (printed on
+    every start by the migration check) only when it warns."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("alembic").setLevel(logging.WARNING)
+
 _current = threading.local()  # the Worker of a job thread (huey's execute() only passes the job id)
 
 
