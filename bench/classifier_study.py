@@ -20,8 +20,10 @@ the same split, validation accuracy, balanced accuracy (mean recall over the cla
 recall per class, epochs run, seconds per run, artifact size. The default set is sized to finish in about 20
 minutes on one thread of this shared machine (recording included, load average 2-3.6 on 2 cores): the recipe
 rows (paper, default, prior correction; 2 seeds), the legacy labels and ResNet-18 on Lift. --full adds the
-secondary rows (paper + prior correction, no balancing) and the costly ones (64 px and 96 px inputs, ResNet-18
-on Push-T), about 25 minutes more.
+secondary rows (paper + prior correction, no balancing), the costly ones (64 px and 96 px inputs, ResNet-18
+on Push-T), about 25 minutes more, and the noise rows: the committed recipe with the paper's noise study
+(Gaussian noise of sigma 0, 0.05, 0.15, 0.3, 2 on the test frames) beside the same recipe trained with noise
+augmentation (TrainParams.noise_augment), reported in a second table (`--full --only noise` runs just them).
 
 --export copies, for each task, the run with the best VALIDATION accuracy among the CNN configurations on
 oracle labels whose input is at most --export-max-size px (never chosen by test accuracy) to
@@ -188,6 +190,8 @@ class Config:
             bits.append("no augmentation")
         if "epochs" in p:
             bits.append(f"epochs {p['epochs']}/{p.get('patience', 15)}")
+        if p.get("noise_augment"):
+            bits.append(f"noise augmentation sigma <= {p['noise_augment']:g}")
         return ", ".join(bits)
 
 
@@ -195,6 +199,7 @@ PAPER = (("balanced_sampling", True), ("class_weighting", True))  # PRESETS["pap
 SAMPLING = (("balanced_sampling", True), ("class_weighting", False))  # TrainParams' default
 NONE = (("balanced_sampling", False), ("class_weighting", False))
 PRIOR = (("prior_correction", True),)
+NOISE_STUDY = (("noise_robustness", True),)  # the paper's sigmas on the test frames
 
 
 def configs() -> list[Config]:
@@ -214,6 +219,12 @@ def configs() -> list[Config]:
             Config(f"{tag}-prior-64", "input", task, params=SAMPLING + PRIOR + (("image_size", 64),), full=True),
             Config(f"{tag}-resnet18-64", "network", task, kind="resnet18", full=task == "pusht",
                    params=SAMPLING + PRIOR + (("image_size", 64), ("epochs", 10), ("patience", 4))),
+            # sensor noise: the committed recipe with the noise study, then trained with noise augmentation
+            Config(f"{tag}-prior-noise", "noise", task, params=SAMPLING + PRIOR + NOISE_STUDY, seeds=2, full=True,
+                   note="the committed recipe, with the noise study"),
+            Config(f"{tag}-prior-noiseaug", "noise", task, seeds=2, full=True,
+                   params=SAMPLING + PRIOR + NOISE_STUDY + (("noise_augment", 0.3),),
+                   note="trained with noise on half the frames, sigma uniform in [0, 0.3]"),
         ]
     c += [
         # Push-T's disk is ~1 px at 32 px; at its native 96 px it is ~6 px
@@ -270,6 +281,7 @@ def train_once(cfg: Config, seed: int, frames: Frames, split_eps: dict[str, list
         "macro_f1": m["test"]["macro_f1"], "baseline": m["baseline"], "val": m["val"],
         "recall": {k: v["recall"] for k, v in m["test"]["per_class"].items()},
         "confusion_matrix": m["test"]["confusion_matrix"], "training": m["training"], "latency": m["latency"],
+        "noise_robustness": m.get("noise_robustness"),
         "history": [{k: h[k] for k in ("epoch", "train_loss", "val_loss", "val_accuracy", "val_balanced_accuracy")}
                     for h in history],
     }
@@ -309,7 +321,21 @@ def summarize(cfg: Config, runs: list[dict[str, Any]]) -> dict[str, Any]:
         "confusion_sum": (np.sum([r["confusion_matrix"]["matrix"] for r in runs], axis=0).tolist() if runs
                           else None),
         "confusion_labels": runs[0]["confusion_matrix"]["labels"] if runs else None,
+        "noise": _noise_means(runs),
     }
+
+
+def _noise_means(runs: list[dict[str, Any]]) -> dict[str, list[float]] | None:
+    """sigma -> test accuracies over the runs (None: the configuration ran no noise study)."""
+    studies = [r.get("noise_robustness") for r in runs]
+    if not runs or any(st is None for st in studies):
+        return None
+    out: dict[str, list[float]] = {}
+    for st in studies:
+        for row in st["rows"]:
+            if row["accuracy"] is not None:
+                out.setdefault(f"{row['sigma']:g}", []).append(row["accuracy"])
+    return out
 
 
 def markdown(rows: list[dict[str, Any]], meta: dict[str, Any], exported: dict[str, Any]) -> str:
@@ -328,6 +354,16 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any], exported: dict[st
             f"{r['baseline']:.3f} | {_mean_sd(r['val_accuracy'])} | {_mean_sd(r['balanced_accuracy'])} | "
             f"{_mean_sd(r['macro_f1'])} | {recall} | {np.mean(r['epochs']):.0f} | {np.mean(r['seconds']):.0f} | "
             f"{r['artifact_mb']} | {r['latency_ms']:.2f} |")
+    noisy = [r for r in rows if r["accuracy"] and r.get("noise")]
+    if noisy:
+        sigmas = sorted({k for r in noisy for k in r["noise"]}, key=float)
+        lines += ["", "Noise robustness: test accuracy with Gaussian noise of sigma (on [0, 1] frames at the stored "
+                  "size, seed 42) added before the preprocessing, mean ± sd over seeds:", "",
+                  "| config | recipe | seeds | " + " | ".join(f"sigma {k}" for k in sigmas) + " |",
+                  "|---|---|---|" + "---|" * len(sigmas)]
+        for r in noisy:
+            lines.append(f"| {r['config']} | {r['recipe']} | {len(r['seeds'])} | "
+                         + " | ".join(_mean_sd(r["noise"].get(k, [])) for k in sigmas) + " |")
     lines.append("")
     lines.append(f"Data: {meta['data']}. Label shares (oracle) {meta['label_share']}. One thread; load average at the "
                  f"start {meta['load_start']}, at the end {meta['load_end']} (2 shared cores). Accuracy etc.: mean ± "

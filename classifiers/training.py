@@ -92,6 +92,10 @@ class TrainParams:
     rotation: float = 15.0  # degrees, uniform in [-r, r]
     color_jitter: list[float] = field(default_factory=lambda: [0.2, 0.2, 0.2, 0.0])  # brightness contrast saturation hue
     equalize: bool = True
+    # sensor-noise augmentation: half the training images get N(0, sigma^2) on [0, 1] with sigma uniform in
+    # [0, noise_augment], on the stored frame BEFORE resizing and equalisation, where the noise study puts
+    # its noise (equalisation stretches a flat background's noise over the whole range); 0: off (the paper)
+    noise_augment: float = 0.0
     normalize: bool = True  # per-channel mean/std of the training split; False: mean = std = 0.5
     pretrained_weights: str | None = None  # resnet18 only: a local torchvision state dict file
     data_efficiency: list[int] | None = None  # train sizes to study ([] or None: skip); True: the paper's
@@ -150,6 +154,8 @@ class TrainParams:
         need(self.dropout is None or (isinstance(self.dropout, int | float) and 0 <= self.dropout < 1), "dropout",
              "must be in [0, 1) or null")
         need(isinstance(self.rotation, int | float) and 0 <= self.rotation <= 180, "rotation", "must be in [0, 180]")
+        need(isinstance(self.noise_augment, int | float) and not isinstance(self.noise_augment, bool)
+             and 0 <= self.noise_augment <= 1, "noise_augment", "must be a noise sigma in [0, 1] (0: off)")
         need(isinstance(self.color_jitter, list | tuple) and len(self.color_jitter) == 4
              and all(isinstance(v, int | float) and v >= 0 for v in self.color_jitter)
              and self.color_jitter[3] <= 0.5, "color_jitter",
@@ -429,11 +435,33 @@ def _own_rng(seed: int, device: torch.device) -> Iterator[None]:
         yield
 
 
+def _noisy_batches(images: np.ndarray | list[np.ndarray], size: int, params: TrainParams,
+                   ) -> Callable[[np.ndarray], torch.Tensor]:
+    """rows -> prepared uint8 training batch, half of it with sensor noise on the stored frames (torch's
+    seeded RNG, so a resumed run draws what an uninterrupted one does)."""
+    def noisy(img: np.ndarray) -> np.ndarray:
+        x = torch.from_numpy(np.asarray(img)).to(torch.float32) / 255.0
+        n = x.shape[0] if x.ndim == 4 else 1
+        sigma = torch.rand(n) * params.noise_augment * (torch.rand(n) < 0.5)
+        sigma = sigma.view(n, 1, 1, 1) if x.ndim == 4 else sigma.view(1, 1, 1)
+        x = (x + sigma * torch.randn(x.shape)).clamp_(0.0, 1.0)
+        return (x * 255.0).round_().to(torch.uint8).numpy()
+
+    def batch(rows: np.ndarray) -> torch.Tensor:
+        picked = _take(images, rows)
+        out = noisy(picked) if isinstance(picked, np.ndarray) else [noisy(a) for a in picked]
+        return prepare(out, size, params.equalize)
+
+    return batch
+
+
 def _fit(prepared: torch.Tensor, soft: np.ndarray, train_idx: np.ndarray, val_idx: np.ndarray,
          spec: dict[str, Any], pre: Preprocessing, params: TrainParams, seed: int, device: torch.device,
          ckpt: Path | None, fingerprint: str, report: Callable[[float, str], None],
-         should_stop: ShouldStop | None) -> _FitResult:
-    """Train one network; ``report(fraction_of_this_fit, message)``."""
+         should_stop: ShouldStop | None,
+         train_batch: Callable[[np.ndarray], torch.Tensor] | None = None) -> _FitResult:
+    """Train one network; ``report(fraction_of_this_fit, message)``. ``train_batch(rows)``: the training
+    batch when it is not ``prepared[rows]`` (noise augmentation); validation always reads ``prepared``."""
     t0 = time.perf_counter()
     with _own_rng(seed, device):
         model = build_model(spec)
@@ -486,7 +514,7 @@ def _fit(prepared: torch.Tensor, soft: np.ndarray, train_idx: np.ndarray, val_id
                 if len(pick) < 2:  # BatchNorm cannot train on one sample; it is drawn again next epoch
                     continue
                 rows = train_idx[pick]
-                xb = prepared[torch.from_numpy(rows)]
+                xb = train_batch(rows) if train_batch is not None else prepared[torch.from_numpy(rows)]
                 if augment is not None:
                     xb = augment(xb)
                 xb = pre.normalize(xb).to(device).contiguous(memory_format=torch.channels_last)
@@ -634,8 +662,9 @@ def train_classifier(
         return report
 
     tell(0.0, f"training {kind} on {len(data.index['train'])} images ({device.type})")
+    train_batch = _noisy_batches(data.images, size, p) if p.noise_augment > 0 else None
     fit = _fit(prepared, data.soft, data.index["train"], data.index["val"], spec, pre, p, seed, device,
-               ckdir / CHECKPOINT if ckdir else None, fingerprint, part(0, ""), should_stop)
+               ckdir / CHECKPOINT if ckdir else None, fingerprint, part(0, ""), should_stop, train_batch)
     clf = CNNClassifier(fit.model, pre, classes, dict(mapping), device="cpu")
 
     # evaluation on CPU, through the same predict path the loaded artifact uses
@@ -665,7 +694,7 @@ def train_classifier(
     # the paper's two optional studies
     if p.data_efficiency:
         metrics["data_efficiency"] = _data_efficiency(prepared, data, classes, spec, pre, p, seed, device, ckdir,
-                                                      fingerprint, part, should_stop)
+                                                      fingerprint, part, should_stop, train_batch)
     if p.noise_robustness:
         metrics["noise_robustness"] = _noise_robustness(clf, test_images, data.hard[test_idx], p)
     if should_stop is not None and should_stop():
@@ -707,7 +736,8 @@ def _write_json(path: Path, obj: Any) -> None:
 def _data_efficiency(prepared: torch.Tensor, data: _Data, classes: list[str], spec: dict[str, Any],
                      pre: Preprocessing, p: TrainParams, seed: int, device: torch.device, ckdir: Path | None,
                      fingerprint: str, part: Callable[[int, str], Callable[[float, str], None]],
-                     should_stop: ShouldStop | None) -> dict[str, Any]:
+                     should_stop: ShouldStop | None,
+                     train_batch: Callable[[np.ndarray], torch.Tensor] | None = None) -> dict[str, Any]:
     """Train on the first n of one seeded shuffle of the training split (nested subsets), same
     validation and test splits, same recipe; accuracy on the test split per n."""
     train_idx, test_idx = data.index["train"], data.index["test"]
@@ -731,7 +761,7 @@ def _data_efficiency(prepared: torch.Tensor, data: _Data, classes: list[str], sp
             sub_params = dataclasses.replace(p, data_efficiency=None, noise_robustness=None)
             fit = _fit(prepared, data.soft, order[:n], data.index["val"], spec, pre, sub_params, seed, device,
                        ckdir / f"train_state_n{n}.pt" if ckdir else None, fingerprint, part(fit_no, f"[{n} images] "),
-                       should_stop)
+                       should_stop, train_batch)
             clf = CNNClassifier(fit.model, pre, classes, device="cpu")
             probs = clf.predict(test_images) if len(test_idx) else np.zeros((0, len(classes)), np.float32)
             acc = evaluate(probs, data.hard[test_idx], classes)["accuracy"]

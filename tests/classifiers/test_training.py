@@ -16,6 +16,7 @@ from classifiers.training import (
     Cancelled,
     TrainingError,
     TrainParams,
+    _noisy_batches,
     _soft_cross_entropy,
     class_balance_weights,
     prior_adjustment,
@@ -271,6 +272,8 @@ def _args(**change: object) -> dict[str, object]:
         ({"epochs": 0}, "params.epochs: must be an integer >= 1"),
         ({"monitor": "loss"}, "params.monitor: must be one of val_loss, val_accuracy"),
         ({"color_jitter": [0.1]}, "params.color_jitter"),
+        ({"noise_augment": -0.1}, "params.noise_augment: must be a noise sigma in"),
+        ({"noise_augment": True}, "params.noise_augment"),
         ({"pretrained_weights": "/nowhere.pth"}, "params.pretrained_weights: only the resnet18"),
         ({"kind": "resnet18", "pretrained_weights": "/nowhere.pth"}, "/nowhere.pth: no such file"),
         ({"image_size": 20}, "params.image_size: the cnn needs a multiple of 8"),
@@ -363,3 +366,38 @@ def test_one_cancelled_class_for_every_classifier_kind() -> None:
 
     # app/jobs catches a cancel by one name whatever the kind raised it
     assert Cancelled is Shared is FromVLM
+
+
+def test_noise_augmentation_noises_half_the_stored_frames_before_equalisation() -> None:
+    """Noise goes on the stored frame, then the usual resize and equalisation: a noised row is what
+    prepare() makes of a noisy frame, a clean row is exactly the clean prepared frame; about half are noised."""
+    from classifiers.preprocess import prepare
+
+    flat = np.full((200, 24, 24, 3), 128, np.uint8)  # a flat frame: any noise shows after equalisation
+    flat[:, 8:12, 8:12] = 200
+    params = TrainParams.from_mapping({"noise_augment": 0.1, "image_size": 8})
+    rows = np.arange(200)
+    torch.manual_seed(0)
+    batch = _noisy_batches(flat, 8, params)(rows)
+    clean = prepare(flat, 8, True)
+    assert batch.shape == clean.shape == (200, 3, 8, 8) and batch.dtype == torch.uint8
+    same = (batch == clean).flatten(1).all(dim=1)
+    assert 70 <= int(same.sum()) <= 130  # half noised (p = 0.5), a few with a sigma too small to show
+    torch.manual_seed(0)
+    assert torch.equal(_noisy_batches(flat, 8, params)(rows), batch)  # torch's seeded RNG: reproducible
+    # a list of frames of different sizes takes the same path, frame by frame
+    mixed = [flat[0], np.full((32, 32, 3), 90, np.uint8)]
+    assert _noisy_batches(mixed, 8, params)(np.array([0, 1])).shape == (2, 3, 8, 8)
+
+
+def test_noise_augmented_training_runs_and_is_recorded(tmp_path: Path) -> None:
+    images, labels = shapes(96, seed=3)
+    split = splits(96)
+    out = train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / "noisy", seed=0, epochs=2,
+                           noise_augment=0.1, noise_robustness=[0.0, 0.1], **FAST)
+    plain = train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / "plain", seed=0, epochs=2, **FAST)
+    m = read_manifest(out)
+    assert m.params["train"]["noise_augment"] == 0.1 and read_manifest(plain).params["train"]["noise_augment"] == 0
+    assert [r["sigma"] for r in m.metrics["noise_robustness"]["rows"]] == [0.0, 0.1]
+    wa, wb = load_file(str(out / "model.safetensors")), load_file(str(plain / "model.safetensors"))
+    assert not all(torch.equal(wa[k], wb[k]) for k in wa)  # the noisy batches changed what was learned
