@@ -125,6 +125,16 @@ class LoraParams:
             raise VLMError("LoRA parameter target_modules is empty")
 
 
+def _checkpointing(model: Any, on: bool, kwargs: dict[str, Any] | None = None) -> None:
+    """Activation (gradient) checkpointing on or off: transformers 5 renamed gradient_checkpointing_* to
+    activation_checkpointing_* (the old names warn and go in v6); older releases only have the old ones."""
+    prefix = "activation" if hasattr(model, "activation_checkpointing_enable") else "gradient"
+    if on:
+        getattr(model, f"{prefix}_checkpointing_enable")(**{f"{prefix}_checkpointing_kwargs": kwargs})
+    elif hasattr(model, f"{prefix}_checkpointing_disable"):
+        getattr(model, f"{prefix}_checkpointing_disable")()
+
+
 def lora_config(p: LoraParams):
     from peft import LoraConfig
 
@@ -357,7 +367,7 @@ def train_lora(
         model = prepare_model_for_kbit_training(model, use_gradient_checkpointing=p.gradient_checkpointing,
                                                 activation_checkpointing_kwargs=gc_kwargs)
     elif p.gradient_checkpointing:
-        model.gradient_checkpointing_enable(gradient_checkpointing_kwargs=gc_kwargs)
+        _checkpointing(model, True, gc_kwargs)
     torch.manual_seed(p.seed)
     peft_model = get_peft_model(model, lora_config(p))
     ranks = rank_summary(peft_model)
@@ -471,9 +481,9 @@ def train_lora(
 
     peft_model = accelerator.unwrap_model(ddp_model)
     peft_model.eval()
-    if p.gradient_checkpointing and hasattr(peft_model, "gradient_checkpointing_disable"):
+    if p.gradient_checkpointing:
         with contextlib.suppress(Exception):
-            peft_model.gradient_checkpointing_disable()
+            _checkpointing(peft_model, False)
     peft_model.config.use_cache = True
     vlm.model = peft_model
     if rank_state_dir is not None:

@@ -177,3 +177,21 @@ def test_bad_training_input_is_named(tiny_model: Path, tmp_path: Path) -> None:
     with pytest.raises(VLMError, match="class indices must be integers"):
         train_lora(images, labels + 10, None, CLASSES, MAPPING, out, model_path=tiny_model)
     assert not out.exists()
+
+
+def test_checkpointing_switches_on_and_off_without_deprecated_calls(tiny_model: Path) -> None:
+    """Activation checkpointing through transformers 5's names (the gradient_* aliases warn, and go in v6)."""
+    import warnings
+
+    from transformers import AutoModelForImageTextToText
+
+    from classifiers.vlm.lora import _checkpointing
+
+    model = AutoModelForImageTextToText.from_pretrained(str(tiny_model))
+    model.train()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FutureWarning)
+        _checkpointing(model, True, {"use_reentrant": False})
+        assert model.is_activation_checkpointing
+        _checkpointing(model, False)
+        assert not model.is_activation_checkpointing
