@@ -225,6 +225,9 @@ def configs() -> list[Config]:
             Config(f"{tag}-prior-noiseaug", "noise", task, seeds=2, full=True,
                    params=SAMPLING + PRIOR + NOISE_STUDY + (("noise_augment", 0.3),),
                    note="trained with noise on half the frames, sigma uniform in [0, 0.3]"),
+            Config(f"{tag}-prior-noiseaug-0.1", "noise", task, seeds=2, full=True,
+                   params=SAMPLING + PRIOR + NOISE_STUDY + (("noise_augment", 0.1),),
+                   note="the same with sigma uniform in [0, 0.1]"),
         ]
     c += [
         # Push-T's disk is ~1 px at 32 px; at its native 96 px it is ~6 px

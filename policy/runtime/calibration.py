@@ -143,7 +143,7 @@ def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Tripl
             tried.append((step, r, lab, up))
             if r["passed"]:
                 break
-        # the first that passed, else the most successes won back; min over the cost order breaks ties
+        # the one that passed, else the most successes won back (max keeps the first: ties go to the cheaper)
         step, result, lab, up = tried[-1] if tried[-1][1]["passed"] else max(
             tried, key=lambda x: x[1].get("n_success", x[1].get("success_rate") or 0))
         step["kept"] = True
