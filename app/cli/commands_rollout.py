@@ -267,6 +267,10 @@ def calibrate_command(
                    f"({out['baseline']['n_success']}/{out['baseline']['episodes']})")
         for label, ev in out["labels"].items():
             typer.echo(f"  {label}: {base[label]} -> {ev['chosen']}  ({ev['reason']}; {len(ev['tried'])} tried)")
+        for step in out.get("backoff") or []:
+            typer.echo(f"  back-off round {step['round']}: {step['label']} {step['from']} -> {step['to']}: "
+                       f"{step['n_success']}/{step['episodes']} {'pass' if step['passed'] else 'fail'}"
+                       f"{', kept' if step['kept'] else ''}")
         if out["combined"] is not None:
             typer.echo(f"whole new mapping: success {out['combined']['success_rate']:.3f}, "
                        f"NFE/call {out['combined']['nfe_per_call']:.1f}")

@@ -69,6 +69,17 @@ def test_calibrate_writes_a_new_mapping_version(ckpt: Path, cnn_artifact: Path, 
     parse_mapping(after.mapping)
     assert after.metrics["mapping_history"][-1]["mapping"] == before.mapping
     load_artifact(art)  # still a valid artifact
+    # the summary a researcher reads: all-max, each label, every back-off step, the whole mapping
+    loud = [a for a in args if a not in ("--no-verify", "--quiet")]
+    res = runner.invoke(root, [*loud, "--dry-run"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    out = json.loads(evidence.read_text())
+    assert "all-max success on validation seeds" in res.output and "whole new mapping: success" in res.output
+    assert all(f"  {lab}: " in res.output for lab in out["labels"])
+    assert out["backoff"] is not None  # verify ran; a mapping that passed at once prints no back-off line
+    assert res.output.count("back-off round") == len(out["backoff"])
+    for step in out["backoff"]:
+        assert f"back-off round {step['round']}: {step['label']} {step['from']} -> {step['to']}" in res.output
     res = runner.invoke(root, ["calibrate", "--ckpt", str(ckpt), "--classifier", str(art), "--seeds", "100000:5"])
     assert isinstance(res.exception, CliError) and "overlap the test seeds" in str(res.exception)
     res = runner.invoke(root, ["calibrate", "--ckpt", str(ckpt), "--classifier", str(art), "--seeds", "x"])
