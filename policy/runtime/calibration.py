@@ -187,8 +187,14 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
     seeds = list(val)
     envs = _make_envs(rc, plan.policy, min(c.vector, c.episodes))
     labels = list(base)
-    plan_runs = 1 + sum(len(_candidates(grid, base[lab], max_t)) for lab in labels) + int(c.verify)
     runs_done = 0
+    # progress = runs done / (runs done + runs still expected): a label's search usually ends at its first
+    # candidates, so counting every candidate would crawl and then jump; this rises with each run and each
+    # finished label, and the back-off's rounds (of unknown length) keep one run expected until they end
+    left = {"labels": len(labels), "verify": int(c.verify)}
+
+    def fraction() -> float:
+        return min(runs_done / (runs_done + left["labels"] + left["verify"]), 0.999)
     started = time.perf_counter()
 
     total = len(seeds) * len(plan.sample_seeds)
@@ -207,7 +213,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         episodes: list[dict[str, Any]] = []
         if need == 0:  # all-max success is within the tolerance of zero: every candidate passes unseen
             runs_done += 1
-            tell(min(runs_done / plan_runs, 0.999), f"{what}: passes without a run (needs 0 successes)")
+            tell(fraction(), f"{what}: passes without a run (needs 0 successes)")
             return {"success_rate": None, "n_success": 0, "episodes": 0, "nfe_per_call": None, "label_calls": {},
                     "passed": True, "needed_successes": 0}
 
@@ -232,7 +238,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         if need is not None:
             out["passed"] = k >= need
             out["needed_successes"] = need
-        tell(min(runs_done / plan_runs, 0.999), f"{what}: {k}/{n} successes" +
+        tell(fraction(), f"{what}: {k}/{n} successes" +
              ("" if need is None else f" (needed {need} of {total}: {'pass' if k >= need else 'fail'})"))
         return out
 
@@ -257,6 +263,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
                                    else "no cheaper candidate stayed within the tolerance: the max triple is kept")
             entry["chosen"] = str(chosen[lab])
             evidence[lab] = entry
+            left["labels"] -= 1
         combined = backoff = None
         if c.verify:
             def whole(mapping: Mapping[str, Triple], what: str) -> dict[str, Any]:

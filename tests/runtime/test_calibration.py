@@ -63,7 +63,9 @@ def test_calibration_returns_a_valid_mapping(ckpt: Path, cnn_spec: ClassifierSpe
     # the whole mapping that is returned passed (after any back-off steps) on the validation seeds
     assert out["combined"]["passed"] and out["combined"]["success_rate"] >= floor - 1e-9
     assert isinstance(out["backoff"], list)
-    assert progress[-1] == 1.0
+    # progress rises with every run (runs done / runs done + runs still expected) and ends at 1
+    assert progress == sorted(progress) and progress[-1] == 1.0 and max(progress[:-1]) < 1.0
+    assert progress[0] == 1 / (1 + len(out["labels"]) + 1)  # after the all-max run: one per label + verify left
 
 
 def test_trials_stop_once_their_verdict_is_certain(policy) -> None:
