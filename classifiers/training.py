@@ -441,11 +441,13 @@ def _noisy_batches(images: np.ndarray | list[np.ndarray], size: int, params: Tra
     seeded RNG, so a resumed run draws what an uninterrupted one does)."""
     def noisy(img: np.ndarray) -> np.ndarray:
         x = torch.from_numpy(np.asarray(img)).to(torch.float32) / 255.0
-        n = x.shape[0] if x.ndim == 4 else 1
-        sigma = torch.rand(n) * params.noise_augment * (torch.rand(n) < 0.5)
-        sigma = sigma.view(n, 1, 1, 1) if x.ndim == 4 else sigma.view(1, 1, 1)
+        single = x.ndim == 3  # one (H, W, 3) frame of a list of frames of different sizes
+        x = x[None] if single else x
+        n = x.shape[0]
+        sigma = (torch.rand(n) * params.noise_augment * (torch.rand(n) < 0.5)).view(n, 1, 1, 1)
         x = (x + sigma * torch.randn(x.shape)).clamp_(0.0, 1.0)
-        return (x * 255.0).round_().to(torch.uint8).numpy()
+        out = (x * 255.0).round_().to(torch.uint8).numpy()
+        return out[0] if single else out
 
     def batch(rows: np.ndarray) -> torch.Tensor:
         picked = _take(images, rows)

@@ -191,10 +191,10 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
     # progress = runs done / (runs done + runs still expected): a label's search usually ends at its first
     # candidates, so counting every candidate would crawl and then jump; this rises with each run and each
     # finished label, and the back-off's rounds (of unknown length) keep one run expected until they end
-    left = {"labels": len(labels), "verify": int(c.verify)}
+    labels_left = len(labels)
 
     def fraction() -> float:
-        return min(runs_done / (runs_done + left["labels"] + left["verify"]), 0.999)
+        return min(runs_done / (runs_done + labels_left + int(c.verify)), 0.999)
     started = time.perf_counter()
 
     total = len(seeds) * len(plan.sample_seeds)
@@ -263,7 +263,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
                                    else "no cheaper candidate stayed within the tolerance: the max triple is kept")
             entry["chosen"] = str(chosen[lab])
             evidence[lab] = entry
-            left["labels"] -= 1
+            labels_left -= 1
         combined = backoff = None
         if c.verify:
             def whole(mapping: Mapping[str, Triple], what: str) -> dict[str, Any]:

@@ -10,7 +10,9 @@ import json
 import socket
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
 
 import pytest
 
@@ -44,17 +46,45 @@ def server(app) -> Iterator[str]:  # type: ignore[no-untyped-def]
     thread.join(10)
 
 
-def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, policy_id: str, artifact_id: str,
-                                 server: str, chromium) -> None:  # type: ignore[no-untyped-def]
-    client = client_for(app, make_user(db, "rita", "researcher", PASSWORD))
-    r = client.post("/api/jobs", json={"kind": "rollout", "params": {
-        "policy": policy_id, "classifiers": [artifact_id], "modes": "max,min,adaptive,oracle,random,matched",
-        "episodes": 2, "vector": 2, "max_steps": MAX_STEPS, "video": True, "video_episodes": 1, "video_size": 64}})
+def _run_job(client, db: Database, worker, kind: str, params: dict) -> int:  # type: ignore[no-untyped-def]
+    """Submit a job, run the in-process worker, and return the id of the job, which must succeed."""
+    r = client.post("/api/jobs", json={"kind": kind, "params": params})
     assert r.status_code == 201, r.text
     job_id = r.json()["id"]
     worker()
     done = wait_finished(db, job_id)
     assert done["status"] == "succeeded", done
+    return job_id
+
+
+@contextmanager
+def _browser(chromium, server: str, username: str) -> Iterator[tuple[Any, list[str], Callable[[int], None]]]:  # type: ignore[no-untyped-def]
+    """A logged-in page, the page errors it raised, and open(job_id): the result page, waited until ready."""
+    ctx = chromium.new_context(base_url=server, viewport={"width": 1280, "height": 900})
+    try:
+        assert ctx.request.post("/api/auth/login", data={"username": username, "password": PASSWORD}).ok
+        page = ctx.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+
+        def open_result(job_id: int) -> None:
+            page.goto(f"/rollouts/{job_id}")
+            try:
+                page.wait_for_selector("#rollout-app[data-state=ready]", timeout=30000)
+            except Exception:
+                pytest.fail(f"result page not ready: {errors} {page.locator('#ro-error').inner_text()!r}")
+
+        yield page, errors, open_result
+    finally:
+        ctx.close()
+
+
+def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, policy_id: str, artifact_id: str,
+                                 server: str, chromium) -> None:  # type: ignore[no-untyped-def]
+    client = client_for(app, make_user(db, "rita", "researcher", PASSWORD))
+    job_id = _run_job(client, db, worker, "rollout", {
+        "policy": policy_id, "classifiers": [artifact_id], "modes": "max,min,adaptive,oracle,random,matched",
+        "episodes": 2, "vector": 2, "max_steps": MAX_STEPS, "video": True, "video_episodes": 1, "video_size": 64})
     view = client.get(f"/api/rollouts/{job_id}").json()
     modes = view["order"]
     assert modes[0].startswith("adaptive:cnn-") and {"max", "min", "oracle"} <= set(modes)
@@ -72,17 +102,8 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
     assert client.get(f"/api/rollouts/{job_id}/videos/{len(modes)}.mp4").status_code == 404
     assert client.get(f"/api/rollouts/{job_id}/files/view.json").status_code == 404
 
-    ctx = chromium.new_context(base_url=server, viewport={"width": 1280, "height": 900})
-    try:
-        assert ctx.request.post("/api/auth/login", data={"username": "rita", "password": PASSWORD}).ok
-        page = ctx.new_page()
-        errors: list[str] = []
-        page.on("pageerror", lambda exc: errors.append(str(exc)))
-        page.goto(f"/rollouts/{job_id}")
-        try:
-            page.wait_for_selector("#rollout-app[data-state=ready]", timeout=30000)
-        except Exception:
-            pytest.fail(f"result page not ready: {errors} {page.locator('#ro-error').inner_text()!r}")
+    with _browser(chromium, server, "rita") as (page, errors, open_result):
+        open_result(job_id)
         for table in ("time-table", "success-table"):
             rows = page.locator(f"[data-testid={table}] tbody tr")
             assert rows.count() == len(modes)
@@ -125,38 +146,18 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
         page.wait_for_selector("#rollout-app[data-state=ready]", timeout=60000)
         assert page.locator("[data-testid=time-table] tbody tr").count() == 1
         assert client.get(f"/api/jobs/{second}").json()["params"]["classifiers"] == [artifact_id]
-    finally:
-        ctx.close()
 
 
 def test_calibration_page_shows_evidence_and_back_off(app, db: Database, settings: Settings, worker, policy_id: str,
                                                       artifact_id: str, server: str, chromium) -> None:  # type: ignore[no-untyped-def]
     client = client_for(app, make_user(db, "cara", "researcher", PASSWORD))
-    r = client.post("/api/jobs", json={"kind": "calibrate", "params": {
+    job_id = _run_job(client, db, worker, "calibrate", {
         "policy": policy_id, "classifier": artifact_id, "episodes": 2, "vector": 2, "max_steps": MAX_STEPS,
-        "grid": ["1:euler:ode:none"], "tolerance": 0.5, "dry_run": True}})
-    assert r.status_code == 201, r.text
-    job_id = r.json()["id"]
-    worker()
-    done = wait_finished(db, job_id)
-    assert done["status"] == "succeeded", done
+        "grid": ["1:euler:ode:none"], "tolerance": 0.5, "dry_run": True})
     evidence = client.get(f"/api/rollouts/{job_id}").json()["evidence"]
 
-    ctx = chromium.new_context(base_url=server, viewport={"width": 1280, "height": 900})
-    try:
-        assert ctx.request.post("/api/auth/login", data={"username": "cara", "password": PASSWORD}).ok
-        page = ctx.new_page()
-        errors: list[str] = []
-        page.on("pageerror", lambda exc: errors.append(str(exc)))
-
-        def ready() -> None:
-            page.goto(f"/rollouts/{job_id}")
-            try:
-                page.wait_for_selector("#rollout-app[data-state=ready]", timeout=30000)
-            except Exception:
-                pytest.fail(f"calibration page not ready: {errors} {page.locator('#ro-error').inner_text()!r}")
-
-        ready()
+    with _browser(chromium, server, "cara") as (page, errors, open_result):
+        open_result(job_id)
         assert page.locator("#ro-evidence tbody tr").count() == len(evidence["labels"])
         assert page.locator("#ro-backoff tbody tr").count() == len(evidence["backoff"] or [])
         if not evidence["backoff"]:  # the tiny policy rarely needs one: the card says why there is none
@@ -174,12 +175,10 @@ def test_calibration_page_shows_evidence_and_back_off(app, db: Database, setting
             {"round": 2, "label": "E", "from": "1:euler:ode:none", "to": "5:euler:ode:none", "n_success": 23,
              "episodes": 50, "success_rate": 0.46, "passed": True, "kept": True}]
         (folder / "view.json").write_text(json.dumps(view))
-        ready()
+        open_result(job_id)
         rows = page.locator("#ro-backoff tbody tr")
         assert rows.count() == 3
         assert rows.evaluate_all("rs => rs.map(r => r.dataset.kept)") == ["false", "true", "true"]
         assert rows.nth(1).locator("td").nth(2).inner_text() == "22/50"
         assert rows.nth(2).locator("td").nth(3).inner_text() == "pass"
         assert not errors
-    finally:
-        ctx.close()
