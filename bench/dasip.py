@@ -230,14 +230,16 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
         key = {"ckpt": str(ckpt), "artifact": str(art), "seed": args.val_seed, "episodes": args.val_episodes,
                "tolerance": args.tolerance, "grid": args.grid, "sample_seeds": [seeds[0]], "vector": args.vector,
                "whole_mapping": "greedy back-off", **opts}  # older calibrations (no or coarse back-off) are not reused
+        if args.min_share:  # a key without it still finds the calibrations made before the option existed
+            key["min_share"] = args.min_share
 
         def make_calibration() -> dict[str, Any]:
             log(f"{env}: calibrating on validation seeds {args.val_seed}..{args.val_seed + args.val_episodes - 1}")
             return calibrate(CalibrationConfig(
                 env=env, ckpt=str(ckpt), classifier=spec, grid=None if args.grid == "ablation" else COMPACT_GRID,
                 seed=args.val_seed, episodes=args.val_episodes, sample_seeds=[seeds[0]], tolerance=args.tolerance,
-                test_seed=args.seed, test_episodes=args.episodes, vector=args.vector, frame_size=FRAME_SIZE[env],
-                **opts), progress=progress_printer(f"{env} calibration", every=0.0))
+                min_share=args.min_share, test_seed=args.seed, test_episodes=args.episodes, vector=args.vector,
+                frame_size=FRAME_SIZE[env], **opts), progress=progress_printer(f"{env} calibration", every=0.0))
 
         calib = cached(OUT / f"dasip_{env}_calibration.json", key, args.fresh, make_calibration)
         mapping = calib["mapping"]
@@ -330,7 +332,7 @@ def calibration_table(calib: dict[str, Any]) -> str:
              "|---|---|---:|---|---|"]
     for label, ev in calib["labels"].items():
         tried = ", ".join(f"{r['nfe']}: {r['n_success']}/{r['episodes']} {'pass' if r['within_tolerance'] else 'fail'}"
-                          for r in ev["tried"]) or "-"
+                          for r in ev["tried"]) or ("skipped: rare label" if "min_share" in ev["reason"] else "-")
         lines.append(f"| {label} | {ev['base']} | {ev['observed_calls']} | {tried} | {ev['chosen']} |")
     steps = calib.get("backoff") or []
     if steps:
@@ -360,6 +362,8 @@ def main() -> None:
     ap.add_argument("--val-seed", type=int, default=300000)
     ap.add_argument("--val-episodes", type=int, default=50)
     ap.add_argument("--tolerance", type=float, default=0.02)
+    ap.add_argument("--min-share", type=float, default=0.0,
+                    help="labels under this share of the all-max calls skip their calibration search")
     ap.add_argument("--grid", choices=("compact", "ablation"), default="compact")
     ap.add_argument("--mapping", help="use this mapping (JSON or file) instead of calibrating")
     ap.add_argument("--no-calibrate", action="store_true", help="use the artifact's own mapping")

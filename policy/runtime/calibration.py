@@ -10,6 +10,10 @@ controller as an adaptive rollout. Validation seeds must not overlap the test se
 
 A label the label source never produced during the all-max validation run keeps its base triple (nothing
 was learned about it), and a label for which no cheaper candidate passes keeps the max triple. With
+`min_share`, a label seen on fewer than that fraction of the all-max run's calls skips its search and takes
+the cheapest candidate: with so few calls its candidates' runs (each with every other label at max, the
+costliest runs of a calibration) differ by sampling noise, not by the candidate; the whole-mapping check and
+its back-off (which `min_share` requires) then decide its triple in runs that cost far less. With
 `verify`, the calibrated mapping is finally run as a whole (all labels at once) on the same seeds: the
 per-label test does not promise that the savings add up without a success loss. When the whole mapping falls
 below the floor, it backs off in rounds: each label's next rung is tried in turn, the step that adds the least
@@ -62,6 +66,7 @@ class CalibrationConfig:
     episodes: int = 50
     sample_seeds: list[int] = field(default_factory=lambda: [0])
     tolerance: float = 0.02  # allowed success loss against all-max, as a fraction (0.02 = 2 points)
+    min_share: float = 0.0  # labels below this share of the all-max run's calls skip the per-label search
     test_seed: int = 100000  # the test seeds the validation seeds must avoid
     test_episodes: int = 50
     verify: bool = True
@@ -157,6 +162,11 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
     c = config
     if not isinstance(c.tolerance, int | float) or isinstance(c.tolerance, bool) or not 0 <= c.tolerance < 1:
         raise RuntimeConfigError(f"tolerance: a success fraction in [0, 1), got {c.tolerance!r}")
+    if not isinstance(c.min_share, int | float) or isinstance(c.min_share, bool) or not 0 <= c.min_share < 1:
+        raise RuntimeConfigError(f"min_share: a share of the calls in [0, 1), got {c.min_share!r}")
+    if c.min_share > 0 and not c.verify:
+        raise RuntimeConfigError("min_share: skipping a rare label's search needs the whole-mapping check "
+                                 "(verify), which is what decides its triple")
     _int(c.seed, "seed", 0)
     _int(c.episodes, "episodes", 1)
     _int(c.test_seed, "test_seed", 0)
@@ -248,15 +258,23 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         floor = baseline["success_rate"] - c.tolerance
         evidence: dict[str, Any] = {}
         chosen: dict[str, Triple] = {}
+        calls_at_max = max(sum(baseline["label_calls"].values()), 1)
         for lab in labels:
             observed = int(baseline["label_calls"].get(lab, 0))
-            entry: dict[str, Any] = {"base": str(base[lab]), "observed_calls": observed, "tried": []}
+            cands = _candidates(grid, base[lab], max_t)
+            entry: dict[str, Any] = {"base": str(base[lab]), "observed_calls": observed,
+                                     "share": observed / calls_at_max, "tried": []}
             if observed == 0:
                 chosen[lab] = base[lab]
                 entry["reason"] = "never produced on the validation seeds at max: the base triple is kept"
+            elif observed / calls_at_max < c.min_share:
+                chosen[lab] = cands[0] if cands else max_t
+                entry["reason"] = (f"{observed / calls_at_max:.1%} of the calls at max, under min_share "
+                                   f"{c.min_share:g}: search skipped, the cheapest candidate taken (the "
+                                   "whole-mapping check decides)")
             else:
                 pick, entry["tried"] = search_label(
-                    _candidates(grid, base[lab], max_t),
+                    cands,
                     lambda cand, lab=lab: run({**all_max, lab: cand}, f"{lab} -> {cand}", floor), floor)
                 chosen[lab] = pick or max_t
                 entry["reason"] = (f"cheapest candidate within {c.tolerance:g} of all-max success" if pick
@@ -289,7 +307,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         "label_source": "classifier" if c.classifier else "oracle",
         "seeds": {"validation": seeds, "sample_seeds": plan.sample_seeds,
                   "test_avoided": [test.start, test.stop - 1] if len(test) else []},
-        "tolerance": c.tolerance, "base_mapping": {k: str(v) for k, v in base.items()}, "max_triple": str(max_t),
+        "tolerance": c.tolerance, "min_share": c.min_share, "base_mapping": {k: str(v) for k, v in base.items()}, "max_triple": str(max_t),
         "grid": [str(t) for t in grid],
         "mapping": {k: str(v) for k, v in chosen.items()},
         "baseline": baseline, "labels": evidence, "combined": combined, "backoff": backoff,

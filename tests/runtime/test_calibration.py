@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from policy.runtime import CalibrationConfig, ClassifierSpec, RuntimeConfigError, calibrate, search_label
 from policy.runtime.calibration import _candidates, back_off
 from policy.triple import Triple, parse_mapping
-from tests.runtime.conftest import MAPPING
+from tests.runtime.conftest import CLASSES, MAPPING
 
 GRID = ["1:euler:ode:none", "2:euler:ode:none", "2:heun:ode:none", "3:euler:sde:none"]
 
@@ -159,3 +161,44 @@ def test_back_off_keeps_a_mapping_that_passes_and_ends_at_all_max() -> None:
     kept = back_off({"A": t("1:euler:ode"), "B": max_t}, base, max_t, {"A": 1, "B": 1},
                     lambda m, w: {"success_rate": 1.0, "passed": True})
     assert kept[1] == [] and kept[0]["passed"]
+
+
+class _MostlyC:
+    """A classifier (the runtime's protocol) that says I on about one frame in five (by the frame's bytes,
+    so the same frame always gets the same label) and C on the rest."""
+
+    classes = CLASSES
+
+    def predict(self, images: np.ndarray) -> np.ndarray:
+        rows = np.zeros((len(images), len(CLASSES)), dtype=np.float32)
+        for i, im in enumerate(images):
+            rows[i, 0 if zlib.crc32(np.ascontiguousarray(im).tobytes()) % 5 == 0 else 2] = 1.0
+        return rows
+
+
+def test_rare_labels_skip_their_search_and_the_whole_mapping_decides(ckpt: Path) -> None:
+    """min_share: a label seen on fewer than that share of the all-max calls takes the cheapest candidate
+    without a run of its own; the whole-mapping check (with its back-off) still has the last word."""
+    spec = ClassifierSpec("mostly-c", _MostlyC(), MAPPING)
+    out = calibrate(CalibrationConfig(env="pusht", ckpt=str(ckpt), classifier=spec, grid=GRID, seed=300000,
+                                      episodes=4, vector=2, max_steps=48, tolerance=0.05, min_share=0.5))
+    max_t = Triple.parse(out["max_triple"])
+    calls = out["baseline"]["label_calls"]
+    assert out["min_share"] == 0.5 and 0 < calls.get("I", 0) < calls["C"], calls
+    ev_i, ev_c = out["labels"]["I"], out["labels"]["C"]
+    assert ev_i["share"] == pytest.approx(calls["I"] / sum(calls.values())) and ev_i["share"] < 0.5
+    cheapest = _candidates([Triple.parse(t) for t in GRID], Triple.parse(MAPPING["I"]), max_t)[0]
+    assert ev_i["tried"] == [] and "min_share" in ev_i["reason"] and ev_i["chosen"] == str(cheapest)
+    assert ev_c["share"] > 0.5 and ev_c["tried"]  # the common label is searched as before
+    assert out["labels"]["N"]["observed_calls"] == 0 and out["labels"]["N"]["chosen"] == str(Triple.parse(MAPPING["N"]))
+    assert out["combined"]["passed"]
+    # runs: all-max, the common label's candidates, the whole mapping, any back-off steps; none for I
+    assert out["runs"] == 1 + len(ev_c["tried"]) + 1 + len(out["backoff"])
+
+
+def test_min_share_is_checked() -> None:
+    base = {"env": "pusht", "mapping": MAPPING, "grid": GRID[:2], "episodes": 1, "vector": 1, "seed": 400000}
+    with pytest.raises(RuntimeConfigError, match="min_share: a share"):
+        calibrate(CalibrationConfig(**base, min_share=1.5))
+    with pytest.raises(RuntimeConfigError, match="needs the whole-mapping check"):
+        calibrate(CalibrationConfig(**base, min_share=0.05, verify=False))

@@ -84,6 +84,9 @@ def test_calibrate_writes_a_new_mapping_version(ckpt: Path, cnn_artifact: Path, 
     assert isinstance(res.exception, CliError) and "overlap the test seeds" in str(res.exception)
     res = runner.invoke(root, ["calibrate", "--ckpt", str(ckpt), "--classifier", str(art), "--seeds", "x"])
     assert isinstance(res.exception, CliError) and "START:COUNT" in str(res.exception)
+    res = runner.invoke(root, [*args, "--min-share", "0.05"])  # args has --no-verify: refused, nothing written
+    assert isinstance(res.exception, CliError) and "needs the whole-mapping check" in str(res.exception)
+    assert read_manifest(art).mapping_version == after.mapping_version
 
 
 @pytest.mark.parametrize("text,expected", [("300000:50", (300000, 50)), ("300000-300049", (300000, 50))])

@@ -186,6 +186,9 @@ def _prepare_calibrate(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
         raise Invalid(f"params.seed: validation seeds {val.start}..{val.stop - 1} overlap the test seeds "
                       f"{test.start}..{test.stop - 1}; calibrate on other seeds")
     _check_sample_seeds(out["sample_seeds"])
+    if out["min_share"] > 0 and not out["verify"]:
+        raise Invalid("params.min_share: skipping a rare label's search needs verify (the whole-mapping check "
+                      "decides its triple)")
     notes = [f"calibrating artifact {row.id} (mapping version {row.mapping_version}) with policy {pol['id']} on "
              f"{out['env']} validation seeds {val.start}..{val.stop - 1}"]
     return Prepared(out, "cpu", project_id=row.project_id, notes=notes)
@@ -328,7 +331,8 @@ def _run_calibrate(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
         env=params["env"], ckpt=str(folder), classifier=spec, mapping=params.get("mapping"),
         max_triple=params.get("max_triple"), grid=params.get("grid"), seed=params["seed"],
         episodes=params["episodes"], sample_seeds=list(params["sample_seeds"]), tolerance=params["tolerance"],
-        test_seed=params["test_seed"], test_episodes=params["test_episodes"], verify=params["verify"],
+        min_share=params["min_share"], test_seed=params["test_seed"], test_episodes=params["test_episodes"],
+        verify=params["verify"],
         vector=params["vector"], confidence_threshold=params.get("confidence_threshold"),
         smoothing=params["smoothing"], hold=params["hold"], frame_size=params["frame_size"],
         max_steps=params.get("max_steps"), action_steps=params.get("action_steps"), threads=_threads(params),
@@ -422,6 +426,9 @@ register_kind(JobKind(
         Param("test_episodes", "int", default=50, minimum=0, maximum=10000),
         Param("tolerance", "float", default=0.02, minimum=0.0, maximum=0.99,
               help="allowed success loss against all-max (0.02 = 2 points)"),
+        Param("min_share", "float", default=0.0, minimum=0.0, maximum=0.99,
+              help="labels below this share of the all-max calls skip their search (cheapest candidate; the "
+                   "whole-mapping check decides)"),
         Param("grid", "str-list", default=None, nullable=True,
               help="candidate triples (default: the 72-triple ablation grid)"),
         Param("verify", "bool", default=True, help="finally run the whole new mapping once"),
