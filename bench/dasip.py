@@ -332,7 +332,7 @@ def calibration_table(calib: dict[str, Any]) -> str:
              "|---|---|---:|---|---|"]
     for label, ev in calib["labels"].items():
         tried = ", ".join(f"{r['nfe']}: {r['n_success']}/{r['episodes']} {'pass' if r['within_tolerance'] else 'fail'}"
-                          for r in ev["tried"]) or ("skipped: rare label" if "min_share" in ev["reason"] else "-")
+                          for r in ev["tried"]) or ("skipped: rare label" if ev.get("skipped") else "-")
         lines.append(f"| {label} | {ev['base']} | {ev['observed_calls']} | {tried} | {ev['chosen']} |")
     steps = calib.get("backoff") or []
     if steps:

@@ -242,7 +242,8 @@ def calibrate_command(
     cfg = CalibrationConfig(env=env, ckpt=str(ckpt), classifier=spec, mapping=_mapping_option(mapping),
                             max_triple=max_triple, grid=[t for t in grid.split(",") if t.strip()] if grid else None,
                             seed=start, episodes=count, sample_seeds=_ints(sample_seeds, "--sample-seeds"),
-                            tolerance=tolerance, min_share=min_share, test_seed=t_start, test_episodes=t_count, verify=not no_verify,
+                            tolerance=tolerance, min_share=min_share, test_seed=t_start, test_episodes=t_count,
+                            verify=not no_verify,
                             vector=vector, confidence_threshold=confidence, smoothing=smoothing, hold=hold,
                             frame_size=frame_size, max_steps=max_steps, action_steps=action_steps,
                             device=device)

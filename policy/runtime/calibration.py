@@ -263,12 +263,13 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
             observed = int(baseline["label_calls"].get(lab, 0))
             cands = _candidates(grid, base[lab], max_t)
             entry: dict[str, Any] = {"base": str(base[lab]), "observed_calls": observed,
-                                     "share": observed / calls_at_max, "tried": []}
+                                     "share": observed / calls_at_max, "skipped": False, "tried": []}
             if observed == 0:
                 chosen[lab] = base[lab]
                 entry["reason"] = "never produced on the validation seeds at max: the base triple is kept"
             elif observed / calls_at_max < c.min_share:
                 chosen[lab] = cands[0] if cands else max_t
+                entry["skipped"] = True
                 entry["reason"] = (f"{observed / calls_at_max:.1%} of the calls at max, under min_share "
                                    f"{c.min_share:g}: search skipped, the cheapest candidate taken (the "
                                    "whole-mapping check decides)")

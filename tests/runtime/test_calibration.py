@@ -188,8 +188,9 @@ def test_rare_labels_skip_their_search_and_the_whole_mapping_decides(ckpt: Path)
     ev_i, ev_c = out["labels"]["I"], out["labels"]["C"]
     assert ev_i["share"] == pytest.approx(calls["I"] / sum(calls.values())) and ev_i["share"] < 0.5
     cheapest = _candidates([Triple.parse(t) for t in GRID], Triple.parse(MAPPING["I"]), max_t)[0]
-    assert ev_i["tried"] == [] and "min_share" in ev_i["reason"] and ev_i["chosen"] == str(cheapest)
-    assert ev_c["share"] > 0.5 and ev_c["tried"]  # the common label is searched as before
+    assert ev_i["skipped"] and ev_i["tried"] == [] and "min_share" in ev_i["reason"]
+    assert ev_i["chosen"] == str(cheapest)
+    assert ev_c["share"] > 0.5 and ev_c["tried"] and not ev_c["skipped"]  # the common label is searched as before
     assert out["labels"]["N"]["observed_calls"] == 0 and out["labels"]["N"]["chosen"] == str(Triple.parse(MAPPING["N"]))
     assert out["combined"]["passed"]
     # runs: all-max, the common label's candidates, the whole mapping, any back-off steps; none for I
