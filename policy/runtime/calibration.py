@@ -156,14 +156,17 @@ def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Tripl
     return result, steps
 
 
+def _fraction(value: Any, what: str) -> None:
+    if not isinstance(value, int | float) or isinstance(value, bool) or not 0 <= value < 1:
+        raise RuntimeConfigError(f"{what} in [0, 1), got {value!r}")
+
+
 def calibrate(config: CalibrationConfig, progress: Progress | None = None,
               should_stop: ShouldStop | None = None) -> dict[str, Any]:
     """Search every label's cheapest triple within `tolerance` of all-max success; returns mapping + evidence."""
     c = config
-    if not isinstance(c.tolerance, int | float) or isinstance(c.tolerance, bool) or not 0 <= c.tolerance < 1:
-        raise RuntimeConfigError(f"tolerance: a success fraction in [0, 1), got {c.tolerance!r}")
-    if not isinstance(c.min_share, int | float) or isinstance(c.min_share, bool) or not 0 <= c.min_share < 1:
-        raise RuntimeConfigError(f"min_share: a share of the calls in [0, 1), got {c.min_share!r}")
+    _fraction(c.tolerance, "tolerance: a success fraction")
+    _fraction(c.min_share, "min_share: a share of the calls")
     if c.min_share > 0 and not c.verify:
         raise RuntimeConfigError("min_share: skipping a rare label's search needs the whole-mapping check "
                                  "(verify), which is what decides its triple")
@@ -261,16 +264,17 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         calls_at_max = max(sum(baseline["label_calls"].values()), 1)
         for lab in labels:
             observed = int(baseline["label_calls"].get(lab, 0))
+            share = observed / calls_at_max
             cands = _candidates(grid, base[lab], max_t)
-            entry: dict[str, Any] = {"base": str(base[lab]), "observed_calls": observed,
-                                     "share": observed / calls_at_max, "skipped": False, "tried": []}
+            entry: dict[str, Any] = {"base": str(base[lab]), "observed_calls": observed, "share": share,
+                                     "skipped": False, "tried": []}
             if observed == 0:
                 chosen[lab] = base[lab]
                 entry["reason"] = "never produced on the validation seeds at max: the base triple is kept"
-            elif observed / calls_at_max < c.min_share:
+            elif share < c.min_share:
                 chosen[lab] = cands[0] if cands else max_t
                 entry["skipped"] = True
-                entry["reason"] = (f"{observed / calls_at_max:.1%} of the calls at max, under min_share "
+                entry["reason"] = (f"{share:.1%} of the calls at max, under min_share "
                                    f"{c.min_share:g}: search skipped, the cheapest candidate taken (the "
                                    "whole-mapping check decides)")
             else:
@@ -308,7 +312,8 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         "label_source": "classifier" if c.classifier else "oracle",
         "seeds": {"validation": seeds, "sample_seeds": plan.sample_seeds,
                   "test_avoided": [test.start, test.stop - 1] if len(test) else []},
-        "tolerance": c.tolerance, "min_share": c.min_share, "base_mapping": {k: str(v) for k, v in base.items()}, "max_triple": str(max_t),
+        "tolerance": c.tolerance, "min_share": c.min_share,
+        "base_mapping": {k: str(v) for k, v in base.items()}, "max_triple": str(max_t),
         "grid": [str(t) for t in grid],
         "mapping": {k: str(v) for k, v in chosen.items()},
         "baseline": baseline, "labels": evidence, "combined": combined, "backoff": backoff,
