@@ -232,13 +232,15 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
                "whole_mapping": "greedy back-off", **opts}  # older calibrations (no or coarse back-off) are not reused
         if args.min_share:  # a key without it still finds the calibrations made before the option existed
             key["min_share"] = args.min_share
+        if args.margin_se:
+            key["margin_se"] = args.margin_se
 
         def make_calibration() -> dict[str, Any]:
             log(f"{env}: calibrating on validation seeds {args.val_seed}..{args.val_seed + args.val_episodes - 1}")
             return calibrate(CalibrationConfig(
                 env=env, ckpt=str(ckpt), classifier=spec, grid=None if args.grid == "ablation" else COMPACT_GRID,
                 seed=args.val_seed, episodes=args.val_episodes, sample_seeds=[seeds[0]], tolerance=args.tolerance,
-                min_share=args.min_share, test_seed=args.seed, test_episodes=args.episodes, vector=args.vector,
+                min_share=args.min_share, margin_se=args.margin_se, test_seed=args.seed, test_episodes=args.episodes, vector=args.vector,
                 frame_size=FRAME_SIZE[env], **opts), progress=progress_printer(f"{env} calibration", every=0.0))
 
         calib = cached(OUT / f"dasip_{env}_calibration.json", key, args.fresh, make_calibration)
@@ -327,7 +329,10 @@ def goals(run: dict[str, Any]) -> list[str]:
 def calibration_table(calib: dict[str, Any]) -> str:
     lines = [f"Calibration on validation seeds {calib['seeds']['validation'][0]}..{calib['seeds']['validation'][-1]}"
              f" (tolerance {100 * calib['tolerance']:.0f} points; all-max success "
-             f"{100 * calib['baseline']['success_rate']:.0f}%):", "",
+             f"{100 * calib['baseline']['success_rate']:.0f}%"
+             + (f"; margin {calib['margin_se']:g} SE: floor {100 * calib['floor']:.1f}% = "
+                f"{calib['needed_successes']}/{calib['episodes_per_run']}" if calib.get("margin_se") else "")
+             + "):", "",
              "| Label | Base triple | Calls at max | Tried (NFE: successes / episodes run, pass or fail) | Chosen |",
              "|---|---|---:|---|---|"]
     for label, ev in calib["labels"].items():
@@ -364,6 +369,8 @@ def main() -> None:
     ap.add_argument("--tolerance", type=float, default=0.02)
     ap.add_argument("--min-share", type=float, default=0.0,
                     help="labels under this share of the all-max calls skip their calibration search")
+    ap.add_argument("--margin-se", type=float, default=0.0,
+                    help="calibration floor raised by this many standard errors of a success-rate difference")
     ap.add_argument("--grid", choices=("compact", "ablation"), default="compact")
     ap.add_argument("--mapping", help="use this mapping (JSON or file) instead of calibrating")
     ap.add_argument("--no-calibrate", action="store_true", help="use the artifact's own mapping")

@@ -211,6 +211,8 @@ def calibrate_command(
     tolerance: float = typer.Option(0.02, help="Allowed success loss against all-max (fraction: 0.02 = 2 points)."),
     min_share: float = typer.Option(0.0, "--min-share", help="Labels below this share of the all-max calls skip "
                                     "their search: cheapest candidate, the whole-mapping check decides."),
+    margin_se: float = typer.Option(0.0, "--margin-se", help="Raise the floor by this many standard errors of a "
+                                    "success-rate difference (1: within the tolerance with some confidence)."),
     grid: str | None = typer.Option(None, help="Candidate triples, comma-separated (default: the ablation grid)."),
     mapping: str | None = typer.Option(None, help="Base mapping instead of the artifact's (preset, file, JSON)."),
     max_triple: str | None = typer.Option(None, help="The max triple (default: the base mapping's costliest)."),
@@ -242,7 +244,7 @@ def calibrate_command(
     cfg = CalibrationConfig(env=env, ckpt=str(ckpt), classifier=spec, mapping=_mapping_option(mapping),
                             max_triple=max_triple, grid=[t for t in grid.split(",") if t.strip()] if grid else None,
                             seed=start, episodes=count, sample_seeds=_ints(sample_seeds, "--sample-seeds"),
-                            tolerance=tolerance, min_share=min_share, test_seed=t_start, test_episodes=t_count,
+                            tolerance=tolerance, min_share=min_share, margin_se=margin_se, test_seed=t_start, test_episodes=t_count,
                             verify=not no_verify,
                             vector=vector, confidence_threshold=confidence, smoothing=smoothing, hold=hold,
                             frame_size=frame_size, max_steps=max_steps, action_steps=action_steps,

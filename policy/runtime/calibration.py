@@ -8,6 +8,13 @@ full run at a fraction of its cost; its evidence then lists the episodes it ran.
 classifier that will use the mapping (or the oracle phase when no classifier is given), through the same
 controller as an adaptive rollout. Validation seeds must not overlap the test seeds (100000.. by default).
 
+With `margin_se` > 0 the floor rises by that many standard errors of a difference of two success rates over
+the validation episodes (at the all-max rate, smoothed as (k + 1) / (n + 2) so that a perfect baseline still
+has an error; never above the all-max rate itself): a candidate must then be within the tolerance with some
+confidence, not by luck of the seeds. At 50 episodes and 97% success one episode is 2 points, and a candidate
+5 points worse passes a 2-point tolerance about two times in five; at 150 episodes with margin_se 1 (the
+floor is then all-max's own rate), about one time in fifty, and one as good as all-max three times in five.
+
 A label the label source never produced during the all-max validation run keeps its base triple (nothing
 was learned about it), and a label for which no cheaper candidate passes keeps the max triple. With
 `min_share`, a label seen on fewer than that fraction of the all-max run's calls skips its search and takes
@@ -67,6 +74,7 @@ class CalibrationConfig:
     sample_seeds: list[int] = field(default_factory=lambda: [0])
     tolerance: float = 0.02  # allowed success loss against all-max, as a fraction (0.02 = 2 points)
     min_share: float = 0.0  # labels below this share of the all-max run's calls skip the per-label search
+    margin_se: float = 0.0  # the floor rises by this many standard errors of a success-rate difference
     test_seed: int = 100000  # the test seeds the validation seeds must avoid
     test_episodes: int = 50
     verify: bool = True
@@ -156,6 +164,15 @@ def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Tripl
     return result, steps
 
 
+def floor_of(n_success: int, n: int, tolerance: float, margin_se: float) -> float:
+    """The success rate a candidate must reach: all-max rate - tolerance + margin_se x the standard error of a
+    difference of two independent rates over n episodes each, at the smoothed all-max rate; never above the
+    all-max rate itself (a candidate that does as well as all-max on these seeds passes)."""
+    p = (n_success + 1) / (n + 2)
+    rate = n_success / n
+    return min(rate, rate - tolerance + margin_se * math.sqrt(2 * p * (1 - p) / n))
+
+
 def _fraction(value: Any, what: str) -> None:
     if not isinstance(value, int | float) or isinstance(value, bool) or not 0 <= value < 1:
         raise RuntimeConfigError(f"{what} in [0, 1), got {value!r}")
@@ -167,6 +184,8 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
     c = config
     _fraction(c.tolerance, "tolerance: a success fraction")
     _fraction(c.min_share, "min_share: a share of the calls")
+    if not isinstance(c.margin_se, int | float) or isinstance(c.margin_se, bool) or not 0 <= c.margin_se <= 5:
+        raise RuntimeConfigError(f"margin_se: standard errors in [0, 5], got {c.margin_se!r}")
     if c.min_share > 0 and not c.verify:
         raise RuntimeConfigError("min_share: skipping a rare label's search needs the whole-mapping check "
                                  "(verify), which is what decides its triple")
@@ -258,7 +277,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
     try:
         all_max = {lab: max_t for lab in labels}
         baseline = run(all_max, "all labels at max")
-        floor = baseline["success_rate"] - c.tolerance
+        floor = floor_of(baseline["n_success"], total, c.tolerance, c.margin_se)
         evidence: dict[str, Any] = {}
         chosen: dict[str, Triple] = {}
         calls_at_max = max(sum(baseline["label_calls"].values()), 1)
@@ -312,7 +331,8 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         "label_source": "classifier" if c.classifier else "oracle",
         "seeds": {"validation": seeds, "sample_seeds": plan.sample_seeds,
                   "test_avoided": [test.start, test.stop - 1] if len(test) else []},
-        "tolerance": c.tolerance, "min_share": c.min_share,
+        "tolerance": c.tolerance, "min_share": c.min_share, "margin_se": c.margin_se, "floor": floor,
+        "needed_successes": max(0, math.ceil(floor * total - 1e-9)), "episodes_per_run": total,
         "base_mapping": {k: str(v) for k, v in base.items()}, "max_triple": str(max_t),
         "grid": [str(t) for t in grid],
         "mapping": {k: str(v) for k, v in chosen.items()},

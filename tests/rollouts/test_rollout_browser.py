@@ -153,12 +153,14 @@ def test_calibration_page_shows_evidence_and_back_off(app, db: Database, setting
     client = client_for(app, make_user(db, "cara", "researcher", PASSWORD))
     job_id = _run_job(client, db, worker, "calibrate", {
         "policy": policy_id, "classifier": artifact_id, "episodes": 2, "vector": 2, "max_steps": MAX_STEPS,
-        "grid": ["1:euler:ode:none"], "tolerance": 0.5, "dry_run": True})
+        "grid": ["1:euler:ode:none"], "tolerance": 0.5, "margin_se": 1.0, "dry_run": True})
     evidence = client.get(f"/api/rollouts/{job_id}").json()["evidence"]
+    assert evidence["margin_se"] == 1.0 and evidence["floor"] <= evidence["baseline"]["success_rate"]
 
     with _browser(chromium, server, "cara") as (page, errors, open_result):
         open_result(job_id)
         assert page.locator("#ro-evidence tbody tr").count() == len(evidence["labels"])
+        assert f"margin 1 SE (floor {100 * evidence['floor']:.1f}%)" in page.locator("#ro-sub").inner_text()
         assert page.locator("#ro-backoff tbody tr").count() == len(evidence["backoff"] or [])
         if not evidence["backoff"]:  # the tiny policy rarely needs one: the card says why there is none
             assert page.locator("#ro-backoff-none").inner_text() in (
@@ -181,4 +183,22 @@ def test_calibration_page_shows_evidence_and_back_off(app, db: Database, setting
         assert rows.evaluate_all("rs => rs.map(r => r.dataset.kept)") == ["false", "true", "true"]
         assert rows.nth(1).locator("td").nth(2).inner_text() == "22/50"
         assert rows.nth(2).locator("td").nth(3).inner_text() == "pass"
+
+        # a calibration started from the form carries its options, the confidence margin among them
+        page.goto("/rollouts")
+        page.wait_for_selector(f"#c-classifier option[value='{artifact_id}']", state="attached", timeout=15000)
+        page.select_option("#c-policy", policy_id)
+        page.select_option("#c-classifier", artifact_id)
+        page.fill("#c-episodes", "1")
+        page.fill("#c-max-steps", str(MAX_STEPS))
+        page.fill("#c-grid", "1:euler:ode:none")
+        page.fill("#c-margin-se", "1.5")
+        page.check("#c-dry-run")
+        page.locator("#calibrate-form [type=submit]").click()
+        page.wait_for_url("**/rollouts/*", timeout=15000)
+        second = int(page.url.rsplit("/", 1)[1])
+        params = client.get(f"/api/jobs/{second}").json()["params"]
+        assert second != job_id and params["margin_se"] == 1.5 and params["dry_run"] is True
+        page.wait_for_selector("#rollout-app[data-state=ready]", timeout=60000)
+        assert "margin 1.5 SE" in page.locator("#ro-sub").inner_text()
         assert not errors

@@ -115,6 +115,7 @@ def test_bad_params_are_422_and_annotators_403(app, db: Database, settings: Sett
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "min_share": 0.05, "verify": False},
          "params.min_share"),
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "min_share": 1.0}, "params.min_share"),
+        ("calibrate", {"policy": policy_id, "classifier": artifact_id, "margin_se": 6}, "params.margin_se"),
         ("policy-train", {}, "params"),
         ("policy-train", {"project": "nope"}, "params.project"),
     ]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from policy.runtime import CalibrationConfig, ClassifierSpec, RuntimeConfigError, calibrate, search_label
-from policy.runtime.calibration import _candidates, back_off
+from policy.runtime.calibration import _candidates, back_off, floor_of
 from policy.triple import Triple, parse_mapping
 from tests.runtime.conftest import CLASSES, MAPPING
 
@@ -203,3 +203,30 @@ def test_min_share_is_checked() -> None:
         calibrate(CalibrationConfig(**base, min_share=1.5))
     with pytest.raises(RuntimeConfigError, match="needs the whole-mapping check"):
         calibrate(CalibrationConfig(**base, min_share=0.05, verify=False))
+
+
+def test_the_margin_raises_the_floor_by_standard_errors_up_to_the_all_max_rate() -> None:
+    assert floor_of(146, 150, 0.02, 0.0) == pytest.approx(146 / 150 - 0.02)  # no margin: the plain tolerance
+    p = 147 / 152
+    se = (2 * p * (1 - p) / 150) ** 0.5
+    assert floor_of(146, 150, 0.05, 1.0) == pytest.approx(146 / 150 - 0.05 + se)
+    assert floor_of(146, 150, 0.02, 1.0) == pytest.approx(146 / 150)  # capped: all-max's own rate passes
+    assert floor_of(150, 150, 0.05, 1.0) > 1 - 0.05  # a perfect baseline still has an error (smoothed rate)
+    assert floor_of(48, 50, 0.02, 1.0) == pytest.approx(48 / 50)  # 50 episodes: one SE exceeds 2 points
+    assert floor_of(10, 10, 0.0, 3.0) == 1.0
+
+
+def test_calibration_reports_the_floor_it_used(policy) -> None:
+    """A random tiny policy never succeeds: the margin cannot lift the floor above all-max's 0%, and the
+    evidence says which floor and how many successes of how many episodes every verdict used."""
+    out = calibrate(CalibrationConfig(env="pusht", policy=policy, mapping=MAPPING, grid=GRID[:1], seed=500000,
+                                      episodes=2, vector=2, max_steps=4, margin_se=1.0))
+    assert out["margin_se"] == 1.0 and out["floor"] == 0.0 and out["needed_successes"] == 0
+    assert out["episodes_per_run"] == 2 and out["combined"]["passed"]
+
+
+@pytest.mark.parametrize("bad", [-0.5, 6, True, "1"])
+def test_margin_is_checked(bad) -> None:
+    base = {"env": "pusht", "mapping": MAPPING, "grid": GRID[:1], "episodes": 1, "vector": 1, "seed": 400000}
+    with pytest.raises(RuntimeConfigError, match="margin_se: standard errors"):
+        calibrate(CalibrationConfig(**base, margin_se=bad))

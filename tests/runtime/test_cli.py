@@ -86,6 +86,8 @@ def test_calibrate_writes_a_new_mapping_version(ckpt: Path, cnn_artifact: Path, 
     assert isinstance(res.exception, CliError) and "START:COUNT" in str(res.exception)
     res = runner.invoke(root, [*args, "--min-share", "0.05"])  # args has --no-verify: refused, nothing written
     assert isinstance(res.exception, CliError) and "needs the whole-mapping check" in str(res.exception)
+    res = runner.invoke(root, [*args, "--margin-se", "-1"])
+    assert isinstance(res.exception, CliError) and "margin_se: standard errors" in str(res.exception)
     assert read_manifest(art).mapping_version == after.mapping_version
 
 

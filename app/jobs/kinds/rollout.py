@@ -331,7 +331,7 @@ def _run_calibrate(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
         env=params["env"], ckpt=str(folder), classifier=spec, mapping=params.get("mapping"),
         max_triple=params.get("max_triple"), grid=params.get("grid"), seed=params["seed"],
         episodes=params["episodes"], sample_seeds=list(params["sample_seeds"]), tolerance=params["tolerance"],
-        min_share=params["min_share"], test_seed=params["test_seed"], test_episodes=params["test_episodes"],
+        min_share=params["min_share"], margin_se=params["margin_se"], test_seed=params["test_seed"], test_episodes=params["test_episodes"],
         verify=params["verify"],
         vector=params["vector"], confidence_threshold=params.get("confidence_threshold"),
         smoothing=params["smoothing"], hold=params["hold"], frame_size=params["frame_size"],
@@ -429,6 +429,9 @@ register_kind(JobKind(
         Param("min_share", "float", default=0.0, minimum=0.0, maximum=0.99,
               help="labels below this share of the all-max calls skip their search (cheapest candidate; the "
                    "whole-mapping check decides)"),
+        Param("margin_se", "float", default=0.0, minimum=0.0, maximum=5.0,
+              help="the floor rises by this many standard errors of a success-rate difference (1: a "
+                   "candidate must be within the tolerance with some confidence, not by luck of the seeds)"),
         Param("grid", "str-list", default=None, nullable=True,
               help="candidate triples (default: the 72-triple ablation grid)"),
         Param("verify", "bool", default=True, help="finally run the whole new mapping once"),
