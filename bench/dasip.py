@@ -10,7 +10,8 @@ a CNN trained on the demonstration frames with their oracle phases as labels (cl
 
 Then, per task:
 1. calibration (policy.runtime.calibrate) of the classifier's mapping on VALIDATION seeds 300000.. (never the
-   test seeds), tolerance 2 success points, over a compact subset of the ablation grid; --mapping or
+   test seeds), tolerance 2 success points, over a compact subset of the ablation grid (--grid compact;
+   compact-euler adds an Euler last step to the ODE triples; ablation: all 72); --mapping or
    --no-calibrate skip it;
 2. one rollout run (policy.runtime.run_rollouts) with the modes max (the artifact's own mapping's costliest
    triple, the paper's 100-step Heun SDE), min, adaptive (CNN, calibrated mapping), oracle labels (the same
@@ -57,6 +58,13 @@ ASSETS = OUT / "dasip_assets"
 COMPACT_GRID = [f"{s}:{solver}:{mode}:{'none' if mode == 'ode' else 'tweedie'}"
                 for s in (1, 5, 10, 25, 50, 100) for solver, mode in
                 (("euler", "ode"), ("heun", "ode"), ("euler", "sde"), ("heun", "sde"))]
+# The same with one Euler last step after the ODE triples too (and Euler ODE also without): a Heun corrector
+# that evaluates a learned velocity at t = 0 itself leaves noise in the actions (docs/sip.md: 5:heun:ode:none
+# 0/10 Push-T successes, 5:heun:ode:euler 10/10 with pusht_lowdim_v2), which the plain compact grid cannot avoid.
+COMPACT_EULER_GRID = [t for s in (1, 5, 10, 25, 50, 100) for t in (
+    f"{s}:euler:ode:none", f"{s}:euler:ode:euler", f"{s}:heun:ode:euler", f"{s}:euler:sde:tweedie",
+    f"{s}:heun:sde:tweedie")]
+GRIDS: dict[str, list[str] | None] = {"compact": COMPACT_GRID, "compact-euler": COMPACT_EULER_GRID, "ablation": None}
 FRAME_SIZE = {"pusht": 96, "lift": 84, "can": 84}
 
 
@@ -238,7 +246,7 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
         def make_calibration() -> dict[str, Any]:
             log(f"{env}: calibrating on validation seeds {args.val_seed}..{args.val_seed + args.val_episodes - 1}")
             return calibrate(CalibrationConfig(
-                env=env, ckpt=str(ckpt), classifier=spec, grid=None if args.grid == "ablation" else COMPACT_GRID,
+                env=env, ckpt=str(ckpt), classifier=spec, grid=GRIDS[args.grid],
                 seed=args.val_seed, episodes=args.val_episodes, sample_seeds=[seeds[0]], tolerance=args.tolerance,
                 min_share=args.min_share, margin_se=args.margin_se, test_seed=args.seed, test_episodes=args.episodes, vector=args.vector,
                 frame_size=FRAME_SIZE[env], **opts), progress=progress_printer(f"{env} calibration", every=0.0))
@@ -371,7 +379,7 @@ def main() -> None:
                     help="labels under this share of the all-max calls skip their calibration search")
     ap.add_argument("--margin-se", type=float, default=0.0,
                     help="calibration floor raised by this many standard errors of a success-rate difference")
-    ap.add_argument("--grid", choices=("compact", "ablation"), default="compact")
+    ap.add_argument("--grid", choices=tuple(GRIDS), default="compact")
     ap.add_argument("--mapping", help="use this mapping (JSON or file) instead of calibrating")
     ap.add_argument("--no-calibrate", action="store_true", help="use the artifact's own mapping")
     ap.add_argument("--smoothing", default="none")
