@@ -109,7 +109,7 @@ def evaluate(
     *,
     episodes: int = 50,
     seed: int = 100000,
-    triple: str | Triple = "10:heun:ode",
+    triple: str | Triple = "10:heun:ode:euler",  # without :euler Heun reads the field at t = 0 (docs/sip.md)
     vector: int = 8,
     sample_seed: int = 0,
     video_dir: str | Path | None = None,

@@ -127,7 +127,8 @@ def eval_command(
     env: str = typer.Option(..., "--env", help="pusht | lift | can"),
     episodes: int = typer.Option(50),
     seed: int = typer.Option(100000, help="First env seed (episode i uses seed + i)."),
-    triple: str = typer.Option("10:heun:ode", help="steps:solver:ode|sde[:none|euler|tweedie]"),
+    triple: str = typer.Option("10:heun:ode:euler", help="steps:solver:ode|sde[:none|euler|tweedie]; Heun/RK4 "
+                               "on a learned velocity want the :euler last step (docs/sip.md)."),
     vector: int = typer.Option(8, help="Environments stepped together (one batched policy call)."),
     json_out: Path = typer.Option(..., "--json", help="Where to write the results."),
     video: Path | None = typer.Option(None, "--video", help="Folder for one mp4 per episode."),
