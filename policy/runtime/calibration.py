@@ -24,8 +24,8 @@ its back-off (which `min_share` requires) then decide its triple in runs that co
 `verify`, the calibrated mapping is finally run as a whole (all labels at once) on the same seeds: the
 per-label test does not promise that the savings add up without a success loss. When the whole mapping falls
 below the floor, it backs off in rounds: each label's next rung is tried in turn, the step that adds the least
-compute (calls seen at max x added NFE) first, and the first whole mapping that passes is kept. When none
-passes, the step that won back the most successes is kept (ties: the cheaper) and the next round starts from
+compute (calls seen at max x added NFE) first (labels never seen at max last), and the first whole mapping
+that passes is kept. When none passes, the step that won back the most successes is kept (ties: the cheaper) and the next round starts from
 it: a climb that buys no success is not paid for (the earlier rule kept the cheapest step blindly, and a
 rarely seen label climbed to 25 Euler steps while its climbs changed nothing). A label's ladder climbs from
 its chosen triple through the grid's step counts of the same solver, mode and last step, with its base
@@ -126,13 +126,14 @@ def _next_rung(cur: Triple, base: Triple, max_t: Triple, grid: Sequence[Triple])
 def _backoff_steps(chosen: Mapping[str, Triple], base: Mapping[str, Triple], max_t: Triple,
                    calls_at_max: Mapping[str, int], grid: Sequence[Triple] = ()) -> list[tuple[int, str, Triple]]:
     """Every label's next rung as (added compute, label, rung), the least added compute first; without a grid
-    the ladder is chosen -> base -> max."""
+    the ladder is chosen -> base -> max. Labels never produced in the all-max run come last: their climb
+    looks free, but a whole run to try it is not, and it can win back only what noise gives."""
     steps = []
     for lab, cur in chosen.items():
         up = _next_rung(cur, base[lab], max_t, grid)
         if up is not None:
             steps.append((int(calls_at_max.get(lab, 0)) * (up.nfe - cur.nfe), lab, up))
-    return sorted(steps, key=lambda s: (s[0], s[1]))
+    return sorted(steps, key=lambda s: (not calls_at_max.get(s[1], 0), s[0], s[1]))
 
 
 def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Triple, calls_at_max: Mapping[str, int],

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from policy.runtime import CalibrationConfig, ClassifierSpec, RuntimeConfigError, calibrate, search_label
-from policy.runtime.calibration import _candidates, back_off, floor_of
+from policy.runtime.calibration import _backoff_steps, _candidates, back_off, floor_of
 from policy.triple import Triple, parse_mapping
 from tests.runtime.conftest import CLASSES, MAPPING
 
@@ -147,6 +147,16 @@ def test_back_off_pays_only_for_climbs_that_win_back_successes() -> None:
                    lambda m, w: {"passed": m["X"] == max_t, "n_success": int(m["X"] == max_t)}, grid)[1]
     assert [(s["from"], s["to"], s["passed"], s["kept"]) for s in out] == [
         ("3:heun:sde:tweedie", "7:heun:sde:tweedie", False, True), ("7:heun:sde:tweedie", str(max_t), True, True)]
+
+
+def test_back_off_tries_labels_never_seen_at_max_last() -> None:
+    """A label with no calls in the all-max run adds no compute by the estimate, yet trying it costs a whole
+    run: it comes after every label that was seen."""
+    t = Triple.parse
+    max_t = t("100:heun:sde:tweedie")
+    chosen = {"I": t("1:euler:ode"), "N": t("1:euler:ode"), "C": t("10:euler:ode")}
+    steps = _backoff_steps(chosen, {**chosen}, max_t, {"N": 27, "C": 1451}, ())
+    assert [lab for _, lab, _ in steps] == ["N", "C", "I"] and steps[-1][0] == 0
 
 
 def test_back_off_keeps_a_mapping_that_passes_and_ends_at_all_max() -> None:
