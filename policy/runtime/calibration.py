@@ -175,19 +175,25 @@ def floor_of(n_success: int, n: int, tolerance: float, margin_se: float) -> floa
     return min(rate, rate - tolerance + margin_se * math.sqrt(2 * p * (1 - p) / n))
 
 
-def _fraction(value: Any, what: str) -> None:
-    if not isinstance(value, int | float) or isinstance(value, bool) or not 0 <= value < 1:
-        raise RuntimeConfigError(f"{what} in [0, 1), got {value!r}")
+def _needed(floor: float, total: int) -> int:
+    """Successes of `total` episodes that reach `floor` (a rate k / n equal to it counts despite rounding)."""
+    return max(0, math.ceil(floor * total - 1e-9))
+
+
+def _in_range(value: Any, what: str, high: float = 1.0, closed: bool = False) -> None:
+    """value in [0, high) (or [0, high] when closed), else a RuntimeConfigError naming `what`."""
+    if (not isinstance(value, int | float) or isinstance(value, bool) or not 0 <= value <= high
+            or (value == high and not closed)):
+        raise RuntimeConfigError(f"{what} in [0, {high:g}{']' if closed else ')'}, got {value!r}")
 
 
 def calibrate(config: CalibrationConfig, progress: Progress | None = None,
               should_stop: ShouldStop | None = None) -> dict[str, Any]:
     """Search every label's cheapest triple within `tolerance` of all-max success; returns mapping + evidence."""
     c = config
-    _fraction(c.tolerance, "tolerance: a success fraction")
-    _fraction(c.min_share, "min_share: a share of the calls")
-    if not isinstance(c.margin_se, int | float) or isinstance(c.margin_se, bool) or not 0 <= c.margin_se <= 5:
-        raise RuntimeConfigError(f"margin_se: standard errors in [0, 5], got {c.margin_se!r}")
+    _in_range(c.tolerance, "tolerance: a success fraction")
+    _in_range(c.min_share, "min_share: a share of the calls")
+    _in_range(c.margin_se, "margin_se: standard errors", high=5, closed=True)
     if c.min_share > 0 and not c.verify:
         raise RuntimeConfigError("min_share: skipping a rare label's search needs the whole-mapping check "
                                  "(verify), which is what decides its triple")
@@ -243,7 +249,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         ctl = Controller(plan.policy, source=source, mapping=mapping, max_triple=max_t,
                          confidence_threshold=c.confidence_threshold, smoothing=c.smoothing, hold=c.hold,
                          hold_up=c.hold_up, record_phase=False)
-        need = None if floor is None else max(0, math.ceil(floor * total - 1e-9))
+        need = None if floor is None else _needed(floor, total)
         episodes: list[dict[str, Any]] = []
         if need == 0:  # all-max success is within the tolerance of zero: every candidate passes unseen
             runs_done += 1
@@ -334,7 +340,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         "seeds": {"validation": seeds, "sample_seeds": plan.sample_seeds,
                   "test_avoided": [test.start, test.stop - 1] if len(test) else []},
         "tolerance": c.tolerance, "min_share": c.min_share, "margin_se": c.margin_se, "floor": floor,
-        "needed_successes": max(0, math.ceil(floor * total - 1e-9)), "episodes_per_run": total,
+        "needed_successes": _needed(floor, total), "episodes_per_run": total,
         "base_mapping": {k: str(v) for k, v in base.items()}, "max_triple": str(max_t),
         "grid": [str(t) for t in grid],
         "mapping": {k: str(v) for k, v in chosen.items()},
