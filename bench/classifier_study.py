@@ -269,7 +269,7 @@ def train_once(cfg: Config, seed: int, frames: Frames, split_eps: dict[str, list
     t0 = time.perf_counter()
     train_classifier(frames.images, targets, split, classes, {k: PAPER_MAPPING[k] for k in classes}, dest,
                      kind=cfg.kind, seed=seed, latency_runs=50, device="cpu",
-                     snapshot={"id": f"oracle-{cfg.labels}:{frames.data_id}", "hash": label_hash},
+                     snapshot={"id": f"oracle-{cfg.labels}:{frames.data_id}", "hash": label_hash, "env": cfg.task},
                      **cfg.overrides())
     seconds = time.perf_counter() - t0
     manifest = read_manifest(dest)

@@ -183,8 +183,8 @@ def resolve_classifier(env: str, given: str | None, args: argparse.Namespace, no
     # balanced sampling alone: with the inverse-frequency loss weights on top, the majority class (Push-T's C,
     # hard to tell from N at 32 px) was under-weighted twice and never predicted (test accuracy 0.17)
     train_classifier(images, labels, split, classes, mapping, built, kind="cnn", seed=0, epochs=40, patience=8,
-                     latency_runs=50, device="cpu", image_size=args.cnn_size, class_weighting=False, snapshot={"id": "oracle-phases", "hash": store.attrs.get(
-                         "source", "expert demos")})
+                     latency_runs=50, device="cpu", image_size=args.cnn_size, class_weighting=False,
+                     snapshot={"id": "oracle-phases", "hash": store.attrs.get("source", "expert demos"), "env": env})
     from classifiers.artifact import read_manifest
 
     acc = read_manifest(built).metrics["test"]["accuracy"]
@@ -199,7 +199,7 @@ def load_spec(path: Path) -> ClassifierSpec:
 
     manifest = read_manifest(path)
     return ClassifierSpec("cnn", load_artifact(path), dict(manifest.mapping), source=str(path), kind=manifest.kind,
-                          info={"mapping_version": manifest.mapping_version,
+                          env=manifest.env, info={"mapping_version": manifest.mapping_version,
                                 "test_accuracy": manifest.metrics.get("test", {}).get("accuracy")})
 
 
@@ -258,7 +258,8 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
 
         calib = cached(OUT / f"dasip_{env}_calibration.json", key, args.fresh, make_calibration)
         mapping = calib["mapping"]
-    spec_run = ClassifierSpec(spec.name, spec.classifier, mapping, source=spec.source, kind=spec.kind, info=spec.info)
+    spec_run = ClassifierSpec(spec.name, spec.classifier, mapping, source=spec.source, kind=spec.kind,
+                              info=spec.info, env=spec.env)
     key = {"ckpt": str(ckpt), "artifact": str(art), "mapping": mapping, "max": str(max_t), "episodes": args.episodes,
            "seed": args.seed, "sample_seeds": seeds, "vector": args.vector, "modes": args.modes, **opts}
 
@@ -274,7 +275,8 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
         # the same classifier with its artifact's own (uncalibrated) mapping, on the same seeds, merged in
         def make_own() -> dict[str, Any]:
             log(f"{env}: adaptive with the artifact's own mapping")
-            own = ClassifierSpec("cnn-own-mapping", spec.classifier, spec.mapping, source=spec.source, kind=spec.kind)
+            own = ClassifierSpec("cnn-own-mapping", spec.classifier, spec.mapping, source=spec.source, kind=spec.kind,
+                                  env=spec.env)
             return run_rollouts(RolloutConfig(
                 env=env, ckpt=str(ckpt), classifiers=[own], modes="adaptive", episodes=args.episodes,
                 seed=args.seed, sample_seeds=seeds, vector=args.vector, max_triple=str(max_t),

@@ -6,10 +6,10 @@ An artifact is a folder::
       manifest.json        # what this module reads and writes
       model.safetensors    # weights (or adapter/, exemplars/ ... per kind)
 
-``manifest.json`` holds the format version, the kind (cnn, resnet18, fewshot-vlm, lora-vlm), the
-classes in output order, preprocessing, metrics, the label snapshot it learned from, created-at,
-code version, the triple mapping (label -> "steps:solver:mode:last", plain data that ``policy``
-parses) and a sha256 for every file so a damaged artifact is caught before it is used.
+``manifest.json`` holds the format version, the kind (cnn, resnet18, fewshot-vlm, lora-vlm), the task
+(env) whose frames it learned from, the classes in output order, preprocessing, metrics, the label snapshot
+it learned from, created-at, code version, the triple mapping (label -> "steps:solver:mode:last", plain
+data that ``policy`` parses) and a sha256 for every file so a damaged artifact is caught before it is used.
 
 Every kind registers a loader here; ``load_artifact(path)`` returns an object with
 ``classes`` and ``predict(images) -> probabilities``.
@@ -64,14 +64,22 @@ class Manifest:
     code_version: str = ""
     mapping_version: int = 1
     files: dict[str, str] = field(default_factory=dict)  # relative path -> sha256
+    # the task whose frames it learned from (pusht, lift, ...; "" unknown): the runtime refuses another task's
+    # rollouts, since a classifier of Push-T frames answers something on Lift frames, just nothing meaningful
+    env: str = ""
     format: str = FORMAT
     format_version: int = FORMAT_VERSION
+
+    def __post_init__(self) -> None:
+        if not self.env:  # the trainers pass the snapshot reference, which knows its episodes' task
+            self.env = str(self.snapshot.get("env") or "")
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "format": self.format,
             "format_version": self.format_version,
             "kind": self.kind,
+            "env": self.env,
             "classes": list(self.classes),
             "mapping": dict(self.mapping),
             "mapping_version": self.mapping_version,
@@ -101,6 +109,9 @@ class Manifest:
         classes = data["classes"]
         if not isinstance(classes, list) or not classes or not all(isinstance(c, str) for c in classes):
             raise ArtifactError(f"{where}: 'classes' must be a non-empty list of label strings")
+        env = data.get("env", "")
+        if not isinstance(env, str):
+            raise ArtifactError(f"{where}: 'env' must be a task name string")
         mapping = data["mapping"]
         if not isinstance(mapping, Mapping) or not all(isinstance(v, str) for v in mapping.values()):
             raise ArtifactError(f"{where}: 'mapping' must be an object of label -> triple string")
@@ -119,6 +130,7 @@ class Manifest:
             created_at=str(data.get("created_at", "")),
             code_version=str(data.get("code_version", "")),
             files=dict(data.get("files", {})),
+            env=env,
             format_version=version,
         )
 

@@ -46,6 +46,7 @@ def classifier_specs(items: list[str]) -> list[Any]:
             name, i = f"{base}-{i}", i + 1
         used.add(name)
         specs.append(ClassifierSpec(name, clf, dict(manifest.mapping), source=str(path), kind=manifest.kind,
+                                    env=manifest.env,
                                     info={"mapping_version": manifest.mapping_version,
                                           "snapshot": manifest.snapshot}))
     return specs

@@ -84,7 +84,7 @@ def _new_row(settings: Settings, art_id: str, manifest: Any, dest: Path, name: s
     return Artifact(
         id=art_id, kind=manifest.kind, name=name, path=f"{settings.artifacts_dir.name}/{art_id}",
         project_id=project_id, snapshot_id=snapshot_id, snapshot_hash=(manifest.snapshot or {}).get("hash"),
-        classes=list(manifest.classes), metrics=summarize_metrics(manifest.metrics),
+        env=manifest.env, classes=list(manifest.classes), metrics=summarize_metrics(manifest.metrics),
         mapping_version=manifest.mapping_version, size_bytes=_size(dest), created_by=created_by,
     )
 
@@ -153,7 +153,7 @@ def import_artifact(db: Database, settings: Settings, src: Path, *, name: str | 
 def artifact_dict(a: Artifact, project: str | None = None) -> dict[str, Any]:
     return {
         "id": a.id, "kind": a.kind, "name": a.name, "project": project, "snapshot_id": a.snapshot_id,
-        "snapshot_hash": a.snapshot_hash, "classes": a.classes, "metrics": a.metrics,
+        "snapshot_hash": a.snapshot_hash, "env": a.env, "classes": a.classes, "metrics": a.metrics,
         "mapping_version": a.mapping_version, "size_bytes": a.size_bytes, "job_id": a.job_id,
         "created_at": a.created_at.isoformat() if a.created_at else None,
     }

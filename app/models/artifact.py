@@ -25,6 +25,7 @@ class Artifact(SQLModel, table=True):
     project_id: int | None = Field(default=None, foreign_key="project.id", index=True, ondelete="SET NULL")
     snapshot_id: str | None = Field(default=None, max_length=32)
     snapshot_hash: str | None = Field(default=None, max_length=64)
+    env: str = Field(default="", max_length=64)  # the task its frames came from ("" unknown): the manifest's env
     classes: list[str] = Field(default_factory=list, sa_column=Column(JSON, nullable=False))
     metrics: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))  # summary
     mapping_version: int = 1

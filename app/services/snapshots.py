@@ -49,6 +49,7 @@ class SnapshotInfo:
     counts: dict[str, int]
     splits: dict[str, int]
     created_at: str
+    env: str = ""  # the task of its episodes ("" when they are of several tasks or none is recorded)
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -170,10 +171,14 @@ def current_rows(session: Session, project: Project) -> list[Row]:
     return out
 
 
-def _info(snap: Snapshot, project_name: str) -> SnapshotInfo:
+def _info(session: Session, snap: Snapshot, project_name: str) -> SnapshotInfo:
+    episodes = select(SnapshotRow.episode).where(SnapshotRow.snapshot_id == snap.id).distinct()
+    envs = set(session.exec(select(Episode.env).where(
+        Episode.project_id == snap.project_id, Episode.name.in_(episodes))).all())  # type: ignore[attr-defined]
     return SnapshotInfo(
         id=snap.id, project=project_name, content_hash=snap.content_hash, classes=list(snap.classes),
         n_frames=snap.n_frames, counts=dict(snap.counts), splits=dict(snap.splits), created_at=snap.created_at.isoformat(),
+        env=envs.pop() if len(envs) == 1 else "",
     )
 
 
@@ -192,7 +197,7 @@ def create_snapshot(project: str, db: Database | None = None, *, created_by: int
             select(Snapshot).where(Snapshot.project_id == proj.id, Snapshot.content_hash == digest)
         ).first()
         if existing is not None:
-            return _info(existing, proj.name)
+            return _info(session, existing, proj.name)
         snap = Snapshot(
             id=f"snap-{uuid.uuid4().hex[:16]}", project_id=proj.id, content_hash=digest, classes=classes,
             n_frames=len(rows), counts=dict(Counter(r.label for r in rows)), splits=dict(Counter(r.split for r in rows)),
@@ -208,7 +213,7 @@ def create_snapshot(project: str, db: Database | None = None, *, created_by: int
                 for r in rows
             ]
         )
-        return _info(snap, proj.name)
+        return _info(session, snap, proj.name)
 
     return db.run_write(tx)
 
@@ -220,7 +225,7 @@ def get_snapshot(snapshot_id: str, db: Database | None = None) -> SnapshotInfo:
         if snap is None:
             raise NotFound(f"no snapshot {snapshot_id!r}")
         project = session.get(Project, snap.project_id)
-        return _info(snap, project.name)
+        return _info(session, snap, project.name)
 
 
 def load_snapshot(
@@ -254,4 +259,4 @@ def list_snapshots(project: str, db: Database | None = None) -> list[SnapshotInf
         snaps = session.exec(
             select(Snapshot).where(Snapshot.project_id == proj.id).order_by(Snapshot.created_at.desc())
         ).all()
-        return [_info(s, proj.name) for s in snaps]
+        return [_info(session, s, proj.name) for s in snaps]

@@ -36,6 +36,7 @@ class ClassifierSpec:
     source: str = ""  # where it came from (artifact path), stored in the results
     kind: str = ""  # artifact kind (cnn, resnet18, ...), stored in the results
     info: dict[str, Any] = field(default_factory=dict)  # anything else worth keeping (mapping_version ...)
+    env: str = ""  # the task whose frames it learned from ("" unknown): a run on another task is refused
 
     def check(self) -> dict[str, Triple]:
         where = f"classifier {self.name!r}"
@@ -54,5 +55,5 @@ class ClassifierSpec:
         return mapping
 
     def describe(self) -> dict[str, Any]:
-        return {"name": self.name, "source": self.source, "kind": self.kind,
+        return {"name": self.name, "source": self.source, "kind": self.kind, "env": self.env,
                 "classes": list(self.classifier.classes), "mapping": dict(self.mapping), **self.info}

@@ -168,6 +168,9 @@ def _check(cfg: RolloutConfig) -> _Plan:
             if missing:
                 raise RuntimeConfigError(f"mapping: no triple for classifier {spec.name!r}'s classes {missing}")
         clf_mappings[spec.name] = override if override is not None else own
+        if cfg.env_factory is None and spec.env and spec.env != cfg.env:
+            raise RuntimeConfigError(f"classifier {spec.name!r}: it learned from {spec.env!r} frames, this run is "
+                                     f"on {cfg.env!r} (train one on {cfg.env} frames, or pick the matching task)")
     if override is not None:
         run_mapping = override
     elif cfg.classifiers:

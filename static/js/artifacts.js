@@ -49,13 +49,13 @@
             el("div", { class: "small muted", text: [first.project ? "project " + first.project : null,
               first.snapshot_hash ? "sha256 " + first.snapshot_hash.slice(0, 12) + "…" : null, arts.length + " artifact" + (arts.length > 1 ? "s" : "")].filter(Boolean).join(" · ") })),
           el("table", { class: "table" },
-            el("thead", {}, el("tr", {}, ["artifact", "kind", "accuracy", "macro F1", "majority", "latency (median)", "p95", "created", "job", ""].map((h, i) =>
+            el("thead", {}, el("tr", {}, ["artifact", "kind · task", "accuracy", "macro F1", "majority", "latency (median)", "p95", "created", "job", ""].map((h, i) =>
               el("th", { class: i >= 2 && i <= 6 ? "num" : null, text: h })))),
             el("tbody", {}, arts.map((a) => {
               const m = a.metrics || {};
               return el("tr", { dataset: { artifact: a.id } },
                 el("td", {}, el("a", { class: "mono", href: "/artifacts/" + a.id, text: a.id })),
-                el("td", { text: a.kind }),
+                el("td", { text: a.kind + (a.env ? " · " + a.env : "") }),
                 el("td", { class: "num" + (m.accuracy === best && best >= 0 && arts.length > 1 ? " best" : ""), text: pct(m.accuracy) }),
                 el("td", { class: "num", text: fmt.fixed(m.macro_f1, 3) }),
                 el("td", { class: "num", text: pct(m.baseline_accuracy) }),
@@ -120,7 +120,7 @@
       $("a-confusion-card").hidden = false;
       $("a-confusion").src = "/api/artifacts/" + id + "/confusion.png";
     }
-    const rows = [["kind", a.kind], ["snapshot", a.snapshot_id || "–"], ["snapshot hash", a.snapshot_hash || "–"],
+    const rows = [["kind", a.kind], ["task", a.env || "not recorded"], ["snapshot", a.snapshot_id || "–"], ["snapshot hash", a.snapshot_hash || "–"],
       ["classes", (a.classes || []).join(" ")], ["size", fmt.int(a.size_bytes) + " bytes"], ["created", fmt.date(a.created_at)],
       ["code version", a.code_version || "–"], ["files", (a.files || []).join(", ")]];
     const det = $("a-details").querySelector("tbody");

@@ -49,12 +49,50 @@
       const box = $("r-classifiers");
       box.replaceChildren();
       if (!artifacts.length) box.appendChild(el("span", { class: "small muted", text: "no classifier artifacts yet (Jobs page)" }));
-      artifacts.forEach((a, i) => box.appendChild(el("label", {}, el("input", { type: "checkbox", value: a.id, checked: i === 0, dataset: { artifact: a.id } }),
-        " " + a.kind + " " + a.id + (a.metrics && !dash(a.metrics.accuracy) ? " (test accuracy " + pct(a.metrics.accuracy, 0) + ")" : ""))));
+      box.appendChild(el("span", { id: "r-classifiers-none", class: "small muted", hidden: true }));
+      // name first (people pick by it), then kind, task and test accuracy; the id stays in the tooltip
+      const artText = (a) => (a.name || a.id) + " · " + a.kind + (a.env ? " · " + a.env : "");
+      artifacts.forEach((a) => box.appendChild(el("label", { title: a.id, dataset: { env: a.env || "" } },
+        el("input", { type: "checkbox", value: a.id, dataset: { artifact: a.id } }),
+        " " + artText(a) + (a.metrics && !dash(a.metrics.accuracy) ? " (test accuracy " + pct(a.metrics.accuracy, 0) + ")" : ""))));
       const csel = $("c-classifier");
       csel.replaceChildren();
       if (!artifacts.length) csel.appendChild(el("option", { value: "", text: "no classifier artifact yet: train one on the Jobs page" }));
-      artifacts.forEach((a) => csel.appendChild(el("option", { value: a.id, text: a.kind + " " + a.id + " · mapping v" + a.mapping_version })));
+      artifacts.forEach((a) => csel.appendChild(el("option", { value: a.id, title: a.id, dataset: { env: a.env || "" },
+        text: artText(a) + " · mapping v" + a.mapping_version })));
+      const taskOf = (sel) => { const p = policies.find((x) => x.id === sel.value); return p ? p.config.task || "" : ""; };
+      // a classifier learned on another task's frames is refused by the server: offer only those that fit the
+      // chosen checkpoint (artifacts of unknown task stay), and pre-tick the newest that fits
+      const fitRollout = () => {
+        const task = taskOf($("r-policy"));
+        let first = true;
+        box.querySelectorAll("label[data-env]").forEach((lab) => {
+          const input = lab.querySelector("input");
+          const fits = !task || !lab.dataset.env || lab.dataset.env === task;
+          lab.hidden = !fits;
+          input.disabled = !fits;
+          input.checked = fits && first;
+          if (fits) first = false;
+        });
+        const none = $("r-classifiers-none");
+        if (none) none.hidden = first === false || !artifacts.length;
+        if (none) none.textContent = "no classifier artifact for " + (task || "this task") + " yet (train one on the Jobs page): the adaptive mode needs one";
+      };
+      const fitCalibrate = () => {
+        const task = taskOf($("c-policy"));
+        let pick = null;
+        [...csel.options].forEach((o) => {
+          const fits = !task || !o.dataset.env || o.dataset.env === task;
+          o.hidden = !fits; o.disabled = !fits;
+          if (fits && pick === null) pick = o.value;
+        });
+        const cur = csel.selectedOptions[0];
+        if (!cur || cur.disabled) csel.value = pick === null ? "" : pick;
+      };
+      $("r-policy").addEventListener("change", fitRollout);
+      $("c-policy").addEventListener("change", fitCalibrate);
+      fitRollout();
+      fitCalibrate();
       $("r-modes").replaceChildren(...MODES.map((m) => el("label", {}, el("input", { type: "checkbox", value: m, checked: true }), " " + m)));
       const tbox = $("t-datasets");
       tbox.replaceChildren();
@@ -93,7 +131,7 @@
     $("calibrate-form").addEventListener("submit", (ev) => {
       ev.preventDefault();
       if (!$("c-policy").value) { showError("c-error", "Choose a policy checkpoint first: train one (Train a policy) or `dasip policy import PATH`."); return; }
-      if (!$("c-classifier").value) { showError("c-error", "Choose a classifier artifact first: train one on the Jobs page."); return; }
+      if (!$("c-classifier").value) { showError("c-error", "Choose a classifier artifact first: none fits this checkpoint's task yet; train one on the Jobs page."); return; }
       const params = { policy: $("c-policy").value, classifier: $("c-classifier").value, seed: Number($("c-seed").value),
         episodes: Number($("c-episodes").value), tolerance: Number($("c-tolerance").value), vector: Number($("c-vector").value),
         min_share: Number($("c-min-share").value || 0), margin_se: Number($("c-margin-se").value || 0), dry_run: $("c-dry-run").checked };

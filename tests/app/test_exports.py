@@ -85,6 +85,7 @@ def test_snapshot_service_and_api(app, db, settings, toy_project, tokens) -> Non
     assert again.id == info["id"] and again.content_hash == info["content_hash"]
     assert info["n_frames"] == 16 and sum(info["counts"].values()) == 16 and sum(info["splits"].values()) == 16
     assert info["classes"] == list("INGSCE")
+    assert info["env"] == "toy"  # every episode of the snapshot is of one task
     assert [s["id"] for s in res.get("/api/projects/toy/snapshots").json()] == [info["id"]]
     assert res.get(f"/api/projects/toy/snapshots/{info['id']}").json()["content_hash"] == info["content_hash"]
     assert res.get("/api/projects/toy/snapshots/snap-0123456789abcdef").status_code == 404

@@ -119,6 +119,7 @@ def test_missing_file_is_caught(copy: Path) -> None:
         ({"classes": []}, "'classes' must be a non-empty list"),
         ({"mapping": {"I": "1:euler:ode"}}, "mapping has no triple for classes"),
         ({"preprocessing": {"image_size": "big"}}, "preprocessing: bad or missing field"),
+        ({"env": ["pusht"]}, "'env' must be a task name string"),
     ],
 )
 def test_manifest_of_the_wrong_format_is_caught(copy: Path, change: dict[str, object], message: str) -> None:
@@ -154,6 +155,18 @@ def test_update_mapping_versions_the_mapping(copy: Path) -> None:
     with pytest.raises(ArtifactError, match=r"new mapping has no triple for classes \['S'\]"):
         update_mapping(copy, {"I": "1:euler:ode", "N": "1:euler:ode", "G": "1:euler:ode"})
     assert read_manifest(copy).mapping_version == 2
+
+
+def test_env_comes_from_the_snapshot_survives_rewrites_and_defaults_to_unknown(copy: Path) -> None:
+    assert read_manifest(copy).env == ""  # trained on a snapshot reference without a task
+    _rewrite_manifest(copy, env="", snapshot={"id": "snap-1", "hash": "abc123", "env": "lift"})
+    assert read_manifest(copy).env == "lift"  # older manifests: the snapshot's task fills it in
+    _rewrite_manifest(copy, env="pusht")
+    assert read_manifest(copy).env == "pusht"  # the manifest's own field wins
+    update_mapping(copy, {**MAPPING, "S": "100:heun:sde:tweedie"})
+    assert read_manifest(copy).env == "pusht"
+    assert Manifest(kind="cnn", classes=["I"], mapping={"I": "1:euler:ode"},
+                    snapshot={"env": "pusht"}).to_dict()["env"] == "pusht"
 
 
 def test_update_mapping_refuses_non_string_triples(copy: Path) -> None:

@@ -166,6 +166,7 @@ def test_registry_lists_reads_and_downloads_artifacts(clients, finished_job) -> 
     assert [a["id"] for a in listed] == [art_id]
     assert listed[0]["snapshot_id"] == finished_job["snapshot_id"] and listed[0]["job_id"] == finished_job["id"]
     assert listed[0]["metrics"]["accuracy"] is not None
+    assert listed[0]["env"] == "toy"  # the task of the snapshot's episodes, kept in the manifest and the row
     assert clients["res"].get(f"/api/artifacts?snapshot={finished_job['snapshot_id']}").json()[0]["id"] == art_id
     assert clients["res"].get("/api/artifacts?kind=lora-vlm").json() == []
     detail = clients["res"].get(f"/api/artifacts/{art_id}").json()

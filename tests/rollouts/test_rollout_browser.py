@@ -82,6 +82,15 @@ def _browser(chromium, server: str, username: str) -> Iterator[tuple[Any, list[s
 def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, policy_id: str, artifact_id: str,
                                  server: str, chromium) -> None:  # type: ignore[no-untyped-def]
     client = client_for(app, make_user(db, "rita", "researcher", PASSWORD))
+    from app.jobs.artifacts import import_artifact
+
+    lift_id = import_artifact(db, settings, ROOT / "checkpoints" / "lift_cnn")["id"]
+    refused = client.post("/api/jobs", json={"kind": "rollout", "params": {
+        "policy": policy_id, "classifiers": [lift_id], "modes": "adaptive", "episodes": 1}})
+    assert refused.status_code == 422 and "learned from 'lift' frames" in refused.text, refused.text
+    refused = client.post("/api/jobs", json={"kind": "calibrate", "params": {
+        "policy": policy_id, "classifier": lift_id, "episodes": 2}})
+    assert refused.status_code == 422 and "params.classifier: artifact" in refused.text, refused.text
     job_id = _run_job(client, db, worker, "rollout", {
         "policy": policy_id, "classifiers": [artifact_id], "modes": "max,min,adaptive,oracle,random,matched",
         "episodes": 2, "vector": 2, "max_steps": MAX_STEPS, "video": True, "video_episodes": 1, "video_size": 64})
@@ -135,6 +144,11 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
         page.get_by_role("link", name="Rollouts").click()
         page.wait_for_selector(f"#ro-runs tr[data-job='{job_id}']", timeout=15000)
         page.wait_for_selector(f"#r-policy option[value='{policy_id}']", state="attached", timeout=15000)
+        # the Lift artifact is not offered for the Push-T checkpoint (the server would refuse it), in either form
+        lift = page.locator(f"#r-classifiers input[value='{lift_id}']")
+        assert lift.is_disabled() and not lift.is_checked() and not lift.is_visible()
+        assert page.locator(f"#r-classifiers input[value='{artifact_id}']").is_checked()
+        assert page.locator(f"#c-classifier option[value='{lift_id}']").is_disabled()
         for mode in ("min", "adaptive", "oracle", "random", "matched"):
             page.locator(f"#r-modes input[value={mode}]").uncheck()
         page.fill("#r-episodes", "1")

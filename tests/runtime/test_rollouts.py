@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -233,6 +234,19 @@ def test_bad_configuration_is_one_clear_error(policy, change: dict, match: str) 
     cfg = {"policy": policy, "modes": "max", "episodes": 1, **change}
     with pytest.raises(RuntimeConfigError, match=match):
         run_rollouts(cfg)
+
+
+def test_classifier_of_another_task_is_refused(policy, cnn_spec: ClassifierSpec) -> None:
+    """An artifact that learned from Lift frames on a Push-T run: refused before any episode, by name."""
+    lift = dataclasses.replace(cnn_spec, name="liftcnn", env="lift")
+    with pytest.raises(RuntimeConfigError, match=r"classifier 'liftcnn': it learned from 'lift' frames.*'pusht'"):
+        run_rollouts({"policy": policy, "classifiers": [lift], "modes": "max,adaptive", "episodes": 1})
+    # the same task, or a task not recorded (older artifacts), runs
+    for env in ("pusht", ""):
+        ok = dataclasses.replace(cnn_spec, env=env)
+        res = run_rollouts({"policy": policy, "classifiers": [ok], "modes": "adaptive", "episodes": 1,
+                            "max_steps": 8})
+        assert res["classifiers"][0]["env"] == env
 
 
 def test_lift_oracle_mode_runs() -> None:

@@ -221,7 +221,7 @@ def _summary(folder: Path) -> dict[str, Any]:
 
 
 def _snapshot_ref(snap: snapshot_service.LoadedSnapshot) -> dict[str, Any]:
-    return {"id": snap.info.id, "hash": snap.info.content_hash, "project": snap.info.project}
+    return {"id": snap.info.id, "hash": snap.info.content_hash, "project": snap.info.project, "env": snap.info.env}
 
 
 def _run_cnn(kind: str):  # type: ignore[no-untyped-def]

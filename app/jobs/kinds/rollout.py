@@ -65,6 +65,13 @@ def _artifact(ctx: SubmitContext, art_id: str, where: str) -> tuple[Artifact, An
     return row, manifest
 
 
+def _same_task(manifest: Any, art_id: str, env: str, where: str) -> None:
+    """Refused at submit, not after the job has loaded the policy (the runtime checks the same)."""
+    if manifest.env and manifest.env != env:
+        raise Invalid(f"{where}: artifact {art_id} learned from {manifest.env!r} frames, this run is on {env!r}: "
+                      f"choose a classifier trained on {env} frames")
+
+
 def _names(rows: list[Artifact]) -> list[str]:
     """Names the results use for the classifiers: kind plus a short id (unique, letters/digits/-)."""
     out: list[str] = []
@@ -155,6 +162,8 @@ def _prepare_rollout(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
     if len(set(ids)) != len(ids):
         raise Invalid("params.classifiers: an artifact is named twice")
     found = [_artifact(ctx, a, f"params.classifiers[{i}]") for i, a in enumerate(ids)]
+    for i, (a, (_, manifest)) in enumerate(zip(ids, found, strict=True)):
+        _same_task(manifest, a, out["env"], f"params.classifiers[{i}]")
     out["classifier_names"] = _names([row for row, _ in found])
     out["mapping"] = _mapping(out.get("mapping"), [list(m.classes) for _, m in found])
     out["max_triple"] = _triple(out.get("max_triple"), "params.max_triple")
@@ -173,6 +182,7 @@ def _prepare_calibrate(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
     out["env"] = _env(out, pol)
     _check_action_steps(out, pol)
     row, manifest = _artifact(ctx, out["classifier"], "params.classifier")
+    _same_task(manifest, row.id, out["env"], "params.classifier")
     out["classifier_name"] = _names([row])[0]
     out["mapping"] = _mapping(out.get("mapping"), [list(manifest.classes)])
     out["max_triple"] = _triple(out.get("max_triple"), "params.max_triple")
@@ -212,6 +222,7 @@ def _load_classifier(ctx: JobContext, art_id: str, name: str) -> Any:
     manifest = read_manifest(folder)  # every file's sha256: a damaged artifact is an error naming it
     ctx.log(f"classifier {name}: artifact {art_id} ({manifest.kind}, mapping version {manifest.mapping_version})")
     return ClassifierSpec(name, load_artifact(folder), dict(manifest.mapping), source=art_id, kind=manifest.kind,
+                          env=manifest.env,
                           info={"artifact": art_id, "mapping_version": manifest.mapping_version,
                                 "snapshot": manifest.snapshot})
 
