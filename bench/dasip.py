@@ -247,13 +247,17 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
         if args.margin_se:
             key["margin_se"] = args.margin_se
 
+        journal = OUT / f"dasip_{env}_calibration.journal.jsonl"  # an interrupted run resumes from it
+        if args.fresh:
+            journal.unlink(missing_ok=True)
+
         def make_calibration() -> dict[str, Any]:
             log(f"{env}: calibrating on validation seeds {args.val_seed}..{args.val_seed + args.val_episodes - 1}")
             return calibrate(CalibrationConfig(
                 env=env, ckpt=str(ckpt), classifier=spec, grid=GRIDS[args.grid],
                 seed=args.val_seed, episodes=args.val_episodes, sample_seeds=[seeds[0]], tolerance=args.tolerance,
                 min_share=args.min_share, margin_se=args.margin_se, test_seed=args.seed, test_episodes=args.episodes,
-                vector=args.vector,
+                vector=args.vector, journal=journal,
                 frame_size=FRAME_SIZE[env], **opts), progress=progress_printer(f"{env} calibration", every=0.0))
 
         calib = cached(OUT / f"dasip_{env}_calibration.json", key, args.fresh, make_calibration)

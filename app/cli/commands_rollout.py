@@ -228,6 +228,8 @@ def calibrate_command(
     no_verify: bool = typer.Option(False, "--no-verify", help="Skip the final run of the whole new mapping."),
     json_out: Path | None = typer.Option(None, "--json", help="Write the evidence here."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Do not write the new mapping into the artifact."),
+    journal: Path | None = typer.Option(None, "--journal", help="Record every finished run in this file; "
+                                        "rerun the same command to resume an interrupted calibration."),
     threads: int | None = typer.Option(None),
     device: str = typer.Option("cpu"),
     quiet: bool = typer.Option(False, "--quiet"),
@@ -250,7 +252,7 @@ def calibrate_command(
                             verify=not no_verify,
                             vector=vector, confidence_threshold=confidence, smoothing=smoothing, hold=hold,
                             frame_size=frame_size, max_steps=max_steps, action_steps=action_steps,
-                            device=device)
+                            device=device, journal=journal)
     bar = _Bar("calibrate", quiet)
     try:
         out = calibrate(cfg, progress=bar)
@@ -281,5 +283,7 @@ def calibrate_command(
         if out["combined"] is not None:
             typer.echo(f"whole new mapping: success {out['combined']['success_rate']:.3f}, "
                        f"NFE/call {out['combined']['nfe_per_call']:.1f}")
+        if out["replayed_runs"]:
+            typer.echo(f"{out['replayed_runs']} of {out['runs']} runs replayed from {journal}")
     typer.echo(f"mapping {json.dumps(out['mapping'])}" + ("" if dry_run else
                f" written as version {out['written']['mapping_version']} of {spec.source}"))

@@ -34,6 +34,12 @@ triple and the max triple as rungs too (1 -> 5 -> 10 -> ... Euler steps, not 1 -
 labels at max is the all-max run itself, so the back-off ends with a mapping that passed on the validation
 seeds; `evidence["backoff"]` lists every step tried, its round, its result and whether it was kept.
 
+With `journal` (a file path), every finished run is recorded (policy.runtime.journal) and a rerun of the
+same configuration replays the recorded runs instead of making them: an interrupted calibration (a killed
+worker, a stopped benchmark) resumes at the run it was in, and ends with the same mapping and evidence
+(`evidence["replayed_runs"]` says how many came from the file). The calibrate job keeps its journal where a
+requeued attempt finds it.
+
 The library returns the mapping and the evidence; writing it as a new mapping version of the artifact
 (`classifiers.artifact.update_mapping`) is the app's job (`dasip calibrate`).
 """
@@ -42,6 +48,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -51,6 +58,7 @@ import torch
 
 from policy.runtime.controller import ClassifierSource, Controller, OracleSource
 from policy.runtime.errors import RuntimeConfigError
+from policy.runtime.journal import RunJournal, run_key, tensor_digest
 from policy.runtime.modes import ABLATION_GRID, label_histogram
 from policy.runtime.protocol import ClassifierSpec
 from policy.runtime.results import code_version, now_iso
@@ -90,6 +98,8 @@ class CalibrationConfig:
     threads: int | None = None
     device: str = "cpu"
     env_factory: Callable[[], Any] | None = None
+    # a file of finished runs (policy.runtime.journal): a rerun of an interrupted calibration replays them
+    journal: str | os.PathLike[str] | None = None
 
 
 def _candidates(grid: list[Triple], base: Triple, max_triple: Triple) -> list[Triple]:
@@ -187,6 +197,22 @@ def _in_range(value: Any, what: str, high: float = 1.0, closed: bool = False) ->
         raise RuntimeConfigError(f"{what} in [0, {high:g}{']' if closed else ')'}, got {value!r}")
 
 
+def _fingerprint(c: CalibrationConfig, plan: Any, seeds: Sequence[int], max_t: Triple) -> dict[str, Any]:
+    """What a run's result depends on besides its mapping and needed successes (the grid, tolerance, margin
+    and min_share only choose which runs are made, so a calibration that changes them reuses the runs)."""
+    spec = c.classifier
+    return {
+        "env": c.env, "policy": tensor_digest(plan.policy.state_dict()),
+        "action_steps": plan.policy.config.n_action_steps,
+        "classifier": None if spec is None else {"source": spec.source, "kind": spec.kind, "env": spec.env,
+                                                 "classes": list(spec.classifier.classes)},
+        "seeds": [seeds[0], seeds[-1]], "sample_seeds": list(plan.sample_seeds), "vector": c.vector,
+        "max_triple": str(max_t), "confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing,
+        "hold": c.hold, "hold_up": c.hold_up, "frame_size": c.frame_size, "max_steps": c.max_steps,
+        "device": str(c.device),
+    }
+
+
 def calibrate(config: CalibrationConfig, progress: Progress | None = None,
               should_stop: ShouldStop | None = None) -> dict[str, Any]:
     """Search every label's cheapest triple within `tolerance` of all-max success; returns mapping + evidence."""
@@ -225,6 +251,10 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         raise RuntimeConfigError("grid: give at least one candidate triple")
     tell = progress or (lambda fraction, message: None)
     seeds = list(val)
+    try:
+        journal = RunJournal(c.journal, _fingerprint(c, plan, seeds, max_t)) if c.journal is not None else None
+    except OSError as exc:
+        raise RuntimeConfigError(f"journal: cannot use {c.journal}: {exc}") from None
     envs = _make_envs(rc, plan.policy, min(c.vector, c.episodes))
     labels = list(base)
     runs_done = 0
@@ -256,6 +286,13 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
             tell(fraction(), f"{what}: passes without a run (needs 0 successes)")
             return {"success_rate": None, "n_success": 0, "episodes": 0, "nfe_per_call": None, "label_calls": {},
                     "passed": True, "needed_successes": 0}
+        key = run_key(mapping, need)
+        replay = journal.get(key) if journal is not None else None
+        if replay is not None:
+            runs_done += 1
+            tell(fraction(), f"{what}: {replay['n_success']}/{replay['episodes']} successes (replayed from the "
+                             "journal)")
+            return dict(replay)
 
         def decided(records: list[dict[str, Any]]) -> bool:
             if need is None:
@@ -280,6 +317,8 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
             out["needed_successes"] = need
         tell(fraction(), f"{what}: {k}/{n} successes" +
              ("" if need is None else f" (needed {need} of {total}: {'pass' if k >= need else 'fail'})"))
+        if journal is not None:
+            journal.record(key, out)
         return out
 
     try:
@@ -348,5 +387,6 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         "options": {"confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing, "hold": c.hold,
                     "hold_up": c.hold_up, "frame_size": c.frame_size,
                     "action_steps": plan.policy.config.n_action_steps},
-        "runs": runs_done, "wall_s": time.perf_counter() - started,
+        "runs": runs_done, "replayed_runs": journal.replayed if journal is not None else 0,
+        "wall_s": time.perf_counter() - started,
     }

@@ -8,6 +8,8 @@ import json
 import shutil
 from pathlib import Path
 
+import pytest
+
 from app.core.config import Settings
 from app.core.db import Database
 from tests.app.conftest import client_for, make_user
@@ -78,6 +80,33 @@ def test_calibrate_job_writes_a_new_mapping_version(app, db: Database, settings:
     evidence = json.loads(client.get(f"/api/rollouts/{job['id']}/files/calibration.json").content)
     assert evidence["mapping"] == manifest.mapping and evidence["checkpoint"] == policy_id
     assert str(settings.data_dir) not in json.dumps(evidence)
+    assert evidence["replayed_runs"] == 0  # one attempt: every run was made
+
+
+@pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
+def test_a_calibration_handed_back_mid_run_resumes_from_its_journal(app, db: Database, settings: Settings,
+                                                                     researcher: str, worker, policy_id: str,
+                                                                     artifact_id: str) -> None:
+    """A worker that stops during the calibration's second run hands the job back; the next attempt replays
+    the finished all-max run from the journal in the job's checkpoint folder instead of running it again."""
+    from app.jobs import service
+
+    client = client_for(app, researcher)
+    job = _submit(client, "calibrate", {"policy": policy_id, "classifier": artifact_id, "episodes": 2, "vector": 1,
+                                        "max_steps": 160, "grid": ["1:euler:ode:none"], "dry_run": True})
+    first = worker()
+    wait_for(lambda: "all labels at max:" in (service.get_job(db, job["id"])["message"] or ""), 300,
+             what="the all-max run finished")
+    first.stop()
+    assert service.get_job(db, job["id"])["status"] == "queued"
+    journal = settings.jobs_dir / str(job["id"]) / "checkpoint" / "calibration-journal.jsonl"
+    assert len(journal.read_text().splitlines()) == 2  # the fingerprint and the all-max run
+    worker()
+    done = wait_finished(db, job["id"], timeout=300)
+    assert done["status"] == "succeeded", done
+    evidence = json.loads(client.get(f"/api/rollouts/{job['id']}/files/calibration.json").content)
+    assert evidence["replayed_runs"] == 1 and evidence["combined"]["episodes"] == 2
+    assert not journal.exists()  # it went with the finished job's folder
 
 
 def test_rollout_cancel_leaves_no_result(app, db: Database, settings: Settings, researcher: str, worker,

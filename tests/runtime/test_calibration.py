@@ -240,3 +240,38 @@ def test_margin_is_checked(bad) -> None:
     base = {"env": "pusht", "mapping": MAPPING, "grid": GRID[:1], "episodes": 1, "vector": 1, "seed": 400000}
     with pytest.raises(RuntimeConfigError, match="margin_se: standard errors"):
         calibrate(CalibrationConfig(**base, margin_se=bad))
+
+
+def test_an_interrupted_calibration_resumes_from_its_journal(ckpt: Path, cnn_spec: ClassifierSpec,
+                                                              tmp_path: Path) -> None:
+    """Every finished run is in the journal; a rerun replays them (a line cut by a kill is ignored) and ends
+    with the same evidence; another configuration does not replay them, and keeps the old file aside."""
+    journal = tmp_path / "calib.jsonl"
+    cfg = {"env": "pusht", "ckpt": str(ckpt), "classifier": cnn_spec, "grid": GRID, "seed": 300000,
+           "episodes": 2, "vector": 2, "max_steps": 16, "tolerance": 0.05}
+    first = calibrate(CalibrationConfig(**cfg, journal=journal))
+    lines = journal.read_text().splitlines()
+    recorded = len(lines) - 1  # the first line is the configuration's fingerprint
+    assert first["replayed_runs"] == 0 and recorded == 2 and first["runs"] >= recorded
+
+    def same(a: dict, b: dict) -> bool:
+        skip = {"created_at", "wall_s", "replayed_runs"}
+        return {k: v for k, v in a.items() if k not in skip} == {k: v for k, v in b.items() if k not in skip}
+
+    # killed after the all-max run, in the middle of writing the next (the tiny policy never succeeds, so
+    # every candidate passes without a run: the all-max run and the whole-mapping check are the runs here)
+    journal.write_text("\n".join(lines[:2]) + "\n" + lines[2][: len(lines[2]) // 2])
+    messages: list[str] = []
+    resumed = calibrate(CalibrationConfig(**cfg, journal=journal), progress=lambda f, m: messages.append(m))
+    assert resumed["replayed_runs"] == 1 and same(first, resumed)
+    assert [m for m in messages if "replayed from the journal" in m][0].startswith("all labels at max")
+    again = calibrate(CalibrationConfig(**cfg, journal=journal))
+    assert again["replayed_runs"] == recorded and same(first, again)
+    # the grid and tolerance only choose runs: a run with the same mapping and need is reused
+    other_grid = calibrate(CalibrationConfig(**{**cfg, "grid": GRID[:1]}, journal=journal))
+    assert other_grid["replayed_runs"] >= 1  # the all-max baseline at least
+    # other seeds give other results: nothing replayed, the old journal kept as .stale
+    moved = calibrate(CalibrationConfig(**{**cfg, "seed": 300100}, journal=journal))
+    assert moved["replayed_runs"] == 0 and (tmp_path / "calib.jsonl.stale").is_file()
+    with pytest.raises(RuntimeConfigError, match="journal: cannot use"):
+        calibrate(CalibrationConfig(**cfg, journal=tmp_path / "calib.jsonl" / "inside-a-file"))

@@ -348,7 +348,8 @@ def _run_calibrate(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
         vector=params["vector"], confidence_threshold=params.get("confidence_threshold"),
         smoothing=params["smoothing"], hold=params["hold"], frame_size=params["frame_size"],
         max_steps=params.get("max_steps"), action_steps=params.get("action_steps"), threads=_threads(params),
-        device=params["device"])
+        device=params["device"],
+        journal=ctx.checkpoint_dir / "calibration-journal.jsonl")  # a requeued attempt resumes from it
     evidence = calibrate(cfg, progress=lambda f, m: ctx.progress(0.97 * f, m), should_stop=ctx.should_stop)
     ctx.check_stop()
     evidence["checkpoint"] = params["policy"]
