@@ -236,7 +236,7 @@
 
   function renderCalibration(v) {
     const e = v.evidence;
-    $("ro-sub").textContent = [v.env, "policy " + v.policy, "artifact " + v.artifact, "tolerance " + e.tolerance, ...(e.min_share ? ["rare-label share " + e.min_share] : []), ...(e.margin_se ? ["margin " + e.margin_se + " SE (floor " + (100 * e.floor).toFixed(1) + "%)"] : []), "code " + e.code_version].join(" · ");
+    $("ro-sub").textContent = [v.env, "policy " + v.policy, "artifact " + v.artifact, "tolerance " + e.tolerance, ...(e.min_share ? ["rare-label share " + e.min_share] : []), ...(e.margin_se ? ["margin " + e.margin_se + " SE (floor " + (100 * e.floor).toFixed(1) + "%)"] : []), ...(e.replayed_runs ? [e.replayed_runs + " of " + e.runs + " runs replayed after a requeue"] : []), "code " + e.code_version].join(" · ");
     const b = e.baseline;
     const rows = Object.entries(e.labels).map(([lab, ev]) => ({ dataset: { label: lab }, cells: [lab, ev.base, ev.chosen, fmt.int(ev.observed_calls) + (ev.share != null ? " (" + pct(ev.share) + ")" : ""),
       ev.tried.map((t) => t.triple + " (" + t.n_success + "/" + t.episodes + (t.within_tolerance ? " ✓" : " ✗") + ")").join("; ") || "–", ev.reason] }));
