@@ -24,8 +24,8 @@ its back-off (which `min_share` requires) then decide its triple in runs that co
 `verify`, the calibrated mapping is finally run as a whole (all labels at once) on the same seeds: the
 per-label test does not promise that the savings add up without a success loss. When the whole mapping falls
 below the floor, it backs off in rounds: each label's next rung is tried in turn, the step that adds the least
-compute (calls seen at max x added NFE) first (labels never seen at max last), and the first whole mapping
-that passes is kept. When none passes, the step that won back the most successes is kept (ties: the
+compute (the batched calls that carry the label x added NFE; see `_backoff_steps`) first (labels never seen
+at max last), and the first whole mapping that passes is kept. When none passes, the step that won back the most successes is kept (ties: the
 cheaper) and the next round starts from it: a climb that buys no success is not paid for (the earlier rule
 kept the cheapest step blindly, and a rarely seen label climbed to 25 Euler steps while its climbs changed
 nothing). A label's ladder climbs from
@@ -134,28 +134,45 @@ def _next_rung(cur: Triple, base: Triple, max_t: Triple, grid: Sequence[Triple])
     return min(above, key=lambda t: (t.nfe, t != base, str(t)), default=None)
 
 
+def _batched_calls(calls: int, total: int, vector: int) -> float:
+    """Expected batched policy calls that carry a label seen on `calls` of `total` calls, with `vector` envs
+    stepped together: one call per group of envs sharing a triple, so a label pays for a control step as
+    soon as one env has it (probability 1 - (1 - share)^vector), and a run has about total / vector steps."""
+    if total <= 0 or calls <= 0:
+        return 0.0
+    share = min(calls / total, 1.0)
+    return (total / vector) * (1.0 - (1.0 - share) ** vector)
+
+
 def _backoff_steps(chosen: Mapping[str, Triple], base: Mapping[str, Triple], max_t: Triple,
-                   calls_at_max: Mapping[str, int], grid: Sequence[Triple] = ()) -> list[tuple[int, str, Triple]]:
+                   calls_at_max: Mapping[str, int], grid: Sequence[Triple] = (), vector: int = 1,
+                   ) -> list[tuple[float, str, Triple]]:
     """Every label's next rung as (added compute, label, rung), the least added compute first; without a grid
-    the ladder is chosen -> base -> max. Labels never produced in the all-max run come last: their climb
-    looks free, but a whole run to try it is not, and it can win back only what noise gives."""
+    the ladder is chosen -> base -> max. Added compute = batched calls carrying the label (`_batched_calls`)
+    x added NFE: with one env (vector 1) that is calls x added NFE; with 50 envs a label on 4% of the calls
+    is in 87% of the control steps, and its climb to max costs nearly a max call at each (measured: adaptive
+    95.7 ms a call against 52 ms for a fixed triple of the same mean NFE). Labels never produced in the
+    all-max run come last: their climb looks free, but a whole run to try it is not, and it can win back
+    only what noise gives."""
+    total = sum(int(v) for v in calls_at_max.values())
     steps = []
     for lab, cur in chosen.items():
         up = _next_rung(cur, base[lab], max_t, grid)
         if up is not None:
-            steps.append((int(calls_at_max.get(lab, 0)) * (up.nfe - cur.nfe), lab, up))
+            carried = _batched_calls(int(calls_at_max.get(lab, 0)), total, max(int(vector), 1))
+            steps.append((round(carried * (up.nfe - cur.nfe), 3), lab, up))
     return sorted(steps, key=lambda s: (not calls_at_max.get(s[1], 0), s[0], s[1]))
 
 
 def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Triple, calls_at_max: Mapping[str, int],
              whole: Callable[[Mapping[str, Triple], str], Mapping[str, Any]], grid: Sequence[Triple] = (),
-             ) -> tuple[Mapping[str, Any], list[dict[str, Any]]]:
+             vector: int = 1) -> tuple[Mapping[str, Any], list[dict[str, Any]]]:
     """Run the whole mapping; while it fails, one round of `_backoff_steps` (in place, see the module doc)."""
     result = whole(chosen, "calibrated mapping, all labels")
     steps: list[dict[str, Any]] = []
     rounds = 0
     while not result["passed"]:
-        options = _backoff_steps(chosen, base, max_t, calls_at_max, grid)
+        options = _backoff_steps(chosen, base, max_t, calls_at_max, grid, vector)
         if not options:  # everything at max: nothing left to give back
             break
         rounds += 1
@@ -359,7 +376,8 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
                 r = run(mapping, what)  # every episode: the whole mapping's success is reported, not just a verdict
                 return {**r, "passed": _reaches(r["success_rate"], floor)}
 
-            combined, backoff = back_off(chosen, base, max_t, baseline["label_calls"], whole, grid)
+            combined, backoff = back_off(chosen, base, max_t, baseline["label_calls"], whole, grid,
+                                         vector=len(envs))
             for step in backoff:
                 if not step["kept"]:
                     continue

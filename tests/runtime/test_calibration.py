@@ -159,6 +159,25 @@ def test_back_off_tries_labels_never_seen_at_max_last() -> None:
     assert [lab for _, lab, _ in steps] == ["N", "C", "I"] and steps[-1][0] == 0
 
 
+def test_back_off_counts_batched_calls_when_envs_step_together() -> None:
+    """The v2 Push-T calibration's labels (calls at max, 50 envs): E on 4% of the calls going to max costs
+    more than C on 89% going 25 -> 50 Euler steps, because one env at E adds a max call to the control step;
+    one env at a time (vector 1) it is the other way round, as calls x added NFE says."""
+    t = Triple.parse
+    max_t = t("100:heun:sde:tweedie")
+    chosen = {"C": t("25:euler:ode:euler"), "E": t("1:euler:ode")}
+    grid = [t("50:euler:ode:euler")]
+    calls = {"C": 2831, "E": 171, "I": 161, "N": 94}
+    assert [lab for _, lab, _ in _backoff_steps(chosen, chosen, max_t, calls, grid, vector=1)] == ["E", "C"]
+    batched = _backoff_steps(chosen, chosen, max_t, calls, grid, vector=50)
+    assert [lab for _, lab, _ in batched] == ["C", "E"]
+    one = _backoff_steps(chosen, chosen, max_t, calls, grid, vector=1)
+    assert dict((lab, a) for a, lab, _ in one) == {"C": 2831 * 25, "E": 171 * 200}  # calls x added NFE
+    # 50 envs: about 3257 / 50 = 65 control steps; E is in 1 - (1 - 171/3257)^50 = 93% of them
+    e_added = dict((lab, a) for a, lab, _ in batched)["E"]
+    assert e_added == pytest.approx(3257 / 50 * (1 - (1 - 171 / 3257) ** 50) * 200, rel=1e-6)
+
+
 def test_back_off_keeps_a_mapping_that_passes_and_ends_at_all_max() -> None:
     t = Triple.parse
     max_t = t("10:heun:ode")
