@@ -25,10 +25,10 @@ its back-off (which `min_share` requires) then decide its triple in runs that co
 per-label test does not promise that the savings add up without a success loss. When the whole mapping falls
 below the floor, it backs off in rounds: each label's next rung is tried in turn, the step that adds the least
 compute (the batched calls that carry the label x added NFE; see `_backoff_steps`) first (labels never seen
-at max last), and the first whole mapping that passes is kept. When none passes, the step that won back the most successes is kept (ties: the
-cheaper) and the next round starts from it: a climb that buys no success is not paid for (the earlier rule
-kept the cheapest step blindly, and a rarely seen label climbed to 25 Euler steps while its climbs changed
-nothing). A label's ladder climbs from
+at max last), and the first whole mapping that passes is kept. When none passes, the step that won back the
+most successes is kept (ties: the cheaper) and the next round starts from it: a climb that buys no success
+is not paid for (the earlier rule kept the cheapest step blindly, and a rarely seen label climbed to 25
+Euler steps while its climbs changed nothing). A label's ladder climbs from
 its chosen triple through the grid's step counts of the same solver, mode and last step, with its base
 triple and the max triple as rungs too (1 -> 5 -> 10 -> ... Euler steps, not 1 -> max in one jump). All
 labels at max is the all-max run itself, so the back-off ends with a mapping that passed on the validation
