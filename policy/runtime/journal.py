@@ -49,10 +49,11 @@ class RunJournal:
         try:
             text = self.path.read_text() if self.path.is_file() else ""
         except UnicodeDecodeError:  # not a journal: set aside below like another configuration's
-            text = "\0"
-        lines = text.splitlines()
+            text = None
+        lines = text.splitlines() if text is not None else []
         header = _parse(lines[0]) if lines else None
         if header == {"format": FORMAT, "fingerprint": self.fingerprint}:
+            assert text is not None
             if not text.endswith("\n"):  # a line cut by a kill: drop it, or the next record would extend it
                 os.truncate(self.path, len(text[: text.rfind("\n") + 1].encode()))
                 lines = lines[:-1]
@@ -63,7 +64,7 @@ class RunJournal:
                     self.recorded[entry["key"]] = entry["result"]
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        if lines:  # another configuration's runs: kept for a person to look at, never replayed
+        if text is None or lines:  # another configuration's runs, or not a journal: kept, never replayed
             os.replace(self.path, self.path.with_name(self.path.name + ".stale"))
         self._append({"format": FORMAT, "fingerprint": self.fingerprint})
 

@@ -61,6 +61,7 @@
       artifacts.forEach((a) => csel.appendChild(el("option", { value: a.id, title: a.id, dataset: { env: a.env || "" },
         text: artText(a) + " · mapping v" + a.mapping_version })));
       const taskOf = (sel) => { const p = policies.find((x) => x.id === sel.value); return p ? p.config.task || "" : ""; };
+      const fitsTask = (node, task) => !task || !node.dataset.env || node.dataset.env === task;
       // a classifier learned on another task's frames is refused by the server: offer only those that fit the
       // chosen checkpoint (artifacts of unknown task stay), and pre-tick the newest that fits
       const fitRollout = () => {
@@ -68,21 +69,21 @@
         let first = true;
         box.querySelectorAll("label[data-env]").forEach((lab) => {
           const input = lab.querySelector("input");
-          const fits = !task || !lab.dataset.env || lab.dataset.env === task;
+          const fits = fitsTask(lab, task);
           lab.hidden = !fits;
           input.disabled = !fits;
           input.checked = fits && first;
           if (fits) first = false;
         });
         const none = $("r-classifiers-none");
-        if (none) none.hidden = first === false || !artifacts.length;
-        if (none) none.textContent = "no classifier artifact for " + (task || "this task") + " yet (train one on the Jobs page): the adaptive mode needs one";
+        none.hidden = !first || !artifacts.length;
+        none.textContent = "no classifier artifact for " + (task || "this task") + " yet (train one on the Jobs page): the adaptive mode needs one";
       };
       const fitCalibrate = () => {
         const task = taskOf($("c-policy"));
         let pick = null;
         [...csel.options].forEach((o) => {
-          const fits = !task || !o.dataset.env || o.dataset.env === task;
+          const fits = fitsTask(o, task);
           o.hidden = !fits; o.disabled = !fits;
           if (fits && pick === null) pick = o.value;
         });
