@@ -246,6 +246,7 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
             key["min_share"] = args.min_share
         if args.margin_se:
             key["margin_se"] = args.margin_se
+        key["backoff_slack"] = args.backoff_slack  # always: calibrations made before it had no slack
 
         journal = OUT / f"dasip_{env}_calibration.journal.jsonl"  # an interrupted run resumes from it
         if args.fresh:
@@ -256,7 +257,8 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
             return calibrate(CalibrationConfig(
                 env=env, ckpt=str(ckpt), classifier=spec, grid=GRIDS[args.grid],
                 seed=args.val_seed, episodes=args.val_episodes, sample_seeds=[seeds[0]], tolerance=args.tolerance,
-                min_share=args.min_share, margin_se=args.margin_se, test_seed=args.seed, test_episodes=args.episodes,
+                min_share=args.min_share, margin_se=args.margin_se, backoff_slack=args.backoff_slack,
+                test_seed=args.seed, test_episodes=args.episodes,
                 vector=args.vector, journal=journal,
                 frame_size=FRAME_SIZE[env], **opts), progress=progress_printer(f"{env} calibration", every=0.0))
 
@@ -390,6 +392,8 @@ def main() -> None:
                     help="labels under this share of the all-max calls skip their calibration search")
     ap.add_argument("--margin-se", type=float, default=0.0,
                     help="calibration floor raised by this many standard errors of a success-rate difference")
+    ap.add_argument("--backoff-slack", type=int, default=1,
+                    help="episodes a costlier back-off step must win back beyond the cheaper steps' best")
     ap.add_argument("--grid", choices=tuple(GRIDS), default="compact")
     ap.add_argument("--mapping", help="use this mapping (JSON or file) instead of calibrating")
     ap.add_argument("--no-calibrate", action="store_true", help="use the artifact's own mapping")

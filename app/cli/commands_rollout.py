@@ -214,6 +214,8 @@ def calibrate_command(
                                     "their search: cheapest candidate, the whole-mapping check decides."),
     margin_se: float = typer.Option(0.0, "--margin-se", help="Raise the floor by this many standard errors of a "
                                     "success-rate difference (1: within the tolerance with some confidence)."),
+    backoff_slack: int = typer.Option(1, "--backoff-slack", min=0, help="Episodes a costlier back-off step "
+                                      "must win back beyond the cheaper steps' best (1: a one-episode lead is noise)."),
     grid: str | None = typer.Option(None, help="Candidate triples, comma-separated (default: the ablation grid)."),
     mapping: str | None = typer.Option(None, help="Base mapping instead of the artifact's (preset, file, JSON)."),
     max_triple: str | None = typer.Option(None, help="The max triple (default: the base mapping's costliest)."),
@@ -247,7 +249,8 @@ def calibrate_command(
     cfg = CalibrationConfig(env=env, ckpt=str(ckpt), classifier=spec, mapping=_mapping_option(mapping),
                             max_triple=max_triple, grid=[t for t in grid.split(",") if t.strip()] if grid else None,
                             seed=start, episodes=count, sample_seeds=_ints(sample_seeds, "--sample-seeds"),
-                            tolerance=tolerance, min_share=min_share, margin_se=margin_se, test_seed=t_start,
+                            tolerance=tolerance, min_share=min_share, margin_se=margin_se,
+                            backoff_slack=backoff_slack, test_seed=t_start,
                             test_episodes=t_count,
                             verify=not no_verify,
                             vector=vector, confidence_threshold=confidence, smoothing=smoothing, hold=hold,

@@ -26,9 +26,13 @@ per-label test does not promise that the savings add up without a success loss. 
 below the floor, it backs off in rounds: each label's next rung is tried in turn, the step that adds the least
 compute (the batched calls that carry the label x added NFE; see `_backoff_steps`) first (labels never seen
 at max last), and the first whole mapping that passes is kept. When none passes, the step that won back the
-most successes is kept (ties: the cheaper) and the next round starts from it: a climb that buys no success
-is not paid for (the earlier rule kept the cheapest step blindly, and a rarely seen label climbed to 25
-Euler steps while its climbs changed nothing). A label's ladder climbs from
+most successes is kept and the next round starts from it: a climb that buys no success is not paid for (the
+earlier rule kept the cheapest step blindly, and a rarely seen label climbed to 25 Euler steps while its
+climbs changed nothing). A costlier step must beat every cheaper one by more than `backoff_slack` episodes
+(default 1): the runs share their seeds, and a one-episode difference between two whole mappings is noise
+(a paired test would not call even two significant). In the Push-T v2 benchmark's round 2, E -> max and
+C -> 50 Euler steps tied at 140/150; a one-episode lead for E would have bought the same costly step, a
+201-NFE batched call added to most control steps, on noise. A label's ladder climbs from
 its chosen triple through the grid's step counts of the same solver, mode and last step, with its base
 triple and the max triple as rungs too (1 -> 5 -> 10 -> ... Euler steps, not 1 -> max in one jump). All
 labels at max is the all-max run itself, so the back-off ends with a mapping that passed on the validation
@@ -84,6 +88,7 @@ class CalibrationConfig:
     tolerance: float = 0.02  # allowed success loss against all-max, as a fraction (0.02 = 2 points)
     min_share: float = 0.0  # labels below this share of the all-max run's calls skip the per-label search
     margin_se: float = 0.0  # the floor rises by this many standard errors of a success-rate difference
+    backoff_slack: int = 1  # episodes a costlier back-off step must win back beyond the cheaper ones' best
     test_seed: int = 100000  # the test seeds the validation seeds must avoid
     test_episodes: int = 50
     verify: bool = True
@@ -166,8 +171,9 @@ def _backoff_steps(chosen: Mapping[str, Triple], base: Mapping[str, Triple], max
 
 def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Triple, calls_at_max: Mapping[str, int],
              whole: Callable[[Mapping[str, Triple], str], Mapping[str, Any]], grid: Sequence[Triple] = (),
-             vector: int = 1) -> tuple[Mapping[str, Any], list[dict[str, Any]]]:
-    """Run the whole mapping; while it fails, one round of `_backoff_steps` (in place, see the module doc)."""
+             vector: int = 1, slack: int = 1) -> tuple[Mapping[str, Any], list[dict[str, Any]]]:
+    """Run the whole mapping; while it fails, one round of `_backoff_steps` (in place, see the module doc):
+    the first step that passes is kept, else the cheapest whose successes are within `slack` of the best."""
     result = whole(chosen, "calibrated mapping, all labels")
     steps: list[dict[str, Any]] = []
     rounds = 0
@@ -185,9 +191,12 @@ def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Tripl
             tried.append((step, r, lab, up))
             if r["passed"]:
                 break
-        # the one that passed, else the most successes won back (max keeps the first: ties go to the cheaper)
-        step, result, lab, up = tried[-1] if tried[-1][1]["passed"] else max(
-            tried, key=lambda x: x[1].get("n_success", x[1].get("success_rate") or 0))
+        # the one that passed, else the cheapest (tried first) within `slack` successes of the most won back
+        def won(x: tuple[dict[str, Any], Mapping[str, Any], str, Triple]) -> float:
+            return x[1].get("n_success", x[1].get("success_rate") or 0)
+        best = max(won(x) for x in tried)
+        step, result, lab, up = tried[-1] if tried[-1][1]["passed"] else next(
+            x for x in tried if won(x) >= best - slack)
         step["kept"] = True
         chosen[lab] = up
     return result, steps
@@ -215,15 +224,17 @@ def _in_range(value: Any, what: str, high: float = 1.0, closed: bool = False) ->
 
 
 def _fingerprint(c: CalibrationConfig, plan: Any, seeds: Sequence[int], max_t: Triple) -> dict[str, Any]:
-    """What a run's result depends on besides its mapping and needed successes (the grid, tolerance, margin
-    and min_share only choose which runs are made, so a calibration that changes them reuses the runs)."""
+    """What a run's result depends on besides its mapping and needed successes (the grid, tolerance, margin,
+    min_share and back-off slack only choose which runs are made, so a calibration that changes them reuses
+    the runs). The envs stepped together are min(vector, episodes), as `calibrate` makes them."""
     spec = c.classifier
     return {
         "env": c.env, "policy": tensor_digest(plan.policy.state_dict()),
         "action_steps": plan.policy.config.n_action_steps,
         "classifier": None if spec is None else {"source": spec.source, "kind": spec.kind, "env": spec.env,
                                                  "classes": list(spec.classifier.classes)},
-        "seeds": [seeds[0], seeds[-1]], "sample_seeds": list(plan.sample_seeds), "vector": c.vector,
+        "seeds": [seeds[0], seeds[-1]], "sample_seeds": list(plan.sample_seeds),
+        "vector": min(c.vector, c.episodes),
         "max_triple": str(max_t), "confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing,
         "hold": c.hold, "hold_up": c.hold_up, "frame_size": c.frame_size, "max_steps": c.max_steps,
         "device": str(c.device),
@@ -237,6 +248,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
     _in_range(c.tolerance, "tolerance: a success fraction")
     _in_range(c.min_share, "min_share: a share of the calls")
     _in_range(c.margin_se, "margin_se: standard errors", high=5, closed=True)
+    _int(c.backoff_slack, "backoff_slack", 0)
     if c.min_share > 0 and not c.verify:
         raise RuntimeConfigError("min_share: skipping a rare label's search needs the whole-mapping check "
                                  "(verify), which is what decides its triple")
@@ -377,7 +389,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
                 return {**r, "passed": _reaches(r["success_rate"], floor)}
 
             combined, backoff = back_off(chosen, base, max_t, baseline["label_calls"], whole, grid,
-                                         vector=len(envs))
+                                         vector=len(envs), slack=c.backoff_slack)
             for step in backoff:
                 if not step["kept"]:
                     continue
@@ -396,7 +408,8 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         "label_source": "classifier" if c.classifier else "oracle",
         "seeds": {"validation": seeds, "sample_seeds": plan.sample_seeds,
                   "test_avoided": [test.start, test.stop - 1] if len(test) else []},
-        "tolerance": c.tolerance, "min_share": c.min_share, "margin_se": c.margin_se, "floor": floor,
+        "tolerance": c.tolerance, "min_share": c.min_share, "margin_se": c.margin_se,
+        "backoff_slack": c.backoff_slack, "floor": floor,
         "needed_successes": _needed(floor, total), "episodes_per_run": total,
         "base_mapping": {k: str(v) for k, v in base.items()}, "max_triple": str(max_t),
         "grid": [str(t) for t in grid],

@@ -149,6 +149,32 @@ def test_back_off_pays_only_for_climbs_that_win_back_successes() -> None:
         ("3:heun:sde:tweedie", "7:heun:sde:tweedie", False, True), ("7:heun:sde:tweedie", str(max_t), True, True)]
 
 
+def test_back_off_does_not_pay_for_a_one_episode_lead() -> None:
+    """No step of a round passes: C 25 -> 50 (cheaper by batched calls) wins back 2, E -> max 3 successes.
+    With the default slack of 1 episode the cheaper step is kept; a costlier one needs a lead of 2 or more;
+    slack 0 keeps the strict best, as before the option."""
+    t = Triple.parse
+    max_t = t("100:heun:sde:tweedie")
+    grid = [t("50:euler:ode:euler")]
+    chosen = {"C": t("25:euler:ode:euler"), "E": t("1:euler:ode")}
+    calls = {"C": 2831, "E": 171}
+
+    def whole(lead):
+        def run(mapping, what):  # 138 + what each climb wins back; passes only with both climbs
+            k = 138 + 2 * (mapping["C"].nfe > 26) + lead * (mapping["E"] == max_t)
+            return {"success_rate": k / 150, "n_success": k, "passed": k >= 138 + 2 + lead}
+        return run
+
+    def first_round(lead, **kw):
+        steps = back_off(dict(chosen), chosen, max_t, calls, whole(lead), grid, vector=50, **kw)[1]
+        return [(s["label"], s["n_success"]) for s in steps if s["round"] == 1 and s["kept"]]
+
+    assert first_round(3) == [("C", 140)]  # E's lead is one episode: noise
+    assert first_round(3, slack=0) == [("E", 141)]
+    assert first_round(4) == [("E", 142)]  # a lead of two episodes is paid for
+    assert first_round(4, slack=2) == [("C", 140)]
+
+
 def test_back_off_tries_labels_never_seen_at_max_last() -> None:
     """A label with no calls in the all-max run adds no compute by the estimate, yet trying it costs a whole
     run: it comes after every label that was seen."""

@@ -342,7 +342,8 @@ def _run_calibrate(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
         env=params["env"], ckpt=str(folder), classifier=spec, mapping=params.get("mapping"),
         max_triple=params.get("max_triple"), grid=params.get("grid"), seed=params["seed"],
         episodes=params["episodes"], sample_seeds=list(params["sample_seeds"]), tolerance=params["tolerance"],
-        min_share=params["min_share"], margin_se=params["margin_se"], test_seed=params["test_seed"],
+        min_share=params["min_share"], margin_se=params["margin_se"], backoff_slack=params["backoff_slack"],
+        test_seed=params["test_seed"],
         test_episodes=params["test_episodes"],
         verify=params["verify"],
         vector=params["vector"], confidence_threshold=params.get("confidence_threshold"),
@@ -445,6 +446,9 @@ register_kind(JobKind(
         Param("margin_se", "float", default=0.0, minimum=0.0, maximum=5.0,
               help="the floor rises by this many standard errors of a success-rate difference (1: a "
                    "candidate must be within the tolerance with some confidence, not by luck of the seeds)"),
+        Param("backoff_slack", "int", default=1, minimum=0, maximum=1000,
+              help="episodes a costlier back-off step must win back beyond the cheaper steps' best (a "
+                   "one-episode lead between whole mappings on the same seeds is noise)"),
         Param("grid", "str-list", default=None, nullable=True,
               help="candidate triples (default: the 72-triple ablation grid)"),
         Param("verify", "bool", default=True, help="finally run the whole new mapping once"),
