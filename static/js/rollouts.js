@@ -135,7 +135,8 @@
       if (!$("c-classifier").value) { showError("c-error", "Choose a classifier artifact first: none fits this checkpoint's task yet; train one on the Jobs page."); return; }
       const params = { policy: $("c-policy").value, classifier: $("c-classifier").value, seed: Number($("c-seed").value),
         episodes: Number($("c-episodes").value), tolerance: Number($("c-tolerance").value), vector: Number($("c-vector").value),
-        min_share: Number($("c-min-share").value || 0), margin_se: Number($("c-margin-se").value || 0), dry_run: $("c-dry-run").checked };
+        min_share: Number($("c-min-share").value || 0), margin_se: Number($("c-margin-se").value || 0),
+        backoff_slack: Number($("c-backoff-slack").value || 0), dry_run: $("c-dry-run").checked };
       const steps = intOrNull("c-max-steps"); if (steps !== null) params.max_steps = steps;
       const act = intOrNull("c-action-steps"); if (act !== null) params.action_steps = act;
       const grid = strList($("c-grid").value); if (grid.length) params.grid = grid;
@@ -237,7 +238,7 @@
 
   function renderCalibration(v) {
     const e = v.evidence;
-    $("ro-sub").textContent = [v.env, "policy " + v.policy, "artifact " + v.artifact, "tolerance " + e.tolerance, ...(e.min_share ? ["rare-label share " + e.min_share] : []), ...(e.margin_se ? ["margin " + e.margin_se + " SE (floor " + (100 * e.floor).toFixed(1) + "%)"] : []), ...(e.replayed_runs ? [e.replayed_runs + " of " + e.runs + " runs replayed after a requeue"] : []), "code " + e.code_version].join(" · ");
+    $("ro-sub").textContent = [v.env, "policy " + v.policy, "artifact " + v.artifact, "tolerance " + e.tolerance, ...(e.min_share ? ["rare-label share " + e.min_share] : []), ...(e.margin_se ? ["margin " + e.margin_se + " SE (floor " + (100 * e.floor).toFixed(1) + "%)"] : []), ...(e.backoff_slack !== undefined ? ["back-off slack " + e.backoff_slack] : []), ...(e.replayed_runs ? [e.replayed_runs + " of " + e.runs + " runs replayed after a requeue"] : []), "code " + e.code_version].join(" · ");
     const b = e.baseline;
     const rows = Object.entries(e.labels).map(([lab, ev]) => ({ dataset: { label: lab }, cells: [lab, ev.base, ev.chosen, fmt.int(ev.observed_calls) + (ev.share != null ? " (" + pct(ev.share) + ")" : ""),
       ev.tried.map((t) => t.triple + " (" + t.n_success + "/" + t.episodes + (t.within_tolerance ? " ✓" : " ✗") + ")").join("; ") || "–", ev.reason] }));

@@ -207,12 +207,15 @@ def test_calibration_page_shows_evidence_and_back_off(app, db: Database, setting
         page.fill("#c-max-steps", str(MAX_STEPS))
         page.fill("#c-grid", "1:euler:ode:none")
         page.fill("#c-margin-se", "1.5")
+        page.fill("#c-backoff-slack", "2")
         page.check("#c-dry-run")
         page.locator("#calibrate-form [type=submit]").click()
         page.wait_for_url("**/rollouts/*", timeout=15000)
         second = int(page.url.rsplit("/", 1)[1])
         params = client.get(f"/api/jobs/{second}").json()["params"]
         assert second != job_id and params["margin_se"] == 1.5 and params["dry_run"] is True
+        assert params["backoff_slack"] == 2
         page.wait_for_selector("#rollout-app[data-state=ready]", timeout=60000)
         assert "margin 1.5 SE" in page.locator("#ro-sub").inner_text()
+        assert "back-off slack 2" in page.locator("#ro-sub").inner_text()
         assert not errors

@@ -145,6 +145,9 @@ def test_bad_params_are_422_and_annotators_403(app, db: Database, settings: Sett
          "params.min_share"),
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "min_share": 1.0}, "params.min_share"),
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "margin_se": 6}, "params.margin_se"),
+        ("calibrate", {"policy": policy_id, "classifier": artifact_id, "backoff_slack": -1}, "params.backoff_slack"),
+        ("calibrate", {"policy": policy_id, "classifier": artifact_id, "backoff_slack": 0.5},
+         "params.backoff_slack"),
         ("policy-train", {}, "params"),
         ("policy-train", {"project": "nope"}, "params.project"),
     ]

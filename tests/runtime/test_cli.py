@@ -88,6 +88,8 @@ def test_calibrate_writes_a_new_mapping_version(ckpt: Path, cnn_artifact: Path, 
     assert isinstance(res.exception, CliError) and "needs the whole-mapping check" in str(res.exception)
     res = runner.invoke(root, [*args, "--margin-se", "-1"])
     assert isinstance(res.exception, CliError) and "margin_se: standard errors" in str(res.exception)
+    res = runner.invoke(root, [*args, "--backoff-slack", "-1"])
+    assert res.exit_code == 2 and "--backoff-slack" in res.output
     assert read_manifest(art).mapping_version == after.mapping_version
 
 
