@@ -353,6 +353,7 @@ def calibration_table(calib: dict[str, Any]) -> str:
              f"{100 * calib['baseline']['success_rate']:.0f}%"
              + (f"; margin {calib['margin_se']:g} SE: floor {100 * calib['floor']:.1f}% = "
                 f"{calib['needed_successes']}/{calib['episodes_per_run']}" if calib.get("margin_se") else "")
+             + (f"; back-off slack {calib['backoff_slack']} episode(s)" if "backoff_slack" in calib else "")
              + "):", "",
              "| Label | Base triple | Calls at max | Tried (NFE: successes / episodes run, pass or fail) | Chosen |",
              "|---|---|---:|---|---|"]
