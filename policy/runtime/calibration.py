@@ -33,8 +33,9 @@ climbs changed nothing). A costlier step must beat every cheaper one by more tha
 (a paired test would not call even two significant). In the Push-T v2 benchmark's round 2, E -> max and
 C -> 50 Euler steps tied at 140/150; a one-episode lead for E would have bought the same costly step, a
 201-NFE batched call added to most control steps, on noise. A label's ladder climbs from
-its chosen triple through the grid's step counts of the same solver, mode and last step, with its base
-triple and the max triple as rungs too (1 -> 5 -> 10 -> ... Euler steps, not 1 -> max in one jump). All
+its chosen triple through the grid's step counts of the same solver, mode and last step (when the grid has
+none above it, of the same solver and mode), with its base triple and the max triple as rungs too (1 -> 5
+-> 10 -> ... Euler steps, not 1 -> max in one jump). All
 labels at max is the all-max run itself, so the back-off ends with a mapping that passed on the validation
 seeds; `evidence["backoff"]` lists every step tried, its round, its result and whether it was kept.
 
@@ -133,10 +134,16 @@ def search_label(candidates: list[Triple], evaluate: Callable[[Triple], Mapping[
 
 
 def _next_rung(cur: Triple, base: Triple, max_t: Triple, grid: Sequence[Triple]) -> Triple | None:
-    """The cheapest rung above `cur`: more steps of its own solver, mode and last step, its base, or max."""
-    family = [t for t in grid if (t.solver, t.mode, t.last) == (cur.solver, cur.mode, cur.last)]
-    above = [t for t in [*family, base, max_t] if cur.nfe < t.nfe <= max_t.nfe]
-    return min(above, key=lambda t: (t.nfe, t != base, str(t)), default=None)
+    """The cheapest rung above `cur`: more steps of its own solver, mode and last step, its base, or max.
+    When the grid has no more steps of that family, more steps of the same solver and mode with another last
+    step: a label whose base triple is outside the grid (1:euler:ode against a grid of Euler-last triples)
+    climbs that grid's steps instead of jumping to max (measured: E -> max added a 201-NFE call to most
+    control steps of the v2 Push-T run)."""
+    def above(triples: Sequence[Triple]) -> list[Triple]:
+        return [t for t in triples if cur.nfe < t.nfe <= max_t.nfe]
+    family = above([t for t in grid if (t.solver, t.mode, t.last) == (cur.solver, cur.mode, cur.last)])
+    kin = family or above([t for t in grid if (t.solver, t.mode) == (cur.solver, cur.mode)])
+    return min([*kin, *above([base, max_t])], key=lambda t: (t.nfe, t != base, str(t)), default=None)
 
 
 def _batched_calls(calls: int, total: int, vector: int) -> float:

@@ -149,8 +149,24 @@ def test_back_off_pays_only_for_climbs_that_win_back_successes() -> None:
         ("3:heun:sde:tweedie", "7:heun:sde:tweedie", False, True), ("7:heun:sde:tweedie", str(max_t), True, True)]
 
 
+def test_back_off_climbs_the_grid_of_its_solver_when_its_own_last_step_is_missing() -> None:
+    """The v2 Push-T benchmark's grid has only Euler-last ODE triples, and E's base 1:euler:ode is not among
+    them: E climbs 1, 5, 10, 25 Euler steps with the Euler last step, not straight to the 201-NFE max."""
+    t = Triple.parse
+    max_t = t("100:heun:sde:tweedie")
+    grid = [t(f"{n}:{s}:ode:euler") for n in (1, 5, 10, 25) for s in ("euler", "heun")]
+    e = t("1:euler:ode")
+    steps = _backoff_steps({"E": e}, {"E": e}, max_t, {"E": 10}, grid)
+    assert [str(up) for _, _, up in steps] == ["1:euler:ode:euler"]  # 2 NFE: the next rung up from 1
+    out = back_off({"E": e}, {"E": e}, max_t, {"E": 10},
+                   lambda m, w: {"passed": m["E"].nfe >= 26, "n_success": m["E"].nfe}, grid)[1]
+    assert [s["to"] for s in out] == [f"{n}:euler:ode:euler" for n in (1, 5, 10, 25)]
+    # past the grid's last Euler rung: max (no Heun rung: another solver is not a step up the same ladder)
+    assert str(_backoff_steps({"E": t("25:euler:ode:euler")}, {"E": e}, max_t, {"E": 10}, grid)[0][2]) == str(max_t)
+
+
 def test_back_off_does_not_pay_for_a_one_episode_lead() -> None:
-    """No step of a round passes: C 25 -> 50 (cheaper by batched calls) wins back 2, E -> max 3 successes.
+    """No step of a round passes: C 25 -> 50 (cheaper by batched calls) wins back 2, E 1 -> 50 3 successes.
     With the default slack of 1 episode the cheaper step is kept; a costlier one needs a lead of 2 or more;
     slack 0 keeps the strict best, as before the option."""
     t = Triple.parse
@@ -161,7 +177,7 @@ def test_back_off_does_not_pay_for_a_one_episode_lead() -> None:
 
     def whole(lead):
         def run(mapping, what):  # 138 + what each climb wins back; passes only with both climbs
-            k = 138 + 2 * (mapping["C"].nfe > 26) + lead * (mapping["E"] == max_t)
+            k = 138 + 2 * (mapping["C"].nfe > 26) + lead * (mapping["E"].nfe > 1)
             return {"success_rate": k / 150, "n_success": k, "passed": k >= 138 + 2 + lead}
         return run
 
@@ -186,8 +202,8 @@ def test_back_off_tries_labels_never_seen_at_max_last() -> None:
 
 
 def test_back_off_counts_batched_calls_when_envs_step_together() -> None:
-    """The v2 Push-T calibration's labels (calls at max, 50 envs): E on 4% of the calls going to max costs
-    more than C on 89% going 25 -> 50 Euler steps, because one env at E adds a max call to the control step;
+    """The v2 Push-T calibration's labels (calls at max, 50 envs): E on 4% of the calls climbing 1 -> 50
+    Euler steps costs more than C on 89% going 25 -> 50, because one env at E adds a call to the control step;
     one env at a time (vector 1) it is the other way round, as calls x added NFE says."""
     t = Triple.parse
     max_t = t("100:heun:sde:tweedie")
@@ -198,10 +214,10 @@ def test_back_off_counts_batched_calls_when_envs_step_together() -> None:
     batched = _backoff_steps(chosen, chosen, max_t, calls, grid, vector=50)
     assert [lab for _, lab, _ in batched] == ["C", "E"]
     one = _backoff_steps(chosen, chosen, max_t, calls, grid, vector=1)
-    assert dict((lab, a) for a, lab, _ in one) == {"C": 2831 * 25, "E": 171 * 200}  # calls x added NFE
+    assert dict((lab, a) for a, lab, _ in one) == {"C": 2831 * 25, "E": 171 * 50}  # calls x added NFE
     # 50 envs: about 3257 / 50 = 65 control steps; E is in 1 - (1 - 171/3257)^50 = 93% of them
     e_added = dict((lab, a) for a, lab, _ in batched)["E"]
-    assert e_added == pytest.approx(3257 / 50 * (1 - (1 - 171 / 3257) ** 50) * 200, rel=1e-6)
+    assert e_added == pytest.approx(3257 / 50 * (1 - (1 - 171 / 3257) ** 50) * 50, rel=1e-6)
 
 
 def test_back_off_keeps_a_mapping_that_passes_and_ends_at_all_max() -> None:
