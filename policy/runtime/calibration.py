@@ -30,9 +30,8 @@ most successes is kept and the next round starts from it: a climb that buys no s
 earlier rule kept the cheapest step blindly, and a rarely seen label climbed to 25 Euler steps while its
 climbs changed nothing). A costlier step must beat every cheaper one by more than `backoff_slack` episodes
 (default 1): the runs share their seeds, and a one-episode difference between two whole mappings is noise
-(a paired test would not call even two significant). In the Push-T v2 benchmark's round 2, E -> max and
-C -> 50 Euler steps tied at 140/150; a one-episode lead for E would have bought the same costly step, a
-201-NFE batched call added to most control steps, on noise. A label's ladder climbs from
+(a paired test would not call even two significant; in the v2 Push-T benchmark one C step scored 136 to
+144 of 150 across four rounds as only rare labels changed around it). A label's ladder climbs from
 its chosen triple through the grid's step counts of the same solver, mode and last step (when the grid has
 none above it, of the same solver and mode), with its base triple and the max triple as rungs too (1 -> 5
 -> 10 -> ... Euler steps, not 1 -> max in one jump). All

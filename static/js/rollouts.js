@@ -135,8 +135,8 @@
       if (!$("c-classifier").value) { showError("c-error", "Choose a classifier artifact first: none fits this checkpoint's task yet; train one on the Jobs page."); return; }
       const params = { policy: $("c-policy").value, classifier: $("c-classifier").value, seed: Number($("c-seed").value),
         episodes: Number($("c-episodes").value), tolerance: Number($("c-tolerance").value), vector: Number($("c-vector").value),
-        min_share: Number($("c-min-share").value || 0), margin_se: Number($("c-margin-se").value || 0),
-        backoff_slack: Number($("c-backoff-slack").value || 0), dry_run: $("c-dry-run").checked };
+        min_share: Number($("c-min-share").value || 0), margin_se: Number($("c-margin-se").value || 0), dry_run: $("c-dry-run").checked };
+      const slack = intOrNull("c-backoff-slack"); if (slack !== null) params.backoff_slack = slack;
       const steps = intOrNull("c-max-steps"); if (steps !== null) params.max_steps = steps;
       const act = intOrNull("c-action-steps"); if (act !== null) params.action_steps = act;
       const grid = strList($("c-grid").value); if (grid.length) params.grid = grid;
