@@ -188,21 +188,19 @@ def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Tripl
         if not options:  # everything at max: nothing left to give back
             break
         rounds += 1
-        tried: list[tuple[dict[str, Any], Mapping[str, Any], str, Triple]] = []
+        tried: list[tuple[float, dict[str, Any], Mapping[str, Any], str, Triple]] = []  # (successes, ...)
         for added, lab, up in options:
             r = whole({**chosen, lab: up}, f"back-off round {rounds}: {lab} -> {up}, all labels")
             step = {"round": rounds, "label": lab, "from": str(chosen[lab]), "to": str(up), "added_compute": added,
                     **{k: v for k, v in r.items() if k != "label_calls"}, "kept": False}
             steps.append(step)
-            tried.append((step, r, lab, up))
+            tried.append((r.get("n_success", r.get("success_rate") or 0), step, r, lab, up))
             if r["passed"]:
                 break
         # the one that passed, else the cheapest (tried first) within `slack` successes of the most won back
-        def won(x: tuple[dict[str, Any], Mapping[str, Any], str, Triple]) -> float:
-            return x[1].get("n_success", x[1].get("success_rate") or 0)
-        best = max(won(x) for x in tried)
-        step, result, lab, up = tried[-1] if tried[-1][1]["passed"] else next(
-            x for x in tried if won(x) >= best - slack)
+        best = max(t[0] for t in tried)
+        _, step, result, lab, up = tried[-1] if tried[-1][2]["passed"] else next(
+            t for t in tried if t[0] >= best - slack)
         step["kept"] = True
         chosen[lab] = up
     return result, steps
