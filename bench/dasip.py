@@ -337,6 +337,15 @@ def goals(run: dict[str, Any]) -> list[str]:
         f"{diff:+.1f} points (goal >= -2): {'met' if diff >= -2 else 'NOT met'}"
         f" (pooled 95% CI of adaptive {100 * a['success_ci95'][0]:.0f}-{100 * a['success_ci95'][1]:.0f}%)",
     ]
+    paired = a.get("success_vs_max_paired")
+    if paired:
+        lo, hi = paired["ci95_points"]
+        # the same episodes ran in both modes: the paired interval says whether the goal is settled either way
+        verdict = ("settled: met" if lo >= -2 else "settled: not met" if hi < -2 else
+                   "not settled by these episodes")
+        lines.append(f"- paired on the same {paired['pairs']} episodes: adaptive won {paired['only_this']}, lost "
+                     f"{paired['only_reference']} (McNemar p {paired['mcnemar_p']:.2g}); 95% CI of the difference "
+                     f"{lo:+.1f} to {hi:+.1f} points: the -2 goal is {verdict}")
     if modes["max"]["success_rate"] < 0.2:
         lines.append(f"- CAVEAT: max succeeds in only {100 * modes['max']['success_rate']:.0f}% of episodes: the "
                      "checkpoint is too weak for the success goal to mean anything (any budget 'keeps' ~0%).")

@@ -69,6 +69,37 @@ def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def paired_difference_interval(both: int, only_a: int, only_b: int, neither: int,
+                               z: float = 1.96) -> tuple[float, float]:
+    """95% interval of p_a - p_b for two success rates measured on the SAME episodes (paired outcomes).
+
+    Newcombe's square-and-add score interval for paired data (Stat. Med. 17, 2635-2650, 1998, without
+    continuity correction): the Wilson limits of the two marginal rates, combined with the correlation of the
+    paired outcomes. Modes of one rollout run share env and inference seeds, so pairing removes the
+    episode-to-episode variation they share; an unpaired interval of the difference is much wider.
+    """
+    n = both + only_a + only_b + neither
+    if n == 0:
+        return -1.0, 1.0
+    pa, pb = (both + only_a) / n, (both + only_b) / n
+    la, ua = wilson_interval(both + only_a, n, z)
+    lb, ub = wilson_interval(both + only_b, n, z)
+    margins = (both + only_a) * (only_b + neither) * (both + only_b) * (only_a + neither)
+    phi = (both * neither - only_a * only_b) / math.sqrt(margins) if margins > 0 else 0.0
+    lower = math.sqrt(max(0.0, (pa - la) ** 2 - 2 * phi * (pa - la) * (ub - pb) + (ub - pb) ** 2))
+    upper = math.sqrt(max(0.0, (ua - pa) ** 2 - 2 * phi * (ua - pa) * (pb - lb) + (pb - lb) ** 2))
+    return max(-1.0, pa - pb - lower), min(1.0, pa - pb + upper)
+
+
+def mcnemar_exact_p(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value: under 'no difference' each discordant pair goes either way with 1/2."""
+    k, m = min(only_a, only_b), only_a + only_b
+    if m == 0:
+        return 1.0
+    tail = sum(math.comb(m, i) for i in range(k + 1)) / 2.0 ** m
+    return min(1.0, 2.0 * tail)
+
+
 def _percentile(values: list[float], q: float) -> float | None:
     return float(np.percentile(np.asarray(values, dtype=np.float64), q)) if values else None
 

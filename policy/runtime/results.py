@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from policy.evaluate import wilson_interval
+from policy.evaluate import mcnemar_exact_p, paired_difference_interval, wilson_interval
 
 RESULT_FORMAT = "dasip-rollouts"
 RESULT_VERSION = 1
@@ -136,12 +136,33 @@ def _mode_summary(mode: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def paired_vs(episodes: Sequence[Mapping[str, Any]], reference: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+    """Success of `episodes` against `reference` on the episodes both ran (same env seed, same inference seed).
+
+    Counts of the 2x2 table, the difference in points with its paired 95% interval, and the exact McNemar
+    p-value of "no difference". None when the two share no episode.
+    """
+    ref = {(int(e["sample_seed"]), int(e["seed"])): bool(e["success"]) for e in reference}
+    pairs = [(bool(e["success"]), ref[k]) for e in episodes
+             if (k := (int(e["sample_seed"]), int(e["seed"]))) in ref]
+    if not pairs:
+        return None
+    both = sum(a and b for a, b in pairs)
+    only_this = sum(a and not b for a, b in pairs)
+    only_ref = sum(b and not a for a, b in pairs)
+    neither = len(pairs) - both - only_this - only_ref
+    lo, hi = paired_difference_interval(both, only_this, only_ref, neither)
+    return {"pairs": len(pairs), "both": both, "only_this": only_this, "only_reference": only_ref,
+            "neither": neither, "diff_points": 100.0 * (only_this - only_ref) / len(pairs),
+            "ci95_points": [100.0 * lo, 100.0 * hi], "mcnemar_p": mcnemar_exact_p(only_this, only_ref)}
+
+
 def summarise(result: Mapping[str, Any]) -> dict[str, Any]:
     """Per mode: success, coverage, NFE and time totals, shares, and the comparisons against max and oracle."""
     modes = {name: _mode_summary(m) for name, m in result["modes"].items()}
     ref_max = modes.get("max")
     ref_oracle = modes.get("oracle")
-    for s in modes.values():
+    for name, s in modes.items():
         if ref_max is not None:
             s["fold_vs_max"] = {
                 "nfe": _ratio(ref_max["nfe_total"], s["nfe_total"]),
@@ -151,6 +172,9 @@ def summarise(result: Mapping[str, Any]) -> dict[str, Any]:
             }
             s["success_diff_vs_max"] = (None if s["success_rate"] is None or ref_max["success_rate"] is None
                                         else 100.0 * (s["success_rate"] - ref_max["success_rate"]))
+            s["success_vs_max_paired"] = (None if s is ref_max else
+                                          paired_vs(result["modes"][name]["episodes"],
+                                                    result["modes"]["max"]["episodes"]))
         if ref_oracle is not None:
             s["vs_oracle"] = {"nfe": _ratio(s["nfe_total"], ref_oracle["nfe_total"]),
                               "compute_s": _ratio(s["compute_s_total"], ref_oracle["compute_s_total"])}
@@ -195,12 +219,21 @@ def time_table(result: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def paired_cells(paired: Mapping[str, Any] | None) -> str:
+    """'-5.4 to +0.8 | 2 / 6 (p 0.29)': the paired interval, then the discordant episodes and McNemar's p."""
+    if not paired:
+        return "- | -"
+    lo, hi = paired["ci95_points"]
+    return (f"{lo:+.1f} to {hi:+.1f} | {paired['only_this']} / {paired['only_reference']} "
+            f"(p {paired['mcnemar_p']:.2g})")
+
+
 def success_table(result: Mapping[str, Any]) -> str:
     """Success per mode with the difference to max (the paper's performance table), coverage and agreement."""
     summ = result["summary"]
     push_t = result.get("env") == "pusht"
-    head = "| Mode | Success | 95% CI (pooled) | Diff vs max (points) |"
-    sep = "|---|---:|---:|---:|"
+    head = "| Mode | Success | 95% CI (pooled) | Diff vs max (points) | Paired 95% CI of diff | Won / lost vs max |"
+    sep = "|---|---:|---:|---:|---:|---:|"
     if push_t:
         head += " Mean max coverage |"
         sep += "---:|"
@@ -213,7 +246,8 @@ def success_table(result: Mapping[str, Any]) -> str:
         sd = None if s["success_sd"] is None else 100 * s["success_sd"]
         diff = s.get("success_diff_vs_max")
         row = (f"| {s['title']} | {_pm(sr, sd, '{:.1f}')}% | {100 * s['success_ci95'][0]:.0f}-"
-               f"{100 * s['success_ci95'][1]:.0f}% | {'-' if diff is None else f'{diff:+.1f}'} |")
+               f"{100 * s['success_ci95'][1]:.0f}% | {'-' if diff is None else f'{diff:+.1f}'} "
+               f"| {paired_cells(s.get('success_vs_max_paired'))} |")
         if push_t:
             row += f" {_pm(s['mean_max_coverage'], s['mean_max_coverage_sd'], '{:.3f}')} |"
         hist = s["label_histogram"]
@@ -269,7 +303,8 @@ def paper_tables(results: Sequence[Mapping[str, Any]]) -> str:
 # --------------------------------------------------------------------------------------------------- CSV
 
 MODE_COLUMNS = ("name", "title", "kind", "triple", "episodes", "inference_seeds", "n_success", "success_rate",
-                "success_sd", "success_diff_vs_max", "mean_max_coverage", "nfe_total", "nfe_total_sd",
+                "success_sd", "success_diff_vs_max", "paired_ci95_low", "paired_ci95_high", "won_vs_max",
+                "lost_vs_max", "mcnemar_p", "mean_max_coverage", "nfe_total", "nfe_total_sd",
                 "nfe_per_episode", "nfe_per_call", "policy_s_total", "classifier_s_total", "frame_s_total",
                 "sim_s_total", "compute_s_total", "compute_s_total_sd", "policy_ms_per_call", "classifier_share",
                 "fold_nfe", "fold_compute_s", "compute_vs_oracle", "oracle_agreement", "fallback_rate")
@@ -286,6 +321,10 @@ def modes_csv(result: Mapping[str, Any]) -> str:
         s["fold_nfe"] = (s.get("fold_vs_max") or {}).get("nfe")
         s["fold_compute_s"] = (s.get("fold_vs_max") or {}).get("compute_s")
         s["compute_vs_oracle"] = (s.get("vs_oracle") or {}).get("compute_s")
+        paired = s.get("success_vs_max_paired") or {}
+        s["paired_ci95_low"], s["paired_ci95_high"] = paired.get("ci95_points") or (None, None)
+        s["won_vs_max"], s["lost_vs_max"] = paired.get("only_this"), paired.get("only_reference")
+        s["mcnemar_p"] = paired.get("mcnemar_p")
         w.writerow(["" if s.get(c) is None else s.get(c) for c in MODE_COLUMNS])
     return buf.getvalue()
 

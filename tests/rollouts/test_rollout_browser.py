@@ -119,6 +119,13 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
             assert sorted(rows.evaluate_all("rs => rs.map(r => r.dataset.mode)")) == sorted(modes)
         max_row = page.locator("[data-testid=time-table] tbody tr[data-mode=max] td")
         assert max_row.nth(4).inner_text() == "1×"
+        # the paired comparison: none for max itself; "lo to hi" and "won / lost (p ...)" for the others
+        succ_max = page.locator("[data-testid=success-table] tbody tr[data-mode=max] td")
+        assert succ_max.nth(4).inner_text() == "–"
+        succ_min = page.locator("[data-testid=success-table] tbody tr[data-mode=min] td")
+        paired = view["summary"]["modes"]["min"]["success_vs_max_paired"]
+        assert " to " in succ_min.nth(4).inner_text()
+        assert succ_min.nth(5).inner_text().startswith(f"{paired['only_this']} / {paired['only_reference']} (p ")
         page.wait_for_function("() => [...document.querySelectorAll('#ro-plots img')].every(i => i.complete && "
                                "i.naturalWidth > 0)", timeout=30000)
         assert page.locator("#ro-plots img").count() == 1 + len(modes)

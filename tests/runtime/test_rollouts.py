@@ -131,6 +131,16 @@ def test_summary_comparisons(result: dict) -> None:
         assert s["vs_oracle"]["nfe"] == pytest.approx(s["nfe_total"] / modes["oracle"]["nfe_total"])
         assert len(s["per_seed"]) == 2 and s["episodes"] == 6
         assert s["mean_max_coverage"] is not None
+        paired = s["success_vs_max_paired"]
+        if s is mx:
+            assert paired is None
+            continue
+        # every mode ran the same 6 (inference seed, env seed) pairs as max: the paired table covers them all
+        assert paired["pairs"] == 6
+        assert paired["both"] + paired["only_this"] == s["n_success"]
+        assert paired["both"] + paired["only_reference"] == mx["n_success"]
+        assert paired["diff_points"] == pytest.approx(s["success_diff_vs_max"])
+        assert paired["ci95_points"][0] <= paired["diff_points"] <= paired["ci95_points"][1]
     assert modes["min"]["nfe_per_call"] == 1 and modes["max"]["nfe_per_call"] == MAX.nfe
     assert modes["max"]["classifier_s_total"] == 0 and modes["adaptive:cnn"]["classifier_s_total"] > 0
     assert 0 < modes["adaptive:cnn"]["classifier_share"] < 1
