@@ -317,3 +317,29 @@ def test_image_policy_reuses_the_observation_frame(cnn_spec: ClassifierSpec) -> 
     assert src.frame(env, obs) is obs["image"]
     assert ClassifierSource(cnn_spec.classifier, 32).frame(env, obs).shape == (32, 32, 3)
     env.close()
+
+
+def test_pooling_runs_on_disjoint_seeds_gives_the_summary_of_one_run(result: dict) -> None:
+    # bench/pool_results.py joins runs of one configuration on disjoint env seeds (to settle small differences)
+    import copy
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from pool_results import pool
+
+    seeds = sorted(result["seeds"]["env"])
+    halves = []
+    for part in (seeds[:1], seeds[1:]):
+        r = copy.deepcopy({k: v for k, v in result.items() if k != "_progress"})
+        for m in r["modes"].values():
+            m["episodes"] = [e for e in m["episodes"] if e["seed"] in part]
+        r["seeds"]["env"] = part
+        halves.append(r)
+    pooled, notes = pool(halves, ["a", "b"])
+    assert notes == [] and pooled["order"] == result["order"]
+    for name, s in result["summary"]["modes"].items():
+        p = pooled["summary"]["modes"][name]
+        assert (p["episodes"], p["n_success"], p["nfe_total"]) == (s["episodes"], s["n_success"], s["nfe_total"])
+        assert p.get("success_vs_max_paired") == s.get("success_vs_max_paired")
+    with pytest.raises(SystemExit):  # the same episodes twice are not a bigger sample
+        pool([halves[0], halves[0]], ["a", "a"])

@@ -1,0 +1,116 @@
+"""Pool rollout results of the same configuration on disjoint seeds, and compare every mode with max, paired.
+
+A success difference of a few points needs many episodes to settle: at 150 paired episodes the 95% interval
+of adaptive-vs-max on Push-T spans about 9 points. Runs on further env seeds (same checkpoint, mapping, max
+triple and options) add episodes; this joins their modes' episodes and recomputes the summary, so the paired
+interval and McNemar's test use all of them.
+
+    .venv/bin/python bench/pool_results.py RESULT.json RESULT.json ... [--name pooled]
+
+A RESULT is what `dasip rollout --json`, a rollout job or bench/dasip.py (bench/out/dasip_ENV_rollouts.json)
+writes. Modes missing from a run, or whose fixed triple differs between runs (the matched mode picks its
+triple from each run's adaptive NFE), are left out with a note. Writes bench/out/NAME.json and NAME.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from policy.runtime import success_table, summarise, time_table  # noqa: E402
+
+OUT = ROOT / "bench" / "out"
+# what must agree for two runs' episodes to be one sample (seeds may differ: that is the point)
+SAME = ("env", "mapping", "max_triple", "options")
+
+
+def _fail(message: str) -> None:
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def load(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        _fail(f"{path}: cannot read a rollout result ({exc})")
+    if data.get("format") != "dasip-rollouts" or "modes" not in data:
+        _fail(f"{path}: not a rollout result (format {data.get('format')!r})")
+    return data
+
+
+def pool(results: list[dict[str, Any]], names: list[str]) -> tuple[dict[str, Any], list[str]]:
+    first = results[0]
+    notes: list[str] = []
+    for r, name in zip(results[1:], names[1:], strict=True):
+        for k in SAME:
+            if r.get(k) != first.get(k):
+                _fail(f"{name}: {k} differs from {names[0]}'s ({r.get(k)!r} vs {first.get(k)!r})")
+        if r["checkpoint"].get("path") != first["checkpoint"].get("path"):
+            _fail(f"{name}: another checkpoint ({r['checkpoint'].get('path')})")
+    modes: dict[str, Any] = {}
+    for mode in first["order"]:
+        if any(mode not in r["modes"] for r in results):
+            notes.append(f"{mode}: not in every run, left out")
+            continue
+        triples = {r["modes"][mode].get("triple") for r in results}
+        if len(triples) > 1:
+            notes.append(f"{mode}: its triple differs between runs ({', '.join(map(str, sorted(triples)))}), left out")
+            continue
+        episodes = [e for r in results for e in r["modes"][mode]["episodes"]]
+        keys = [(int(e["sample_seed"]), int(e["seed"])) for e in episodes]
+        if len(set(keys)) != len(keys):
+            _fail(f"{mode}: the runs share episodes (the same inference and env seed): pool disjoint seeds only")
+        modes[mode] = {**first["modes"][mode], "episodes": episodes,
+                       "wall_s": sum(r["modes"][mode].get("wall_s", 0.0) for r in results)}
+    if "max" not in modes:
+        _fail("no max mode in every run: nothing to compare with")
+    env_seeds = sorted({int(s) for r in results for s in r["seeds"]["env"]})
+    pooled = {k: first[k] for k in ("format", "format_version", "env", "checkpoint", "mapping", "max_triple",
+                                    "options", "classifiers")}
+    pooled.update({"pooled_from": names, "code_versions": sorted({r.get("code_version", "") for r in results}),
+                   "seeds": {"env": env_seeds, "sample_seeds": first["seeds"]["sample_seeds"]},
+                   "order": list(modes), "modes": modes})
+    pooled["summary"] = summarise(pooled)
+    return pooled, notes
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("results", nargs="+", type=Path)
+    ap.add_argument("--name", default="pooled")
+    args = ap.parse_args()
+    if len(args.results) < 2:
+        _fail("give two or more result files")
+    names = [str(p) for p in args.results]
+    pooled, notes = pool([load(p) for p in args.results], names)
+    OUT.mkdir(parents=True, exist_ok=True)
+    summ = pooled["summary"]["modes"]
+    n = summ["max"]["episodes"]
+    seeds = pooled["seeds"]["env"]
+    md = [f"# Pooled rollouts: {n} episodes per mode", "",
+          f"`.venv/bin/python bench/pool_results.py {' '.join(names)} --name {args.name}`", "",
+          f"Env {pooled['env']}, checkpoint `{pooled['checkpoint'].get('path')}`, mapping "
+          f"`{json.dumps(pooled['mapping'])}`, max `{pooled['max_triple']}`; env seeds {len(seeds)} "
+          f"({seeds[0]}..{seeds[-1]}) x inference seeds {pooled['seeds']['sample_seeds']}.", ""]
+    md += [f"- {line}" for line in notes] + ([""] if notes else [])
+    md += ["Success (paired columns: each mode against max on the same episodes):", "", success_table(pooled),
+           "Computation time (totals per inference seed over all pooled episodes):", "", time_table(pooled)]
+    text = "\n".join(md)
+    tmp = OUT / f".{args.name}.json.tmp"
+    tmp.write_text(json.dumps(pooled) + "\n")
+    tmp.replace(OUT / f"{args.name}.json")
+    tmp = OUT / f".{args.name}.md.tmp"
+    tmp.write_text(text)
+    tmp.replace(OUT / f"{args.name}.md")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
