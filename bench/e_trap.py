@@ -1,0 +1,137 @@
+"""Does the classifier's End label cost the last pixels? Push-T's E during a running episode, measured.
+
+On Push-T the oracle's E is the coverage that ends the episode (> 0.95), so a running episode is never at E;
+but the CNN says E on ~7% of the calls, on frames where the T is almost in place, and the calibrated mapping
+gives E a cheap triple. Found in the test rollouts of the v2 benchmark: five of the seven episodes adaptive
+lost against max ended in a run of E labels at coverage 0.944-0.949. This benchmark counts such runs in a
+rollout result (its max and adaptive modes), reruns adaptive on the same episodes with another triple for E
+(`--e-triple`; default: C's) and compares the three with max, paired episode by episode. What it found
+(README, docs/runtime.md): C's deterministic 25-step triple at E changes nothing; a stochastic one
+(25:heun:sde:tweedie) wins the stalled episodes back.
+
+    .venv/bin/python bench/e_trap.py --result bench/out/dasip_pusht_rollouts.json [--e-triple T] [--run 5]
+
+RESULT is a rollout result with `max` and `adaptive:NAME` (bench/dasip.py's dasip_ENV_rollouts.json, or
+`dasip rollout --json`). The rerun uses the result's checkpoint, classifier, seeds and options; max is the
+result's own (same machine: the runs repeat episode for episode; wall times compare only where the machine
+was equally loaded). Writes bench/out/NAME.json and .md (`--name`, default e_trap).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+import torch  # noqa: E402
+from pool_results import load  # noqa: E402
+
+from policy.runtime import RolloutConfig, run_rollouts, success_table, summarise, time_table  # noqa: E402
+from policy.triple import Triple  # noqa: E402
+
+OUT = ROOT / "bench" / "out"
+
+
+def _fail(message: str) -> None:
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def e_runs(result: dict[str, Any], mode: str, run: int) -> dict[str, Any]:
+    """Episodes of `mode` with `run` or more E labels in a row, and how they and max ended."""
+    mx = {(e["sample_seed"], e["seed"]): e["success"] for e in result["modes"]["max"]["episodes"]}
+    eps = result["modes"][mode]["episodes"]
+    hit = [e for e in eps if "E" * run in "".join(lab or "-" for lab in e["log"]["label"])]
+    calls = sum(len(e["log"]["label"]) for e in eps)
+    e_calls = sum(lab == "E" for e in eps for lab in e["log"]["label"])
+    lost = [e for e in eps if not e["success"] and mx[(e["sample_seed"], e["seed"])]]
+    return {"episodes": len(eps), "e_share": e_calls / calls if calls else None, "with_run": len(hit),
+            "with_run_success": sum(e["success"] for e in hit),
+            "with_run_max_success": sum(mx[(e["sample_seed"], e["seed"])] for e in hit),
+            "lost_vs_max": len(lost), "lost_vs_max_in_run": sum(e in hit for e in lost),
+            "lost_max_coverage": sorted(round(e["max_coverage"], 3) for e in lost if e["max_coverage"] is not None)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--result", type=Path, default=OUT / "dasip_pusht_rollouts.json")
+    ap.add_argument("--run", type=int, default=5, help="E labels in a row that count as a run")
+    ap.add_argument("--e-triple", help="the triple E gets in the rerun (default: C's)")
+    ap.add_argument("--name", default="e_trap", help="output name under bench/out")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    t0 = time.time()
+    base = load(args.result)
+    adaptive = [m for m in base["order"] if m.startswith("adaptive:")]
+    if "max" not in base["modes"] or not adaptive:
+        _fail(f"{args.result}: needs the max mode and an adaptive mode")
+    mode = adaptive[0]
+    clf = base["classifiers"][0]
+    mapping = dict(base["mapping"])
+    if "E" not in mapping or "C" not in mapping:
+        _fail(f"{args.result}: its mapping has no E or no C label ({mapping})")
+    if args.e_triple:
+        try:
+            e_triple = str(Triple.parse(args.e_triple))
+        except ValueError as exc:
+            _fail(f"--e-triple: {exc}")
+    else:
+        e_triple = mapping["C"]
+    fixed = {**mapping, "E": e_triple}
+    cfg = base["config"]
+
+    from app.cli.commands_rollout import classifier_specs  # the app's artifact loader, as dasip rollout uses
+
+    spec = classifier_specs([f"cnn-E-{e_triple.replace(':', '-')}={clf['source']}"])[0]
+    print(f"rerunning {mode} with E -> {fixed['E']} on {len(base['seeds']['env'])} env seeds x inference seeds "
+          f"{base['seeds']['sample_seeds']}", flush=True)
+    rerun = run_rollouts(RolloutConfig(
+        env=base["env"], ckpt=cfg["ckpt"], classifiers=[spec], modes="adaptive", episodes=cfg["episodes"],
+        seed=cfg["seed"], sample_seeds=base["seeds"]["sample_seeds"], vector=cfg["vector"], mapping=fixed,
+        max_triple=base["max_triple"], frame_size=cfg["frame_size"], action_steps=cfg.get("action_steps"),
+        confidence_threshold=cfg.get("confidence_threshold"), smoothing=cfg.get("smoothing", "none"),
+        hold=cfg.get("hold", 2), hold_up=cfg.get("hold_up")))
+    new_mode = rerun["order"][0]
+    combined = {k: base[k] for k in ("format", "format_version", "env", "checkpoint", "mapping", "max_triple",
+                                     "options", "seeds")}
+    combined["modes"] = {"max": base["modes"]["max"], mode: base["modes"][mode], new_mode: rerun["modes"][new_mode]}
+    combined["order"] = ["max", mode, new_mode]
+    combined["summary"] = summarise(combined)
+    stats = {mode: e_runs(combined, mode, args.run), new_mode: e_runs(combined, new_mode, args.run)}
+    out = {"command": sys.argv, "result": str(args.result), "mapping": mapping, "fixed_mapping": fixed,
+           "run": args.run, "e_runs": stats, "summary": combined["summary"], "rerun": rerun}
+    OUT.mkdir(parents=True, exist_ok=True)
+    tmp = OUT / f".{args.name}.json.tmp"
+    tmp.write_text(json.dumps(out) + "\n")
+    tmp.replace(OUT / f"{args.name}.json")
+    seeds = base["seeds"]["env"]
+    md = ["# The End-label trap on Push-T", "", f"`.venv/bin/python {' '.join(sys.argv)}`", "",
+          f"Result `{args.result}` (env seeds {seeds[0]}..{seeds[-1]} x inference seeds "
+          f"{base['seeds']['sample_seeds']}); mapping `{json.dumps(mapping)}`; the rerun gives E "
+          f"`{fixed['E']}`.", "",
+          f"| Mode | E share of calls | Episodes with {args.run}+ E in a row | ... of them solved | ... solved by max "
+          "| Lost vs max | ... of those in an E run | Max coverage of the lost |", "|---|---:|---:|---:|---:|---:|---:|---|"]
+    for name, s in stats.items():
+        md.append(f"| {name} | {100 * (s['e_share'] or 0):.1f}% | {s['with_run']} | {s['with_run_success']} "
+                  f"| {s['with_run_max_success']} | {s['lost_vs_max']} | {s['lost_vs_max_in_run']} "
+                  f"| {', '.join(map(str, s['lost_max_coverage'])) or '-'} |")
+    md += ["", "Success, paired with max on the same episodes:", "", success_table(combined),
+           "Computation time (max and the first adaptive row from the result, the last row from this run):", "",
+           time_table(combined), f"Rerun wall time {time.time() - t0:.0f} s.", ""]
+    text = "\n".join(md)
+    tmp = OUT / f".{args.name}.md.tmp"
+    tmp.write_text(text)
+    tmp.replace(OUT / f"{args.name}.md")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
