@@ -71,7 +71,7 @@ def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 def paired_difference_interval(both: int, only_a: int, only_b: int, neither: int,
                                z: float = 1.96) -> tuple[float, float]:
-    """95% interval of p_a - p_b for two success rates measured on the SAME episodes (paired outcomes).
+    """Interval (95% at the default z) of p_a - p_b for two success rates on the SAME episodes (paired).
 
     Newcombe's square-and-add score interval for paired data (Stat. Med. 17, 2635-2650, 1998, without
     continuity correction): the Wilson limits of the two marginal rates, combined with the correlation of the
