@@ -36,7 +36,9 @@ its chosen triple through the grid's step counts of the same solver, mode and la
 none above it, of the same solver and mode), with its base triple and the max triple as rungs too (1 -> 5
 -> 10 -> ... Euler steps, not 1 -> max in one jump). All
 labels at max is the all-max run itself, so the back-off ends with a mapping that passed on the validation
-seeds; `evidence["backoff"]` lists every step tried, its round, its result and whether it was kept.
+seeds; `evidence["backoff"]` lists every step tried, its round, its result and whether it was kept. A label
+the current whole mapping's run never produced gets no rung (without confidence fallback or smoothing its climb
+cannot change a single control step: the run would repeat itself).
 
 With `journal` (a file path), every finished run is recorded (policy.runtime.journal) and a rerun of the
 same configuration replays the recorded runs instead of making them: an interrupted calibration (a killed
@@ -177,14 +179,22 @@ def _backoff_steps(chosen: Mapping[str, Triple], base: Mapping[str, Triple], max
 
 def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Triple, calls_at_max: Mapping[str, int],
              whole: Callable[[Mapping[str, Triple], str], Mapping[str, Any]], grid: Sequence[Triple] = (),
-             vector: int = 1, slack: int = 1) -> tuple[Mapping[str, Any], list[dict[str, Any]]]:
+             vector: int = 1, slack: int = 1, skip_unused: bool = False,
+             ) -> tuple[Mapping[str, Any], list[dict[str, Any]]]:
     """Run the whole mapping; while it fails, one round of `_backoff_steps` (in place, see the module doc):
-    the first step that passes is kept, else the cheapest whose successes are within `slack` of the best."""
+    the first step that passes is kept, else the cheapest whose successes are within `slack` of the best.
+
+    `skip_unused`: labels that the current mapping's whole run never produced (its `label_calls`) get no rung,
+    because their climb would replay that run episode for episode. Only valid when the labels do not depend on
+    the mapping's costs (no confidence fallback, no smoothing): the caller says so."""
     result = whole(chosen, "calibrated mapping, all labels")
     steps: list[dict[str, Any]] = []
     rounds = 0
     while not result["passed"]:
         options = _backoff_steps(chosen, base, max_t, calls_at_max, grid, vector)
+        used = result.get("label_calls")
+        if skip_unused and used:
+            options = [o for o in options if used.get(o[1], 0) > 0]
         if not options:  # everything at max: nothing left to give back
             break
         rounds += 1
@@ -392,8 +402,11 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
                 r = run(mapping, what)  # every episode: the whole mapping's success is reported, not just a verdict
                 return {**r, "passed": _reaches(r["success_rate"], floor)}
 
+            # without fallback or smoothing a label is the source's alone, so an unproduced label's climb is a no-op
+            # (the oracle never says E during a Push-T episode: each round climbed E and replayed the same run)
             combined, backoff = back_off(chosen, base, max_t, baseline["label_calls"], whole, grid,
-                                         vector=len(envs), slack=c.backoff_slack)
+                                         vector=len(envs), slack=c.backoff_slack,
+                                         skip_unused=c.confidence_threshold is None and c.smoothing == "none")
             for step in backoff:
                 if not step["kept"]:
                     continue

@@ -336,3 +336,25 @@ def test_an_interrupted_calibration_resumes_from_its_journal(ckpt: Path, cnn_spe
     assert moved["replayed_runs"] == 0 and (tmp_path / "calib.jsonl.stale").is_file()
     with pytest.raises(RuntimeConfigError, match="journal: cannot use"):
         calibrate(CalibrationConfig(**cfg, journal=tmp_path / "calib.jsonl" / "inside-a-file"))
+
+
+def test_back_off_skips_labels_the_current_mapping_never_produced() -> None:
+    """The oracle-label calibration of Push-T: the oracle never says E during an episode, so E's climb replays
+    the same run; each round climbed E (its run ties the current mapping, the best of a failing round) and
+    paid a whole run for nothing. With skip_unused, labels absent from the current run's calls get no rung."""
+    t = Triple.parse
+    max_t = t("100:heun:sde:tweedie")
+    grid = [t(f"{n}:euler:ode:euler") for n in (1, 5, 10, 25)]
+    chosen = {"N": t("1:euler:ode:euler"), "C": t("5:euler:ode:euler"), "E": t("1:euler:ode:euler")}
+    calls = {"N": 400, "C": 1000, "E": 3}  # E seen at max (a handful of calls), never in the mapping's runs
+
+    def whole(mapping, what):  # C at >= 10 steps passes; E never appears, whatever its triple
+        k = 140 + 5 * (mapping["C"].nfe >= 11)
+        return {"success_rate": k / 150, "n_success": k, "passed": k >= 145, "label_calls": {"N": 300, "C": 900}}
+
+    steps = back_off(dict(chosen), chosen, max_t, calls, whole, grid, skip_unused=True)[1]
+    assert "E" not in {s["label"] for s in steps}
+    assert _kept(steps)[-1] == ("C", "10:euler:ode:euler")
+    # without the flag (labels that depend on the mapping's costs: fallback, smoothing) E is tried
+    steps = back_off(dict(chosen), chosen, max_t, calls, whole, grid)[1]
+    assert "E" in {s["label"] for s in steps}
