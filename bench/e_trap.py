@@ -31,17 +31,11 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 import torch  # noqa: E402
-from pool_results import load  # noqa: E402
+from dasip import OUT, write_text  # noqa: E402
+from pool_results import fail, load  # noqa: E402
 
 from policy.runtime import RolloutConfig, run_rollouts, success_table, summarise, time_table  # noqa: E402
 from policy.triple import Triple  # noqa: E402
-
-OUT = ROOT / "bench" / "out"
-
-
-def _fail(message: str) -> None:
-    print(f"error: {message}", file=sys.stderr)
-    raise SystemExit(2)
 
 
 def e_runs(result: dict[str, Any], mode: str, run: int) -> dict[str, Any]:
@@ -72,17 +66,17 @@ def main() -> None:
     base = load(args.result)
     adaptive = [m for m in base["order"] if m.startswith("adaptive:")]
     if "max" not in base["modes"] or not adaptive:
-        _fail(f"{args.result}: needs the max mode and an adaptive mode")
+        fail(f"{args.result}: needs the max mode and an adaptive mode")
     mode = adaptive[0]
     clf = base["classifiers"][0]
     mapping = dict(base["mapping"])
     if "E" not in mapping or "C" not in mapping:
-        _fail(f"{args.result}: its mapping has no E or no C label ({mapping})")
+        fail(f"{args.result}: its mapping has no E or no C label ({mapping})")
     if args.e_triple:
         try:
             e_triple = str(Triple.parse(args.e_triple))
         except ValueError as exc:
-            _fail(f"--e-triple: {exc}")
+            fail(f"--e-triple: {exc}")
     else:
         e_triple = mapping["C"]
     fixed = {**mapping, "E": e_triple}
@@ -108,10 +102,7 @@ def main() -> None:
     stats = {mode: e_runs(combined, mode, args.run), new_mode: e_runs(combined, new_mode, args.run)}
     out = {"command": sys.argv, "result": str(args.result), "mapping": mapping, "fixed_mapping": fixed,
            "run": args.run, "e_runs": stats, "summary": combined["summary"], "rerun": rerun}
-    OUT.mkdir(parents=True, exist_ok=True)
-    tmp = OUT / f".{args.name}.json.tmp"
-    tmp.write_text(json.dumps(out) + "\n")
-    tmp.replace(OUT / f"{args.name}.json")
+    write_text(OUT / f"{args.name}.json", json.dumps(out) + "\n")
     seeds = base["seeds"]["env"]
     md = ["# The End-label trap on Push-T", "", f"`.venv/bin/python {' '.join(sys.argv)}`", "",
           f"Result `{args.result}` (env seeds {seeds[0]}..{seeds[-1]} x inference seeds "
@@ -127,9 +118,7 @@ def main() -> None:
            "Computation time (max and the first adaptive row from the result, the last row from this run):", "",
            time_table(combined), f"Rerun wall time {time.time() - t0:.0f} s.", ""]
     text = "\n".join(md)
-    tmp = OUT / f".{args.name}.md.tmp"
-    tmp.write_text(text)
-    tmp.replace(OUT / f"{args.name}.md")
+    write_text(OUT / f"{args.name}.md", text)
     print(text)
 
 

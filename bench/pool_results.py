@@ -22,15 +22,17 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from dasip import OUT, write_text  # noqa: E402
 
 from policy.runtime import success_table, summarise, time_table  # noqa: E402
 
-OUT = ROOT / "bench" / "out"
 # what must agree for two runs' episodes to be one sample (seeds may differ: that is the point)
 SAME = ("env", "mapping", "max_triple", "options")
 
 
-def _fail(message: str) -> None:
+def fail(message: str) -> None:
     print(f"error: {message}", file=sys.stderr)
     raise SystemExit(2)
 
@@ -39,9 +41,9 @@ def load(path: Path) -> dict[str, Any]:
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
-        _fail(f"{path}: cannot read a rollout result ({exc})")
+        fail(f"{path}: cannot read a rollout result ({exc})")
     if data.get("format") != "dasip-rollouts" or "modes" not in data:
-        _fail(f"{path}: not a rollout result (format {data.get('format')!r})")
+        fail(f"{path}: not a rollout result (format {data.get('format')!r})")
     return data
 
 
@@ -51,9 +53,9 @@ def pool(results: list[dict[str, Any]], names: list[str]) -> tuple[dict[str, Any
     for r, name in zip(results[1:], names[1:], strict=True):
         for k in SAME:
             if r.get(k) != first.get(k):
-                _fail(f"{name}: {k} differs from {names[0]}'s ({r.get(k)!r} vs {first.get(k)!r})")
+                fail(f"{name}: {k} differs from {names[0]}'s ({r.get(k)!r} vs {first.get(k)!r})")
         if r["checkpoint"].get("path") != first["checkpoint"].get("path"):
-            _fail(f"{name}: another checkpoint ({r['checkpoint'].get('path')})")
+            fail(f"{name}: another checkpoint ({r['checkpoint'].get('path')})")
     modes: dict[str, Any] = {}
     for mode in first["order"]:
         if any(mode not in r["modes"] for r in results):
@@ -66,11 +68,11 @@ def pool(results: list[dict[str, Any]], names: list[str]) -> tuple[dict[str, Any
         episodes = [e for r in results for e in r["modes"][mode]["episodes"]]
         keys = [(int(e["sample_seed"]), int(e["seed"])) for e in episodes]
         if len(set(keys)) != len(keys):
-            _fail(f"{mode}: the runs share episodes (the same inference and env seed): pool disjoint seeds only")
+            fail(f"{mode}: the runs share episodes (the same inference and env seed): pool disjoint seeds only")
         modes[mode] = {**first["modes"][mode], "episodes": episodes,
                        "wall_s": sum(r["modes"][mode].get("wall_s", 0.0) for r in results)}
     if "max" not in modes:
-        _fail("no max mode in every run: nothing to compare with")
+        fail("no max mode in every run: nothing to compare with")
     env_seeds = sorted({int(s) for r in results for s in r["seeds"]["env"]})
     pooled = {k: first[k] for k in ("format", "format_version", "env", "checkpoint", "mapping", "max_triple",
                                     "options", "classifiers")}
@@ -87,10 +89,9 @@ def main() -> None:
     ap.add_argument("--name", default="pooled")
     args = ap.parse_args()
     if len(args.results) < 2:
-        _fail("give two or more result files")
+        fail("give two or more result files")
     names = [str(p) for p in args.results]
     pooled, notes = pool([load(p) for p in args.results], names)
-    OUT.mkdir(parents=True, exist_ok=True)
     summ = pooled["summary"]["modes"]
     n = summ["max"]["episodes"]
     seeds = pooled["seeds"]["env"]
@@ -103,12 +104,8 @@ def main() -> None:
     md += ["Success (paired columns: each mode against max on the same episodes):", "", success_table(pooled),
            "Computation time (totals per inference seed over all pooled episodes):", "", time_table(pooled)]
     text = "\n".join(md)
-    tmp = OUT / f".{args.name}.json.tmp"
-    tmp.write_text(json.dumps(pooled) + "\n")
-    tmp.replace(OUT / f"{args.name}.json")
-    tmp = OUT / f".{args.name}.md.tmp"
-    tmp.write_text(text)
-    tmp.replace(OUT / f"{args.name}.md")
+    write_text(OUT / f"{args.name}.json", json.dumps(pooled) + "\n")
+    write_text(OUT / f"{args.name}.md", text)
     print(text)
 
 
