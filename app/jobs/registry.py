@@ -105,10 +105,12 @@ class JobKind:
     role: Role = Role.researcher  # who may start it from the web
     max_attempts: int | None = None  # None: DASIP_JOB_MAX_ATTEMPTS
     produces_artifacts: bool = False
+    form: bool = True  # offered on the new-job form (False: started elsewhere, e.g. imports by the Import page)
 
     def describe(self) -> dict[str, Any]:
         return {"kind": self.name, "title": self.title, "description": self.description, "queue": self.queue,
-                "params": [p.describe() for p in self.params if p.api], "produces_artifacts": self.produces_artifacts}
+                "params": [p.describe() for p in self.params if p.api], "produces_artifacts": self.produces_artifacts,
+                "form": self.form}
 
 
 _KINDS: dict[str, JobKind] = {}

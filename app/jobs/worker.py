@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import socket
 import threading
@@ -33,6 +34,7 @@ from app.jobs.executor import execute_job
 from app.models import JobWorker
 
 log = logging.getLogger(__name__)
+UPLOAD_SWEEP_S = 600.0  # how often the reaper looks for abandoned uploads
 
 
 def setup_logging() -> None:
@@ -87,13 +89,27 @@ class Reaper:
         self.cfg = job_config(settings)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._last_sweep = -math.inf
 
     def run_once(self) -> dict[str, list[int]]:
         out = service.reap(self.db, self.settings)
         for what, ids in out.items():
             if ids:
                 log.warning("reaper: %s jobs %s", what, ids)
+        if time.monotonic() - self._last_sweep >= UPLOAD_SWEEP_S:
+            self._last_sweep = time.monotonic()
+            self.sweep_uploads()
         return out
+
+    def sweep_uploads(self) -> list[str]:
+        """Remove day-old uploads that no queued import job needs (a job cancelled before it ran left them)."""
+        from app.jobs.kinds.imports import waiting_uploads
+        from app.services.imports import sweep_uploads
+
+        removed = sweep_uploads(self.settings, waiting_uploads(self.db))
+        if removed:
+            log.info("reaper: removed %d abandoned upload(s): %s", len(removed), ", ".join(removed))
+        return removed
 
     def _loop(self) -> None:
         while not self._stop.wait(self.cfg.heartbeat_s):

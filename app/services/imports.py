@@ -8,8 +8,10 @@ empty consensus rows in ONE transaction. On any error nothing stays behind: no r
 With `create` a missing project is made (default label set, k = 3) inside that same transaction, so a failed
 import leaves no empty project either.
 
-Uploads (`import_upload`): the file is saved under a generated name in uploads/, size-limited, unpacked (zip)
-with every member checked, imported as above, and removed afterwards, whatever happened.
+Uploads: `save_upload` saves the file under a generated name in uploads/up-<token>/ and checks what is cheap
+to check (type, size, project, a zip's directory); `import_saved` unpacks it (every zip member checked) and
+imports it as above. `import_upload` does both in the request and removes the upload whatever happened; the
+`import` job kind (app.jobs.kinds.imports) does the second half in the background for large files.
 """
 
 from __future__ import annotations
@@ -17,8 +19,10 @@ from __future__ import annotations
 import logging
 import re
 import shutil
+import time
 import uuid
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import BinaryIO
@@ -38,6 +42,10 @@ log = logging.getLogger(__name__)
 UPLOAD_SUFFIXES = {".zip", ".hdf5", ".h5", ".mp4", ".webm", ".mkv", ".avi", ".mov"}
 DEFAULT_UPLOAD_LIMIT = 2 * 1024**3  # bytes, also for the unpacked size of a zip
 MAX_ZIP_MEMBERS = 200_000
+UPLOAD_TOKEN_RE = re.compile(r"^[0-9a-f]{32}$")
+UNREFERENCED_UPLOAD_AGE_S = 24 * 3600  # an upload folder no live import job names is removed after this
+
+Progress = Callable[[float, str], None]
 
 
 @dataclass(frozen=True)
@@ -70,8 +78,13 @@ def import_path(
     created_by: int | None = None,
     create: bool = False,
     display_name: str | None = None,
+    progress: Progress | None = None,
+    check: Callable[[], None] | None = None,
 ) -> ImportResult:
-    """Import one source (a file or folder in any supported format) into the project."""
+    """Import one source (a file or folder in any supported format) into the project.
+
+    `progress(fraction, message)` hears of each stage and of the frames stored; `check()` is called between
+    frames and may raise to stop the import (a cancelled job): everything written so far is removed."""
     from policy.episodes import EpisodeFormatError
     from policy.episodes.extract import extract_frames
     from policy.episodes.importers import detect_format, import_to_store
@@ -89,9 +102,12 @@ def import_path(
     store_dir = f"ds-{uuid.uuid4().hex[:16]}"
     dest = settings.datasets_dir / store_dir
     new_files: list[Path] = []
+    label = display_name or source.name
+    say = progress or (lambda _f, _m: None)
     try:
         try:
             fmt = detect_format(source)
+            say(0.05, f"{label}: reading it as {fmt} into an episode store")
             store = import_to_store(source, dest)
             picks = extract_frames(store, every=every, adaptive=adaptive)
         except EpisodeFormatError as exc:
@@ -103,7 +119,14 @@ def import_path(
         phases = store.load(["phase"])["phase"] if "phase" in store.keys else None
 
         frame_rows: list[dict] = []
-        for pick in picks:
+        say(0.3, f"{label}: {store.n_episodes} episodes; storing {len(picks)} frames")
+        step = max(len(picks) // 50, 1)
+        for n, pick in enumerate(picks):
+            if n % step == 0:
+                if check is not None:
+                    check()
+                if n:
+                    say(0.3 + 0.6 * n / len(picks), f"{label}: {n} of {len(picks)} frames stored")
             img = store.frame(pick.episode, pick.index, image_key)
             digest, ext, new = images.store_image(settings.frames_dir, img)
             if new:
@@ -116,7 +139,8 @@ def import_path(
                 {"episode": pick.episode, "index": pick.index, "reason": pick.reason, "hash": digest, "ext": ext,
                  "h": int(img.shape[0]), "w": int(img.shape[1]), "phase": phase}
             )
-        name = display_name or source.name
+        name = label
+        say(0.92, f"{label}: writing {store.n_episodes} episodes and {len(frame_rows)} frames to the database")
 
         def tx(session: Session) -> ImportResult:
             project = _project_for_import(session, project_name, create, created_by)
@@ -206,13 +230,14 @@ def _unique_stem(session: Session, project: Project, stem: str) -> str:
 # --- uploads ---
 
 
-def _safe_unzip(archive: Path, out: Path, limit: int, label: str) -> Path:
-    """Unpack with every member checked: no absolute paths, no '..', no links, bounded total size."""
+def _open_zip(archive: Path, limit: int, label: str) -> tuple[zipfile.ZipFile, list[zipfile.ZipInfo]]:
+    """The archive and its members, every member checked: no absolute paths, no '..', no links, bounded size.
+    Reads only the zip's directory, so an upload that will be imported later is refused while its sender waits."""
     try:
         zf = zipfile.ZipFile(archive)
     except (zipfile.BadZipFile, OSError):
         raise BadRequest(f"{label}: not a readable zip file") from None
-    with zf:
+    try:
         members = zf.infolist()
         if len(members) > MAX_ZIP_MEMBERS:
             raise BadRequest(f"{label}: more than {MAX_ZIP_MEMBERS} files in the archive")
@@ -227,6 +252,16 @@ def _safe_unzip(archive: Path, out: Path, limit: int, label: str) -> Path:
             total += m.file_size
             if total > limit:
                 raise TooLarge(f"{label}: unpacks to more than {limit} bytes")
+    except BaseException:
+        zf.close()
+        raise
+    return zf, members
+
+
+def _safe_unzip(archive: Path, out: Path, limit: int, label: str) -> Path:
+    """Unpack an archive that `_open_zip` accepts into `out`; returns the folder to import."""
+    zf, members = _open_zip(archive, limit, label)
+    with zf:
         out.mkdir(parents=True)
         try:
             for m in members:
@@ -250,21 +285,39 @@ def _looks_like_zarr(folder: Path) -> bool:
     return any((folder / n).exists() for n in (".zgroup", "zarr.json", "meta"))
 
 
-def import_upload(
+@dataclass(frozen=True)
+class SavedUpload:
+    """An upload saved and checked under uploads/up-<token>/, waiting to be imported (now or by a job)."""
+
+    token: str
+    display: str  # the sender's file name: messages name it, never the server's path
+    suffix: str
+
+    @property
+    def name(self) -> str:
+        """The dataset's name: the file name, without .zip for an archive of a folder."""
+        return self.display.removesuffix(".zip") if self.suffix == ".zip" else self.display
+
+
+def upload_folder(settings: Settings, token: str) -> Path:
+    """The folder of a saved upload; `token` must be one save_upload made (32 hex digits), never a path."""
+    if not isinstance(token, str) or not UPLOAD_TOKEN_RE.match(token):
+        raise Invalid(f"upload: {token!r} is not an upload id")
+    return settings.uploads_dir / f"up-{token}"
+
+
+def save_upload(
     db: Database,
     settings: Settings,
     project_name: str,
     filename: str,
     stream: BinaryIO,
     *,
-    every: int = 5,
-    adaptive: bool = True,
-    created_by: int | None = None,
     limit: int = DEFAULT_UPLOAD_LIMIT,
     create: bool = False,
-) -> ImportResult:
-    """Save an uploaded file under a generated name, check it, import it; the upload is always removed after.
-    `create`: a missing project is created in the import's transaction (nothing of it stays if the import fails)."""
+) -> SavedUpload:
+    """Save an uploaded file under a generated name and check what can be checked without importing it: type,
+    size, project, and for a zip its directory. On any error nothing stays behind."""
     display = PurePosixPath((filename or "upload").replace("\\", "/")).name[:255] or "upload"
     suffix = PurePosixPath(display).suffix.lower()
     if suffix not in UPLOAD_SUFFIXES:
@@ -278,12 +331,12 @@ def import_upload(
         with db.read() as session:
             get_project(session, project_name)
     settings.uploads_dir.mkdir(parents=True, exist_ok=True)
-    work = settings.uploads_dir / f"up-{uuid.uuid4().hex}"
+    saved = SavedUpload(uuid.uuid4().hex, display, suffix)
+    work = upload_folder(settings, saved.token)
     work.mkdir()
     try:
-        saved = work / f"upload{suffix}"
         size = 0
-        with open(saved, "wb") as out:
+        with open(work / f"upload{suffix}", "wb") as out:
             while chunk := stream.read(1 << 20):
                 size += len(chunk)
                 if size > limit:
@@ -291,23 +344,101 @@ def import_upload(
                 out.write(chunk)
         if size == 0:
             raise BadRequest(f"{display}: the file is empty")
-        source = saved
         if suffix == ".zip":
-            source = _safe_unzip(saved, work / "unpacked", limit, display)
-            saved.unlink()
+            _open_zip(work / "upload.zip", limit, display)[0].close()
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return saved
+
+
+def import_saved(
+    db: Database,
+    settings: Settings,
+    project_name: str,
+    saved: SavedUpload,
+    folder: Path,
+    *,
+    every: int = 5,
+    adaptive: bool = True,
+    created_by: int | None = None,
+    limit: int = DEFAULT_UPLOAD_LIMIT,
+    create: bool = False,
+    progress: Progress | None = None,
+    check: Callable[[], None] | None = None,
+) -> ImportResult:
+    """Import a saved upload whose folder is `folder` (its place under uploads/, or wherever a job moved it).
+    The caller removes the folder; a second call on the same folder (a requeued job) unpacks afresh."""
+    source = folder / f"upload{saved.suffix}"
+    try:
+        if not source.is_file():
+            raise Invalid(f"{saved.display}: the uploaded file is gone from the server")
+        if saved.suffix == ".zip":
+            shutil.rmtree(folder / "unpacked", ignore_errors=True)
+            if progress is not None:
+                progress(0.01, f"{saved.display}: unpacking")
+            source = _safe_unzip(source, folder / "unpacked", limit, saved.display)
         return import_path(
             db, settings, project_name, source, every=every, adaptive=adaptive, created_by=created_by, create=create,
-            display_name=display.removesuffix(".zip") if suffix == ".zip" else display,
+            display_name=saved.name, progress=progress, check=check,
         )
     except ServiceError as exc:
         # Messages name the user's file, never the server's generated path.
-        exc.message = _alias(exc.message, work, display)
+        exc.message = _alias(exc.message, folder, saved.display)
         raise
     except Exception as exc:
-        log.exception("import of upload %s failed", display)
-        raise Invalid(f"{display}: cannot be imported ({type(exc).__name__}: {_alias(str(exc), work, display)})") from None
+        if check is not None:
+            check()  # a stop that arrived meanwhile explains the error best (the job's runner reads it)
+        log.exception("import of upload %s failed", saved.display)
+        raise Invalid(f"{saved.display}: cannot be imported ({type(exc).__name__}: "
+                      f"{_alias(str(exc), folder, saved.display)})") from None
+
+
+def import_upload(
+    db: Database,
+    settings: Settings,
+    project_name: str,
+    filename: str,
+    stream: BinaryIO,
+    *,
+    every: int = 5,
+    adaptive: bool = True,
+    created_by: int | None = None,
+    limit: int = DEFAULT_UPLOAD_LIMIT,
+    create: bool = False,
+) -> ImportResult:
+    """Save, check and import an upload in this request; the upload is always removed after.
+    `create`: a missing project is created in the import's transaction (nothing of it stays if the import fails)."""
+    saved = save_upload(db, settings, project_name, filename, stream, limit=limit, create=create)
+    folder = upload_folder(settings, saved.token)
+    try:
+        return import_saved(db, settings, project_name, saved, folder, every=every, adaptive=adaptive,
+                            created_by=created_by, limit=limit, create=create)
     finally:
-        shutil.rmtree(work, ignore_errors=True)
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def sweep_uploads(settings: Settings, keep: set[str], now: float | None = None,
+                  age_s: float = UNREFERENCED_UPLOAD_AGE_S) -> list[str]:
+    """Remove upload folders older than `age_s` whose token is not in `keep` (the uploads of import jobs still
+    queued): what a job cancelled before it ran, or a server stopped mid-upload, left behind."""
+    root = settings.uploads_dir
+    if not root.is_dir():
+        return []
+    now = time.time() if now is None else now
+    removed = []
+    for entry in root.iterdir():
+        token = entry.name.removeprefix("up-")
+        if not entry.name.startswith("up-") or token in keep:
+            continue
+        try:
+            old = now - entry.stat().st_mtime > age_s
+        except OSError:
+            continue
+        if old:
+            shutil.rmtree(entry, ignore_errors=True)
+            removed.append(entry.name)
+    return removed
 
 
 def _alias(message: str, work: Path, display: str) -> str:

@@ -1,6 +1,8 @@
 /* The import page: choose or name a project, drop files, upload them with progress; the API's error is shown
  * as it comes (bad uploads store nothing). A new project name is sent with create=true: the import creates the
- * project (the paper's label set, k = 3) in its own transaction, so researchers can start a project here. */
+ * project (the paper's label set, k = 3) in its own transaction, so researchers can start a project here.
+ * "In the background" (chosen for files over BACKGROUND_FROM) sends background=true: the server checks the
+ * upload, answers with an import job, and the page follows the job until it ends. */
 (function () {
   "use strict";
   const { api, upload, el, fmt, toast } = DASIP;
@@ -8,7 +10,10 @@
   const $ = (id) => document.getElementById(id);
   const NEW = "__new__";
   const NAME_RE = /^[a-z0-9][a-z0-9_-]{0,63}$/; // app.services.projects.PROJECT_NAME_RE
+  const BACKGROUND_FROM = 100 * 1024 * 1024; // bytes: a file this large is imported by a job
+  const POLL_MS = 1000;
   let files = [];
+  let backgroundTouched = false; // once the researcher sets the box, the page stops choosing for them
 
   function size(n) {
     if (n < 1024) return n + " B";
@@ -25,6 +30,7 @@
       el("span", { class: "row" }, el("span", { class: "muted small", text: size(f.size) }),
         el("button", { type: "button", class: "btn small ghost", text: "remove", onclick: () => { files.splice(i, 1); renderFiles(); } })))));
     $("import-submit").disabled = files.length === 0;
+    if (!backgroundTouched) $("background").checked = files.some((f) => f.size >= BACKGROUND_FROM);
   }
 
   function addFiles(list) {
@@ -50,6 +56,27 @@
   // A file dropped next to the zone must not make the browser leave the page.
   window.addEventListener("dragover", (ev) => ev.preventDefault());
   window.addEventListener("drop", (ev) => ev.preventDefault());
+
+  $("background").addEventListener("change", () => { backgroundTouched = true; });
+
+  // Follow an import job until it ends: its progress on the bar, its message in the status line.
+  async function followJob(started, name) {
+    const id = started.job.id;
+    const status = $("import-status");
+    const bar = $("upload-bar");
+    for (;;) {
+      const j = await api("GET", "/api/jobs/" + id + "?log_limit=1");
+      bar.firstElementChild.style.width = (100 * (j.progress || 0)).toFixed(0) + "%";
+      status.replaceChildren("Job ", el("a", { href: started.url, text: "#" + id }), " (" + j.status + "): " + (j.message || name));
+      if (j.finished) {
+        if (j.status === "succeeded") return { ...j.result, job: id };
+        const err = new Error("job #" + id + " " + j.status + (j.error ? ": " + j.error : ""));
+        err.status = 422;
+        throw err;
+      }
+      await new Promise((r) => setTimeout(r, POLL_MS));
+    }
+  }
 
   const select = $("project-select");
   select.addEventListener("change", () => { $("new-name-field").hidden = select.value !== NEW; });
@@ -94,12 +121,15 @@
         form.append("adaptive", $("adaptive").checked ? "true" : "false");
         // A new name: the server creates the project inside the import's transaction (a bad file leaves none).
         if (isNew) form.append("create", "true");
+        const background = $("background").checked;
+        if (background) form.append("background", "true");
         bar.hidden = false;
         $("import-status").textContent = "Uploading " + f.name + (files.length > 1 ? " (" + (i + 1) + " of " + files.length + ")" : "") + "…";
-        const res = await upload("/api/projects/" + encodeURIComponent(project) + "/imports", form, (share) => {
+        let res = await upload("/api/projects/" + encodeURIComponent(project) + "/imports", form, (share) => {
           bar.firstElementChild.style.width = (100 * share).toFixed(0) + "%";
-          if (share >= 1) $("import-status").textContent = "Reading " + f.name + " and extracting frames…";
+          if (share >= 1) $("import-status").textContent = background ? "Checking " + f.name + "…" : "Reading " + f.name + " and extracting frames…";
         });
+        if (background) res = await followJob(res, f.name);
         results.push({ file: f, res: res });
       }
       $("import-status").textContent = "";
@@ -107,7 +137,8 @@
       body.replaceChildren(
         el("p", {}, "Project ", el("strong", { text: project }), ":"),
         el("table", { class: "table small" }, el("tbody", {}, results.map((r) => el("tr", {},
-          el("td", { text: r.file.name }), el("td", { text: r.res.source_format || "" }),
+          el("td", {}, r.file.name, r.res.job ? el("a", { class: "muted small", href: "/jobs/" + r.res.job, text: " (job #" + r.res.job + ")" }) : ""),
+          el("td", { text: r.res.source_format || "" }),
           el("td", { class: "num", text: fmt.int(r.res.episodes) + " episodes" }),
           el("td", { class: "num", text: fmt.int(r.res.frames) + " frames" }))))),
         el("div", { class: "row", style: { marginTop: "10px" } },

@@ -105,6 +105,8 @@
       try {
         kinds = await api("GET", "/api/jobs/kinds");
       } catch (err) { showError(err.message); return; }
+      // kinds started elsewhere (imports: by the Import page) are not offered here
+      kinds = kinds.filter((k) => k.form !== false);
       kinds.forEach((k) => kindSel.appendChild(el("option", { value: k.kind, text: k.title + " (" + k.kind + ")", selected: k.kind === "train-cnn" })));
       kindSel.addEventListener("change", showKind);
       showKind();
@@ -217,6 +219,12 @@
         const target = j.result && j.result.page;
         if (typeof target === "string" && target.startsWith("/") && !target.startsWith("//")) {
           box.appendChild(el("p", {}, el("a", { class: "btn primary", href: target, dataset: { testid: "result-page" }, text: "Open the results page" })));
+        }
+        if (j.result && j.kind === "import" && j.result.project) {
+          const proj = encodeURIComponent(j.result.project);
+          box.appendChild(el("p", { class: "row" },
+            el("a", { class: "btn primary", href: "/projects/" + proj + "/label", text: "Start labelling" }),
+            el("a", { class: "btn", href: "/projects/" + proj, text: "Project " + j.result.project })));
         }
         if (j.result && j.result.policy && j.kind === "policy-train") {
           box.appendChild(el("p", {}, el("a", { class: "btn", href: "/rollouts", text: "Checkpoint " + j.result.policy + " on the Rollouts page" })));

@@ -349,3 +349,34 @@ def test_import_page_uploads_a_dataset_and_shows_api_errors(new_page, live: Live
     assert "notes.txt" in page.inner_text("#import-error")
     assert len(api(page, "/api/projects/uploaded/imports")) == 1  # nothing stored
     assert page.js_errors == []
+
+
+def test_a_background_import_is_a_job_the_page_follows(new_page, live: Live) -> None:
+    from app.jobs.worker import Worker
+
+    page = new_page("rita")
+    page.goto("/import")
+    page.select_option("#project-select", "__new__")
+    page.fill("#new-name", "in-background")
+    page.set_input_files("#file-input", str(live.upload_zip))
+    assert not page.is_checked("#background")  # a small file is imported in the request unless asked
+    page.check("#background")
+    page.click("#import-submit")
+    # No worker yet: the upload was checked and saved, and the page follows the queued job.
+    page.wait_for_selector("#import-status a[href^='/jobs/']")
+    assert "queued" in page.inner_text("#import-status")
+    assert page.request.get("/api/projects/in-background").status == 404  # made by the import, not before
+    worker = Worker(live.settings, ["cpu"]).start()
+    try:
+        page.wait_for_selector("#import-result:not([hidden])", timeout=60_000)
+    finally:
+        worker.stop()
+    assert "1 episodes" in page.inner_text("#import-result") and "job #" in page.inner_text("#import-result")
+    assert len(api(page, "/api/projects/in-background/imports")) == 1
+    job = page.request.get(page.locator("#import-result a[href^='/jobs/']").get_attribute("href").replace(
+        "/jobs/", "/api/jobs/")).json()
+    assert job["kind"] == "import" and job["status"] == "succeeded" and job["result"]["episodes"] == 1
+    page.goto("/jobs")  # started by the Import page, so the new-job form does not offer the kind
+    page.wait_for_selector("#job-kind option", state="attached")
+    assert "import" not in [o.get_attribute("value") for o in page.locator("#job-kind option").all()]
+    assert page.js_errors == []

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
+from fastapi.responses import JSONResponse
 
 from app.api.deps import DbDep, ProjectName, ResearcherUser, SettingsDep
+from app.jobs import service as job_service
 from app.services import imports as import_service
-from app.services.errors import TooLarge
+from app.services.errors import Invalid, TooLarge
 from app.services.projects import get_project
 
 router = APIRouter(prefix="/api/projects", tags=["imports"])
@@ -42,7 +45,7 @@ def list_imports(project: ProjectName, _user: ResearcherUser, db: DbDep) -> list
     return import_service.list_datasets(db, project)
 
 
-@router.post("/{project}/imports", status_code=201)
+@router.post("/{project}/imports", status_code=201, response_model=None)
 def upload(
     request: Request,
     user: ResearcherUser,
@@ -52,14 +55,31 @@ def upload(
     file: UploadFile = File(..., description=".zip (zarr / LeRobot / image folder), .hdf5 (robomimic) or a video"),
     every: int = Form(5),
     adaptive: bool = Form(True),
-) -> dict:
+    background: bool = Form(False, description="import in an `import` job: answer 202 with the job at once"),
+) -> dict | JSONResponse:
     """Import an uploaded file: its episodes, and frames picked every `every` steps (+ adaptive picks).
     `create=true` makes a missing project in the same transaction. Bad uploads answer 4xx and store nothing
-    (not even the new project)."""
+    (not even the new project). With `background=true` the file is saved and checked (type, size, project, a
+    zip's directory: 4xx now), and an import job does the rest: 202 with the job (follow `GET /api/jobs/{id}`;
+    its result is this route's usual answer)."""
     limit = settings.upload_max_bytes
     declared = request.headers.get("content-length")
     if declared and declared.isdigit() and int(declared) > limit + 1024 * 1024:
         raise TooLarge(f"upload larger than the limit of {limit} bytes")
+    if background:
+        if not 1 <= every <= 100000:
+            raise Invalid(f"every: must be from 1 to 100000, not {every}")
+        saved = import_service.save_upload(db, settings, target.project, file.filename or "upload", file.file,
+                                           limit=limit, create=target.create)
+        params = {"project": target.project, "upload": saved.token, "filename": saved.display,
+                  "suffix": saved.suffix, "every": every, "adaptive": adaptive, "create": target.create}
+        try:
+            job_id = job_service.submit_job(db, settings, "import", params, owner_id=user.id, via="upload")
+        except BaseException:
+            shutil.rmtree(import_service.upload_folder(settings, saved.token), ignore_errors=True)
+            raise
+        job = job_service.get_job(db, job_id, log_after=None)
+        return JSONResponse({"job": job, "url": f"/jobs/{job_id}", "file": saved.display}, status_code=202)
     result = import_service.import_upload(
         db, settings, target.project, file.filename or "upload", file.file, every=every, adaptive=adaptive,
         created_by=user.id, limit=limit, create=target.create,

@@ -5,5 +5,5 @@ Later kinds (policy-train, rollout, calibrate) live in their own module here or 
 """
 
 # Each module registers its kinds at import: classifiers (train-cnn, train-resnet18, fewshot-vlm, lora-vlm),
-# policy (policy-train), rollout (rollout, calibrate).
-from app.jobs.kinds import classifiers, policy, rollout  # noqa: F401
+# policy (policy-train), rollout (rollout, calibrate), imports (import: uploads imported in the background).
+from app.jobs.kinds import classifiers, imports, policy, rollout  # noqa: F401
