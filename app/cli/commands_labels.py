@@ -32,7 +32,8 @@ def import_cmd(
     for path in paths:
         try:
             result = import_service.import_path(
-                db, settings, project, path, every=every, adaptive=adaptive, create=True
+                db, settings, project, path, every=every, adaptive=adaptive, create=True,
+                progress=lambda _f, m: typer.echo(f"  {m}", err=True),  # stages and every 10% of the frames
             )
         except ServiceError as exc:
             raise CliError(exc.message) from None

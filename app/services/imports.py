@@ -120,13 +120,13 @@ def import_path(
 
         frame_rows: list[dict] = []
         say(0.3, f"{label}: {store.n_episodes} episodes; storing {len(picks)} frames")
-        step = max(len(picks) // 50, 1)
+        # a stop is looked for at every 2% of the frames, progress said at every 10% (each message is a log line)
+        check_every, say_every = max(len(picks) // 50, 1), max(len(picks) // 10, 1)
         for n, pick in enumerate(picks):
-            if n % step == 0:
-                if check is not None:
-                    check()
-                if n:
-                    say(0.3 + 0.6 * n / len(picks), f"{label}: {n} of {len(picks)} frames stored")
+            if check is not None and n % check_every == 0:
+                check()
+            if n and n % say_every == 0:
+                say(0.3 + 0.6 * n / len(picks), f"{label}: {n} of {len(picks)} frames stored")
             img = store.frame(pick.episode, pick.index, image_key)
             digest, ext, new = images.store_image(settings.frames_dir, img)
             if new:

@@ -167,5 +167,6 @@ def test_reimport_says_the_episodes_were_added_again(data_env: Path, toy_store: 
             reset_settings_cache()
         return capsys.readouterr().err
 
-    assert "note:" not in dasip_import()
+    first = dasip_import()
+    assert "note:" not in first and "frames to the database" in first  # its stages, on stderr
     assert "added again" in dasip_import()
