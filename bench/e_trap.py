@@ -5,11 +5,12 @@ but the CNN says E on ~7% of the calls, on frames where the T is almost in place
 gives E a cheap triple. Found in the test rollouts of the v2 benchmark: five of the seven episodes adaptive
 lost against max ended in a run of E labels at coverage 0.944-0.949. This benchmark counts such runs in a
 rollout result (its max and adaptive modes), reruns adaptive on the same episodes with another triple for E
-(`--e-triple`; default: C's) and compares the three with max, paired episode by episode. What it found
-(README, docs/runtime.md): C's deterministic 25-step triple at E changes nothing; a stochastic one
-(25:heun:sde:tweedie) wins the stalled episodes back.
+(`--e-triple`; default: C's), or with the result's own mapping and escalation (`--escalate E:3`: an E kept
+more than 3 control steps in a row gets `--escalate-triple`, default max), and compares the three with max,
+paired episode by episode. What it found (README, docs/runtime.md): C's deterministic 25-step triple at E
+changes nothing; a stochastic one (25:heun:sde:tweedie) wins the stalled episodes back.
 
-    .venv/bin/python bench/e_trap.py --result bench/out/dasip_pusht_rollouts.json [--e-triple T] [--run 5]
+    .venv/bin/python bench/e_trap.py --result bench/out/dasip_pusht_rollouts.json [--e-triple T | --escalate E:3]
 
 RESULT is a rollout result with `max` and `adaptive:NAME` (bench/dasip.py's dasip_ENV_rollouts.json, or
 `dasip rollout --json`). The rerun uses the result's checkpoint, classifier, seeds and options; max is the
@@ -45,8 +46,10 @@ def e_runs(result: dict[str, Any], mode: str, run: int) -> dict[str, Any]:
     hit = [e for e in eps if "E" * run in "".join(lab or "-" for lab in e["log"]["label"])]
     calls = sum(len(e["log"]["label"]) for e in eps)
     e_calls = sum(lab == "E" for e in eps for lab in e["log"]["label"])
+    escalated = sum(bool(x) for e in eps for x in e["log"].get("escalated") or ())
     lost = [e for e in eps if not e["success"] and mx[(e["sample_seed"], e["seed"])]]
-    return {"episodes": len(eps), "e_share": e_calls / calls if calls else None, "with_run": len(hit),
+    return {"episodes": len(eps), "e_share": e_calls / calls if calls else None,
+            "escalated_share": escalated / calls if calls else None, "with_run": len(hit),
             "with_run_success": sum(e["success"] for e in hit),
             "with_run_max_success": sum(mx[(e["sample_seed"], e["seed"])] for e in hit),
             "lost_vs_max": len(lost), "lost_vs_max_in_run": sum(e in hit for e in lost),
@@ -58,6 +61,8 @@ def main() -> None:
     ap.add_argument("--result", type=Path, default=OUT / "dasip_pusht_rollouts.json")
     ap.add_argument("--run", type=int, default=5, help="E labels in a row that count as a run")
     ap.add_argument("--e-triple", help="the triple E gets in the rerun (default: C's)")
+    ap.add_argument("--escalate", help="rerun with the result's mapping and this escalation instead (e.g. E:3)")
+    ap.add_argument("--escalate-triple", help="the escalated steps' triple (default: the result's max triple)")
     ap.add_argument("--name", default="e_trap", help="output name under bench/out")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
@@ -72,27 +77,43 @@ def main() -> None:
     mapping = dict(base["mapping"])
     if "E" not in mapping or "C" not in mapping:
         fail(f"{args.result}: its mapping has no E or no C label ({mapping})")
-    if args.e_triple:
+    if args.escalate and args.e_triple:
+        fail("--e-triple and --escalate: give one of the two")
+    if args.escalate_triple and not args.escalate:
+        fail("--escalate-triple needs --escalate")
+    try:
+        e_triple = str(Triple.parse(args.e_triple)) if args.e_triple else mapping["C"]
+        esc_triple = str(Triple.parse(args.escalate_triple)) if args.escalate_triple else base["max_triple"]
+    except ValueError as exc:
+        fail(f"--e-triple / --escalate-triple: {exc}")
+    escalate = None
+    if args.escalate:
+        from policy.runtime import RuntimeConfigError
+        from policy.runtime.controller import parse_escalate
+
         try:
-            e_triple = str(Triple.parse(args.e_triple))
-        except ValueError as exc:
-            fail(f"--e-triple: {exc}")
-    else:
-        e_triple = mapping["C"]
-    fixed = {**mapping, "E": e_triple}
+            escalate = parse_escalate(args.escalate)
+        except RuntimeConfigError as exc:
+            fail(f"--{exc}")
+    fixed = dict(mapping) if escalate else {**mapping, "E": e_triple}
     cfg = base["config"]
 
     from app.cli.commands_rollout import classifier_specs  # the app's artifact loader, as dasip rollout uses
 
-    spec = classifier_specs([f"cnn-E-{e_triple.replace(':', '-')}={clf['source']}"])[0]
-    print(f"rerunning {mode} with E -> {fixed['E']} on {len(base['seeds']['env'])} env seeds x inference seeds "
+    what = (f"escalate-{'-'.join(f'{k}{v}' for k, v in escalate.items())}" if escalate
+            else f"E-{e_triple.replace(':', '-')}")
+    spec = classifier_specs([f"cnn-{what}={clf['source']}"])[0]
+    change = f"escalation {args.escalate} -> {esc_triple}" if escalate else f"E -> {fixed['E']}"
+    print(f"rerunning {mode} with {change} on {len(base['seeds']['env'])} env seeds x inference seeds "
           f"{base['seeds']['sample_seeds']}", flush=True)
     rerun = run_rollouts(RolloutConfig(
         env=base["env"], ckpt=cfg["ckpt"], classifiers=[spec], modes="adaptive", episodes=cfg["episodes"],
         seed=cfg["seed"], sample_seeds=base["seeds"]["sample_seeds"], vector=cfg["vector"], mapping=fixed,
         max_triple=base["max_triple"], frame_size=cfg["frame_size"], action_steps=cfg.get("action_steps"),
+        max_steps=cfg.get("max_steps"),
         confidence_threshold=cfg.get("confidence_threshold"), smoothing=cfg.get("smoothing", "none"),
-        hold=cfg.get("hold", 2), hold_up=cfg.get("hold_up")))
+        hold=cfg.get("hold", 2), hold_up=cfg.get("hold_up"), escalate=escalate,
+        escalate_triple=esc_triple if escalate else None))
     new_mode = rerun["order"][0]
     combined = {k: base[k] for k in ("format", "format_version", "env", "checkpoint", "mapping", "max_triple",
                                      "options", "seeds")}
@@ -101,17 +122,18 @@ def main() -> None:
     combined["summary"] = summarise(combined)
     stats = {mode: e_runs(combined, mode, args.run), new_mode: e_runs(combined, new_mode, args.run)}
     out = {"command": sys.argv, "result": str(args.result), "mapping": mapping, "fixed_mapping": fixed,
-           "run": args.run, "e_runs": stats, "summary": combined["summary"], "rerun": rerun}
+           "escalate": escalate, "escalate_triple": esc_triple if escalate else None, "run": args.run, "e_runs": stats, "summary": combined["summary"], "rerun": rerun}
     write_text(OUT / f"{args.name}.json", json.dumps(out) + "\n")
     seeds = base["seeds"]["env"]
     md = ["# The End-label trap on Push-T", "", f"`.venv/bin/python {' '.join(sys.argv)}`", "",
           f"Result `{args.result}` (env seeds {seeds[0]}..{seeds[-1]} x inference seeds "
-          f"{base['seeds']['sample_seeds']}); mapping `{json.dumps(mapping)}`; the rerun gives E "
-          f"`{fixed['E']}`.", "",
-          f"| Mode | E share of calls | Episodes with {args.run}+ E in a row | ... of them solved | ... solved by max "
-          "| Lost vs max | ... of those in an E run | Max coverage of the lost |", "|---|---:|---:|---:|---:|---:|---:|---|"]
+          f"{base['seeds']['sample_seeds']}); mapping `{json.dumps(mapping)}`; the rerun: {change}.", "",
+          f"| Mode | E share of calls | Escalated calls | Episodes with {args.run}+ E in a row | ... of them solved "
+          "| ... solved by max | Lost vs max | ... of those in an E run | Max coverage of the lost |",
+          "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     for name, s in stats.items():
-        md.append(f"| {name} | {100 * (s['e_share'] or 0):.1f}% | {s['with_run']} | {s['with_run_success']} "
+        md.append(f"| {name} | {100 * (s['e_share'] or 0):.1f}% | {100 * (s['escalated_share'] or 0):.1f}% "
+                  f"| {s['with_run']} | {s['with_run_success']} "
                   f"| {s['with_run_max_success']} | {s['lost_vs_max']} | {s['lost_vs_max_in_run']} "
                   f"| {', '.join(map(str, s['lost_max_coverage'])) or '-'} |")
     md += ["", "Success, paired with max on the same episodes:", "", success_table(combined),

@@ -165,6 +165,9 @@ def rollout_command(
     smoothing: str = typer.Option("none", help="none | grammar | hysteresis | grammar+hysteresis"),
     hold: int = typer.Option(2, help="Hysteresis: control steps a new label must persist."),
     hold_up: int | None = typer.Option(None, help="Hysteresis for a costlier label (default: --hold)."),
+    escalate: str | None = typer.Option(None, help="Adaptive: LABEL:N[,...]: a label kept more than N control "
+                                                   "steps in a row gets --escalate-triple (e.g. E:3)."),
+    escalate_triple: str | None = typer.Option(None, help="Triple of an escalated step (default: the max triple)."),
     frame_size: int = typer.Option(96, help="Size the classifier's frame is rendered at."),
     no_batch: bool = typer.Option(False, "--no-batch", help="One policy call per environment (no grouping)."),
     max_steps: int | None = typer.Option(None, help="Override the task's step limit."),
@@ -184,7 +187,8 @@ def rollout_command(
     cfg = RolloutConfig(env=env, ckpt=str(ckpt), classifiers=specs, modes=modes, episodes=episodes, seed=seed,
                         sample_seeds=_ints(sample_seeds, "--sample-seeds"), vector=vector,
                         mapping=_mapping_option(mapping), max_triple=max_triple, confidence_threshold=confidence,
-                        smoothing=smoothing, hold=hold, hold_up=hold_up, frame_size=frame_size,
+                        smoothing=smoothing, hold=hold, hold_up=hold_up, escalate=escalate,
+                        escalate_triple=escalate_triple, frame_size=frame_size,
                         batched=not no_batch, max_steps=max_steps, action_steps=action_steps,
                         video_dir=str(video) if video else None, video_episodes=video_episodes, threads=threads,
                         device=device)

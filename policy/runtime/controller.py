@@ -8,6 +8,12 @@ policy/runtime/smoothing.py), groups the episodes by triple and makes one batche
 and its confidence, whether the fallback fired, the oracle phase, the triple, its NFE, and the episode's share
 of the frame-render, classifier and policy wall time.
 
+Escalation (`escalate`, label -> n): an episode whose label stays L for more than n control steps in a row gets
+`escalate_triple` (default: the max triple) until its label changes. Why: a label that overstays contradicts
+what it means or says the policy is stuck; measured on Push-T, the CNN's End label during a running episode
+(the oracle's End is the coverage that ends it) came in runs at coverage 0.944-0.949 where a cheap ODE triple
+stalled short of the 0.95 goal and fresh SDE noise got it over (README, "what the End label does").
+
 Label sources: `ClassifierSource` (any object with `classes` and `predict`), `OracleSource` (the privileged
 phase from the simulator, policy.envs.oracle.phase), `RandomSource` (labels drawn from a histogram with the
 episode's own generator) and none (a fixed triple every step).
@@ -106,8 +112,33 @@ class RandomSource:
         return SourceOutput(None, labels, [0.0] * len(episodes), 0.0)
 
 
-LOG_KEYS = ("t", "label", "raw_label", "confidence", "fallback", "phase", "triple", "nfe", "batch",
+LOG_KEYS = ("t", "label", "raw_label", "confidence", "fallback", "escalated", "phase", "triple", "nfe", "batch",
             "frame_s", "classifier_s", "policy_s", "sim_s")
+
+
+def parse_escalate(value: Any) -> dict[str, int]:
+    """`escalate` from "E:3,S:5" or {"E": 3}: label -> control steps in a row before the escalation triple."""
+    if value is None or value == "":
+        return {}
+    if isinstance(value, str):
+        items = []
+        for part in value.split(","):
+            label, sep, n = part.strip().partition(":")
+            if not sep or not n.strip().isdigit():
+                raise RuntimeConfigError(f"escalate: {part.strip()!r} is not LABEL:STEPS (e.g. E:3)")
+            items.append((label.strip(), int(n)))
+    elif isinstance(value, Mapping):
+        items = list(value.items())
+    else:
+        raise RuntimeConfigError(f"escalate: expected LABEL:STEPS[,...] or an object, got {value!r}")
+    out: dict[str, int] = {}
+    for label, n in items:
+        if not isinstance(label, str) or not label:
+            raise RuntimeConfigError(f"escalate: bad label {label!r}")
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+            raise RuntimeConfigError(f"escalate: {label}: the steps in a row must be an integer >= 1, got {n!r}")
+        out[label] = int(n)
+    return out
 
 
 @dataclass
@@ -128,6 +159,8 @@ class EpisodeState:
     log: dict[str, list[Any]] = field(default_factory=lambda: {k: [] for k in LOG_KEYS})
     done: bool = False
     current_phase: str | None = None  # the oracle phase at this control step (None until asked)
+    run_label: str | None = None  # the label of the current run of equal labels, and its length
+    run_len: int = 0
 
     def __post_init__(self) -> None:
         self.generator = episode_generator(self.sample_seed, self.seed)
@@ -158,7 +191,8 @@ class Controller:
     def __init__(self, policy: Any, *, source: Any = None, mapping: Mapping[str, Triple] | None = None,
                  fixed: Triple | None = None, max_triple: Triple | None = None,
                  confidence_threshold: float | None = None, smoothing: str = "none", hold: int = 2,
-                 hold_up: int | None = None, batched: bool = True, record_phase: bool = True) -> None:
+                 hold_up: int | None = None, batched: bool = True, record_phase: bool = True,
+                 escalate: Mapping[str, int] | None = None, escalate_triple: Triple | None = None) -> None:
         if (fixed is None) == (source is None):
             raise RuntimeConfigError("a controller needs exactly one of a label source or a fixed triple")
         if source is not None and not mapping:
@@ -176,6 +210,12 @@ class Controller:
         self.hold, self.hold_up = hold, hold_up
         self.batched = batched
         self.record_phase = record_phase
+        self.escalate = parse_escalate(escalate) if source is not None else {}
+        unknown = sorted(set(self.escalate) - set(self.mapping))
+        if unknown:
+            raise RuntimeConfigError(f"escalate: label(s) {', '.join(unknown)} not in the mapping "
+                                     f"({', '.join(self.mapping)})")
+        self.escalate_triple = escalate_triple or self.max_triple
         cfg = policy.config
         self.keys = (["state"] if cfg.obs_type == "state" or cfg.use_state_with_image else []) + (
             ["image"] if cfg.obs_type == "image" else [])
@@ -217,6 +257,7 @@ class Controller:
         raws: list[str | None] = [None] * n
         confs: list[float | None] = [None] * n
         falls = [False] * n
+        escalated = [False] * n
         frame_s = [0.0] * n
         clf_share = [0.0] * n
         if self.source is None:
@@ -231,7 +272,16 @@ class Controller:
                 raw = out.labels[i]
                 label, conf, fell = self._label(ep, raw, None if out.probs is None else out.probs[i], classes)
                 labels[i], raws[i], confs[i], falls[i] = label, raw, conf, fell
-                triples.append(self.mapping.get(label, self.max_triple))  # unmapped letter: spend the max
+                if label == ep.run_label:
+                    ep.run_len += 1
+                else:
+                    ep.run_label, ep.run_len = label, 1
+                limit = self.escalate.get(label)
+                if limit is not None and ep.run_len > limit:
+                    escalated[i] = True
+                    triples.append(self.escalate_triple)
+                else:
+                    triples.append(self.mapping.get(label, self.max_triple))  # unmapped letter: spend the max
         obs = self._obs_batch(episodes)
         actions: list[np.ndarray | None] = [None] * n
         policy_s, batch, nfes = [0.0] * n, [0] * n, [0] * n
@@ -251,6 +301,7 @@ class Controller:
             log["raw_label"].append(raws[i])
             log["confidence"].append(None if confs[i] is None else round(confs[i], 4))
             log["fallback"].append(falls[i])
+            log["escalated"].append(escalated[i])
             log["phase"].append(ep.current_phase)
             log["triple"].append(str(triples[i]))
             log["nfe"].append(nfes[i])

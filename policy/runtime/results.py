@@ -93,9 +93,10 @@ def _mode_summary(mode: Mapping[str, Any]) -> dict[str, Any]:
     cycle = sum(sums.values())
     labels: dict[str, int] = {}
     triples: dict[str, int] = {}
-    agree = raw_agree = compared = fallbacks = 0
+    agree = raw_agree = compared = fallbacks = escalations = 0
     for e in episodes:
         log = e["log"]
+        escalations += sum(bool(x) for x in log.get("escalated") or ())  # results before escalation have none
         for lab, raw, ph, tri, fb in zip(log["label"], log["raw_label"], log["phase"], log["triple"],
                                          log["fallback"], strict=True):
             triples[tri] = triples.get(tri, 0) + 1
@@ -131,6 +132,7 @@ def _mode_summary(mode: Mapping[str, Any]) -> dict[str, Any]:
         "oracle_agreement": agree / compared if compared else None,
         "raw_oracle_agreement": raw_agree / compared if compared and mode["kind"] == "adaptive" else None,
         "fallback_rate": fallbacks / calls if calls and mode["kind"] == "adaptive" else None,
+        "escalation_rate": escalations / calls if calls and mode["kind"] == "adaptive" else None,
         "per_seed": per_seed,
     }
     return out
@@ -307,7 +309,8 @@ MODE_COLUMNS = ("name", "title", "kind", "triple", "episodes", "inference_seeds"
                 "lost_vs_max", "mcnemar_p", "mean_max_coverage", "nfe_total", "nfe_total_sd",
                 "nfe_per_episode", "nfe_per_call", "policy_s_total", "classifier_s_total", "frame_s_total",
                 "sim_s_total", "compute_s_total", "compute_s_total_sd", "policy_ms_per_call", "classifier_share",
-                "fold_nfe", "fold_compute_s", "compute_vs_oracle", "oracle_agreement", "fallback_rate")
+                "fold_nfe", "fold_compute_s", "compute_vs_oracle", "oracle_agreement", "fallback_rate",
+                "escalation_rate")
 EPISODE_COLUMNS = ("mode", "sample_seed", "seed", "success", "steps", "max_coverage", "final_coverage", "calls",
                    "nfe", "policy_s", "classifier_s", "frame_s", "sim_s", "labels", "video")
 

@@ -25,7 +25,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from policy.runtime.controller import ClassifierSource, Controller, EpisodeState, OracleSource, RandomSource
+from policy.runtime.controller import (
+    ClassifierSource,
+    Controller,
+    EpisodeState,
+    OracleSource,
+    RandomSource,
+    parse_escalate,
+)
 from policy.runtime.errors import RolloutCancelled, RuntimeConfigError
 from policy.runtime.modes import (
     ABLATION_GRID,
@@ -65,6 +72,9 @@ class RolloutConfig:
     smoothing: str = "none"  # none | grammar | hysteresis | grammar+hysteresis
     hold: int = 2  # hysteresis: control steps a new label must persist
     hold_up: int | None = None  # hysteresis for a costlier label (default: hold)
+    # adaptive modes: a label kept more than n control steps in a row gets escalate_triple (default: max)
+    escalate: dict[str, int] | str | None = None
+    escalate_triple: str | None = None
     frame_size: int = 96  # the classifier's frame is rendered at this size (its preprocessing resizes)
     batched: bool = True  # group episodes by triple (False: one policy call per episode)
     matched_candidates: list[str] | None = None  # default: the ablation grid plus the mapping's triples
@@ -133,6 +143,8 @@ class _Plan:
     clf_mappings: dict[str, dict[str, Triple]]
     classifiers: dict[str, ClassifierSpec]
     sample_seeds: list[int]
+    escalate: dict[str, int] = field(default_factory=dict)
+    escalate_triple: Triple | None = None
 
 
 def _check(cfg: RolloutConfig) -> _Plan:
@@ -178,6 +190,14 @@ def _check(cfg: RolloutConfig) -> _Plan:
     else:
         run_mapping = parse_mapping(PAPER_MAPPING)
     max_triple = _triple(cfg.max_triple, "max_triple") if cfg.max_triple is not None else max_triple_of(run_mapping)
+    escalate = parse_escalate(cfg.escalate)
+    for name, mapping in clf_mappings.items():
+        unknown = sorted(set(escalate) - set(mapping))
+        if unknown:
+            raise RuntimeConfigError(f"escalate: label(s) {', '.join(unknown)} not in the mapping of classifier "
+                                     f"{name!r} ({', '.join(mapping)})")
+    escalate_triple = (_triple(cfg.escalate_triple, "escalate_triple") if cfg.escalate_triple is not None
+                       else max_triple)
     modes = parse_modes(cfg.modes, names)
     if cfg.matched_candidates is not None:
         if not cfg.matched_candidates:
@@ -208,7 +228,7 @@ def _check(cfg: RolloutConfig) -> _Plan:
 
     policy = with_action_steps(policy.to(device).eval(), cfg.action_steps, RuntimeConfigError)
     return _Plan(cfg, policy, modes, run_mapping, max_triple, clf_mappings,
-                 {c.name: c for c in cfg.classifiers}, seeds)
+                 {c.name: c for c in cfg.classifiers}, seeds, escalate, escalate_triple)
 
 
 def _make_envs(cfg: RolloutConfig, policy: Any, n: int) -> list[Any]:
@@ -355,7 +375,8 @@ def _controller(plan: _Plan, mode: ModeSpec, triple: Triple | None = None,
         spec = plan.classifiers[mode.classifier or ""]
         return Controller(plan.policy, source=ClassifierSource(spec.classifier, cfg.frame_size),
                           mapping=plan.clf_mappings[spec.name], confidence_threshold=cfg.confidence_threshold,
-                          smoothing=cfg.smoothing, hold=cfg.hold, hold_up=cfg.hold_up, **common)
+                          smoothing=cfg.smoothing, hold=cfg.hold, hold_up=cfg.hold_up, escalate=plan.escalate,
+                          escalate_triple=plan.escalate_triple, **common)
     if mode.kind == "oracle":
         return Controller(plan.policy, source=OracleSource(), mapping=plan.run_mapping, **common)
     assert histogram is not None
@@ -455,7 +476,9 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], progress: Progress |
         "mapping": {k: str(v) for k, v in plan.run_mapping.items()},
         "max_triple": str(plan.max_triple),
         "options": {"confidence_threshold": cfg.confidence_threshold, "smoothing": cfg.smoothing, "hold": cfg.hold,
-                    "hold_up": cfg.hold_up, "frame_size": cfg.frame_size, "batched": cfg.batched},
+                    "hold_up": cfg.hold_up, "frame_size": cfg.frame_size, "batched": cfg.batched,
+                    "escalate": plan.escalate or None,
+                    "escalate_triple": str(plan.escalate_triple) if plan.escalate else None},
         "torch_threads": torch.get_num_threads(),
         "device": str(next(plan.policy.parameters()).device),
         "vector": len(envs),

@@ -127,6 +127,8 @@
       const act = intOrNull("r-action-steps"); if (act !== null) params.action_steps = act;
       const vids = intOrNull("r-video-episodes"); params.video_episodes = vids;
       if ($("r-mapping").value) params.mapping = $("r-mapping").value;
+      if ($("r-escalate").value.trim()) params.escalate = $("r-escalate").value.trim();
+      if ($("r-escalate-triple").value.trim()) params.escalate_triple = $("r-escalate-triple").value.trim();
       submit("rollout", params, "r-error", (id) => "/rollouts/" + id);
     });
     $("calibrate-form").addEventListener("submit", (ev) => {
@@ -216,10 +218,10 @@
           n === "max" || dash(diff) ? "–" : (diff >= 0 ? "+" : "") + fmt.fixed(diff, 1)].concat(paired(m.success_vs_max_paired),
           pusht ? [num(m.mean_max_coverage, 3)] : [], [pct(m.oracle_agreement, 0), labelChips(m.label_histogram)]) };
       }), { id: "ro-success-table", "data-testid": "success-table" });
-    const nfe = table(["Mode", "Triple", "Calls / episode", "NFE / call", "NFE / episode", "NFE total", "Fallback rate", "Triples used"], order.map((n) => {
+    const nfe = table(["Mode", "Triple", "Calls / episode", "NFE / call", "NFE / episode", "NFE total", "Fallback rate", "Escalated", "Triples used"], order.map((n) => {
       const m = s[n];
       return { dataset: { mode: n }, cells: [m.title, v.modes[n].triple || "by label", num(m.calls_per_episode, 1), num(m.nfe_per_call, 1),
-        num(m.nfe_per_episode, 0), pm(m.nfe_total, m.nfe_total_sd, 0), pct(m.fallback_rate), labelChips(m.triple_histogram)] };
+        num(m.nfe_per_episode, 0), pm(m.nfe_total, m.nfe_total_sd, 0), pct(m.fallback_rate), pct(m.escalation_rate), labelChips(m.triple_histogram)] };
     }), { id: "ro-nfe-table" });
     box.replaceChildren(
       card("Computation time per mode", el("p", { class: "small muted", text: "Compute = policy + classifier + rendering its frames, summed over one inference seed's episodes (the paper's computation time), mean ± sd across inference seeds. Fold = max's total / this mode's." }), time),

@@ -136,6 +136,10 @@ def test_bad_params_are_422_and_annotators_403(app, db: Database, settings: Sett
         ("rollout", {"policy": policy_id, "episodes": 0}, "params.episodes"),
         ("rollout", {"policy": policy_id, "action_steps": 16}, "params.action_steps"),  # horizon 16
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "action_steps": 0}, "params.action_steps"),
+        ("rollout", {"policy": policy_id, "classifiers": [artifact_id], "escalate": "E:0"}, "params.escalate"),
+        ("rollout", {"policy": policy_id, "classifiers": [artifact_id], "escalate": "Q:3"}, "params.escalate"),
+        ("rollout", {"policy": policy_id, "classifiers": [artifact_id], "escalate": "E:3",
+                     "escalate_triple": "3:warp:ode"}, "params.escalate_triple"),
         ("rollout", {"policy": policy_id, "classifiers": [artifact_id], "mapping": {"I": "1:euler:ode"}},
          "params.mapping"),
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "seed": 100010}, "params.seed"),

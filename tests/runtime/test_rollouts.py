@@ -208,6 +208,42 @@ def test_smoothing_in_closed_loop(policy) -> None:
     assert log["raw_label"] == ["I", "C", "C", "I"] and log["label"] == ["I", "N", "C", "N"]
 
 
+def test_escalation_after_a_label_overstays(policy) -> None:
+    # I E E E E I E: with E:2 the third and later E of a run get the escalation triple; a new run starts over
+    rows = [[1, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 1], [0, 0, 0, 1], [0, 0, 0, 1], [1, 0, 0, 0], [0, 0, 0, 1]]
+    base = {"policy": policy, "modes": "adaptive", "episodes": 1, "vector": 1, "max_steps": 56}
+
+    def run(**options):  # type: ignore[no-untyped-def]
+        spec = ClassifierSpec("s", Scripted(CLASSES, rows), MAPPING)
+        return run_rollouts({**base, "classifiers": [spec], **options})
+
+    plain = run()["modes"]["adaptive:s"]["episodes"][0]["log"]
+    assert plain["label"] == list("IEEEEIE") and not any(plain["escalated"])
+    res = run(escalate="E:2")
+    log = res["modes"]["adaptive:s"]["episodes"][0]["log"]
+    assert log["label"] == list("IEEEEIE")  # the label is kept, only its triple changes
+    assert log["escalated"] == [False, False, False, True, True, False, False]
+    assert log["triple"] == [MAPPING["I"], MAPPING["E"], MAPPING["E"], str(MAX), str(MAX), MAPPING["I"], MAPPING["E"]]
+    assert log["nfe"][3] == MAX.nfe and log["nfe"][2] == 1
+    assert res["summary"]["modes"]["adaptive:s"]["escalation_rate"] == pytest.approx(2 / 7)
+    assert res["options"]["escalate"] == {"E": 2} and res["options"]["escalate_triple"] == str(MAX)
+    own = run(escalate={"E": 3, "I": 1}, escalate_triple="7:euler:ode")["modes"]["adaptive:s"]["episodes"][0]["log"]
+    assert own["escalated"] == [False, False, False, False, True, False, False]
+    assert own["triple"][4] == "7:euler:ode:none"
+    assert "escalation_rate" in modes_csv(res).splitlines()[0].split(",")
+
+
+@pytest.mark.parametrize("escalate,match", [
+    ("E", "not LABEL:STEPS"), ("E:0", ">= 1"), ("E:x", "not LABEL:STEPS"), ({"E": True}, ">= 1"),
+    ("G:2", "G not in the mapping of classifier 's'"), (7, "expected LABEL:STEPS"),
+])
+def test_bad_escalation_is_one_clear_error(policy, escalate, match: str) -> None:
+    spec = ClassifierSpec("s", Scripted(CLASSES, [[1, 0, 0, 0]]), MAPPING)
+    with pytest.raises(RuntimeConfigError, match=match):
+        run_rollouts({"policy": policy, "classifiers": [spec], "modes": "adaptive", "episodes": 1,
+                      "escalate": escalate})
+
+
 def test_cancel(policy) -> None:
     calls = []
 

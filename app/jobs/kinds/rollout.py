@@ -153,6 +153,23 @@ def _check_action_steps(params: dict[str, Any], pol: dict[str, Any]) -> None:
                       f"{cfg['n_obs_steps']} observed steps, so at most {most} can be executed per call, not {n}")
 
 
+def _check_escalate(out: dict[str, Any], classes: list[list[str]]) -> None:
+    from policy.runtime import RuntimeConfigError
+    from policy.runtime.controller import parse_escalate
+
+    try:
+        escalate = parse_escalate(out.get("escalate"))
+    except RuntimeConfigError as exc:
+        raise Invalid(f"params.{exc}") from None
+    for i, labels in enumerate(classes):
+        unknown = sorted(set(escalate) - set(labels))
+        if unknown:
+            raise Invalid(f"params.escalate: label(s) {', '.join(unknown)} are not classes of "
+                          f"params.classifiers[{i}] ({', '.join(labels)})")
+    out["escalate"] = escalate or None
+    out["escalate_triple"] = _triple(out.get("escalate_triple"), "params.escalate_triple")
+
+
 def _prepare_rollout(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
     out = dict(params)
     pol = _policy(out, ctx)
@@ -171,6 +188,7 @@ def _prepare_rollout(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
     _check_sample_seeds(out["sample_seeds"])
     if out.get("hold_up") is not None and out["hold_up"] < 1:
         raise Invalid("params.hold_up: must be at least 1")
+    _check_escalate(out, [list(m.classes) for _, m in found])
     notes = [f"policy {pol['id']} ({pol.get('name')}), {out['env']}, classifiers "
              f"{', '.join(f'{n}={a}' for n, a in zip(out['classifier_names'], ids, strict=True)) or 'none'}"]
     return Prepared(out, "cpu", notes=notes)
@@ -293,7 +311,8 @@ def _run_rollout(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
         seed=params["seed"], sample_seeds=list(params["sample_seeds"]), vector=params["vector"],
         mapping=params.get("mapping"), max_triple=params.get("max_triple"),
         confidence_threshold=params.get("confidence_threshold"), smoothing=params["smoothing"], hold=params["hold"],
-        hold_up=params.get("hold_up"), frame_size=params["frame_size"], batched=params["batched"],
+        hold_up=params.get("hold_up"), escalate=params.get("escalate"), escalate_triple=params.get("escalate_triple"),
+        frame_size=params["frame_size"], batched=params["batched"],
         max_steps=params.get("max_steps"), action_steps=params.get("action_steps"),
         video_dir=str(out / "videos") if params["video"] else None, video_size=params["video_size"],
         video_episodes=params.get("video_episodes"), threads=_threads(params), device=params["device"])
@@ -418,6 +437,10 @@ register_kind(JobKind(
               help="env seed of the first episode (Push-T test states from 100000)"),
         Param("hold_up", "int", default=None, nullable=True, minimum=1, maximum=1000,
               help="hysteresis for a costlier label (default: hold)"),
+        Param("escalate", "str", default=None, nullable=True,
+              help="adaptive: LABEL:N[,...]; a label kept more than N control steps in a row gets escalate_triple"),
+        Param("escalate_triple", "str", default=None, nullable=True,
+              help="triple of an escalated step (default: the max triple)"),
         Param("batched", "bool", default=True, help="group environments by triple (one sampler call per group)"),
         Param("video", "bool", default=False, help="episode videos with label and triple drawn"),
         Param("video_episodes", "int", default=2, nullable=True, minimum=0, maximum=10000,
