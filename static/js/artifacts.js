@@ -107,7 +107,7 @@
     if (full.data_efficiency) studies.push(table("Data efficiency (test accuracy by training images)", ["training images", "accuracy", "epochs"],
       full.data_efficiency.rows.map((r) => [fmt.int(r.train_images), r.accuracy === null ? "skipped" : pct(r.accuracy), r.epochs_run || "–"])));
     if (full.noise_robustness) studies.push(table("Noise robustness (Gaussian noise, seed " + full.noise_robustness.seed + ")", ["sigma", "accuracy", "change"],
-      full.noise_robustness.rows.map((r) => [fmt.fixed(r.sigma, 2), pct(r.accuracy), r.delta === null ? "–" : (r.delta >= 0 ? "+" : "") + fmt.fixed(100 * r.delta, 1) + " pt"])));
+      full.noise_robustness.rows.map((r) => [fmt.fixed(r.sigma, 2), pct(r.accuracy), r.delta === null ? "–" : fmt.signed(100 * r.delta, 1) + " pt"])));
     if (full.shots_study) studies.push(table("Exemplars per label", ["shots", "accuracy", "macro F1"],
       full.shots_study.map((r) => [r.shots, pct(r.accuracy), fmt.fixed(r.macro_f1, 3)])));
     if (studies.length) { $("a-studies").hidden = false; $("a-studies-body").replaceChildren(...studies); }

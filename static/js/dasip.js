@@ -190,6 +190,11 @@
       if (x === null || x === undefined || Number.isNaN(Number(x))) return "–";
       return Number(x).toFixed(digits === undefined ? 2 : digits);
     },
+    // a difference: "+1.5", "-0.7", "+0.0" (the sign always shown)
+    signed(x, digits) {
+      const text = fmt.fixed(x, digits);
+      return text === "–" || Number(x) < 0 ? text : "+" + text;
+    },
     pct(x, digits) {
       if (x === null || x === undefined || Number.isNaN(Number(x))) return "–";
       return (100 * Number(x)).toFixed(digits === undefined ? 0 : digits) + "%";

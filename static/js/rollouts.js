@@ -207,7 +207,7 @@
         num(m.policy_ms_per_call, 1), pct(m.classifier_share)] };
     }), { id: "ro-time-table", "data-testid": "time-table" });
     const pusht = v.env === "pusht";
-    const paired = (p) => p ? [(p.ci95_points[0] >= 0 ? "+" : "") + fmt.fixed(p.ci95_points[0], 1) + " to " + (p.ci95_points[1] >= 0 ? "+" : "") + fmt.fixed(p.ci95_points[1], 1),
+    const paired = (p) => p ? [fmt.signed(p.ci95_points[0], 1) + " to " + fmt.signed(p.ci95_points[1], 1),
       p.only_this + " / " + p.only_reference + " (p " + (p.mcnemar_p < 0.01 ? p.mcnemar_p.toExponential(1) : fmt.fixed(p.mcnemar_p, 2)) + ")"] : ["–", "–"];
     const succ = table(["Mode", "Success", "95% CI", "Diff vs max (points)", "Paired 95% CI of diff", "Won / lost vs max"].concat(pusht ? ["Mean max coverage"] : [], ["Labels = oracle phase", "Labels used"]),
       order.map((n) => {
@@ -215,7 +215,7 @@
         const diff = m.success_diff_vs_max;
         return { dataset: { mode: n }, cells: [m.title, pm(dash(m.success_rate) ? null : 100 * m.success_rate, dash(m.success_sd) ? null : 100 * m.success_sd, 1) + "%",
           Math.round(100 * m.success_ci95[0]) + "–" + Math.round(100 * m.success_ci95[1]) + "%",
-          n === "max" || dash(diff) ? "–" : (diff >= 0 ? "+" : "") + fmt.fixed(diff, 1)].concat(paired(m.success_vs_max_paired),
+          n === "max" || dash(diff) ? "–" : fmt.signed(diff, 1)].concat(paired(m.success_vs_max_paired),
           pusht ? [num(m.mean_max_coverage, 3)] : [], [pct(m.oracle_agreement, 0), labelChips(m.label_histogram)]) };
       }), { id: "ro-success-table", "data-testid": "success-table" });
     const nfe = table(["Mode", "Triple", "Calls / episode", "NFE / call", "NFE / episode", "NFE total", "Fallback rate", "Escalated", "Triples used"], order.map((n) => {
