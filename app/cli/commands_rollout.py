@@ -228,6 +228,8 @@ def calibrate_command(
     confidence: float | None = typer.Option(None),
     smoothing: str = typer.Option("none"),
     hold: int = typer.Option(2),
+    escalate: str | None = typer.Option(None, help="Calibrate under this escalation (LABEL:N, as dasip rollout)."),
+    escalate_triple: str | None = typer.Option(None, help="Triple of an escalated step (default: the max triple)."),
     frame_size: int = typer.Option(96),
     max_steps: int | None = typer.Option(None),
     action_steps: int | None = typer.Option(None, help=ACTION_STEPS_HELP),
@@ -258,6 +260,7 @@ def calibrate_command(
                             test_episodes=t_count,
                             verify=not no_verify,
                             vector=vector, confidence_threshold=confidence, smoothing=smoothing, hold=hold,
+                            escalate=escalate, escalate_triple=escalate_triple,
                             frame_size=frame_size, max_steps=max_steps, action_steps=action_steps,
                             device=device, journal=journal)
     bar = _Bar("calibrate", quiet)

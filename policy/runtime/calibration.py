@@ -99,6 +99,9 @@ class CalibrationConfig:
     smoothing: str = "none"
     hold: int = 2
     hold_up: int | None = None
+    # the controller's escalation (policy.runtime.controller), as the mapping will be run with it
+    escalate: dict[str, int] | str | None = None
+    escalate_triple: str | None = None
     frame_size: int = 96
     max_steps: int | None = None
     action_steps: int | None = None  # actions executed per policy call (default: the checkpoint's)
@@ -252,6 +255,7 @@ def _fingerprint(c: CalibrationConfig, plan: Any, seeds: Sequence[int], max_t: T
         "max_triple": str(max_t), "confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing,
         "hold": c.hold, "hold_up": c.hold_up, "frame_size": c.frame_size, "max_steps": c.max_steps,
         "device": str(c.device),
+        **({"escalate": plan.escalate, "escalate_triple": str(plan.escalate_triple)} if plan.escalate else {}),
     }
 
 
@@ -281,8 +285,8 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
                        modes="max", episodes=c.episodes, seed=c.seed, sample_seeds=list(c.sample_seeds),
                        vector=c.vector, mapping=c.mapping, max_triple=c.max_triple,
                        confidence_threshold=c.confidence_threshold, smoothing=c.smoothing, hold=c.hold,
-                       hold_up=c.hold_up, frame_size=c.frame_size, max_steps=c.max_steps,
-                       action_steps=c.action_steps, device=c.device,
+                       hold_up=c.hold_up, escalate=c.escalate, escalate_triple=c.escalate_triple,
+                       frame_size=c.frame_size, max_steps=c.max_steps, action_steps=c.action_steps, device=c.device,
                        env_factory=c.env_factory)
     plan = _check(rc)
     if c.threads is not None:
@@ -321,7 +325,8 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
             source = OracleSource()
         ctl = Controller(plan.policy, source=source, mapping=mapping, max_triple=max_t,
                          confidence_threshold=c.confidence_threshold, smoothing=c.smoothing, hold=c.hold,
-                         hold_up=c.hold_up, record_phase=False)
+                         hold_up=c.hold_up, record_phase=False, escalate=plan.escalate,
+                         escalate_triple=plan.escalate_triple)
         need = None if floor is None else _needed(floor, total)
         episodes: list[dict[str, Any]] = []
         if need == 0:  # all-max success is within the tolerance of zero: every candidate passes unseen
@@ -434,7 +439,8 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         "baseline": baseline, "labels": evidence, "combined": combined, "backoff": backoff,
         "options": {"confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing, "hold": c.hold,
                     "hold_up": c.hold_up, "frame_size": c.frame_size,
-                    "action_steps": plan.policy.config.n_action_steps},
+                    "action_steps": plan.policy.config.n_action_steps, "escalate": plan.escalate or None,
+                    "escalate_triple": str(plan.escalate_triple) if plan.escalate else None},
         "runs": runs_done, "replayed_runs": journal.replayed if journal is not None else 0,
         "wall_s": time.perf_counter() - started,
     }

@@ -145,6 +145,7 @@ def test_bad_params_are_422_and_annotators_403(app, db: Database, settings: Sett
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "seed": 100010}, "params.seed"),
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "grid": ["7:nope:ode"]}, "params.grid[0]"),
         ("calibrate", {"policy": policy_id}, "params.classifier"),
+        ("calibrate", {"policy": policy_id, "classifier": artifact_id, "escalate": "Q:2"}, "params.escalate"),
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "min_share": 0.05, "verify": False},
          "params.min_share"),
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "min_share": 1.0}, "params.min_share"),

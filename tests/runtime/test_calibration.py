@@ -11,7 +11,7 @@ import pytest
 from policy.runtime import CalibrationConfig, ClassifierSpec, RuntimeConfigError, calibrate, search_label
 from policy.runtime.calibration import _backoff_steps, _candidates, back_off, floor_of
 from policy.triple import Triple, parse_mapping
-from tests.runtime.conftest import CLASSES, MAPPING
+from tests.runtime.conftest import CLASSES, MAPPING, Scripted
 
 GRID = ["1:euler:ode:none", "2:euler:ode:none", "2:heun:ode:none", "3:euler:sde:none"]
 
@@ -294,6 +294,21 @@ def test_calibration_reports_the_floor_it_used(policy) -> None:
                                       episodes=2, vector=2, max_steps=4, margin_se=1.0))
     assert out["margin_se"] == 1.0 and out["floor"] == 0.0 and out["needed_successes"] == 0
     assert out["episodes_per_run"] == 2 and out["combined"]["passed"]
+
+
+def test_calibration_runs_under_the_escalation_it_is_given(policy, tmp_path: Path) -> None:
+    """The mapping is calibrated with the controller options it will run with: escalation included, in the
+    evidence and in the journal's fingerprint (a journal of runs without it is not replayed)."""
+    spec = ClassifierSpec("s", Scripted(["I", "N", "C", "E"], [[0, 0, 0, 1]]), MAPPING)  # E at every step
+    base = {"env": "pusht", "policy": policy, "classifier": spec, "grid": GRID[:1], "seed": 500000, "episodes": 1,
+            "vector": 1, "max_steps": 32, "journal": tmp_path / "j.jsonl"}
+    plain = calibrate(CalibrationConfig(**base))
+    assert plain["options"]["escalate"] is None
+    esc = calibrate(CalibrationConfig(**base, escalate="E:1"))
+    assert esc["options"]["escalate"] == {"E": 1} and esc["options"]["escalate_triple"] == esc["max_triple"]
+    assert esc["replayed_runs"] == 0 and (tmp_path / "j.jsonl.stale").is_file()
+    with pytest.raises(RuntimeConfigError, match="escalate"):
+        calibrate(CalibrationConfig(**base, escalate="G:1"))
 
 
 @pytest.mark.parametrize("bad", [-0.5, 6, True, "1"])

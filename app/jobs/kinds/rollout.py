@@ -204,6 +204,7 @@ def _prepare_calibrate(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
     out["classifier_name"] = _names([row])[0]
     out["mapping"] = _mapping(out.get("mapping"), [list(manifest.classes)])
     out["max_triple"] = _triple(out.get("max_triple"), "params.max_triple")
+    _check_escalate(out, [list(manifest.classes)])
     if out.get("grid") is not None:
         if not out["grid"]:
             raise Invalid("params.grid: give at least one candidate triple (or leave it out: the ablation grid)")
@@ -366,7 +367,8 @@ def _run_calibrate(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
         test_episodes=params["test_episodes"],
         verify=params["verify"],
         vector=params["vector"], confidence_threshold=params.get("confidence_threshold"),
-        smoothing=params["smoothing"], hold=params["hold"], frame_size=params["frame_size"],
+        smoothing=params["smoothing"], hold=params["hold"], escalate=params.get("escalate"),
+        escalate_triple=params.get("escalate_triple"), frame_size=params["frame_size"],
         max_steps=params.get("max_steps"), action_steps=params.get("action_steps"), threads=_threads(params),
         device=params["device"],
         journal=ctx.checkpoint_dir / "calibration-journal.jsonl")  # a requeued attempt resumes from it
@@ -413,6 +415,10 @@ def _shared() -> tuple[Param, ...]:
               help="below it the costlier triple of the top two labels is used"),
         Param("smoothing", "choice", default="none", choices=SMOOTHING),
         Param("hold", "int", default=2, minimum=1, maximum=1000, help="hysteresis: steps a new label must persist"),
+        Param("escalate", "str", default=None, nullable=True,
+              help="adaptive: LABEL:N[,...]; a label kept more than N control steps in a row gets escalate_triple"),
+        Param("escalate_triple", "str", default=None, nullable=True,
+              help="triple of an escalated step (default: the max triple)"),
         Param("frame_size", "int", default=96, minimum=8, maximum=1024),
         Param("max_steps", "int", default=None, nullable=True, minimum=1, maximum=100000,
               help="override the task's step limit"),
@@ -437,10 +443,6 @@ register_kind(JobKind(
               help="env seed of the first episode (Push-T test states from 100000)"),
         Param("hold_up", "int", default=None, nullable=True, minimum=1, maximum=1000,
               help="hysteresis for a costlier label (default: hold)"),
-        Param("escalate", "str", default=None, nullable=True,
-              help="adaptive: LABEL:N[,...]; a label kept more than N control steps in a row gets escalate_triple"),
-        Param("escalate_triple", "str", default=None, nullable=True,
-              help="triple of an escalated step (default: the max triple)"),
         Param("batched", "bool", default=True, help="group environments by triple (one sampler call per group)"),
         Param("video", "bool", default=False, help="episode videos with label and triple drawn"),
         Param("video_episodes", "int", default=2, nullable=True, minimum=0, maximum=10000,
