@@ -11,6 +11,7 @@ paired episode by episode. What it found (README, docs/runtime.md): C's determin
 changes nothing; a stochastic one (25:heun:sde:tweedie) wins the stalled episodes back.
 
     .venv/bin/python bench/e_trap.py --result bench/out/dasip_pusht_rollouts.json [--e-triple T | --escalate E:3]
+    [--rerun R.json]   # R: the rerun made beforehand (`dasip rollout --modes adaptive ...`), e.g. beside the result
 
 RESULT is a rollout result with `max` and `adaptive:NAME` (bench/dasip.py's dasip_ENV_rollouts.json, or
 `dasip rollout --json`). The rerun uses the result's checkpoint, classifier, seeds and options; max is the
@@ -63,6 +64,8 @@ def main() -> None:
     ap.add_argument("--e-triple", help="the triple E gets in the rerun (default: C's)")
     ap.add_argument("--escalate", help="rerun with the result's mapping and this escalation instead (e.g. E:3)")
     ap.add_argument("--escalate-triple", help="the escalated steps' triple (default: the result's max triple)")
+    ap.add_argument("--rerun", type=Path, help="use this result's adaptive mode as the rerun (a `dasip rollout "
+                    "--modes adaptive` with the change, on the same seeds and options) instead of running it")
     ap.add_argument("--name", default="e_trap", help="output name under bench/out")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
@@ -104,9 +107,10 @@ def main() -> None:
             else f"E-{e_triple.replace(':', '-')}")
     spec = classifier_specs([f"cnn-{what}={clf['source']}"])[0]
     change = f"escalation {args.escalate} -> {esc_triple}" if escalate else f"E -> {fixed['E']}"
-    print(f"rerunning {mode} with {change} on {len(base['seeds']['env'])} env seeds x inference seeds "
-          f"{base['seeds']['sample_seeds']}", flush=True)
-    rerun = run_rollouts(RolloutConfig(
+    if not args.rerun:
+        print(f"rerunning {mode} with {change} on {len(base['seeds']['env'])} env seeds x inference seeds "
+              f"{base['seeds']['sample_seeds']}", flush=True)
+    rerun = load(args.rerun) if args.rerun else run_rollouts(RolloutConfig(
         env=base["env"], ckpt=cfg["ckpt"], classifiers=[spec], modes="adaptive", episodes=cfg["episodes"],
         seed=cfg["seed"], sample_seeds=base["seeds"]["sample_seeds"], vector=cfg["vector"], mapping=fixed,
         max_triple=base["max_triple"], frame_size=cfg["frame_size"], action_steps=cfg.get("action_steps"),
@@ -115,6 +119,12 @@ def main() -> None:
         hold=cfg.get("hold", 2), hold_up=cfg.get("hold_up"), escalate=escalate,
         escalate_triple=esc_triple if escalate else None))
     new_mode = rerun["order"][0]
+    if args.rerun:
+        if rerun["seeds"] != base["seeds"] or new_mode in base["modes"]:
+            fail(f"--rerun {args.rerun}: needs the result's seeds and an adaptive mode of another name")
+        fixed = dict(rerun["mapping"])
+        change = (f"{new_mode} from {args.rerun} (mapping {json.dumps(fixed)}, escalation "
+                  f"{rerun['options'].get('escalate')} -> {rerun['options'].get('escalate_triple')})")
     combined = {k: base[k] for k in ("format", "format_version", "env", "checkpoint", "mapping", "max_triple",
                                      "options", "seeds")}
     combined["modes"] = {"max": base["modes"]["max"], mode: base["modes"][mode], new_mode: rerun["modes"][new_mode]}
