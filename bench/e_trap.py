@@ -11,7 +11,10 @@ paired episode by episode. What it found (README, docs/runtime.md): C's determin
 changes nothing; a stochastic one (25:heun:sde:tweedie) wins the stalled episodes back.
 
     .venv/bin/python bench/e_trap.py --result bench/out/dasip_pusht_rollouts.json [--e-triple T | --escalate E:3]
-    [--rerun R.json]   # R: the rerun made beforehand (`dasip rollout --modes adaptive ...`), e.g. beside the result
+    [--rerun R.json ...]   # reruns made beforehand (`dasip rollout --modes adaptive ...`), e.g. beside the result
+
+Also writes NAME.combined.json: the result with the reruns' modes added, in the rollout format, so that
+bench/pool_results.py pools these across seed ranges.
 
 RESULT is a rollout result with `max` and `adaptive:NAME` (bench/dasip.py's dasip_ENV_rollouts.json, or
 `dasip rollout --json`). The rerun uses the result's checkpoint, classifier, seeds and options; max is the
@@ -64,8 +67,9 @@ def main() -> None:
     ap.add_argument("--e-triple", help="the triple E gets in the rerun (default: C's)")
     ap.add_argument("--escalate", help="rerun with the result's mapping and this escalation instead (e.g. E:3)")
     ap.add_argument("--escalate-triple", help="the escalated steps' triple (default: the result's max triple)")
-    ap.add_argument("--rerun", type=Path, help="use this result's adaptive mode as the rerun (a `dasip rollout "
-                    "--modes adaptive` with the change, on the same seeds and options) instead of running it")
+    ap.add_argument("--rerun", type=Path, nargs="+", help="use these results' adaptive modes as reruns (each a "
+                    "`dasip rollout --modes adaptive` with a change, on the same seeds and options) instead of "
+                    "running one")
     ap.add_argument("--name", default="e_trap", help="output name under bench/out")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
@@ -107,32 +111,41 @@ def main() -> None:
             else f"E-{e_triple.replace(':', '-')}")
     spec = classifier_specs([f"cnn-{what}={clf['source']}"])[0]
     change = f"escalation {args.escalate} -> {esc_triple}" if escalate else f"E -> {fixed['E']}"
-    if not args.rerun:
+    if args.rerun:
+        reruns = [load(path) for path in args.rerun]
+        changes = []
+        for path, r in zip(args.rerun, reruns, strict=True):
+            if r["seeds"] != base["seeds"] or r["order"][0] in base["modes"] or not r["order"][0].startswith(
+                    "adaptive:"):
+                fail(f"--rerun {path}: needs the result's seeds and an adaptive mode of another name")
+            changes.append(f"{r['order'][0]} from {path} (mapping {json.dumps(r['mapping'])}, escalation "
+                           f"{r['options'].get('escalate')} -> {r['options'].get('escalate_triple')})")
+        change = "; ".join(changes)
+    else:
         print(f"rerunning {mode} with {change} on {len(base['seeds']['env'])} env seeds x inference seeds "
               f"{base['seeds']['sample_seeds']}", flush=True)
-    rerun = load(args.rerun) if args.rerun else run_rollouts(RolloutConfig(
-        env=base["env"], ckpt=cfg["ckpt"], classifiers=[spec], modes="adaptive", episodes=cfg["episodes"],
-        seed=cfg["seed"], sample_seeds=base["seeds"]["sample_seeds"], vector=cfg["vector"], mapping=fixed,
-        max_triple=base["max_triple"], frame_size=cfg["frame_size"], action_steps=cfg.get("action_steps"),
-        max_steps=cfg.get("max_steps"),
-        confidence_threshold=cfg.get("confidence_threshold"), smoothing=cfg.get("smoothing", "none"),
-        hold=cfg.get("hold", 2), hold_up=cfg.get("hold_up"), escalate=escalate,
-        escalate_triple=esc_triple if escalate else None))
-    new_mode = rerun["order"][0]
-    if args.rerun:
-        if rerun["seeds"] != base["seeds"] or new_mode in base["modes"]:
-            fail(f"--rerun {args.rerun}: needs the result's seeds and an adaptive mode of another name")
-        fixed = dict(rerun["mapping"])
-        change = (f"{new_mode} from {args.rerun} (mapping {json.dumps(fixed)}, escalation "
-                  f"{rerun['options'].get('escalate')} -> {rerun['options'].get('escalate_triple')})")
+        reruns = [run_rollouts(RolloutConfig(
+            env=base["env"], ckpt=cfg["ckpt"], classifiers=[spec], modes="adaptive", episodes=cfg["episodes"],
+            seed=cfg["seed"], sample_seeds=base["seeds"]["sample_seeds"], vector=cfg["vector"], mapping=fixed,
+            max_triple=base["max_triple"], frame_size=cfg["frame_size"], action_steps=cfg.get("action_steps"),
+            max_steps=cfg.get("max_steps"),
+            confidence_threshold=cfg.get("confidence_threshold"), smoothing=cfg.get("smoothing", "none"),
+            hold=cfg.get("hold", 2), hold_up=cfg.get("hold_up"), escalate=escalate,
+            escalate_triple=esc_triple if escalate else None))]
+    new_modes = [r["order"][0] for r in reruns]
+    # the result with the reruns' modes added, in the rollout format (bench/pool_results.py pools these)
     combined = {k: base[k] for k in ("format", "format_version", "env", "checkpoint", "mapping", "max_triple",
-                                     "options", "seeds")}
-    combined["modes"] = {"max": base["modes"]["max"], mode: base["modes"][mode], new_mode: rerun["modes"][new_mode]}
-    combined["order"] = ["max", mode, new_mode]
+                                     "options", "seeds", "classifiers")}
+    combined["code_version"] = base.get("code_version", "")
+    combined["modes"] = {"max": base["modes"]["max"], mode: base["modes"][mode],
+                         **{m: r["modes"][m] for m, r in zip(new_modes, reruns, strict=True)}}
+    combined["order"] = ["max", mode, *new_modes]
     combined["summary"] = summarise(combined)
-    stats = {mode: e_runs(combined, mode, args.run), new_mode: e_runs(combined, new_mode, args.run)}
+    write_text(OUT / f"{args.name}.combined.json", json.dumps(combined) + "\n")
+    stats = {m: e_runs(combined, m, args.run) for m in [mode, *new_modes]}
     out = {"command": sys.argv, "result": str(args.result), "mapping": mapping, "fixed_mapping": fixed,
-           "escalate": escalate, "escalate_triple": esc_triple if escalate else None, "run": args.run, "e_runs": stats, "summary": combined["summary"], "rerun": rerun}
+           "escalate": escalate, "escalate_triple": esc_triple if escalate else None, "run": args.run,
+           "e_runs": stats, "summary": combined["summary"], "reruns": [str(p) for p in args.rerun or []]}
     write_text(OUT / f"{args.name}.json", json.dumps(out) + "\n")
     seeds = base["seeds"]["env"]
     md = ["# The End-label trap on Push-T", "", f"`.venv/bin/python {' '.join(sys.argv)}`", "",
@@ -147,7 +160,8 @@ def main() -> None:
                   f"| {s['with_run_max_success']} | {s['lost_vs_max']} | {s['lost_vs_max_in_run']} "
                   f"| {', '.join(map(str, s['lost_max_coverage'])) or '-'} |")
     md += ["", "Success, paired with max on the same episodes:", "", success_table(combined),
-           "Computation time (max and the first adaptive row from the result, the last row from this run):", "",
+           "Computation time (max and the first adaptive row from the result, the others from the reruns; wall "
+           "times compare only where the machine was equally loaded):", "",
            time_table(combined), f"Rerun wall time {time.time() - t0:.0f} s.", ""]
     text = "\n".join(md)
     write_text(OUT / f"{args.name}.md", text)
