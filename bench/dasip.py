@@ -227,6 +227,9 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
     seeds = [int(s) for s in args.sample_seeds.split(",")]
     opts = {"smoothing": args.smoothing, "hold": args.hold, "confidence_threshold": args.confidence,
             "action_steps": args.action_steps}
+    if args.escalate:  # only when given, so the cache keys of runs made before the option still match
+        opts["escalate"] = args.escalate
+        notes.append(f"{env}: escalation {args.escalate} -> the max triple (--escalate)")
     if args.action_steps is not None:
         notes.append(f"{env}: {args.action_steps} actions executed per policy call (--action-steps)")
     calib = None
@@ -410,6 +413,8 @@ def main() -> None:
     ap.add_argument("--smoothing", default="none")
     ap.add_argument("--hold", type=int, default=2)
     ap.add_argument("--confidence", type=float, default=None)
+    ap.add_argument("--escalate", help="LABEL:N[,...]: a label kept more than N control steps in a row gets the max "
+                    "triple (the adaptive modes and the calibration; docs/runtime.md)")
     ap.add_argument("--action-steps", type=int, default=None,
                     help="actions executed per policy call (default: each checkpoint's n_action_steps)")
     ap.add_argument("--threads", type=int, default=1)
