@@ -50,9 +50,14 @@ def load(path: Path) -> dict[str, Any]:
 def pool(results: list[dict[str, Any]], names: list[str]) -> tuple[dict[str, Any], list[str]]:
     first = results[0]
     notes: list[str] = []
+    def same(k: str, a: Any, b: Any) -> bool:
+        if k == "options":  # an option added later is stored as None by newer runs and missing from older ones
+            a, b = ({o: v for o, v in (x or {}).items() if v is not None} for x in (a, b))
+        return a == b
+
     for r, name in zip(results[1:], names[1:], strict=True):
         for k in SAME:
-            if r.get(k) != first.get(k):
+            if not same(k, r.get(k), first.get(k)):
                 fail(f"{name}: {k} differs from {names[0]}'s ({r.get(k)!r} vs {first.get(k)!r})")
         if r["checkpoint"].get("path") != first["checkpoint"].get("path"):
             fail(f"{name}: another checkpoint ({r['checkpoint'].get('path')})")
