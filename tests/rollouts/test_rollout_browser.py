@@ -160,13 +160,19 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
             page.locator(f"#r-modes input[value={mode}]").uncheck()
         page.fill("#r-episodes", "1")
         page.fill("#r-max-steps", str(MAX_STEPS))
+        page.fill("#r-escalate", "Q:2")  # not a class of the artifact: the server's 422, shown on the form
+        page.click("[data-testid=rollout-submit]")
+        page.wait_for_selector("[data-testid=rollout-error]:not([hidden])", timeout=15000)
+        assert "params.escalate" in page.inner_text("[data-testid=rollout-error]")
+        page.fill("#r-escalate", "E:2")
         page.click("[data-testid=rollout-submit]")
         page.wait_for_url("**/rollouts/*", timeout=15000)
         second = int(page.url.rsplit("/", 1)[1])
         assert second != job_id
         page.wait_for_selector("#rollout-app[data-state=ready]", timeout=60000)
         assert page.locator("[data-testid=time-table] tbody tr").count() == 1
-        assert client.get(f"/api/jobs/{second}").json()["params"]["classifiers"] == [artifact_id]
+        params = client.get(f"/api/jobs/{second}").json()["params"]
+        assert params["classifiers"] == [artifact_id] and params["escalate"] == {"E": 2}
 
 
 def test_calibration_page_shows_evidence_and_back_off(app, db: Database, settings: Settings, worker, policy_id: str,
