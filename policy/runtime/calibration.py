@@ -255,7 +255,8 @@ def _fingerprint(c: CalibrationConfig, plan: Any, seeds: Sequence[int], max_t: T
         "max_triple": str(max_t), "confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing,
         "hold": c.hold, "hold_up": c.hold_up, "frame_size": c.frame_size, "max_steps": c.max_steps,
         "device": str(c.device),
-        **({"escalate": plan.escalate, "escalate_triple": str(plan.escalate_triple)} if plan.escalate else {}),
+        # only when on: journals written before the option still match
+        **({k: v for k, v in plan.escalation().items() if v is not None}),
     }
 
 
@@ -439,8 +440,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         "baseline": baseline, "labels": evidence, "combined": combined, "backoff": backoff,
         "options": {"confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing, "hold": c.hold,
                     "hold_up": c.hold_up, "frame_size": c.frame_size,
-                    "action_steps": plan.policy.config.n_action_steps, "escalate": plan.escalate or None,
-                    "escalate_triple": str(plan.escalate_triple) if plan.escalate else None},
+                    "action_steps": plan.policy.config.n_action_steps, **plan.escalation()},
         "runs": runs_done, "replayed_runs": journal.replayed if journal is not None else 0,
         "wall_s": time.perf_counter() - started,
     }

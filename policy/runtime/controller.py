@@ -141,6 +141,13 @@ def parse_escalate(value: Any) -> dict[str, int]:
     return out
 
 
+def check_escalate(escalate: Mapping[str, int], labels: Sequence[str], where: str = "the mapping") -> None:
+    """Every escalated label must be one of `labels` (a mapping's, or a classifier's classes)."""
+    unknown = sorted(set(escalate) - set(labels))
+    if unknown:
+        raise RuntimeConfigError(f"escalate: label(s) {', '.join(unknown)} not in {where} ({', '.join(labels)})")
+
+
 @dataclass
 class EpisodeState:
     """One running episode: its environment, observation history, generator and decision log."""
@@ -211,10 +218,7 @@ class Controller:
         self.batched = batched
         self.record_phase = record_phase
         self.escalate = parse_escalate(escalate) if source is not None else {}
-        unknown = sorted(set(self.escalate) - set(self.mapping))
-        if unknown:
-            raise RuntimeConfigError(f"escalate: label(s) {', '.join(unknown)} not in the mapping "
-                                     f"({', '.join(self.mapping)})")
+        check_escalate(self.escalate, list(self.mapping))
         self.escalate_triple = escalate_triple or self.max_triple
         cfg = policy.config
         self.keys = (["state"] if cfg.obs_type == "state" or cfg.use_state_with_image else []) + (

@@ -31,6 +31,7 @@ from policy.runtime.controller import (
     EpisodeState,
     OracleSource,
     RandomSource,
+    check_escalate,
     parse_escalate,
 )
 from policy.runtime.errors import RolloutCancelled, RuntimeConfigError
@@ -146,6 +147,12 @@ class _Plan:
     escalate: dict[str, int] = field(default_factory=dict)
     escalate_triple: Triple | None = None
 
+    def escalation(self) -> dict[str, Any]:
+        """The escalation as results and evidence store it (both None when off)."""
+        on = bool(self.escalate)
+        return {"escalate": dict(self.escalate) if on else None,
+                "escalate_triple": str(self.escalate_triple) if on else None}
+
 
 def _check(cfg: RolloutConfig) -> _Plan:
     _int(cfg.episodes, "episodes", 1)
@@ -192,10 +199,7 @@ def _check(cfg: RolloutConfig) -> _Plan:
     max_triple = _triple(cfg.max_triple, "max_triple") if cfg.max_triple is not None else max_triple_of(run_mapping)
     escalate = parse_escalate(cfg.escalate)
     for name, mapping in clf_mappings.items():
-        unknown = sorted(set(escalate) - set(mapping))
-        if unknown:
-            raise RuntimeConfigError(f"escalate: label(s) {', '.join(unknown)} not in the mapping of classifier "
-                                     f"{name!r} ({', '.join(mapping)})")
+        check_escalate(escalate, list(mapping), f"the mapping of classifier {name!r}")
     escalate_triple = (_triple(cfg.escalate_triple, "escalate_triple") if cfg.escalate_triple is not None
                        else max_triple)
     modes = parse_modes(cfg.modes, names)
@@ -477,8 +481,7 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], progress: Progress |
         "max_triple": str(plan.max_triple),
         "options": {"confidence_threshold": cfg.confidence_threshold, "smoothing": cfg.smoothing, "hold": cfg.hold,
                     "hold_up": cfg.hold_up, "frame_size": cfg.frame_size, "batched": cfg.batched,
-                    "escalate": plan.escalate or None,
-                    "escalate_triple": str(plan.escalate_triple) if plan.escalate else None},
+                    **plan.escalation()},
         "torch_threads": torch.get_num_threads(),
         "device": str(next(plan.policy.parameters()).device),
         "vector": len(envs),

@@ -155,17 +155,14 @@ def _check_action_steps(params: dict[str, Any], pol: dict[str, Any]) -> None:
 
 def _check_escalate(out: dict[str, Any], classes: list[list[str]]) -> None:
     from policy.runtime import RuntimeConfigError
-    from policy.runtime.controller import parse_escalate
+    from policy.runtime.controller import check_escalate, parse_escalate
 
     try:
         escalate = parse_escalate(out.get("escalate"))
+        for i, labels in enumerate(classes):
+            check_escalate(escalate, labels, f"the classes of classifier {i}")
     except RuntimeConfigError as exc:
         raise Invalid(f"params.{exc}") from None
-    for i, labels in enumerate(classes):
-        unknown = sorted(set(escalate) - set(labels))
-        if unknown:
-            raise Invalid(f"params.escalate: label(s) {', '.join(unknown)} are not classes of "
-                          f"params.classifiers[{i}] ({', '.join(labels)})")
     out["escalate"] = escalate or None
     out["escalate_triple"] = _triple(out.get("escalate_triple"), "params.escalate_triple")
 
