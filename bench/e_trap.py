@@ -105,23 +105,26 @@ def main() -> None:
     fixed = dict(mapping) if escalate else {**mapping, "E": e_triple}
     cfg = base["config"]
 
-    from app.cli.commands_rollout import classifier_specs  # the app's artifact loader, as dasip rollout uses
-
-    what = (f"escalate-{'-'.join(f'{k}{v}' for k, v in escalate.items())}" if escalate
-            else f"E-{e_triple.replace(':', '-')}")
-    spec = classifier_specs([f"cnn-{what}={clf['source']}"])[0]
     change = f"escalation {args.escalate} -> {esc_triple}" if escalate else f"E -> {fixed['E']}"
     if args.rerun:
         reruns = [load(path) for path in args.rerun]
         changes = []
+        seen = set(base["modes"])
         for path, r in zip(args.rerun, reruns, strict=True):
-            if r["seeds"] != base["seeds"] or r["order"][0] in base["modes"] or not r["order"][0].startswith(
-                    "adaptive:"):
+            name = r["order"][0]
+            if r["seeds"] != base["seeds"] or name in seen or not name.startswith("adaptive:"):
                 fail(f"--rerun {path}: needs the result's seeds and an adaptive mode of another name")
-            changes.append(f"{r['order'][0]} from {path} (mapping {json.dumps(r['mapping'])}, escalation "
+            seen.add(name)
+            changes.append(f"{name} from {path} (mapping {json.dumps(r['mapping'])}, escalation "
                            f"{r['options'].get('escalate')} -> {r['options'].get('escalate_triple')})")
         change = "; ".join(changes)
     else:
+        # the app's artifact loader, as dasip rollout uses
+        from app.cli.commands_rollout import classifier_specs
+
+        what = (f"escalate-{'-'.join(f'{k}{v}' for k, v in escalate.items())}" if escalate
+                else f"E-{e_triple.replace(':', '-')}")
+        spec = classifier_specs([f"cnn-{what}={clf['source']}"])[0]
         print(f"rerunning {mode} with {change} on {len(base['seeds']['env'])} env seeds x inference seeds "
               f"{base['seeds']['sample_seeds']}", flush=True)
         reruns = [run_rollouts(RolloutConfig(
@@ -143,7 +146,8 @@ def main() -> None:
     combined["summary"] = summarise(combined)
     write_text(OUT / f"{args.name}.combined.json", json.dumps(combined) + "\n")
     stats = {m: e_runs(combined, m, args.run) for m in [mode, *new_modes]}
-    out = {"command": sys.argv, "result": str(args.result), "mapping": mapping, "fixed_mapping": fixed,
+    out = {"command": sys.argv, "result": str(args.result), "mapping": mapping,
+           "fixed_mapping": None if args.rerun else fixed,
            "escalate": escalate, "escalate_triple": esc_triple if escalate else None, "run": args.run,
            "e_runs": stats, "summary": combined["summary"], "reruns": [str(p) for p in args.rerun or []]}
     write_text(OUT / f"{args.name}.json", json.dumps(out) + "\n")
