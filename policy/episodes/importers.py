@@ -10,7 +10,8 @@
 - `import_video_folder` a folder of video files = one episode each
 
 Every importer writes through EpisodeWriter, so a failed import leaves no output folder, and every problem with
-the input is an EpisodeFormatError naming the file.
+the input is an EpisodeFormatError naming the file. Every importer reads only inside what it was given
+(policy/episodes/confine.py): no link in a folder may lead out of it, and an HDF5 file must be self-contained.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import numpy as np
 import zarr
 from PIL import Image, UnidentifiedImageError
 
+from policy.episodes.confine import check_hdf5, check_tree
 from policy.episodes.errors import EpisodeFormatError
 from policy.episodes.lerobot import import_lerobot
 from policy.episodes.store import EpisodeStore, EpisodeWriter
@@ -130,6 +132,7 @@ def import_dp_zarr(
         except Exception as exc:
             raise EpisodeFormatError(p, f"not a zipped zarr group ({type(exc).__name__}: {exc})") from None
     else:
+        check_tree(p)  # zarr opens the files under the folder itself
         try:
             root = zarr.open_group(str(p), mode="r")
         except Exception as exc:
@@ -209,6 +212,7 @@ def import_robomimic(
     except OSError as exc:
         raise EpisodeFormatError(p, f"cannot be opened as HDF5, truncated or corrupt? ({exc})") from None
     with f:
+        check_hdf5(f, p)  # before anything is read: external links, external storage and VDS read other files
         if "data" not in f or not isinstance(f["data"], h5py.Group):
             raise EpisodeFormatError(p, "has no 'data' group (not a robomimic file)")
         data = f["data"]
@@ -305,6 +309,9 @@ def import_video_folder(
 ) -> EpisodeStore:
     """Each video file in the folder (natural order) becomes one episode; all must share one frame size."""
     p = Path(path)
+    if not p.is_dir():
+        raise EpisodeFormatError(p, "is not a folder")
+    check_tree(p)
     files = sorted(
         (e for e in p.iterdir() if e.is_file() and e.suffix.lower() in VIDEO_SUFFIXES), key=lambda e: natural_key(e.name)
     )
@@ -358,6 +365,7 @@ def import_image_folder(
     p = Path(path)
     if not p.is_dir():
         raise EpisodeFormatError(p, "is not a folder")
+    check_tree(p)
     top = _image_files(p)
     if top:
         episodes = [(p, top)]

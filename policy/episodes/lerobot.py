@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from policy.episodes.confine import check_tree, fill_template, inside
 from policy.episodes.errors import EpisodeFormatError
 from policy.episodes.store import EpisodeStore, EpisodeWriter
 from policy.episodes.video import DEFAULT_CODEC, DEFAULT_CRF, FrameCursor, write_video
@@ -343,11 +344,15 @@ def import_lerobot(
     path: str | Path, out: str | Path, *, env: str | None = None, camera: str | None = None, overwrite: bool = False
 ) -> EpisodeStore:
     """Import a LeRobot v3.0 dataset folder. `camera` picks the feature that becomes `img` (default: the one
-    this project exported as img, else observation.image, else the first camera in sorted order)."""
+    this project exported as img, else observation.image, else the first camera in sorted order).
+
+    Every file read lies inside `path` (policy/episodes/confine.py): no link under it may lead out, and the
+    `data_path` / `video_path` templates of meta/info.json are filled by a parser of `{name:03d}` fields only."""
     p = Path(path)
     info_path = p / "meta" / "info.json"
     if not info_path.is_file():
         raise EpisodeFormatError(p, "has no meta/info.json (not a LeRobot dataset)")
+    check_tree(p)
     try:
         info = json.loads(info_path.read_text())
     except ValueError as exc:
@@ -364,7 +369,10 @@ def import_lerobot(
     data_tpl = info.get("data_path") or DATA_PATH
     video_tpl = info.get("video_path") or VIDEO_PATH
     dasip_path = p / "meta" / "dasip.json"
-    dasip = json.loads(dasip_path.read_text()) if dasip_path.is_file() else {}
+    try:
+        dasip = json.loads(dasip_path.read_text()) if dasip_path.is_file() else {}
+    except ValueError as exc:
+        raise EpisodeFormatError(dasip_path, f"is not valid JSON ({exc})") from None
     key_map: dict[str, str] = dasip.get("keys", {})
 
     video_keys = sorted(k for k, ft in features.items() if ft.get("dtype") == "video")
@@ -408,7 +416,10 @@ def import_lerobot(
     with EpisodeWriter(out, attrs=attrs, overwrite=overwrite) as w:
         for row in ep_rows:
             e, length = int(row["episode_index"]), int(row["length"])
-            data_path = p / data_tpl.format(chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
+            data_path = _template_path(
+                p, info_path, "data_path", data_tpl, e,
+                chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]),
+            )
             if data_path not in data_cache:
                 data_cache.clear()  # files come in order: keep one table in memory
                 table = _read_parquet(data_path)
@@ -433,8 +444,9 @@ def import_lerobot(
             for k in image_keys:
                 episode[native[k]] = _decode_image_column(sub, k, data_path)
             for k in video_keys:
-                vpath = p / video_tpl.format(
-                    video_key=k, chunk_index=int(row[f"videos/{k}/chunk_index"]), file_index=int(row[f"videos/{k}/file_index"])
+                vpath = _template_path(
+                    p, info_path, "video_path", video_tpl, e, video_key=k,
+                    chunk_index=int(row[f"videos/{k}/chunk_index"]), file_index=int(row[f"videos/{k}/file_index"]),
                 )
                 cursor = cursors.get(vpath)
                 if cursor is None:
@@ -444,6 +456,13 @@ def import_lerobot(
             ep_info = _episode_info(row, data_path)
             w.add_episode(episode, info=ep_info)
     return EpisodeStore.open(out)
+
+
+def _template_path(root: Path, info_path: Path, what: str, template: Any, episode: int, **values: int | str) -> Path:
+    """The file `template` (meta/info.json's `what`) names for one episode: filled without `str.format`, and
+    refused unless it is a relative path that resolves inside the dataset folder."""
+    rel = fill_template(template, values, info_path, what)
+    return inside(root, root / rel, where=info_path, entry=f"{what} {template!r} for episode {episode} ({rel!r})")
 
 
 def _episode_info(row: dict[str, Any], where: Path) -> dict[str, Any]:

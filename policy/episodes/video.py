@@ -17,6 +17,15 @@ VIDEO_SUFFIXES = (".mp4", ".webm", ".mkv", ".mov", ".avi", ".m4v")
 # bench/episode_store.py measure it), and the files play in browsers and in LeRobot's decoders.
 DEFAULT_CODEC = "libx264"
 DEFAULT_CRF = 18
+# FFmpeg picks a demuxer by content, and some (hls, concat, dash) are playlists that open the files they list:
+# a "video" could read any other file on the machine. Reading is limited to the single-file containers of
+# VIDEO_SUFFIXES (mov/mp4, matroska/webm, avi) over the local file protocol.
+_READ_OPTIONS = {"format_whitelist": "mov,matroska,avi", "protocol_whitelist": "file"}
+_CONTAINERS = "mp4/mov, mkv/webm and avi files are read"
+
+
+def _open_for_reading(path: Path) -> av.container.InputContainer:
+    return av.open(str(path), options=dict(_READ_OPTIONS))
 
 
 def write_video(
@@ -59,13 +68,13 @@ def write_video(
 def video_fps(path: Path) -> float | None:
     """The average frame rate the container declares (None if it declares none)."""
     try:
-        with av.open(str(path)) as container:
+        with _open_for_reading(path) as container:
             if not container.streams.video:
                 raise EpisodeFormatError(path, "has no video stream")
             rate = container.streams.video[0].average_rate
             return float(rate) if rate else None
     except av.error.FFmpegError as exc:
-        raise EpisodeFormatError(path, f"cannot be read as video ({exc})") from None
+        raise EpisodeFormatError(path, f"cannot be read as video ({exc}); {_CONTAINERS}") from None
 
 
 def iter_frames(path: Path) -> Iterator[tuple[float | None, np.ndarray]]:
@@ -73,7 +82,7 @@ def iter_frames(path: Path) -> Iterator[tuple[float | None, np.ndarray]]:
     if not path.is_file():
         raise EpisodeFormatError(path, "video file does not exist")
     try:
-        with av.open(str(path)) as container:
+        with _open_for_reading(path) as container:
             if not container.streams.video:
                 raise EpisodeFormatError(path, "has no video stream")
             stream = container.streams.video[0]
@@ -81,7 +90,7 @@ def iter_frames(path: Path) -> Iterator[tuple[float | None, np.ndarray]]:
             for frame in container.decode(stream):
                 yield frame.time, frame.to_ndarray(format="rgb24")
     except av.error.FFmpegError as exc:
-        raise EpisodeFormatError(path, f"cannot be decoded as video ({exc})") from None
+        raise EpisodeFormatError(path, f"cannot be decoded as video ({exc}); {_CONTAINERS}") from None
 
 
 def read_video(path: Path) -> np.ndarray:
