@@ -384,14 +384,14 @@ def import_saved(
         )
     except ServiceError as exc:
         # Messages name the user's file, never the server's generated path.
-        exc.message = _alias(exc.message, folder, saved.display)
+        exc.message = _alias(exc.message, folder, saved)
         raise
     except Exception as exc:
         if check is not None:
             check()  # a stop that arrived meanwhile explains the error best (the job's runner reads it)
         log.exception("import of upload %s failed", saved.display)
         raise Invalid(f"{saved.display}: cannot be imported ({type(exc).__name__}: "
-                      f"{_alias(str(exc), folder, saved.display)})") from None
+                      f"{_alias(str(exc), folder, saved)})") from None
 
 
 def import_upload(
@@ -441,9 +441,11 @@ def sweep_uploads(settings: Settings, keep: set[str], now: float | None = None,
     return removed
 
 
-def _alias(message: str, work: Path, display: str) -> str:
-    for prefix in (str(work / "unpacked"), str(work / "upload"), str(work)):
-        message = message.replace(prefix, display)
+def _alias(message: str, work: Path, saved: SavedUpload) -> str:
+    """`message` with the server's paths of the upload replaced by the sender's file name. The saved file is
+    replaced with its suffix (upload.mp4 -> clip.mp4, not clip.mp4.mp4)."""
+    for prefix in (str(work / "unpacked"), str(work / f"upload{saved.suffix}"), str(work)):
+        message = message.replace(prefix, saved.display)
     return message
 
 
