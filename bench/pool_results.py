@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from dasip import OUT, write_text  # noqa: E402
 
-from policy.runtime import success_table, summarise, time_table  # noqa: E402
+from policy.runtime import frontier_table, success_table, summarise, time_table  # noqa: E402
 
 # what must agree for two runs' episodes to be one sample (seeds may differ: that is the point)
 SAME = ("env", "mapping", "max_triple", "options")
@@ -107,7 +107,8 @@ def main() -> None:
           f"({seeds[0]}..{seeds[-1]}) x inference seeds {pooled['seeds']['sample_seeds']}.", ""]
     md += [f"- {line}" for line in notes] + ([""] if notes else [])
     md += ["Success (paired columns: each mode against max on the same episodes):", "", success_table(pooled),
-           "Computation time (totals per inference seed over all pooled episodes):", "", time_table(pooled)]
+           "Computation time (totals per inference seed over all pooled episodes):", "", time_table(pooled),
+           "Against the fixed-budget frontier:", "", frontier_table(pooled)]
     text = "\n".join(md)
     write_text(OUT / f"{args.name}.json", json.dumps(pooled) + "\n")
     write_text(OUT / f"{args.name}.md", text)

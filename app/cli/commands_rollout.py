@@ -177,7 +177,14 @@ def rollout_command(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar and no tables."),
 ) -> None:
     """Roll out a policy in every mode on the same seeds; write JSON + CSV and print the paper's two tables."""
-    from policy.runtime import RolloutConfig, RuntimeConfigError, run_rollouts, success_table, time_table
+    from policy.runtime import (
+        RolloutConfig,
+        RuntimeConfigError,
+        frontier_table,
+        run_rollouts,
+        success_table,
+        time_table,
+    )
 
     _threads(threads)
     check_output_file(json_out, "--json")  # before the run, not after it
@@ -203,6 +210,7 @@ def rollout_command(
     if not quiet:
         typer.echo(time_table(result))
         typer.echo(success_table(result))
+        typer.echo(frontier_table(result))
     typer.echo("wrote " + ", ".join(str(p) for p in paths))
 
 

@@ -8,6 +8,8 @@
     random             one per reference: labels drawn from the reference run's label histogram (random:NAME)
     matched            one per reference: the single grid triple whose NFE is closest to the reference run's
                        mean NFE per call (matched:NAME)
+    frontier           the fixed-budget frontier: one fixed:T mode per triple of FRONTIER_GRID (and max), so the
+                       summary can name the cheapest uniform budget that does as well as max
 
 The reference of random/matched is each adaptive classifier, or the oracle run when no classifier is given.
 """
@@ -20,7 +22,7 @@ from dataclasses import dataclass
 from policy.runtime.errors import RuntimeConfigError
 from policy.triple import MIN_TRIPLE, Triple, TripleError
 
-KINDS: tuple[str, ...] = ("max", "min", "fixed", "adaptive", "oracle", "random", "matched")
+KINDS: tuple[str, ...] = ("max", "min", "fixed", "adaptive", "oracle", "random", "matched", "frontier")
 
 # The SIP ablation grid (bench/sip_ablation.py): steps x {Euler, Heun} x {ODE, SDE} x last step.
 GRID_STEPS: tuple[int, ...] = (1, 5, 10, 25, 50, 100)
@@ -30,6 +32,13 @@ ABLATION_GRID: tuple[Triple, ...] = tuple(
     Triple(s, solver, mode, last)  # type: ignore[arg-type]
     for s in GRID_STEPS for solver, mode in GRID_METHODS for last in GRID_LASTS
 )
+
+# The uniform budgets a user would try before an adaptive one: few Euler/Heun ODE steps (with the Euler last
+# step that removes the residual noise of a learned velocity at t = 0) and few-step SDEs.
+FRONTIER_GRID: tuple[Triple, ...] = tuple(Triple.parse(t) for t in (
+    "1:euler:ode:euler", "2:euler:ode:euler", "3:euler:ode:euler", "5:euler:ode:euler", "10:euler:ode:euler",
+    "25:euler:ode:euler", "2:heun:ode:euler", "5:heun:ode:euler", "10:heun:ode:euler",
+    "5:euler:sde:tweedie", "10:euler:sde:tweedie", "25:euler:sde:tweedie"))
 
 
 @dataclass(frozen=True)
@@ -65,6 +74,7 @@ def parse_modes(modes: str | Sequence[str], classifiers: Sequence[str]) -> list[
     wants = {k: False for k in ("adaptive", "oracle", "random", "matched")}
     fixed: list[ModeSpec] = []
     simple: list[ModeSpec] = []
+    frontier = False
     for item in items:
         kind, _, rest = item.partition(":")
         kind = kind.lower()
@@ -76,12 +86,22 @@ def parse_modes(modes: str | Sequence[str], classifiers: Sequence[str]) -> list[
             except TripleError as exc:
                 raise RuntimeConfigError(f"modes: {item!r}: {exc}") from None
             fixed.append(ModeSpec(f"fixed:{t}", "fixed", t))
+        elif kind == "frontier":
+            if rest:
+                raise RuntimeConfigError(f"modes: {item!r}: frontier takes no argument (its grid is FRONTIER_GRID)")
+            frontier = True
         elif rest:
             raise RuntimeConfigError(f"modes: {item!r}: only fixed takes an argument")
         elif kind in wants:
             wants[kind] = True
         else:
             simple.append(ModeSpec(kind, kind, MIN_TRIPLE if kind == "min" else None))
+    if frontier:
+        # the frontier is defined against max, so it runs in the same run on the same episodes
+        if not any(m.kind == "max" for m in simple):
+            simple.insert(0, ModeSpec("max", "max"))
+        given = {m.triple for m in fixed}
+        fixed += [ModeSpec(f"fixed:{t}", "fixed", t) for t in FRONTIER_GRID if t not in given]
     if wants["adaptive"] and not classifiers:
         raise RuntimeConfigError("modes: adaptive needs at least one classifier")
     refs: list[str] = []

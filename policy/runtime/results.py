@@ -20,6 +20,9 @@ import numpy as np
 from policy.evaluate import mcnemar_exact_p, paired_difference_interval, wilson_interval
 
 RESULT_FORMAT = "dasip-rollouts"
+# The fixed-budget frontier: the cheapest uniform budget whose success is within this many points of max's.
+FRONTIER_TOLERANCE_POINTS = 2.0
+UNIFORM_KINDS = ("max", "min", "fixed", "matched")  # one triple at every step
 RESULT_VERSION = 1
 TASK_TITLES = {"pusht": "Push T", "lift": "Lift", "can": "Can"}
 
@@ -180,7 +183,43 @@ def summarise(result: Mapping[str, Any]) -> dict[str, Any]:
         if ref_oracle is not None:
             s["vs_oracle"] = {"nfe": _ratio(s["nfe_total"], ref_oracle["nfe_total"]),
                               "compute_s": _ratio(s["compute_s_total"], ref_oracle["compute_s_total"])}
-    return {"modes": modes, "order": list(result.get("order", modes))}
+    front = frontier(modes, result["modes"])
+    if front is not None:
+        ref = modes[front["mode"]]
+        for name, s in modes.items():
+            if s["kind"] in UNIFORM_KINDS:
+                continue
+            s["vs_frontier"] = {
+                "nfe_per_episode": _ratio(ref["nfe_per_episode"], s["nfe_per_episode"]),
+                "compute_s": _ratio(ref["compute_s_total"], s["compute_s_total"]),
+                "paired": paired_vs(result["modes"][name]["episodes"], result["modes"][front["mode"]]["episodes"]),
+            }
+    return {"modes": modes, "order": list(result.get("order", modes)), "frontier": front}
+
+
+def frontier(modes: Mapping[str, Mapping[str, Any]], raw: Mapping[str, Mapping[str, Any]],
+             tolerance: float = FRONTIER_TOLERANCE_POINTS) -> dict[str, Any] | None:
+    """The cheapest uniform budget (max, min or a fixed triple) whose success, on the episodes it shares with
+    max, is at least max's minus `tolerance` points; cost is NFE per episode (calls x NFE per call), so a
+    budget that finishes episodes sooner is cheaper. None without max. Every uniform mode is listed as a
+    candidate with its difference to max, so a reader sees the whole frontier, not only its cheapest point."""
+    if "max" not in modes:
+        return None
+    candidates = []
+    for name, s in modes.items():
+        if s["kind"] not in UNIFORM_KINDS or s["nfe_per_episode"] is None:
+            continue
+        paired = None if name == "max" else paired_vs(raw[name]["episodes"], raw["max"]["episodes"])
+        if name != "max" and paired is None:
+            continue  # no episode in common with max: not comparable
+        diff = 0.0 if paired is None else paired["diff_points"]
+        candidates.append({"mode": name, "triple": s["triple"], "success_rate": s["success_rate"],
+                           "diff_points": diff, "nfe_per_episode": s["nfe_per_episode"],
+                           "nfe_per_call": s["nfe_per_call"], "compute_s_total": s["compute_s_total"],
+                           "within": diff >= -tolerance - 1e-9})
+    candidates.sort(key=lambda c: (c["nfe_per_episode"], c["mode"] != "max", c["mode"]))
+    best = next(c for c in candidates if c["within"])  # max itself is always within
+    return {**best, "tolerance_points": tolerance, "candidates": candidates}
 
 
 # ------------------------------------------------------------------------------------------------ tables
@@ -261,6 +300,46 @@ def success_table(result: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def frontier_table(result: Mapping[str, Any]) -> str:
+    """Adaptive against max and against the fixed-budget frontier (the cheapest uniform budget within
+    FRONTIER_TOLERANCE_POINTS of max), paired on the same episodes. Fold = the reference's cost / this mode's."""
+    summ = result["summary"]
+    front = summ.get("frontier")
+    if front is None:
+        return "No max mode in this run: the frontier is defined against max.\n"
+    modes = summ["modes"]
+    lines = [f"Frontier: **{modes[front['mode']]['title']}**, the cheapest uniform budget within "
+             f"{front['tolerance_points']:g} points of max ({len(front['candidates'])} uniform budgets ran).", "",
+             "| Mode | Success | Diff vs max (paired 95% CI) | Diff vs frontier (paired 95% CI) | NFE / episode "
+             "| NFE fold vs frontier | Compute fold vs frontier | Compute fold vs max |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+
+    def diff_cell(p: Mapping[str, Any] | None) -> str:
+        if not p:
+            return "-"
+        lo, hi = p["ci95_points"]
+        return f"{p['diff_points']:+.1f} ({lo:+.1f} to {hi:+.1f})"
+
+    names = ["max", front["mode"]] + [n for n in summ["order"] if modes[n]["kind"] not in UNIFORM_KINDS]
+    for name in dict.fromkeys(names):
+        s = modes[name]
+        vf = s.get("vs_frontier") or {}
+        fold = s.get("fold_vs_max") or {}
+        lines.append(
+            f"| {s['title']} | {_f(100 * s['success_rate'], '{:.1f}')}% | "
+            f"{'-' if name == 'max' else diff_cell(s.get('success_vs_max_paired'))} | {diff_cell(vf.get('paired'))} "
+            f"| {_f(s['nfe_per_episode'], '{:.0f}')} | {_fold(vf.get('nfe_per_episode'))} "
+            f"| {_fold(vf.get('compute_s'))} | {_fold(fold.get('compute_s'))} |")
+    lines += ["", "Every uniform budget of the run (the frontier's candidates):", "",
+              "| Budget | Success | Diff vs max (points) | NFE / call | NFE / episode | Within tolerance |",
+              "|---|---:|---:|---:|---:|:---:|"]
+    for c in front["candidates"]:
+        lines.append(f"| {modes[c['mode']]['title']} | {_f(100 * c['success_rate'], '{:.1f}')}% "
+                     f"| {c['diff_points']:+.1f} | {_f(c['nfe_per_call'], '{:.1f}')} "
+                     f"| {_f(c['nfe_per_episode'], '{:.0f}')} | {'yes' if c['within'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
 def paper_tables(results: Sequence[Mapping[str, Any]]) -> str:
     """The paper's two tables (one row per task): Min | Max | each adaptive classifier (and oracle)."""
     cols: list[str] = []
@@ -310,7 +389,8 @@ MODE_COLUMNS = ("name", "title", "kind", "triple", "episodes", "inference_seeds"
                 "nfe_per_episode", "nfe_per_call", "policy_s_total", "classifier_s_total", "frame_s_total",
                 "sim_s_total", "compute_s_total", "compute_s_total_sd", "policy_ms_per_call", "classifier_share",
                 "fold_nfe", "fold_compute_s", "compute_vs_oracle", "oracle_agreement", "fallback_rate",
-                "escalation_rate")
+                "escalation_rate", "is_frontier", "nfe_fold_vs_frontier", "compute_fold_vs_frontier",
+                "diff_vs_frontier")
 EPISODE_COLUMNS = ("mode", "sample_seed", "seed", "success", "steps", "max_coverage", "final_coverage", "calls",
                    "nfe", "policy_s", "classifier_s", "frame_s", "sim_s", "labels", "video")
 
@@ -328,6 +408,11 @@ def modes_csv(result: Mapping[str, Any]) -> str:
         s["paired_ci95_low"], s["paired_ci95_high"] = paired.get("ci95_points") or (None, None)
         s["won_vs_max"], s["lost_vs_max"] = paired.get("only_this"), paired.get("only_reference")
         s["mcnemar_p"] = paired.get("mcnemar_p")
+        front = result["summary"].get("frontier") or {}
+        s["is_frontier"] = int(front.get("mode") == name) if front else None
+        vf = s.get("vs_frontier") or {}
+        s["nfe_fold_vs_frontier"], s["compute_fold_vs_frontier"] = vf.get("nfe_per_episode"), vf.get("compute_s")
+        s["diff_vs_frontier"] = (vf.get("paired") or {}).get("diff_points")
         w.writerow(["" if s.get(c) is None else s.get(c) for c in MODE_COLUMNS])
     return buf.getvalue()
 

@@ -7,7 +7,7 @@
   const page = DASIP.pageData();
   const $ = (id) => document.getElementById(id);
   const BADGE = { queued: "", running: "warn", succeeded: "ok", failed: "bad", cancelled: "" };
-  const MODES = ["max", "min", "adaptive", "oracle", "random", "matched"];
+  const MODES = ["max", "min", "adaptive", "oracle", "random", "matched", "frontier"];
   const dash = (x) => x === null || x === undefined;
   const num = (x, d) => (dash(x) ? "–" : fmt.fixed(x, d));
   const pct = (x, d) => (dash(x) ? "–" : fmt.pct(x, d === undefined ? 1 : d));
@@ -94,7 +94,7 @@
       $("c-policy").addEventListener("change", fitCalibrate);
       fitRollout();
       fitCalibrate();
-      $("r-modes").replaceChildren(...MODES.map((m) => el("label", {}, el("input", { type: "checkbox", value: m, checked: true }), " " + m)));
+      $("r-modes").replaceChildren(...MODES.map((m) => el("label", {}, el("input", { type: "checkbox", value: m, checked: m !== "frontier", title: m === "frontier" ? "every triple of the frontier grid (12 uniform budgets, and max): slow" : null }), " " + m)));
       const tbox = $("t-datasets");
       tbox.replaceChildren();
       const usable = stores.filter((s) => s.trainable);
@@ -223,7 +223,29 @@
       return { dataset: { mode: n }, cells: [m.title, v.modes[n].triple || "by label", num(m.calls_per_episode, 1), num(m.nfe_per_call, 1),
         num(m.nfe_per_episode, 0), pm(m.nfe_total, m.nfe_total_sd, 0), pct(m.fallback_rate), pct(m.escalation_rate), labelChips(m.triple_histogram)] };
     }), { id: "ro-nfe-table" });
+    const fr = v.summary.frontier;
+    let frontierCard;
+    if (fr) {
+      const diffCell = (p) => p ? fmt.signed(p.diff_points, 1) + " (" + fmt.signed(p.ci95_points[0], 1) + " to " + fmt.signed(p.ci95_points[1], 1) + ")" : "–";
+      const rows = [...new Set(["max", fr.mode].concat(order.filter((n) => !["max", "min", "fixed", "matched"].includes(s[n].kind))))];
+      const vsFront = table(["Mode", "Success", "Diff vs max (paired 95% CI)", "Diff vs frontier (paired 95% CI)", "NFE / episode",
+        "NFE fold vs frontier", "Compute fold vs frontier", "Compute fold vs max"], rows.map((n) => {
+        const m = s[n], vf = m.vs_frontier || {}, f = m.fold_vs_max || {};
+        return { dataset: { mode: n }, cells: [m.title, pct(m.success_rate, 1), n === "max" ? "–" : diffCell(m.success_vs_max_paired),
+          diffCell(vf.paired), num(m.nfe_per_episode, 0), fold(vf.nfe_per_episode), fold(vf.compute_s), n === "max" ? "1×" : fold(f.compute_s)] };
+      }), { id: "ro-frontier-table", "data-testid": "frontier-table" });
+      const cands = table(["Uniform budget", "Success", "Diff vs max (points)", "NFE / call", "NFE / episode", "Within tolerance"],
+        fr.candidates.map((c) => ({ dataset: { mode: c.mode }, cells: [s[c.mode].title, pct(c.success_rate, 1), fmt.signed(c.diff_points, 1),
+          num(c.nfe_per_call, 1), num(c.nfe_per_episode, 0), c.within ? "yes" : "no"] })), { id: "ro-frontier-candidates" });
+      frontierCard = card("Against the fixed-budget frontier",
+        el("p", { id: "ro-frontier", "data-mode": fr.mode, text: "Frontier: " + s[fr.mode].title + ", the cheapest uniform budget within " + fr.tolerance_points +
+          " points of max on the same episodes. Fold = the reference's cost / this mode's (above 1×: this mode is cheaper)." }), vsFront, cands);
+    } else {
+      frontierCard = card("Against the fixed-budget frontier", el("p", { class: "muted", id: "ro-frontier",
+        text: "This run has no max mode (or predates the frontier): start a run with the frontier mode to compare adaptive with the cheapest uniform budget." }));
+    }
     box.replaceChildren(
+      frontierCard,
       card("Computation time per mode", el("p", { class: "small muted", text: "Compute = policy + classifier + rendering its frames, summed over one inference seed's episodes (the paper's computation time), mean ± sd across inference seeds. Fold = max's total / this mode's." }), time),
       card("Success per mode", succ),
       card("NFE per call and per episode", nfe),

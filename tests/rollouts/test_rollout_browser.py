@@ -117,6 +117,14 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
             rows = page.locator(f"[data-testid={table}] tbody tr")
             assert rows.count() == len(modes)
             assert sorted(rows.evaluate_all("rs => rs.map(r => r.dataset.mode)")) == sorted(modes)
+        # adaptive against the fixed-budget frontier (here max, min and matched are the uniform budgets)
+        front = view["summary"]["frontier"]
+        assert page.locator("#ro-frontier").get_attribute("data-mode") == front["mode"]
+        front_rows = page.locator("[data-testid=frontier-table] tbody tr").evaluate_all(
+            "rs => rs.map(r => r.dataset.mode)")
+        assert front_rows[0] == "max" and front["mode"] in front_rows
+        assert {m for m in modes if m.startswith(("adaptive:", "random:"))} | {"oracle"} <= set(front_rows)
+        assert page.locator("#ro-frontier-candidates tbody tr").count() == len(front["candidates"]) == 3
         max_row = page.locator("[data-testid=time-table] tbody tr[data-mode=max] td")
         assert max_row.nth(4).inner_text() == "1×"
         # the paired comparison: none for max itself; "lo to hi" and "won / lost (p ...)" for the others

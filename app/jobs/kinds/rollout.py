@@ -31,7 +31,7 @@ from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, parse_map
 from app.models import Artifact
 from app.services.errors import Invalid, NotFound
 
-MODE_KINDS = ("max", "min", "fixed", "adaptive", "oracle", "random", "matched")
+MODE_KINDS = ("max", "min", "fixed", "adaptive", "oracle", "random", "matched", "frontier")
 SMOOTHING = ("none", "grammar", "hysteresis", "grammar+hysteresis")
 ENVS = ("pusht", "lift", "can")
 
@@ -258,7 +258,13 @@ def _scrub(result: dict[str, Any], policy_id: str) -> dict[str, Any]:
 
 
 def _view(result: dict[str, Any], params: dict[str, Any], policy_id: str, out: Path) -> dict[str, Any]:
-    from policy.runtime import plot_compute_along_episode, plot_success_vs_compute, success_table, time_table
+    from policy.runtime import (
+        frontier_table,
+        plot_compute_along_episode,
+        plot_success_vs_compute,
+        success_table,
+        time_table,
+    )
 
     plots_dir = out / "plots"
     plots_dir.mkdir(parents=True, exist_ok=True)
@@ -289,7 +295,7 @@ def _view(result: dict[str, Any], params: dict[str, Any], policy_id: str, out: P
         "max_triple": result["max_triple"], "options": result["options"], "torch_threads": result["torch_threads"],
         "device": result["device"], "vector": result["vector"], "wall_s": result["wall_s"],
         "order": result["order"], "modes": modes, "summary": result["summary"], "episodes": per_episode,
-        "tables": {"time": time_table(result), "success": success_table(result)},
+        "tables": {"time": time_table(result), "success": success_table(result), "frontier": frontier_table(result)},
         "plots": plots, "videos": videos,
         "downloads": ["result.json", "result.csv", "result.episodes.csv"],
     }
