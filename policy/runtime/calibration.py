@@ -110,6 +110,8 @@ class CalibrationConfig:
     env_factory: Callable[[], Any] | None = None
     # a file of finished runs (policy.runtime.journal): a rerun of an interrupted calibration replays them
     journal: str | os.PathLike[str] | None = None
+    # also try one triple for every label (needs verify): when that is as cheap, the mapping returned is flat
+    flat: bool = True
 
 
 def _candidates(grid: list[Triple], base: Triple, max_triple: Triple) -> list[Triple]:
@@ -219,6 +221,37 @@ def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Tripl
     return result, steps
 
 
+def flat_search(grid: Sequence[Triple], combined: Mapping[str, Any],
+                evaluate: Callable[[Triple, bool], Mapping[str, Any]]) -> dict[str, Any]:
+    """The cheapest single triple that passes the floor with every label mapped to it, compared with the
+    calibrated mapping's whole run (`combined`) on NFE per episode (NFE per call x calls per episode).
+
+    `evaluate(t, full)` runs every label at t; the search runs stop once their verdict is certain, and the one
+    that passes is then run on every episode (`full`), because an early stop keeps the quick successes and
+    would understate its calls per episode. Candidates are tried cheapest first while their NFE per call is
+    below twice the mapping's: a uniform budget dearer per call would have to finish episodes in half the
+    calls to tie. `won`: the flat mapping costs no more, so the classifier adds nothing for this policy."""
+    mapping_cost = float(combined["nfe_per_call"]) * float(combined["calls_per_episode"])
+    limit = 2 * float(combined["nfe_per_call"])
+    tried: list[dict[str, Any]] = []
+    for t in sorted({t for t in grid if t.nfe < limit}, key=lambda t: (t.nfe, t.mode == "sde", t.last, str(t))):
+        r = evaluate(t, False)
+        tried.append({"triple": str(t), "nfe": t.nfe, **{k: v for k, v in r.items() if k != "label_calls"}})
+        if not r["passed"]:
+            continue
+        full = evaluate(t, True)
+        cost = t.nfe * float(full["calls_per_episode"])
+        won = bool(full["passed"]) and cost <= mapping_cost
+        return {"triple": str(t), "cost_nfe_per_episode": cost, "mapping_cost_nfe_per_episode": mapping_cost,
+                "full_run": {k: v for k, v in full.items() if k != "label_calls"}, "won": won, "tried": tried,
+                "note": ("one triple for every label does as well at no more compute: the classifier adds nothing "
+                         "for this policy, and the mapping is flat") if won else
+                        "the calibrated mapping is cheaper than the cheapest flat mapping that passes"}
+    return {"triple": None, "cost_nfe_per_episode": None, "mapping_cost_nfe_per_episode": mapping_cost,
+            "won": False, "tried": tried,
+            "note": "no single triple below twice the mapping's NFE per call passed the floor"}
+
+
 def floor_of(n_success: int, n: int, tolerance: float, margin_se: float) -> float:
     """The success rate a candidate must reach: all-max rate - tolerance + margin_se x the standard error of a
     difference of two independent rates over n episodes each, at the smoothed all-max rate; never above the
@@ -262,7 +295,9 @@ def _fingerprint(c: CalibrationConfig, plan: Any, seeds: Sequence[int], max_t: T
 
 def calibrate(config: CalibrationConfig, progress: Progress | None = None,
               should_stop: ShouldStop | None = None) -> dict[str, Any]:
-    """Search every label's cheapest triple within `tolerance` of all-max success; returns mapping + evidence."""
+    """Search every label's cheapest triple within `tolerance` of all-max success; returns mapping + evidence.
+    With `flat` (and `verify`) one triple for every label is a candidate too (`flat_search`): when it is as
+    cheap, the mapping returned is flat and `evidence["flat"]["won"]` says the classifier adds nothing."""
     c = config
     _in_range(c.tolerance, "tolerance: a success fraction")
     _in_range(c.min_share, "min_share: a share of the calls")
@@ -360,6 +395,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         calls = sum(e["calls"] for e in episodes)
         out: dict[str, Any] = {"success_rate": k / n if n == total else None, "n_success": k, "episodes": n,
                                "nfe_per_call": sum(e["nfe"] for e in episodes) / max(calls, 1),
+                               "calls_per_episode": calls / max(n, 1),
                                "label_calls": label_histogram(lab for e in episodes for lab in e["log"]["label"])}
         if need is not None:
             out["passed"] = k >= need
@@ -402,7 +438,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
             entry["chosen"] = str(chosen[lab])
             evidence[lab] = entry
             labels_left -= 1
-        combined = backoff = None
+        combined = backoff = flat = None
         if c.verify:
             def whole(mapping: Mapping[str, Triple], what: str) -> dict[str, Any]:
                 r = run(mapping, what)  # every episode: the whole mapping's success is reported, not just a verdict
@@ -419,6 +455,18 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
                 evidence[step["label"]]["chosen"] = step["to"]
                 evidence[step["label"]]["reason"] = ("backed off: the whole mapping fell below the floor on the "
                                                      "validation seeds")
+            if c.flat and combined is not None:
+                def every_label(t: Triple, full: bool) -> dict[str, Any]:
+                    if full:
+                        return whole(dict.fromkeys(labels, t), f"every label -> {t}, all episodes")
+                    return run(dict.fromkeys(labels, t), f"every label -> {t}", floor)
+
+                flat = flat_search(grid, combined, every_label)
+                if flat["won"]:
+                    chosen = dict.fromkeys(labels, Triple.parse(flat["triple"]))
+                    for entry in evidence.values():
+                        entry["chosen"] = flat["triple"]
+                        entry["reason"] = "flat: one triple for every label is as cheap as the calibrated mapping"
     finally:
         for env in envs:
             with contextlib.suppress(Exception):
@@ -437,7 +485,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         "base_mapping": {k: str(v) for k, v in base.items()}, "max_triple": str(max_t),
         "grid": [str(t) for t in grid],
         "mapping": {k: str(v) for k, v in chosen.items()},
-        "baseline": baseline, "labels": evidence, "combined": combined, "backoff": backoff,
+        "baseline": baseline, "labels": evidence, "combined": combined, "backoff": backoff, "flat": flat,
         "options": {"confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing, "hold": c.hold,
                     "hold_up": c.hold_up, "frame_size": c.frame_size,
                     "action_steps": plan.policy.config.n_action_steps, **plan.escalation()},

@@ -276,6 +276,10 @@
       card("Evidence per label", el("p", { class: "small muted", text: "All labels at max on the validation seeds: " + b.n_success + "/" + b.episodes + " successes (" + pct(b.success_rate) + "). Each candidate ran with the other labels at max; the first within the tolerance was chosen (✓ within, ✗ not)." }),
         table(["Label", "Base", "Chosen", "Calls at max", "Tried (successes / episodes)", "Why"], rows, { id: "ro-evidence" })),
       card("Whole new mapping", e.combined ? el("p", { text: "success " + pct(e.combined.success_rate) + " (" + e.combined.n_success + "/" + e.combined.episodes + "), NFE per call " + num(e.combined.nfe_per_call, 1) }) : el("p", { class: "muted", text: "not verified" })),
+      card("One triple for every label", ...(e.flat ? [el("p", { id: "ro-flat", "data-won": String(e.flat.won), class: e.flat.won ? "warn" : null,
+        text: (e.flat.triple ? "Cheapest flat mapping that passes: every label → " + e.flat.triple + ", " + num(e.flat.cost_nfe_per_episode, 0) + " NFE per episode against the calibrated mapping's " + num(e.flat.mapping_cost_nfe_per_episode, 0) + ". " : "") + e.flat.note }),
+        table(["Every label at", "Successes", "Verdict"], e.flat.tried.map((t) => ({ cells: [t.triple, t.n_success + "/" + t.episodes, t.passed ? "pass" : "fail"] })), { id: "ro-flat-tried" })]
+        : [el("p", { class: "muted", id: "ro-flat", text: "not tried (the calibration ran without the flat candidate or without the whole-mapping check)" })])),
       card("Back-off", ...(backoff.length ? [el("p", { class: "small muted", text: "The whole mapping was below the floor: each round tried every label's next rung, least added compute first, and kept the first that passed, else the one that won back the most successes." }),
         table(["Round", "Step", "Successes", "Verdict", "Kept"], backoff, { id: "ro-backoff" })]
         : [el("p", { class: "muted", id: "ro-backoff-none", text: e.combined ? "not needed: the whole mapping passed" : "not verified" })])),

@@ -41,7 +41,7 @@ def test_candidates_are_cheaper_than_max_and_sorted() -> None:
 def test_calibration_returns_a_valid_mapping(ckpt: Path, cnn_spec: ClassifierSpec) -> None:
     progress: list[float] = []
     out = calibrate(CalibrationConfig(env="pusht", ckpt=str(ckpt), classifier=cnn_spec, grid=GRID, seed=300000,
-                                      episodes=2, vector=2, max_steps=16, tolerance=0.05),
+                                      episodes=2, vector=2, max_steps=16, tolerance=0.05, flat=False),
                     progress=lambda f, m: progress.append(f))
     mapping = parse_mapping(out["mapping"])
     assert set(mapping) == set(cnn_spec.mapping)
@@ -252,7 +252,8 @@ def test_rare_labels_skip_their_search_and_the_whole_mapping_decides(ckpt: Path)
     without a run of its own; the whole-mapping check (with its back-off) still has the last word."""
     spec = ClassifierSpec("mostly-c", _MostlyC(), MAPPING)
     out = calibrate(CalibrationConfig(env="pusht", ckpt=str(ckpt), classifier=spec, grid=GRID, seed=300000,
-                                      episodes=4, vector=2, max_steps=48, tolerance=0.05, min_share=0.5))
+                                      episodes=4, vector=2, max_steps=48, tolerance=0.05, min_share=0.5,
+                                      flat=False))
     max_t = Triple.parse(out["max_triple"])
     calls = out["baseline"]["label_calls"]
     assert out["min_share"] == 0.5 and 0 < calls.get("I", 0) < calls["C"], calls
@@ -324,7 +325,7 @@ def test_an_interrupted_calibration_resumes_from_its_journal(ckpt: Path, cnn_spe
     with the same evidence; another configuration does not replay them, and keeps the old file aside."""
     journal = tmp_path / "calib.jsonl"
     cfg = {"env": "pusht", "ckpt": str(ckpt), "classifier": cnn_spec, "grid": GRID, "seed": 300000,
-           "episodes": 2, "vector": 2, "max_steps": 16, "tolerance": 0.05}
+           "episodes": 2, "vector": 2, "max_steps": 16, "tolerance": 0.05, "flat": False}
     first = calibrate(CalibrationConfig(**cfg, journal=journal))
     lines = journal.read_text().splitlines()
     recorded = len(lines) - 1  # the first line is the configuration's fingerprint
@@ -373,3 +374,56 @@ def test_back_off_skips_labels_the_current_mapping_never_produced() -> None:
     # without the flag (labels that depend on the mapping's costs: fallback, smoothing) E is tried
     steps = back_off(dict(chosen), chosen, max_t, calls, whole, grid)[1]
     assert "E" in {s["label"] for s in steps}
+
+
+def _flat_eval(passing: dict[str, tuple[bool, float]], log: list[tuple[str, bool]]):
+    """evaluate(t, full) for flat_search: `passing[str(t)]` = (passes, calls per episode)."""
+    def evaluate(t: Triple, full: bool) -> dict:
+        log.append((str(t), full))
+        ok, calls = passing.get(str(t), (False, 30.0))
+        return {"passed": ok, "n_success": 10 if ok else 2, "episodes": 10 if full or not ok else 9,
+                "calls_per_episode": calls, "nfe_per_call": t.nfe, "label_calls": {}}
+    return evaluate
+
+
+def test_flat_mapping_wins_when_one_triple_is_as_cheap() -> None:
+    from policy.runtime.calibration import flat_search
+
+    grid = [Triple.parse(t) for t in ("1:euler:ode:none", "5:euler:ode:euler", "10:euler:ode:euler",
+                                      "50:euler:ode:none")]
+    combined = {"nfe_per_call": 23.3, "calls_per_episode": 20.0}  # the calibrated mapping: 466 NFE / episode
+    log: list[tuple[str, bool]] = []
+    flat = flat_search(grid, combined, _flat_eval({"5:euler:ode:euler": (True, 25.0),
+                                                   "10:euler:ode:euler": (True, 20.0)}, log))
+    assert flat["won"] and flat["triple"] == "5:euler:ode:euler"
+    assert flat["cost_nfe_per_episode"] == pytest.approx(6 * 25.0)
+    # cheapest first; the one that passed ran again on every episode; 50 steps (51 NFE) was never tried
+    assert log == [("1:euler:ode:none", False), ("5:euler:ode:euler", False), ("5:euler:ode:euler", True)]
+    assert "adds nothing" in flat["note"]
+
+
+def test_flat_mapping_loses_to_a_cheaper_calibrated_mapping() -> None:
+    from policy.runtime.calibration import flat_search
+
+    grid = [Triple.parse(t) for t in ("1:euler:ode:none", "10:euler:ode:euler")]
+    flat = flat_search(grid, {"nfe_per_call": 8.0, "calls_per_episode": 20.0},
+                       _flat_eval({"10:euler:ode:euler": (True, 20.0)}, []))
+    assert flat["triple"] == "10:euler:ode:euler" and not flat["won"]  # 220 NFE an episode against 160
+    none = flat_search(grid, {"nfe_per_call": 8.0, "calls_per_episode": 20.0}, _flat_eval({}, []))
+    assert none["triple"] is None and not none["won"] and len(none["tried"]) == 2
+
+
+def test_calibration_tries_one_triple_for_every_label(ckpt: Path, cnn_spec: ClassifierSpec) -> None:
+    """A random policy never succeeds, so every mapping is within the tolerance of all-max: the cheapest
+    flat mapping is as good, costs less than the calibrated one (or the same), and is returned."""
+    out = calibrate(CalibrationConfig(env="pusht", ckpt=str(ckpt), classifier=cnn_spec, grid=GRID, seed=300000,
+                                      episodes=2, vector=2, max_steps=16, tolerance=0.05))
+    flat = out["flat"]
+    cheapest = min((Triple.parse(t) for t in GRID), key=lambda t: (t.nfe, t.mode == "sde", t.last, str(t)))
+    assert flat["triple"] == str(cheapest) and flat["tried"][0]["triple"] == str(cheapest)
+    assert flat["full_run"]["episodes"] == 2  # the one that passed ran on every episode
+    assert flat["cost_nfe_per_episode"] == pytest.approx(cheapest.nfe * flat["full_run"]["calls_per_episode"])
+    assert flat["won"] == (flat["cost_nfe_per_episode"] <= flat["mapping_cost_nfe_per_episode"])
+    if flat["won"]:
+        assert set(out["mapping"].values()) == {str(cheapest)}
+        assert all(ev["chosen"] == str(cheapest) for ev in out["labels"].values())
