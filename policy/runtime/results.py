@@ -89,6 +89,7 @@ def _mode_summary(mode: Mapping[str, Any]) -> dict[str, Any]:
         return _sd([r[key] for r in per_seed if r[key] is not None])
 
     n_eps = len(episodes)
+    n_steps = int(sum(e["steps"] for e in episodes))
     n_success = int(sum(e["success"] for e in episodes))
     calls = int(sum(e["calls"] for e in episodes))
     nfe = int(sum(e["nfe"] for e in episodes))
@@ -128,6 +129,9 @@ def _mode_summary(mode: Mapping[str, Any]) -> dict[str, Any]:
         "compute_s_per_episode": (sums["policy_s"] + sums["classifier_s"] + sums["frame_s"]) / n_eps if n_eps
         else None,
         "policy_ms_per_call": 1000 * sums["policy_s"] / calls if calls else None,
+        # where the time of a control step goes; on a robot that renders frames anyway, frame_ms is free
+        "ms_per_step": ({k.removesuffix("_s"): 1000 * v / n_steps for k, v in sums.items()} if n_steps else None),
+        "compute_s_per_episode_frames_free": (sums["policy_s"] + sums["classifier_s"]) / n_eps if n_eps else None,
         "classifier_share": (sums["classifier_s"] + sums["frame_s"]) / cycle if cycle else None,
         "classifier_share_of_compute": _ratio(sums["classifier_s"] + sums["frame_s"],
                                               sums["policy_s"] + sums["classifier_s"] + sums["frame_s"]),
@@ -174,6 +178,8 @@ def summarise(result: Mapping[str, Any]) -> dict[str, Any]:
                 "nfe_per_call": _ratio(ref_max["nfe_per_call"], s["nfe_per_call"]),
                 "policy_s": _ratio(ref_max["policy_s_total"], s["policy_s_total"]),
                 "compute_s": _ratio(ref_max["compute_s_total"], s["compute_s_total"]),
+                "compute_s_frames_free": _ratio(ref_max["compute_s_per_episode_frames_free"],
+                                                s["compute_s_per_episode_frames_free"]),
             }
             s["success_diff_vs_max"] = (None if s["success_rate"] is None or ref_max["success_rate"] is None
                                         else 100.0 * (s["success_rate"] - ref_max["success_rate"]))
@@ -330,6 +336,12 @@ def frontier_table(result: Mapping[str, Any]) -> str:
             f"{'-' if name == 'max' else diff_cell(s.get('success_vs_max_paired'))} | {diff_cell(vf.get('paired'))} "
             f"| {_f(s['nfe_per_episode'], '{:.0f}')} | {_fold(vf.get('nfe_per_episode'))} "
             f"| {_fold(vf.get('compute_s'))} | {_fold(fold.get('compute_s'))} |")
+    lines += ["", "Where a control step's time goes (ms per step; a robot that renders frames anyway pays no frame "
+              "time):", "", "| Mode | Policy | Classifier | Classifier's frame | Simulator |", "|---|---:|---:|---:|---:|"]
+    for name in dict.fromkeys(names):
+        ms = modes[name].get("ms_per_step") or {}
+        lines.append(f"| {modes[name]['title']} | " + " | ".join(_f(ms.get(k), "{:.2f}") for k in
+                                                                 ("policy", "classifier", "frame", "sim")) + " |")
     lines += ["", "Every uniform budget of the run (the frontier's candidates):", "",
               "| Budget | Success | Diff vs max (points) | NFE / call | NFE / episode | Within tolerance |",
               "|---|---:|---:|---:|---:|:---:|"]

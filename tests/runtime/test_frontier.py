@@ -99,3 +99,13 @@ def test_frontier_on_real_pushT_episodes(ckpt: Path, cnn_spec: ClassifierSpec) -
     assert summ["frontier"] is not None
     assert {c["mode"] for c in summ["frontier"]["candidates"]} == {"max"} | {f"fixed:{t}" for t in FRONTIER_GRID}
     assert summ["modes"]["adaptive:cnn"]["vs_frontier"]["paired"]["pairs"] == 2
+
+
+def test_time_per_control_step_is_split_by_where_it_goes() -> None:
+    res = _result(_mode("max", "max", [True] * 4, 201), _mode("adaptive", "adaptive", [True] * 4, 5, calls=12))
+    a = res["summary"]["modes"]["adaptive"]
+    steps = 4 * 8 * 12  # 8 steps a call in _episode
+    assert a["ms_per_step"]["policy"] == pytest.approx(1000 * 4 * 0.01 * 12 * 5 / steps)
+    assert a["ms_per_step"]["sim"] == pytest.approx(1000 * 4 * 0.1 / steps)
+    assert a["fold_vs_max"]["compute_s_frames_free"] == pytest.approx((0.01 * 10 * 201) / (0.01 * 12 * 5))
+    assert "Where a control step's time goes" in frontier_table(res)
