@@ -134,6 +134,7 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
         paired = view["summary"]["modes"]["min"]["success_vs_max_paired"]
         assert " to " in succ_min.nth(4).inner_text()
         assert succ_min.nth(5).inner_text().startswith(f"{paired['only_this']} / {paired['only_reference']} (p ")
+        page.locator("#ro-plots").scroll_into_view_if_needed()  # the plots load lazily, below the tables
         page.wait_for_function("() => [...document.querySelectorAll('#ro-plots img')].every(i => i.complete && "
                                "i.naturalWidth > 0)", timeout=30000)
         assert page.locator("#ro-plots img").count() == 1 + len(modes)
