@@ -10,7 +10,7 @@ classifier's frame (policy/envs render, bench/dasip.py FRAME_SIZE: Push-T 96 px,
 train/test shift. Frames: every 5th step of Push-T (10 Hz, ~150 steps) and every 2nd of Lift (20 Hz, ~40
 steps), plus the adaptive picks of policy.episodes.extract.extract_frames, as the labelling app would take
 them. Labels are the oracle's phases recomputed from the stored simulator state (so a cached recording follows
-the current oracle), or the "legacy" oracle this work replaced (Push-T: contact = a gap of 1 px, no bridging;
+the current oracle), or for comparison the "legacy" rules (Push-T: contact = a gap of 1 px, no bridging;
 Lift: grabbing starts at the close command). Episodes are split once (seeded): 25 % test, 15 % validation
 (early stopping), the rest train; every configuration sees the same test episodes.
 

@@ -65,7 +65,7 @@ COMPACT_EULER_GRID = [t for s in (1, 5, 10, 25, 50, 100) for t in (
     f"{s}:euler:ode:none", f"{s}:euler:ode:euler", f"{s}:heun:ode:euler", f"{s}:euler:sde:tweedie",
     f"{s}:heun:sde:tweedie")]
 # Only ODE triples with the Euler last step, Euler and Heun (10 triples: a short search when the floor is strict;
-# chosen after the test-seed ablation showed what the last step does, README).
+# the last step is what makes few-step Heun work on a learned velocity, docs/sip.md).
 ODE_EULER_LAST_GRID = [f"{s}:{solver}:ode:euler" for s in (1, 5, 10, 25, 50) for solver in ("euler", "heun")]
 GRIDS: dict[str, list[str] | None] = {"compact": COMPACT_GRID, "compact-euler": COMPACT_EULER_GRID,
                                       "ode-euler-last": ODE_EULER_LAST_GRID, "ablation": None}

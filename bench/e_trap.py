@@ -1,14 +1,13 @@
 """Does the classifier's End label cost the last pixels? Push-T's E during a running episode, measured.
 
 On Push-T the oracle's E is the coverage that ends the episode (> 0.95), so a running episode is never at E;
-but the CNN says E on ~7% of the calls, on frames where the T is almost in place, and the calibrated mapping
-gives E a cheap triple. Found in the test rollouts of the v2 benchmark: five of the seven episodes adaptive
-lost against max ended in a run of E labels at coverage 0.944-0.949. This benchmark counts such runs in a
-rollout result (its max and adaptive modes), reruns adaptive on the same episodes with another triple for E
-(`--e-triple`; default: C's), or with the result's own mapping and escalation (`--escalate E:3`: an E kept
-more than 3 control steps in a row gets `--escalate-triple`, default max), and compares the three with max,
-paired episode by episode. What it found (README, docs/runtime.md): C's deterministic 25-step triple at E
-changes nothing; a stochastic one (25:heun:sde:tweedie) wins the stalled episodes back.
+but the CNN says E on ~7% of the calls, on frames where the T is almost in place, and a calibrated mapping
+can give E a cheap triple, with which an episode may stall just short of the goal coverage. This benchmark
+counts runs of E labels in a rollout result (its max and adaptive modes) and the episodes lost inside them,
+reruns adaptive on the same episodes with another triple for E (`--e-triple`; default: C's), or with the
+result's own mapping and escalation (`--escalate E:3`: an E kept more than 3 control steps in a row gets
+`--escalate-triple`, default max), and compares them with max, paired episode by episode. Measured figures:
+docs/results.md.
 
     .venv/bin/python bench/e_trap.py --result bench/out/dasip_pusht_rollouts.json [--e-triple T | --escalate E:3]
     [--rerun R.json ...]   # reruns made beforehand (`dasip rollout --modes adaptive ...`), e.g. beside the result

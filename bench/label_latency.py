@@ -7,8 +7,8 @@ A project of synthetic episodes (noise images of --image-size px, as PNG) is imp
 through the login page, and Debian's Chromium (Playwright, headless, 1280x800) presses label keys. For each key:
 from the keydown event's timestamp to the first animation frame after the new frame's <img> was swapped in
 (label.js swaps only after the image has decoded). Then, from the same page, `fetch` times the two flows on
-further frames: "one round trip" PUT /api/frames/{id}/vote?next=1, and "two round trips" PUT vote, then GET next
-(what the page did before ?next=1). With --baseline-rev (e.g. a63fdcd, the last commit before ?next=1) a second
+further frames: "one round trip" PUT /api/frames/{id}/vote?next=1, and "two round trips" PUT vote, then GET next.
+With --baseline-rev (e.g. a63fdcd, whose page used the two round trips) a second
 annotator's page gets label.js as it was in that git revision (served in place of the current file by Playwright's
 routing), and the two pages press keys in turn, so both are measured under the same load. Writes
 bench/out/label_latency.json + .md and prints the table. One or two annotators on an otherwise idle server; the

@@ -6,7 +6,8 @@ does, against a real `dasip serve` subprocess, on SQLite and on PostgreSQL.
 
 Each annotator is a thread with its own HTTP connection and API token. Flow "page" (the default, what
 static/js/label.js does): GET /api/projects/P, GET /api/projects/P/next once, then PUT /api/frames/{id}/vote?next=1
-whose answer carries the next frame, until that is null. Flow "two-step" (the page before ?next=1): PUT vote, then GET next.
+whose answer carries the next frame, until that is null. Flow "two-step" (two requests a vote): PUT vote, then
+GET next.
 `--think` seconds pass between a frame arriving and the vote (a person needs a second or more; 0 is a closed
 loop, the worst case). Reports requests/s, votes/s, p50/p99 latency per request kind and of the wait from a vote
 to the next frame, the server's CPU per request and per vote, the machine's load average, checks that every
@@ -39,7 +40,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-# `dasip serve` with this session's command modules registered (the same entry point as the console script).
+# `dasip serve` with the serve, user and label command modules registered (the console script's entry point).
 SERVE = (
     "import app.cli.commands_serve, app.cli.commands_users, app.cli.commands_labels; "
     "from app.cli import main; main()"

@@ -1,12 +1,13 @@
 """What would a perfect phase classifier buy? The DASIP ceiling with the simulator's own phase labels.
 
-The Push-T v2 benchmark (bench/dasip.py) found random labels with the CNN's label histogram as good as the CNN.
-This asks whether the phases themselves predict the budget a step needs: the mapping is calibrated on the
-ORACLE phase labels (policy.runtime.calibrate with no classifier; validation seeds 300000..), then one rollout
-run on the test seeds 100000.. compares, on the same seeds and checkpoint: max, oracle labels under that
-mapping, random labels drawn from the oracle run's label histogram (the same triples, at random steps), and the
-matched-NFE fixed triple. If the oracle beats random at the same NFE, phase-aware allocation has value on this
-task and a better classifier can reach it; if not, the phases do not say which steps need the budget.
+When random labels with the CNN's label histogram do as well as the CNN (bench/dasip.py on Push-T), is the
+classifier at fault or the phases? This asks whether the phases themselves predict the budget a step needs:
+the mapping is calibrated on the ORACLE phase labels (policy.runtime.calibrate with no classifier; validation
+seeds 300000..), then one rollout run on the test seeds 100000.. compares, on the same seeds and checkpoint:
+max, oracle labels under that mapping, random labels drawn from the oracle run's label histogram (the same
+triples, at random steps), and the matched-NFE fixed triple. If the oracle beats random at the same NFE,
+phase-aware allocation has value on this task and a better classifier can reach it; if not, the phases do not
+say which steps need the budget.
 
     .venv/bin/python bench/oracle_ceiling.py --ckpt checkpoints/pusht_lowdim_v2 --val-episodes 150 --margin-se 1
 

@@ -7,8 +7,8 @@ Grid (the issue's): steps {1, 5, 10, 25, 50, 100} x {Euler ODE, Heun ODE, Euler 
 together (one batched policy call per control step). Results are cached per cell in the JSON, so an
 interrupted run continues where it stopped (--fresh to start over). Writes bench/out/sip_ablation.json,
 bench/out/sip_ablation.md (a table shaped like the paper's appendix tables, plus compute columns) and
-bench/out/sip_ablation.png (success vs NFE per call), and prints the table. Later issues read the table to
-choose label -> triple mappings.
+bench/out/sip_ablation.png (success vs NFE per call), and prints the table. A label -> triple mapping is
+chosen from this table by hand, or the calibration searches its grid.
 """
 
 from __future__ import annotations

@@ -2,43 +2,40 @@
 
 For each label L of the base mapping, the candidate triples (the ablation grid, cheapest first) are tried
 with L mapped to the candidate and every other label at the max triple; the first candidate whose success on
-the VALIDATION seeds is at least (all-max success - tolerance) is L's new triple. A candidate's run stops as
-soon as its verdict is certain (enough successes, or too many failures), which gives the same verdict as the
-full run at a fraction of its cost; its evidence then lists the episodes it ran. Labels are taken from the
+the VALIDATION seeds is at least the floor (all-max success - tolerance) is L's new triple. A candidate's run
+stops as soon as its verdict is certain (enough successes, or too many failures): the same verdict as the
+full run at a fraction of its cost; its evidence then lists the episodes it ran. Labels come from the
 classifier that will use the mapping (or the oracle phase when no classifier is given), through the same
 controller as an adaptive rollout. Validation seeds must not overlap the test seeds (100000.. by default).
 
-With `margin_se` > 0 the floor rises by that many standard errors of a difference of two success rates over
-the validation episodes (at the all-max rate, smoothed as (k + 1) / (n + 2) so that a perfect baseline still
-has an error; never above the all-max rate itself): a candidate must then be within the tolerance with some
-confidence, not by luck of the seeds. At 50 episodes and 97% success one episode is 2 points, and a candidate
-5 points worse passes a 2-point tolerance about two times in five; at 150 episodes with margin_se 1 (the
-floor is then all-max's own rate), about one time in fifty, and one as good as all-max three times in five.
+`margin_se` > 0 raises the floor by that many standard errors of a difference of two success rates over the
+validation episodes (at the all-max rate, smoothed as (k + 1) / (n + 2) so that a perfect baseline still has
+an error; never above the all-max rate itself), so that a candidate passes within the tolerance with some
+confidence, not by luck of the seeds: at 50 episodes and 97% success one episode is 2 points, and a candidate
+5 points worse passes a 2-point tolerance about two times in five; at 150 episodes with margin_se 1 (the floor
+is then all-max's own rate), about one time in fifty, and one as good as all-max three times in five.
 
-A label the label source never produced during the all-max validation run keeps its base triple (nothing
-was learned about it), and a label for which no cheaper candidate passes keeps the max triple. With
-`min_share`, a label seen on fewer than that fraction of the all-max run's calls skips its search and takes
-the cheapest candidate: with so few calls its candidates' runs (each with every other label at max, the
-costliest runs of a calibration) differ by sampling noise, not by the candidate; the whole-mapping check and
-its back-off (which `min_share` requires) then decide its triple in runs that cost far less. With
-`verify`, the calibrated mapping is finally run as a whole (all labels at once) on the same seeds: the
-per-label test does not promise that the savings add up without a success loss. When the whole mapping falls
-below the floor, it backs off in rounds: each label's next rung is tried in turn, the step that adds the least
-compute (the batched calls that carry the label x added NFE; see `_backoff_steps`) first (labels never seen
-at max last), and the first whole mapping that passes is kept. When none passes, the step that won back the
-most successes is kept and the next round starts from it: a climb that buys no success is not paid for (the
-earlier rule kept the cheapest step blindly, and a rarely seen label climbed to 25 Euler steps while its
-climbs changed nothing). A costlier step must beat every cheaper one by more than `backoff_slack` episodes
-(default 1): the runs share their seeds, and a one-episode difference between two whole mappings is noise
-(a paired test would not call even two significant; in the v2 Push-T benchmark one C step scored 136 to
-144 of 150 across four rounds as only rare labels changed around it). A label's ladder climbs from
-its chosen triple through the grid's step counts of the same solver, mode and last step (when the grid has
-none above it, of the same solver and mode), with its base triple and the max triple as rungs too (1 -> 5
--> 10 -> ... Euler steps, not 1 -> max in one jump). All
-labels at max is the all-max run itself, so the back-off ends with a mapping that passed on the validation
-seeds; `evidence["backoff"]` lists every step tried, its round, its result and whether it was kept. A label
-the current whole mapping's run never produced gets no rung (without confidence fallback or smoothing its climb
-cannot change a single control step: the run would repeat itself).
+A label the label source never produced during the all-max run keeps its base triple (nothing was learned
+about it); a label for which no cheaper candidate passes keeps the max triple. With `min_share`, a label seen
+on fewer than that fraction of the all-max run's calls skips its search and takes the cheapest candidate:
+with so few calls its candidates' runs (each with every other label at max, the costliest runs of a
+calibration) differ by sampling noise, not by the candidate; the whole-mapping check and its back-off (which
+`min_share` requires) decide its triple in runs that cost far less.
+
+With `verify`, the calibrated mapping is finally run as a whole on the same seeds, because the per-label test
+does not promise that the savings add up. Below the floor it backs off in rounds (`back_off`): each label's
+next rung is tried in turn, the least added compute first (the batched calls that carry the label x added
+NFE, `_backoff_steps`; labels never seen at max last), and the first whole mapping that passes is kept. When
+none passes, the step that won back the most successes is kept and the next round starts from it, so a climb
+that buys no success is not paid for. A costlier step must beat every cheaper one by more than
+`backoff_slack` episodes (default 1): the runs share their seeds, and a difference of an episode between two
+whole mappings is noise (a paired test would not call even two significant). A label's ladder (`_next_rung`)
+climbs from its chosen triple through the grid's step counts of the same solver, mode and last step (when the
+grid has none above it, of the same solver and mode), with its base triple and the max triple as rungs too.
+All labels at max is the all-max run itself, so the back-off ends with a mapping that passed on the
+validation seeds; `evidence["backoff"]` lists every step tried, its round, its result and whether it was
+kept. A label the current whole mapping's run never produced gets no rung when the labels cannot depend on
+the mapping (no confidence fallback, no smoothing): its climb would repeat the run step for step.
 
 With `journal` (a file path), every finished run is recorded (policy.runtime.journal) and a rerun of the
 same configuration replays the recorded runs instead of making them: an interrupted calibration (a killed
@@ -141,8 +138,7 @@ def _next_rung(cur: Triple, base: Triple, max_t: Triple, grid: Sequence[Triple])
     """The cheapest rung above `cur`: more steps of its own solver, mode and last step, its base, or max.
     When the grid has no more steps of that family, more steps of the same solver and mode with another last
     step: a label whose base triple is outside the grid (1:euler:ode against a grid of Euler-last triples)
-    climbs that grid's steps instead of jumping to max (measured: E -> max added a 201-NFE call to most
-    control steps of the v2 Push-T run)."""
+    climbs that grid's steps instead of jumping to max, whose call would join most control steps."""
     def above(triples: Sequence[Triple]) -> list[Triple]:
         return [t for t in triples if cur.nfe < t.nfe <= max_t.nfe]
     family = above([t for t in grid if (t.solver, t.mode, t.last) == (cur.solver, cur.mode, cur.last)])
@@ -166,10 +162,9 @@ def _backoff_steps(chosen: Mapping[str, Triple], base: Mapping[str, Triple], max
     """Every label's next rung as (added compute, label, rung), the least added compute first; without a grid
     the ladder is chosen -> base -> max. Added compute = batched calls carrying the label (`_batched_calls`)
     x added NFE: with one env (vector 1) that is calls x added NFE; with 50 envs a label on 4% of the calls
-    is in 87% of the control steps, and its climb to max costs nearly a max call at each (measured: adaptive
-    95.7 ms a call against 52 ms for a fixed triple of the same mean NFE). Labels never produced in the
-    all-max run come last: their climb looks free, but a whole run to try it is not, and it can win back
-    only what noise gives."""
+    is in 87% of the control steps, and its climb to max costs nearly a max call at each. Labels never
+    produced in the all-max run come last: their climb looks free, but a whole run to try it is not, and it
+    can win back only what noise gives."""
     total = sum(int(v) for v in calls_at_max.values())
     steps = []
     for lab, cur in chosen.items():

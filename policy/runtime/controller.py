@@ -10,9 +10,9 @@ of the frame-render, classifier and policy wall time.
 
 Escalation (`escalate`, label -> n): an episode whose label stays L for more than n control steps in a row gets
 `escalate_triple` (default: the max triple) until its label changes. Why: a label that overstays contradicts
-what it means or says the policy is stuck; measured on Push-T, the CNN's End label during a running episode
-(the oracle's End is the coverage that ends it) came in runs at coverage 0.944-0.949 where a cheap ODE triple
-stalled short of the 0.95 goal and fresh SDE noise got it over (README, "what the End label does").
+what it means or says the policy is stuck. On Push-T, End during a running episode is such a label (the
+oracle's End is the coverage that ends the episode): the CNN says it when the T is almost in place, where a
+cheap ODE triple can stall just short of the goal coverage and a costlier or stochastic triple gets it over.
 
 Label sources: `ClassifierSource` (any object with `classes` and `predict`), `OracleSource` (the privileged
 phase from the simulator, policy.envs.oracle.phase), `RandomSource` (labels drawn from a histogram with the
