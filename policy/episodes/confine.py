@@ -141,3 +141,8 @@ def check_hdf5(f: Any, where: str | Path) -> None:
         raise EpisodeFormatError(where, f"cannot be read, truncated or corrupt? ({exc})") from None
     if problem:
         raise EpisodeFormatError(where, f"{problem}; only self-contained HDF5 files are imported")
+
+
+# Raster formats an importer decodes. PIL picks a decoder by content, not by name, and some (EPS through
+# Ghostscript) run external programs: an uploaded file is opened with these only.
+IMAGE_FORMATS = ("PNG", "JPEG", "BMP", "WEBP", "TIFF")

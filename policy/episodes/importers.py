@@ -26,7 +26,7 @@ import numpy as np
 import zarr
 from PIL import Image, UnidentifiedImageError
 
-from policy.episodes.confine import check_hdf5, check_tree
+from policy.episodes.confine import IMAGE_FORMATS, check_hdf5, check_tree
 from policy.episodes.errors import EpisodeFormatError
 from policy.episodes.lerobot import import_lerobot
 from policy.episodes.store import EpisodeStore, EpisodeWriter
@@ -345,7 +345,7 @@ def _image_files(folder: Path) -> list[Path]:
 def _read_images(files: list[Path], size: tuple[int, int] | None) -> Iterator[np.ndarray]:
     for f in files:
         try:
-            with Image.open(f) as im:
+            with Image.open(f, formats=IMAGE_FORMATS) as im:
                 arr = np.asarray(im.convert("RGB"))
         except (UnidentifiedImageError, OSError) as exc:
             raise EpisodeFormatError(f, f"cannot be read as an image ({exc})") from None

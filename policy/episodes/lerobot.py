@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from policy.episodes.confine import check_tree, fill_template, inside
+from policy.episodes.confine import IMAGE_FORMATS, check_tree, fill_template, inside
 from policy.episodes.errors import EpisodeFormatError
 from policy.episodes.store import EpisodeStore, EpisodeWriter
 from policy.episodes.video import DEFAULT_CODEC, DEFAULT_CRF, FrameCursor, write_video
@@ -333,7 +333,7 @@ def _decode_image_column(table: Any, name: str, path: Path) -> np.ndarray:
         if not data:
             raise EpisodeFormatError(path, f"column {name!r} row {i} holds no image bytes")
         try:
-            with Image.open(io.BytesIO(data)) as im:
+            with Image.open(io.BytesIO(data), formats=IMAGE_FORMATS) as im:
                 frames.append(np.asarray(im.convert("RGB")))
         except OSError as exc:
             raise EpisodeFormatError(path, f"column {name!r} row {i} is not a readable image ({exc})") from None

@@ -249,6 +249,15 @@ def test_image_folder_with_links_inside_still_imports(tmp_path: Path) -> None:
     assert store.episodes[0].length == 4
 
 
+def test_image_folder_decodes_only_raster_formats(tmp_path: Path) -> None:
+    """PIL chooses a decoder by content: a GIF (or an EPS, which runs Ghostscript) named .png is refused."""
+    from PIL import Image
+
+    write_image_folder(tmp_path / "ep", frames(2, 16))
+    Image.fromarray(frames(1, 16)[0]).save(tmp_path / "ep/2.png", format="GIF")
+    assert "2.png" in _refused(tmp_path, tmp_path / "ep", "cannot be read as an image")
+
+
 # -- the shared checks ------------------------------------------------------------------------------------------
 def test_fill_template_accepts_names_and_integer_widths() -> None:
     values = {"video_key": "observation.images.top", "chunk_index": 7, "file_index": 12}
