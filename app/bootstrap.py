@@ -22,7 +22,12 @@ from app.core.config import Settings
 from app.core.db import DatabaseError, get_database, migrate
 from app.core.security import generate_password
 from app.models import Role, User
+from app.services.artifacts import import_artifact
 from app.services.errors import ServiceError
+from app.services.imports import import_path
+from app.services.policies import REPO_CHECKPOINTS
+from app.services.projects import create_project
+from app.services.users import create_user
 
 log = logging.getLogger(__name__)
 
@@ -46,8 +51,6 @@ class BootstrapReport:
 
 
 def ensure_admin(settings: Settings, out=sys.stdout) -> tuple[bool, str | None]:  # type: ignore[no-untyped-def]
-    from app.services.users import create_user
-
     db = get_database(settings)
     with db.read() as session:
         has_admin = session.exec(select(User.id).where(User.role == Role.admin.value)).first() is not None
@@ -70,15 +73,13 @@ def ensure_admin(settings: Settings, out=sys.stdout) -> tuple[bool, str | None]:
 
 def record_demo(dest: Path, episodes: int = DEMO_EPISODES, seed: int = DEMO_SEED) -> Path:
     """Record Push-T expert episodes into an episode store at `dest` (policy.record)."""
-    from policy.record import record
+    from policy.record import record  # the Push-T simulator: loaded only when a demo is recorded
 
     record("pusht", episodes, dest, seed=seed, image_size=DEMO_IMAGE_SIZE, progress=False)
     return dest
 
 
 def make_demo(settings: Settings, out=sys.stdout) -> str:  # type: ignore[no-untyped-def]
-    from app.services.imports import import_path
-
     start = time.perf_counter()
     tmp = Path(tempfile.mkdtemp(prefix=".demo-", dir=settings.data_dir))
     try:
@@ -86,8 +87,6 @@ def make_demo(settings: Settings, out=sys.stdout) -> str:  # type: ignore[no-unt
             store = record_demo(tmp / "pusht-demo")
         except ImportError as exc:
             return f"skipped: the Push-T recorder is not available ({exc})"
-        from app.services.projects import create_project
-
         db = get_database(settings)
         create_project(
             db, DEMO_PROJECT, title="Push-T demo", exist_ok=True,
@@ -111,10 +110,6 @@ def make_demo(settings: Settings, out=sys.stdout) -> str:  # type: ignore[no-unt
 def _import_repo_artifacts(db, settings: Settings) -> list[str]:  # type: ignore[no-untyped-def]
     """The repo's committed CNN artifacts (checkpoints/*_cnn) into the registry, so a newcomer's Rollouts page has
     a classifier beside the committed policies; one that fails its checks is skipped (the demo never fails)."""
-    from app.jobs.artifacts import import_artifact
-    from app.jobs.policies import REPO_CHECKPOINTS
-    from app.services.errors import ServiceError
-
     names = []
     for folder in sorted(REPO_CHECKPOINTS.glob("*_cnn")) if REPO_CHECKPOINTS.is_dir() else []:
         try:

@@ -24,6 +24,10 @@ from app.api.routes import (
 )
 from app.core.config import Settings, get_settings
 from app.core.db import get_database, migrate
+from app.web.pages import not_found_page
+from app.web.pages import router as pages_router
+from app.web.pages_jobs import router as jobs_pages_router
+from app.web.pages_rollouts import router as rollouts_pages_router
 
 _SECURITY_HEADERS = [
     (b"x-content-type-options", b"nosniff"),
@@ -87,13 +91,9 @@ def create_app(settings: Settings | None = None, *, run_migrations: bool = True)
     )
     app.state.settings = settings
     app.state.db = get_database(settings)
-    install_error_handlers(app)
+    install_error_handlers(app, not_found_page=not_found_page)
     for router in _routers():
         app.include_router(router)
-    from app.web.pages import router as pages_router
-    from app.web.pages_jobs import router as jobs_pages_router
-    from app.web.pages_rollouts import router as rollouts_pages_router
-
     app.include_router(pages_router)
     app.include_router(jobs_pages_router)
     app.include_router(rollouts_pages_router)

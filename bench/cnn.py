@@ -58,6 +58,7 @@ def run_task(task: str, args: argparse.Namespace, work: Path) -> dict[str, Any]:
     from app.core.db import get_database, migrate
     from app.jobs import service
     from app.jobs.executor import execute_job
+    from app.jobs.submit import submit_job
     from app.services.imports import import_path
     from app.services.projects import create_project
     from app.services.simulate import simulate_annotators
@@ -86,7 +87,7 @@ def run_task(task: str, args: argparse.Namespace, work: Path) -> dict[str, Any]:
                               "train": {"latency_runs": 200, **json.loads(args.train)}}
     if args.image_size:
         params["image_size"] = args.image_size
-    job_id = service.submit_job(db, settings, "train-cnn", params, owner_id=None, via="cli", enqueue=False)
+    job_id = submit_job(db, settings, "train-cnn", params, owner_id=None, via="cli", enqueue=False)
     t0 = time.perf_counter()
     last = [0.0]
 

@@ -1,9 +1,13 @@
-"""Every error leaves as JSON {"detail": "<message>"}; a traceback never reaches a client."""
+"""Every error leaves as JSON {"detail": "<message>"}; a traceback never reaches a client.
+
+A browser asking for a page path that no route matches gets an HTML 404 page instead: its renderer belongs to
+the web pages (a layer above this one), so ``create_app`` hands it in.
+"""
 
 from __future__ import annotations
 
-import contextlib
 import logging
+from collections.abc import Awaitable, Callable
 from urllib.parse import quote
 
 from fastapi import FastAPI, Request
@@ -14,6 +18,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from app.services.errors import NotAuthenticated, ServiceError, Throttled
 
 log = logging.getLogger("app.api")
+
+PageRenderer = Callable[[Request], Awaitable[Response]]
 
 
 def _wants_page(request: Request) -> bool:
@@ -45,20 +51,9 @@ def _validation_message(exc: RequestValidationError) -> tuple[int, str]:
     return 422, "; ".join(parts) or "invalid request"
 
 
-async def _not_found_page(request: Request) -> Response:
-    from starlette.concurrency import run_in_threadpool
+def install_error_handlers(app: FastAPI, not_found_page: PageRenderer | None = None) -> None:
+    """The JSON error handlers; ``not_found_page`` answers a browser's GET of an unknown page path (else JSON)."""
 
-    from app.api.deps import resolve_user
-    from app.web.pages import error_page
-
-    # No route ran, so nobody looked at the session yet: the page's header shows who is logged in
-    # (a revoked token or the like: the page is shown without a user).
-    with contextlib.suppress(ServiceError):
-        await run_in_threadpool(resolve_user, request)
-    return await error_page(request, 404, f"There is no page at {request.url.path[:200]}.")
-
-
-def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError) -> Response:
         if isinstance(exc, NotAuthenticated) and _wants_page(request):
@@ -77,9 +72,9 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
         detail = exc.detail if isinstance(exc.detail, str) else "error"
         if exc.status_code == 404 and detail == "Not Found":
-            if _wants_page(request):
+            if not_found_page is not None and _wants_page(request):
                 # A browser asked for a page path that matches no route: the studio's 404 page, not JSON.
-                return await _not_found_page(request)
+                return await not_found_page(request)
             detail = "not found"
         return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=getattr(exc, "headers", None))
 

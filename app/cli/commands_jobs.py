@@ -20,10 +20,27 @@ from typing import Any
 
 import typer
 
-from app.cli.commands_users import open_db
-from app.cli.groups import CliError, artifact, check_output_dir, check_output_file, export, root, train
+from app.cli.groups import (
+    CliError,
+    artifact,
+    check_output_dir,
+    check_output_file,
+    database,
+    export,
+    open_db,
+    root,
+    train,
+)
 from app.core.config import get_settings
+from app.core.db import Database
+from app.jobs.config import JobConfigError, job_config
+from app.models import JobWorker
+from app.services import artifacts as artifact_service
 from app.services.errors import ServiceError
+from app.services.projects import get_project
+
+# The rest of app.jobs (queues, service, worker) is imported inside the commands: it loads huey and redis,
+# which `dasip --help` and the other commands do not need.
 
 KIND_OF = {"cnn": "train-cnn", "resnet18": "train-resnet18", "fewshot": "fewshot-vlm", "lora": "lora-vlm"}
 
@@ -34,8 +51,6 @@ def worker_cmd(
     workers: int = typer.Option(1, "--workers", help="jobs this worker runs at the same time"),
 ) -> None:
     """Run a job worker until Ctrl-C / SIGTERM (running jobs then go back to the queue and resume later)."""
-
-    from app.jobs.config import JobConfigError, job_config
     from app.jobs.queues import QueueConfigError
     from app.jobs.worker import parse_queues, run_worker, setup_logging
 
@@ -118,9 +133,7 @@ def _bar(quiet: bool):  # type: ignore[no-untyped-def]
 def _run_inline(db, settings, job_id: int, quiet: bool) -> str | None:  # type: ignore[no-untyped-def]
     """Run the job in this process; Ctrl-C cancels it (cooperatively; a second Ctrl-C leaves at once)."""
     from app.jobs import service
-    from app.jobs.config import job_config
     from app.jobs.executor import execute_job
-    from app.models import JobWorker
 
     worker_id = f"inline:{socket.gethostname()}:{os.getpid()}"
     service.register_worker(db, JobWorker(id=worker_id, host=socket.gethostname(), pid=os.getpid(), queues=[]))
@@ -192,21 +205,24 @@ def _wait(db, job_id: int, quiet: bool) -> dict[str, Any]:  # type: ignore[no-un
 def _train(kind_short: str, project: str | None, snapshot: str | None, mapping: str | None, model: str | None,
            param: list[str], params_json: str | None, wait: bool, inline: bool, max_attempts: int | None,
            quiet: bool) -> None:
-    from app.jobs import service
-    from app.jobs.config import JobConfigError
-    from app.jobs.queues import QueueConfigError
-
     kind = KIND_OF[kind_short]
     if wait and inline:
         raise CliError("--wait and --inline exclude each other (--inline always waits)")
-    db = open_db()
-    settings = get_settings()
     params = _params(project, snapshot, mapping, model, param, params_json, kind)
+    with database() as db:
+        _submit_and_follow(db, kind, params, wait, inline, max_attempts, quiet)
+
+
+def _submit_and_follow(db: Database, kind: str, params: dict[str, Any], wait: bool, inline: bool,
+                       max_attempts: int | None, quiet: bool) -> None:
+    from app.jobs import service
+    from app.jobs.queues import QueueConfigError
+    from app.jobs.submit import submit_job
+
+    settings = get_settings()
     try:
-        job_id = service.submit_job(db, settings, kind, params, owner_id=None, via="cli", max_attempts=max_attempts,
-                                    enqueue=not inline)
-    except ServiceError as exc:
-        raise CliError(exc.message) from None
+        job_id = submit_job(db, settings, kind, params, owner_id=None, via="cli", max_attempts=max_attempts,
+                            enqueue=not inline)
     except (JobConfigError, QueueConfigError) as exc:
         raise CliError(str(exc)) from None
     job = service.get_job(db, job_id, log_after=None)
@@ -263,17 +279,12 @@ def export_model(
     format: str = typer.Option("auto", "--format", help="zip, folder, or auto (zip when --out ends in .zip)"),
 ) -> None:
     """Copy a classifier artifact out of the registry (verified first)."""
-    from app.jobs import artifacts as artifact_service
-
     if format == "zip" or (format == "auto" and out.suffix == ".zip"):
         check_output_file(out, "--out")
     else:
         check_output_dir(out, "--out")
-    db = open_db()
-    try:
+    with database() as db:
         path = artifact_service.export_artifact(db, get_settings(), artifact_id, out, format)
-    except ServiceError as exc:
-        raise CliError(exc.message) from None
     typer.echo(f"{artifact_id} -> {path}")
 
 
@@ -285,27 +296,21 @@ def artifact_import(
 ) -> None:
     """Register an artifact made elsewhere (verified, copied into the data dir): rollouts and calibration can
     then name it from the web app."""
-    from app.jobs import artifacts as artifact_service
-    from app.services.projects import get_project
-
-    db = open_db()
-    try:
+    with database() as db:
         project_id = None
         if project:
             with db.read() as session:
                 project_id = get_project(session, project).id
         row = artifact_service.import_artifact(db, get_settings(), path, name=name, project_id=project_id)
-    except ServiceError as exc:
-        raise CliError(exc.message) from None
     typer.echo(f"{row['id']}  {row['kind']}  {row['name']}")
 
 
 @artifact.command("list")
 def artifact_list(project: str = typer.Option(None, "--project")) -> None:
     """The registry, newest first: id, kind, mapping version, held-out accuracy, name."""
-    from app.jobs import artifacts as artifact_service
-
-    for row in artifact_service.list_artifacts(open_db(), project=project):
+    with database() as db:
+        rows = artifact_service.list_artifacts(db, project=project)
+    for row in rows:
         acc = (row.get("metrics") or {}).get("accuracy")
         acc_text = "-" if acc is None else f"{acc:.3f}"
         typer.echo(f"{row['id']}  {row['kind']:<12} v{row['mapping_version']}  {acc_text}  {row['name']}")

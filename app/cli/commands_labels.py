@@ -7,12 +7,10 @@ from pathlib import Path
 
 import typer
 
-from app.cli.commands_users import open_db
-from app.cli.groups import CliError, check_output_dir, check_output_file, export, root
+from app.cli.groups import CliError, check_output_dir, check_output_file, database, export, root
 from app.core.config import get_settings
 from app.services import exports as export_service
 from app.services import imports as import_service
-from app.services.errors import ServiceError
 from app.services.simulate import CONFUSIONS, simulate_annotators
 
 
@@ -24,27 +22,24 @@ def import_cmd(
     adaptive: bool = typer.Option(True, "--adaptive/--no-adaptive", help="also pick steps where something changes"),
 ) -> None:
     """Import episodes and extract the frames to label."""
-    db = open_db()
     settings = get_settings()
     for path in paths:
         if not path.exists():
             raise CliError(f"{path}: does not exist")
-    for path in paths:
-        try:
+    with database() as db:
+        for path in paths:
             result = import_service.import_path(
                 db, settings, project, path, every=every, adaptive=adaptive, create=True,
                 progress=lambda _f, m: typer.echo(f"  {m}", err=True),  # stages and every 10% of the frames
             )
-        except ServiceError as exc:
-            raise CliError(exc.message) from None
-        typer.echo(
-            f"{path}: {result.source_format}, {result.episodes} episodes, {result.frames} frames "
-            f"({result.new_images} new images) -> project {result.project}"
-        )
-        if result.frames and not result.new_images:
-            # every import adds episodes, even of a source imported before: say so, the labelling work doubles
-            typer.echo(f"note: every image of {path} was already stored (imported before, into this or another "
-                       "project?); its episodes were added again", err=True)
+            typer.echo(
+                f"{path}: {result.source_format}, {result.episodes} episodes, {result.frames} frames "
+                f"({result.new_images} new images) -> project {result.project}"
+            )
+            if result.frames and not result.new_images:
+                # every import adds episodes, even of a source imported before: say so, the labelling work doubles
+                typer.echo(f"note: every image of {path} was already stored (imported before, into this or "
+                           "another project?); its episodes were added again", err=True)
 
 
 @export.command("labels")
@@ -58,11 +53,8 @@ def export_labels(
         check_output_dir(out, "--out")
     else:
         check_output_file(out, "--out")
-    db = open_db()
-    try:
+    with database() as db:
         result = export_service.export_labels(db, get_settings(), project, format, out)
-    except ServiceError as exc:
-        raise CliError(exc.message) from None
     typer.echo(
         f"{result.rows} frames -> {result.path} (snapshot {result.snapshot.id}, sha256 {result.snapshot.content_hash})"
     )
@@ -78,11 +70,8 @@ def simulate_cmd(
     max_votes: int = typer.Option(None, "--max-votes", help="stop after this many votes"),
 ) -> None:
     """Cast votes as simulated annotators from the frames' oracle phases (marked simulated everywhere)."""
-    db = open_db()
-    try:
+    with database() as db:
         result = simulate_annotators(
             db, project, users=users, accuracy=accuracy, confusion=confusion, seed=seed, max_votes=max_votes
         )
-    except ServiceError as exc:
-        raise CliError(exc.message) from None
     typer.echo(json.dumps(result))

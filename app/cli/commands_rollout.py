@@ -1,8 +1,8 @@
 """`dasip rollout` (compare modes in closed loop) and `dasip calibrate` (a new mapping version for an artifact).
 
 The app side of policy/runtime: classifier artifacts are loaded here with `classifiers.load_artifact` and
-handed to the runtime with their manifest's mapping (policy never imports classifiers). The helpers
-`classifier_specs` and `write_result_files` are what a rollout job needs too.
+handed to the runtime with their manifest's mapping (policy never imports classifiers). policy.runtime is
+imported inside the commands: it loads torch, which `dasip --help` and the other commands do not need.
 """
 
 from __future__ import annotations
@@ -103,18 +103,6 @@ def _seed_range(text: str, option: str) -> tuple[int, int]:
     return start, count
 
 
-def write_result_files(result: dict[str, Any], json_path: Path) -> list[Path]:
-    """OUT.json plus OUT.csv (one row per mode) and OUT.episodes.csv, each written atomically."""
-    from policy.runtime import episodes_csv, modes_csv
-
-    stem = json_path.with_suffix("")
-    paths = [json_path, stem.with_name(stem.name + ".csv"), stem.with_name(stem.name + ".episodes.csv")]
-    write_text_atomic(paths[0], json.dumps(result, indent=1) + "\n")
-    write_text_atomic(paths[1], modes_csv(result))
-    write_text_atomic(paths[2], episodes_csv(result))
-    return paths
-
-
 class _Bar:
     """A tqdm bar made on the first report (a configuration error then prints no empty bar)."""
 
@@ -177,7 +165,14 @@ def rollout_command(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar and no tables."),
 ) -> None:
     """Roll out a policy in every mode on the same seeds; write JSON + CSV and print the paper's two tables."""
-    from policy.runtime import RolloutConfig, RuntimeConfigError, run_rollouts, success_table, time_table
+    from policy.runtime import (
+        RolloutConfig,
+        RuntimeConfigError,
+        run_rollouts,
+        success_table,
+        time_table,
+        write_result_files,
+    )
 
     _threads(threads)
     check_output_file(json_out, "--json")  # before the run, not after it

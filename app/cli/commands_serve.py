@@ -8,6 +8,7 @@ import typer
 
 from app.cli.groups import CliError, root
 from app.core.config import get_settings
+from app.jobs.config import JobConfigError, job_config
 
 
 def _check_bind(host: str, port: int) -> None:
@@ -34,10 +35,10 @@ def serve(
     access_log: bool = typer.Option(False, "--access-log/--no-access-log"),
 ) -> None:
     """Migrate, create the admin (and on a new data dir the demo project), then serve."""
+    # uvicorn, the FastAPI app and huey load here, not when `dasip --help` or another command starts
     import uvicorn
 
     from app.bootstrap import BootstrapError, bootstrap
-    from app.jobs.config import JobConfigError, job_config
     from app.jobs.queues import QueueConfigError, get_queue
     from app.main import create_app
 

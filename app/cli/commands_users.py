@@ -7,22 +7,9 @@ import sys
 
 import typer
 
-from app.cli.groups import CliError, token, user
-from app.core.config import get_settings
-from app.core.db import Database, DatabaseError, get_database, migrate
+from app.cli.groups import CliError, database, token, user
 from app.core.security import generate_password
 from app.services import users as user_service
-from app.services.errors import ServiceError
-
-
-def open_db() -> Database:
-    """The configured database, migrated (commands may be the first thing run on a new data dir)."""
-    settings = get_settings()
-    try:
-        migrate(settings)
-    except DatabaseError as exc:
-        raise CliError(str(exc)) from None
-    return get_database(settings)
 
 
 def _read_password(from_stdin: bool) -> tuple[str, bool]:
@@ -47,12 +34,9 @@ def user_add(
     password_stdin: bool = typer.Option(False, "--password-stdin", help="read the password from standard input"),
 ) -> None:
     """Create an account. Without --password-stdin: asks on a terminal, else generates one and prints it once."""
-    db = open_db()
-    password, generated = _read_password(password_stdin)
-    try:
+    with database() as db:
+        password, generated = _read_password(password_stdin)
         created = user_service.create_user(db, name, role, password)
-    except ServiceError as exc:
-        raise CliError(exc.message) from None
     typer.echo(f"created {created.role} {created.name}")
     if generated:
         typer.echo(f"password: {password}")
@@ -61,8 +45,8 @@ def user_add(
 @user.command("list")
 def user_list() -> None:
     """All accounts: name, role, active, simulated."""
-    db = open_db()
-    rows = user_service.list_users(db)
+    with database() as db:
+        rows = user_service.list_users(db)
     typer.echo(f"{'name':<24} {'role':<11} {'active':<7} simulated")
     for u in rows:
         typer.echo(f"{u.name:<24} {u.role:<11} {'yes' if u.is_active else 'no':<7} {'yes' if u.is_simulated else 'no'}")
@@ -74,14 +58,11 @@ def user_passwd(
     password_stdin: bool = typer.Option(False, "--password-stdin", help="read the password from standard input"),
 ) -> None:
     """Set a user's password (ends all of the user's sessions)."""
-    db = open_db()
-    password, generated = _read_password(password_stdin)
-    try:
+    with database() as db:
+        password, generated = _read_password(password_stdin)
         with db.read() as session:
             target = user_service.get_user_by_name(session, name)
         user_service.update_user(db, target.id, password=password)
-    except ServiceError as exc:
-        raise CliError(exc.message) from None
     typer.echo(f"password of {name} changed")
     if generated:
         typer.echo(f"password: {password}")
@@ -93,27 +74,21 @@ def token_create(
     label: str = typer.Option("cli", "--label", help="a name for the token, to tell tokens apart"),
 ) -> None:
     """A personal API token for NAME, printed once: send it as `Authorization: Bearer <token>`."""
-    db = open_db()
-    try:
+    with database() as db:
         with db.read() as session:
             target = user_service.get_user_by_name(session, name)
         raw, _row = user_service.create_token(db, target.id, label)
-    except ServiceError as exc:
-        raise CliError(exc.message) from None
     typer.echo(raw)
 
 
 @token.command("list")
 def token_list(name: str = typer.Argument(None, help="only this user's tokens")) -> None:
-    db = open_db()
-    try:
+    with database() as db:
         owner = None
         if name:
             with db.read() as session:
                 owner = user_service.get_user_by_name(session, name).id
         rows = user_service.list_tokens(db, owner)
-    except ServiceError as exc:
-        raise CliError(exc.message) from None
     for t in rows:
         state = "revoked" if t.revoked_at else "active"
         typer.echo(f"{t.id:>5} {t.prefix}... user={t.user_id} {t.name} {state}")
@@ -121,9 +96,6 @@ def token_list(name: str = typer.Argument(None, help="only this user's tokens"))
 
 @token.command("revoke")
 def token_revoke(token_id: int) -> None:
-    db = open_db()
-    try:
+    with database() as db:
         user_service.revoke_token(db, token_id)
-    except ServiceError as exc:
-        raise CliError(exc.message) from None
     typer.echo(f"token {token_id} revoked")

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import typer
+
+from app.core.config import get_settings
+from app.core.db import Database, DatabaseError, get_database, migrate
+from app.services.errors import ServiceError
 
 root = typer.Typer(
     name="dasip",
@@ -36,6 +42,37 @@ ACTION_STEPS_HELP = "Actions executed per policy call (default: the checkpoint's
 
 class CliError(Exception):
     """A problem the user can fix: printed as one line, exit status 2, no traceback."""
+
+
+@contextlib.contextmanager
+def service_errors() -> Iterator[None]:
+    """A service's refusal in the block (ServiceError: an unknown name, a conflict, bad input) as a CliError."""
+    try:
+        yield
+    except ServiceError as exc:
+        raise CliError(exc.message) from None
+
+
+def open_db() -> Database:
+    """The configured database, migrated first (a command may be the first thing run on a new data dir)."""
+    settings = get_settings()
+    try:
+        migrate(settings)
+    except DatabaseError as exc:
+        raise CliError(str(exc)) from None
+    return get_database(settings)
+
+
+@contextlib.contextmanager
+def database() -> Iterator[Database]:
+    """``open_db()`` for a block whose ServiceErrors leave as CliErrors::
+
+        with database() as db:
+            user_service.create_user(db, name, role, password)
+    """
+    db = open_db()
+    with service_errors():
+        yield db
 
 
 def _first_existing_parent(path: Path) -> Path:

@@ -9,6 +9,7 @@ import argparse
 import sys
 
 from app.core.config import get_settings
+from app.jobs.worker import run_worker, setup_logging
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -19,8 +20,6 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--workers", type=int, default=1, help="jobs run at the same time")
     w.add_argument("--parent-pid", type=int, default=None, help="stop when this process is gone")
     args = parser.parse_args(argv)
-    from app.jobs.worker import run_worker, setup_logging
-
     setup_logging()
 
     try:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,19 +19,13 @@ from app.core.db import Database
 from app.jobs import service
 from app.jobs.config import job_config
 from app.models import Job, JobStatus
+from app.services.artifacts import PendingArtifact
 
 FLUSH_S = 0.5
 
 
 class JobCancelled(Exception):
     """Raised by ``JobContext.check_stop()``: the job was cancelled, its worker is stopping or lost the job."""
-
-
-@dataclass
-class PendingArtifact:
-    folder: Path  # a finished artifact folder inside the job's work dir
-    name: str = ""
-    project_id: int | None = None
 
 
 class JobContext:

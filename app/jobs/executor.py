@@ -19,11 +19,11 @@ from collections.abc import Callable
 
 from app.core.config import Settings
 from app.core.db import Database
-from app.jobs import artifacts as artifact_service
 from app.jobs import service
 from app.jobs.context import JobContext
-from app.jobs.registry import get_kind
+from app.jobs.kinds import get_kind
 from app.models import JobStatus
+from app.services import artifacts as artifact_service
 from app.services.errors import ServiceError
 
 log = logging.getLogger(__name__)

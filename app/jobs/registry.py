@@ -1,8 +1,9 @@
-"""Job kinds: a registry of kind name -> what it takes (parameters), where it runs (queue) and its runner.
+"""Job kinds: what a kind takes (parameters), where it runs (queue) and its runner; parameter checks.
 
-A kind is registered once at import time (app.jobs.kinds imports the built-in ones)::
+A kind is a ``JobKind`` constant in a module of app.jobs.kinds, listed in ``app.jobs.kinds.KINDS`` (the one
+catalogue; ``get_kind``/``all_kinds`` live there)::
 
-    from app.jobs.registry import JobKind, Param, Prepared, register_kind
+    from app.jobs.registry import JobKind, Param, Prepared
 
     def run_my_kind(params: dict, ctx: JobContext) -> dict:      # the runner, on a worker
         ctx.progress(0.5, "half way")                             # fraction 0..1 + message (also a log line)
@@ -10,13 +11,13 @@ A kind is registered once at import time (app.jobs.kinds imports the built-in on
         ctx.add_artifact(folder)                                   # a classifier artifact folder in ctx.work_dir
         return {"summary": ...}                                    # the job's result (JSON)
 
-    register_kind(JobKind(
+    MY_KIND = JobKind(
         name="my-kind", title="My kind", description="...",
         params=(Param("project", "project", required=True), Param("steps", "int", default=10, minimum=1)),
         runner=run_my_kind,
         prepare=None,          # optional: (params, SubmitContext) -> Prepared (resolve ids, pick the queue)
         queue="cpu",
-    ))
+    )                                                              # and MY_KIND added to app.jobs.kinds.KINDS
 
 Parameters are checked when the job is submitted (unknown names, types, ranges), so a bad request is a 422
 naming ``params.<name>``, never a failed job. ``Param(..., api=False)`` is accepted only from the CLI (e.g. a
@@ -26,13 +27,12 @@ server-side path): requests from the web name things by id only.
 from __future__ import annotations
 
 import math
-import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from app.models import Role
-from app.services.errors import Invalid, NotFound
+from app.services.errors import Invalid
 
 if TYPE_CHECKING:
     from app.core.config import Settings
@@ -111,45 +111,6 @@ class JobKind:
         return {"kind": self.name, "title": self.title, "description": self.description, "queue": self.queue,
                 "params": [p.describe() for p in self.params if p.api], "produces_artifacts": self.produces_artifacts,
                 "form": self.form}
-
-
-_KINDS: dict[str, JobKind] = {}
-_lock = threading.Lock()
-_load_lock = threading.Lock()
-_loaded = False
-
-
-def register_kind(kind: JobKind, *, replace: bool = False) -> JobKind:
-    """Add a kind to the registry (a second kind of the same name is an error unless replace=True)."""
-    with _lock:
-        if kind.name in _KINDS and not replace and _KINDS[kind.name] is not kind:
-            raise ValueError(f"job kind {kind.name!r} is registered already")
-        _KINDS[kind.name] = kind
-    return kind
-
-
-def _load_builtin() -> None:
-    global _loaded
-    if _loaded:
-        return
-    with _load_lock:  # two job threads asking at once must both see the whole registry
-        if not _loaded:
-            import app.jobs.kinds  # noqa: F401  (registers the built-in kinds)
-
-            _loaded = True
-
-
-def get_kind(name: str) -> JobKind:
-    _load_builtin()
-    kind = _KINDS.get(name)
-    if kind is None:
-        raise NotFound(f"no job kind {name!r} (known: {', '.join(sorted(_KINDS))})")
-    return kind
-
-
-def all_kinds() -> list[JobKind]:
-    _load_builtin()
-    return [_KINDS[k] for k in sorted(_KINDS)]
 
 
 # ------------------------------------------------------------------------------------------- validation

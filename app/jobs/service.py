@@ -1,4 +1,6 @@
-"""Jobs in the app database: submit, claim, report, finish, cancel, reap. Each change is one transaction.
+"""Jobs in the app database: claim, report, finish, cancel, list, reap. Each change is one transaction.
+
+Submitting (which needs the job kinds) is app.jobs.submit.
 
 The job row is the source of truth; a huey message only wakes a worker up. So:
 - **claim**: a worker that receives "run job N" takes the row in one write transaction (row lock on PostgreSQL,
@@ -27,22 +29,14 @@ from app.core.config import Settings
 from app.core.db import Database
 from app.jobs import queues
 from app.jobs.config import job_config
-from app.jobs.registry import Prepared, SubmitContext, check_params, get_kind
 from app.models import Artifact, Job, JobLog, JobStatus, JobWorker, Project, Role, User, utcnow
 from app.models.job import FINISHED
-from app.services.errors import Conflict, Forbidden, Invalid, NotFound, ServiceError
+from app.services.errors import Conflict, Forbidden, Invalid, NotFound
 
 log = logging.getLogger(__name__)
 
 MAX_LOG_LINES = 5000  # per job; errors may add a few more
 MAX_LINE_CHARS = 20_000  # a traceback fits
-MAX_ATTEMPTS_LIMIT = 20
-
-
-class QueueUnavailable(ServiceError):
-    """The job could not be put on its queue (Redis down, queue file unwritable)."""
-
-    status = 503
 
 
 @dataclass(frozen=True)
@@ -52,12 +46,12 @@ class LogLine:
     at: dt.datetime | None = None
 
 
-def _locked(session: Session, job_id: int) -> Job | None:
+def lock_job(session: Session, job_id: int) -> Job | None:
     # FOR UPDATE on PostgreSQL; SQLite has no row locks, its write transactions start with BEGIN IMMEDIATE.
     return session.exec(select(Job).where(Job.id == job_id).with_for_update()).first()
 
 
-def _add_lines(session: Session, job: Job, lines: Iterable[LogLine], attempt: int | None = None) -> None:
+def add_lines(session: Session, job: Job, lines: Iterable[LogLine], attempt: int | None = None) -> None:
     for line in lines:
         if job.log_lines >= MAX_LOG_LINES and line.level != "error":
             if job.log_lines == MAX_LOG_LINES:
@@ -73,63 +67,14 @@ def _add_lines(session: Session, job: Job, lines: Iterable[LogLine], attempt: in
         job.log_lines += 1
 
 
-# ------------------------------------------------------------------------------------------------ submit
+def fail_unclaimed(db: Database, job_id: int, message: str) -> None:
+    """A queued job that never reached its queue: failed with the reason (a claimed one is left alone)."""
 
-
-def submit_job(
-    db: Database,
-    settings: Settings,
-    kind_name: str,
-    params: Any,
-    *,
-    owner_id: int | None,
-    via: str = "api",
-    max_attempts: int | None = None,
-    enqueue: bool = True,
-) -> int:
-    """Check the params, insert the job (queued) and put its message on the queue; returns the job id.
-
-    ``enqueue=False`` leaves the message out (``dasip train --inline`` runs the job in its own process).
-    """
-    kind = get_kind(kind_name)
-    checked = check_params(kind, params, via)
-    ctx = SubmitContext(db=db, settings=settings, user_id=owner_id, via=via)
-    prepared = kind.prepare(checked, ctx) if kind.prepare is not None else Prepared(checked, kind.queue)
-    if prepared.queue not in queues.QUEUES:
-        raise Invalid(f"params.queue: {prepared.queue!r} is not a queue ({', '.join(queues.QUEUES)})")
-    cfg = job_config(settings)
-    attempts = max_attempts if max_attempts is not None else (kind.max_attempts or cfg.max_attempts)
-    if isinstance(attempts, bool) or not isinstance(attempts, int) or not 1 <= attempts <= MAX_ATTEMPTS_LIMIT:
-        raise Invalid(f"max_attempts: must be an integer from 1 to {MAX_ATTEMPTS_LIMIT}, got {attempts!r}")
-
-    def tx(session: Session) -> int:
-        job = Job(kind=kind.name, queue=prepared.queue, params=prepared.params, owner_id=owner_id,
-                  project_id=prepared.project_id, snapshot_id=prepared.snapshot_id, max_attempts=attempts,
-                  message="queued" if enqueue else "created", enqueued_at=utcnow() if enqueue else None)
-        session.add(job)
-        session.flush()
-        where = f"on the {prepared.queue} queue" if enqueue else "to run inline"
-        _add_lines(session, job, [LogLine(f"{kind.name} job created {where} (via {via})"),
-                                  *(LogLine(n) for n in prepared.notes)], attempt=0)
-        return int(job.id)
-
-    job_id = db.run_write(tx)
-    if enqueue:
-        try:
-            queues.enqueue(settings, prepared.queue, job_id)
-        except Exception as exc:  # the queue storage is down: say so instead of leaving a job nobody will run
-            message = f"could not put the job on the {prepared.queue} queue ({type(exc).__name__}: {exc})"
-            _fail_unclaimed(db, job_id, message)
-            raise QueueUnavailable(f"job {job_id}: {message}") from None
-    return job_id
-
-
-def _fail_unclaimed(db: Database, job_id: int, message: str) -> None:
     def tx(session: Session) -> None:
-        job = _locked(session, job_id)
+        job = lock_job(session, job_id)
         if job is not None and job.status == JobStatus.queued.value:
             job.status, job.error, job.message, job.finished_at = JobStatus.failed.value, message, message, utcnow()
-            _add_lines(session, job, [LogLine(message, "error")])
+            add_lines(session, job, [LogLine(message, "error")])
 
     db.run_write(tx)
 
@@ -141,7 +86,7 @@ def claim_job(db: Database, job_id: int, worker_id: str) -> Job | None:
     """Take a queued job for this worker (one transaction); None when it is not queued (any more)."""
 
     def tx(session: Session) -> Job | None:
-        job = _locked(session, job_id)
+        job = lock_job(session, job_id)
         if job is None or job.status != JobStatus.queued.value:
             return None
         now = utcnow()
@@ -154,7 +99,7 @@ def claim_job(db: Database, job_id: int, worker_id: str) -> Job | None:
         job.heartbeat_at = now
         job.started_at = now
         job.message = f"started on {worker_id}"
-        _add_lines(session, job, [LogLine(f"attempt {job.attempts} of {job.max_attempts} started on worker {worker_id}")])
+        add_lines(session, job, [LogLine(f"attempt {job.attempts} of {job.max_attempts} started on worker {worker_id}")])
         session.flush()
         return Job.model_validate(job.model_dump())
 
@@ -175,7 +120,7 @@ def report(db: Database, job_id: int, worker_id: str, attempt: int, *, progress:
     """Write progress and log lines of a running attempt. Returns (still this worker's, cancel requested)."""
 
     def tx(session: Session) -> tuple[bool, bool]:
-        job = _locked(session, job_id)
+        job = lock_job(session, job_id)
         if job is None or job.status != JobStatus.running.value or job.worker_id != worker_id \
                 or job.attempts != attempt:
             return False, True
@@ -184,7 +129,7 @@ def report(db: Database, job_id: int, worker_id: str, attempt: int, *, progress:
         if message is not None:
             job.message = message[:500]
         job.heartbeat_at = utcnow()
-        _add_lines(session, job, lines)
+        add_lines(session, job, lines)
         return True, bool(job.cancel_requested)
 
     return db.run_write(tx)
@@ -231,14 +176,14 @@ def finish_job(db: Database, job_id: int, worker_id: str, attempt: int, status: 
     """
 
     def tx(session: Session) -> str | None:
-        job = _locked(session, job_id)
+        job = lock_job(session, job_id)
         if job is None or job.status != JobStatus.running.value or job.worker_id != worker_id \
                 or job.attempts != attempt:
             return None
         final = status
         if status == JobStatus.succeeded.value and job.cancel_requested:
             final = JobStatus.cancelled.value
-        _add_lines(session, job, lines)
+        add_lines(session, job, lines)
         now = utcnow()
         job.status, job.finished_at, job.heartbeat_at = final, now, now
         if final == JobStatus.succeeded.value:
@@ -251,7 +196,7 @@ def finish_job(db: Database, job_id: int, worker_id: str, attempt: int, status: 
                 session.add(art)
         elif final == JobStatus.cancelled.value:
             job.message = "cancelled"
-            _add_lines(session, job, [LogLine("cancelled: no outputs were kept", "warn")])
+            add_lines(session, job, [LogLine("cancelled: no outputs were kept", "warn")])
         else:
             job.error = error or "failed"
             job.message = (error or "failed").splitlines()[0][:500]
@@ -264,18 +209,18 @@ def release_job(db: Database, settings: Settings, job_id: int, worker_id: str, a
     """Hand a running job back to the queue (the worker is shutting down); the attempt is not counted."""
 
     def tx(session: Session) -> bool:
-        job = _locked(session, job_id)
+        job = lock_job(session, job_id)
         if job is None or job.status != JobStatus.running.value or job.worker_id != worker_id \
                 or job.attempts != attempt:
             return False
         if job.cancel_requested:
             job.status, job.finished_at, job.message = JobStatus.cancelled.value, utcnow(), "cancelled"
-            _add_lines(session, job, [LogLine(f"{reason}; the job was being cancelled: cancelled", "warn")])
+            add_lines(session, job, [LogLine(f"{reason}; the job was being cancelled: cancelled", "warn")])
             return False
         job.status, job.worker_id, job.attempts = JobStatus.queued.value, None, job.attempts - 1
         job.message = "requeued"
         job.enqueued_at = utcnow()
-        _add_lines(session, job, [LogLine(f"{reason}: back on the queue, the next attempt resumes from the checkpoint",
+        add_lines(session, job, [LogLine(f"{reason}: back on the queue, the next attempt resumes from the checkpoint",
                                           "warn")])
         return True
 
@@ -306,7 +251,7 @@ def cancel_job(db: Database, job_id: int, user_id: int | None, role: Role | None
     """
 
     def tx(session: Session) -> None:
-        job = _locked(session, job_id)
+        job = lock_job(session, job_id)
         if job is None:
             raise NotFound(f"no job {job_id}")
         if user_id is not None and job.owner_id != user_id and role != Role.admin:
@@ -315,11 +260,11 @@ def cancel_job(db: Database, job_id: int, user_id: int | None, role: Role | None
             raise Conflict(f"job {job_id} has already {job.status}")
         if job.status == JobStatus.queued.value:
             job.status, job.finished_at, job.message = JobStatus.cancelled.value, utcnow(), "cancelled before it started"
-            _add_lines(session, job, [LogLine("cancelled before it started", "warn")])
+            add_lines(session, job, [LogLine("cancelled before it started", "warn")])
         elif not job.cancel_requested:
             job.cancel_requested = True
             job.message = "cancel requested"
-            _add_lines(session, job, [LogLine("cancel requested: the job stops at its next check", "warn")])
+            add_lines(session, job, [LogLine("cancel requested: the job stops at its next check", "warn")])
 
     db.run_write(tx)
 
@@ -440,18 +385,18 @@ def reap(db: Database, settings: Settings, now: dt.datetime | None = None) -> di
                     f"{job.heartbeat_at.isoformat(timespec='seconds') if job.heartbeat_at else '?'})")
             if job.cancel_requested:
                 job.status, job.finished_at, job.message = JobStatus.cancelled.value, now, "cancelled"
-                _add_lines(session, job, [LogLine(f"{lost}; the job was being cancelled: cancelled", "warn")])
+                add_lines(session, job, [LogLine(f"{lost}; the job was being cancelled: cancelled", "warn")])
                 out["cancelled"].append(job.id)
             elif job.attempts >= job.max_attempts:
                 msg = (f"{lost} during attempt {job.attempts} of {job.max_attempts}: no attempts left, "
                        f"the job failed")
                 job.status, job.finished_at, job.error, job.message = JobStatus.failed.value, now, msg, msg[:500]
-                _add_lines(session, job, [LogLine(msg, "error")])
+                add_lines(session, job, [LogLine(msg, "error")])
                 out["failed"].append(job.id)
             else:
                 job.status, job.worker_id, job.enqueued_at = JobStatus.queued.value, None, now
                 job.message = "requeued after a lost worker"
-                _add_lines(session, job, [LogLine(
+                add_lines(session, job, [LogLine(
                     f"{lost} during attempt {job.attempts} of {job.max_attempts}: back on the queue; the next "
                     "attempt resumes from the job's checkpoint", "warn")])
                 out["requeued"].append(job.id)
@@ -500,7 +445,7 @@ def _redispatch_lost(db: Database, settings: Settings, now: dt.datetime, stale_s
         session.exec(update(Job).where(col(Job.id).in_(sent), Job.status == JobStatus.queued.value)
                      .values(enqueued_at=now))
         for job in session.exec(select(Job).where(col(Job.id).in_(sent))).all():
-            _add_lines(session, job, [LogLine("its queue message was lost: sent again", "warn")])
+            add_lines(session, job, [LogLine("its queue message was lost: sent again", "warn")])
 
     if sent:
         db.run_write(tx)

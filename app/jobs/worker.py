@@ -20,6 +20,7 @@ import contextlib
 import logging
 import math
 import os
+import signal
 import socket
 import threading
 import time
@@ -27,11 +28,13 @@ import uuid
 from collections.abc import Sequence
 
 from app.core.config import Settings
-from app.core.db import get_database
+from app.core.db import get_database, migrate
 from app.jobs import queues, service
 from app.jobs.config import job_config
 from app.jobs.executor import execute_job
+from app.jobs.kinds.imports import waiting_uploads
 from app.models import JobWorker
+from app.services.imports import sweep_uploads
 
 log = logging.getLogger(__name__)
 UPLOAD_SWEEP_S = 600.0  # how often the reaper looks for abandoned uploads
@@ -103,9 +106,6 @@ class Reaper:
 
     def sweep_uploads(self) -> list[str]:
         """Remove day-old uploads that no queued import job needs (a job cancelled before it ran left them)."""
-        from app.jobs.kinds.imports import waiting_uploads
-        from app.services.imports import sweep_uploads
-
         removed = sweep_uploads(self.settings, waiting_uploads(self.db))
         if removed:
             log.info("reaper: removed %d abandoned upload(s): %s", len(removed), ", ".join(removed))
@@ -249,10 +249,6 @@ def preload_triton() -> None:
 def run_worker(settings: Settings, queues_arg: str | None = None, threads: int = 1,
                parent_pid: int | None = None) -> None:
     """Run a worker in this process until SIGINT/SIGTERM (or until ``parent_pid`` exits); the CLI's body."""
-    import signal
-
-    from app.core.db import migrate
-
     preload_triton()
     migrate(settings)
     worker = Worker(settings, parse_queues(queues_arg), threads=threads).start()

@@ -15,7 +15,20 @@ from sqlalchemy import and_, bindparam, exists, func, text
 from sqlmodel import Session, select
 
 from app.core.db import Database
-from app.models import Consensus, Episode, Frame, Lease, Project, Skip, Vote, VoteEvent, VoteMode, utcnow
+from app.models import (
+    Consensus,
+    Episode,
+    Frame,
+    Lease,
+    Project,
+    Skip,
+    User,
+    Vote,
+    VoteEvent,
+    VoteMode,
+    utcnow,
+)
+from app.services.errors import NotFound
 from app.services.projects import get_project
 from app.services.votes import (
     FrameRow,
@@ -254,13 +267,9 @@ def progress_in(session: Session, project: Project, user_id: int) -> dict[str, A
 
 def frame_detail(db: Database, frame_id: int, user_id: int, *, with_voters: bool) -> dict[str, Any]:
     """GET /api/frames/{id}: votes count, distribution, consensus; voter names and history for researchers."""
-    from app.models import User
-
     with db.read() as session:
         frame = session.get(Frame, frame_id)
         if frame is None:
-            from app.services.errors import NotFound
-
             raise NotFound(f"no frame with id {frame_id}")
         project = session.get(Project, frame.project_id)
         out = frame_payload(db, session, frame, project, user_id)

@@ -7,6 +7,7 @@ a page for a higher role answers a 403 page (the API checks roles again on every
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,11 +21,11 @@ from starlette.concurrency import run_in_threadpool
 from starlette.staticfiles import StaticFiles
 from starlette.types import Scope
 
-from app.api.deps import OptionalUser, csrf_token
+from app.api.deps import OptionalUser, csrf_token, resolve_user
 from app.core import security
 from app.models import Role
 from app.services import projects as project_service
-from app.services.errors import NotFound
+from app.services.errors import NotFound, ServiceError
 from app.services.users import AuthUser
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -152,6 +153,15 @@ async def error_page(request: Request, status: int, message: str) -> Response:
     titles = {403: "Not allowed", 404: "Not found"}
     return render(request, "error.html", user, status_code=status, status=status, title=titles.get(status, "Error"),
                   message=message)
+
+
+async def not_found_page(request: Request) -> Response:
+    """The 404 page for a page path that no route matches (create_app hands it to the error handlers)."""
+    # No route ran, so nobody looked at the session yet: the page's header shows who is logged in
+    # (a revoked token or the like: the page is shown without a user).
+    with contextlib.suppress(ServiceError):
+        await run_in_threadpool(resolve_user, request)
+    return await error_page(request, 404, f"There is no page at {request.url.path[:200]}.")
 
 
 def gate(request: Request, user: AuthUser | None, role: Role = Role.annotator) -> Response | None:

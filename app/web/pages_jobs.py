@@ -13,8 +13,8 @@ from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import OptionalUser
-from app.jobs.artifacts import ARTIFACT_ID_RE
 from app.models import Artifact, Job, Role
+from app.services.artifacts import ARTIFACT_ID_RE
 from app.web.pages import PROJECT_RE, gate, not_found, register_nav, render
 
 router = APIRouter(include_in_schema=False)

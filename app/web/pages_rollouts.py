@@ -12,8 +12,8 @@ from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import OptionalUser
-from app.jobs.rollouts import KINDS
 from app.models import Job, Role
+from app.services.rollouts import KINDS
 from app.web.pages import gate, not_found, register_nav, render
 
 router = APIRouter(include_in_schema=False)

@@ -22,6 +22,7 @@ from policy.runtime.results import (
     success_table,
     summarise,
     time_table,
+    write_result_files,
 )
 from policy.runtime.rollout import RolloutConfig, run_episodes, run_rollouts
 from policy.runtime.smoothing import GRAMMAR_LEVEL, SMOOTHING, LabelSmoother, grammar_allows
@@ -34,5 +35,5 @@ __all__ = [
     "calibrate", "episode_generator", "episodes_csv", "grammar_allows", "group_by_triple", "matched_triple",
     "modes_csv", "paper_tables", "parse_modes", "plot_compute_along_episode", "plot_success_vs_compute",
     "run_episodes", "run_rollouts", "sample_group", "search_label", "steps_along_episode", "success_table",
-    "summarise", "time_table",
+    "summarise", "time_table", "write_result_files",
 ]

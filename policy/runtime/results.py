@@ -11,12 +11,14 @@ from __future__ import annotations
 import csv
 import datetime as _dt
 import io
+import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from policy.atomic import write_text_atomic
 from policy.evaluate import mcnemar_exact_p, paired_difference_interval, wilson_interval
 
 RESULT_FORMAT = "dasip-rollouts"
@@ -342,6 +344,17 @@ def episodes_csv(result: Mapping[str, Any]) -> str:
                    "labels": " ".join(f"{k}:{v}" for k, v in e["labels"].items())}
             w.writerow(["" if row.get(c) is None else row.get(c) for c in EPISODE_COLUMNS])
     return buf.getvalue()
+
+
+def write_result_files(result: Mapping[str, Any], json_path: Path) -> list[Path]:
+    """OUT.json (the whole result) plus OUT.csv (one row per mode) and OUT.episodes.csv, each written atomically;
+    the three paths."""
+    stem = json_path.with_suffix("")
+    paths = [json_path, stem.with_name(stem.name + ".csv"), stem.with_name(stem.name + ".episodes.csv")]
+    write_text_atomic(paths[0], json.dumps(result, indent=1) + "\n")
+    write_text_atomic(paths[1], modes_csv(result))
+    write_text_atomic(paths[2], episodes_csv(result))
+    return paths
 
 
 def steps_along_episode(result: Mapping[str, Any], mode: str, seed: int, sample_seed: int | None = None,

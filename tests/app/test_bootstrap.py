@@ -49,7 +49,7 @@ def test_demo_project_on_a_new_data_dir(settings, db) -> None:
     assert len(frames) > 40 and all(f.phase in set("INGSCE") for f in frames)
     assert {f.width for f in frames} == {256}
     # the committed CNN artifacts are in the registry, so the Rollouts page has classifiers from the start
-    from app.jobs.artifacts import list_artifacts
+    from app.services.artifacts import list_artifacts
 
     names = sorted(a["name"].split()[0] for a in list_artifacts(db))
     assert names == ["lift_cnn", "pusht_cnn"] and "Registered the committed classifier artifacts" in out.getvalue()

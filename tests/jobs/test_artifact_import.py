@@ -12,7 +12,7 @@ from app.cli import root
 from app.cli.groups import CliError
 from app.core.config import Settings, get_settings
 from app.core.db import Database
-from app.jobs import artifacts as artifact_service
+from app.services import artifacts as artifact_service
 from tests.jobs.conftest import api_client, make_user
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from app.jobs import service
+from app.jobs.submit import submit_job
 from tests.app.test_security import _stored, _zip, _zip_folder
 from tests.jobs.conftest import api_client, log_text, wait_finished, wait_for
 
@@ -147,5 +147,5 @@ def test_service_submit_checks_the_upload_token(db, settings) -> None:
     from app.services.errors import Invalid
 
     with pytest.raises(Invalid, match="not an upload id"):
-        service.submit_job(db, settings, "import", {"project": "bg", "upload": "../x", "filename": "x.zip",
-                                                    "suffix": ".zip"}, owner_id=None, via="upload")
+        submit_job(db, settings, "import", {"project": "bg", "upload": "../x", "filename": "x.zip",
+                                            "suffix": ".zip"}, owner_id=None, via="upload")

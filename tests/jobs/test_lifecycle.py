@@ -11,6 +11,7 @@ import pytest
 from sqlmodel import select
 
 from app.jobs import queues, service
+from app.jobs.submit import submit_job
 from app.models import Artifact, Job, utcnow
 from tests.jobs.conftest import log_text, wait_finished, wait_for
 
@@ -22,7 +23,7 @@ SQLITE_ONLY = pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
 
 
 def submit(db, settings, params, project="toy", kind="train-cnn", **kw) -> int:  # type: ignore[no-untyped-def]
-    return service.submit_job(db, settings, kind, {"project": project, **params}, owner_id=None, via="cli", **kw)
+    return submit_job(db, settings, kind, {"project": project, **params}, owner_id=None, via="cli", **kw)
 
 
 def artifact_rows(db) -> list[Artifact]:  # type: ignore[no-untyped-def]

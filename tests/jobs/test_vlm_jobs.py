@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from app.jobs import service
+from app.jobs.submit import submit_job
 from tests.jobs.conftest import labelled_project, log_text, wait_finished, wait_for
 
 pytestmark = pytest.mark.slow
@@ -38,7 +39,7 @@ def vlm_project(db, settings, toy_store, tiny_model) -> str:  # type: ignore[no-
 
 
 def submit(db, settings, kind, params):  # type: ignore[no-untyped-def]
-    return service.submit_job(db, settings, kind, {"project": "toy", "model": "tiny", **params}, owner_id=None)
+    return submit_job(db, settings, kind, {"project": "toy", "model": "tiny", **params}, owner_id=None)
 
 
 def test_fewshot_and_lora_jobs_run_through_the_queue(db, settings, vlm_project, worker) -> None:
@@ -78,7 +79,7 @@ def test_a_lora_job_cancels_mid_training(db, settings, vlm_project, worker) -> N
 def test_a_vlm_job_without_a_model_fails_with_a_clear_message(db, settings, toy_store, worker, monkeypatch) -> None:
     monkeypatch.delenv("DASIP_VLM_PATH", raising=False)
     labelled_project(db, settings, toy_store, every=8)
-    job_id = service.submit_job(db, settings, "fewshot-vlm", {"project": "toy", **TINY}, owner_id=None)
+    job_id = submit_job(db, settings, "fewshot-vlm", {"project": "toy", **TINY}, owner_id=None)
     worker()
     job = wait_finished(db, job_id)
     assert job["status"] == "failed"

@@ -55,7 +55,7 @@ def tiny_cnn(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture
 def policy_id(settings: Settings, tiny_ckpt: Path) -> str:  # noqa: F811
-    from app.jobs.policies import import_policy
+    from app.services.policies import import_policy
 
     return import_policy(settings, tiny_ckpt, "tiny push-t")
 
@@ -63,8 +63,8 @@ def policy_id(settings: Settings, tiny_ckpt: Path) -> str:  # noqa: F811
 @pytest.fixture
 def artifact_id(db: Database, settings: Settings, tiny_cnn: Path) -> str:  # noqa: F811
     """The CNN copied into the registry (folder + row), as a finished train-cnn job would leave it."""
-    from app.jobs.artifacts import new_artifact_id, summarize_metrics
     from app.models import Artifact
+    from app.services.artifacts import new_artifact_id, summarize_metrics
     from classifiers.artifact import read_manifest
 
     art_id = new_artifact_id()

@@ -82,7 +82,7 @@ def _browser(chromium, server: str, username: str) -> Iterator[tuple[Any, list[s
 def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, policy_id: str, artifact_id: str,
                                  server: str, chromium) -> None:  # type: ignore[no-untyped-def]
     client = client_for(app, make_user(db, "rita", "researcher", PASSWORD))
-    from app.jobs.artifacts import import_artifact
+    from app.services.artifacts import import_artifact
 
     lift_id = import_artifact(db, settings, ROOT / "checkpoints" / "lift_cnn")["id"]
     refused = client.post("/api/jobs", json={"kind": "rollout", "params": {

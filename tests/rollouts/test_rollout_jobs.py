@@ -201,8 +201,8 @@ def test_repo_checkpoints_are_listed_read_only_and_imports_are_checked(db: Datab
                                                                        tiny_ckpt: Path, tmp_path: Path) -> None:
     import pytest
 
-    from app.jobs.policies import PolicyDamaged, import_policy, list_policies, policy_folder
     from app.services.errors import Invalid
+    from app.services.policies import PolicyDamaged, import_policy, list_policies, policy_folder
 
     repo = tmp_path / "checkpoints"
     shutil.copytree(tiny_ckpt, repo / "pusht_tiny")

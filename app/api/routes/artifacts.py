@@ -11,7 +11,7 @@ from fastapi.responses import FileResponse
 from starlette.background import BackgroundTask
 
 from app.api.deps import DbDep, ResearcherUser, SettingsDep
-from app.jobs import artifacts as artifact_service
+from app.services import artifacts as artifact_service
 
 router = APIRouter(prefix="/api/artifacts", tags=["artifacts"])
 

@@ -11,6 +11,7 @@ from fastapi.responses import JSONResponse
 
 from app.api.deps import DbDep, ProjectName, ResearcherUser, SettingsDep
 from app.jobs import service as job_service
+from app.jobs.submit import submit_job
 from app.services import imports as import_service
 from app.services.errors import Invalid, TooLarge
 from app.services.projects import get_project
@@ -74,7 +75,7 @@ def upload(
         params = {"project": target.project, "upload": saved.token, "filename": saved.display,
                   "suffix": saved.suffix, "every": every, "adaptive": adaptive, "create": target.create}
         try:
-            job_id = job_service.submit_job(db, settings, "import", params, owner_id=user.id, via="upload")
+            job_id = submit_job(db, settings, "import", params, owner_id=user.id, via="upload")
         except BaseException:
             shutil.rmtree(import_service.upload_folder(settings, saved.token), ignore_errors=True)
             raise

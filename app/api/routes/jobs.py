@@ -9,7 +9,8 @@ from pydantic import BaseModel, ConfigDict
 
 from app.api.deps import DbDep, ResearcherUser, SettingsDep
 from app.jobs import service as job_service
-from app.jobs.registry import all_kinds, get_kind
+from app.jobs.kinds import all_kinds, get_kind
+from app.jobs.submit import submit_job
 from app.services.errors import Forbidden
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"])
@@ -53,8 +54,8 @@ def create_job(body: NewJob, user: ResearcherUser, db: DbDep, settings: Settings
     kind = get_kind(body.kind)
     if not user.has_role(kind.role):
         raise Forbidden(f"starting a {kind.name} job needs the {kind.role.value} role")
-    job_id = job_service.submit_job(db, settings, body.kind, body.params, owner_id=user.id, via="api",
-                                    max_attempts=body.max_attempts)
+    job_id = submit_job(db, settings, body.kind, body.params, owner_id=user.id, via="api",
+                        max_attempts=body.max_attempts)
     return job_service.get_job(db, job_id)
 
 

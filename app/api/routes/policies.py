@@ -8,7 +8,8 @@ from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import DbDep, ResearcherUser, SettingsDep
-from app.jobs import policies as policy_service
+from app.services import policies as policy_service
+from app.services.policies import training_stores
 
 router = APIRouter(prefix="/api/policies", tags=["policies"])
 
@@ -24,8 +25,6 @@ def list_policies(_user: ResearcherUser, db: DbDep, settings: SettingsDep) -> li
 @router.get("/datasets")
 async def training_data(_user: ResearcherUser, db: DbDep, settings: SettingsDep) -> list[dict]:
     """Episode stores of the data dir (with their project, if imported) and whether they can train a policy."""
-    from app.jobs.kinds.policy import training_stores
-
     return await run_in_threadpool(training_stores, db, settings)
 
 

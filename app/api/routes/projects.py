@@ -12,6 +12,7 @@ from app.api.deps import AdminUser, CurrentUser, DbDep, ProjectName, ResearcherU
 from app.services import agreement as agreement_service
 from app.services import projects as project_service
 from app.services import queue as queue_service
+from app.services.episodes import list_episodes as list_eps
 
 router = APIRouter(prefix="/api/projects", tags=["projects"])
 
@@ -88,8 +89,6 @@ def progress(project: ProjectName, user: CurrentUser, db: DbDep) -> dict:
 
 @router.get("/{project}/episodes")
 def list_episodes(project: ProjectName, user: CurrentUser, db: DbDep) -> list[dict]:
-    from app.services.episodes import list_episodes as list_eps
-
     return list_eps(db, project, user.id)
 
 

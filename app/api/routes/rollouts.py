@@ -6,8 +6,8 @@ from fastapi import APIRouter, Path, Query
 from fastapi.responses import FileResponse
 
 from app.api.deps import DbDep, ResearcherUser, SettingsDep
-from app.jobs import rollouts as rollout_service
 from app.jobs import service as job_service
+from app.services import rollouts as rollout_service
 
 router = APIRouter(prefix="/api/rollouts", tags=["rollouts"])
 

@@ -16,11 +16,16 @@ from typing import Any
 import numpy as np
 
 from app.jobs.context import JobContext
-from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, parse_mapping_param, register_kind
+from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, parse_mapping_param
+from app.jobs.service import gpu_worker_alive
 from app.models import Project
 from app.services import snapshots as snapshot_service
+from app.services.artifacts import summarize_metrics
 from app.services.errors import Invalid, NotFound
 from app.services.projects import DEFAULT_LABELS, get_project
+from classifiers.artifact import read_manifest
+
+# The trainers (classifiers.training, classifiers.vlm: torch, transformers) are imported inside the runners.
 
 MAPPING_HELP = "label -> triple: a preset (paper, paper-3level) or an object like {\"I\": \"1:euler:ode:none\"}"
 MODELS_DIR = "models"  # under the data dir: model folders (VLMs) and weight files (ResNet-18) jobs may name
@@ -214,9 +219,6 @@ def _scaled(ctx: JobContext, start: float, end: float):  # type: ignore[no-untyp
 
 
 def _summary(folder: Path) -> dict[str, Any]:
-    from app.jobs.artifacts import summarize_metrics
-    from classifiers.artifact import read_manifest
-
     return summarize_metrics(read_manifest(folder, verify=False).metrics)
 
 
@@ -258,8 +260,6 @@ def _vlm_common() -> tuple[Param, ...]:
 
 
 def _prepare_vlm(params: dict[str, Any], ctx: SubmitContext) -> tuple[dict[str, Any], Prepared]:
-    from app.jobs.service import gpu_worker_alive
-
     out, prep = _base_prepare(params, ctx)
     if out.get("model"):
         folder = _models_file(ctx.settings, out["model"], "model")
@@ -396,18 +396,18 @@ def _run_lora(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------------- registration
 
-register_kind(JobKind(
+TRAIN_CNN = JobKind(
     name="train-cnn", title="CNN difficulty classifier",
     description="The paper's lightweight CNN (32x32 input) trained on a label snapshot.",
     params=_cnn_params("cnn"), prepare=_prepare_cnn("cnn"), runner=_run_cnn("cnn"), produces_artifacts=True,
-))
-register_kind(JobKind(
+)
+TRAIN_RESNET18 = JobKind(
     name="train-resnet18", title="ResNet-18 difficulty classifier",
     description="torchvision ResNet-18 (96x96 input, random init unless a local weights file is named).",
     params=_cnn_params("resnet18"), prepare=_prepare_cnn("resnet18"), runner=_run_cnn("resnet18"),
     produces_artifacts=True,
-))
-register_kind(JobKind(
+)
+FEWSHOT_VLM = JobKind(
     name="fewshot-vlm", title="Few-shot VLM classifier",
     description="Qwen2.5-VL prompted with 1-3 exemplar frames per label from the snapshot; constrained scoring.",
     params=(*_common(), *_vlm_common(),
@@ -415,8 +415,8 @@ register_kind(JobKind(
             Param("study_shots", "int-list-or-bool", default=False, minimum=1, maximum=3,
                   help="also evaluate with 1, 2 and 3 exemplars per label (true) or the counts given")),
     prepare=_prepare_fewshot, runner=_run_fewshot, queue="gpu", produces_artifacts=True,
-))
-register_kind(JobKind(
+)
+LORA_VLM = JobKind(
     name="lora-vlm", title="LoRA fine-tuned VLM classifier",
     description="Qwen2.5-VL with LoRA adapters (language rank 16, vision rank 8) fine-tuned on the snapshot.",
     params=(*_common(), *_vlm_common(),
@@ -432,4 +432,4 @@ register_kind(JobKind(
             Param("lora", "object", default={}, form=False,
                   help="other classifiers.vlm.lora.LoraParams fields (rank, alpha, vision_rank, ...)")),
     prepare=_prepare_lora, runner=_run_lora, queue="gpu", produces_artifacts=True,
-))
+)

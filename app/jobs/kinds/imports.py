@@ -18,7 +18,7 @@ from typing import Any
 from sqlmodel import select
 
 from app.jobs.context import JobContext
-from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, register_kind
+from app.jobs.registry import JobKind, Param, Prepared, SubmitContext
 from app.models import Job, JobStatus, Project
 from app.services import imports as import_service
 from app.services.errors import Invalid
@@ -66,7 +66,7 @@ def waiting_uploads(db: Any) -> set[str]:
     return {str(p.get("upload")) for p in params if isinstance(p, dict) and p.get("upload")}
 
 
-register_kind(JobKind(
+IMPORT = JobKind(
     name=KIND, title="Dataset import",
     description="Imports an uploaded dataset file into a project (episodes, frames to label) in the background; "
                 "started by the Import page or POST /api/projects/{project}/imports with background=true.",
@@ -80,4 +80,4 @@ register_kind(JobKind(
         Param("create", "bool", default=False, api=False),
     ),
     prepare=_prepare, runner=_run, form=False,
-))
+)

@@ -7,48 +7,21 @@ checked on submission (a store without state/action arrays cannot train a policy
 Resumable state lives in the job's checkpoint folder (``ctx.checkpoint_dir``), so a requeued job (lost worker,
 graceful stop) continues where it stopped; cancel is checked before every optimiser step. The finished
 checkpoint is written in the attempt's work folder and renamed into ``policies/<id>/`` as the runner's last
-step (app.jobs.policies), listed once the job is succeeded.
+step (app.services.policies), listed once the job is succeeded.
 """
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 from typing import Any
 
 from sqlmodel import select
 
 from app.jobs.context import JobContext
-from app.jobs.policies import publish_policy
-from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, register_kind
+from app.jobs.registry import JobKind, Param, Prepared, SubmitContext
 from app.models import Dataset, Project
 from app.services.errors import Invalid
-
-STORE_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,254}$")
-
-
-def training_stores(db: Any, settings: Any) -> list[dict[str, Any]]:
-    """Episode stores under datasets/ that can train a policy (state + action), with their project if imported."""
-    from policy.episodes import EpisodeFormatError, EpisodeStore
-
-    with db.read() as session:
-        owners = {d.store_dir: p for d, p in session.exec(
-            select(Dataset, Project.name).join(Project, Project.id == Dataset.project_id)).all()}  # type: ignore[arg-type]
-    out = []
-    root = settings.datasets_dir
-    if not root.is_dir():
-        return out
-    for folder in sorted(root.iterdir()):
-        if not folder.is_dir() or not STORE_NAME_RE.match(folder.name):
-            continue
-        try:
-            store = EpisodeStore.open(folder)
-        except (EpisodeFormatError, OSError, ValueError):
-            continue
-        out.append({"name": folder.name, "project": owners.get(folder.name), "env": store.attrs.get("env"),
-                    "episodes": store.n_episodes, "steps": store.n_steps,
-                    "trainable": "state" in store.keys and "action" in store.keys})
-    return out
+from app.services.policies import STORE_NAME_RE, publish_policy
 
 
 def _check_store(settings: Any, name: str, where: str) -> None:
@@ -138,7 +111,7 @@ def _run(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
     return {"policy": policy_id, "train": train_info}
 
 
-register_kind(JobKind(
+POLICY_TRAIN = JobKind(
     name="policy-train", title="SIP policy training",
     description="Trains a stochastic interpolant policy on episode stores (the trainer of `dasip policy train`); "
                 "the checkpoint appears under Rollouts once the job succeeds.",
@@ -161,4 +134,4 @@ register_kind(JobKind(
         Param("threads", "int", default=None, nullable=True, minimum=1, maximum=256, help="torch threads"),
     ),
     prepare=_prepare, runner=_run,
-))
+)

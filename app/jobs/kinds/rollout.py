@@ -1,12 +1,12 @@
 """The ``rollout`` and ``calibrate`` job kinds: policy.runtime.run_rollouts / calibrate on a worker.
 
-Both name the policy checkpoint by its registry id (app.jobs.policies) and classifier artifacts by their
+Both name the policy checkpoint by its registry id (app.services.policies) and classifier artifacts by their
 artifact ids; submission checks that they exist, that their labels are covered by a given mapping, the modes,
 seeds and triples, so a bad request is a 422 naming ``params.<name>`` before anything runs (no torch is
 imported in the web process for that). The runner loads the verified folders and reports progress after every
 episode; ``should_stop`` is checked before every control step, so a cancel stops within one step.
 
-Outputs (app.jobs.rollouts): ``rollouts/<job id>/`` with the result JSON/CSV, the plots, the videos and the
+Outputs (app.services.rollouts): ``rollouts/<job id>/`` with the result JSON/CSV, the plots, the videos and the
 page's ``view.json``, renamed there as the runner's last step. Stored results name the checkpoint and the
 classifiers by id, never by server path.
 
@@ -25,11 +25,16 @@ from typing import Any
 from sqlmodel import select
 
 from app.core.files import write_json_atomic
-from app.jobs import rollouts as store
 from app.jobs.context import JobContext
-from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, parse_mapping_param, register_kind
+from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, parse_mapping_param
 from app.models import Artifact
+from app.services import rollouts as store
+from app.services.artifacts import ARTIFACT_ID_RE, artifact_folder
 from app.services.errors import Invalid, NotFound
+from app.services.policies import get_policy, policy_folder
+from classifiers.artifact import ArtifactError, load_artifact, read_manifest, update_mapping
+
+# policy.runtime (and through it torch) is imported inside the runners only: submission runs in the web process.
 
 MODE_KINDS = ("max", "min", "fixed", "adaptive", "oracle", "random", "matched")
 SMOOTHING = ("none", "grammar", "hysteresis", "grammar+hysteresis")
@@ -40,8 +45,6 @@ ENVS = ("pusht", "lift", "can")
 
 
 def _policy(params: dict[str, Any], ctx: SubmitContext) -> dict[str, Any]:
-    from app.jobs.policies import get_policy
-
     try:
         return get_policy(ctx.db, ctx.settings, params["policy"])
     except NotFound:
@@ -49,9 +52,6 @@ def _policy(params: dict[str, Any], ctx: SubmitContext) -> dict[str, Any]:
 
 
 def _artifact(ctx: SubmitContext, art_id: str, where: str) -> tuple[Artifact, Any]:
-    from app.jobs.artifacts import ARTIFACT_ID_RE, artifact_folder
-    from classifiers.artifact import ArtifactError, read_manifest
-
     if not ARTIFACT_ID_RE.match(art_id):
         raise Invalid(f"{where}: {art_id!r} is not an artifact id (art-...)")
     with ctx.db.read() as session:
@@ -224,14 +224,10 @@ def _prepare_calibrate(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
 
 
 def _load_policy_folder(ctx: JobContext, policy_id: str) -> Path:
-    from app.jobs.policies import policy_folder
-
     return policy_folder(ctx.db, ctx.settings, policy_id, verify=True)
 
 
 def _load_classifier(ctx: JobContext, art_id: str, name: str) -> Any:
-    from app.jobs.artifacts import artifact_folder
-    from classifiers.artifact import load_artifact, read_manifest
     from policy.runtime import ClassifierSpec
 
     folder = artifact_folder(ctx.db, ctx.settings, art_id)
@@ -296,8 +292,7 @@ def _view(result: dict[str, Any], params: dict[str, Any], policy_id: str, out: P
 
 
 def _run_rollout(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
-    from app.cli.commands_rollout import write_result_files
-    from policy.runtime import RolloutConfig, run_rollouts
+    from policy.runtime import RolloutConfig, run_rollouts, write_result_files
 
     folder = _load_policy_folder(ctx, params["policy"])
     specs = [_load_classifier(ctx, a, n) for a, n in zip(params["classifiers"], params["classifier_names"],
@@ -333,9 +328,6 @@ def _run_rollout(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
 
 def _write_mapping(ctx: JobContext, art_id: str, mapping: dict[str, str], note: str) -> tuple[int, int]:
     """New mapping version in the registry's copy of the artifact + its row, in one write transaction."""
-    from app.jobs.artifacts import artifact_folder
-    from classifiers.artifact import read_manifest, update_mapping
-
     folder = artifact_folder(ctx.db, ctx.settings, art_id)
 
     def tx(session: Any) -> tuple[int, int]:
@@ -426,7 +418,7 @@ def _shared() -> tuple[Param, ...]:
     )
 
 
-register_kind(JobKind(
+ROLLOUT = JobKind(
     name="rollout", title="Rollouts: compare modes",
     description="Runs the policy in every mode (max, min, adaptive per classifier, oracle, random, matched, "
                 "fixed:T) on the same seeds; the result page has the paper's tables, plots and videos.",
@@ -447,8 +439,8 @@ register_kind(JobKind(
         Param("video_size", "int", default=256, minimum=16, maximum=1024),
     ),
     prepare=_prepare_rollout, runner=_run_rollout,
-))
-register_kind(JobKind(
+)
+CALIBRATE = JobKind(
     name="calibrate", title="Mapping calibration",
     description="Per label, the cheapest triple whose success (other labels at max) stays within the tolerance "
                 "of all-max on validation seeds; written as a new mapping version of the artifact.",
@@ -477,4 +469,4 @@ register_kind(JobKind(
         Param("dry_run", "bool", default=False, help="do not write the mapping into the artifact"),
     ),
     prepare=_prepare_calibrate, runner=_run_calibrate,
-))
+)

@@ -12,6 +12,7 @@ Two sources, one list (``list_policies``):
   pick them without importing anything. They have no ``policy.json``; nothing here writes into them.
 
 No database table: the folder is the record, the job row decides visibility, and a request never carries a path.
+The episode stores a policy-train job can learn from are listed here too (``training_stores``).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from sqlmodel import col, select
 from app.core.config import Settings
 from app.core.db import Database
 from app.core.files import move_folder, write_json_atomic
-from app.models import Job, JobStatus
+from app.models import Dataset, Job, JobStatus, Project
 from app.services.errors import Conflict, Invalid, NotFound
 from classifiers.artifact import sha256_file
 
@@ -237,3 +238,33 @@ def loss_png(db: Database, settings: Settings, policy_id: str) -> Path:
     if not path.is_file():
         raise NotFound(f"policy {policy_id} has no loss plot")
     return path
+
+
+# ------------------------------------------------------------------------------------------- training data
+
+# An episode store's folder name under the data dir's datasets/ (what a policy-train job names).
+STORE_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,254}$")
+
+
+def training_stores(db: Database, settings: Settings) -> list[dict[str, Any]]:
+    """Episode stores under datasets/ that can train a policy (state + action), with their project if imported."""
+    from policy.episodes import EpisodeFormatError, EpisodeStore  # zarr: loaded when the list is asked for
+
+    with db.read() as session:
+        owners = {d.store_dir: p for d, p in session.exec(
+            select(Dataset, Project.name).join(Project, Project.id == Dataset.project_id)).all()}  # type: ignore[arg-type]
+    out = []
+    root = settings.datasets_dir
+    if not root.is_dir():
+        return out
+    for folder in sorted(root.iterdir()):
+        if not folder.is_dir() or not STORE_NAME_RE.match(folder.name):
+            continue
+        try:
+            store = EpisodeStore.open(folder)
+        except (EpisodeFormatError, OSError, ValueError):
+            continue
+        out.append({"name": folder.name, "project": owners.get(folder.name), "env": store.attrs.get("env"),
+                    "episodes": store.n_episodes, "steps": store.n_steps,
+                    "trainable": "state" in store.keys and "action" in store.keys})
+    return out

@@ -7,12 +7,11 @@ and its row inserted in the transaction that marks the job succeeded. Requests n
 
 from __future__ import annotations
 
-import os
 import re
 import secrets
 import shutil
-import tempfile
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,15 +20,24 @@ from sqlmodel import col, select
 from app.core.config import Settings
 from app.core.db import Database
 from app.core.files import copy_folder, move_folder
-from app.jobs.context import PendingArtifact
 from app.models import Artifact, Job, Project
 from app.services.errors import Conflict, Invalid, NotFound
+from classifiers.artifact import ArtifactError, read_manifest, sha256_file, zip_artifact
 
 ARTIFACT_ID_RE = re.compile(r"^art-[0-9a-f]{16}$")
 
 
 class ArtifactDamaged(Conflict):
     """The artifact's folder is missing or fails its manifest check (409, the message says which file)."""
+
+
+@dataclass
+class PendingArtifact:
+    """An artifact folder a job handed in (inside its work dir): published when the job succeeds."""
+
+    folder: Path
+    name: str = ""
+    project_id: int | None = None
 
 
 def new_artifact_id() -> str:
@@ -91,8 +99,6 @@ def _new_row(settings: Settings, art_id: str, manifest: Any, dest: Path, name: s
 
 def stage(settings: Settings, pending: Sequence[PendingArtifact], job_id: int) -> list[tuple[Artifact, Path]]:
     """Verify each pending folder, move it to artifacts/<new id> and build its row (not inserted yet)."""
-    from classifiers.artifact import read_manifest
-
     settings.artifacts_dir.mkdir(parents=True, exist_ok=True)
     staged: list[tuple[Artifact, Path]] = []
     try:
@@ -120,8 +126,6 @@ def import_artifact(db: Database, settings: Settings, src: Path, *, name: str | 
                     project_id: int | None = None, user_id: int | None = None) -> dict[str, Any]:
     """Register an artifact folder made elsewhere (e.g. the repo's checkpoints/pusht_cnn): verified, copied to
     artifacts/<new id> under a temporary name, renamed, and its row inserted; a failed insert removes the copy."""
-    from classifiers.artifact import ArtifactError, read_manifest
-
     src = Path(src)
     if not src.is_dir():
         raise Invalid(f"{src}: not a folder (an artifact is a folder with manifest.json)")
@@ -199,8 +203,6 @@ def artifact_folder(db: Database, settings: Settings, artifact_id: str) -> Path:
 
 def get_artifact(db: Database, settings: Settings, artifact_id: str) -> dict[str, Any]:
     """The row plus the manifest's full metrics, mapping, preprocessing and params (files are verified)."""
-    from classifiers.artifact import ArtifactError, read_manifest
-
     row, project = _row(db, artifact_id)
     out = artifact_dict(row, project)
     folder = artifact_folder(db, settings, artifact_id)
@@ -228,8 +230,6 @@ def _message(exc: Exception, folder: Path, artifact_id: str) -> str:
 
 
 def confusion_png(db: Database, settings: Settings, artifact_id: str) -> Path:
-    from classifiers.artifact import ArtifactError, read_manifest, sha256_file
-
     folder = artifact_folder(db, settings, artifact_id)
     try:
         manifest = read_manifest(folder, verify=False)
@@ -246,8 +246,6 @@ def confusion_png(db: Database, settings: Settings, artifact_id: str) -> Path:
 
 def zip_to(db: Database, settings: Settings, artifact_id: str, out: Path) -> Path:
     """The artifact as a zip at ``out`` (verified first; atomic)."""
-    from classifiers.artifact import ArtifactError, zip_artifact
-
     folder = artifact_folder(db, settings, artifact_id)
     try:
         return zip_artifact(folder, out)
@@ -257,8 +255,6 @@ def zip_to(db: Database, settings: Settings, artifact_id: str, out: Path) -> Pat
 
 def export_artifact(db: Database, settings: Settings, artifact_id: str, out: Path, fmt: str = "auto") -> Path:
     """Copy an artifact out of the registry: ``fmt`` zip, folder, or auto (zip when ``out`` ends in .zip)."""
-    from classifiers.artifact import ArtifactError, read_manifest
-
     if fmt not in ("auto", "zip", "folder"):
         raise Invalid(f"format: {fmt!r} is not zip, folder or auto")
     as_zip = fmt == "zip" or (fmt == "auto" and out.suffix.lower() == ".zip")
@@ -272,12 +268,5 @@ def export_artifact(db: Database, settings: Settings, artifact_id: str, out: Pat
     except ArtifactError as exc:
         raise ArtifactDamaged(_message(exc, folder, artifact_id)) from None
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        shutil.rmtree(tmp)
-        shutil.copytree(folder, tmp)
-        os.rename(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    copy_folder(folder, out)
     return out
