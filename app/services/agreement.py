@@ -22,7 +22,8 @@ from sqlmodel import Session, select
 
 from app.core.db import Database
 from app.models import UNSURE, Consensus, ConsensusStatus, Episode, Frame, User, Vote, VoteEvent
-from app.services.projects import get_project, letters, project_counts
+from app.services.labels import letters
+from app.services.projects import get_project, project_counts
 
 # Expected order of the paper's phases; G, S and C are one stage (a task uses one or several of them).
 PHASE_RANK = {"I": 0, "N": 1, "G": 2, "S": 2, "C": 2, "E": 3}

@@ -5,12 +5,14 @@ from __future__ import annotations
 import re
 from typing import Any
 
-from sqlalchemy import bindparam, func
+from sqlalchemy import bindparam, delete, func
 from sqlmodel import Session, select
 
 from app.core.db import Database
-from app.models import UNSURE, Consensus, ConsensusStatus, Episode, Frame, FrameSlot, Project, Vote
+from app.models import Consensus, ConsensusStatus, Episode, Frame, FrameSlot, Lease, Project, Vote
 from app.services.errors import Conflict, Invalid, NotFound
+from app.services.labels import letters
+from app.services.votes import recompute_consensus_in
 
 PROJECT_NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 MAX_K = 16
@@ -94,20 +96,6 @@ def check_k(k: int) -> int:
     return k
 
 
-def letters(project: Project) -> list[str]:
-    return [item["letter"] for item in project.labels]
-
-
-def check_label(project: Project, label: str) -> str:
-    """A vote's label: one of the project's letters (any case) or "unsure"."""
-    value = (label or "").strip()
-    if value.lower() == UNSURE:
-        return UNSURE
-    if value.upper() in letters(project):
-        return value.upper()
-    raise Invalid(f"label: {label!r} is not one of {', '.join(letters(project))} or {UNSURE!r}")
-
-
 _BY_NAME = select(Project).where(Project.name == bindparam("name"))
 
 
@@ -159,7 +147,8 @@ def update_project(
     labels: list[dict[str, Any]] | None = None,
     k: int | None = None,
 ) -> Project:
-    """Change a project. Letters that votes already use cannot be removed; k adds or frees vote slots."""
+    """Change a project. Letters that votes already use cannot be removed; k adds or frees vote slots and every
+    frame's consensus is recomputed for it, in the same transaction (k and the consensus never disagree)."""
     new_labels = check_labels(labels) if labels is not None else None
     if k is not None:
         check_k(k)
@@ -186,14 +175,11 @@ def update_project(
             _resize_slots(session, project, k)
             project.k = k
         session.add(project)
+        if k is not None:
+            recompute_consensus_in(session, project)
         return project
 
-    project = db.run_write(tx)
-    if k is not None:
-        from app.services.votes import recompute_project_consensus
-
-        recompute_project_consensus(db, project.id)
-    return project
+    return db.run_write(tx)
 
 
 def _resize_slots(session: Session, project: Project, k: int) -> None:
@@ -211,10 +197,6 @@ def _resize_slots(session: Session, project: Project, k: int) -> None:
     ).first()
     if busy is not None:
         raise Conflict(f"k: frame {busy} already has more than {k} votes")
-    from sqlalchemy import delete
-
-    from app.models import Lease
-
     session.execute(delete(Lease).where(Lease.project_id == project.id, Lease.slot >= k))
     session.execute(
         delete(FrameSlot).where(

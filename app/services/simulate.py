@@ -21,7 +21,8 @@ from app.core.db import Database
 from app.models import UNSURE, Frame, Role, User
 from app.services import queue, votes
 from app.services.errors import Conflict, Invalid
-from app.services.projects import get_project, letters
+from app.services.labels import letters
+from app.services.projects import get_project
 from app.services.users import create_user
 
 CONFUSIONS = ("neighbour", "near-grab")

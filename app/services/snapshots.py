@@ -32,7 +32,8 @@ from app.models import Consensus, ConsensusStatus, Episode, Frame, Project, Snap
 from app.services import images
 from app.services.consensus import soft_labels
 from app.services.errors import Invalid, NotFound
-from app.services.projects import get_project, letters
+from app.services.labels import letters
+from app.services.projects import get_project
 
 SPLITS = ("train", "val", "test")
 VAL_FRACTION = 0.1

@@ -19,6 +19,7 @@ from sqlmodel import Session, select
 from app.core.db import Database
 from app.models import (
     Consensus,
+    Episode,
     Frame,
     Lease,
     Project,
@@ -30,7 +31,7 @@ from app.models import (
 )
 from app.services import consensus as consensus_rules
 from app.services.errors import Conflict, Invalid, NotFound
-from app.services.projects import check_label, letters
+from app.services.labels import check_label, letters
 
 
 @dataclass(frozen=True)
@@ -350,8 +351,6 @@ class Segment:
 def apply_timeline(db: Database, user_id: int, episode_id: int, segments: Iterable[Segment]) -> dict[str, Any]:
     """Episode-timeline mode: every sampled frame inside a segment gets this user's vote for the segment's label,
     where the frame still has a free slot or the user already voted it (the vote is then changed)."""
-    from app.models import Episode
-
     segs = sorted(segments, key=lambda s: s.start)
     if not segs:
         raise Invalid("segments: give at least one {start, end, label}")
@@ -411,19 +410,15 @@ def adjudicate(db: Database, researcher_id: int, frame_id: int, label: str | Non
     return db.run_write(tx)
 
 
-def recompute_project_consensus(db: Database, project_id: int) -> int:
-    """Recompute every frame's consensus (after k changes). Returns the number of frames."""
-
-    def tx(session: Session) -> int:
-        project = session.get(Project, project_id)
-        ids = session.exec(
-            select(Frame.id).where(Frame.project_id == project_id).order_by(Frame.id).with_for_update()
-        ).all()
-        for fid in ids:
-            refresh_consensus(session, load_state(session, fid, project))
-        return len(ids)
-
-    return db.run_write(tx)
+def recompute_consensus_in(session: Session, project: Project) -> int:
+    """Every frame's consensus and vote count recomputed from its votes, inside the caller's write transaction
+    (after the project's k changed: the same votes may now resolve, or no longer). Returns the number of frames."""
+    ids = session.exec(
+        select(Frame.id).where(Frame.project_id == project.id).order_by(Frame.id).with_for_update()
+    ).all()
+    for fid in ids:
+        refresh_consensus(session, load_state(session, fid, project))
+    return len(ids)
 
 
 def consensus_mismatches(db: Database, project_id: int) -> list[int]:

@@ -315,3 +315,56 @@ def test_vote_with_next_until_the_queue_is_empty_keeps_exactly_k(app, db, toy_pr
                for f in frames)
     assert votes.consensus_mismatches(db, frames[0].project_id) == []
     assert all(_my_leases(db, tokens[n]) == [] for n in clients)
+
+
+def _refuse_consensus_updates(db, on: bool) -> None:  # type: ignore[no-untyped-def]
+    """A trigger that makes every UPDATE of a consensus row fail, as a real database error (no mock): the
+    consensus recomputation after a k change is then the step that fails."""
+    from sqlalchemy import text
+
+    if db.is_sqlite:
+        statements = (["CREATE TRIGGER refuse_consensus_update BEFORE UPDATE ON consensus "
+                       "BEGIN SELECT RAISE(ABORT, 'consensus updates refused'); END"] if on
+                      else ["DROP TRIGGER IF EXISTS refuse_consensus_update"])
+    else:
+        statements = (["CREATE FUNCTION refuse_consensus_update() RETURNS trigger LANGUAGE plpgsql AS $$ BEGIN "
+                       "RAISE EXCEPTION 'consensus updates refused' USING ERRCODE = 'check_violation'; END $$",
+                       "CREATE TRIGGER refuse_consensus_update BEFORE UPDATE ON consensus FOR EACH ROW "
+                       "EXECUTE FUNCTION refuse_consensus_update()"] if on
+                      else ["DROP TRIGGER IF EXISTS refuse_consensus_update ON consensus",
+                            "DROP FUNCTION IF EXISTS refuse_consensus_update()"])
+    with db.engine.begin() as conn:
+        for sql in statements:
+            conn.execute(text(sql))
+
+
+def test_changing_k_and_the_consensus_is_one_transaction(db, toy_project, tokens) -> None:
+    from sqlalchemy.exc import DBAPIError
+
+    from app.models import Consensus, FrameSlot, Project
+    from app.services.projects import update_project
+    from app.services.users import user_for_token
+
+    frame_id = 1
+    for name in ("a1", "a2"):  # two of k=3 votes: open; with k=2 the same votes resolve
+        votes.cast_vote(db, user_for_token(db, tokens[name]).id, frame_id, "I")
+    with db.read() as session:
+        project = session.exec(select(Project).where(Project.name == "toy")).one()
+    _refuse_consensus_updates(db, True)
+    try:
+        with pytest.raises(DBAPIError, match="consensus updates refused"):
+            update_project(db, "toy", k=2)
+    finally:
+        _refuse_consensus_updates(db, False)
+    # the failed recomputation took the k change with it: k, the vote slots and the consensus still agree
+    with db.read() as session:
+        assert session.get(Project, project.id).k == 3
+        assert sorted(session.exec(select(FrameSlot.slot).where(FrameSlot.frame_id == frame_id)).all()) == [0, 1, 2]
+        assert session.get(Consensus, frame_id).status == "open"
+    assert votes.consensus_mismatches(db, project.id) == []
+
+    update_project(db, "toy", k=2)  # without the trigger both happen
+    with db.read() as session:
+        assert session.get(Project, project.id).k == 2
+        assert session.get(Consensus, frame_id).status == "resolved"
+    assert votes.consensus_mismatches(db, project.id) == []
