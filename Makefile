@@ -44,8 +44,10 @@ sysdeps:
 run: $(VENV)/.stamp-run
 	$(BIN)/dasip serve
 
+# ruff, then the import contracts of pyproject.toml (layers, no cycles; docs/design.md "Layers")
 lint: $(VENV)/.stamp-test
 	$(BIN)/ruff check app policy classifiers tests bench migrations
+	$(BIN)/lint-imports
 
 test: $(VENV)/.stamp-test sysdeps lint
 	@set +e; $(TEST_ENV) $(BIN)/python -m pytest $(PYTEST_ARGS); rc=$$?; \
