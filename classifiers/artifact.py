@@ -21,8 +21,6 @@ import datetime as _dt
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -30,6 +28,8 @@ from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+
+from classifiers.atomic import atomic_path, write_text_atomic
 
 FORMAT = "dasip-classifier"
 FORMAT_VERSION = 1
@@ -185,9 +185,7 @@ def write_artifact(dest: str | os.PathLike[str], manifest: Manifest, overwrite: 
     dest = Path(dest)
     if dest.exists() and not overwrite:
         raise ArtifactError(f"{dest}: already exists")
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
-    try:
+    with atomic_path(dest, folder=True) as tmp:
         yield tmp
         manifest.files = {str(p.relative_to(tmp)): sha256_file(p) for p in _iter_files(tmp)}
         if not manifest.created_at:
@@ -196,16 +194,6 @@ def write_artifact(dest: str | os.PathLike[str], manifest: Manifest, overwrite: 
             manifest.code_version = code_version()
         text = json.dumps(manifest.to_dict(), indent=2, sort_keys=False)
         (tmp / MANIFEST).write_text(text + "\n")
-        if dest.exists():
-            old = dest.with_name(f".{dest.name}.old-{os.getpid()}")
-            dest.rename(old)
-            tmp.rename(dest)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(dest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def read_manifest(path: str | os.PathLike[str], verify: bool = True) -> Manifest:
@@ -252,9 +240,7 @@ def update_mapping(path: str | os.PathLike[str], mapping: Mapping[str, str], not
         manifest.metrics["mapping_note"] = note
     manifest.mapping = dict(mapping)
     manifest.mapping_version += 1
-    tmp = folder / f".{MANIFEST}.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(manifest.to_dict(), indent=2) + "\n")
-    os.replace(tmp, folder / MANIFEST)
+    write_text_atomic(folder / MANIFEST, json.dumps(manifest.to_dict(), indent=2) + "\n")
     return manifest
 
 
@@ -299,14 +285,7 @@ def zip_artifact(path: str | os.PathLike[str], out: str | os.PathLike[str]) -> P
     folder = Path(path)
     read_manifest(folder)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    try:
-        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-            for p in [folder / MANIFEST, *_iter_files(folder)]:
-                zf.write(p, arcname=f"{folder.name}/{p.relative_to(folder)}")
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # no half-written zip beside the real one
-        raise
+    with atomic_path(out) as tmp, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for p in [folder / MANIFEST, *_iter_files(folder)]:
+            zf.write(p, arcname=f"{folder.name}/{p.relative_to(folder)}")
     return out

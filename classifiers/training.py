@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from classifiers.artifact import ArtifactError, Manifest, write_artifact
+from classifiers.atomic import atomic_path, write_text_atomic
 from classifiers.cnn import (
     DEFAULT_IMAGE_SIZE,
     KINDS,
@@ -420,12 +421,6 @@ def _set_rng_state(state: Mapping[str, Any], device: torch.device) -> None:
         torch.cuda.set_rng_state(state["cuda"], device)
 
 
-def _save_atomic(obj: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(obj, str(tmp))
-    os.replace(tmp, path)
-
-
 @contextlib.contextmanager
 def _own_rng(seed: int, device: torch.device) -> Iterator[None]:
     # the caller's global RNG is left as it was: training draws from a forked, seeded one
@@ -560,8 +555,9 @@ def _fit(prepared: torch.Tensor, soft: np.ndarray, train_idx: np.ndarray, val_id
                 if state["best_state"] is not None:
                     model.load_state_dict(state["best_state"])
             if ckpt is not None:
-                _save_atomic({"fingerprint": fingerprint, "model": model.state_dict(),
-                              "optimizer": opt.state_dict(), "rng": _rng_state(device), **state}, ckpt)
+                with atomic_path(ckpt) as tmp:
+                    torch.save({"fingerprint": fingerprint, "model": model.state_dict(),
+                                "optimizer": opt.state_dict(), "rng": _rng_state(device), **state}, str(tmp))
             msg = f"epoch {epoch}/{params.epochs} train loss {entry['train_loss']:.4f}"
             if entry["val_loss"] is not None:
                 msg += f" val loss {entry['val_loss']:.4f} val acc {entry['val_accuracy']:.3f}"
@@ -770,15 +766,9 @@ def _data_efficiency(prepared: torch.Tensor, data: _Data, classes: list[str], sp
             done[str(n)] = {"train_images": n, "accuracy": acc, "test_size": int(len(test_idx)),
                             "epochs_run": fit.epochs_run}
             if store is not None:
-                _write_json_atomic(store, {"fingerprint": fingerprint, "rows": done})
+                write_text_atomic(store, json.dumps({"fingerprint": fingerprint, "rows": done}))
         rows.append(done[str(n)])
     return {"rows": rows, "test_size": int(len(test_idx)), "subsets": "nested, one seeded shuffle of train"}
-
-
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj))
-    os.replace(tmp, path)
 
 
 def _noise_robustness(clf: CNNClassifier, images: np.ndarray | list[np.ndarray], labels: np.ndarray,

@@ -15,9 +15,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import os
-import shutil
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -26,6 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from policy.atomic import atomic_path
 from policy.configuration_sip import SIPConfig, SIPConfigError, max_action_steps
 from policy.normalize import Normalizer, NormalizerError
 
@@ -374,9 +372,7 @@ class SIPPolicy(nn.Module):
         from safetensors.torch import save_file
 
         directory = Path(directory)
-        directory.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.tmp-", dir=directory.parent))
-        try:
+        with atomic_path(directory, folder=True) as tmp:
             self.config.save(tmp)
             self._norm().save(tmp)
             state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
@@ -386,10 +382,6 @@ class SIPPolicy(nn.Module):
                     content(tmp / name)
                 else:
                     (tmp / name).write_bytes(content)
-            _swap_in(tmp, directory)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         return directory
 
     @classmethod
@@ -442,19 +434,6 @@ def with_action_steps(policy: Any, n: int | None, error: type[Exception] = Value
     if not hasattr(policy, "with_action_steps"):
         raise error("action_steps: this policy cannot change how many actions it executes")
     return policy.with_action_steps(n)
-
-
-def _swap_in(tmp: Path, directory: Path) -> None:
-    """Replace `directory` by `tmp` (both in one parent folder): rename the old away, the new in, drop the old."""
-    if directory.exists():
-        old = directory.with_name(f".{directory.name}.old-{os.getpid()}")
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(directory, old)
-        os.replace(tmp, directory)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, directory)
 
 
 def count_parameters(config: SIPConfig) -> int:

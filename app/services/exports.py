@@ -12,10 +12,8 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import re
 import shutil
-import uuid
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +23,7 @@ from sqlmodel import select
 
 from app.core.config import Settings
 from app.core.db import Database
+from app.core.files import atomic_path, temp_beside
 from app.models import Frame, User, Vote
 from app.services import images
 from app.services.errors import Invalid
@@ -94,10 +93,6 @@ def export_rows(db: Database, settings: Settings, project: str, created_by: int 
     return snap, out
 
 
-def _tmp_beside(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
-
-
 def _write_table(rows: list[dict[str, Any]], fmt: str, path: Path) -> None:
     if fmt == "jsonl":
         with open(path, "w", encoding="utf-8") as f:
@@ -145,32 +140,26 @@ def write_export(rows: list[dict[str, Any]], fmt: str, out: Path, settings: Sett
     """Write rows to `out` atomically. imagefolder: a folder, or a zip when `out` ends in .zip."""
     check_format(fmt)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_beside(out)
-    try:
-        if fmt != "imagefolder":
+    if fmt != "imagefolder":
+        with atomic_path(out) as tmp:
             _write_table(rows, fmt, tmp)
-            os.replace(tmp, out)
-            return out
-        folder = tmp.with_name(tmp.name + "-dir")
-        try:
-            _write_imagefolder(rows, settings, folder)
-            if out.suffix.lower() == ".zip":
-                with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as zf:
-                    for path in sorted(folder.rglob("*")):
-                        if path.is_file():
-                            zf.write(path, path.relative_to(folder).as_posix())
-                os.replace(tmp, out)
-            else:
-                if out.exists():
-                    raise Invalid(f"--out: {out} exists already (an imagefolder export makes a new folder)")
-                os.replace(folder, out)
-        finally:
-            shutil.rmtree(folder, ignore_errors=True)
         return out
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    if out.suffix.lower() != ".zip":
+        if out.exists():
+            raise Invalid(f"--out: {out} exists already (an imagefolder export makes a new folder)")
+        with atomic_path(out) as folder:  # _write_imagefolder makes the folder
+            _write_imagefolder(rows, settings, folder)
+        return out
+    folder = temp_beside(out, "dir")  # staged here, then zipped; only the zip is kept
+    try:
+        _write_imagefolder(rows, settings, folder)
+        with atomic_path(out) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as zf:
+            for path in sorted(folder.rglob("*")):
+                if path.is_file():
+                    zf.write(path, path.relative_to(folder).as_posix())
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    return out
 
 
 def export_labels(

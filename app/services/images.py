@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
 import re
-import uuid
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from app.core.files import write_bytes_atomic
 
 PNG_MAX_SIDE = 256
 JPEG_QUALITY = 92
@@ -49,10 +49,7 @@ def store_image(frames_dir: Path, image: np.ndarray) -> tuple[str, str, bool]:
     path = image_path(frames_dir, digest, ext)
     if path.exists():
         return digest, ext, False
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)  # atomic: a reader sees the whole file or none
+    write_bytes_atomic(path, data)  # a reader sees the whole file or none
     return digest, ext, True
 
 

@@ -32,7 +32,6 @@ import logging
 import math
 import os
 import shutil
-import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -41,7 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from classifiers.artifact import Manifest, register_kind, write_artifact
+from classifiers.artifact import Manifest, read_manifest, register_kind, write_artifact
+from classifiers.atomic import atomic_path
 from classifiers.vlm.errors import Cancelled, VLMError
 from classifiers.vlm.evaluation import (
     evaluate_frames,
@@ -213,24 +213,11 @@ def _save_checkpoint(ckpt: Path, peft_model: Any, optimizer: Any, scheduler: Any
     from peft import get_peft_model_state_dict
     from safetensors.torch import save_file
 
-    ckpt.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".last.tmp-", dir=ckpt))
-    try:
+    with atomic_path(ckpt / "last", folder=True) as tmp:
         weights = {k: v.detach().cpu().contiguous() for k, v in get_peft_model_state_dict(peft_model).items()}
         save_file(weights, str(tmp / "adapter.safetensors"))
         torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}, tmp / "optim.pt")
         (tmp / "state.json").write_text(json.dumps(state, indent=2) + "\n")
-        last = ckpt / "last"
-        if last.exists():
-            old = ckpt / f".last.old-{os.getpid()}"
-            last.rename(old)
-            tmp.rename(last)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(last)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def _load_checkpoint(ckpt: Path, fingerprint: str) -> dict[str, Any] | None:
@@ -577,8 +564,6 @@ def _write_merged(base_path: str, adapter_dir: Path, dest: Path, image_size: int
 def export_merged(artifact: str | os.PathLike[str], out: str | os.PathLike[str],
                   model_path: str | os.PathLike[str] | None = None) -> Path:
     """Write the base model with the artifact's adapter merged in to ``out`` (atomically), a plain HF folder."""
-    from classifiers.artifact import read_manifest
-
     folder = Path(artifact)
     manifest = read_manifest(folder)
     if manifest.kind != KIND:
@@ -588,14 +573,9 @@ def export_merged(artifact: str | os.PathLike[str], out: str | os.PathLike[str],
     out = Path(out)
     if out.exists():
         raise VLMError(f"{out}: already exists")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        _write_merged(ref.path, folder / "adapter", tmp / "model",
-                      int(manifest.preprocessing.get("image_size", DEFAULT_IMAGE_SIZE)))
-        (tmp / "model").rename(out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    image_size = int(manifest.preprocessing.get("image_size", DEFAULT_IMAGE_SIZE))
+    with atomic_path(out) as tmp:  # save_pretrained makes the folder
+        _write_merged(ref.path, folder / "adapter", tmp, image_size)
     return out
 
 

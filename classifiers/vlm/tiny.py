@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
+
+from classifiers.atomic import atomic_path
 
 # Qwen2.5-VL's special tokens, in the order of the real tokenizer (their ids there are 151643...).
 SPECIAL_TOKENS: tuple[str, ...] = (
@@ -198,14 +198,7 @@ def build_tiny_qwen25vl(out: str | os.PathLike[str], seed: int = 0, vocab_size: 
     model.generation_config.pad_token_id = ids["<|endoftext|>"]
     model.generation_config.eos_token_id = ids["<|im_end|>"]
 
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
+    with atomic_path(out, folder=True) as tmp:
         model.save_pretrained(tmp)
         processor.save_pretrained(tmp)
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out

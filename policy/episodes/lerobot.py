@@ -20,9 +20,6 @@ column (per-episode info as JSON) so that a round trip restores everything; othe
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -30,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from policy.atomic import atomic_path
 from policy.episodes.errors import EpisodeFormatError
 from policy.episodes.store import EpisodeStore, EpisodeWriter
 from policy.episodes.video import DEFAULT_CODEC, DEFAULT_CRF, FrameCursor, write_video
@@ -61,21 +59,8 @@ def _atomic_folder(out: Path, overwrite: bool) -> Iterator[Path]:
     """A temporary folder beside `out`, renamed to `out` if the block succeeds and removed if it fails."""
     if out.exists() and not overwrite:
         raise EpisodeFormatError(out, "already exists (pass overwrite=True to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
+    with atomic_path(out, folder=True) as tmp:
         yield tmp
-        if out.exists():
-            old = out.parent / f".{out.name}.tmp-old-{uuid.uuid4().hex[:8]}"
-            os.rename(out, old)
-            os.rename(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _lerobot_name(key: str, is_image: bool) -> str:

@@ -17,9 +17,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
-import uuid
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +28,7 @@ import numpy as np
 import zarr
 from numcodecs import Blosc
 
+from policy.atomic import swap_in, temp_beside
 from policy.episodes.errors import EpisodeFormatError
 
 FORMAT_VERSION = 1
@@ -127,7 +126,7 @@ class EpisodeWriter:
         if self.out.exists() and not self.overwrite:
             raise EpisodeFormatError(self.out, "already exists (pass overwrite=True to replace it)")
         self.out.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.out.parent / f".{self.out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self._tmp = temp_beside(self.out)
         self._root = zarr.open_group(str(self._tmp), mode="w-", zarr_format=2)
         self._root.require_group("data")
         self._root.require_group("meta")
@@ -278,14 +277,7 @@ class EpisodeWriter:
         attrs["episodes"] = self._infos
         self._root.attrs.update(attrs)
 
-        if self.out.exists():
-            # overwrite: move the old store aside first so `out` is never a half-old, half-new mix
-            old = self.out.parent / f".{self.out.name}.tmp-old-{uuid.uuid4().hex[:8]}"
-            os.rename(self.out, old)
-            os.rename(self._tmp, self.out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(self._tmp, self.out)
+        swap_in(self._tmp, self.out)  # an old store (overwrite) is moved aside first: never a half-old mix
         self._tmp = None
 
     def _discard(self) -> None:
