@@ -22,6 +22,8 @@ import math
 import os
 import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -271,9 +273,6 @@ def run_worker(settings: Settings, queues_arg: str | None = None, threads: int =
 
 def start_embedded_worker(settings: Settings, queues_arg: str = "auto", threads: int = 1):  # type: ignore[no-untyped-def]
     """The worker of `dasip serve`: a child process (`python -m app.jobs worker`) on the same settings."""
-    import subprocess
-    import sys
-
     cfg = job_config(settings)
     env = {**os.environ, "DASIP_DATA_DIR": str(settings.data_dir), "DASIP_DATABASE_URL": settings.database_url,
            "DASIP_QUEUE_URL": settings.queue_url, "DASIP_QUEUE_NAME": cfg.queue_name,
@@ -286,8 +285,6 @@ def start_embedded_worker(settings: Settings, queues_arg: str = "auto", threads:
 
 def stop_embedded_worker(proc, timeout: float = 60.0) -> None:  # type: ignore[no-untyped-def]
     """SIGTERM (running jobs go back to the queue), then SIGKILL if it does not leave in time."""
-    import subprocess
-
     if proc is None or proc.poll() is not None:
         return
     proc.terminate()
