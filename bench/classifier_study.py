@@ -257,7 +257,7 @@ def _split_of(frames: Frames, split_eps: dict[str, list[int]]) -> np.ndarray:
 
 def train_once(cfg: Config, seed: int, frames: Frames, split_eps: dict[str, list[int]], key: str) -> dict[str, Any]:
     from classifiers.artifact import read_manifest
-    from classifiers.training import train_classifier
+    from classifiers.training import LabelledFrames, train_classifier
 
     split = _split_of(frames, split_eps)
     classes = CLASSES[cfg.task]
@@ -267,7 +267,8 @@ def train_once(cfg: Config, seed: int, frames: Frames, split_eps: dict[str, list
     dest = WORK / "artifacts" / key
     shutil.rmtree(dest, ignore_errors=True)  # a run killed before its result was written left no record
     t0 = time.perf_counter()
-    train_classifier(frames.images, targets, split, classes, {k: PAPER_MAPPING[k] for k in classes}, dest,
+    data = LabelledFrames(frames.images, targets, split, classes, {k: PAPER_MAPPING[k] for k in classes})
+    train_classifier(data, dest,
                      kind=cfg.kind, seed=seed, latency_runs=50, device="cpu",
                      snapshot={"id": f"oracle-{cfg.labels}:{frames.data_id}", "hash": label_hash, "env": cfg.task},
                      **cfg.overrides())

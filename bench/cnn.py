@@ -161,7 +161,7 @@ def latency(clf: Any, frame: np.ndarray, runs: int = 300) -> dict[str, float]:
 def train_time_2000(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     """Seconds to train on 2,000 images (32x32 after preprocessing), a fixed number of epochs, 1 thread."""
     from classifiers.artifact import read_manifest
-    from classifiers.training import train_classifier
+    from classifiers.training import LabelledFrames, train_classifier
 
     rng = np.random.default_rng(0)
     store = recorded("pusht", args.pusht_episodes, args.seed)
@@ -179,7 +179,8 @@ def train_time_2000(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     epochs = 10
     out = work / "time-2000"
     t0 = time.perf_counter()
-    train_classifier(images, labels, split, classes, {c: "1:euler:ode" for c in classes}, out, epochs=epochs,
+    train_classifier(LabelledFrames(images, labels, split, classes, {c: "1:euler:ode" for c in classes}),
+                     out, epochs=epochs,
                      latency_runs=5, image_size=args.image_size or 32)
     total = time.perf_counter() - t0
     tr = read_manifest(out).metrics["training"]

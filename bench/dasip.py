@@ -159,7 +159,7 @@ def resolve_classifier(env: str, given: str | None, args: argparse.Namespace, no
         notes.append(f"{env}: NO committed CNN artifact; using the one this benchmark built earlier "
                      f"({built.relative_to(ROOT)})")
         return built
-    from classifiers.training import train_classifier
+    from classifiers.training import LabelledFrames, train_classifier
     from policy.episodes import EpisodeStore
 
     store = EpisodeStore.open(demos(env, args.build_demos, notes))
@@ -182,7 +182,8 @@ def resolve_classifier(env: str, given: str | None, args: argparse.Namespace, no
     t0 = time.time()
     # balanced sampling alone: with the inverse-frequency loss weights on top, the majority class (Push-T's C,
     # hard to tell from N at 32 px) was under-weighted twice and never predicted (test accuracy 0.17)
-    train_classifier(images, labels, split, classes, mapping, built, kind="cnn", seed=0, epochs=40, patience=8,
+    train_classifier(LabelledFrames(images, labels, split, classes, mapping),
+                     built, kind="cnn", seed=0, epochs=40, patience=8,
                      latency_runs=50, device="cpu", image_size=args.cnn_size, class_weighting=False,
                      snapshot={"id": "oracle-phases", "hash": store.attrs.get("source", "expert demos"), "env": env})
     from classifiers.artifact import read_manifest

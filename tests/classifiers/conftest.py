@@ -47,12 +47,13 @@ def data() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 @pytest.fixture(scope="session")
 def trained(tmp_path_factory: pytest.TempPathFactory, data: tuple[np.ndarray, np.ndarray, np.ndarray]) -> Path:
     """One CNN artifact at the paper's 32 px with both studies on, shared by the read-only tests."""
-    from classifiers.training import train_classifier
+    from classifiers.training import LabelledFrames, train_classifier
 
     images, labels, split = data
     out = tmp_path_factory.mktemp("artifacts") / "cnn"
     return train_classifier(
-        images, labels, split, CLASSES, MAPPING, out, kind="cnn", snapshot={"id": "snap-1", "hash": "abc123"},
+        LabelledFrames(images, labels, split, CLASSES, MAPPING),
+out, kind="cnn", snapshot={"id": "snap-1", "hash": "abc123"},
         seed=0, epochs=6, patience=4, latency_runs=30, noise_robustness=True, data_efficiency=[40, 80, 1000],
         progress=lambda fraction, message: PROGRESS.append((fraction, message)),
     )

@@ -14,15 +14,16 @@ from classifiers.artifact import ArtifactError, load_artifact, read_manifest
 from classifiers.training import (
     CHECKPOINT,
     Cancelled,
+    LabelledFrames,
     TrainingError,
     TrainParams,
-    _noisy_batches,
-    _soft_cross_entropy,
     class_balance_weights,
     prior_adjustment,
     sample_weights,
     train_classifier,
 )
+from classifiers.training.augment import augmenter, noisy_batches
+from classifiers.training.fit import soft_cross_entropy
 
 from .conftest import CLASSES, MAPPING, PROGRESS, shapes, splits
 
@@ -54,7 +55,8 @@ def test_progress_is_monotonic_through_training_and_studies(trained: Path) -> No
 def test_frames_of_different_sizes_train_and_evaluate(tmp_path: Path) -> None:
     images, labels = shapes(60, seed=4)
     frames = [np.pad(img, ((0, i % 3 * 4), (0, 0), (0, 0))) for i, img in enumerate(images)]
-    out = train_classifier(frames, labels, splits(60), CLASSES, MAPPING, tmp_path / "sizes", epochs=1,
+    out = train_classifier(LabelledFrames(frames, labels, splits(60), CLASSES, MAPPING),
+                           tmp_path / "sizes", epochs=1,
                            noise_robustness=[0.0, 0.3], **FAST)
     m = read_manifest(out)
     assert m.metrics["test"]["n"] == 12 and len(m.metrics["noise_robustness"]["rows"]) == 2
@@ -68,7 +70,8 @@ def test_soft_labels_train_against_vote_distributions(tmp_path: Path) -> None:
     votes = np.where(rng.random((len(labels), 5)) < 0.7, labels[:, None], rng.integers(0, 4, (len(labels), 5)))
     soft = np.stack([np.bincount(v, minlength=4) for v in votes]).astype(np.float64)
     split = splits(len(images))
-    out = train_classifier(images, soft, split, CLASSES, MAPPING, tmp_path / "soft", epochs=10, patience=4,
+    out = train_classifier(LabelledFrames(images, soft, split, CLASSES, MAPPING),
+                           tmp_path / "soft", epochs=10, patience=4,
                            **FAST)
     m = read_manifest(out)
     assert m.params["data"]["soft_labels"] is True
@@ -85,9 +88,9 @@ def test_soft_cross_entropy_matches_its_formula() -> None:
     weight = torch.tensor([1.0, 2.0, 3.0])
     logp = torch.log_softmax(logits, 1)
     manual = -(0.5 * logp[0, 0] + 0.5 * 2.0 * logp[0, 1] + 3.0 * logp[1, 2]) / 2
-    assert float(_soft_cross_entropy(logits, target, weight)) == pytest.approx(float(manual))
+    assert float(soft_cross_entropy(logits, target, weight)) == pytest.approx(float(manual))
     hard = torch.nn.functional.cross_entropy(logits, torch.tensor([0, 2]))
-    assert float(_soft_cross_entropy(logits, torch.eye(3)[[0, 2]], None)) == pytest.approx(float(hard))
+    assert float(soft_cross_entropy(logits, torch.eye(3)[[0, 2]], None)) == pytest.approx(float(hard))
 
 
 def test_balance_weights_follow_the_paper_formula() -> None:
@@ -113,7 +116,8 @@ def test_sampling_and_class_weights_each_balance_the_learned_prior(tmp_path: Pat
     rare = {}
     for name, bs, cw in [("none", False, False), ("sampling", True, False), ("weights", False, True),
                          ("both", True, True)]:
-        out = train_classifier(x, y, np.array(["train"] * 100), two, mapping, tmp_path / name, epochs=15,
+        out = train_classifier(LabelledFrames(x, y, np.array(["train"] * 100), two, mapping),
+                               tmp_path / name, epochs=15,
                                batch_size=50, balanced_sampling=bs, class_weighting=cw, **FAST)
         m = read_manifest(out)
         assert m.params["train"]["balanced_sampling"] is bs and m.params["train"]["class_weighting"] is cw
@@ -134,7 +138,8 @@ def test_cancel_leaves_nothing_at_out(tmp_path: Path) -> None:
 
     out = tmp_path / "cancelled"
     with pytest.raises(Cancelled):
-        train_classifier(images, labels, splits(160), CLASSES, MAPPING, out, epochs=20, batch_size=16,
+        train_classifier(LabelledFrames(images, labels, splits(160), CLASSES, MAPPING),
+                         out, epochs=20, batch_size=16,
                          should_stop=stop_on_third_call, **FAST)
     assert calls["n"] == 3
     assert not out.exists()
@@ -146,7 +151,7 @@ def test_cancel_after_training_still_leaves_nothing(tmp_path: Path) -> None:
     seen: list[str] = []
     out = tmp_path / "late"
     with pytest.raises(Cancelled):
-        train_classifier(images, labels, splits(120), CLASSES, MAPPING, out, epochs=2,
+        train_classifier(LabelledFrames(images, labels, splits(120), CLASSES, MAPPING), out, epochs=2,
                          progress=lambda f, msg: seen.append(msg),
                          should_stop=lambda: any(s.startswith("epoch 2/2") for s in seen), **FAST)
     assert seen and seen[-1].startswith("epoch 2/2")
@@ -157,7 +162,8 @@ def test_resume_from_checkpoint_matches_an_uninterrupted_run(tmp_path: Path) -> 
     images, labels = shapes(200, seed=7)
     split = splits(200)
     params = {"epochs": 4, "patience": 10, "batch_size": 32, "augment": True, "latency_runs": 3, "image_size": 16}
-    full = train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / "full", seed=11, **params)
+    full = train_classifier(LabelledFrames(images, labels, split, CLASSES, MAPPING),
+                            tmp_path / "full", seed=11, **params)
 
     ck = tmp_path / "ck"
     fractions: list[float] = []
@@ -168,7 +174,8 @@ def test_resume_from_checkpoint_matches_an_uninterrupted_run(tmp_path: Path) -> 
         messages.append(message)
 
     with pytest.raises(Cancelled):
-        train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / "resumed", seed=11, progress=progress,
+        train_classifier(LabelledFrames(images, labels, split, CLASSES, MAPPING),
+                         tmp_path / "resumed", seed=11, progress=progress,
                          checkpoint_dir=ck, should_stop=lambda: any(m.startswith("epoch 2/") for m in messages),
                          **params)
     assert (ck / CHECKPOINT).is_file() and not (tmp_path / "resumed").exists()
@@ -176,10 +183,12 @@ def test_resume_from_checkpoint_matches_an_uninterrupted_run(tmp_path: Path) -> 
 
     # a different run must not pick up this state
     with pytest.raises(TrainingError, match="different training run"):
-        train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / "other", seed=12, checkpoint_dir=ck,
+        train_classifier(LabelledFrames(images, labels, split, CLASSES, MAPPING),
+                         tmp_path / "other", seed=12, checkpoint_dir=ck,
                          **params)
 
-    resumed = train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / "resumed", seed=11,
+    resumed = train_classifier(LabelledFrames(images, labels, split, CLASSES, MAPPING),
+                               tmp_path / "resumed", seed=11,
                                checkpoint_dir=ck, **params)
     a, b = read_manifest(full), read_manifest(resumed)
     assert b.metrics["training"]["resumed_from_epoch"] == 2 and a.metrics["training"]["resumed_from_epoch"] == 0
@@ -193,7 +202,8 @@ def test_resume_from_checkpoint_matches_an_uninterrupted_run(tmp_path: Path) -> 
 def test_same_seed_same_model_different_seed_different_model(tmp_path: Path) -> None:
     images, labels = shapes(96, seed=8)
     split = splits(96)
-    runs = [train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / f"r{i}", seed=s, epochs=2,
+    runs = [train_classifier(LabelledFrames(images, labels, split, CLASSES, MAPPING),
+                             tmp_path / f"r{i}", seed=s, epochs=2,
                              **{**FAST, "augment": True}) for i, s in enumerate([1, 1, 2])]
     w = [load_file(str(r / "model.safetensors")) for r in runs]
     assert all(torch.equal(w[0][k], w[1][k]) for k in w[0])
@@ -203,7 +213,8 @@ def test_same_seed_same_model_different_seed_different_model(tmp_path: Path) -> 
 @pytest.mark.parametrize("monitor", ["val_accuracy", "val_balanced_accuracy"])
 def test_early_stopping_keeps_the_best_epoch_of_the_monitored_score(tmp_path: Path, monitor: str) -> None:
     images, labels = shapes(120, seed=12)
-    out = train_classifier(images, labels, splits(120, val=0.3), CLASSES, MAPPING, tmp_path / monitor, epochs=4,
+    out = train_classifier(LabelledFrames(images, labels, splits(120, val=0.3), CLASSES, MAPPING),
+                           tmp_path / monitor, epochs=4,
                            patience=1, monitor=monitor, batch_size=16, **FAST)
     m = read_manifest(out)
     hist = json.loads((out / "history.json").read_text())["history"]
@@ -225,7 +236,8 @@ def test_training_leaves_the_callers_rng_alone(tmp_path: Path) -> None:
     torch.manual_seed(123)
     expected = torch.rand(3)
     torch.manual_seed(123)
-    train_classifier(images, labels, splits(64), CLASSES, MAPPING, tmp_path / "x", epochs=1, **FAST)
+    train_classifier(LabelledFrames(images, labels, splits(64), CLASSES, MAPPING),
+                     tmp_path / "x", epochs=1, **FAST)
     assert torch.equal(torch.rand(3), expected)
 
 
@@ -236,7 +248,8 @@ def test_resnet18_variant_trains_and_loads(tmp_path: Path) -> None:
     weights = tmp_path / "resnet18.pth"
     torch.manual_seed(0)
     torch.save(resnet18(weights=None).state_dict(), weights)
-    out = train_classifier(images, labels, splits(80), CLASSES, MAPPING, tmp_path / "r18", kind="resnet18",
+    out = train_classifier(LabelledFrames(images, labels, splits(80), CLASSES, MAPPING),
+                           tmp_path / "r18", kind="resnet18",
                            epochs=1, image_size=32, augment=False, latency_runs=3, pretrained_weights=str(weights))
     m = read_manifest(out)
     assert m.kind == "resnet18" and m.params["model"]["image_size"] == 32
@@ -247,11 +260,14 @@ def test_resnet18_variant_trains_and_loads(tmp_path: Path) -> None:
 
 
 def _args(**change: object) -> dict[str, object]:
+    """train_classifier's arguments for 20 small frames, with the given data fields (images, targets, split,
+    classes, mapping) or call arguments changed."""
     images, labels = shapes(20, seed=0)
-    base: dict[str, object] = {"images": images, "targets": labels, "split": splits(20), "classes": CLASSES,
-                               "mapping": MAPPING}
-    base.update(change)
-    return base
+    fields: dict[str, object] = {"images": images, "targets": labels, "split": splits(20), "classes": CLASSES,
+                                 "mapping": MAPPING}
+    call = {k: v for k, v in change.items() if k not in fields}
+    fields.update({k: v for k, v in change.items() if k in fields})
+    return {"data": LabelledFrames(**fields), **call}
 
 
 @pytest.mark.parametrize(
@@ -324,7 +340,8 @@ def test_prior_correction_gives_back_the_data_prior(tmp_path: Path) -> None:
     y = (np.arange(100) % 10 == 0).astype(np.int64)
     two, mapping = ["a", "b"], {"a": "1:euler:ode", "b": "10:euler:ode"}
     for name, cw in [("sampling", False), ("both", True)]:
-        out = train_classifier(x, y, np.array(["train"] * 100), two, mapping, tmp_path / name, epochs=15,
+        out = train_classifier(LabelledFrames(x, y, np.array(["train"] * 100), two, mapping),
+                               tmp_path / name, epochs=15,
                                batch_size=50, class_weighting=cw, prior_correction=True, **FAST)
         m = read_manifest(out)
         adj = m.metrics["training"]["prior_adjustment"]
@@ -334,29 +351,27 @@ def test_prior_correction_gives_back_the_data_prior(tmp_path: Path) -> None:
 
 
 def test_batched_augmentation_flips_rotates_and_jitters_per_image() -> None:
-    from classifiers.training import _augmenter
-
     batch = torch.from_numpy(shapes(64, seed=2, size=16)[0]).permute(0, 3, 1, 2).contiguous()
     off = {"flip": False, "rotation": 0.0, "color_jitter": [0.0, 0.0, 0.0, 0.0]}
-    assert _augmenter(TrainParams.from_mapping(off)) is None
+    assert augmenter(TrainParams.from_mapping(off)) is None
     torch.manual_seed(0)
-    flipped = _augmenter(TrainParams.from_mapping({**off, "flip": True}))(batch)
+    flipped = augmenter(TrainParams.from_mapping({**off, "flip": True}))(batch)
     same = (flipped == batch).flatten(1).all(1)
     mirrored = (flipped == batch.flip(-1)).flatten(1).all(1)
     assert flipped.dtype == torch.uint8 and bool((same | mirrored).all())
     assert 10 < int(mirrored.sum()) < 54  # drawn per image, p = 0.5
     torch.manual_seed(0)
-    bright = _augmenter(TrainParams.from_mapping({**off, "color_jitter": [0.5, 0, 0, 0]}))(batch)
+    bright = augmenter(TrainParams.from_mapping({**off, "color_jitter": [0.5, 0, 0, 0]}))(batch)
     ratio = bright.float().sum((1, 2, 3)) / batch.float().sum((1, 2, 3))
     assert float(ratio.std()) > 0.1  # each image its own factor
     torch.manual_seed(0)
-    turned = _augmenter(TrainParams.from_mapping({**off, "rotation": 30.0}))(batch)
+    turned = augmenter(TrainParams.from_mapping({**off, "rotation": 30.0}))(batch)
     assert not torch.equal(turned, batch)
     # a rotation about the centre keeps the centre pixel (up to interpolation)
     centre = (turned[:, :, 7:9, 7:9].float() - batch[:, :, 7:9, 7:9].float()).abs().mean()
     assert float(centre) < float((turned.float() - batch.float()).abs().mean())
     torch.manual_seed(0)
-    again = _augmenter(TrainParams.from_mapping({**off, "rotation": 30.0}))(batch)
+    again = augmenter(TrainParams.from_mapping({**off, "rotation": 30.0}))(batch)
     assert torch.equal(turned, again)  # seeded: training stays deterministic
 
 
@@ -378,24 +393,26 @@ def test_noise_augmentation_noises_half_the_stored_frames_before_equalisation() 
     params = TrainParams.from_mapping({"noise_augment": 0.1, "image_size": 8})
     rows = np.arange(200)
     torch.manual_seed(0)
-    batch = _noisy_batches(flat, 8, params)(rows)
+    batch = noisy_batches(flat, 8, params)(rows)
     clean = prepare(flat, 8, True)
     assert batch.shape == clean.shape == (200, 3, 8, 8) and batch.dtype == torch.uint8
     same = (batch == clean).flatten(1).all(dim=1)
     assert 70 <= int(same.sum()) <= 130  # half noised (p = 0.5), a few with a sigma too small to show
     torch.manual_seed(0)
-    assert torch.equal(_noisy_batches(flat, 8, params)(rows), batch)  # torch's seeded RNG: reproducible
+    assert torch.equal(noisy_batches(flat, 8, params)(rows), batch)  # torch's seeded RNG: reproducible
     # a list of frames of different sizes takes the same path, frame by frame
     mixed = [flat[0], np.full((32, 32, 3), 90, np.uint8)]
-    assert _noisy_batches(mixed, 8, params)(np.array([0, 1])).shape == (2, 3, 8, 8)
+    assert noisy_batches(mixed, 8, params)(np.array([0, 1])).shape == (2, 3, 8, 8)
 
 
 def test_noise_augmented_training_runs_and_is_recorded(tmp_path: Path) -> None:
     images, labels = shapes(96, seed=3)
     split = splits(96)
-    out = train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / "noisy", seed=0, epochs=2,
+    out = train_classifier(LabelledFrames(images, labels, split, CLASSES, MAPPING),
+                           tmp_path / "noisy", seed=0, epochs=2,
                            noise_augment=0.1, noise_robustness=[0.0, 0.1], **FAST)
-    plain = train_classifier(images, labels, split, CLASSES, MAPPING, tmp_path / "plain", seed=0, epochs=2, **FAST)
+    plain = train_classifier(LabelledFrames(images, labels, split, CLASSES, MAPPING),
+                             tmp_path / "plain", seed=0, epochs=2, **FAST)
     m = read_manifest(out)
     assert m.params["train"]["noise_augment"] == 0.1 and read_manifest(plain).params["train"]["noise_augment"] == 0
     assert [r["sigma"] for r in m.metrics["noise_robustness"]["rows"]] == [0.0, 0.1]

@@ -43,13 +43,14 @@ def tiny_ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def tiny_cnn(tmp_path_factory: pytest.TempPathFactory) -> Path:
     import numpy as np
 
-    from classifiers.training import train_classifier
+    from classifiers.training import LabelledFrames, train_classifier
     from tests.runtime.conftest import CLASSES, MAPPING, expert_frames
 
     images, labels = expert_frames(episodes=2, every=3)
     split = np.random.default_rng(0).choice(["train", "val", "test"], size=len(labels), p=[0.7, 0.15, 0.15])
     out = tmp_path_factory.mktemp("artifacts") / "cnn"
-    return train_classifier(images, labels, split, CLASSES, MAPPING, out, kind="cnn", seed=0, epochs=2, patience=2,
+    return train_classifier(LabelledFrames(images, labels, split, CLASSES, MAPPING),
+                            out, kind="cnn", seed=0, epochs=2, patience=2,
                             latency_runs=2, device="cpu")
 
 

@@ -69,13 +69,14 @@ def expert_frames(episodes: int = 3, every: int = 2, size: int = 96) -> tuple[np
 
 @pytest.fixture(scope="session")
 def cnn_artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from classifiers.training import train_classifier
+    from classifiers.training import LabelledFrames, train_classifier
 
     images, labels = expert_frames()
     rng = np.random.default_rng(0)
     split = rng.choice(["train", "val", "test"], size=len(labels), p=[0.7, 0.15, 0.15])
     out = tmp_path_factory.mktemp("artifacts") / "cnn"
-    return train_classifier(images, labels, split, CLASSES, MAPPING, out, kind="cnn", seed=0, epochs=3, patience=3,
+    return train_classifier(LabelledFrames(images, labels, split, CLASSES, MAPPING),
+                            out, kind="cnn", seed=0, epochs=3, patience=3,
                             latency_runs=3, device="cpu")
 
 

@@ -226,13 +226,13 @@ def _snapshot_ref(snap: snapshot_service.LoadedSnapshot) -> dict[str, Any]:
 
 def _run_cnn(kind: str):  # type: ignore[no-untyped-def]
     def run(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
-        from classifiers.training import train_classifier
+        from classifiers.training import LabelledFrames, train_classifier
 
         snap, images = _load(params, ctx)
         out = ctx.work_dir / "artifact"
         train_classifier(
-            images, _targets(snap, params["labels"]), [r.split for r in snap.rows], list(snap.info.classes),
-            params["mapping"], out, kind=kind, snapshot=_snapshot_ref(snap), params=params.get("train") or {},
+            LabelledFrames(images, _targets(snap, params["labels"]), [r.split for r in snap.rows],
+                           list(snap.info.classes), params["mapping"]), out, kind=kind, snapshot=_snapshot_ref(snap), params=params.get("train") or {},
             seed=int(params["seed"]), progress=_scaled(ctx, 0.02, 1.0), should_stop=ctx.should_stop,
             checkpoint_dir=ctx.checkpoint_dir,
         )

@@ -1,0 +1,25 @@
+"""Training of the CNN and ResNet-18 difficulty classifiers into an artifact.
+
+``train_classifier`` takes :class:`~classifiers.data.LabelledFrames` (uint8 frames, labels or vote distributions,
+the snapshot's episode-level split, the project's classes and the label -> triple mapping), trains with the
+paper's recipe, evaluates on the held-out test split and writes an artifact atomically. It reports progress,
+stops cooperatively (:class:`Cancelled`, nothing written at ``out``) and resumes from the per-epoch state it
+keeps in ``checkpoint_dir``.
+
+Modules, one idea each: ``params`` (the parameters, presets and their checks), ``inputs`` (the checks of a call
+and the run's fingerprint), ``balance`` (class weights and the prior correction), ``augment``, ``fit`` (one
+network's epochs), ``resume`` (checkpoints and study rows), ``studies`` (data efficiency, noise robustness),
+``publish`` (the artifact) and ``trainer`` (the steps of ``train_classifier``).
+"""
+
+from __future__ import annotations
+
+from classifiers.data import LabelledFrames
+from classifiers.errors import Cancelled
+from classifiers.training.balance import class_balance_weights, prior_adjustment, sample_weights
+from classifiers.training.params import PRESETS, TrainingError, TrainParams
+from classifiers.training.resume import CHECKPOINT, STUDIES, remove_checkpoints
+from classifiers.training.trainer import train_classifier
+
+__all__ = ["CHECKPOINT", "PRESETS", "STUDIES", "Cancelled", "LabelledFrames", "TrainParams", "TrainingError",
+           "class_balance_weights", "prior_adjustment", "remove_checkpoints", "sample_weights", "train_classifier"]
