@@ -32,6 +32,7 @@ except ImportError:
     sys.exit("gpu_check: FAILED: bitsandbytes is not installed; pip install 'dasip-studio[gpu]'")
 
 from classifiers.artifact import load_artifact
+from classifiers.data import LabelledFrames
 from classifiers.vlm.fewshot import build_fewshot
 from classifiers.vlm.loading import load_vlm
 from classifiers.vlm.lora import train_lora
@@ -45,6 +46,7 @@ colours = rng.integers(20, 235, (6, 3))
 labels = np.arange(24) % 6
 images = np.clip(colours[labels][:, None, None, :] + rng.normal(0, 20, (24, 96, 96, 3)), 0, 255).astype(np.uint8)
 split = ["train"] * 18 + ["test"] * 6
+data = LabelledFrames(images, labels, split, classes, mapping)
 
 work = Path(tempfile.mkdtemp(prefix="dasip-gpu-check-"))
 # A 224x224 pixel budget (64 tokens per image), as the paper trains; the tiny default is 56x56.
@@ -55,7 +57,7 @@ for quant in ("none", "8bit", "nf4"):
     torch.cuda.empty_cache()
     torch.cuda.reset_peak_memory_stats()
     try:
-        out = train_lora(images, labels, split, classes, mapping, work / f"lora-{quant}", model_path=model,
+        out = train_lora(data, work / f"lora-{quant}", model_path=model,
                          quantization=quant, max_steps=10, micro_batch_size=4, batch_size=8, lr=1e-3,
                          image_size=224, device="cuda", evaluate_train=False)
         manifest = json.loads((out / "manifest.json").read_text())
@@ -77,7 +79,7 @@ torch.cuda.reset_peak_memory_stats()
 try:
     vlm = load_vlm(model, device="cuda")
     t0 = time.perf_counter()
-    out = build_fewshot(images, labels, split, classes, mapping, work / "fewshot", shots=3, vlm=vlm)
+    out = build_fewshot(data, work / "fewshot", shots=3, vlm=vlm)
     manifest = json.loads((out / "manifest.json").read_text())
     rows.append(("few-shot 3 img/cat", None, manifest["metrics"]["latency"]["median_ms"],
                  torch.cuda.max_memory_allocated() / 2**20))

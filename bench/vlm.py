@@ -112,6 +112,7 @@ def main() -> None:
 
 
 def run(args: argparse.Namespace, work: Path) -> None:
+    from classifiers.data import LabelledFrames
     from classifiers.vlm.fewshot import build_fewshot
     from classifiers.vlm.loading import load_vlm
     from classifiers.vlm.lora import train_lora
@@ -133,10 +134,11 @@ def run(args: argparse.Namespace, work: Path) -> None:
     rows: list[dict[str, Any]] = []
     baseline: dict[str, Any] = {}
     vlm = load_vlm(model_path, device=args.device)
+    frames = LabelledFrames(data["images"], data["labels"], split, classes, mapping, agreement=data["agreement"],
+                            episodes=data["episodes"])
     for k in [int(s) for s in args.shots.split(",") if s]:
         t0 = time.perf_counter()
-        out = build_fewshot(data["images"], data["labels"], split, classes, mapping, work / f"fewshot{k}",
-                            agreement=data["agreement"], episodes=data["episodes"], shots=k, vlm=vlm)
+        out = build_fewshot(frames, work / f"fewshot{k}", shots=k, vlm=vlm)
         m = json.loads((out / "manifest.json").read_text())
         baseline = m["metrics"]["baseline"]
         rows.append({"classifier": f"few-shot, {k} img/cat", "accuracy": m["metrics"]["test"]["accuracy"],
@@ -145,8 +147,8 @@ def run(args: argparse.Namespace, work: Path) -> None:
                      "prompt_tokens": m["params"]["prompt_tokens"], "build_s": round(time.perf_counter() - t0, 2)})
         print(rows[-1])
     t0 = time.perf_counter()
-    out = train_lora(data["images"], data["labels"], split, classes, mapping, work / "lora", model_path=model_path,
-                     epochs=args.lora_epochs, lr=args.lora_lr, batch_size=args.lora_batch, device=args.device)
+    out = train_lora(frames, work / "lora", model_path=model_path, epochs=args.lora_epochs, lr=args.lora_lr,
+                     batch_size=args.lora_batch, device=args.device)
     m = json.loads((out / "manifest.json").read_text())
     metrics = m["metrics"]
     rows.append({"classifier": f"LoRA fine-tuned ({m['params']['lora']['total_steps']} steps)",

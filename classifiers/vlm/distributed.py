@@ -1,6 +1,6 @@
 """Data-parallel LoRA training on several processes (GPUs, or CPU processes with gloo) through torchrun.
 
-``launch_data_parallel(...)`` writes the frames and arguments to a job folder and runs
+``launch_data_parallel(data, out, nproc=N, ...)`` writes the frames and arguments to a job folder and runs
 ``python -m torch.distributed.run --standalone --nproc_per_node N -m classifiers.vlm.distributed JOB``. Every
 process runs :func:`classifiers.vlm.lora.train_lora`, which uses ``accelerate`` (DDP: gradients are averaged
 across processes, so all of them hold the same adapter); rank 0 writes the artifact. The parent passes progress
@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from classifiers.data import LabelledFrames
 from classifiers.vlm.errors import Cancelled, VLMError
 from classifiers.vlm.loading import DEFAULT_IMAGE_SIZE, check_model_source
 from classifiers.vlm.prompt import as_uint8_rgb, resize
@@ -33,11 +34,7 @@ _REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def launch_data_parallel(
-    images: Sequence[np.ndarray] | np.ndarray,
-    targets: np.ndarray,
-    split: Sequence[str] | None,
-    classes: Sequence[str],
-    mapping: Mapping[str, str],
+    data: LabelledFrames,
     out: str | os.PathLike[str],
     *,
     nproc: int,
@@ -51,12 +48,12 @@ def launch_data_parallel(
     """Run ``train_lora`` on ``nproc`` processes; arguments as ``train_lora`` (all JSON-serialisable)."""
     if nproc < 1:
         raise VLMError(f"nproc must be at least 1, got {nproc}")
-    if len(images) != len(targets):
-        raise VLMError(f"images: {len(images)} images but {len(targets)} targets")
+    if len(data.images) != len(data.targets):
+        raise VLMError(f"images: {len(data.images)} images but {len(data.targets)} targets")
     src = check_model_source(model_path).path
     with tempfile.TemporaryDirectory(prefix="dasip-ddp-") as job_str:
         job = Path(job_str)
-        write_job(job, images, targets, split, classes, mapping, out, src, train_kwargs)
+        write_job(job, data, out, src, train_kwargs)
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
                "-m", "classifiers.vlm.distributed", str(job)]
         child_env = {**os.environ, **(env or {})}
@@ -92,15 +89,15 @@ def launch_data_parallel(
     return Path(out)
 
 
-def write_job(job: Path, images: Sequence[np.ndarray] | np.ndarray, targets: np.ndarray,
-              split: Sequence[str] | None, classes: Sequence[str], mapping: Mapping[str, str],
-              out: str | os.PathLike[str], model_path: str, train_kwargs: Mapping[str, Any]) -> None:
+def write_job(job: Path, data: LabelledFrames, out: str | os.PathLike[str], model_path: str,
+              train_kwargs: Mapping[str, Any]) -> None:
     """The job folder the workers read: data.npz (frames resized to the training size) and job.json."""
     size = int(train_kwargs.get("image_size", DEFAULT_IMAGE_SIZE))
-    stacked = np.stack([resize(as_uint8_rgb(im, f"images[{i}]"), size) for i, im in enumerate(images)])
-    np.savez(job / "data.npz", images=stacked, targets=np.asarray(targets),
+    stacked = np.stack([resize(as_uint8_rgb(im, f"images[{i}]"), size) for i, im in enumerate(data.images)])
+    split = data.split
+    np.savez(job / "data.npz", images=stacked, targets=np.asarray(data.targets),
              split=np.asarray(split if split is not None else ["train"] * len(stacked)).astype(str))
-    spec = {"classes": list(classes), "mapping": dict(mapping), "out": str(Path(out).resolve()),
+    spec = {"classes": list(data.classes), "mapping": dict(data.mapping), "out": str(Path(out).resolve()),
             "model_path": model_path, "kwargs": dict(train_kwargs), "stop_file": str(job / "stop")}
     try:
         (job / "job.json").write_text(json.dumps(spec))
@@ -141,7 +138,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         train_lora(
-            list(data["images"]), data["targets"], list(data["split"]), spec["classes"], spec["mapping"],
+            LabelledFrames(list(data["images"]), data["targets"], list(data["split"]), spec["classes"],
+                           spec["mapping"]),
             spec["out"], model_path=spec["model_path"], progress=progress if rank == 0 else None,
             should_stop=stop_file.exists, **spec["kwargs"],
         )

@@ -14,12 +14,14 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from classifiers.artifact import Manifest, register_kind, write_artifact
+from classifiers.data import LabelledFrames
 from classifiers.vlm.endpoint import EndpointClient
 from classifiers.vlm.errors import Cancelled, VLMError
 from classifiers.vlm.evaluation import evaluate_frames, held_out_mask, majority_baseline, write_confusion
@@ -112,15 +114,9 @@ def choose_exemplars(
 
 
 def build_fewshot(
-    images: Sequence[np.ndarray] | np.ndarray,
-    targets: np.ndarray,
-    split: Sequence[str] | None,
-    classes: Sequence[str],
-    mapping: Mapping[str, str],
+    data: LabelledFrames,
     out: str | os.PathLike[str],
     *,
-    agreement: Sequence[float] | None = None,
-    episodes: Sequence[Any] | None = None,
     shots: int = 3,
     model_path: str | os.PathLike[str] | None = None,
     vlm: LoadedVLM | None = None,
@@ -137,55 +133,84 @@ def build_fewshot(
 ) -> Path:
     """Choose exemplars, evaluate on the held-out split and write a ``fewshot-vlm`` artifact at ``out``.
 
-    ``targets``: class indices (N,) or vote distributions (N, C); ``split``: "train"/"val"/"test" per frame
-    (exemplars come from "train", evaluation from "test", else "val"). ``study_shots``, e.g. (1, 2, 3), adds the
-    paper's images-per-category study to the metrics. Cancelled (from ``should_stop``) leaves nothing at ``out``.
+    ``data.targets``: class indices (N,) or vote distributions (N, C); ``data.split``: "train"/"val"/"test" per
+    frame (exemplars come from "train", evaluation from "test", else "val"); ``data.agreement`` and
+    ``data.episodes`` rank the exemplar candidates. ``study_shots``, e.g. (1, 2, 3), adds the paper's
+    images-per-category study to the metrics. Cancelled (from ``should_stop``) leaves nothing at ``out``.
     """
-    classes = list(classes)
-    imgs, targets = _check_inputs(images, targets, classes)
+    classes = list(data.classes)
+    imgs, targets = _check_inputs(data.images, data.targets, classes)
     spec = PromptSpec(classes, dict(meanings or {}), instruction)
     say = progress or (lambda f, m: None)
     if vlm is None:
         say(0.0, "loading the VLM")
         vlm = load_vlm(model_path, device=device, precision=precision, image_size=image_size)
-    ex_images, picked = choose_exemplars(imgs, targets, classes, shots, split=split, agreement=agreement,
-                                         episodes=episodes)
-    clf = FewShotClassifier(spec, ex_images, vlm=vlm, image_size=image_size)
-    mask, split_name = held_out_mask(split, len(imgs))
-    hard, _ = hard_labels(targets, len(classes))
-    train_mask = np.ones(len(imgs), bool) if split is None else np.asarray(split).astype(str) == "train"
-    metrics: dict[str, Any] = {"held_out_split": split_name}
-    held_imgs = [imgs[i] for i in np.flatnonzero(mask)]
-    studies = sorted(set(int(k) for k in study_shots))
-    n_evals = (1 if evaluate_held_out and held_imgs else 0) + (len(studies) if held_imgs else 0)
-    done = 0
 
-    def sub(f: float, m: str) -> None:
-        say(0.05 + 0.9 * (done + f) / max(n_evals, 1), m)
+    def classifier(k: int) -> tuple[FewShotClassifier, dict[str, list[Exemplar]]]:
+        ex_images, picked = choose_exemplars(imgs, targets, classes, k, split=data.split, agreement=data.agreement,
+                                             episodes=data.episodes)
+        return FewShotClassifier(spec, ex_images, vlm=vlm, image_size=image_size), picked
 
-    if evaluate_held_out and held_imgs:
-        scores, _, latency = evaluate_frames(clf, held_imgs, hard[mask], classes, progress=sub,
-                                             should_stop=should_stop)
-        metrics[split_name] = scores
-        metrics["latency"] = latency
-        metrics["baseline"] = majority_baseline(hard[train_mask], hard[mask], classes)
-        done += 1
-    if studies and held_imgs:
-        metrics["shots_study"] = []
-        for k in studies:
-            ex_k, _ = choose_exemplars(imgs, targets, classes, k, split=split, agreement=agreement,
-                                       episodes=episodes)
-            clf_k = FewShotClassifier(spec, ex_k, vlm=vlm, image_size=image_size)
-            scores_k, _, latency_k = evaluate_frames(clf_k, held_imgs, hard[mask], classes, progress=sub,
-                                                     should_stop=should_stop)
-            metrics["shots_study"].append({"shots": k, "n": scores_k["n"], "accuracy": scores_k["accuracy"],
-                                           "macro_f1": scores_k["macro_f1"], "latency": latency_k})
-            done += 1
+    clf, picked = classifier(shots)
+    held = _held_out(imgs, targets, data.split, classes)
+    studies = sorted(set(int(k) for k in study_shots)) if held.images else []
+    first = 1 if evaluate_held_out and held.images else 0
+    stage = _stages(say, first + len(studies))
+    metrics: dict[str, Any] = {"held_out_split": held.name}
+    if first:
+        metrics.update(_held_out_scores(clf, held, classes, stage(0), should_stop))
+    if studies:
+        metrics["shots_study"] = [_shots_row(k, classifier(k)[0], held, classes, stage(first + i), should_stop)
+                                  for i, k in enumerate(studies)]
     if should_stop is not None and should_stop():
         raise Cancelled("few-shot build cancelled")
-    write_fewshot_artifact(out, clf, picked, vlm.ref, mapping, metrics=metrics, snapshot=snapshot, shots=shots)
+    write_fewshot_artifact(out, clf, picked, vlm.ref, data.mapping, metrics=metrics, snapshot=snapshot, shots=shots)
     say(1.0, f"wrote {out}")
     return Path(out)
+
+
+@dataclass
+class _HeldOut:
+    """The frames a few-shot classifier is scored on ("test", else "val") and the training split's labels."""
+
+    name: str
+    images: list[np.ndarray]
+    labels: np.ndarray
+    train_labels: np.ndarray
+
+
+def _held_out(imgs: list[np.ndarray], targets: np.ndarray, split: Sequence[str] | None,
+              classes: Sequence[str]) -> _HeldOut:
+    mask, name = held_out_mask(split, len(imgs))
+    hard, _ = hard_labels(targets, len(classes))
+    train_mask = np.ones(len(imgs), bool) if split is None else np.asarray(split).astype(str) == "train"
+    return _HeldOut(name, [imgs[i] for i in np.flatnonzero(mask)], hard[mask], hard[train_mask])
+
+
+def _stages(say: Progress, n: int) -> Callable[[int], Progress]:
+    """``stage(i)``: the reporter of the i-th of n evaluations, which share 5 % .. 95 % of the progress."""
+    def stage(i: int) -> Progress:
+        def report(f: float, m: str) -> None:
+            say(0.05 + 0.9 * (i + f) / max(n, 1), m)
+        return report
+    return stage
+
+
+def _held_out_scores(clf: FewShotClassifier, held: _HeldOut, classes: Sequence[str], report: Progress,
+                     should_stop: Callable[[], bool] | None) -> dict[str, Any]:
+    scores, _, latency = evaluate_frames(clf, held.images, held.labels, classes, progress=report,
+                                         should_stop=should_stop)
+    return {held.name: scores, "latency": latency,
+            "baseline": majority_baseline(held.train_labels, held.labels, classes)}
+
+
+def _shots_row(k: int, clf: FewShotClassifier, held: _HeldOut, classes: Sequence[str], report: Progress,
+               should_stop: Callable[[], bool] | None) -> dict[str, Any]:
+    """One row of the images-per-category study: the held-out scores with k exemplars per label."""
+    scores, _, latency = evaluate_frames(clf, held.images, held.labels, classes, progress=report,
+                                         should_stop=should_stop)
+    return {"shots": k, "n": scores["n"], "accuracy": scores["accuracy"], "macro_f1": scores["macro_f1"],
+            "latency": latency}
 
 
 def write_fewshot_artifact(

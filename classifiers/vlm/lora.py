@@ -26,6 +26,7 @@ Artifact kind ``lora-vlm`` (registered on import)::
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import logging
@@ -42,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from classifiers.artifact import Manifest, register_kind, write_artifact
+from classifiers.data import LabelledFrames
 from classifiers.vlm.errors import Cancelled, VLMError
 from classifiers.vlm.evaluation import (
     evaluate_frames,
@@ -196,6 +198,40 @@ class LoraClassifier:
 # ----------------------------------------------------------------------------------------------- training
 
 
+@dataclass
+class LoraRun:
+    """One LoRA training run's settings besides its data and hooks: the base model, the prompt, the training
+    parameters and what to write. ``train_lora``'s keyword overrides set these fields or those of ``params``."""
+
+    model_path: str | os.PathLike[str] | None = None  # a local model folder (None: DASIP_VLM_PATH)
+    snapshot: Mapping[str, Any] | None = None  # recorded in the manifest
+    meanings: Mapping[str, str] | None = None  # prompt words of custom labels
+    instruction: str = LORA_INSTRUCTION
+    params: LoraParams = field(default_factory=LoraParams)
+    device: str | None = None  # None: cuda when available
+    checkpoint_every: int = 50  # optimizer steps between resume states (with a checkpoint_dir)
+    export_merged: bool = False  # also write merged/: base + adapter as a plain Hugging Face folder
+    evaluate_train: bool = True  # training-split accuracy before and after training
+    rank_state_dir: str | os.PathLike[str] | None = None  # every rank's final adapter weights (DDP checks)
+
+    @classmethod
+    def build(cls, run: LoraRun | None, overrides: Mapping[str, Any]) -> LoraRun:
+        """``run`` (or the defaults) with keyword overrides of its fields and of its params' fields, checked."""
+        base = run or cls()
+        run_names = {f.name for f in dataclasses.fields(cls)}
+        param_names = set(asdict(LoraParams()))
+        unknown = sorted(set(overrides) - run_names - param_names)
+        if unknown:
+            raise VLMError(f"train_lora: unknown parameters {unknown}")
+        p = overrides.get("params", base.params) or LoraParams()
+        given = {k: v for k, v in overrides.items() if k in param_names and k not in run_names}
+        if given:
+            p = LoraParams(**{**asdict(p), **given})
+        p.check()
+        fields = {k: v for k, v in overrides.items() if k in run_names and k != "params"}
+        return dataclasses.replace(base, **fields, params=p)
+
+
 def _fingerprint(p: LoraParams, ref_hash: str, images: Sequence[np.ndarray], soft: np.ndarray, world: int,
                  spec: PromptSpec) -> str:
     h = hashlib.sha256()
@@ -205,8 +241,6 @@ def _fingerprint(p: LoraParams, ref_hash: str, images: Sequence[np.ndarray], sof
         h.update(im.tobytes())
     h.update(np.ascontiguousarray(soft).tobytes())
     return h.hexdigest()
-
-
 def _save_checkpoint(ckpt: Path, peft_model: Any, optimizer: Any, scheduler: Any, state: dict[str, Any]) -> None:
     """Atomically replace ckpt/last: adapter weights, optimizer, scheduler and the loop position."""
     import torch
@@ -278,276 +312,367 @@ def _make_accelerator(precision: str, device: str):
         raise VLMError(f"cannot train with precision {precision!r} in this process ({exc}); use a fresh worker") from None
 
 
+
+@dataclass
+class _Schedule:
+    """Optimizer steps: every process sees ceil(n / world) frames an epoch, in micro-batches, and accumulates
+    gradients up to the batch size."""
+
+    per_rank: int
+    accum: int
+    steps_per_epoch: int
+    total: int
+    warmup: int
+
+    @classmethod
+    def plan(cls, p: LoraParams, n_train: int, world: int) -> _Schedule:
+        per_rank = math.ceil(n_train / world)
+        micro_per_epoch = math.ceil(per_rank / p.micro_batch_size)
+        accum = max(1, math.ceil(p.batch_size / (p.micro_batch_size * world)))
+        steps_per_epoch = math.ceil(micro_per_epoch / accum)
+        total = p.epochs * steps_per_epoch
+        if p.max_steps is not None:
+            total = min(total, p.max_steps)
+        return cls(per_rank, accum, steps_per_epoch, total, math.ceil(p.warmup_ratio * total))
+
+
+class _LoraTraining:
+    """One call of ``train_lora`` (one process, or one torchrun rank) as named steps over shared state: check
+    the data, start the process group, load the model, plan the steps, fit epoch by epoch (checkpointing), finish
+    the model, evaluate and publish the artifact."""
+
+    def __init__(self, data: LabelledFrames, out: str | os.PathLike[str], run: LoraRun, progress: Progress | None,
+                 should_stop: Callable[[], bool] | None, checkpoint_dir: str | os.PathLike[str] | None) -> None:
+        self.run, self.p, self.out = run, run.params, out
+        self.say: Progress = progress or (lambda f, m: None)
+        self.should_stop = should_stop
+        self.ckpt = Path(checkpoint_dir) if checkpoint_dir is not None else None
+        self.history: list[dict[str, Any]] = []
+        self.step_times: list[float] = []
+        self.step = 0
+        self._check_data(data)
+
+    def _check_data(self, data: LabelledFrames) -> None:
+        """Frames resized to the training size, (hard, soft) targets, the training rows and the held-out split."""
+        self.classes = list(data.classes)
+        missing = [c for c in self.classes if c not in data.mapping]
+        if missing:
+            raise VLMError(f"mapping: no triple for labels {missing}")
+        self.mapping = data.mapping
+        if len(data.images) != len(data.targets):
+            raise VLMError(f"images: {len(data.images)} images but {len(data.targets)} targets")
+        self.imgs = [resize(as_uint8_rgb(im, f"images[{i}]"), self.p.image_size) for i, im in enumerate(data.images)]
+        self.hard, self.soft = hard_labels(np.asarray(data.targets), len(self.classes))
+        split = data.split
+        train_mask = np.ones(len(self.imgs), bool) if split is None else np.asarray(split).astype(str) == "train"
+        self.held_mask, self.held_name = held_out_mask(split, len(self.imgs))
+        self.train_idx = np.flatnonzero(train_mask)
+        if self.train_idx.size == 0:
+            raise VLMError("split: no frame is in the 'train' split")
+        self.spec = PromptSpec(self.classes, dict(self.run.meanings or {}), self.run.instruction)
+
+    def _train_frames(self) -> list[np.ndarray]:
+        return [self.imgs[i] for i in self.train_idx]
+
+    def start(self) -> None:
+        """The accelerator (process group), the quantization this device allows, the base model's reference and
+        the resume state of this run, if any."""
+        p = self.p
+        self.dev = resolve_device(self.run.device)
+        self.accelerator = _make_accelerator(p.precision, self.dev)
+        self.main = self.accelerator.is_main_process
+        self.world, self.rank = self.accelerator.num_processes, self.accelerator.process_index
+        self.quant = resolve_quantization(p.quantization, self.dev)
+        self.notes: list[str] = []
+        if p.quantization not in ("none", None) and self.quant == "none":
+            self.notes.append(f"CUDA is not available: training unquantised on {self.dev} (asked for {p.quantization})")
+            if self.main:
+                self.say(0.0, self.notes[-1])
+        self.ref = check_model_source(self.run.model_path)
+        self.fingerprint = _fingerprint(p, self.ref.config_hash, self._train_frames(), self.soft[self.train_idx],
+                                        self.world, self.spec)
+        self.resume = _load_checkpoint(self.ckpt, self.fingerprint) if self.ckpt is not None else None
+
+    def load(self) -> None:
+        """A fresh base model with the LoRA adapter, the prompts (checked against max_seq_length) and the
+        classifier that evaluates it."""
+        import torch
+        from peft import get_peft_model
+
+        p, quant = self.p, self.quant
+        if self.main:
+            self.say(0.0, "loading the base model")
+        # A fresh instance for training: a 4-bit model that already ran inference fails to train (FACTS).
+        vlm = load_vlm(self.ref.path, device=str(self.accelerator.device), precision=p.precision, quantization=quant,
+                       image_size=p.image_size,
+                       device_map={"": self.accelerator.local_process_index} if quant != "none" else None)
+        model = vlm.model
+        model.config.use_cache = False
+        self.label_ids = label_token_ids(vlm.processor.tokenizer, self.classes)
+        gc_kwargs = {"use_reentrant": False}
+        if quant != "none":
+            from peft import prepare_model_for_kbit_training
+
+            model = prepare_model_for_kbit_training(model, use_gradient_checkpointing=p.gradient_checkpointing,
+                                                    activation_checkpointing_kwargs=gc_kwargs)
+        elif p.gradient_checkpointing:
+            _checkpointing(model, True, gc_kwargs)
+        torch.manual_seed(p.seed)
+        self.peft_model = get_peft_model(model, lora_config(p))
+        self.ranks = rank_summary(self.peft_model)
+        vlm.model = self.peft_model
+        self.vlm = vlm
+        self.prompts = [single_image_prompt(self.spec, im) for im in self.imgs]
+        # Fail before training when a prompt is too long (every frame has the same size, so the same length).
+        encode(vlm.processor, self.prompts[:1], "cpu", max_length=p.max_seq_length)
+        self.prompt_tokens = int(encode(vlm.processor, self.prompts[:1], "cpu")["attention_mask"].sum())
+        self.metrics: dict[str, Any] = {"notes": self.notes} if self.notes else {}
+        self.clf = LoraClassifier(self.spec, vlm, p.image_size, batch_size=max(p.micro_batch_size, 1))
+        # Not on a quantized model: inference before training breaks training of a 4-bit instance (FACTS).
+        if self.run.evaluate_train and self.main and self.resume is None and quant == "none":
+            self.metrics["train_accuracy_before"] = _accuracy(self.clf, self._train_frames(),
+                                                              self.hard[self.train_idx], self.classes)
+
+    def plan(self) -> None:
+        """The step schedule, optimizer and learning-rate scheduler (restored on resume), wrapped for DDP."""
+        import torch
+        from transformers import get_scheduler
+
+        p = self.p
+        self.schedule = s = _Schedule.plan(p, self.train_idx.size, self.world)
+        self.trainable = [t for t in self.peft_model.parameters() if t.requires_grad]
+        optimizer = torch.optim.AdamW(self.trainable, lr=p.lr, weight_decay=p.weight_decay)
+        self.scheduler = get_scheduler(p.lr_scheduler, optimizer, num_warmup_steps=s.warmup,
+                                       num_training_steps=s.total)
+        if self.resume is not None:
+            _restore(self.ckpt, self.peft_model, optimizer, self.scheduler)
+        # The scheduler is stepped by hand: accelerate's wrapper would step it once per process.
+        self.ddp_model, self.optimizer = self.accelerator.prepare(self.peft_model, optimizer)
+        self.soft_t = torch.from_numpy(self.soft)
+        self.label_ids_t = torch.tensor(self.label_ids)
+        if self.resume:
+            self.step = int(self.resume["step"])
+            self.history = list(self.resume.get("history", []))
+            if self.main:
+                self.say(self.step / s.total, f"resumed from the checkpoint at step {self.step}/{s.total}")
+        if torch.cuda.is_available() and self.dev.startswith("cuda"):
+            torch.cuda.reset_peak_memory_stats()
+        self.ddp_model.train()
+
+    def check_stop(self) -> None:
+        # Every process checks the flag together, so all of them stop at the same micro-batch.
+        if self.should_stop is not None and self.should_stop():
+            self.accelerator.set_trigger()
+        if self.accelerator.check_trigger():
+            raise Cancelled("LoRA training cancelled")
+
+    def fit(self) -> None:
+        """Every epoch until the planned steps are done; a cancel says where it stopped."""
+        total = self.schedule.total
+        try:
+            for epoch in range(self.p.epochs):
+                if self.step >= total:
+                    break
+                self.fit_epoch(epoch)
+            self.check_stop()
+        except Cancelled:
+            if self.main:
+                self.say(self.step / max(total, 1), f"cancelled at step {self.step}/{total}")
+            raise
+
+    def fit_epoch(self, epoch: int) -> None:
+        """This process's share of one seeded shuffle, in groups of micro-batches (one optimizer step each);
+        steps done before the resumed checkpoint are skipped."""
+        p, s = self.p, self.schedule
+        gen = np.random.default_rng([p.seed, epoch])
+        order = self.train_idx[gen.permutation(self.train_idx.size)]
+        order = np.concatenate([order, order[: s.per_rank * self.world - order.size]])  # equal shares per process
+        mine = order[self.rank::self.world]
+        micro = [mine[i : i + p.micro_batch_size] for i in range(0, mine.size, p.micro_batch_size)]
+        groups = [micro[i : i + s.accum] for i in range(0, len(micro), s.accum)]
+        for g, group in enumerate(groups):
+            if epoch * s.steps_per_epoch + g < self.step:
+                continue  # done before the checkpoint we resumed from
+            if self.step >= s.total:
+                break
+            self.optimizer_step(group, epoch)
+            self.checkpoint()
+
+    def optimizer_step(self, group: list[np.ndarray], epoch: int) -> None:
+        """Accumulate the group's micro-batches, step, and log the loss and accuracy summed over processes."""
+        import torch
+
+        t0 = time.perf_counter()
+        p, accelerator = self.p, self.accelerator
+        # Dropout noise depends only on (seed, rank, step), so a resumed run repeats the same updates.
+        torch.manual_seed(p.seed * 1_000_003 + self.rank * 7919 + self.step)
+        sums = [0.0, 0, 0]  # loss x frames, correct, frames
+        for j, mb in enumerate(group):
+            self.check_stop()
+            loss, correct = self._micro_batch(mb, len(group), last=j == len(group) - 1)
+            sums = [sums[0] + loss * len(mb), sums[1] + correct, sums[2] + len(mb)]
+        if p.max_grad_norm > 0:
+            accelerator.clip_grad_norm_(self.trainable, p.max_grad_norm)
+        self.optimizer.step()
+        if not accelerator.optimizer_step_was_skipped:
+            self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.step += 1
+        stats = torch.tensor(sums, dtype=torch.float64, device=accelerator.device)
+        stats = accelerator.reduce(stats, reduction="sum")
+        loss_mean = float(stats[0] / stats[2])
+        self.history.append({"step": self.step, "epoch": epoch + 1, "loss": loss_mean,
+                             "accuracy": float(stats[1] / stats[2]), "lr": float(self.scheduler.get_last_lr()[0])})
+        self.step_times.append(time.perf_counter() - t0)
+        if self.main:
+            self.say(self.step / self.schedule.total,
+                     f"epoch {epoch + 1}/{p.epochs} step {self.step}/{self.schedule.total} loss {loss_mean:.4f}")
+
+    def _micro_batch(self, mb: np.ndarray, n_micro: int, last: bool) -> tuple[float, int]:
+        """Forward and backward of one micro-batch (gradients synchronised on the group's last) -> (its mean
+        loss, its correct answers)."""
+        import torch
+
+        accelerator = self.accelerator
+        enc = encode(self.vlm.processor, [self.prompts[i] for i in mb], str(accelerator.device),
+                     max_length=self.p.max_seq_length)
+        sync = contextlib.nullcontext() if last else accelerator.no_sync(self.ddp_model)
+        with sync:
+            logits = self.ddp_model(**enc, logits_to_keep=1, use_cache=False).logits[:, -1, :].float()
+            logp = torch.log_softmax(logits, dim=-1)[:, self.label_ids_t.to(logits.device)]
+            target = self.soft_t[mb].to(logits.device)
+            loss = -(target * logp).sum(1).mean()
+            accelerator.backward(loss / n_micro)
+        return float(loss.detach()), int((logp.argmax(1).cpu() == torch.from_numpy(self.hard[mb])).sum())
+
+    def checkpoint(self) -> None:
+        """Every checkpoint_every steps and at the end: rank 0 replaces the resume state, the others wait."""
+        s = self.schedule
+        if self.ckpt is None or not (self.step % max(1, self.run.checkpoint_every) == 0 or self.step == s.total):
+            return
+        if self.main:
+            _save_checkpoint(self.ckpt, self.accelerator.unwrap_model(self.ddp_model), self.optimizer,
+                             self.scheduler, {"fingerprint": self.fingerprint, "step": self.step, "total": s.total,
+                                              "history": self.history})
+        self.accelerator.wait_for_everyone()
+
+    def finish(self) -> None:
+        """The trained adapter back in inference mode (and every rank's weights saved when asked)."""
+        from peft import get_peft_model_state_dict
+
+        peft_model = self.accelerator.unwrap_model(self.ddp_model)
+        peft_model.eval()
+        if self.p.gradient_checkpointing:
+            with contextlib.suppress(Exception):
+                _checkpointing(peft_model, False)
+        peft_model.config.use_cache = True
+        self.vlm.model = self.peft_model = peft_model
+        if self.run.rank_state_dir is not None:
+            from safetensors.torch import save_file
+
+            folder = Path(self.run.rank_state_dir)
+            folder.mkdir(parents=True, exist_ok=True)
+            weights = {k: v.detach().cpu().contiguous() for k, v in get_peft_model_state_dict(peft_model).items()}
+            save_file(weights, str(folder / f"rank{self.rank}.safetensors"))
+        self.accelerator.wait_for_everyone()
+
+    def evaluate(self) -> dict[str, Any]:
+        """The metrics: loss history, timing, applied ranks, training accuracy and the held-out split's scores."""
+        import torch
+
+        metrics, history, times = self.metrics, self.history, self.step_times
+        timing: dict[str, Any] = {
+            "seconds_per_step": float(np.mean(times[1:] or times)) if times else None,
+            "steps": self.step,
+        }
+        if torch.cuda.is_available() and self.dev.startswith("cuda"):
+            timing["peak_gpu_memory_mb"] = torch.cuda.max_memory_allocated() / 2**20
+        metrics.update({"history": history, "timing": timing, "ranks": self.ranks, "prompt_tokens": self.prompt_tokens})
+        if history:
+            metrics["train_loss_first"] = history[0]["loss"]
+            metrics["train_loss_last"] = history[-1]["loss"]
+        if self.run.evaluate_train:
+            metrics["train_accuracy"] = _accuracy(self.clf, self._train_frames(), self.hard[self.train_idx],
+                                                  self.classes)
+        held, name = self.held_mask, self.held_name
+        metrics["held_out_split"] = name
+        if held.any():
+            self.say(1.0, f"evaluating the {name} split")
+            scores, _, latency = evaluate_frames(self.clf, [self.imgs[i] for i in np.flatnonzero(held)],
+                                                 self.hard[held], self.classes, should_stop=self.should_stop)
+            metrics[name] = scores
+            metrics["latency"] = latency
+            metrics["baseline"] = majority_baseline(self.hard[self.train_idx], self.hard[held], self.classes)
+        return metrics
+
+    def manifest(self, metrics: dict[str, Any]) -> Manifest:
+        p, s = self.p, self.schedule
+        lo, hi = pixel_budget(self.vlm.processor.image_processor)
+        return Manifest(
+            kind=KIND,
+            classes=self.classes,
+            mapping={c: self.mapping[c] for c in self.classes},
+            preprocessing={"image_size": p.image_size, "resize": "bilinear square", "min_pixels": lo,
+                           "max_pixels": hi},
+            metrics=metrics,
+            snapshot=dict(self.run.snapshot or {}),
+            params={
+                "model": self.ref.to_dict(),
+                "lora": {**asdict(p), "quantization_used": self.quant, "processes": self.world,
+                         "effective_batch_size": p.micro_batch_size * s.accum * self.world,
+                         "accumulation": s.accum, "total_steps": s.total, "warmup_steps": s.warmup},
+                "merged": bool(self.run.export_merged),
+            },
+        )
+
+    def publish(self, metrics: dict[str, Any]) -> None:
+        """The artifact at ``out`` (atomically); the finished run's resume state is dropped."""
+        p, name = self.p, self.held_name
+        with write_artifact(self.out, self.manifest(metrics)) as tmp:
+            self.peft_model.save_pretrained(tmp / "adapter")
+            blank = np.zeros((p.image_size, p.image_size, 3), np.uint8)
+            (tmp / "prompt.json").write_text(
+                json.dumps({**self.spec.to_dict(), "rendered": self.clf.prompt(blank).text()}, indent=2) + "\n")
+            if name in metrics:
+                write_confusion(tmp, metrics[name], self.classes,
+                                f"LoRA VLM, {name} split: accuracy {metrics[name]['accuracy']:.3f}")
+            if self.run.export_merged:
+                self.say(1.0, "merging the adapter into the base model")
+                _write_merged(self.ref.path, tmp / "adapter", tmp / "merged", p.image_size)
+        if self.ckpt is not None:  # the run is complete: its resume state is no longer needed
+            shutil.rmtree(self.ckpt / "last", ignore_errors=True)
+        self.accelerator.wait_for_everyone()
+        self.say(1.0, f"wrote {self.out}")
+
+
 def train_lora(
-    images: Sequence[np.ndarray] | np.ndarray,
-    targets: np.ndarray,
-    split: Sequence[str] | None,
-    classes: Sequence[str],
-    mapping: Mapping[str, str],
+    data: LabelledFrames,
     out: str | os.PathLike[str],
+    run: LoraRun | None = None,
     *,
-    model_path: str | os.PathLike[str] | None = None,
-    snapshot: Mapping[str, Any] | None = None,
-    meanings: Mapping[str, str] | None = None,
-    instruction: str = LORA_INSTRUCTION,
-    params: LoraParams | None = None,
-    device: str | None = None,
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
     checkpoint_dir: str | os.PathLike[str] | None = None,
-    checkpoint_every: int = 50,
-    export_merged: bool = False,
-    evaluate_train: bool = True,
-    rank_state_dir: str | os.PathLike[str] | None = None,
     **overrides: Any,
 ) -> Path:
     """Fine-tune a LoRA adapter on the frames of the "train" split and write a ``lora-vlm`` artifact at ``out``.
 
-    ``targets``: class indices (N,) or vote distributions (N, C). ``split``: "train"/"val"/"test" per frame (None:
-    all frames train); the held-out split ("test", else "val") is evaluated at the end. Training parameters are
-    ``params`` or keyword overrides of :class:`LoraParams` (e.g. ``epochs=3, lr=1e-4``). Under torchrun every
-    process calls this; rank 0 writes the artifact (and ``rank_state_dir``, if given, gets every rank's final
-    adapter weights, for checking that the ranks agree).
+    ``data.targets``: class indices (N,) or vote distributions (N, C); ``data.split``: "train"/"val"/"test" per
+    frame (None: all frames train); the held-out split ("test", else "val") is evaluated at the end. ``run``
+    (a :class:`LoraRun`) and keyword ``overrides`` of its fields or of :class:`LoraParams` (e.g. ``model_path=...,
+    epochs=3, lr=1e-4``) set the run. ``checkpoint_dir``: resume state, saved every ``checkpoint_every`` optimizer
+    steps. Under torchrun every process calls this; rank 0 writes the artifact.
     """
-    import torch
-    from peft import get_peft_model, get_peft_model_state_dict
-    from transformers import get_scheduler
-
-    p = params or LoraParams()
-    if overrides:
-        unknown = sorted(set(overrides) - set(asdict(p)))
-        if unknown:
-            raise VLMError(f"train_lora: unknown parameters {unknown}")
-        p = LoraParams(**{**asdict(p), **overrides})
-    p.check()
-    classes = list(classes)
-    missing = [c for c in classes if c not in mapping]
-    if missing:
-        raise VLMError(f"mapping: no triple for labels {missing}")
-    if len(images) != len(targets):
-        raise VLMError(f"images: {len(images)} images but {len(targets)} targets")
-    imgs = [resize(as_uint8_rgb(im, f"images[{i}]"), p.image_size) for i, im in enumerate(images)]
-    hard, soft = hard_labels(np.asarray(targets), len(classes))
-    train_mask = np.ones(len(imgs), bool) if split is None else np.asarray(split).astype(str) == "train"
-    held_mask, held_name = held_out_mask(split, len(imgs))
-    train_idx = np.flatnonzero(train_mask)
-    if train_idx.size == 0:
-        raise VLMError("split: no frame is in the 'train' split")
-    spec = PromptSpec(classes, dict(meanings or {}), instruction)
-    say = progress or (lambda f, m: None)
-
-    dev = resolve_device(device)
-    accelerator = _make_accelerator(p.precision, dev)
-    main = accelerator.is_main_process
-    world, rank = accelerator.num_processes, accelerator.process_index
-    quant = resolve_quantization(p.quantization, dev)
-    notes: list[str] = []
-    if p.quantization not in ("none", None) and quant == "none":
-        notes.append(f"CUDA is not available: training unquantised on {dev} (asked for {p.quantization})")
-        if main:
-            say(0.0, notes[-1])
-    ref = check_model_source(model_path)
-    fingerprint = _fingerprint(p, ref.config_hash, [imgs[i] for i in train_idx], soft[train_idx], world, spec)
-    ckpt = Path(checkpoint_dir) if checkpoint_dir is not None else None
-    resume = _load_checkpoint(ckpt, fingerprint) if ckpt is not None else None
-
-    if main:
-        say(0.0, "loading the base model")
-    # A fresh instance for training: a 4-bit model that already ran inference fails to train (FACTS).
-    vlm = load_vlm(ref.path, device=str(accelerator.device), precision=p.precision, quantization=quant,
-                   image_size=p.image_size,
-                   device_map={"": accelerator.local_process_index} if quant != "none" else None)
-    model = vlm.model
-    model.config.use_cache = False
-    label_ids = label_token_ids(vlm.processor.tokenizer, classes)
-    gc_kwargs = {"use_reentrant": False}
-    if quant != "none":
-        from peft import prepare_model_for_kbit_training
-
-        model = prepare_model_for_kbit_training(model, use_gradient_checkpointing=p.gradient_checkpointing,
-                                                activation_checkpointing_kwargs=gc_kwargs)
-    elif p.gradient_checkpointing:
-        _checkpointing(model, True, gc_kwargs)
-    torch.manual_seed(p.seed)
-    peft_model = get_peft_model(model, lora_config(p))
-    ranks = rank_summary(peft_model)
-    vlm.model = peft_model
-
-    prompts = [single_image_prompt(spec, im) for im in imgs]
-    # Fail before training when a prompt is too long (every frame has the same size, so the same length).
-    encode(vlm.processor, prompts[:1], "cpu", max_length=p.max_seq_length)
-    prompt_tokens = int(encode(vlm.processor, prompts[:1], "cpu")["attention_mask"].sum())
-    metrics: dict[str, Any] = {"notes": notes} if notes else {}
-    clf = LoraClassifier(spec, vlm, p.image_size, batch_size=max(p.micro_batch_size, 1))
-    # Not on a quantized model: inference before training breaks training of a 4-bit instance (FACTS).
-    if evaluate_train and main and resume is None and quant == "none":
-        metrics["train_accuracy_before"] = _accuracy(clf, [imgs[i] for i in train_idx], hard[train_idx], classes)
-
-    # Steps: every process sees ceil(n / world) frames an epoch, in micro-batches; accumulate to the batch size.
-    per_rank = math.ceil(train_idx.size / world)
-    micro_per_epoch = math.ceil(per_rank / p.micro_batch_size)
-    accum = max(1, math.ceil(p.batch_size / (p.micro_batch_size * world)))
-    steps_per_epoch = math.ceil(micro_per_epoch / accum)
-    total = p.epochs * steps_per_epoch
-    if p.max_steps is not None:
-        total = min(total, p.max_steps)
-    warmup = math.ceil(p.warmup_ratio * total)
-    trainable = [t for t in peft_model.parameters() if t.requires_grad]
-    optimizer = torch.optim.AdamW(trainable, lr=p.lr, weight_decay=p.weight_decay)
-    scheduler = get_scheduler(p.lr_scheduler, optimizer, num_warmup_steps=warmup, num_training_steps=total)
-    if resume is not None:
-        _restore(ckpt, peft_model, optimizer, scheduler)
-    # The scheduler is stepped by hand: accelerate's wrapper would step it once per process.
-    ddp_model, optimizer = accelerator.prepare(peft_model, optimizer)
-    soft_t = torch.from_numpy(soft)
-    label_ids_t = torch.tensor(label_ids)
-
-    step = int(resume["step"]) if resume else 0
-    history: list[dict[str, Any]] = list(resume.get("history", [])) if resume else []
-    if main and resume:
-        say(step / total, f"resumed from the checkpoint at step {step}/{total}")
-    step_times: list[float] = []
-    if torch.cuda.is_available() and dev.startswith("cuda"):
-        torch.cuda.reset_peak_memory_stats()
-    ddp_model.train()
-
-    def check_stop() -> None:
-        # Every process checks the flag together, so all of them stop at the same micro-batch.
-        if should_stop is not None and should_stop():
-            accelerator.set_trigger()
-        if accelerator.check_trigger():
-            raise Cancelled("LoRA training cancelled")
-
-    try:
-        for epoch in range(p.epochs):
-            if step >= total:
-                break
-            gen = np.random.default_rng([p.seed, epoch])
-            order = train_idx[gen.permutation(train_idx.size)]
-            order = np.concatenate([order, order[: per_rank * world - order.size]])  # equal shares per process
-            mine = order[rank::world]
-            micro = [mine[i : i + p.micro_batch_size] for i in range(0, mine.size, p.micro_batch_size)]
-            groups = [micro[i : i + accum] for i in range(0, len(micro), accum)]
-            for g, group in enumerate(groups):
-                global_step = epoch * steps_per_epoch + g
-                if global_step < step:
-                    continue  # done before the checkpoint we resumed from
-                if step >= total:
-                    break
-                t0 = time.perf_counter()
-                # Dropout noise depends only on (seed, rank, step), so a resumed run repeats the same updates.
-                torch.manual_seed(p.seed * 1_000_003 + rank * 7919 + step)
-                loss_sum, correct, seen = 0.0, 0, 0
-                for j, mb in enumerate(group):
-                    check_stop()
-                    enc = encode(vlm.processor, [prompts[i] for i in mb], str(accelerator.device),
-                                 max_length=p.max_seq_length)
-                    sync = accelerator.no_sync(ddp_model) if j < len(group) - 1 else contextlib.nullcontext()
-                    with sync:
-                        logits = ddp_model(**enc, logits_to_keep=1, use_cache=False).logits[:, -1, :].float()
-                        logp = torch.log_softmax(logits, dim=-1)[:, label_ids_t.to(logits.device)]
-                        target = soft_t[mb].to(logits.device)
-                        loss = -(target * logp).sum(1).mean()
-                        accelerator.backward(loss / len(group))
-                    loss_sum += float(loss.detach()) * len(mb)
-                    correct += int((logp.argmax(1).cpu() == torch.from_numpy(hard[mb])).sum())
-                    seen += len(mb)
-                if p.max_grad_norm > 0:
-                    accelerator.clip_grad_norm_(trainable, p.max_grad_norm)
-                optimizer.step()
-                if not accelerator.optimizer_step_was_skipped:
-                    scheduler.step()
-                optimizer.zero_grad(set_to_none=True)
-                step += 1
-                stats = torch.tensor([loss_sum, correct, seen], dtype=torch.float64, device=accelerator.device)
-                stats = accelerator.reduce(stats, reduction="sum")
-                loss_mean = float(stats[0] / stats[2])
-                history.append({"step": step, "epoch": epoch + 1, "loss": loss_mean,
-                                "accuracy": float(stats[1] / stats[2]), "lr": float(scheduler.get_last_lr()[0])})
-                step_times.append(time.perf_counter() - t0)
-                if main:
-                    say(step / total, f"epoch {epoch + 1}/{p.epochs} step {step}/{total} loss {loss_mean:.4f}")
-                if ckpt is not None and (step % max(1, checkpoint_every) == 0 or step == total):
-                    if main:
-                        _save_checkpoint(ckpt, accelerator.unwrap_model(ddp_model), optimizer, scheduler,
-                                         {"fingerprint": fingerprint, "step": step, "total": total,
-                                          "history": history})
-                    accelerator.wait_for_everyone()
-        check_stop()
-    except Cancelled:
-        if main:
-            say(step / max(total, 1), f"cancelled at step {step}/{total}")
-        raise
-
-    peft_model = accelerator.unwrap_model(ddp_model)
-    peft_model.eval()
-    if p.gradient_checkpointing:
-        with contextlib.suppress(Exception):
-            _checkpointing(peft_model, False)
-    peft_model.config.use_cache = True
-    vlm.model = peft_model
-    if rank_state_dir is not None:
-        from safetensors.torch import save_file
-
-        Path(rank_state_dir).mkdir(parents=True, exist_ok=True)
-        weights = {k: v.detach().cpu().contiguous() for k, v in get_peft_model_state_dict(peft_model).items()}
-        save_file(weights, str(Path(rank_state_dir) / f"rank{rank}.safetensors"))
-    accelerator.wait_for_everyone()
-    if not main:
-        accelerator.wait_for_everyone()
+    training = _LoraTraining(data, out, LoraRun.build(run, overrides), progress, should_stop, checkpoint_dir)
+    training.start()
+    training.load()
+    training.plan()
+    training.fit()
+    training.finish()
+    if not training.main:
+        training.accelerator.wait_for_everyone()
         return Path(out)
-
-    timing: dict[str, Any] = {
-        "seconds_per_step": float(np.mean(step_times[1:] or step_times)) if step_times else None,
-        "steps": step,
-    }
-    if torch.cuda.is_available() and dev.startswith("cuda"):
-        timing["peak_gpu_memory_mb"] = torch.cuda.max_memory_allocated() / 2**20
-    metrics.update({"history": history, "timing": timing, "ranks": ranks, "prompt_tokens": prompt_tokens})
-    if history:
-        metrics["train_loss_first"] = history[0]["loss"]
-        metrics["train_loss_last"] = history[-1]["loss"]
-    if evaluate_train:
-        metrics["train_accuracy"] = _accuracy(clf, [imgs[i] for i in train_idx], hard[train_idx], classes)
-    metrics["held_out_split"] = held_name
-    if held_mask.any():
-        say(1.0, f"evaluating the {held_name} split")
-        scores, _, latency = evaluate_frames(clf, [imgs[i] for i in np.flatnonzero(held_mask)], hard[held_mask],
-                                             classes, should_stop=should_stop)
-        metrics[held_name] = scores
-        metrics["latency"] = latency
-        metrics["baseline"] = majority_baseline(hard[train_idx], hard[held_mask], classes)
-    lo, hi = pixel_budget(vlm.processor.image_processor)
-    manifest = Manifest(
-        kind=KIND,
-        classes=classes,
-        mapping={c: mapping[c] for c in classes},
-        preprocessing={"image_size": p.image_size, "resize": "bilinear square", "min_pixels": lo, "max_pixels": hi},
-        metrics=metrics,
-        snapshot=dict(snapshot or {}),
-        params={
-            "model": ref.to_dict(),
-            "lora": {**asdict(p), "quantization_used": quant, "processes": world,
-                     "effective_batch_size": p.micro_batch_size * accum * world, "accumulation": accum,
-                     "total_steps": total, "warmup_steps": warmup},
-            "merged": bool(export_merged),
-        },
-    )
-    with write_artifact(out, manifest) as tmp:
-        peft_model.save_pretrained(tmp / "adapter")
-        blank = np.zeros((p.image_size, p.image_size, 3), np.uint8)
-        (tmp / "prompt.json").write_text(
-            json.dumps({**spec.to_dict(), "rendered": clf.prompt(blank).text()}, indent=2) + "\n")
-        if held_name in metrics:
-            write_confusion(tmp, metrics[held_name], classes,
-                            f"LoRA VLM, {held_name} split: accuracy {metrics[held_name]['accuracy']:.3f}")
-        if export_merged:
-            say(1.0, "merging the adapter into the base model")
-            _write_merged(ref.path, tmp / "adapter", tmp / "merged", p.image_size)
-    if ckpt is not None:  # the run is complete: its resume state is no longer needed
-        shutil.rmtree(ckpt / "last", ignore_errors=True)
-    accelerator.wait_for_everyone()
-    say(1.0, f"wrote {out}")
+    training.publish(training.evaluate())
     return Path(out)
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from classifiers.artifact import load_artifact, read_manifest
+from classifiers.data import LabelledFrames
 from classifiers.vlm.distributed import launch_data_parallel
 from classifiers.vlm.errors import VLMError
 from tests.vlm.conftest import CLASSES, MAPPING, frames
@@ -19,7 +20,8 @@ def test_two_gloo_processes_end_with_the_same_adapter(tiny_model: Path, tmp_path
     images, labels = frames(12, seed=2)
     out, ranks = tmp_path / "ddp", tmp_path / "ranks"
     seen: list[tuple[float, str]] = []
-    launch_data_parallel(images, labels, None, CLASSES, MAPPING, out, nproc=2, model_path=str(tiny_model),
+    launch_data_parallel(LabelledFrames(images, labels, None, CLASSES, MAPPING),
+                         out, nproc=2, model_path=str(tiny_model),
                          max_steps=2, batch_size=8, micro_batch_size=2, lr=1e-2, image_size=56,
                          evaluate_train=False, rank_state_dir=str(ranks), progress=lambda f, m: seen.append((f, m)),
                          timeout=300)
@@ -41,10 +43,10 @@ def test_two_gloo_processes_end_with_the_same_adapter(tiny_model: Path, tmp_path
 def test_bad_arguments_fail_before_any_process_starts(tmp_path: Path) -> None:
     images, labels = frames(4)
     with pytest.raises(VLMError, match="does not exist"):
-        launch_data_parallel(images, labels, None, CLASSES, MAPPING, tmp_path / "x", nproc=2,
+        launch_data_parallel(LabelledFrames(images, labels, None, CLASSES, MAPPING), tmp_path / "x", nproc=2,
                              model_path=str(tmp_path / "missing"), max_steps=1, image_size=56)
     with pytest.raises(VLMError, match="nproc must be at least 1"):
-        launch_data_parallel(images, labels, None, CLASSES, MAPPING, tmp_path / "x", nproc=0)
+        launch_data_parallel(LabelledFrames(images, labels, None, CLASSES, MAPPING), tmp_path / "x", nproc=0)
     assert not (tmp_path / "x").exists()
 
 
@@ -54,13 +56,13 @@ def test_worker_reports_errors_and_cancel_through_the_job_folder(tiny_model: Pat
     images, labels = frames(4)
     bad = tmp_path / "bad"
     bad.mkdir()
-    write_job(bad, images, labels, None, CLASSES, MAPPING, tmp_path / "x", str(tiny_model),
+    write_job(bad, LabelledFrames(images, labels, None, CLASSES, MAPPING), tmp_path / "x", str(tiny_model),
               {"max_steps": 1, "image_size": 56, "max_seq_length": 10})
     assert main([str(bad)]) == 2
     assert "more than max_seq_length=10" in (bad / "error.txt").read_text()
     stop = tmp_path / "stop"
     stop.mkdir()
-    write_job(stop, images, labels, None, CLASSES, MAPPING, tmp_path / "y", str(tiny_model),
+    write_job(stop, LabelledFrames(images, labels, None, CLASSES, MAPPING), tmp_path / "y", str(tiny_model),
               {"max_steps": 1, "image_size": 56, "evaluate_train": False})
     (stop / "stop").touch()  # the parent asked to stop
     assert main([str(stop)]) == 3 and (stop / "cancelled").exists()

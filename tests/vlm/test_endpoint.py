@@ -125,10 +125,12 @@ def test_bad_answers_and_http_errors_are_clear(server: _Server) -> None:
 
 def test_fewshot_artifact_predicts_through_the_endpoint(server: _Server, tiny_vlm, tmp_path: Path) -> None:
     from classifiers.artifact import load_artifact
+    from classifiers.data import LabelledFrames
     from classifiers.vlm.fewshot import build_fewshot
 
     images, labels = frames(12)
-    out = build_fewshot(images, labels, ["train"] * 12, CLASSES, MAPPING, tmp_path / "fs", vlm=tiny_vlm, shots=1)
+    out = build_fewshot(LabelledFrames(images, labels, ["train"] * 12, CLASSES, MAPPING),
+                        tmp_path / "fs", vlm=tiny_vlm, shots=1)
     clf = load_artifact(out, endpoint=server.url)
     server.answer("E")
     server.answer("g")

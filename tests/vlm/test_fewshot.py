@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from classifiers.artifact import ArtifactError, load_artifact, read_manifest
+from classifiers.data import LabelledFrames
 from classifiers.vlm.errors import Cancelled, VLMError
 from classifiers.vlm.fewshot import build_fewshot
 from tests.vlm.conftest import CLASSES, MAPPING, frames
@@ -25,7 +26,8 @@ def fewshot_artifact(tiny_model: Path, tiny_vlm, tmp_path_factory: pytest.TempPa
     agreement = np.linspace(0.5, 1.0, 30)
     out = tmp_path_factory.mktemp("fewshot") / "fs"
     seen: list[float] = []
-    build_fewshot(images, labels, split, CLASSES, MAPPING, out, agreement=agreement, episodes=episodes, shots=2,
+    build_fewshot(LabelledFrames(images, labels, split, CLASSES, MAPPING, agreement=agreement, episodes=episodes),
+                  out, shots=2,
                   vlm=tiny_vlm, snapshot={"id": 7, "hash": "abc"}, study_shots=(1, 2, 3),
                   progress=lambda f, m: seen.append(f))
     assert seen and seen[-1] == 1.0 and all(0 <= f <= 1 for f in seen)
@@ -108,12 +110,14 @@ def test_cancel_leaves_nothing_and_bad_input_is_named(tiny_vlm, tmp_path: Path) 
     split = ["train"] * 8 + ["test"] * 4
     out = tmp_path / "fs"
     with pytest.raises(Cancelled):
-        build_fewshot(images, labels, split, CLASSES, MAPPING, out, vlm=tiny_vlm, should_stop=lambda: True)
+        build_fewshot(LabelledFrames(images, labels, split, CLASSES, MAPPING),
+                      out, vlm=tiny_vlm, should_stop=lambda: True)
     assert not out.exists() and list(tmp_path.iterdir()) == []
     with pytest.raises(VLMError, match="images\\[2\\]: expected an RGB uint8"):
-        build_fewshot([*images[:2], images[2].astype(np.float32), *images[3:]], labels, split, CLASSES, MAPPING,
-                      out, vlm=tiny_vlm)
+        bad = [*images[:2], images[2].astype(np.float32), *images[3:]]
+        build_fewshot(LabelledFrames(bad, labels, split, CLASSES, MAPPING), out, vlm=tiny_vlm)
     with pytest.raises(VLMError, match="split: values must be"):
-        build_fewshot(images, labels, ["training"] * 12, CLASSES, MAPPING, out, vlm=tiny_vlm)
+        build_fewshot(LabelledFrames(images, labels, ["training"] * 12, CLASSES, MAPPING), out, vlm=tiny_vlm)
     with pytest.raises(VLMError, match="mapping: no triple"):
-        build_fewshot(images, labels, split, CLASSES, {"I": "10:euler:ode:none"}, out, vlm=tiny_vlm)
+        build_fewshot(LabelledFrames(images, labels, split, CLASSES, {"I": "10:euler:ode:none"}),
+                      out, vlm=tiny_vlm)

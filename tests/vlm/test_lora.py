@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from classifiers.artifact import load_artifact, read_manifest
+from classifiers.data import LabelledFrames
 from classifiers.vlm.errors import Cancelled, VLMError
 from classifiers.vlm.lora import LoraParams, applied_ranks, export_merged, lora_config, train_lora
 from tests.vlm.conftest import CLASSES, MAPPING, frames
@@ -23,7 +24,7 @@ def trained(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     split = ["train"] * 12 + ["test"] * 6
     out = tmp_path_factory.mktemp("lora") / "lora"
     messages: list[str] = []
-    train_lora(images, labels, split, CLASSES, MAPPING, out, model_path=tiny_model, epochs=20,
+    train_lora(LabelledFrames(images, labels, split, CLASSES, MAPPING), out, model_path=tiny_model, epochs=20,
                snapshot={"id": 3, "hash": "h"}, export_merged=True, progress=lambda f, m: messages.append(m), **FAST)
     assert any("step 60/60" in m for m in messages)
     return out
@@ -99,7 +100,7 @@ def test_cancel_leaves_nothing_and_a_rerun_resumes(tiny_model: Path, tmp_path: P
     images, labels = frames(12, seed=4)
     kw = {"model_path": tiny_model, "max_steps": 6, "micro_batch_size": 2, "batch_size": 2, "image_size": 56,
           "lr": 5e-3, "evaluate_train": False}
-    straight = train_lora(images, labels, None, CLASSES, MAPPING, tmp_path / "straight", **kw)
+    straight = train_lora(LabelledFrames(images, labels, None, CLASSES, MAPPING), tmp_path / "straight", **kw)
 
     ckpt, out = tmp_path / "ckpt", tmp_path / "resumed"
     seen: list[str] = []
@@ -108,12 +109,14 @@ def test_cancel_leaves_nothing_and_a_rerun_resumes(tiny_model: Path, tmp_path: P
         seen.append(message)
 
     with pytest.raises(Cancelled):
-        train_lora(images, labels, None, CLASSES, MAPPING, out, checkpoint_dir=ckpt, checkpoint_every=2,
+        train_lora(LabelledFrames(images, labels, None, CLASSES, MAPPING),
+                   out, checkpoint_dir=ckpt, checkpoint_every=2,
                    progress=progress, should_stop=lambda: any("step 3/6" in m for m in seen), **kw)
     assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".resumed")]
     assert json.loads((ckpt / "last" / "state.json").read_text())["step"] == 2
     seen.clear()
-    train_lora(images, labels, None, CLASSES, MAPPING, out, checkpoint_dir=ckpt, checkpoint_every=2,
+    train_lora(LabelledFrames(images, labels, None, CLASSES, MAPPING),
+               out, checkpoint_dir=ckpt, checkpoint_every=2,
                progress=progress, **kw)
     assert any("resumed from the checkpoint at step 2/6" in m for m in seen)
     assert not any("step 1/6" in m or "step 2/6 loss" in m for m in seen)  # steps 1-2 were not run again
@@ -131,16 +134,18 @@ def test_a_checkpoint_of_another_run_is_refused(tiny_model: Path, tmp_path: Path
     kw = {"model_path": tiny_model, "micro_batch_size": 2, "batch_size": 2, "image_size": 56,
           "evaluate_train": False, "checkpoint_dir": tmp_path / "ckpt", "checkpoint_every": 1}
     with pytest.raises(Cancelled):
-        train_lora(images, labels, None, CLASSES, MAPPING, tmp_path / "a", max_steps=3,
+        train_lora(LabelledFrames(images, labels, None, CLASSES, MAPPING), tmp_path / "a", max_steps=3,
                    progress=lambda f, m: None, should_stop=iter([False, False, True]).__next__, **kw)
     with pytest.raises(VLMError, match="belongs to a different run"):
-        train_lora(images, labels, None, CLASSES, MAPPING, tmp_path / "b", max_steps=3, lr=1e-3, **kw)
+        train_lora(LabelledFrames(images, labels, None, CLASSES, MAPPING),
+                   tmp_path / "b", max_steps=3, lr=1e-3, **kw)
 
 
 def test_quantization_on_cpu_runs_unquantised_and_says_so(tiny_model: Path, tmp_path: Path) -> None:
     images, labels = frames(4)
     seen: list[str] = []
-    out = train_lora(images, labels, None, CLASSES, MAPPING, tmp_path / "q", model_path=tiny_model,
+    out = train_lora(LabelledFrames(images, labels, None, CLASSES, MAPPING),
+                     tmp_path / "q", model_path=tiny_model,
                      quantization="nf4", max_steps=1, micro_batch_size=4, batch_size=4, image_size=56,
                      evaluate_train=False, progress=lambda f, m: seen.append(m))
     manifest = read_manifest(out)
@@ -153,7 +158,8 @@ def test_soft_targets_train_too(tiny_model: Path, tmp_path: Path) -> None:
     images, labels = frames(6)
     soft = np.full((6, 6), 0.02)
     soft[np.arange(6), labels] = 0.9  # vote distributions: mostly the frame's class
-    out = train_lora(images, soft, None, CLASSES, MAPPING, tmp_path / "soft", model_path=tiny_model, max_steps=2,
+    out = train_lora(LabelledFrames(images, soft, None, CLASSES, MAPPING),
+                     tmp_path / "soft", model_path=tiny_model, max_steps=2,
                      micro_batch_size=6, batch_size=6, image_size=56, lr=5e-3)
     m = read_manifest(out).metrics
     assert len(m["history"]) == 2 and all(np.isfinite(h["loss"]) for h in m["history"])
@@ -166,16 +172,19 @@ def test_bad_training_input_is_named(tiny_model: Path, tmp_path: Path) -> None:
     images, labels = frames(4)
     out = tmp_path / "x"
     with pytest.raises(VLMError, match="more than max_seq_length=20"):
-        train_lora(images, labels, None, CLASSES, MAPPING, out, model_path=tiny_model, max_seq_length=20,
+        train_lora(LabelledFrames(images, labels, None, CLASSES, MAPPING),
+                   out, model_path=tiny_model, max_seq_length=20,
                    image_size=56)
     with pytest.raises(VLMError, match="no frame is in the 'train' split"):
-        train_lora(images, labels, ["test"] * 4, CLASSES, MAPPING, out, model_path=tiny_model)
+        train_lora(LabelledFrames(images, labels, ["test"] * 4, CLASSES, MAPPING), out, model_path=tiny_model)
     with pytest.raises(VLMError, match="unknown parameters \\['epoch'\\]"):
-        train_lora(images, labels, None, CLASSES, MAPPING, out, model_path=tiny_model, epoch=3)
+        train_lora(LabelledFrames(images, labels, None, CLASSES, MAPPING),
+                   out, model_path=tiny_model, epoch=3)
     with pytest.raises(VLMError, match="does not exist"):
-        train_lora(images, labels, None, CLASSES, MAPPING, out, model_path=tmp_path / "missing")
+        train_lora(LabelledFrames(images, labels, None, CLASSES, MAPPING),
+                   out, model_path=tmp_path / "missing")
     with pytest.raises(VLMError, match="class indices must be integers"):
-        train_lora(images, labels + 10, None, CLASSES, MAPPING, out, model_path=tiny_model)
+        train_lora(LabelledFrames(images, labels + 10, None, CLASSES, MAPPING), out, model_path=tiny_model)
     assert not out.exists()
 
 

@@ -323,14 +323,16 @@ def _prepare_fewshot(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
 
 
 def _run_fewshot(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
+    from classifiers.data import LabelledFrames
     from classifiers.vlm.fewshot import build_fewshot
 
     snap, images = _load(params, ctx)
     device = _device(ctx)
     out = ctx.work_dir / "artifact"
     build_fewshot(
-        images, _targets(snap, params["labels"]), [r.split for r in snap.rows], list(snap.info.classes),
-        params["mapping"], out, agreement=[r.agreement for r in snap.rows], episodes=[r.episode for r in snap.rows],
+        LabelledFrames(images, _targets(snap, params["labels"]), [r.split for r in snap.rows],
+                       list(snap.info.classes), params["mapping"], agreement=[r.agreement for r in snap.rows],
+                       episodes=[r.episode for r in snap.rows]), out,
         shots=int(params["shots"]), model_path=_model_source(params, ctx), meanings=params.get("meanings") or None,
         image_size=int(params["image_size"]), snapshot=_snapshot_ref(snap), device=device,
         precision=params["precision"], study_shots=tuple(params.get("study_shots") or ()),
@@ -375,6 +377,7 @@ def _prepare_lora(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
 
 
 def _run_lora(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
+    from classifiers.data import LabelledFrames
     from classifiers.vlm.lora import train_lora
 
     snap, images = _load(params, ctx)
@@ -384,8 +387,9 @@ def _run_lora(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
         ctx.log(f"quantization {overrides['quantization']!r} needs CUDA: training unquantised on the CPU", "warn")
     out = ctx.work_dir / "artifact"
     train_lora(
-        images, _targets(snap, params["labels"]), [r.split for r in snap.rows], list(snap.info.classes),
-        params["mapping"], out, model_path=_model_source(params, ctx), snapshot=_snapshot_ref(snap),
+        LabelledFrames(images, _targets(snap, params["labels"]), [r.split for r in snap.rows],
+                       list(snap.info.classes), params["mapping"]), out,
+        model_path=_model_source(params, ctx), snapshot=_snapshot_ref(snap),
         meanings=params.get("meanings") or None, device=device, progress=_scaled(ctx, 0.02, 1.0),
         should_stop=ctx.should_stop, checkpoint_dir=ctx.checkpoint_dir,
         checkpoint_every=int(params["checkpoint_every"]), export_merged=bool(params["export_merged"]), **overrides,
