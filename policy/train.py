@@ -213,136 +213,193 @@ def train(
     config.validate()
     out = Path(out)
     ckpt_dir = Path(checkpoint_dir) if checkpoint_dir is not None else out
-    saved = load_train_state(ckpt_dir) if resume else None
-    if not resume and (ckpt_dir / TRAIN_STATE_NAME).exists():
-        raise TrainingError(f"{ckpt_dir}: holds a training run already (resume it, or choose another folder)")
-    if saved is not None:
-        epochs = config.epochs
-        config = TrainConfig(**{**saved["train_config"], "betas": tuple(saved["train_config"]["betas"])})
-        config.epochs = max(epochs, config.epochs)
-
+    saved, config = _saved_run(ckpt_dir, config, resume)
     init = _load_init(init_from) if saved is None and init_from is not None else None
-    if saved is not None:
-        horizons = saved["policy_config"]
-    elif init is not None:
-        horizons = init["config"].to_dict()
-        config.obs_type = init["config"].obs_type
-    else:
-        horizons = config.policy
+    horizons = _horizons(config, saved, init)
     ds = dataset or WindowDataset(data, obs_type=config.obs_type,
                                   n_obs_steps=horizons.get("n_obs_steps", 2),
                                   horizon=horizons.get("horizon", 16),
                                   n_action_steps=horizons.get("n_action_steps", 8))
     if len(ds) < 1:
         raise DatasetError("no training windows")
+    policy_cfg, normalizer = _policy_setup(ds, config, saved, init, ckpt_dir, init_from)
+    run = _Run(config, policy_cfg, normalizer, ds, progress)
+    run.restore(saved, init, ckpt_dir)
+    run.report(f"{len(ds)} windows from {ds.n_episodes} episodes, {run.model.num_parameters():,} parameters")
+    while run.epoch < config.epochs:
+        run.fit_epoch(should_stop, ckpt_dir)
+        if run.epoch % config.checkpoint_every == 0 and run.epoch < config.epochs:
+            run.save(ckpt_dir, with_state=True)
+    run.save(ckpt_dir, with_state=True)
+    if ckpt_dir.resolve() != out.resolve():
+        run.save(out, with_state=False)
+    run.report("done")
+    return run.result(out)
 
+
+def _saved_run(ckpt_dir: Path, config: TrainConfig, resume: bool) -> tuple[dict[str, Any] | None, TrainConfig]:
+    """The resume state (with `resume`) and the config to train with: the saved run's, with the larger of the two
+    epoch counts. Without `resume` an existing state is refused."""
+    saved = load_train_state(ckpt_dir) if resume else None
+    if not resume and (ckpt_dir / TRAIN_STATE_NAME).exists():
+        raise TrainingError(f"{ckpt_dir}: holds a training run already (resume it, or choose another folder)")
+    if saved is None:
+        return None, config
+    epochs = config.epochs
+    config = TrainConfig(**{**saved["train_config"], "betas": tuple(saved["train_config"]["betas"])})
+    config.epochs = max(epochs, config.epochs)
+    return saved, config
+
+
+def _horizons(config: TrainConfig, saved: dict[str, Any] | None, init: dict[str, Any] | None) -> dict[str, Any]:
+    """Where the window horizons come from: the saved run, the init checkpoint (whose obs type the run then
+    takes) or the config's policy overrides."""
+    if saved is not None:
+        return saved["policy_config"]
+    if init is not None:
+        config.obs_type = init["config"].obs_type
+        return init["config"].to_dict()
+    return config.policy
+
+
+def _policy_setup(ds: WindowDataset, config: TrainConfig, saved: dict[str, Any] | None, init: dict[str, Any] | None,
+                  ckpt_dir: Path, init_from: str | Path | None) -> tuple[SIPConfig, Normalizer]:
+    """The network config and normaliser: the saved run's or the init checkpoint's (their dims must match the
+    data), else a new config from the data and the training options, and a normaliser fitted on the data."""
     if saved is not None:
         policy_cfg = SIPConfig.from_dict(saved["policy_config"], source=f"{ckpt_dir / TRAIN_STATE_NAME}")
         normalizer = Normalizer.from_dict(saved["normalizer"])
-        if policy_cfg.state_dim != ds.state_dim or policy_cfg.action_dim != ds.action_dim:
-            raise TrainingError(f"{ckpt_dir}: saved policy has state/action dims {policy_cfg.state_dim}/"
-                                f"{policy_cfg.action_dim}, the data has {ds.state_dim}/{ds.action_dim}")
+        where = ckpt_dir
     elif init is not None:
         policy_cfg, normalizer = init["config"], init["normalizer"]
-        if policy_cfg.state_dim != ds.state_dim or policy_cfg.action_dim != ds.action_dim:
-            raise TrainingError(f"{init_from}: policy has state/action dims {policy_cfg.state_dim}/"
-                                f"{policy_cfg.action_dim}, the data has {ds.state_dim}/{ds.action_dim}")
+        where = init_from
     else:
         task = str(getattr(ds.sources[0].store, "attrs", {}).get("env", "unknown"))
         fields = {"task": task, "obs_type": config.obs_type, "state_dim": ds.state_dim,
                   "action_dim": ds.action_dim, "interpolant": config.interpolant, "target": config.target,
                   **config.policy}
-        policy_cfg = SIPConfig.from_dict(fields, source="training options")
-        normalizer = ds.fit_normalizer()
+        return SIPConfig.from_dict(fields, source="training options"), ds.fit_normalizer()
+    if policy_cfg.state_dim != ds.state_dim or policy_cfg.action_dim != ds.action_dim:
+        what = "saved policy" if saved is not None else "policy"
+        raise TrainingError(f"{where}: {what} has state/action dims {policy_cfg.state_dim}/"
+                            f"{policy_cfg.action_dim}, the data has {ds.state_dim}/{ds.action_dim}")
+    return policy_cfg, normalizer
 
-    torch.manual_seed(config.seed)  # initial weights (overwritten on resume)
-    model = SIPPolicy(policy_cfg, normalizer)
-    model.train()
-    ema = EMA(model, config.ema_power, config.ema_max)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, betas=config.betas,
-                                  weight_decay=config.weight_decay)
-    steps_per_epoch = math.ceil(len(ds) / config.batch_size)
-    total_steps = steps_per_epoch * config.epochs
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, cosine_with_warmup(config.warmup_steps, total_steps))
-    g_shuffle = torch.Generator().manual_seed(config.seed + 1)
-    g_noise = torch.Generator().manual_seed(config.seed + 2)
-    epoch, batch_pos, step, perm = 0, 0, 0, None
-    losses: list[float] = []
-    elapsed_before = 0.0
-    if saved is not None:
-        model.load_state_dict(saved["model"])
-        ema.load_state_dict(saved["ema"])
-        optimizer.load_state_dict(saved["optimizer"])
-        scheduler.load_state_dict(saved["scheduler"])
-        g_shuffle.set_state(saved["g_shuffle"])
-        g_noise.set_state(saved["g_noise"])
-        epoch, batch_pos, step = int(saved["epoch"]), int(saved["batch_pos"]), int(saved["step"])
-        perm = saved["perm"]
-        losses = [float(x) for x in saved["losses"].tolist()]
-        elapsed_before = float(saved.get("elapsed_s", 0.0))
-        if perm is not None and len(perm) != len(ds):
-            raise TrainingError(f"{ckpt_dir}: saved run had {len(perm)} windows per epoch, the data has {len(ds)}")
-    elif init is not None:
-        model.load_state_dict(init["model"])
-        ema.model.load_state_dict(init["ema"])
-    # The schedule's length follows the (possibly extended) epoch count.
-    scheduler.lr_lambdas[0] = cosine_with_warmup(config.warmup_steps, total_steps)
 
-    t0 = time.monotonic()
-    title = f"{policy_cfg.task} {policy_cfg.obs_type} {policy_cfg.interpolant}/{policy_cfg.target}"
+class _Run:
+    """One training run's state: model, EMA, optimiser, schedule, random generators and the loop position
+    (epoch, batch in the epoch's shuffled order, optimiser step), with the steps that advance and save it."""
 
-    def elapsed() -> float:
-        return elapsed_before + time.monotonic() - t0
+    def __init__(self, config: TrainConfig, policy_cfg: SIPConfig, normalizer: Normalizer, ds: WindowDataset,
+                 progress: Progress | None) -> None:
+        self.config, self.policy_cfg, self.normalizer, self.ds = config, policy_cfg, normalizer, ds
+        self.progress = progress
+        torch.manual_seed(config.seed)  # initial weights (overwritten on resume)
+        self.model = SIPPolicy(policy_cfg, normalizer)
+        self.model.train()
+        self.ema = EMA(self.model, config.ema_power, config.ema_max)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, betas=config.betas,
+                                           weight_decay=config.weight_decay)
+        self.steps_per_epoch = math.ceil(len(ds) / config.batch_size)
+        self.total_steps = self.steps_per_epoch * config.epochs
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, cosine_with_warmup(config.warmup_steps, self.total_steps))
+        self.g_shuffle = torch.Generator().manual_seed(config.seed + 1)
+        self.g_noise = torch.Generator().manual_seed(config.seed + 2)
+        self.epoch, self.batch_pos, self.step = 0, 0, 0
+        self.perm: torch.Tensor | None = None
+        self.losses: list[float] = []
+        self.elapsed_before = 0.0
+        self.t0 = time.monotonic()
+        self.title = f"{policy_cfg.task} {policy_cfg.obs_type} {policy_cfg.interpolant}/{policy_cfg.target}"
 
-    def save(directory: Path, with_state: bool) -> None:
-        extra: dict[str, Any] = {LOSS_PNG_NAME: lambda p: _plot_losses(losses, steps_per_epoch, p, title)}
-        if with_state:
-            state = {
-                "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(), "g_shuffle": g_shuffle.get_state(),
-                "g_noise": g_noise.get_state(), "epoch": epoch, "batch_pos": batch_pos, "step": step,
-                "perm": perm, "losses": torch.tensor(losses, dtype=torch.float64),
-                "train_config": config.to_dict(), "policy_config": policy_cfg.to_dict(),
-                "normalizer": normalizer.to_dict(), "elapsed_s": elapsed(),
-            }
-            extra[TRAIN_STATE_NAME] = lambda p: torch.save(state, p)
-        ema.model.normalizer = normalizer
-        ema.model.save_pretrained(directory, extra_files=extra)
+    def restore(self, saved: dict[str, Any] | None, init: dict[str, Any] | None, ckpt_dir: Path) -> None:
+        """Continue a saved run bit for bit, or start from the init checkpoint's raw and EMA weights."""
+        if saved is not None:
+            self.model.load_state_dict(saved["model"])
+            self.ema.load_state_dict(saved["ema"])
+            self.optimizer.load_state_dict(saved["optimizer"])
+            self.scheduler.load_state_dict(saved["scheduler"])
+            self.g_shuffle.set_state(saved["g_shuffle"])
+            self.g_noise.set_state(saved["g_noise"])
+            self.epoch, self.batch_pos, self.step = int(saved["epoch"]), int(saved["batch_pos"]), int(saved["step"])
+            self.perm = saved["perm"]
+            self.losses = [float(x) for x in saved["losses"].tolist()]
+            self.elapsed_before = float(saved.get("elapsed_s", 0.0))
+            if self.perm is not None and len(self.perm) != len(self.ds):
+                raise TrainingError(f"{ckpt_dir}: saved run had {len(self.perm)} windows per epoch, the data has "
+                                    f"{len(self.ds)}")
+        elif init is not None:
+            self.model.load_state_dict(init["model"])
+            self.ema.model.load_state_dict(init["ema"])
+        # The schedule's length follows the (possibly extended) epoch count.
+        self.scheduler.lr_lambdas[0] = cosine_with_warmup(self.config.warmup_steps, self.total_steps)
+        self.t0 = time.monotonic()
 
-    def report(msg: str) -> None:
-        if progress is not None:
-            progress(min(step / max(total_steps, 1), 1.0), msg)
+    def elapsed(self) -> float:
+        return self.elapsed_before + time.monotonic() - self.t0
 
-    report(f"{len(ds)} windows from {ds.n_episodes} episodes, {model.num_parameters():,} parameters")
-    while epoch < config.epochs:
-        if perm is None:
-            perm = torch.randperm(len(ds), generator=g_shuffle)
-        while batch_pos < steps_per_epoch:
+    def report(self, msg: str) -> None:
+        if self.progress is not None:
+            self.progress(min(self.step / max(self.total_steps, 1), 1.0), msg)
+
+    def fit_epoch(self, should_stop: Callable[[], bool] | None, ckpt_dir: Path) -> None:
+        """The rest of the current epoch's shuffled order (all of it unless resumed mid-epoch). A stop request
+        saves the resumable state first."""
+        if self.perm is None:
+            self.perm = torch.randperm(len(self.ds), generator=self.g_shuffle)
+        while self.batch_pos < self.steps_per_epoch:
             if should_stop is not None and should_stop():
-                save(ckpt_dir, with_state=True)
-                raise TrainingCancelled(f"stopped at epoch {epoch}, step {step}; resumable state in {ckpt_dir}")
-            idx = perm[batch_pos * config.batch_size : (batch_pos + 1) * config.batch_size]
-            batch = ds.batch(idx.numpy(), normalizer)
-            loss = model.compute_loss(batch, generator=g_noise)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            optimizer.step()
-            scheduler.step()
-            ema.update(model)
-            losses.append(float(loss.detach()))
-            step += 1
-            batch_pos += 1
-            if step % 10 == 0 or batch_pos == steps_per_epoch:
-                report(f"epoch {epoch + 1}/{config.epochs} loss {np.mean(losses[-steps_per_epoch:]):.4f}")
-        epoch += 1
-        batch_pos, perm = 0, None
-        if epoch % config.checkpoint_every == 0 and epoch < config.epochs:
-            save(ckpt_dir, with_state=True)
-    save(ckpt_dir, with_state=True)
-    if ckpt_dir.resolve() != out.resolve():
-        save(out, with_state=False)
-    report("done")
-    return TrainResult(out=out, epochs=epoch, steps=step, final_loss=float(np.mean(losses[-steps_per_epoch:])),
-                       elapsed_s=elapsed(), n_windows=len(ds), n_episodes=ds.n_episodes,
-                       n_parameters=model.num_parameters(), losses=losses)
+                self.save(ckpt_dir, with_state=True)
+                raise TrainingCancelled(f"stopped at epoch {self.epoch}, step {self.step}; resumable state in "
+                                        f"{ckpt_dir}")
+            self.fit_step()
+            if self.step % 10 == 0 or self.batch_pos == self.steps_per_epoch:
+                self.report(f"epoch {self.epoch + 1}/{self.config.epochs} "
+                            f"loss {np.mean(self.losses[-self.steps_per_epoch:]):.4f}")
+        self.epoch += 1
+        self.batch_pos, self.perm = 0, None
+
+    def fit_step(self) -> None:
+        """One optimiser step on the next batch of the shuffled order, then the EMA update."""
+        assert self.perm is not None
+        bs = self.config.batch_size
+        idx = self.perm[self.batch_pos * bs : (self.batch_pos + 1) * bs]
+        batch = self.ds.batch(idx.numpy(), self.normalizer)
+        loss = self.model.compute_loss(batch, generator=self.g_noise)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.ema.update(self.model)
+        self.losses.append(float(loss.detach()))
+        self.step += 1
+        self.batch_pos += 1
+
+    def state(self) -> dict[str, Any]:
+        """Everything a resumed run needs to continue bit for bit."""
+        return {
+            "model": self.model.state_dict(), "ema": self.ema.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(), "g_shuffle": self.g_shuffle.get_state(),
+            "g_noise": self.g_noise.get_state(), "epoch": self.epoch, "batch_pos": self.batch_pos,
+            "step": self.step, "perm": self.perm, "losses": torch.tensor(self.losses, dtype=torch.float64),
+            "train_config": self.config.to_dict(), "policy_config": self.policy_cfg.to_dict(),
+            "normalizer": self.normalizer.to_dict(), "elapsed_s": self.elapsed(),
+        }
+
+    def save(self, directory: Path, with_state: bool) -> None:
+        """A complete policy folder (EMA weights, loss plot), with train_state.pt when `with_state`."""
+        extra: dict[str, Any] = {LOSS_PNG_NAME: lambda p: _plot_losses(self.losses, self.steps_per_epoch, p,
+                                                                       self.title)}
+        if with_state:
+            state = self.state()
+            extra[TRAIN_STATE_NAME] = lambda p: torch.save(state, p)
+        self.ema.model.normalizer = self.normalizer
+        self.ema.model.save_pretrained(directory, extra_files=extra)
+
+    def result(self, out: Path) -> TrainResult:
+        return TrainResult(out=out, epochs=self.epoch, steps=self.step,
+                           final_loss=float(np.mean(self.losses[-self.steps_per_epoch:])),
+                           elapsed_s=self.elapsed(), n_windows=len(self.ds), n_episodes=self.ds.n_episodes,
+                           n_parameters=self.model.num_parameters(), losses=self.losses)
