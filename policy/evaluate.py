@@ -134,6 +134,22 @@ def _history_batch(slots: list[_Slot], keys: list[str]) -> dict[str, np.ndarray]
     return {k: np.stack([np.stack(s.history[k]) for s in slots]) for k in keys}
 
 
+@dataclass
+class _Loop:
+    """What every episode group of one evaluation shares: the policy, the triple, the observation keys, the
+    sampler's generator, the video settings, and the log of policy calls."""
+
+    policy: Any
+    triple: Triple
+    env_name: str
+    keys: list[str]
+    generator: torch.Generator
+    videos: Path | None
+    video_size: int
+    fps: int
+    calls: list[dict[str, float]] = field(default_factory=list)
+
+
 def evaluate(
     policy: Any,
     env_name: str,
@@ -154,106 +170,137 @@ def evaluate(
 
     `action_steps`: actions executed per policy call (default: the checkpoint's n_action_steps).
     """
+    _check_counts(episodes, vector, seed)
+    triple = Triple.parse(triple)
+    policy = with_action_steps(policy, action_steps, EvaluationError)
+    cfg = policy.config
+    if cfg.task not in ("unknown", env_name):
+        raise EvaluationError(f"the checkpoint was trained on {cfg.task!r}, not {env_name!r}")
+    keys = (["state"] if cfg.obs_type == "state" or cfg.use_state_with_image else []) + (
+        ["image"] if cfg.obs_type == "image" else [])
+    videos = Path(video_dir) if video_dir is not None else None
+    if videos is not None:
+        videos.mkdir(parents=True, exist_ok=True)
+    generator = torch.Generator().manual_seed(int(sample_seed))
+    n_envs = min(vector, episodes)
+    envs = _make_envs(env_name, cfg, n_envs, max_steps, env_factory)
+    loop = _Loop(policy, triple, env_name, keys, generator, videos, video_size, int(getattr(envs[0], "fps", 10)))
+    records: list[EpisodeRecord] = []
+    t_start = time.perf_counter()
+    try:
+        for group_start in range(0, episodes, n_envs):
+            seeds = list(range(seed + group_start, seed + min(group_start + n_envs, episodes)))
+            slots = [_start_episode(loop, env, s) for env, s in zip(envs, seeds, strict=False)]
+            while _control_step(loop, slots):
+                pass
+            records.extend(_finish_episode(loop, slot) for slot in slots)
+            if progress is not None:
+                k = sum(r.success for r in records)
+                progress(len(records) / episodes, f"{len(records)}/{episodes} episodes, {k} successes")
+    finally:
+        for env in envs:
+            with contextlib.suppress(Exception):  # best effort: the results are already in memory
+                env.close()
+    return _summary(loop, records, cfg, seed=seed, episodes=episodes, n_envs=n_envs, sample_seed=int(sample_seed),
+                    wall_s=time.perf_counter() - t_start)
+
+
+def _check_counts(episodes: Any, vector: Any, seed: Any) -> None:
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise EvaluationError(f"episodes must be an integer >= 1, got {episodes!r}")
     if isinstance(vector, bool) or not isinstance(vector, int) or vector < 1:
         raise EvaluationError(f"vector must be an integer >= 1, got {vector!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise EvaluationError(f"seed must be a non-negative integer, got {seed!r}")
-    triple = Triple.parse(triple)
-    policy = with_action_steps(policy, action_steps, EvaluationError)
-    cfg = policy.config
-    if cfg.task not in ("unknown", env_name):
-        raise EvaluationError(f"the checkpoint was trained on {cfg.task!r}, not {env_name!r}")
-    image_size = cfg.image_size if cfg.obs_type == "image" else None
-    keys = (["state"] if cfg.obs_type == "state" or cfg.use_state_with_image else []) + (
-        ["image"] if cfg.obs_type == "image" else [])
 
+
+def _make_envs(env_name: str, cfg: Any, n: int, max_steps: int | None,
+               env_factory: Callable[[], Any] | None) -> list[Any]:
+    """n environments (the factory's, else the registry's at the checkpoint's image size), checked against the
+    checkpoint's state and action dims."""
     def make() -> Any:
         if env_factory is not None:
             return env_factory()
         from policy.envs import make_env
 
-        kwargs = {"image_size": image_size}
+        kwargs = {"image_size": cfg.image_size if cfg.obs_type == "image" else None}
         if max_steps is not None:
             kwargs["max_steps"] = max_steps
         return make_env(env_name, **kwargs)
 
-    videos = Path(video_dir) if video_dir is not None else None
-    if videos is not None:
-        videos.mkdir(parents=True, exist_ok=True)
-    generator = torch.Generator().manual_seed(int(sample_seed))
-    n_envs = min(vector, episodes)
-    envs = [make() for _ in range(n_envs)]
+    envs = [make() for _ in range(n)]
     if envs[0].state_dim != cfg.state_dim or envs[0].action_dim != cfg.action_dim:
         raise EvaluationError(f"{env_name}: state/action dims {envs[0].state_dim}/{envs[0].action_dim} do not match "
                               f"the checkpoint's {cfg.state_dim}/{cfg.action_dim}")
-    fps = int(getattr(envs[0], "fps", 10))
-    calls: list[dict[str, float]] = []
-    records: list[EpisodeRecord] = []
-    t_start = time.perf_counter()
-    done_episodes = 0
-    try:
-        for group_start in range(0, episodes, n_envs):
-            seeds = list(range(seed + group_start, seed + min(group_start + n_envs, episodes)))
-            slots: list[_Slot] = []
-            for env, s in zip(envs, seeds, strict=False):
-                obs = env.reset(s)
-                cov = None if env_name != "pusht" else float(env.privileged()["coverage"][0])
-                slot = _Slot(env, EpisodeRecord(seed=s, success=bool(env.success), steps=0, max_coverage=cov,
-                                                final_coverage=cov))
-                for k in keys:
-                    slot.history[k] = [obs[k]] * cfg.n_obs_steps
-                if videos is not None:
-                    slot.frames.append(env.render(video_size))
-                slot.done = bool(env.success)
-                slots.append(slot)
-            while True:
-                active = [s for s in slots if not s.done]
-                if not active:
-                    break
-                batch = _history_batch(active, keys)
-                obs_in: Any = batch if cfg.obs_type == "image" else batch["state"]
-                t0 = time.perf_counter()
-                actions, nfe = policy.act(obs_in, triple, generator)
-                wall = time.perf_counter() - t0
-                calls.append({"batch": len(active), "nfe": nfe, "wall_s": wall})
-                for slot, chunk in zip(active, actions, strict=True):
-                    rec = slot.record
-                    rec.calls += 1
-                    rec.nfe += nfe
-                    rec.policy_wall_s += wall / len(active)
-                    for a in chunk:
-                        obs, _, done, info = slot.env.step(a)
-                        rec.steps += 1
-                        for k in keys:
-                            slot.history[k] = [*slot.history[k][1:], obs[k]]
-                        if "coverage" in info:
-                            c = float(info["coverage"])
-                            rec.final_coverage = c
-                            rec.max_coverage = c if rec.max_coverage is None else max(rec.max_coverage, c)
-                        if videos is not None:
-                            slot.frames.append(slot.env.render(video_size))
-                        if done:
-                            rec.success = bool(info.get("success", slot.env.success))
-                            slot.done = True
-                            break
-            for slot in slots:
-                if videos is not None:
-                    name = f"{env_name}_seed{slot.record.seed}_{'success' if slot.record.success else 'fail'}.mp4"
-                    write_video(slot.frames, videos / name, fps)
-                    slot.record.video = name
-                    slot.frames.clear()
-                records.append(slot.record)
-            done_episodes += len(slots)
-            if progress is not None:
-                k = sum(r.success for r in records)
-                progress(done_episodes / episodes, f"{done_episodes}/{episodes} episodes, {k} successes")
-    finally:
-        for env in envs:
-            with contextlib.suppress(Exception):  # best effort: the results are already in memory
-                env.close()
-    wall_total = time.perf_counter() - t_start
+    return envs
+
+
+def _start_episode(loop: _Loop, env: Any, seed: int) -> _Slot:
+    """Reset ``env`` to ``seed``: the first observation fills the history; an episode solved at reset is done."""
+    obs = env.reset(seed)
+    cov = None if loop.env_name != "pusht" else float(env.privileged()["coverage"][0])
+    slot = _Slot(env, EpisodeRecord(seed=seed, success=bool(env.success), steps=0, max_coverage=cov,
+                                    final_coverage=cov))
+    for k in loop.keys:
+        slot.history[k] = [obs[k]] * loop.policy.config.n_obs_steps
+    if loop.videos is not None:
+        slot.frames.append(env.render(loop.video_size))
+    slot.done = bool(env.success)
+    return slot
+
+
+def _control_step(loop: _Loop, slots: list[_Slot]) -> bool:
+    """One batched policy call for the running episodes, then each runs its chunk; False when none is running."""
+    active = [s for s in slots if not s.done]
+    if not active:
+        return False
+    batch = _history_batch(active, loop.keys)
+    obs_in: Any = batch if loop.policy.config.obs_type == "image" else batch["state"]
+    t0 = time.perf_counter()
+    actions, nfe = loop.policy.act(obs_in, loop.triple, loop.generator)
+    wall = time.perf_counter() - t0
+    loop.calls.append({"batch": len(active), "nfe": nfe, "wall_s": wall})
+    for slot, chunk in zip(active, actions, strict=True):
+        rec = slot.record
+        rec.calls += 1
+        rec.nfe += nfe
+        rec.policy_wall_s += wall / len(active)
+        _run_chunk(loop, slot, chunk)
+    return True
+
+
+def _run_chunk(loop: _Loop, slot: _Slot, chunk: np.ndarray) -> None:
+    """Execute the chunk's actions until it ends or the episode does; coverage and frames as they come."""
+    rec = slot.record
+    for a in chunk:
+        obs, _, done, info = slot.env.step(a)
+        rec.steps += 1
+        for k in loop.keys:
+            slot.history[k] = [*slot.history[k][1:], obs[k]]
+        if "coverage" in info:
+            c = float(info["coverage"])
+            rec.final_coverage = c
+            rec.max_coverage = c if rec.max_coverage is None else max(rec.max_coverage, c)
+        if loop.videos is not None:
+            slot.frames.append(slot.env.render(loop.video_size))
+        if done:
+            rec.success = bool(info.get("success", slot.env.success))
+            slot.done = True
+            break
+
+
+def _finish_episode(loop: _Loop, slot: _Slot) -> EpisodeRecord:
+    if loop.videos is not None:
+        name = f"{loop.env_name}_seed{slot.record.seed}_{'success' if slot.record.success else 'fail'}.mp4"
+        write_video(slot.frames, loop.videos / name, loop.fps)
+        slot.record.video = name
+        slot.frames.clear()
+    return slot.record
+
+
+def _summary(loop: _Loop, records: list[EpisodeRecord], cfg: Any, *, seed: int, episodes: int, n_envs: int,
+             sample_seed: int, wall_s: float) -> dict[str, Any]:
+    calls = loop.calls
     n_success = sum(r.success for r in records)
     lo, hi = wilson_interval(n_success, len(records))
     covs = [r.max_coverage for r in records if r.max_coverage is not None]
@@ -262,14 +309,14 @@ def evaluate(
     ep_nfe = [float(r.nfe) for r in records]
     ep_wall = [r.policy_wall_s for r in records]
     return {
-        "env": env_name,
-        "triple": str(triple),
-        "triple_nfe": triple.nfe,
+        "env": loop.env_name,
+        "triple": str(loop.triple),
+        "triple_nfe": loop.triple.nfe,
         "action_steps": cfg.n_action_steps,
         "episodes": len(records),
         "seeds": [seed, seed + episodes - 1],
         "vector": n_envs,
-        "sample_seed": int(sample_seed),
+        "sample_seed": sample_seed,
         "torch_threads": torch.get_num_threads(),
         "success_rate": n_success / len(records),
         "n_success": n_success,
@@ -286,7 +333,7 @@ def evaluate(
             "nfe_median": _percentile(ep_nfe, 50), "nfe_p95": _percentile(ep_nfe, 95),
             "policy_wall_s_median": _percentile(ep_wall, 50), "policy_wall_s_p95": _percentile(ep_wall, 95),
         },
-        "wall_s": wall_total,
+        "wall_s": wall_s,
         "per_episode": [vars(r) for r in records],
-        "video_dir": str(videos) if videos is not None else None,
+        "video_dir": str(loop.videos) if loop.videos is not None else None,
     }
