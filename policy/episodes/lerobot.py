@@ -25,6 +25,7 @@ import shutil
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -143,6 +144,22 @@ def _frames(arr: Any, n: int, block: int = 64) -> Iterator[np.ndarray]:
         yield from np.asarray(arr[s : min(n, s + block)])
 
 
+@dataclass
+class _Export:
+    """The store being exported and what every part of the dataset is written from."""
+
+    st: EpisodeStore
+    names: dict[str, str]  # native key -> LeRobot feature name
+    lowdim: dict[str, np.ndarray]  # every non-image array, whole
+    fps: float
+    fps_json: float | int
+    task: str
+    starts: np.ndarray  # first step of each episode
+    ends: np.ndarray  # one past its last step
+    episode_index: np.ndarray  # per step
+    frame_index: np.ndarray  # per step, from 0 in each episode
+
+
 def export_lerobot(
     store: EpisodeStore | str | Path,
     out: str | Path,
@@ -156,137 +173,170 @@ def export_lerobot(
 ) -> Path:
     """Write `store` as a LeRobot v3.0 dataset folder at `out` (atomically). Image arrays become mp4 videos
     (lossy: see docs/episodes.md for the measured error), everything else goes into the data parquet."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     st = store if isinstance(store, EpisodeStore) else EpisodeStore.open(store)
     out = Path(out)
+    ex = _plan_export(st, fps, task)
+    features = _features(ex, codec)
+    with _atomic_folder(out, overwrite) as tmp:
+        file_of_episode = _write_data(tmp, ex)
+        for key in st.image_keys:  # one file per camera, episodes back to back (frame i of the file at i / fps)
+            path = tmp / VIDEO_PATH.format(video_key=ex.names[key], chunk_index=0, file_index=0)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_video(path, _frames(st.array(key), st.n_steps), ex.fps, codec=codec, crf=crf)
+        _write_episodes(tmp, ex, file_of_episode)
+        # tasks: the task string is the (pandas) index, as lerobot writes it with DataFrame.to_parquet
+        import pandas as pd
+
+        pd.DataFrame({"task_index": [0]}, index=pd.Index([ex.task], name="task")).to_parquet(tmp / TASKS_PATH)
+        _write_meta(tmp, ex, features, robot_type)
+    return out
+
+
+def _plan_export(st: EpisodeStore, fps: float | None, task: str | None) -> _Export:
     fps = float(fps or st.attrs.get("fps") or 10)
-    fps_json: float | int = int(fps) if fps.is_integer() else fps  # LeRobot writes an int
     task = task if task is not None else str(st.attrs.get("task") or st.attrs.get("env") or "")
     image_keys = st.image_keys
     lowdim = st.load()
     names = {k: _lerobot_name(k, k in image_keys) for k in st.keys}
     if len(set(names.values())) != len(names):
         raise EpisodeFormatError(st.path, f"keys map to clashing LeRobot names: {names}")
+    ends = st.episode_ends
+    starts = np.concatenate([[0], ends[:-1]])
+    return _Export(st=st, names=names, lowdim=lowdim, fps=fps,
+                   fps_json=int(fps) if fps.is_integer() else fps,  # LeRobot writes an int
+                   task=task, starts=starts, ends=ends,
+                   episode_index=np.repeat(np.arange(st.n_episodes), ends - starts),
+                   frame_index=np.arange(st.n_steps) - np.repeat(starts, ends - starts))
 
+
+def _features(ex: _Export, codec: str) -> dict[str, Any]:
+    """meta/info.json's features: videos, the low-dimensional arrays and the index columns."""
     features: dict[str, Any] = {}
-    for key in image_keys:
-        h, w = st.array(key).shape[1:3]
-        features[names[key]] = {
+    for key in ex.st.image_keys:
+        h, w = ex.st.array(key).shape[1:3]
+        features[ex.names[key]] = {
             "dtype": "video",
             "shape": [int(h), int(w), 3],
             "names": ["height", "width", "channels"],
             "info": {
                 "video.height": int(h), "video.width": int(w), "video.codec": codec.removeprefix("lib"),
-                "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": fps_json,
+                "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": ex.fps_json,
                 "video.channels": 3, "has_audio": False,
             },
         }
-    for key, arr in lowdim.items():
-        features[names[key]] = {"dtype": str(arr.dtype), "shape": list(arr.shape[1:]) or [1], "names": None}
+    for key, arr in ex.lowdim.items():
+        features[ex.names[key]] = {"dtype": str(arr.dtype), "shape": list(arr.shape[1:]) or [1], "names": None}
     for col, dtype in zip(INDEX_COLUMNS, ("float32", "int64", "int64", "int64", "int64"), strict=True):
         features[col] = {"dtype": dtype, "shape": [1], "names": None}
+    return features
 
-    ends = st.episode_ends
-    starts = np.concatenate([[0], ends[:-1]])
-    episode_index = np.repeat(np.arange(st.n_episodes), ends - starts)
-    frame_index = np.arange(st.n_steps) - np.repeat(starts, ends - starts)
 
-    def column(arr: np.ndarray) -> pa.Array:
-        if arr.ndim == 1:
-            return pa.array(arr)
-        flat = pa.array(np.ascontiguousarray(arr).reshape(-1))
-        return pa.FixedSizeListArray.from_arrays(flat, int(np.prod(arr.shape[1:])))
+def _column(arr: np.ndarray) -> Any:
+    import pyarrow as pa
 
-    with _atomic_folder(out, overwrite) as tmp:
-        # data: split into files of about DATA_FILE_MB, never inside an episode
-        row_bytes = sum(a.itemsize * int(np.prod(a.shape[1:])) for a in lowdim.values()) + 36
-        max_rows = max(1, DATA_FILE_MB * 1024 * 1024 // row_bytes)
-        file_of_episode: list[int] = []
-        file_idx, rows_in_file, groups = 0, 0, [[]]
-        for i in range(st.n_episodes):
-            n = int(ends[i] - starts[i])
-            if rows_in_file and rows_in_file + n > max_rows:
-                file_idx, rows_in_file = file_idx + 1, 0
-                groups.append([])
-            groups[-1].append(i)
-            file_of_episode.append(file_idx)
-            rows_in_file += n
-        for f, eps in enumerate(groups):
-            lo, hi = int(starts[eps[0]]), int(ends[eps[-1]])
-            cols = {names[k]: column(a[lo:hi]) for k, a in lowdim.items()}
-            cols["timestamp"] = pa.array((frame_index[lo:hi] / fps).astype(np.float32))
-            cols["frame_index"] = pa.array(frame_index[lo:hi].astype(np.int64))
-            cols["episode_index"] = pa.array(episode_index[lo:hi].astype(np.int64))
-            cols["index"] = pa.array(np.arange(lo, hi, dtype=np.int64))
-            cols["task_index"] = pa.array(np.zeros(hi - lo, dtype=np.int64))
-            path = tmp / DATA_PATH.format(chunk_index=f // CHUNKS_SIZE, file_index=f % CHUNKS_SIZE)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            pq.write_table(pa.table(cols), path)
+    if arr.ndim == 1:
+        return pa.array(arr)
+    flat = pa.array(np.ascontiguousarray(arr).reshape(-1))
+    return pa.FixedSizeListArray.from_arrays(flat, int(np.prod(arr.shape[1:])))
 
-        # videos: one file per camera, episodes back to back (frame i of the file at i / fps)
-        for key in image_keys:
-            path = tmp / VIDEO_PATH.format(video_key=names[key], chunk_index=0, file_index=0)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            arr = st.array(key)
-            write_video(path, _frames(arr, st.n_steps), fps, codec=codec, crf=crf)
 
-        ep_cols: dict[str, Any] = {
-            "episode_index": pa.array(np.arange(st.n_episodes, dtype=np.int64)),
-            "tasks": pa.array([[task]] * st.n_episodes, type=pa.list_(pa.string())),
-            "length": pa.array((ends - starts).astype(np.int64)),
-            "data/chunk_index": pa.array([f // CHUNKS_SIZE for f in file_of_episode], type=pa.int64()),
-            "data/file_index": pa.array([f % CHUNKS_SIZE for f in file_of_episode], type=pa.int64()),
-            "dataset_from_index": pa.array(starts.astype(np.int64)),
-            "dataset_to_index": pa.array(ends.astype(np.int64)),
-        }
-        for key in image_keys:
-            pre = f"videos/{names[key]}/"
-            ep_cols[pre + "chunk_index"] = pa.array(np.zeros(st.n_episodes, dtype=np.int64))
-            ep_cols[pre + "file_index"] = pa.array(np.zeros(st.n_episodes, dtype=np.int64))
-            ep_cols[pre + "from_timestamp"] = pa.array(starts / fps)
-            ep_cols[pre + "to_timestamp"] = pa.array(ends / fps)
-        ep_cols["meta/episodes/chunk_index"] = pa.array(np.zeros(st.n_episodes, dtype=np.int64))
-        ep_cols["meta/episodes/file_index"] = pa.array(np.zeros(st.n_episodes, dtype=np.int64))
-        raw_infos = st.attrs.get("episodes") if isinstance(st.attrs.get("episodes"), list) else None
-        ep_cols["dasip/info"] = pa.array(
-            [json.dumps(raw_infos[i] if raw_infos and len(raw_infos) == st.n_episodes else {}) for i in range(st.n_episodes)]
-        )
-        path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+def _data_files(ex: _Export) -> tuple[list[list[int]], list[int]]:
+    """Episodes grouped into data files of about DATA_FILE_MB, never split inside an episode; and each
+    episode's file."""
+    row_bytes = sum(a.itemsize * int(np.prod(a.shape[1:])) for a in ex.lowdim.values()) + 36
+    max_rows = max(1, DATA_FILE_MB * 1024 * 1024 // row_bytes)
+    file_of_episode: list[int] = []
+    file_idx, rows_in_file, groups = 0, 0, [[]]
+    for i in range(ex.st.n_episodes):
+        n = int(ex.ends[i] - ex.starts[i])
+        if rows_in_file and rows_in_file + n > max_rows:
+            file_idx, rows_in_file = file_idx + 1, 0
+            groups.append([])
+        groups[-1].append(i)
+        file_of_episode.append(file_idx)
+        rows_in_file += n
+    return groups, file_of_episode
+
+
+def _write_data(tmp: Path, ex: _Export) -> list[int]:
+    """The data parquet files (one row per step); returns each episode's file."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    groups, file_of_episode = _data_files(ex)
+    for f, eps in enumerate(groups):
+        lo, hi = int(ex.starts[eps[0]]), int(ex.ends[eps[-1]])
+        cols = {ex.names[k]: _column(a[lo:hi]) for k, a in ex.lowdim.items()}
+        cols["timestamp"] = pa.array((ex.frame_index[lo:hi] / ex.fps).astype(np.float32))
+        cols["frame_index"] = pa.array(ex.frame_index[lo:hi].astype(np.int64))
+        cols["episode_index"] = pa.array(ex.episode_index[lo:hi].astype(np.int64))
+        cols["index"] = pa.array(np.arange(lo, hi, dtype=np.int64))
+        cols["task_index"] = pa.array(np.zeros(hi - lo, dtype=np.int64))
+        path = tmp / DATA_PATH.format(chunk_index=f // CHUNKS_SIZE, file_index=f % CHUNKS_SIZE)
         path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.table(ep_cols), path)
+        pq.write_table(pa.table(cols), path)
+    return file_of_episode
 
-        # tasks: the task string is the (pandas) index, as lerobot writes it with DataFrame.to_parquet
-        import pandas as pd
 
-        pd.DataFrame({"task_index": [0]}, index=pd.Index([task], name="task")).to_parquet(tmp / TASKS_PATH)
+def _write_episodes(tmp: Path, ex: _Export, file_of_episode: list[int]) -> None:
+    """meta/episodes: one row per episode, where its steps and frames are, and this project's info."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
 
-        stats = {names[k]: _stats(a) for k, a in lowdim.items()}
-        for key in image_keys:
-            stats[names[key]] = _image_stats(st, key)
-        _write_json(tmp / "meta/stats.json", stats)
-        _write_json(
-            tmp / "meta/info.json",
-            {
-                "codebase_version": CODEBASE_VERSION,
-                "robot_type": robot_type or st.attrs.get("env"),
-                "total_episodes": st.n_episodes,
-                "total_frames": st.n_steps,
-                "total_tasks": 1,
-                "chunks_size": CHUNKS_SIZE,
-                "data_files_size_in_mb": DATA_FILE_MB,
-                "video_files_size_in_mb": VIDEO_FILE_MB,
-                "fps": fps_json,
-                "splits": {"train": f"0:{st.n_episodes}"},
-                "data_path": DATA_PATH,
-                "video_path": VIDEO_PATH if image_keys else None,
-                "features": features,
-            },
-        )
-        attrs = {k: v for k, v in st.attrs.items() if k != "episodes"}
-        _write_json(tmp / "meta/dasip.json", {"attrs": attrs, "keys": {v: k for k, v in names.items()}})
-    return out
+    st, n, starts, ends = ex.st, ex.st.n_episodes, ex.starts, ex.ends
+    ep_cols: dict[str, Any] = {
+        "episode_index": pa.array(np.arange(n, dtype=np.int64)),
+        "tasks": pa.array([[ex.task]] * n, type=pa.list_(pa.string())),
+        "length": pa.array((ends - starts).astype(np.int64)),
+        "data/chunk_index": pa.array([f // CHUNKS_SIZE for f in file_of_episode], type=pa.int64()),
+        "data/file_index": pa.array([f % CHUNKS_SIZE for f in file_of_episode], type=pa.int64()),
+        "dataset_from_index": pa.array(starts.astype(np.int64)),
+        "dataset_to_index": pa.array(ends.astype(np.int64)),
+    }
+    for key in st.image_keys:
+        pre = f"videos/{ex.names[key]}/"
+        ep_cols[pre + "chunk_index"] = pa.array(np.zeros(n, dtype=np.int64))
+        ep_cols[pre + "file_index"] = pa.array(np.zeros(n, dtype=np.int64))
+        ep_cols[pre + "from_timestamp"] = pa.array(starts / ex.fps)
+        ep_cols[pre + "to_timestamp"] = pa.array(ends / ex.fps)
+    ep_cols["meta/episodes/chunk_index"] = pa.array(np.zeros(n, dtype=np.int64))
+    ep_cols["meta/episodes/file_index"] = pa.array(np.zeros(n, dtype=np.int64))
+    raw_infos = st.attrs.get("episodes") if isinstance(st.attrs.get("episodes"), list) else None
+    ep_cols["dasip/info"] = pa.array(
+        [json.dumps(raw_infos[i] if raw_infos and len(raw_infos) == n else {}) for i in range(n)]
+    )
+    path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.table(ep_cols), path)
+
+
+def _write_meta(tmp: Path, ex: _Export, features: dict[str, Any], robot_type: str | None) -> None:
+    """meta/stats.json, meta/info.json and meta/dasip.json (store attrs and the key mapping)."""
+    st = ex.st
+    stats = {ex.names[k]: _stats(a) for k, a in ex.lowdim.items()}
+    for key in st.image_keys:
+        stats[ex.names[key]] = _image_stats(st, key)
+    _write_json(tmp / "meta/stats.json", stats)
+    _write_json(
+        tmp / "meta/info.json",
+        {
+            "codebase_version": CODEBASE_VERSION,
+            "robot_type": robot_type or st.attrs.get("env"),
+            "total_episodes": st.n_episodes,
+            "total_frames": st.n_steps,
+            "total_tasks": 1,
+            "chunks_size": CHUNKS_SIZE,
+            "data_files_size_in_mb": DATA_FILE_MB,
+            "video_files_size_in_mb": VIDEO_FILE_MB,
+            "fps": ex.fps_json,
+            "splits": {"train": f"0:{st.n_episodes}"},
+            "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH if st.image_keys else None,
+            "features": features,
+        },
+    )
+    attrs = {k: v for k, v in st.attrs.items() if k != "episodes"}
+    _write_json(tmp / "meta/dasip.json", {"attrs": attrs, "keys": {v: k for k, v in ex.names.items()}})
 
 
 # -- import --------------------------------------------------------------------------------------------------
@@ -340,6 +390,23 @@ def _decode_image_column(table: Any, name: str, path: Path) -> np.ndarray:
     return np.stack(frames)
 
 
+@dataclass
+class _Source:
+    """A LeRobot dataset being imported: its meta/info.json and how its features map to this project's keys."""
+
+    root: Path
+    info_path: Path
+    info: dict[str, Any]
+    version: str
+    fps: float
+    features: dict[str, Any]
+    dasip: dict[str, Any]  # meta/dasip.json of a dataset this project exported ({} otherwise)
+    video_keys: list[str]
+    image_keys: list[str]  # LeRobot "image" features (PNG/JPEG bytes in the data parquet)
+    numeric: list[str]
+    native: dict[str, str]  # feature -> native key
+
+
 def import_lerobot(
     path: str | Path, out: str | Path, *, env: str | None = None, camera: str | None = None, overwrite: bool = False
 ) -> EpisodeStore:
@@ -348,7 +415,25 @@ def import_lerobot(
 
     Every file read lies inside `path` (policy/episodes/confine.py): no link under it may lead out, and the
     `data_path` / `video_path` templates of meta/info.json are filled by a parser of `{name:03d}` fields only."""
-    p = Path(path)
+    src = _open_source(Path(path), camera)
+    ep_rows = _episode_rows(src)
+    fps = src.fps
+    attrs: dict[str, Any] = dict(src.dasip.get("attrs", {}))
+    attrs.update({"fps": int(fps) if fps.is_integer() else fps,
+                  "source": {"format": "lerobot", "path": str(src.root.resolve()), "codebase_version": src.version}})
+    if env is not None or "env" not in attrs:
+        attrs["env"] = env or src.info.get("robot_type")
+    data_cache: dict[Path, Any] = {}
+    cursors: dict[Path, FrameCursor] = {}
+    with EpisodeWriter(out, attrs=attrs, overwrite=overwrite) as w:
+        for row in ep_rows:
+            episode, data_path = _read_episode(src, row, data_cache, cursors)
+            w.add_episode(episode, info=_episode_info(row, data_path))
+    return EpisodeStore.open(out)
+
+
+def _open_source(p: Path, camera: str | None) -> _Source:
+    """meta/info.json (and meta/dasip.json) read and checked, the tree confined, the features sorted out."""
     info_path = p / "meta" / "info.json"
     if not info_path.is_file():
         raise EpisodeFormatError(p, "has no meta/info.json (not a LeRobot dataset)")
@@ -364,10 +449,7 @@ def import_lerobot(
         if field not in info:
             raise EpisodeFormatError(info_path, f"has no {field!r}")
     fps = float(info["fps"])
-    fps_attr: float | int = int(fps) if fps.is_integer() else fps
     features: dict[str, Any] = info["features"]
-    data_tpl = info.get("data_path") or DATA_PATH
-    video_tpl = info.get("video_path") or VIDEO_PATH
     dasip_path = p / "meta" / "dasip.json"
     try:
         dasip = json.loads(dasip_path.read_text()) if dasip_path.is_file() else {}
@@ -389,13 +471,18 @@ def import_lerobot(
         if ft.get("dtype") not in ("video", "image", "string") and k not in INDEX_COLUMNS
     ]
     native = {k: key_map.get(k) or _native_name(k, k in cameras, main) for k in numeric + cameras}
+    return _Source(root=p, info_path=info_path, info=info, version=version, fps=fps, features=features,
+                   dasip=dasip, video_keys=video_keys, image_keys=image_keys, numeric=numeric, native=native)
 
-    ep_files = sorted((p / "meta" / "episodes").glob("*/*.parquet"))
+
+def _episode_rows(src: _Source) -> list[dict[str, Any]]:
+    """meta/episodes' rows in episode order (stats columns left out), checked for the columns the import reads."""
+    ep_files = sorted((src.root / "meta" / "episodes").glob("*/*.parquet"))
     if not ep_files:
-        raise EpisodeFormatError(p / "meta" / "episodes", "holds no episode parquet files")
+        raise EpisodeFormatError(src.root / "meta" / "episodes", "holds no episode parquet files")
     ep_rows: list[dict[str, Any]] = []
     need = ["episode_index", "length", "data/chunk_index", "data/file_index"]
-    need += [f"videos/{k}/{c}" for k in video_keys for c in ("chunk_index", "file_index", "from_timestamp")]
+    need += [f"videos/{k}/{c}" for k in src.video_keys for c in ("chunk_index", "file_index", "from_timestamp")]
     for f in ep_files:
         table = _read_parquet(f)
         missing = [c for c in need if c not in table.column_names]
@@ -404,58 +491,57 @@ def import_lerobot(
         ep_rows.extend(table.select([c for c in table.column_names if not c.startswith("stats/")]).to_pylist())
     ep_rows.sort(key=lambda r: int(r["episode_index"]))
     if not ep_rows:
-        raise EpisodeFormatError(p / "meta" / "episodes", "lists no episodes")
+        raise EpisodeFormatError(src.root / "meta" / "episodes", "lists no episodes")
+    return ep_rows
 
-    attrs: dict[str, Any] = dict(dasip.get("attrs", {}))
-    attrs.update({"fps": fps_attr, "source": {"format": "lerobot", "path": str(p.resolve()), "codebase_version": version}})
-    if env is not None or "env" not in attrs:
-        attrs["env"] = env or info.get("robot_type")
 
-    data_cache: dict[Path, Any] = {}
-    cursors: dict[Path, FrameCursor] = {}
-    with EpisodeWriter(out, attrs=attrs, overwrite=overwrite) as w:
-        for row in ep_rows:
-            e, length = int(row["episode_index"]), int(row["length"])
-            data_path = _template_path(
-                p, info_path, "data_path", data_tpl, e,
-                chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]),
-            )
-            if data_path not in data_cache:
-                data_cache.clear()  # files come in order: keep one table in memory
-                table = _read_parquet(data_path)
-                want = ["episode_index", "frame_index", *numeric, *image_keys]
-                missing = [c for c in want if c not in table.column_names]
-                if missing:
-                    raise EpisodeFormatError(data_path, f"missing columns {missing} (listed in meta/info.json)")
-                data_cache[data_path] = table
-            table = data_cache[data_path]
-            ep_of_row = table.column("episode_index").to_numpy()
-            rows = np.flatnonzero(ep_of_row == e)
-            if len(rows) != length:
-                raise EpisodeFormatError(data_path, f"episode {e} has {len(rows)} rows, meta/episodes says {length}")
-            sub = table.take(rows)
-            order = np.argsort(sub.column("frame_index").to_numpy(), kind="stable")
-            sub = sub.take(order)
-            episode: dict[str, np.ndarray] = {}
-            for k in numeric:
-                shape = [int(s) for s in features[k].get("shape", [1])]
-                arr = _column_numpy(sub, k, data_path, [] if shape == [1] else shape)
-                episode[native[k]] = arr
-            for k in image_keys:
-                episode[native[k]] = _decode_image_column(sub, k, data_path)
-            for k in video_keys:
-                vpath = _template_path(
-                    p, info_path, "video_path", video_tpl, e, video_key=k,
-                    chunk_index=int(row[f"videos/{k}/chunk_index"]), file_index=int(row[f"videos/{k}/file_index"]),
-                )
-                cursor = cursors.get(vpath)
-                if cursor is None:
-                    cursor = cursors[vpath] = FrameCursor(vpath, fps)
-                start = round(float(row[f"videos/{k}/from_timestamp"]) * fps)
-                episode[native[k]] = cursor.take(start, length)
-            ep_info = _episode_info(row, data_path)
-            w.add_episode(episode, info=ep_info)
-    return EpisodeStore.open(out)
+def _read_episode(src: _Source, row: dict[str, Any], data_cache: dict[Path, Any],
+                  cursors: dict[Path, FrameCursor]) -> tuple[dict[str, np.ndarray], Path]:
+    """One episode's arrays (its data rows in frame order, decoded images, its video frames) and its data file.
+    ``data_cache`` keeps the last data table (files come in order), ``cursors`` one reader per video file."""
+    e, length = int(row["episode_index"]), int(row["length"])
+    data_tpl = src.info.get("data_path") or DATA_PATH
+    data_path = _template_path(
+        src.root, src.info_path, "data_path", data_tpl, e,
+        chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]),
+    )
+    if data_path not in data_cache:
+        data_cache.clear()  # files come in order: keep one table in memory
+        table = _read_parquet(data_path)
+        want = ["episode_index", "frame_index", *src.numeric, *src.image_keys]
+        missing = [c for c in want if c not in table.column_names]
+        if missing:
+            raise EpisodeFormatError(data_path, f"missing columns {missing} (listed in meta/info.json)")
+        data_cache[data_path] = table
+    table = data_cache[data_path]
+    rows = np.flatnonzero(table.column("episode_index").to_numpy() == e)
+    if len(rows) != length:
+        raise EpisodeFormatError(data_path, f"episode {e} has {len(rows)} rows, meta/episodes says {length}")
+    sub = table.take(rows)
+    sub = sub.take(np.argsort(sub.column("frame_index").to_numpy(), kind="stable"))
+    episode: dict[str, np.ndarray] = {}
+    for k in src.numeric:
+        shape = [int(s) for s in src.features[k].get("shape", [1])]
+        episode[src.native[k]] = _column_numpy(sub, k, data_path, [] if shape == [1] else shape)
+    for k in src.image_keys:
+        episode[src.native[k]] = _decode_image_column(sub, k, data_path)
+    for k in src.video_keys:
+        episode[src.native[k]] = _video_frames(src, row, k, e, length, cursors)
+    return episode, data_path
+
+
+def _video_frames(src: _Source, row: dict[str, Any], key: str, e: int, length: int,
+                  cursors: dict[Path, FrameCursor]) -> np.ndarray:
+    video_tpl = src.info.get("video_path") or VIDEO_PATH
+    vpath = _template_path(
+        src.root, src.info_path, "video_path", video_tpl, e, video_key=key,
+        chunk_index=int(row[f"videos/{key}/chunk_index"]), file_index=int(row[f"videos/{key}/file_index"]),
+    )
+    cursor = cursors.get(vpath)
+    if cursor is None:
+        cursor = cursors[vpath] = FrameCursor(vpath, src.fps)
+    start = round(float(row[f"videos/{key}/from_timestamp"]) * src.fps)
+    return cursor.take(start, length)
 
 
 def _template_path(root: Path, info_path: Path, what: str, template: Any, episode: int, **values: int | str) -> Path:
