@@ -4,9 +4,10 @@ A `Controller` serves all the episodes that are running side by side (vector env
 step it asks its label source for one label per episode (one batched `classifier.predict` call for all of
 them), turns labels into triples through the mapping (with the confidence fallback and the smoothing of
 policy/runtime/smoothing.py), groups the episodes by triple and makes one batched sampler call per group
-(policy/runtime/grouping.py). Every decision is recorded: label (after fallback and smoothing), the raw label
-and its confidence, whether the fallback fired, the oracle phase, the triple, its NFE, and the episode's share
-of the frame-render, classifier and policy wall time.
+(policy/runtime/grouping.py). Every decision is one `Decision` record: label (after fallback and smoothing), the
+raw label and its confidence, whether the fallback or the escalation fired, the oracle phase, the triple, its NFE,
+and the episode's share of the frame-render, classifier and policy wall time. The episode's log keeps them as one
+list per field (LOG_KEYS), the form the rollout results store.
 
 Escalation (`escalate`, label -> n): an episode whose label stays L for more than n control steps in a row gets
 `escalate_triple` (default: the max triple) until its label changes. Why: a label that overstays contradicts
@@ -116,6 +117,33 @@ LOG_KEYS = ("t", "label", "raw_label", "confidence", "fallback", "escalated", "p
             "frame_s", "classifier_s", "policy_s", "sim_s")
 
 
+@dataclass
+class Decision:
+    """One episode's decision at one control step and what it cost: one row of its log (see LOG_KEYS)."""
+
+    t: int  # the environment step the chunk starts at
+    triple: Triple
+    label: str | None = None  # after fallback and smoothing; None without a label source
+    raw_label: str | None = None  # the source's top label
+    confidence: float | None = None  # the classifier's top probability
+    fallback: bool = False  # the confidence fallback chose the second label
+    escalated: bool = False  # the label overstayed: the escalation triple
+    phase: str | None = None  # the oracle phase, when recorded
+    nfe: int = 0
+    batch: int = 0  # episodes in the sampler call
+    frame_s: float = 0.0
+    classifier_s: float = 0.0  # share of the batched classifier call
+    policy_s: float = 0.0  # share of the batched sampler call
+
+    def log_row(self) -> dict[str, Any]:
+        """The row as the episode log stores it; sim_s is filled in by the rollout loop after the chunk ran."""
+        return {"t": self.t, "label": self.label, "raw_label": self.raw_label,
+                "confidence": None if self.confidence is None else round(self.confidence, 4),
+                "fallback": self.fallback, "escalated": self.escalated, "phase": self.phase,
+                "triple": str(self.triple), "nfe": self.nfe, "batch": self.batch, "frame_s": self.frame_s,
+                "classifier_s": self.classifier_s, "policy_s": self.policy_s, "sim_s": 0.0}
+
+
 def parse_escalate(value: Any) -> dict[str, int]:
     """`escalate` from "E:3,S:5" or {"E": 3}: label -> control steps in a row before the escalation triple."""
     if value is None or value == "":
@@ -177,6 +205,10 @@ class EpisodeState:
             self.history[k] = [self.obs[k]] * self.n_obs_steps
         if self.smoother is not None:
             self.smoother.reset()
+
+    def record(self, decision: Decision) -> None:
+        for key, value in decision.log_row().items():
+            self.log[key].append(value)
 
     def push(self, obs: dict[str, np.ndarray]) -> None:
         self.obs = obs
@@ -254,66 +286,58 @@ class Controller:
 
     def step(self, episodes: Sequence[EpisodeState]) -> list[np.ndarray]:
         """Decide, sample and log one control step for every given (running) episode -> action chunks."""
-        n = len(episodes)
         for ep in episodes:
             ep.current_phase = ep.phase() if self.record_phase else None
-        labels: list[str | None] = [None] * n
-        raws: list[str | None] = [None] * n
-        confs: list[float | None] = [None] * n
-        falls = [False] * n
-        escalated = [False] * n
-        frame_s = [0.0] * n
-        clf_share = [0.0] * n
+        decisions = self._decide(episodes)
+        actions = self._sample(episodes, decisions)
+        for ep, decision in zip(episodes, decisions, strict=True):
+            ep.record(decision)
+        return actions
+
+    def _decide(self, episodes: Sequence[EpisodeState]) -> list[Decision]:
+        """One decision per episode: the fixed triple, or the label source's label (after fallback and
+        smoothing) mapped to its triple, escalated when the label overstays."""
         if self.source is None:
-            triples = [self.fixed] * n
+            return [Decision(int(ep.env.t), self.fixed, phase=ep.current_phase) for ep in episodes]
+        out = self.source(episodes)
+        classes = getattr(self.source, "classes", None)
+        share = out.classifier_s / len(episodes)  # one batched call: each episode's share
+        decisions = []
+        for i, ep in enumerate(episodes):
+            raw = out.labels[i]
+            label, conf, fell = self._label(ep, raw, None if out.probs is None else out.probs[i], classes)
+            escalated = self._overstays(ep, label)
+            # an unmapped letter spends the max triple
+            triple = self.escalate_triple if escalated else self.mapping.get(label, self.max_triple)
+            decisions.append(Decision(int(ep.env.t), triple, label=label, raw_label=raw, confidence=conf,
+                                      fallback=fell, escalated=escalated, phase=ep.current_phase,
+                                      frame_s=out.frame_s[i], classifier_s=share))
+        return decisions
+
+    def _overstays(self, ep: EpisodeState, label: str) -> bool:
+        """Count the episode's run of equal labels; True once it is longer than the label's escalate limit."""
+        if label == ep.run_label:
+            ep.run_len += 1
         else:
-            out = self.source(episodes)
-            classes = getattr(self.source, "classes", None)
-            frame_s = list(out.frame_s)
-            clf_share = [out.classifier_s / n] * n
-            triples = []
-            for i, ep in enumerate(episodes):
-                raw = out.labels[i]
-                label, conf, fell = self._label(ep, raw, None if out.probs is None else out.probs[i], classes)
-                labels[i], raws[i], confs[i], falls[i] = label, raw, conf, fell
-                if label == ep.run_label:
-                    ep.run_len += 1
-                else:
-                    ep.run_label, ep.run_len = label, 1
-                limit = self.escalate.get(label)
-                if limit is not None and ep.run_len > limit:
-                    escalated[i] = True
-                    triples.append(self.escalate_triple)
-                else:
-                    triples.append(self.mapping.get(label, self.max_triple))  # unmapped letter: spend the max
+            ep.run_label, ep.run_len = label, 1
+        limit = self.escalate.get(label)
+        return limit is not None and ep.run_len > limit
+
+    def _sample(self, episodes: Sequence[EpisodeState], decisions: list[Decision]) -> list[np.ndarray]:
+        """One batched sampler call per triple (or per episode when not batched) -> each episode's action chunk;
+        each decision gets its NFE, batch size and share of the call's wall time."""
+        n = len(episodes)
+        triples = [d.triple for d in decisions]
         obs = self._obs_batch(episodes)
         actions: list[np.ndarray | None] = [None] * n
-        policy_s, batch, nfes = [0.0] * n, [0] * n, [0] * n
         groups = list(group_by_triple(triples).values()) if self.batched else [[i] for i in range(n)]
         for rows in groups:
-            triple = triples[rows[0]]
-            res = sample_group(self.policy, _take(obs, rows), triple, [episodes[i].generator for i in rows])
+            res = sample_group(self.policy, _take(obs, rows), triples[rows[0]],
+                               [episodes[i].generator for i in rows])
             for j, i in enumerate(rows):
                 actions[i] = res.actions[j]
-                policy_s[i] = res.wall_s / len(rows)
-                batch[i] = len(rows)
-                nfes[i] = res.nfe
-        for i, ep in enumerate(episodes):
-            log = ep.log
-            log["t"].append(int(ep.env.t))
-            log["label"].append(labels[i])
-            log["raw_label"].append(raws[i])
-            log["confidence"].append(None if confs[i] is None else round(confs[i], 4))
-            log["fallback"].append(falls[i])
-            log["escalated"].append(escalated[i])
-            log["phase"].append(ep.current_phase)
-            log["triple"].append(str(triples[i]))
-            log["nfe"].append(nfes[i])
-            log["batch"].append(batch[i])
-            log["frame_s"].append(frame_s[i])
-            log["classifier_s"].append(clf_share[i])
-            log["policy_s"].append(policy_s[i])
-            log["sim_s"].append(0.0)  # filled in by the rollout loop after the chunk ran
+                d = decisions[i]
+                d.policy_s, d.batch, d.nfe = res.wall_s / len(rows), len(rows), res.nfe
         return [a for a in actions if a is not None]
 
     def _obs_batch(self, episodes: Sequence[EpisodeState]) -> dict[str, np.ndarray]:
