@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter, defaultdict
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -133,11 +134,69 @@ def grammar_breaks(sequence: list[tuple[int, int, str]]) -> list[dict[str, Any]]
     return breaks
 
 
+@dataclass
+class _ProjectVotes:
+    """What the agreement report reads from the database, in one read transaction."""
+
+    project: Any
+    counts: dict[str, Any]
+    letters: list[str]
+    votes: list[Any]  # (frame_id, user_id, label, mode)
+    frames: list[Any]  # (frame_id, episode_id, index, phase, consensus status, consensus label), in frame order
+    episodes: dict[int, Episode]
+    events: list[Any]  # (user_id, mode, at, old_label, new_label), in time order
+    users: dict[int, User]
+    by_mode: dict[str, dict[str, Any]]
+
+
+FrameInfo = tuple[int, int, str | None, str | None, str | None]  # episode_id, index, phase, status, consensus
+
+
 def agreement(db: Database, project_name: str) -> dict[str, Any]:
+    """The agreement report of a project: kappa and alpha (overall and per label), the annotator confusion,
+    per-annotator quality and rates, the consensus against the oracle phase and the phase-grammar check."""
+    data = _read(db, project_name)
+    project, letter_list = data.project, data.letters
+    cats = letter_list + [UNSURE]
+    col = {c: i for i, c in enumerate(cats)}
+    by_frame: dict[int, list[tuple[int, str]]] = defaultdict(list)
+    for fid, uid, label, _mode in data.votes:
+        by_frame[fid].append((uid, label))
+    info: dict[int, FrameInfo] = {fid: (eid, idx, phase, status, label)
+                                  for fid, eid, idx, phase, status, label in data.frames}
+    fids = sorted(by_frame)
+    vc = _vote_counts(by_frame, fids, col, len(letter_list))
+    full = vc[vc.sum(axis=1) == project.k] if len(fids) else vc
+    grammar, episodes_checked, consensus_vs_oracle = _consensus_checks(info, data.episodes)
+    counts = data.counts
+    return {
+        "project": project.name,
+        "k": project.k,
+        "labels": letter_list,
+        "progress": {**counts, "done": _num(counts["votes"] / counts["votes_needed"]) if counts["votes_needed"] else None},
+        "frames_voted": len(fids),
+        "fleiss_kappa": fleiss(full),
+        "fleiss_frames": int(full.shape[0]),
+        "krippendorff_alpha": kripp(vc),
+        "per_label": _per_label(vc, letter_list, project.k),
+        "confusion": _confusion(by_frame, fids, cats, col),
+        "annotators": _annotators(by_frame, fids, info, data),
+        "votes_per_minute_by_mode": data.by_mode,
+        "review": counts["review"],
+        "consensus_vs_oracle": consensus_vs_oracle,
+        "phase_grammar": {
+            "checked": bool(set(PHASE_RANK) & set(letter_list)),
+            "episodes_checked": episodes_checked,
+            "episodes_flagged": len(grammar),
+            "flagged": grammar,
+        },
+    }
+
+
+def _read(db: Database, project_name: str) -> _ProjectVotes:
     with db.read() as session:
         project = get_project(session, project_name)
-        counts = project_counts(session, project)
-        letter_list = letters(project)
+        counts, letter_list = project_counts(session, project), letters(project)
         votes = session.exec(
             select(Vote.frame_id, Vote.user_id, Vote.label, Vote.mode)
             .join(Frame, Frame.id == Vote.frame_id)
@@ -155,36 +214,41 @@ def agreement(db: Database, project_name: str) -> dict[str, Any]:
             .where(VoteEvent.project_id == project.id)
             .order_by(VoteEvent.at, VoteEvent.id)
         ).all()
-        users = {u.id: u for u in session.exec(select(User).where(User.id.in_({v[1] for v in votes} | {e[0] for e in events}))).all()}
-        by_mode = mode_rates(session, project.id)
+        ids = {v[1] for v in votes} | {e[0] for e in events}
+        users = {u.id: u for u in session.exec(select(User).where(User.id.in_(ids))).all()}
+        return _ProjectVotes(project=project, counts=counts, letters=letter_list, votes=votes, frames=frames, episodes=episodes, events=events, users=users,
+                             by_mode=mode_rates(session, project.id))
 
-    cats = letter_list + [UNSURE]
-    col = {c: i for i, c in enumerate(cats)}
-    by_frame: dict[int, list[tuple[int, str]]] = defaultdict(list)
-    for fid, uid, label, _mode in votes:
-        by_frame[fid].append((uid, label))
-    info = {fid: (eid, idx, phase, status, label) for fid, eid, idx, phase, status, label in frames}
 
-    # --- kappa and alpha, overall and per label ---
-    fids = sorted(by_frame)
-    vc = np.zeros((len(fids), len(letter_list)), dtype=float)
+def _vote_counts(by_frame: dict[int, list[tuple[int, str]]], fids: list[int], col: dict[str, int],
+                 n_labels: int) -> np.ndarray:
+    """(frames, labels) label votes per frame ("unsure" left out)."""
+    vc = np.zeros((len(fids), n_labels), dtype=float)
     for r, fid in enumerate(fids):
         for _uid, label in by_frame[fid]:
             if label != UNSURE:
                 vc[r, col[label]] += 1
-    full = vc[vc.sum(axis=1) == project.k] if len(fids) else vc
-    per_label = {}
+    return vc
+
+
+def _per_label(vc: np.ndarray, letter_list: list[str], k: int) -> dict[str, dict[str, Any]]:
+    """Kappa (frames with k votes) and alpha of each label against the rest, and its vote count."""
+    out = {}
     for j, letter in enumerate(letter_list):
         yes = vc[:, j]
-        binary = np.stack([yes, vc.sum(axis=1) - yes], axis=1) if len(fids) else np.zeros((0, 2))
-        binary_full = binary[binary.sum(axis=1) == project.k] if len(fids) else binary
-        per_label[letter] = {
+        binary = np.stack([yes, vc.sum(axis=1) - yes], axis=1) if len(vc) else np.zeros((0, 2))
+        binary_full = binary[binary.sum(axis=1) == k] if len(vc) else binary
+        out[letter] = {
             "fleiss_kappa": fleiss(binary_full),
             "krippendorff_alpha": kripp(binary),
             "votes": int(yes.sum()),
         }
+    return out
 
-    # --- confusion between annotators ---
+
+def _confusion(by_frame: dict[int, list[tuple[int, str]]], fids: list[int], cats: list[str],
+               col: dict[str, int]) -> dict[str, Any]:
+    """Each ordered pair of different annotators' answers on a frame, and the ten most confused label pairs."""
     confusion = np.zeros((len(cats), len(cats)), dtype=int)
     for fid in fids:
         answers = [col[label] for _uid, label in by_frame[fid]]
@@ -198,8 +262,12 @@ def agreement(db: Database, project_name: str) -> dict[str, Any]:
             if confusion[a, b]:
                 pairs.append({"labels": [cats[a], cats[b]], "count": int(confusion[a, b])})
     pairs.sort(key=lambda p: -p["count"])
+    return {"labels": cats, "matrix": confusion.tolist(), "top_pairs": pairs[:10]}
 
-    # --- annotators ---
+
+def _annotators(by_frame: dict[int, list[tuple[int, str]]], fids: list[int], info: dict[int, FrameInfo],
+                data: _ProjectVotes) -> list[dict[str, Any]]:
+    """Per annotator (by name): votes, unsure answers, agreement with the consensus and the oracle, votes/hour."""
     per_user: dict[int, Counter] = defaultdict(Counter)
     for fid in fids:
         _eid, _idx, phase, status, cons = info.get(fid, (None, None, None, None, None))
@@ -214,8 +282,9 @@ def agreement(db: Database, project_name: str) -> dict[str, Any]:
                 c["with_oracle"] += 1
                 c["oracle_agree"] += label == phase
     times: dict[int, list[float]] = defaultdict(list)
-    for uid, _mode, at, _old, _new in events:
+    for uid, _mode, at, _old, _new in data.events:
         times[uid].append(at.timestamp())
+    users = data.users
     annotators = []
     for uid, c in sorted(per_user.items(), key=lambda kv: users[kv[0]].name if kv[0] in users else ""):
         user = users.get(uid)
@@ -231,7 +300,13 @@ def agreement(db: Database, project_name: str) -> dict[str, Any]:
                 "votes_per_hour": _num(c["votes"] / hours) if hours > 0 else None,
             }
         )
-    # --- phase grammar and oracle accuracy of the consensus ---
+    return annotators
+
+
+def _consensus_checks(info: dict[int, FrameInfo], episodes: dict[int, Episode],
+                      ) -> tuple[list[dict[str, Any]], int, float | None]:
+    """The resolved consensus per episode: (episodes whose sequence breaks the phase grammar, in episode order;
+    how many episodes were checked; the share of frames whose consensus is the oracle phase)."""
     seqs: dict[int, list[tuple[int, int, str]]] = defaultdict(list)
     oracle_total = oracle_agree = 0
     for fid, (eid, idx, phase, status, label) in info.items():
@@ -253,26 +328,4 @@ def agreement(db: Database, project_name: str) -> dict[str, Any]:
             grammar.append({"episode_id": eid, "episode": ep.name if ep else str(eid), "sequence": " ".join(runs),
                             "breaks": breaks})
     grammar.sort(key=lambda g: episodes[g["episode_id"]].position if g["episode_id"] in episodes else 0)
-
-    return {
-        "project": project.name,
-        "k": project.k,
-        "labels": letter_list,
-        "progress": {**counts, "done": _num(counts["votes"] / counts["votes_needed"]) if counts["votes_needed"] else None},
-        "frames_voted": len(fids),
-        "fleiss_kappa": fleiss(full),
-        "fleiss_frames": int(full.shape[0]),
-        "krippendorff_alpha": kripp(vc),
-        "per_label": per_label,
-        "confusion": {"labels": cats, "matrix": confusion.tolist(), "top_pairs": pairs[:10]},
-        "annotators": annotators,
-        "votes_per_minute_by_mode": by_mode,
-        "review": counts["review"],
-        "consensus_vs_oracle": _num(oracle_agree / oracle_total) if oracle_total else None,
-        "phase_grammar": {
-            "checked": bool(set(PHASE_RANK) & set(letter_list)),
-            "episodes_checked": len(seqs),
-            "episodes_flagged": len(grammar),
-            "flagged": grammar,
-        },
-    }
+    return grammar, len(seqs), _num(oracle_agree / oracle_total) if oracle_total else None
