@@ -16,6 +16,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Any
 
 # Qwen2.5-VL's special tokens, in the order of the real tokenizer (their ids there are 151643...).
 SPECIAL_TOKENS: tuple[str, ...] = (
@@ -116,20 +117,32 @@ def build_tiny_qwen25vl(out: str | os.PathLike[str], seed: int = 0, vocab_size: 
     224*224 (64 tokens) is the paper's training resolution. Written to a temporary folder beside ``out`` and
     renamed, so ``out`` is complete or absent. An existing ``out`` is replaced.
     """
-    import torch
-    from transformers import (
-        AutoModelForImageTextToText,
-        Qwen2_5_VLConfig,
-        Qwen2_5_VLProcessor,
-        Qwen2Tokenizer,
-        Qwen2VLImageProcessor,
-        Qwen2VLVideoProcessor,
-    )
     from transformers.utils import logging as hf_logging
 
     hf_logging.disable_progress_bar()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    tokenizer, ids = _tokenizer(vocab_size)
+    processor = _processor(tokenizer, pixels)
+    model = _model(_config(len(tokenizer), ids), seed, ids)
+
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        model.save_pretrained(tmp)
+        processor.save_pretrained(tmp)
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _tokenizer(vocab_size: int) -> tuple[Any, dict[str, int]]:
+    """The byte-level BPE tokenizer with Qwen's special tokens, and their ids."""
+    from transformers import Qwen2Tokenizer
+
     vocab, merges = _train_tokenizer(vocab_size)
     tokenizer = Qwen2Tokenizer(vocab=vocab, merges=[tuple(m) if isinstance(m, list) else m for m in merges])
     tokenizer.add_special_tokens({"additional_special_tokens": list(SPECIAL_TOKENS[1:])})
@@ -139,22 +152,33 @@ def build_tiny_qwen25vl(out: str | os.PathLike[str], seed: int = 0, vocab_size: 
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in SPECIAL_TOKENS}
     if None in ids.values() or len(set(ids.values())) != len(SPECIAL_TOKENS):
         raise RuntimeError(f"tiny tokenizer lost special tokens: {ids}")
+    return tokenizer, ids
+
+
+def _processor(tokenizer: Any, pixels: int) -> Any:
+    from transformers import Qwen2_5_VLProcessor, Qwen2VLImageProcessor, Qwen2VLVideoProcessor
 
     # 56x56 pixels -> a 4x4 grid of 14-pixel patches -> 4 tokens after the 2x2 merge.
     image_processor = Qwen2VLImageProcessor(min_pixels=pixels, max_pixels=pixels)
     video_processor = Qwen2VLVideoProcessor(min_pixels=pixels, max_pixels=pixels)
-    processor = Qwen2_5_VLProcessor(
+    return Qwen2_5_VLProcessor(
         image_processor=image_processor,
         tokenizer=tokenizer,
         video_processor=video_processor,
         chat_template=CHAT_TEMPLATE,
     )
 
+
+def _config(vocab: int, ids: dict[str, int]) -> Any:
+    """Two text layers of width 64, a two-block vision tower whose output is the text width, the token ids of
+    this tokenizer."""
+    from transformers import Qwen2_5_VLConfig
+
     text_hidden, heads = 64, 4
     head_dim = text_hidden // heads
     config = Qwen2_5_VLConfig(
         text_config={
-            "vocab_size": len(tokenizer),
+            "vocab_size": vocab,
             "hidden_size": text_hidden,
             "intermediate_size": 128,
             "num_hidden_layers": 2,
@@ -187,6 +211,12 @@ def build_tiny_qwen25vl(out: str | os.PathLike[str], seed: int = 0, vocab_size: 
     )
     if head_dim // 2 != sum(config.text_config.rope_parameters["mrope_section"]):
         raise RuntimeError("mrope_section must sum to head_dim / 2")
+    return config
+
+
+def _model(config: Any, seed: int, ids: dict[str, int]) -> Any:
+    import torch
+    from transformers import AutoModelForImageTextToText
 
     torch.manual_seed(seed)
     model = AutoModelForImageTextToText.from_config(config)
@@ -197,15 +227,4 @@ def build_tiny_qwen25vl(out: str | os.PathLike[str], seed: int = 0, vocab_size: 
         model.lm_head.weight.normal_(0.0, 0.25)
     model.generation_config.pad_token_id = ids["<|endoftext|>"]
     model.generation_config.eos_token_id = ids["<|im_end|>"]
-
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        model.save_pretrained(tmp)
-        processor.save_pretrained(tmp)
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out
+    return model
