@@ -62,8 +62,8 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return float(a / b)
 
 
-def _mode_summary(mode: Mapping[str, Any]) -> dict[str, Any]:
-    episodes = mode["episodes"]
+def _per_seed(episodes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Per inference seed: successes, coverage, calls, NFE and the wall-time totals of its episodes."""
     by_seed: dict[int, list[Mapping[str, Any]]] = {}
     for e in episodes:
         by_seed.setdefault(int(e["sample_seed"]), []).append(e)
@@ -80,21 +80,12 @@ def _mode_summary(mode: Mapping[str, Any]) -> dict[str, Any]:
             row[f"{k}_total"] = float(sum(e[k] for e in eps))
         row["compute_s_total"] = row["policy_s_total"] + row["classifier_s_total"] + row["frame_s_total"]
         per_seed.append(row)
+    return per_seed
 
-    def mean_of(key: str) -> float | None:
-        vals = [r[key] for r in per_seed if r[key] is not None]
-        return float(np.mean(vals)) if vals else None
 
-    def sd_of(key: str) -> float | None:
-        return _sd([r[key] for r in per_seed if r[key] is not None])
-
-    n_eps = len(episodes)
-    n_steps = int(sum(e["steps"] for e in episodes))
-    n_success = int(sum(e["success"] for e in episodes))
-    calls = int(sum(e["calls"] for e in episodes))
-    nfe = int(sum(e["nfe"] for e in episodes))
-    sums = {k: float(sum(e[k] for e in episodes)) for k in ("policy_s", "classifier_s", "frame_s", "sim_s")}
-    cycle = sum(sums.values())
+def _decision_counts(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Over every logged decision: label and triple histograms, fallbacks, escalations, and how often the label
+    (and the raw label) equals the oracle phase where both are known."""
     labels: dict[str, int] = {}
     triples: dict[str, int] = {}
     agree = raw_agree = compared = fallbacks = escalations = 0
@@ -111,6 +102,30 @@ def _mode_summary(mode: Mapping[str, Any]) -> dict[str, Any]:
                 compared += 1
                 agree += lab == ph
                 raw_agree += raw == ph
+    return {"labels": labels, "triples": triples, "agree": agree, "raw_agree": raw_agree, "compared": compared,
+            "fallbacks": fallbacks, "escalations": escalations}
+
+
+def _mode_summary(mode: Mapping[str, Any]) -> dict[str, Any]:
+    episodes = mode["episodes"]
+    per_seed = _per_seed(episodes)
+
+    def mean_of(key: str) -> float | None:
+        vals = [r[key] for r in per_seed if r[key] is not None]
+        return float(np.mean(vals)) if vals else None
+
+    def sd_of(key: str) -> float | None:
+        return _sd([r[key] for r in per_seed if r[key] is not None])
+
+    n_eps = len(episodes)
+    n_steps = int(sum(e["steps"] for e in episodes))
+    n_success = int(sum(e["success"] for e in episodes))
+    calls = int(sum(e["calls"] for e in episodes))
+    nfe = int(sum(e["nfe"] for e in episodes))
+    sums = {k: float(sum(e[k] for e in episodes)) for k in ("policy_s", "classifier_s", "frame_s", "sim_s")}
+    cycle = sum(sums.values())
+    d = _decision_counts(episodes)
+    compared, adaptive = d["compared"], mode["kind"] == "adaptive"
     lo, hi = wilson_interval(n_success, n_eps)
     out = {
         "name": mode["name"], "kind": mode["kind"], "title": mode["title"], "triple": mode.get("triple"),
@@ -135,11 +150,11 @@ def _mode_summary(mode: Mapping[str, Any]) -> dict[str, Any]:
         "classifier_share": (sums["classifier_s"] + sums["frame_s"]) / cycle if cycle else None,
         "classifier_share_of_compute": _ratio(sums["classifier_s"] + sums["frame_s"],
                                               sums["policy_s"] + sums["classifier_s"] + sums["frame_s"]),
-        "label_histogram": dict(sorted(labels.items())), "triple_histogram": dict(sorted(triples.items())),
-        "oracle_agreement": agree / compared if compared else None,
-        "raw_oracle_agreement": raw_agree / compared if compared and mode["kind"] == "adaptive" else None,
-        "fallback_rate": fallbacks / calls if calls and mode["kind"] == "adaptive" else None,
-        "escalation_rate": escalations / calls if calls and mode["kind"] == "adaptive" else None,
+        "label_histogram": dict(sorted(d["labels"].items())), "triple_histogram": dict(sorted(d["triples"].items())),
+        "oracle_agreement": d["agree"] / compared if compared else None,
+        "raw_oracle_agreement": d["raw_agree"] / compared if compared and adaptive else None,
+        "fallback_rate": d["fallbacks"] / calls if calls and adaptive else None,
+        "escalation_rate": d["escalations"] / calls if calls and adaptive else None,
         "per_seed": per_seed,
     }
     return out
