@@ -72,54 +72,68 @@ def collect(
     n_envs = min(vector, episodes)
     envs = [make_env(env_name, **({} if max_steps is None else {"max_steps": max_steps})) for _ in range(n_envs)]
     experts = [make_expert(expert_name or env_name, seed) for _ in range(n_envs)]
-    successes = 0
-    total_steps = 0
+    successes = total_steps = 0
     with EpisodeWriter(out, attrs={"env": env_name, "fps": int(getattr(envs[0], "fps", 10)),
                                    "source": "dagger", "triple": str(triple), "beta": beta}) as writer:
         for g0 in range(0, episodes, n_envs):
             seeds = list(range(seed + g0, seed + min(g0 + n_envs, episodes)))
-            live = []
-            for env, expert, s in zip(envs, experts, seeds, strict=False):
-                obs = env.reset(s)
-                expert.reset(s)
-                live.append({"env": env, "expert": expert, "seed": s, "hist": [obs["state"]] * cfg.n_obs_steps,
-                             "states": [], "labels": [], "success": [], "done": bool(env.success)})
-            while True:
-                active = [e for e in live if not e["done"]]
-                if not active:
-                    break
-                batch = np.stack([np.stack(e["hist"]) for e in active])
-                actions, _ = policy.act(batch, triple, gen)
-                for e, chunk in zip(active, actions, strict=True):
-                    use_expert = mix.random() < beta
-                    for a in chunk:
-                        env = e["env"]
-                        label = np.asarray(e["expert"].act(env), dtype=np.float32)
-                        e["states"].append(e["hist"][-1])
-                        e["labels"].append(label)
-                        obs, _, done, info = env.step(label if use_expert else a)
-                        e["success"].append(bool(info.get("success", False)))
-                        e["hist"] = [*e["hist"][1:], obs["state"]]
-                        if done:
-                            e["done"] = True
-                            break
+            live = [_start(env, expert, s, cfg.n_obs_steps) for env, expert, s in zip(envs, experts, seeds, strict=False)]
+            while _control_step(live, policy, triple, gen, mix, beta):
+                pass
             for e in live:
                 if not e["states"]:
                     continue  # solved at reset: nothing visited
-                ok = bool(e["success"][-1])
-                successes += ok
+                successes += _write(writer, e, expert_name or env_name)
                 total_steps += len(e["states"])
-                writer.add_episode(
-                    {"state": np.stack(e["states"]).astype(np.float32), "action": np.stack(e["labels"]),
-                     "success": np.asarray(e["success"], dtype=bool)},
-                    info={"seed": e["seed"], "expert": f"dagger-relabel:{expert_name or env_name}",
-                          "success": ok},
-                )
             if progress is not None:
                 progress(min(g0 + n_envs, episodes) / episodes, f"DAgger rollouts {min(g0 + n_envs, episodes)}/{episodes}")
     for env in envs:
         env.close()
     return {"out": str(out), "episodes": episodes, "steps": total_steps, "rollout_success": successes / episodes}
+
+
+def _start(env: Any, expert: Any, seed: int, n_obs_steps: int) -> dict[str, Any]:
+    """A rollout slot reset to ``seed``: its observation history and the visited states with expert labels."""
+    obs = env.reset(seed)
+    expert.reset(seed)
+    return {"env": env, "expert": expert, "seed": seed, "hist": [obs["state"]] * n_obs_steps,
+            "states": [], "labels": [], "success": [], "done": bool(env.success)}
+
+
+def _control_step(live: list[dict[str, Any]], policy: Any, triple: Triple, gen: torch.Generator,
+                  mix: np.random.Generator, beta: float) -> bool:
+    """One batched policy call for the running slots; each runs its chunk (or, with probability beta, the
+    expert's actions), recording every visited state with the expert's action. False when none is running."""
+    active = [e for e in live if not e["done"]]
+    if not active:
+        return False
+    batch = np.stack([np.stack(e["hist"]) for e in active])
+    actions, _ = policy.act(batch, triple, gen)
+    for e, chunk in zip(active, actions, strict=True):
+        use_expert = mix.random() < beta
+        for a in chunk:
+            env = e["env"]
+            label = np.asarray(e["expert"].act(env), dtype=np.float32)
+            e["states"].append(e["hist"][-1])
+            e["labels"].append(label)
+            obs, _, done, info = env.step(label if use_expert else a)
+            e["success"].append(bool(info.get("success", False)))
+            e["hist"] = [*e["hist"][1:], obs["state"]]
+            if done:
+                e["done"] = True
+                break
+    return True
+
+
+def _write(writer: Any, e: dict[str, Any], expert: str) -> bool:
+    """Append the slot's relabelled episode; returns whether the rollout succeeded."""
+    ok = bool(e["success"][-1])
+    writer.add_episode(
+        {"state": np.stack(e["states"]).astype(np.float32), "action": np.stack(e["labels"]),
+         "success": np.asarray(e["success"], dtype=bool)},
+        info={"seed": e["seed"], "expert": f"dagger-relabel:{expert}", "success": ok},
+    )
+    return ok
 
 
 def dagger(
