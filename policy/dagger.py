@@ -77,7 +77,8 @@ def collect(
                                    "source": "dagger", "triple": str(triple), "beta": beta}) as writer:
         for g0 in range(0, episodes, n_envs):
             seeds = list(range(seed + g0, seed + min(g0 + n_envs, episodes)))
-            live = [_start(env, expert, s, cfg.n_obs_steps) for env, expert, s in zip(envs, experts, seeds, strict=False)]
+            live = [_start(env, expert, s, cfg.n_obs_steps)
+                    for env, expert, s in zip(envs, experts, seeds, strict=False)]
             while _control_step(live, policy, triple, gen, mix, beta):
                 pass
             for e in live:

@@ -230,8 +230,8 @@ def _make_envs(env_name: str, cfg: Any, n: int, max_steps: int | None,
 
     envs = [make() for _ in range(n)]
     if envs[0].state_dim != cfg.state_dim or envs[0].action_dim != cfg.action_dim:
-        raise EvaluationError(f"{env_name}: state/action dims {envs[0].state_dim}/{envs[0].action_dim} do not match "
-                              f"the checkpoint's {cfg.state_dim}/{cfg.action_dim}")
+        raise EvaluationError(f"{env_name}: state/action dims {envs[0].state_dim}/{envs[0].action_dim} do not "
+                              f"match the checkpoint's {cfg.state_dim}/{cfg.action_dim}")
     return envs
 
 

@@ -322,7 +322,8 @@ class _Run:
             self.scheduler.load_state_dict(saved["scheduler"])
             self.g_shuffle.set_state(saved["g_shuffle"])
             self.g_noise.set_state(saved["g_noise"])
-            self.epoch, self.batch_pos, self.step = int(saved["epoch"]), int(saved["batch_pos"]), int(saved["step"])
+            self.epoch, self.batch_pos = int(saved["epoch"]), int(saved["batch_pos"])
+            self.step = int(saved["step"])
             self.perm = saved["perm"]
             self.losses = [float(x) for x in saved["losses"].tolist()]
             self.elapsed_before = float(saved.get("elapsed_s", 0.0))
@@ -380,7 +381,8 @@ class _Run:
     def state(self) -> dict[str, Any]:
         """Everything a resumed run needs to continue bit for bit."""
         return {
-            "model": self.model.state_dict(), "ema": self.ema.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "model": self.model.state_dict(), "ema": self.ema.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(), "g_shuffle": self.g_shuffle.get_state(),
             "g_noise": self.g_noise.get_state(), "epoch": self.epoch, "batch_pos": self.batch_pos,
             "step": self.step, "perm": self.perm, "losses": torch.tensor(self.losses, dtype=torch.float64),

@@ -110,7 +110,8 @@ def fit(setting: FitSetting, train_idx: np.ndarray, val_idx: np.ndarray, ckpt: P
             stop_early = _keep_best(net, state, entry, score, params)
             if ckpt is not None:
                 save_fit_state(ckpt, setting.fingerprint, net.model, net.opt, setting.device, state)
-            report(1.0 if state["done"] else epoch / params.epochs, _epoch_message(entry, params, state, stop_early))
+            fraction = 1.0 if state["done"] else epoch / params.epochs
+            report(fraction, _epoch_message(entry, params, state, stop_early))
     return _finish(net, state, setting, t0, resumed)
 
 
@@ -175,7 +176,10 @@ def _train_epoch(net: _Net, setting: FitSetting, train_idx: np.ndarray, epoch: i
 
 def _train_batch(net: _Net, setting: FitSetting, rows: np.ndarray) -> float:
     """One optimizer step on the given rows -> its loss."""
-    xb = setting.train_batch(rows) if setting.train_batch is not None else setting.prepared[torch.from_numpy(rows)]
+    if setting.train_batch is not None:
+        xb = setting.train_batch(rows)
+    else:
+        xb = setting.prepared[torch.from_numpy(rows)]
     if net.augment is not None:
         xb = net.augment(xb)
     xb = setting.pre.normalize(xb).to(setting.device).contiguous(memory_format=torch.channels_last)

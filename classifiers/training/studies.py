@@ -27,7 +27,8 @@ def data_efficiency(setting: FitSetting, data: CheckedData, classes: list[str], 
     train_idx, test_idx = data.index["train"], data.index["test"]
     order = train_idx[np.random.default_rng(setting.seed).permutation(len(train_idx))]
     done = load_study_rows(ckdir, setting.fingerprint)
-    sub = dataclasses.replace(setting, params=dataclasses.replace(p, data_efficiency=None, noise_robustness=None))
+    sub_params = dataclasses.replace(p, data_efficiency=None, noise_robustness=None)
+    sub = dataclasses.replace(setting, params=sub_params)
     test_images = take(data.images, test_idx)
     rows = []
     fit_no = 0
@@ -38,8 +39,8 @@ def data_efficiency(setting: FitSetting, data: CheckedData, classes: list[str], 
             continue
         fit_no += 1
         if str(n) not in done:
-            result = fit(sub, order[:n], data.index["val"], study_checkpoint(ckdir, n), part(fit_no, f"[{n} images] "),
-                         should_stop)
+            result = fit(sub, order[:n], data.index["val"], study_checkpoint(ckdir, n),
+                         part(fit_no, f"[{n} images] "), should_stop)
             clf = CNNClassifier(result.model, setting.pre, classes, device="cpu")
             probs = clf.predict(test_images) if len(test_idx) else np.zeros((0, len(classes)), np.float32)
             acc = evaluate(probs, data.hard[test_idx], classes)["accuracy"]

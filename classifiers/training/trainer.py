@@ -53,8 +53,8 @@ def train_classifier(
     part = _progress_parts(run, tell)
     train = run.data.index["train"]
     tell(0.0, f"training {kind} on {len(train)} images ({run.device.type})")
-    result = fit(setting, train, run.data.index["val"], run.ckdir / CHECKPOINT if run.ckdir else None, part(0, ""),
-                 should_stop)
+    ckpt = run.ckdir / CHECKPOINT if run.ckdir else None
+    result = fit(setting, train, run.data.index["val"], ckpt, part(0, ""), should_stop)
     # evaluation on CPU, through the same predict path the loaded artifact uses
     clf = CNNClassifier(result.model, setting.pre, run.classes, dict(run.mapping), device="cpu")
     metrics, test_probs = _evaluate(clf, run)

@@ -147,8 +147,8 @@ def build_fewshot(
         vlm = load_vlm(model_path, device=device, precision=precision, image_size=image_size)
 
     def classifier(k: int) -> tuple[FewShotClassifier, dict[str, list[Exemplar]]]:
-        ex_images, picked = choose_exemplars(imgs, targets, classes, k, split=data.split, agreement=data.agreement,
-                                             episodes=data.episodes)
+        ex_images, picked = choose_exemplars(imgs, targets, classes, k, split=data.split,
+                                             agreement=data.agreement, episodes=data.episodes)
         return FewShotClassifier(spec, ex_images, vlm=vlm, image_size=image_size), picked
 
     clf, picked = classifier(shots)
@@ -164,7 +164,8 @@ def build_fewshot(
                                   for i, k in enumerate(studies)]
     if should_stop is not None and should_stop():
         raise Cancelled("few-shot build cancelled")
-    write_fewshot_artifact(out, clf, picked, vlm.ref, data.mapping, metrics=metrics, snapshot=snapshot, shots=shots)
+    write_fewshot_artifact(out, clf, picked, vlm.ref, data.mapping, metrics=metrics, snapshot=snapshot,
+                           shots=shots)
     say(1.0, f"wrote {out}")
     return Path(out)
 

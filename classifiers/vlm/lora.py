@@ -361,7 +361,8 @@ class _LoraTraining:
         self.mapping = data.mapping
         if len(data.images) != len(data.targets):
             raise VLMError(f"images: {len(data.images)} images but {len(data.targets)} targets")
-        self.imgs = [resize(as_uint8_rgb(im, f"images[{i}]"), self.p.image_size) for i, im in enumerate(data.images)]
+        size = self.p.image_size
+        self.imgs = [resize(as_uint8_rgb(im, f"images[{i}]"), size) for i, im in enumerate(data.images)]
         self.hard, self.soft = hard_labels(np.asarray(data.targets), len(self.classes))
         split = data.split
         train_mask = np.ones(len(self.imgs), bool) if split is None else np.asarray(split).astype(str) == "train"
@@ -385,7 +386,8 @@ class _LoraTraining:
         self.quant = resolve_quantization(p.quantization, self.dev)
         self.notes: list[str] = []
         if p.quantization not in ("none", None) and self.quant == "none":
-            self.notes.append(f"CUDA is not available: training unquantised on {self.dev} (asked for {p.quantization})")
+            self.notes.append(f"CUDA is not available: training unquantised on {self.dev} "
+                              f"(asked for {p.quantization})")
             if self.main:
                 self.say(0.0, self.notes[-1])
         self.ref = check_model_source(self.run.model_path)
@@ -403,8 +405,8 @@ class _LoraTraining:
         if self.main:
             self.say(0.0, "loading the base model")
         # A fresh instance for training: a 4-bit model that already ran inference fails to train (FACTS).
-        vlm = load_vlm(self.ref.path, device=str(self.accelerator.device), precision=p.precision, quantization=quant,
-                       image_size=p.image_size,
+        vlm = load_vlm(self.ref.path, device=str(self.accelerator.device), precision=p.precision,
+                       quantization=quant, image_size=p.image_size,
                        device_map={"": self.accelerator.local_process_index} if quant != "none" else None)
         model = vlm.model
         model.config.use_cache = False
@@ -521,8 +523,8 @@ class _LoraTraining:
         stats = torch.tensor(sums, dtype=torch.float64, device=accelerator.device)
         stats = accelerator.reduce(stats, reduction="sum")
         loss_mean = float(stats[0] / stats[2])
-        self.history.append({"step": self.step, "epoch": epoch + 1, "loss": loss_mean,
-                             "accuracy": float(stats[1] / stats[2]), "lr": float(self.scheduler.get_last_lr()[0])})
+        accuracy, lr = float(stats[1] / stats[2]), float(self.scheduler.get_last_lr()[0])
+        self.history.append({"step": self.step, "epoch": epoch + 1, "loss": loss_mean, "accuracy": accuracy, "lr": lr})
         self.step_times.append(time.perf_counter() - t0)
         if self.main:
             self.say(self.step / self.schedule.total,
@@ -587,7 +589,8 @@ class _LoraTraining:
         }
         if torch.cuda.is_available() and self.dev.startswith("cuda"):
             timing["peak_gpu_memory_mb"] = torch.cuda.max_memory_allocated() / 2**20
-        metrics.update({"history": history, "timing": timing, "ranks": self.ranks, "prompt_tokens": self.prompt_tokens})
+        metrics.update({"history": history, "timing": timing, "ranks": self.ranks,
+                        "prompt_tokens": self.prompt_tokens})
         if history:
             metrics["train_loss_first"] = history[0]["loss"]
             metrics["train_loss_last"] = history[-1]["loss"]

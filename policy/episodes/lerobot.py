@@ -419,8 +419,8 @@ def import_lerobot(
     ep_rows = _episode_rows(src)
     fps = src.fps
     attrs: dict[str, Any] = dict(src.dasip.get("attrs", {}))
-    attrs.update({"fps": int(fps) if fps.is_integer() else fps,
-                  "source": {"format": "lerobot", "path": str(src.root.resolve()), "codebase_version": src.version}})
+    source = {"format": "lerobot", "path": str(src.root.resolve()), "codebase_version": src.version}
+    attrs.update({"fps": int(fps) if fps.is_integer() else fps, "source": source})
     if env is not None or "env" not in attrs:
         attrs["env"] = env or src.info.get("robot_type")
     data_cache: dict[Path, Any] = {}

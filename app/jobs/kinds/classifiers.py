@@ -232,7 +232,8 @@ def _run_cnn(kind: str):  # type: ignore[no-untyped-def]
         out = ctx.work_dir / "artifact"
         train_classifier(
             LabelledFrames(images, _targets(snap, params["labels"]), [r.split for r in snap.rows],
-                           list(snap.info.classes), params["mapping"]), out, kind=kind, snapshot=_snapshot_ref(snap), params=params.get("train") or {},
+                           list(snap.info.classes), params["mapping"]), out,
+            kind=kind, snapshot=_snapshot_ref(snap), params=params.get("train") or {},
             seed=int(params["seed"]), progress=_scaled(ctx, 0.02, 1.0), should_stop=ctx.should_stop,
             checkpoint_dir=ctx.checkpoint_dir,
         )
