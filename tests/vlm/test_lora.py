@@ -204,3 +204,18 @@ def test_checkpointing_switches_on_and_off_without_deprecated_calls(tiny_model: 
         assert model.is_activation_checkpointing
         _checkpointing(model, False)
         assert not model.is_activation_checkpointing
+
+
+def test_run_settings_come_from_the_run_and_its_overrides() -> None:
+    """Keyword overrides set fields of LoraRun and of its LoraParams; given params and overrides combine."""
+    from classifiers.vlm.lora import LoraRun
+
+    base = LoraRun(model_path="/m", checkpoint_every=7, params=LoraParams(epochs=2, lr=1e-3))
+    run = LoraRun.build(base, {"epochs": 3, "export_merged": True})
+    assert run.params.epochs == 3 and run.params.lr == 1e-3 and run.export_merged and run.checkpoint_every == 7
+    assert base.params.epochs == 2 and not base.export_merged  # the given run is left as it was
+    run = LoraRun.build(None, {"params": LoraParams(rank=4), "alpha": 8, "device": "cpu"})
+    assert (run.params.rank, run.params.alpha, run.device) == (4, 8, "cpu")
+    assert LoraRun.build(None, {"params": None}).params == LoraParams()
+    with pytest.raises(VLMError, match="LoRA parameter epochs must be at least 1"):
+        LoraRun.build(base, {"epochs": 0})
