@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from fastapi import FastAPI
 
-from app.api.errors import install_error_handlers
+from app.api.errors import ERROR_RESPONSES, install_error_handlers
+from app.api.limits import BodyLimits
 from app.api.routes import (
     artifacts,
     auth,
@@ -84,6 +85,7 @@ def create_app(settings: Settings | None = None, *, run_migrations: bool = True)
         docs_url=None,  # served at /api/docs behind login instead
         redoc_url=None,
         openapi_url=None,
+        responses=ERROR_RESPONSES,
     )
     app.state.settings = settings
     app.state.db = get_database(settings)
@@ -97,5 +99,12 @@ def create_app(settings: Settings | None = None, *, run_migrations: bool = True)
     app.include_router(pages_router)
     app.include_router(jobs_pages_router)
     app.include_router(rollouts_pages_router)
+    # Added last = outermost: forwarded headers first, then the security headers on every answer (the body
+    # limits' own 401/403/413 included).
+    app.add_middleware(BodyLimits)
     app.add_middleware(SecurityHeaders)
+    if settings.trusted_proxies:
+        from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
+
+        app.add_middleware(ProxyHeadersMiddleware, trusted_hosts=list(settings.trusted_proxies))
     return app

@@ -14,9 +14,12 @@ never adds the Authorization header by itself.
 
 from __future__ import annotations
 
+import re
 from typing import Annotated
+from urllib.parse import urlsplit
 
 from fastapi import Depends, Path, Request
+from pydantic import BeforeValidator
 
 from app.core import security
 from app.core.config import Settings
@@ -112,8 +115,56 @@ def csrf_token(request: Request) -> str | None:
 # Path ids checked before anything else: a malformed one (e.g. "../x") names nothing, so the answer is 404.
 ProjectName = Annotated[str, Path(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$", description="project name")]
 SnapshotId = Annotated[str, Path(pattern=r"^snap-[0-9a-f]{16}$")]
-RowId = Annotated[int, Path(ge=1, le=2**62)]  # frame, episode, user and token ids
+# Ids are INTEGER columns: 32 bits on PostgreSQL (SQLite's take 64). A larger id names nothing; sent to the
+# database it would be an overflow error (a 500), so it is refused before.
+MAX_ID = 2**31 - 1
+_DIGITS = re.compile(r"[0-9]+")
+
+
+def _plain_digits(value: object) -> object:
+    # Query and path values arrive as text; pydantic would also read "1.0", "+5" and " 5" as numbers.
+    if isinstance(value, str) and not _DIGITS.fullmatch(value):
+        raise ValueError("must be a whole number written in digits")
+    return value
+
+
+def parse_id(text: str | None) -> int | None:
+    """An id from a page's path or query: plain digits from 1 to MAX_ID, else None (str.isdigit() also takes
+    "²", which int() refuses)."""
+    if not text or not _DIGITS.fullmatch(text) or len(text) > 10:
+        return None
+    value = int(text)
+    return value if 1 <= value <= MAX_ID else None
+
+
+PlainInt = BeforeValidator(_plain_digits)  # put it in the Annotated[int, ...] of every integer query/path value
+RowId = Annotated[int, Path(ge=1, le=MAX_ID), PlainInt]  # frame, episode, user and token ids
+JobId = Annotated[int, Path(ge=1, le=MAX_ID, description="job id"), PlainInt]
 
 
 def client_ip(request: Request) -> str:
+    """The TCP peer; the forwarded client only when the peer is in DASIP_TRUSTED_PROXIES (see app.main)."""
     return request.client.host if request.client else "unknown"
+
+
+def check_same_origin(request: Request, settings: Settings) -> None:
+    """Refuse a cookie-setting POST sent by another site's page (login CSRF: a hidden form on evil.example would
+    log the victim's browser into the attacker's account, and what the victim labels goes to that account).
+
+    Browsers name the sending page's origin in `Origin` (or at least `Referer`); it must be this server (the
+    request's Host) or one of DASIP_ORIGINS. Scripts send neither header and pass: they hold their own cookies.
+    """
+    origin = request.headers.get("origin")
+    if origin is None:
+        referer = request.headers.get("referer")
+        if not referer:
+            return
+        parts = urlsplit(referer)
+        origin = f"{parts.scheme}://{parts.netloc}"
+    origin = origin.strip().rstrip("/").lower()
+    host = request.headers.get("host", "").strip().lower()
+    netloc = urlsplit(origin).netloc if origin != "null" else ""
+    if (netloc and netloc == host) or origin in {o.lower() for o in settings.origins}:
+        return
+    raise Forbidden("cross-site request refused: the Origin is not this studio (add it to DASIP_ORIGINS if a "
+                    "proxy changes the Host header)")

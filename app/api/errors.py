@@ -1,4 +1,9 @@
-"""Every error leaves as JSON {"detail": "<message>"}; a traceback never reaches a client."""
+"""Every error leaves as JSON {"detail": "<message>"}; a traceback never reaches a client.
+
+`ErrorOut` is that body in the OpenAPI schema: `ERROR_RESPONSES` declares it for every operation's 4xx and 5xx
+answers (FastAPI's own validation-error array is never sent, so it is not declared either). A message is cut to
+`DETAIL_MAX` characters: messages quote what the client sent, and that must not come back unbounded.
+"""
 
 from __future__ import annotations
 
@@ -9,11 +14,31 @@ from urllib.parse import quote
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, RedirectResponse, Response
+from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.services.errors import NotAuthenticated, ServiceError, Throttled
 
 log = logging.getLogger("app.api")
+
+DETAIL_MAX = 1000
+
+
+class ErrorOut(BaseModel):
+    """The body of every error answer."""
+
+    detail: str = Field(description="what went wrong, for a person to read")
+
+
+ERROR_RESPONSES: dict[int | str, dict] = {
+    "4XX": {"model": ErrorOut, "description": "refused: 401 not logged in, 403 no right or CSRF, 404 unknown, "
+            "409 conflict, 413 too large, 415 file type, 422 wrong value, 429 throttled"},
+    "5XX": {"model": ErrorOut, "description": "a server error (logged on the server) or a service it needs is down"},
+}
+
+
+def _short(message: str) -> str:
+    return message if len(message) <= DETAIL_MAX else message[: DETAIL_MAX - 1] + "…"
 
 
 def _wants_page(request: Request) -> bool:
@@ -66,12 +91,12 @@ def install_error_handlers(app: FastAPI) -> None:
         headers = {"Retry-After": str(exc.retry_after)} if isinstance(exc, Throttled) else None
         if isinstance(exc, NotAuthenticated):
             headers = {"WWW-Authenticate": "Bearer"}
-        return JSONResponse({"detail": exc.message}, status_code=exc.status, headers=headers)
+        return JSONResponse({"detail": _short(exc.message)}, status_code=exc.status, headers=headers)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_request: Request, exc: RequestValidationError) -> Response:
         status, message = _validation_message(exc)
-        return JSONResponse({"detail": message}, status_code=status)
+        return JSONResponse({"detail": _short(message)}, status_code=status)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
@@ -81,7 +106,8 @@ def install_error_handlers(app: FastAPI) -> None:
                 # A browser asked for a page path that matches no route: the studio's 404 page, not JSON.
                 return await _not_found_page(request)
             detail = "not found"
-        return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+        return JSONResponse({"detail": _short(detail)}, status_code=exc.status_code,
+                            headers=getattr(exc, "headers", None))
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> Response:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 import os
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -29,6 +30,30 @@ def _env_int(name: str, default: int, minimum: int, maximum: int | None = None) 
     return value
 
 
+def _env_list(name: str) -> tuple[str, ...]:
+    return tuple(part.strip() for part in str(_env(name, "")).split(",") if part.strip())
+
+
+def _env_proxies(name: str) -> tuple[str, ...]:
+    """Comma-separated IP addresses or networks (127.0.0.1, 10.0.0.0/8); "*" is refused: it trusts anyone."""
+    out = _env_list(name)
+    for item in out:
+        try:
+            ipaddress.ip_network(item, strict=False)
+        except ValueError:
+            raise SettingsError(f"{name}: {item!r} is not an IP address or network") from None
+    return out
+
+
+def _env_origins(name: str) -> tuple[str, ...]:
+    out = tuple(o.rstrip("/") for o in _env_list(name))
+    for item in out:
+        scheme, sep, rest = item.partition("://")
+        if scheme not in ("http", "https") or not sep or not rest or "/" in rest:
+            raise SettingsError(f"{name}: {item!r} is not an origin like https://studio.example")
+    return out
+
+
 @dataclass(frozen=True)
 class Settings:
     data_dir: Path
@@ -43,6 +68,13 @@ class Settings:
     login_failures_allowed: int = 10
     login_window_s: int = 15 * 60
     upload_max_bytes: int = 2 * 1024**3  # DASIP_UPLOAD_MAX_BYTES: largest dataset upload (and its unpacked size)
+    body_max_bytes: int = 1024**2  # DASIP_BODY_MAX_BYTES: largest request body of every route but the uploads
+    # DASIP_TRUSTED_PROXIES: addresses / networks of reverse proxies whose X-Forwarded-For and X-Forwarded-Proto
+    # are believed; empty (the default): the TCP peer is the client, forwarded headers are ignored.
+    trusted_proxies: tuple[str, ...] = ()
+    # DASIP_ORIGINS: origins besides the request's own host that may send a login (e.g. https://studio.example
+    # when a proxy rewrites the Host header).
+    origins: tuple[str, ...] = ()
     extra: dict[str, str] = field(default_factory=dict)
 
     @property
@@ -84,6 +116,9 @@ class Settings:
             vlm_path=_env("DASIP_VLM_PATH"),
             demo=_env("DASIP_DEMO", "1") not in ("0", "false", "no"),
             upload_max_bytes=_env_int("DASIP_UPLOAD_MAX_BYTES", 2 * 1024**3, 1),
+            body_max_bytes=_env_int("DASIP_BODY_MAX_BYTES", 1024**2, 1024),
+            trusted_proxies=_env_proxies("DASIP_TRUSTED_PROXIES"),
+            origins=_env_origins("DASIP_ORIGINS"),
         )
 
 

@@ -14,6 +14,7 @@ SESSION_COOKIE = "dasip_session"
 CSRF_HEADER = "X-CSRF-Token"
 TOKEN_PREFIX = "dsp_"  # personal API tokens start with this, so a leaked one is easy to spot
 MIN_PASSWORD_LENGTH = 8
+MAX_PASSWORD_LENGTH = 1024  # a bound for request bodies; argon2 itself takes any length
 
 
 @lru_cache(maxsize=1)

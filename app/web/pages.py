@@ -20,7 +20,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.staticfiles import StaticFiles
 from starlette.types import Scope
 
-from app.api.deps import OptionalUser, csrf_token
+from app.api.deps import OptionalUser, csrf_token, parse_id
 from app.core import security
 from app.models import Role
 from app.services import projects as project_service
@@ -226,7 +226,7 @@ async def label_page(request: Request, user: OptionalUser, project: str) -> Resp
 @router.get("/projects/{project}/timeline")
 async def timeline_page(request: Request, user: OptionalUser, project: str, episode: str | None = None) -> Response:
     # A malformed ?episode= opens the first episode that needs votes instead of answering a JSON error.
-    chosen = int(episode) if episode and episode.isdigit() else None
+    chosen = parse_id(episode)
     return await _project_page(request, user, project, "timeline.html", "timeline", episode=chosen)
 
 

@@ -12,7 +12,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import OptionalUser
+from app.api.deps import OptionalUser, parse_id
 from app.jobs.artifacts import ARTIFACT_ID_RE
 from app.models import Artifact, Job, Role
 from app.web.pages import PROJECT_RE, gate, not_found, register_nav, render
@@ -39,11 +39,10 @@ async def jobs_page(request: Request, user: OptionalUser, project: str | None = 
 async def job_page(request: Request, user: OptionalUser, job_id: str) -> Response:
     if (denied := gate(request, user, Role.researcher)) is not None:
         return denied
-    if not job_id.isdigit() or not 1 <= int(job_id) <= 2**62 \
-            or not await run_in_threadpool(_exists, request, Job, int(job_id)):
-        return not_found(request, user, f"There is no job {job_id!r}.")
-    return render(request, "jobs_detail.html", user, active="jobs", page_data={"job_id": int(job_id)},
-                  job_id=int(job_id))
+    number = parse_id(job_id)
+    if number is None or not await run_in_threadpool(_exists, request, Job, number):
+        return not_found(request, user, f"There is no job {job_id[:40]!r}.")
+    return render(request, "jobs_detail.html", user, active="jobs", page_data={"job_id": number}, job_id=number)
 
 
 @router.get("/artifacts")

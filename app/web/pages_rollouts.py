@@ -11,7 +11,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import OptionalUser
+from app.api.deps import OptionalUser, parse_id
 from app.jobs.rollouts import KINDS
 from app.models import Job, Role
 from app.web.pages import gate, not_found, register_nav, render
@@ -37,10 +37,9 @@ async def rollouts_page(request: Request, user: OptionalUser) -> Response:
 async def rollout_page(request: Request, user: OptionalUser, job_id: str) -> Response:
     if (denied := gate(request, user, Role.researcher)) is not None:
         return denied
-    kind = None
-    if job_id.isdigit() and 1 <= int(job_id) <= 2**62:
-        kind = await run_in_threadpool(_kind, request, int(job_id))
+    number = parse_id(job_id)
+    kind = None if number is None else await run_in_threadpool(_kind, request, number)
     if kind not in KINDS:
-        return not_found(request, user, f"There is no rollout or calibration job {job_id!r}.")
+        return not_found(request, user, f"There is no rollout or calibration job {job_id[:40]!r}.")
     return render(request, "rollout_detail.html", user, active="rollouts",
-                  page_data={"job_id": int(job_id), "kind": kind}, job_id=int(job_id), kind=kind)
+                  page_data={"job_id": number, "kind": kind}, job_id=number, kind=kind)

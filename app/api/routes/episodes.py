@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from fastapi import APIRouter
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
-from app.api.deps import CurrentUser, DbDep, RowId
+from app.api.deps import MAX_ID, CurrentUser, DbDep, RowId
 from app.services import episodes as episode_service
 from app.services import votes as vote_service
 
@@ -13,13 +13,13 @@ router = APIRouter(prefix="/api/episodes", tags=["episodes"])
 
 
 class SegmentBody(BaseModel):
-    start: int  # first step index, inclusive
-    end: int  # last step index, inclusive
-    label: str
+    start: int = Field(ge=0, le=MAX_ID, description="first step index, inclusive")
+    end: int = Field(ge=0, le=MAX_ID, description="last step index, inclusive")
+    label: str = Field(max_length=16)
 
 
 class TimelineBody(BaseModel):
-    segments: list[SegmentBody]
+    segments: list[SegmentBody] = Field(max_length=10000)
 
 
 @router.get("/{episode_id}")

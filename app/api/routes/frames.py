@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import FileResponse, JSONResponse, Response
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from app.api.deps import CurrentUser, DbDep, RowId, SettingsDep
 from app.models import Frame, Role
@@ -19,7 +19,7 @@ router = APIRouter(prefix="/api/frames", tags=["frames"])
 
 
 class VoteBody(BaseModel):
-    label: str  # one of the project's letters, or "unsure"
+    label: str = Field(max_length=16, description='one of the project\'s letters, or "unsure"')
 
 
 # `?next=1`: the answer also carries the next frame, leased in the same transaction (one round trip a vote).

@@ -1,4 +1,8 @@
-"""Imports for researchers: upload a dataset file (any format of the episode store's importers)."""
+"""Imports for researchers: upload a dataset file (any format of the episode store's importers).
+
+The upload's sender (login, CSRF, researcher role) and its size are checked by `app.api.limits.BodyLimits`
+before FastAPI reads the form: a refused upload is never spooled to disk.
+"""
 
 from __future__ import annotations
 
@@ -6,13 +10,12 @@ import shutil
 from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
+from fastapi import APIRouter, Depends, File, Form, UploadFile
 from fastapi.responses import JSONResponse
 
 from app.api.deps import DbDep, ProjectName, ResearcherUser, SettingsDep
 from app.jobs import service as job_service
 from app.services import imports as import_service
-from app.services.errors import Invalid, TooLarge
 from app.services.projects import get_project
 
 router = APIRouter(prefix="/api/projects", tags=["imports"])
@@ -47,13 +50,12 @@ def list_imports(project: ProjectName, _user: ResearcherUser, db: DbDep) -> list
 
 @router.post("/{project}/imports", status_code=201, response_model=None)
 def upload(
-    request: Request,
     user: ResearcherUser,
     target: Target,
     db: DbDep,
     settings: SettingsDep,
     file: UploadFile = File(..., description=".zip (zarr / LeRobot / image folder), .hdf5 (robomimic) or a video"),
-    every: int = Form(5),
+    every: int = Form(5, ge=1, le=100000, description="take every n-th step as a frame to label"),
     adaptive: bool = Form(True),
     background: bool = Form(False, description="import in an `import` job: answer 202 with the job at once"),
 ) -> dict | JSONResponse:
@@ -63,12 +65,7 @@ def upload(
     zip's directory: 4xx now), and an import job does the rest: 202 with the job (follow `GET /api/jobs/{id}`;
     its result is this route's usual answer)."""
     limit = settings.upload_max_bytes
-    declared = request.headers.get("content-length")
-    if declared and declared.isdigit() and int(declared) > limit + 1024 * 1024:
-        raise TooLarge(f"upload larger than the limit of {limit} bytes")
     if background:
-        if not 1 <= every <= 100000:
-            raise Invalid(f"every: must be from 1 to 100000, not {every}")
         saved = import_service.save_upload(db, settings, target.project, file.filename or "upload", file.file,
                                            limit=limit, create=target.create)
         params = {"project": target.project, "upload": saved.token, "filename": saved.display,

@@ -2,26 +2,26 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Path, Query
-from pydantic import BaseModel, ConfigDict
+from fastapi import APIRouter, Query
+from pydantic import BaseModel, ConfigDict, Field
 
-from app.api.deps import DbDep, ResearcherUser, SettingsDep
+from app.api.deps import MAX_ID, DbDep, JobId, PlainInt, ResearcherUser, SettingsDep
 from app.jobs import service as job_service
 from app.jobs.registry import all_kinds, get_kind
+from app.jobs.service import MAX_ATTEMPTS_LIMIT
 from app.services.errors import Forbidden
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"])
 
-JobId = Path(ge=1, le=2**62, description="job id")
 
 
 class NewJob(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    kind: str
+    kind: str = Field(max_length=64)
     params: dict[str, Any] = {}
-    max_attempts: int | None = None  # default DASIP_JOB_MAX_ATTEMPTS
+    max_attempts: int | None = Field(None, ge=1, le=MAX_ATTEMPTS_LIMIT)  # default DASIP_JOB_MAX_ATTEMPTS
 
 
 @router.get("/kinds")
@@ -39,8 +39,8 @@ def workers(_user: ResearcherUser, db: DbDep, settings: SettingsDep) -> list[dic
 @router.get("")
 def list_jobs(
     _user: ResearcherUser, db: DbDep, status: str | None = None, kind: str | None = None,
-    project: str | None = None, mine: bool = False, limit: int = Query(50, ge=1, le=500),
-    before: int | None = Query(None, ge=1),
+    project: str | None = None, mine: bool = False, limit: Annotated[int, Query(ge=1, le=500), PlainInt] = 50,
+    before: Annotated[int | None, Query(ge=1, le=MAX_ID, description="only jobs with a smaller id"), PlainInt] = None,
 ) -> list[dict]:
     """Newest first; `before=<id>` pages back."""
     return job_service.list_jobs(db, status=status, kind=kind, project=project,
@@ -60,15 +60,16 @@ def create_job(body: NewJob, user: ResearcherUser, db: DbDep, settings: Settings
 
 @router.get("/{job_id}")
 def get_job(
-    _user: ResearcherUser, db: DbDep, job_id: int = JobId, log_after: int = Query(0, ge=0),
-    log_limit: int = Query(500, ge=1, le=2000),
+    _user: ResearcherUser, db: DbDep, job_id: JobId,
+    log_after: Annotated[int, Query(ge=0, le=MAX_ID, description="log line id to start after"), PlainInt] = 0,
+    log_limit: Annotated[int, Query(ge=1, le=2000), PlainInt] = 500,
 ) -> dict:
     """The job with its log lines after id `log_after` (poll with the last `log_next` for a live log)."""
     return job_service.get_job(db, job_id, log_after=log_after, log_limit=log_limit)
 
 
 @router.post("/{job_id}/cancel")
-def cancel_job(user: ResearcherUser, db: DbDep, job_id: int = JobId) -> dict:
+def cancel_job(user: ResearcherUser, db: DbDep, job_id: JobId) -> dict:
     """A queued job is cancelled at once; a running one stops at its next check (within seconds)."""
     job_service.cancel_job(db, job_id, user.id, user.role)
     return job_service.get_job(db, job_id, log_after=None)

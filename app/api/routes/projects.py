@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from app.api.deps import AdminUser, CurrentUser, DbDep, ProjectName, ResearcherUser
 from app.services import agreement as agreement_service
@@ -16,19 +16,33 @@ from app.services import queue as queue_service
 router = APIRouter(prefix="/api/projects", tags=["projects"])
 
 
+# Every text has a bound: a project is in every `GET /api/projects` answer.
+TITLE_MAX, DESCRIPTION_MAX = 200, 4000
+
+
+class LabelIn(BaseModel):
+    letter: str = Field(max_length=8, description="one upper-case letter or digit")
+    name: str | None = Field(None, max_length=64)
+    description: str | None = Field(None, max_length=2000)
+
+
 class NewProject(BaseModel):
-    name: str
-    title: str = ""
-    description: str = ""
-    labels: list[dict[str, Any]] | None = None  # default: the paper's six (I N G S C E)
-    k: int = 3
+    name: str = Field(max_length=64)
+    title: str = Field("", max_length=TITLE_MAX)
+    description: str = Field("", max_length=DESCRIPTION_MAX)
+    labels: list[LabelIn] | None = Field(None, max_length=36)  # default: the paper's six (I N G S C E)
+    k: int = Field(3, ge=1, le=project_service.MAX_K)
 
 
 class ProjectPatch(BaseModel):
-    title: str | None = None
-    description: str | None = None
-    labels: list[dict[str, Any]] | None = None
-    k: int | None = None
+    title: str | None = Field(None, max_length=TITLE_MAX)
+    description: str | None = Field(None, max_length=DESCRIPTION_MAX)
+    labels: list[LabelIn] | None = Field(None, max_length=36)
+    k: int | None = Field(None, ge=1, le=project_service.MAX_K)
+
+
+def _labels(labels: list[LabelIn] | None) -> list[dict[str, Any]] | None:
+    return None if labels is None else [label.model_dump(exclude_none=True) for label in labels]
 
 
 @router.get("")
@@ -43,7 +57,7 @@ def list_projects(user: CurrentUser, db: DbDep) -> list[dict]:
 @router.post("", status_code=201)
 def create_project(body: NewProject, admin: AdminUser, db: DbDep) -> dict:
     project = project_service.create_project(
-        db, body.name, title=body.title, description=body.description, labels=body.labels, k=body.k,
+        db, body.name, title=body.title, description=body.description, labels=_labels(body.labels), k=body.k,
         created_by=admin.id,
     )
     return project_service.project_dict(project)
@@ -66,7 +80,7 @@ def get_project(project: ProjectName, user: CurrentUser, db: DbDep) -> dict:
 @router.patch("/{project}")
 def update_project(project: ProjectName, body: ProjectPatch, _admin: AdminUser, db: DbDep) -> dict:
     row = project_service.update_project(
-        db, project, title=body.title, description=body.description, labels=body.labels, k=body.k
+        db, project, title=body.title, description=body.description, labels=_labels(body.labels), k=body.k
     )
     return project_service.project_dict(row)
 

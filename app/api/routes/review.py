@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
-from pydantic import BaseModel
+from typing import Annotated
 
-from app.api.deps import DbDep, ProjectName, ResearcherUser, RowId
+from fastapi import APIRouter, Query
+from pydantic import BaseModel, Field
+
+from app.api.deps import DbDep, PlainInt, ProjectName, ResearcherUser, RowId
 from app.services import review as review_service
 from app.services import votes as vote_service
 
@@ -13,12 +15,13 @@ router = APIRouter(prefix="/api", tags=["review"])
 
 
 class AdjudicationBody(BaseModel):
-    label: str
+    label: str = Field(max_length=16)
 
 
 @router.get("/projects/{project}/review")
-def review_queue(project: ProjectName, _user: ResearcherUser, db: DbDep, limit: int = 200) -> dict:
-    return review_service.review_queue(db, project, limit=min(max(limit, 1), 2000))
+def review_queue(project: ProjectName, _user: ResearcherUser, db: DbDep,
+                 limit: Annotated[int, Query(ge=1, le=2000), PlainInt] = 200) -> dict:
+    return review_service.review_queue(db, project, limit=limit)
 
 
 @router.put("/frames/{frame_id}/adjudication")

@@ -2,21 +2,26 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 from fastapi import APIRouter, Path, Query
 from fastapi.responses import FileResponse
 
-from app.api.deps import DbDep, ResearcherUser, SettingsDep
+from app.api.deps import MAX_ID, DbDep, PlainInt, ResearcherUser, SettingsDep
 from app.jobs import rollouts as rollout_service
 from app.jobs import service as job_service
 
 router = APIRouter(prefix="/api/rollouts", tags=["rollouts"])
 
-JobId = Path(ge=1, le=2**62, description="job id of a rollout or calibrate job")
+JobId = Annotated[int, Path(ge=1, le=MAX_ID, description="job id of a rollout or calibrate job"), PlainInt]
+PlotIndex = Annotated[int, Path(ge=0, le=10000), PlainInt]
+VideoIndex = Annotated[int, Path(ge=0, le=100000), PlainInt]
 _PRIVATE = {"Cache-Control": "private, max-age=3600"}
 
 
 @router.get("")
-def list_rollouts(_user: ResearcherUser, db: DbDep, limit: int = Query(100, ge=1, le=500)) -> list[dict]:
+def list_rollouts(_user: ResearcherUser, db: DbDep,
+                  limit: Annotated[int, Query(ge=1, le=500), PlainInt] = 100) -> list[dict]:
     """Rollout, calibrate and policy-train jobs, newest first (their status, progress and compact result)."""
     out: list[dict] = []
     for kind in ("rollout", "calibrate", "policy-train"):
@@ -26,30 +31,27 @@ def list_rollouts(_user: ResearcherUser, db: DbDep, limit: int = Query(100, ge=1
 
 
 @router.get("/{job_id}")
-def get_rollout(_user: ResearcherUser, db: DbDep, settings: SettingsDep, job_id: int = JobId) -> dict:
+def get_rollout(_user: ResearcherUser, db: DbDep, settings: SettingsDep, job_id: JobId) -> dict:
     """Summary per mode, tables, config, seeds, code version, plots and videos (by position); 409 until the job
     has succeeded."""
     return rollout_service.view(db, settings, job_id)
 
 
 @router.get("/{job_id}/files/{name}", response_class=FileResponse)
-def download(_user: ResearcherUser, db: DbDep, settings: SettingsDep, name: str, job_id: int = JobId,
-             ) -> FileResponse:
+def download(_user: ResearcherUser, db: DbDep, settings: SettingsDep, name: str, job_id: JobId) -> FileResponse:
     """result.json, result.csv, result.episodes.csv (rollout) or calibration.json (calibrate)."""
     path, media = rollout_service.download(db, settings, job_id, name)
     return FileResponse(path, media_type=media, filename=f"job{job_id}-{name}")
 
 
 @router.get("/{job_id}/plots/{index}.png", response_class=FileResponse)
-def plot(_user: ResearcherUser, db: DbDep, settings: SettingsDep, job_id: int = JobId,
-         index: int = Path(ge=0, le=10000)) -> FileResponse:
+def plot(_user: ResearcherUser, db: DbDep, settings: SettingsDep, job_id: JobId, index: PlotIndex) -> FileResponse:
     """A plot listed in the result's `plots` (the success-vs-compute scatter, compute per step by label)."""
     return FileResponse(rollout_service.plot(db, settings, job_id, index), media_type="image/png", headers=_PRIVATE)
 
 
 @router.get("/{job_id}/videos/{index}.mp4", response_class=FileResponse)
-def video(_user: ResearcherUser, db: DbDep, settings: SettingsDep, job_id: int = JobId,
-          index: int = Path(ge=0, le=100000)) -> FileResponse:
+def video(_user: ResearcherUser, db: DbDep, settings: SettingsDep, job_id: JobId, index: VideoIndex) -> FileResponse:
     """An episode video listed in the result's `videos` (label, confidence, triple and NFE drawn on every frame)."""
     return FileResponse(rollout_service.video(db, settings, job_id, index), media_type="video/mp4",
                         headers=_PRIVATE)

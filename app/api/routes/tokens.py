@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from app.api.deps import CurrentUser, DbDep, RowId
 from app.models import Role
@@ -13,7 +13,7 @@ router = APIRouter(prefix="/api/tokens", tags=["tokens"])
 
 
 class NewToken(BaseModel):
-    name: str = "token"
+    name: str = Field("token", max_length=64, description="what the token is for")
 
 
 @router.get("")
