@@ -68,4 +68,8 @@ def serve(
             port=port,
             log_level="info",
             access_log=access_log,
+            # uvicorn would believe X-Forwarded-For from 127.0.0.1 by default, so anyone on the machine could
+            # pick the address the login throttle counts. The app reads forwarded headers itself, and only from
+            # DASIP_TRUSTED_PROXIES.
+            proxy_headers=False,
         )

@@ -72,17 +72,24 @@ def user_list() -> None:
 def user_passwd(
     name: str,
     password_stdin: bool = typer.Option(False, "--password-stdin", help="read the password from standard input"),
+    revoke_tokens: bool = typer.Option(False, "--revoke-tokens",
+                                       help="also revoke the user's API tokens (without it they keep working)"),
 ) -> None:
-    """Set a user's password (ends all of the user's sessions)."""
+    """Set a user's password: all of the user's sessions end; API tokens only with --revoke-tokens."""
     db = open_db()
     password, generated = _read_password(password_stdin)
     try:
         with db.read() as session:
             target = user_service.get_user_by_name(session, name)
-        user_service.update_user(db, target.id, password=password)
+        before = user_service.token_counts(db, target.id)
+        user_service.update_user(db, target.id, password=password, revoke_tokens=revoke_tokens)
     except ServiceError as exc:
         raise CliError(exc.message) from None
-    typer.echo(f"password of {name} changed")
+    typer.echo(f"password of {name} changed; their sessions ended")
+    if revoke_tokens:
+        typer.echo(f"{before} API token(s) revoked")
+    elif before:
+        typer.echo(f"{before} API token(s) still work: add --revoke-tokens to revoke them")
     if generated:
         typer.echo(f"password: {password}")
 

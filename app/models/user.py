@@ -62,7 +62,8 @@ class ApiToken(SQLModel, table=True):
 
 
 class LoginFailure(SQLModel, table=True):
-    """One failed login, counted per (account, IP) for throttling."""
+    """One login attempt that has not succeeded, counted per (account, IP) for throttling. It is written before
+    the password is checked and removed, with the pair's others, when a login succeeds."""
 
     __tablename__ = "login_failure"
     __table_args__ = (Index("ix_login_failure_who", "username", "ip", "at"),)

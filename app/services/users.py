@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
 import re
 from dataclasses import dataclass
 
-from sqlalchemy import bindparam, delete, func, update
+from sqlalchemy import bindparam, delete, func, text, update
 from sqlmodel import Session, select
 
 from app.core import security
@@ -102,6 +103,28 @@ def _revoke_sessions(session: Session, user_id: int, keep: int | None = None) ->
     session.execute(stmt.values(revoked_at=utcnow()))
 
 
+def _revoke_tokens(session: Session, user_id: int) -> int:
+    """Revoke every live API token of the user; returns how many."""
+    result = session.execute(
+        update(ApiToken).where(ApiToken.user_id == user_id, ApiToken.revoked_at.is_(None)).values(revoked_at=utcnow())
+    )
+    return int(result.rowcount or 0)
+
+
+def _active_tokens(session: Session, user_id: int) -> int:
+    return session.exec(
+        select(func.count()).select_from(ApiToken).where(ApiToken.user_id == user_id, ApiToken.revoked_at.is_(None))
+    ).one()
+
+
+@dataclass(frozen=True)
+class TokenCount:
+    """What a password change did to the user's API tokens."""
+
+    revoked: int
+    active: int
+
+
 def update_user(
     db: Database,
     user_id: int,
@@ -109,8 +132,10 @@ def update_user(
     role: str | None = None,
     is_active: bool | None = None,
     password: str | None = None,
+    revoke_tokens: bool = False,
 ) -> User:
-    """Admin changes. A new password or deactivation ends every session of the user."""
+    """Admin changes. A new password or deactivation ends every session of the user; deactivation also revokes
+    their API tokens, a new password only with `revoke_tokens` (a script's token is not a password)."""
     new_role = parse_role(role) if role is not None else None
     pw_hash = security.hash_password(check_password(password)) if password is not None else None
 
@@ -128,10 +153,14 @@ def update_user(
             user.is_active = is_active
             if not is_active:
                 _revoke_sessions(session, user.id)
+                # An inactive user's tokens are refused anyway; revoked, they stay dead after a reactivation.
+                _revoke_tokens(session, user.id)
         if pw_hash is not None:
             user.password_hash = pw_hash
             user.password_changed_at = utcnow()
             _revoke_sessions(session, user.id)
+            if revoke_tokens:
+                _revoke_tokens(session, user.id)
         session.add(user)
         return user
 
@@ -159,6 +188,35 @@ def _failures(session: Session, username: str, ip: str, since: dt.datetime) -> i
     ).one()
 
 
+def _lock_account_ip(session: Session, username: str, ip: str) -> None:
+    """Serialize the attempts of one (account, IP) inside their transactions.
+
+    SQLite runs one write transaction at a time already (BEGIN IMMEDIATE). PostgreSQL takes a transaction-level
+    advisory lock on a hash of the pair: there is no row to lock before the first attempt is stored.
+    """
+    if session.get_bind().dialect.name != "postgresql":
+        return
+    digest = hashlib.sha256(f"dasip-login\0{username}\0{ip}".encode()).digest()
+    session.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": int.from_bytes(digest[:8], "big", signed=True)})
+
+
+def _claim_attempt(db: Database, username: str, ip: str, *, now: dt.datetime, since: dt.datetime,
+                   failures_allowed: int) -> bool:
+    """Count this attempt before its password is checked, in one transaction: False when the account+IP has
+    used up its attempts. Parallel logins cannot all read "9 failures" and all go on to check a password."""
+
+    def tx(session: Session) -> bool:
+        _lock_account_ip(session, username, ip)
+        if _failures(session, username, ip, since) >= failures_allowed:
+            return False
+        session.add(LoginFailure(username=username, ip=ip, at=now))
+        # Old attempts are useless: keep the table small.
+        session.execute(delete(LoginFailure).where(LoginFailure.at < since))
+        return True
+
+    return db.run_write(tx)
+
+
 def login(
     db: Database,
     username: str,
@@ -173,25 +231,21 @@ def login(
     """Check the password; return the raw session token (for the cookie) and the user.
 
     After `failures_allowed` failures for this account from this IP within `window_s`, every attempt is refused
-    with Throttled (429) until the window has passed, even with the right password.
+    with Throttled (429) until the window has passed, even with the right password. Each attempt is recorded
+    before its password is checked (`_claim_attempt`), so at most `failures_allowed` checks run in a window
+    however many arrive at once; a success removes the account+IP's records, its own included.
     """
     now = utcnow()
     since = now - dt.timedelta(seconds=window_s)
     key = (username or "").lower()[:64]
+    ip = ip[:64]
+    if not _claim_attempt(db, key, ip, now=now, since=since, failures_allowed=failures_allowed):
+        raise Throttled("too many failed logins: try again later", retry_after=window_s)
     with db.read() as session:
-        if _failures(session, key, ip, since) >= failures_allowed:
-            raise Throttled("too many failed logins: try again later", retry_after=window_s)
         user = session.exec(select(User).where(func.lower(User.name) == key)).first()
     ok = security.verify_password(password or "", user.password_hash if user else None)
     if not ok or user is None or not user.is_active:
-
-        def record(session: Session) -> None:
-            session.add(LoginFailure(username=key, ip=ip[:64], at=now))
-            # Old failures are useless: keep the table small.
-            session.execute(delete(LoginFailure).where(LoginFailure.at < since))
-
-        db.run_write(record)
-        raise NotAuthenticated("wrong user name or password")
+        raise NotAuthenticated("wrong user name or password")  # the claimed attempt stays: one failure
     raw = security.new_token()
 
     def start(session: Session) -> int:
@@ -285,9 +339,10 @@ def logout(db: Database, session_id: int) -> None:
 
 
 def change_password(
-    db: Database, user_id: int, old_password: str, new_password: str
-) -> None:
-    """The user's own change: every session of the user ends (the caller starts a new one)."""
+    db: Database, user_id: int, old_password: str, new_password: str, *, revoke_tokens: bool = False
+) -> TokenCount:
+    """The user's own change: every session of the user ends (the caller starts a new one). API tokens keep
+    working unless `revoke_tokens`; the answer counts the revoked and the still active ones."""
     check_password(new_password)
     with db.read() as session:
         user = session.get(User, user_id)
@@ -295,14 +350,22 @@ def change_password(
         raise Invalid("old_password: wrong password")
     new_hash = security.hash_password(new_password)
 
-    def tx(session: Session) -> None:
+    def tx(session: Session) -> TokenCount:
         row = session.get(User, user_id)
         row.password_hash = new_hash
         row.password_changed_at = utcnow()
         session.add(row)
         _revoke_sessions(session, user_id)
+        revoked = _revoke_tokens(session, user_id) if revoke_tokens else 0
+        return TokenCount(revoked=revoked, active=_active_tokens(session, user_id))
 
-    db.run_write(tx)
+    return db.run_write(tx)
+
+
+def token_counts(db: Database, user_id: int) -> int:
+    """How many live API tokens the user has (the password page says what a change leaves working)."""
+    with db.read() as session:
+        return _active_tokens(session, user_id)
 
 
 def start_session(db: Database, user_id: int, *, ip: str, user_agent: str = "", session_days: int = 14) -> tuple[str, AuthUser]:

@@ -15,6 +15,8 @@
         try { (await api("GET", "/api/users")).forEach((u) => { owners[u.id] = u.name; }); } catch (e) { owners = {}; }
       }
       body.replaceChildren();
+      const mine = list.filter((t) => !t.revoked && t.user_id === me.id).length;
+      $("active-tokens").textContent = mine === 1 ? "1 active token; scripts using it" : mine + " active tokens; scripts using them";
       if (!list.length) { body.appendChild(el("tr", {}, el("td", { colspan: cols, class: "empty", text: "No tokens yet." }))); return; }
       list.forEach((t) => body.appendChild(el("tr", { "data-token": t.id },
         el("td", { text: t.name || "token" }),
@@ -69,10 +71,17 @@
     const box = $("password-error");
     box.hidden = true;
     try {
-      const res = await api("POST", "/api/auth/password", { old_password: $("old-password").value, new_password: $("new-password").value });
+      const res = await api("POST", "/api/auth/password", {
+        old_password: $("old-password").value, new_password: $("new-password").value,
+        revoke_tokens: $("revoke-tokens").checked,
+      });
       if (res && res.csrf_token) DASIP.setCsrfToken(res.csrf_token); // the new session has a new CSRF token
       $("password-form").reset();
-      toast("Password changed; your other sessions have ended.", "ok");
+      let said = "Password changed; your other sessions have ended.";
+      if (res && res.tokens_revoked) said += " " + res.tokens_revoked + " API token(s) revoked.";
+      else if (res && res.tokens_active) said += " Your " + res.tokens_active + " API token(s) still work.";
+      toast(said, "ok");
+      load();
     } catch (err) {
       if (err.status === 401) return;
       box.textContent = err.message;

@@ -288,6 +288,35 @@ def test_tokens_page_shows_a_token_once_and_revokes_it(new_page, live: Live) -> 
     assert "/login?next=/tokens" in page.url
 
 
+def test_a_password_change_revokes_the_api_tokens_only_when_ticked(new_page, live: Live) -> None:
+    from app.core.db import get_database
+    from app.services import users
+
+    db = get_database(live.settings)
+    uid = users.create_user(db, "pat", "annotator", PASSWORD).id
+    token = users.create_token(db, uid, "pat's script")[0]
+    bearer = {"Authorization": f"Bearer {token}"}
+    page = new_page("pat")
+    page.goto("/tokens")
+    page.wait_for_function("() => document.getElementById('active-tokens').textContent.startsWith('1 active token')")
+
+    def change(old: str, new: str, said: str) -> None:
+        page.fill("#old-password", old)
+        page.fill("#new-password", new)
+        page.click("#password-form button[type=submit]")
+        page.wait_for_selector(f'#toasts .toast.ok:has-text("{said}")')
+
+    change(PASSWORD, "pat-password-2", "Your 1 API token(s) still work.")
+    assert httpx.get(live.base_url + "/api/auth/me", headers=bearer).status_code == 200
+    page.check('[data-testid="revoke-tokens"]')
+    change("pat-password-2", "pat-password-3", "1 API token(s) revoked.")
+    assert httpx.get(live.base_url + "/api/auth/me", headers=bearer).status_code == 401
+    page.wait_for_selector('#tokens-table tr:has-text("pat\'s script") .badge.bad')
+    assert page.locator("#active-tokens").inner_text().startswith("0 active tokens")
+    page.reload()
+    assert page.url.endswith("/tokens")  # this session goes on
+
+
 def test_admin_adds_a_user_who_can_log_in(new_page, live: Live) -> None:
     page = new_page("admin")
     page.goto("/users")

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Request, Response
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import CurrentUser, DbDep, SettingsDep, client_ip
+from app.api.deps import CurrentUser, DbDep, SettingsDep, check_same_origin, client_ip
 from app.core import security
 from app.services import users as user_service
 from app.services.errors import BadRequest
@@ -15,13 +15,14 @@ router = APIRouter(prefix="/api/auth", tags=["auth"])
 
 
 class LoginBody(BaseModel):
-    username: str
-    password: str
+    username: str = Field(max_length=64)
+    password: str = Field(max_length=security.MAX_PASSWORD_LENGTH)
 
 
 class PasswordBody(BaseModel):
-    old_password: str
-    new_password: str
+    old_password: str = Field(max_length=security.MAX_PASSWORD_LENGTH)
+    new_password: str = Field(max_length=security.MAX_PASSWORD_LENGTH)
+    revoke_tokens: bool = Field(False, description="also revoke all your API tokens (scripts using them stop)")
 
 
 def _set_cookie(response: Response, request: Request, raw: str, days: int) -> None:
@@ -50,7 +51,9 @@ async def _login_body(request: Request) -> LoginBody:
 
 @router.post("/login", openapi_extra={"requestBody": {"content": {"application/json": {"schema": LoginBody.model_json_schema()}}}})
 async def login(request: Request, response: Response, db: DbDep, settings: SettingsDep) -> dict:
-    """Start a session: sets the HttpOnly session cookie; send `csrf_token` back as X-CSRF-Token on writes."""
+    """Start a session: sets the HttpOnly session cookie; send `csrf_token` back as X-CSRF-Token on writes.
+    A browser's login from another site's page (its Origin or Referer) is refused with 403."""
+    check_same_origin(request, settings)
     body = await _login_body(request)
     raw, user = await run_in_threadpool(
         user_service.login,
@@ -91,13 +94,17 @@ def me(user: CurrentUser) -> dict:
 def change_password(
     body: PasswordBody, request: Request, response: Response, user: CurrentUser, db: DbDep, settings: SettingsDep
 ) -> dict:
-    """Change your password: every session of yours ends; a session login gets a fresh one."""
-    user_service.change_password(db, user.id, body.old_password, body.new_password)
+    """Change your password: every session of yours ends; a session login gets a fresh one. Your API tokens keep
+    working unless `revoke_tokens` is true; the answer says how many were revoked and how many are still active."""
+    check_same_origin(request, settings)
+    tokens = user_service.change_password(db, user.id, body.old_password, body.new_password,
+                                          revoke_tokens=body.revoke_tokens)
+    out = {"ok": True, "csrf_token": None, "tokens_revoked": tokens.revoked, "tokens_active": tokens.active}
     if user.via != "session":
-        return {"ok": True, "csrf_token": None}
+        return out
     raw, fresh = user_service.start_session(
         db, user.id, ip=client_ip(request), user_agent=request.headers.get("user-agent", ""),
         session_days=settings.session_days,
     )
     _set_cookie(response, request, raw, settings.session_days)
-    return {"ok": True, "csrf_token": fresh.csrf_token}
+    return {**out, "csrf_token": fresh.csrf_token}

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from fastapi import APIRouter
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from app.api.deps import AdminUser, DbDep, RowId
+from app.core import security
 from app.models import Role
 from app.services import users as user_service
 
@@ -13,15 +14,17 @@ router = APIRouter(prefix="/api/users", tags=["users"])
 
 
 class NewUser(BaseModel):
-    name: str
-    role: str = Role.annotator.value
-    password: str
+    name: str = Field(max_length=64)
+    role: str = Field(Role.annotator.value, max_length=16)
+    password: str = Field(max_length=security.MAX_PASSWORD_LENGTH)
 
 
 class UserPatch(BaseModel):
-    role: str | None = None
-    is_active: bool | None = None
-    password: str | None = None
+    role: str | None = Field(None, max_length=16)
+    is_active: bool | None = Field(None, description="false ends the user's sessions and revokes their API tokens")
+    password: str | None = Field(None, max_length=security.MAX_PASSWORD_LENGTH,
+                                 description="a new password: ends the user's sessions")
+    revoke_tokens: bool = Field(False, description="with a new password: also revoke the user's API tokens")
 
 
 @router.get("")
@@ -36,8 +39,10 @@ def create_user(body: NewUser, _admin: AdminUser, db: DbDep) -> dict:
 
 @router.patch("/{user_id}")
 def update_user(user_id: RowId, body: UserPatch, _admin: AdminUser, db: DbDep) -> dict:
-    """Change a role, (de)activate, or set a new password (ends the user's sessions)."""
+    """Change a role, (de)activate, or set a new password (ends the user's sessions; `revoke_tokens` also revokes
+    their API tokens). Deactivation ends the sessions and revokes the tokens."""
     user = user_service.update_user(
-        db, user_id, role=body.role, is_active=body.is_active, password=body.password
+        db, user_id, role=body.role, is_active=body.is_active, password=body.password,
+        revoke_tokens=body.revoke_tokens,
     )
     return user_service.user_dict(user)
