@@ -28,11 +28,12 @@ from bench.common import add_eval_args  # noqa: E402
 from policy.evaluate import evaluate  # noqa: E402
 from policy.modeling_sip import SIPPolicy  # noqa: E402
 from policy.triple import Triple  # noqa: E402
+from policy.vocab import LAST_STEPS  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "out"
 STEPS = (1, 5, 10, 25, 50, 100)
 METHODS = (("euler", "ode"), ("heun", "ode"), ("euler", "sde"), ("heun", "sde"))
-LASTS = ("none", "euler", "tweedie")
+LASTS = LAST_STEPS
 
 
 def _write(path: Path, text: str) -> None:

@@ -13,12 +13,11 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from policy.vocab import INTERPOLANTS, OBS_TYPES, TARGETS
+
 CONFIG_NAME = "config.json"
 FORMAT_VERSION = 1
 
-INTERPOLANTS: tuple[str, ...] = ("linear", "vp", "gvp")
-TARGETS: tuple[str, ...] = ("velocity", "score", "noise")
-OBS_TYPES: tuple[str, ...] = ("state", "image")
 
 
 class SIPConfigError(ValueError):

@@ -9,15 +9,9 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
 
-Solver = Literal["euler", "heun", "rk4"]
-Mode = Literal["ode", "sde"]
-LastStep = Literal["none", "euler", "tweedie"]
-
-SOLVERS: tuple[str, ...] = ("euler", "heun", "rk4")
-MODES: tuple[str, ...] = ("ode", "sde")
-LAST_STEPS: tuple[str, ...] = ("none", "euler", "tweedie")
+from policy.vocab import LAST_STEPS, MAPPING_PRESET_NAMES, SOLVERS, Last, SdeMode, Solver
+from policy.vocab import SDE_MODES as MODES
 
 # Network evaluations per integration step. Heun's corrector evaluates at the predicted
 # point, so nothing is reused between steps; Euler-Maruyama and SDE-Heun count the same.
@@ -32,8 +26,8 @@ class TripleError(ValueError):
 class Triple:
     steps: int
     solver: Solver = "euler"
-    mode: Mode = "ode"
-    last: LastStep = "none"
+    mode: SdeMode = "ode"
+    last: Last = "none"
 
     def __post_init__(self) -> None:
         if not isinstance(self.steps, int) or isinstance(self.steps, bool) or self.steps < 1:
@@ -99,6 +93,7 @@ MAPPING_PRESETS: dict[str, dict[str, str]] = {
     "paper": PAPER_MAPPING,
     "paper-3level": PAPER_THREE_LEVEL_MAPPING,
 }
+assert tuple(MAPPING_PRESETS) == MAPPING_PRESET_NAMES, "policy.vocab.MappingPreset names the presets"
 
 
 def parse_mapping(mapping: Mapping[str, str]) -> dict[str, Triple]:

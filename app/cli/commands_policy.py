@@ -9,9 +9,7 @@ import typer
 
 from app.cli.groups import ACTION_STEPS_HELP, CliError, check_output_dir, check_output_file, policy
 from app.core.files import write_json_atomic
-
-_INTERPOLANTS = ("linear", "vp", "gvp")
-_TARGETS = ("velocity", "score", "noise")
+from policy.vocab import INTERPOLANTS, OBS_TYPES, TARGETS, TASKS
 
 
 def _set_threads(threads: int | None) -> None:
@@ -68,10 +66,10 @@ class _Bar:
 def train_command(
     data: list[Path] = typer.Option(..., "--data", help="Episode store folder (repeat for several)."),
     out: Path = typer.Option(..., "--out", help="Checkpoint folder to write."),
-    interpolant: str = typer.Option("linear", help="linear | vp | gvp"),
-    target: str = typer.Option("velocity", help="velocity | score | noise"),
+    interpolant: str = typer.Option("linear", help=" | ".join(INTERPOLANTS)),
+    target: str = typer.Option("velocity", help=" | ".join(TARGETS)),
     epochs: int = typer.Option(100, help="Epochs (with --resume: the total to reach)."),
-    obs: str = typer.Option("state", help="state | image"),
+    obs: str = typer.Option("state", help=" | ".join(OBS_TYPES)),
     resume: bool = typer.Option(False, "--resume", help="Continue the run saved in --out."),
     init_from: Path | None = typer.Option(None, help="Start from another checkpoint's weights (new schedule)."),
     batch_size: int = typer.Option(256),
@@ -106,8 +104,8 @@ def train_command(
         raise CliError(f"--out {out}: exists and is not empty (use --resume to continue it)")
     if resume and not (out / TRAIN_STATE_NAME).is_file():
         typer.echo(f"note: --resume: no {TRAIN_STATE_NAME} in {out}, so this is a new run", err=True)
-    cfg = TrainConfig(interpolant=_choice(interpolant, _INTERPOLANTS, "--interpolant"),
-                      target=_choice(target, _TARGETS, "--target"), obs_type=_choice(obs, ("state", "image"), "--obs"),
+    cfg = TrainConfig(interpolant=_choice(interpolant, INTERPOLANTS, "--interpolant"),
+                      target=_choice(target, TARGETS, "--target"), obs_type=_choice(obs, OBS_TYPES, "--obs"),
                       epochs=epochs, batch_size=batch_size, lr=lr, checkpoint_every=checkpoint_every, seed=seed,
                       policy=overrides)
     bar = _Bar("train")
@@ -124,7 +122,7 @@ def train_command(
 @policy.command("eval")
 def eval_command(
     ckpt: Path = typer.Option(..., "--ckpt", help="Checkpoint folder."),
-    env: str = typer.Option(..., "--env", help="pusht | lift | can"),
+    env: str = typer.Option(..., "--env", help=" | ".join(TASKS)),
     episodes: int = typer.Option(50),
     seed: int = typer.Option(100000, help="First env seed (episode i uses seed + i)."),
     triple: str = typer.Option("10:heun:ode:euler", help="steps:solver:ode|sde[:none|euler|tweedie]; Heun/RK4 "
@@ -147,8 +145,8 @@ def eval_command(
         t = Triple.parse(triple)
     except TripleError as exc:
         raise CliError(f"--triple: {exc}") from None
-    if env not in ("pusht", "lift", "can"):
-        raise CliError(f"--env {env!r}: choose from pusht, lift, can")
+    if env not in TASKS:
+        raise CliError(f"--env {env!r}: choose from {', '.join(TASKS)}")
     check_output_file(json_out, "--json")  # before the run, not after it
     if video is not None:
         check_output_dir(video, "--video")

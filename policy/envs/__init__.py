@@ -23,8 +23,7 @@ from policy.envs.base import (
     pack_privileged,
     unpack_privileged,
 )
-
-TASKS = ("pusht", "lift", "can")
+from policy.vocab import TASKS
 
 
 def make_env(name: str, image_size: int | None = None, **kw: Any) -> Task:

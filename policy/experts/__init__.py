@@ -13,8 +13,9 @@ from __future__ import annotations
 from typing import Any, Protocol, runtime_checkable
 
 from policy.envs.base import TaskError
+from policy.vocab import TASKS
 
-EXPERTS = ("pusht", "lift", "can")
+EXPERTS: tuple[str, ...] = TASKS  # every task has a scripted expert
 
 
 @runtime_checkable

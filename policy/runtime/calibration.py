@@ -70,6 +70,7 @@ from policy.runtime.protocol import ClassifierSpec
 from policy.runtime.results import code_version, now_iso
 from policy.runtime.rollout import RolloutConfig, _check, _int, _make_envs, _triple, run_episodes
 from policy.triple import Triple
+from policy.vocab import LAST_STEPS
 
 Progress = Callable[[float, str], None]
 ShouldStop = Callable[[], bool]
@@ -113,9 +114,8 @@ class CalibrationConfig:
 
 
 def _candidates(grid: list[Triple], base: Triple, max_triple: Triple) -> list[Triple]:
-    lasts = {"none": 0, "euler": 1, "tweedie": 2}
     pool = {t for t in [*grid, base] if t.nfe < max_triple.nfe}
-    return sorted(pool, key=lambda t: (t.nfe, t.mode == "sde", lasts[t.last], str(t)))
+    return sorted(pool, key=lambda t: (t.nfe, t.mode == "sde", LAST_STEPS.index(t.last), str(t)))
 
 
 def _reaches(success_rate: float, floor: float) -> bool:

@@ -19,13 +19,14 @@ from dataclasses import dataclass
 
 from policy.runtime.errors import RuntimeConfigError
 from policy.triple import MIN_TRIPLE, Triple, TripleError
+from policy.vocab import LAST_STEPS, ROLLOUT_MODES
 
-KINDS: tuple[str, ...] = ("max", "min", "fixed", "adaptive", "oracle", "random", "matched")
+KINDS: tuple[str, ...] = ROLLOUT_MODES
 
 # The SIP ablation grid (bench/sip_ablation.py): steps x {Euler, Heun} x {ODE, SDE} x last step.
 GRID_STEPS: tuple[int, ...] = (1, 5, 10, 25, 50, 100)
 GRID_METHODS: tuple[tuple[str, str], ...] = (("euler", "ode"), ("heun", "ode"), ("euler", "sde"), ("heun", "sde"))
-GRID_LASTS: tuple[str, ...] = ("none", "euler", "tweedie")
+GRID_LASTS: tuple[str, ...] = LAST_STEPS
 ABLATION_GRID: tuple[Triple, ...] = tuple(
     Triple(s, solver, mode, last)  # type: ignore[arg-type]
     for s in GRID_STEPS for solver, mode in GRID_METHODS for last in GRID_LASTS
@@ -112,8 +113,7 @@ def matched_triple(mean_nfe: float, candidates: Iterable[Triple] = ABLATION_GRID
     pool = sorted(set(candidates))
     if not pool:
         raise RuntimeConfigError("matched mode: no candidate triples")
-    lasts = {"none": 0, "euler": 1, "tweedie": 2}
-    return min(pool, key=lambda t: (abs(t.nfe - mean_nfe), t.nfe, t.mode == "sde", lasts[t.last], str(t)))
+    return min(pool, key=lambda t: (abs(t.nfe - mean_nfe), t.nfe, t.mode == "sde", LAST_STEPS.index(t.last), str(t)))
 
 
 def label_histogram(labels: Iterable[str | None]) -> dict[str, int]:

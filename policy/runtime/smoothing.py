@@ -19,9 +19,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 from policy.runtime.errors import RuntimeConfigError
+from policy.vocab import SMOOTHING
 
 GRAMMAR_LEVEL: dict[str, int] = {"I": 0, "N": 1, "G": 2, "S": 2, "C": 2, "E": 3}
-SMOOTHING: tuple[str, ...] = ("none", "grammar", "hysteresis", "grammar+hysteresis")
 
 
 def grammar_allows(current: str, new: str) -> bool:

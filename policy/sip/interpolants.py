@@ -35,6 +35,7 @@ from abc import ABC, abstractmethod
 import torch
 
 from policy.sip.errors import SIPError
+from policy.vocab import INTERPOLANTS
 
 Tensor = torch.Tensor
 
@@ -164,9 +165,6 @@ class VP(Interpolant):
 
     def __repr__(self) -> str:
         return f"VP(beta_min={self.beta_min}, beta_max={self.beta_max})"
-
-
-INTERPOLANTS: tuple[str, ...] = ("linear", "vp", "gvp")
 
 
 def get_interpolant(spec: str | Interpolant) -> Interpolant:

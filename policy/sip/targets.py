@@ -26,11 +26,11 @@ import torch
 
 from policy.sip.errors import SIPError
 from policy.sip.interpolants import Interpolant, _check_batch_time, _expand, get_interpolant
+from policy.vocab import TARGETS
 
 Tensor = torch.Tensor
 
-TARGETS: tuple[str, ...] = ("velocity", "score", "noise")
-QUANTITIES: tuple[str, ...] = ("velocity", "score", "noise", "data")
+QUANTITIES: tuple[str, ...] = (*TARGETS, "data")
 
 # Training times avoid the singular ends (see train_time_range).
 TRAIN_EPS = 1e-3

@@ -23,6 +23,7 @@ from app.jobs.policies import publish_policy
 from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, register_kind
 from app.models import Dataset, Project
 from app.services.errors import Invalid
+from policy.vocab import INTERPOLANTS, OBS_TYPES, TARGETS
 
 STORE_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,254}$")
 
@@ -146,9 +147,9 @@ register_kind(JobKind(
         Param("project", "project", help="use every episode store imported into this project"),
         Param("datasets", "str-list", default=[], help="episode store folder names in the data dir's datasets/"),
         Param("name", "str", help="a name for the checkpoint (default: obs, interpolant, data, job)"),
-        Param("obs", "choice", default="state", choices=("state", "image")),
-        Param("interpolant", "choice", default="linear", choices=("linear", "vp", "gvp")),
-        Param("target", "choice", default="velocity", choices=("velocity", "score", "noise")),
+        Param("obs", "choice", default="state", choices=OBS_TYPES),
+        Param("interpolant", "choice", default="linear", choices=INTERPOLANTS),
+        Param("target", "choice", default="velocity", choices=TARGETS),
         Param("epochs", "int", default=100, minimum=1, maximum=100000),
         Param("batch_size", "int", default=256, minimum=1, maximum=65536),
         Param("lr", "float", default=1e-4, minimum=1e-9, maximum=1.0),

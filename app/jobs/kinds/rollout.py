@@ -30,10 +30,10 @@ from app.jobs.context import JobContext
 from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, parse_mapping_param, register_kind
 from app.models import Artifact
 from app.services.errors import Invalid, NotFound
+from policy.vocab import DEVICES, ROLLOUT_MODES, SMOOTHING, TASKS
 
-MODE_KINDS = ("max", "min", "fixed", "adaptive", "oracle", "random", "matched")
-SMOOTHING = ("none", "grammar", "hysteresis", "grammar+hysteresis")
-ENVS = ("pusht", "lift", "can")
+MODE_KINDS = ROLLOUT_MODES
+ENVS = TASKS
 
 
 # ------------------------------------------------------------------------------------------- submit side
@@ -421,7 +421,7 @@ def _shared() -> tuple[Param, ...]:
               help="override the task's step limit"),
         Param("action_steps", "int", default=None, nullable=True, minimum=1, maximum=64,
               help="actions executed per policy call (default: the checkpoint's n_action_steps)"),
-        Param("device", "choice", default="cpu", choices=("cpu", "cuda", "auto")),
+        Param("device", "choice", default="cpu", choices=DEVICES),
         Param("threads", "int", default=None, nullable=True, minimum=1, maximum=256, help="torch threads"),
     )
 
