@@ -258,12 +258,12 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
         def make_calibration() -> dict[str, Any]:
             log(f"{env}: calibrating on validation seeds {args.val_seed}..{args.val_seed + args.val_episodes - 1}")
             return calibrate(CalibrationConfig(
-                env=env, ckpt=str(ckpt), classifier=spec, grid=GRIDS[args.grid],
-                seed=args.val_seed, episodes=args.val_episodes, sample_seeds=[seeds[0]], tolerance=args.tolerance,
+                env=env, grid=GRIDS[args.grid],
+                seed=args.val_seed, episodes=args.val_episodes, inference_seeds=[seeds[0]], tolerance=args.tolerance,
                 min_share=args.min_share, margin_se=args.margin_se, backoff_slack=args.backoff_slack,
-                test_seed=args.seed, test_episodes=args.episodes,
-                vector=args.vector, journal=journal,
-                frame_size=FRAME_SIZE[env], **opts), progress=progress_printer(f"{env} calibration", every=0.0))
+                test_seed=args.seed, test_episodes=args.episodes, vector=args.vector,
+                frame_size=FRAME_SIZE[env], **opts), str(ckpt), spec, journal=journal,
+                progress=progress_printer(f"{env} calibration", every=0.0))
 
         calib = cached(OUT / f"dasip_{env}_calibration.json", key, args.fresh, make_calibration)
         mapping = calib["mapping"]
@@ -275,9 +275,9 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
     def make_rollouts() -> dict[str, Any]:
         log(f"{env}: rollouts {args.modes} x {args.episodes} episodes x inference seeds {seeds}")
         return run_rollouts(RolloutConfig(
-            env=env, ckpt=str(ckpt), classifiers=[spec_run], modes=args.modes, episodes=args.episodes,
-            seed=args.seed, sample_seeds=seeds, vector=args.vector, max_triple=str(max_t),
-            frame_size=FRAME_SIZE[env], **opts), progress=progress_printer(f"{env} rollouts"))
+            env=env, modes=args.modes, episodes=args.episodes,
+            seed=args.seed, inference_seeds=seeds, vector=args.vector, max_triple=str(max_t),
+            frame_size=FRAME_SIZE[env], **opts), str(ckpt), [spec_run], progress=progress_printer(f"{env} rollouts"))
 
     result = cached(OUT / f"dasip_{env}_rollouts.json", key, args.fresh, make_rollouts)
     if args.with_artifact_mapping and mapping != spec.mapping:
@@ -287,9 +287,10 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
             own = ClassifierSpec("cnn-own-mapping", spec.classifier, spec.mapping, source=spec.source, kind=spec.kind,
                                   env=spec.env)
             return run_rollouts(RolloutConfig(
-                env=env, ckpt=str(ckpt), classifiers=[own], modes="adaptive", episodes=args.episodes,
-                seed=args.seed, sample_seeds=seeds, vector=args.vector, max_triple=str(max_t),
-                frame_size=FRAME_SIZE[env], **opts), progress=progress_printer(f"{env} own-mapping rollouts"))
+                env=env, modes="adaptive", episodes=args.episodes,
+                seed=args.seed, inference_seeds=seeds, vector=args.vector, max_triple=str(max_t),
+                frame_size=FRAME_SIZE[env], **opts), str(ckpt), [own],
+                progress=progress_printer(f"{env} own-mapping rollouts"))
 
         own = cached(OUT / f"dasip_{env}_own_mapping.json", {**key, "mapping": spec.mapping}, args.fresh, make_own)
         result["modes"]["adaptive:cnn-own-mapping"] = own["modes"]["adaptive:cnn-own-mapping"]
@@ -300,9 +301,9 @@ def run_env(env: str, args: argparse.Namespace, notes: list[str]) -> dict[str, A
         def make_ungrouped() -> dict[str, Any]:
             log(f"{env}: adaptive again with one policy call per environment (grouping check)")
             r = run_rollouts(RolloutConfig(
-                env=env, ckpt=str(ckpt), classifiers=[spec_run], modes="adaptive", episodes=args.episodes,
-                seed=args.seed, sample_seeds=seeds[:1], vector=args.vector, max_triple=str(max_t),
-                frame_size=FRAME_SIZE[env], batched=False, record_phase=False, **opts))
+                env=env, modes="adaptive", episodes=args.episodes,
+                seed=args.seed, inference_seeds=seeds[:1], vector=args.vector, max_triple=str(max_t),
+                frame_size=FRAME_SIZE[env], batched=False, record_phase=False, **opts), str(ckpt), [spec_run])
             return {"summary": r["summary"]["modes"]["adaptive:cnn"]}
 
         grouped = result["summary"]["modes"]["adaptive:cnn"]["per_seed"][0]

@@ -128,13 +128,13 @@ def main() -> None:
         print(f"rerunning {mode} with {change} on {len(base['seeds']['env'])} env seeds x inference seeds "
               f"{base['seeds']['sample_seeds']}", flush=True)
         reruns = [run_rollouts(RolloutConfig(
-            env=base["env"], ckpt=cfg["ckpt"], classifiers=[spec], modes="adaptive", episodes=cfg["episodes"],
-            seed=cfg["seed"], sample_seeds=base["seeds"]["sample_seeds"], vector=cfg["vector"], mapping=fixed,
+            env=base["env"], modes="adaptive", episodes=cfg["episodes"],
+            seed=cfg["seed"], inference_seeds=base["seeds"]["sample_seeds"], vector=cfg["vector"], mapping=fixed,
             max_triple=base["max_triple"], frame_size=cfg["frame_size"], action_steps=cfg.get("action_steps"),
             max_steps=cfg.get("max_steps"),
             confidence_threshold=cfg.get("confidence_threshold"), smoothing=cfg.get("smoothing", "none"),
             hold=cfg.get("hold", 2), hold_up=cfg.get("hold_up"), escalate=escalate,
-            escalate_triple=esc_triple if escalate else None))]
+            escalate_triple=esc_triple if escalate else None), cfg["ckpt"], [spec])]
     new_modes = [r["order"][0] for r in reruns]
     # the result with the reruns' modes added, in the rollout format (bench/pool_results.py pools these)
     combined = {k: base[k] for k in ("format", "format_version", "env", "checkpoint", "mapping", "max_triple",

@@ -69,16 +69,17 @@ def main() -> None:
     log(f"{args.env}: calibrating on the oracle's phase labels, seeds {args.val_seed}.."
         f"{args.val_seed + args.val_episodes - 1}")
     calib = calibrate(CalibrationConfig(
-        env=args.env, ckpt=args.ckpt, classifier=None, mapping=base, grid=GRIDS[args.grid], seed=args.val_seed,
-        episodes=args.val_episodes, sample_seeds=[seeds[0]], tolerance=args.tolerance, min_share=args.min_share,
+        env=args.env, mapping=base, grid=GRIDS[args.grid], seed=args.val_seed,
+        episodes=args.val_episodes, inference_seeds=[seeds[0]], tolerance=args.tolerance, min_share=args.min_share,
         margin_se=args.margin_se, backoff_slack=args.backoff_slack, test_seed=args.seed,
-        test_episodes=args.episodes, vector=args.vector, journal=journal, frame_size=FRAME_SIZE[args.env]),
-        progress=progress_printer("oracle calibration", every=0.0))
+        test_episodes=args.episodes, vector=args.vector, frame_size=FRAME_SIZE[args.env]), args.ckpt, None,
+        journal=journal, progress=progress_printer("oracle calibration", every=0.0))
     log(f"mapping {json.dumps(calib['mapping'])}; rollouts on the test seeds")
     result = run_rollouts(RolloutConfig(
-        env=args.env, ckpt=args.ckpt, classifiers=[], modes="max,oracle,random,matched", episodes=args.episodes,
-        seed=args.seed, sample_seeds=seeds, vector=args.vector, mapping=calib["mapping"],
-        max_triple=calib["max_triple"], frame_size=FRAME_SIZE[args.env]), progress=progress_printer("rollouts"))
+        env=args.env, modes="max,oracle,random,matched", episodes=args.episodes,
+        seed=args.seed, inference_seeds=seeds, vector=args.vector, mapping=calib["mapping"],
+        max_triple=calib["max_triple"], frame_size=FRAME_SIZE[args.env]), args.ckpt,
+        progress=progress_printer("rollouts"))
     write_text(OUT / "oracle_ceiling.json", json.dumps({"command": sys.argv, "calibration": calib,
                                                          "rollouts": result}, indent=1) + "\n")
     md = ["# The DASIP ceiling: the mapping calibrated on oracle phase labels", "",

@@ -14,8 +14,10 @@ from typing import Any
 
 import typer
 
-from app.cli.groups import ACTION_STEPS_HELP, CliError, check_output_dir, check_output_file, root
+from app.cli.groups import CliError, check_output_dir, check_output_file, root
+from app.cli.options import cli_message, config_options
 from app.core.files import write_text_atomic
+from policy.runtime.config import CalibrationConfig, RolloutConfig
 
 
 def _parse_classifier(text: str) -> tuple[str | None, Path]:
@@ -75,16 +77,6 @@ def _mapping_option(text: str | None) -> dict[str, str] | None:
     return {str(k): v for k, v in data.items()}
 
 
-def _ints(text: str, option: str) -> list[int]:
-    try:
-        values = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise CliError(f"{option} {text!r}: expected comma-separated integers") from None
-    if not values:
-        raise CliError(f"{option}: give at least one integer")
-    return values
-
-
 def _seed_range(text: str, option: str) -> tuple[int, int]:
     """'START:COUNT' or 'FIRST-LAST' -> (start, count)."""
     try:
@@ -136,67 +128,40 @@ class _Bar:
             self.bar.close()
 
 
-def _threads(threads: int | None) -> None:
-    if threads is not None:
-        if threads < 1:
-            raise CliError(f"--threads must be >= 1, got {threads}")
-        import torch
+def _cli(exc: Exception, command: Any) -> CliError:
+    """A runtime configuration error as one line naming the option ('episodes: ...' -> '--episodes: ...')."""
+    return CliError(cli_message(str(exc), command.option_labels))
 
-        torch.set_num_threads(threads)
+
+SEEDS = {"inference_seeds": ("--sample-seeds",), "confidence_threshold": ("--confidence",)}
+PARSERS = {"mapping": lambda text, label: _mapping_option(text)}
 
 
 @root.command("rollout")
+@config_options(RolloutConfig, names=SEEDS, flags={"batched": "--batched/--no-batch"}, parsers=PARSERS)
 def rollout_command(
+    settings: RolloutConfig,
     ckpt: Path = typer.Option(..., "--ckpt", help="Policy checkpoint folder."),
     classifier: list[str] = typer.Option([], "--classifier", help="Artifact folder, or NAME=FOLDER (repeat)."),
-    env: str = typer.Option("pusht", "--env", help="pusht | lift | can"),
-    modes: str = typer.Option("max,min,adaptive,oracle,random,matched", "--modes",
-                              help="Comma-separated: max, min, adaptive, oracle, random, matched, fixed:TRIPLE."),
-    episodes: int = typer.Option(50, "--episodes"),
-    seed: int = typer.Option(100000, "--seed", help="Env seed of the first episode (Push-T test states)."),
-    sample_seeds: str = typer.Option("0", "--sample-seeds", help="Inference seeds, e.g. 0,1,2 (spread)."),
-    vector: int = typer.Option(8, "--vector", help="Environments run side by side (grouped policy calls)."),
     json_out: Path = typer.Option(..., "--json", help="Result JSON (CSV files are written beside it)."),
     video: Path | None = typer.Option(None, "--video", help="Folder for episode videos with label and triple."),
-    video_episodes: int | None = typer.Option(None, help="Videos per mode (first inference seed); default all."),
-    mapping: str | None = typer.Option(None, help="Override mapping: preset (paper), JSON file or inline JSON."),
-    max_triple: str | None = typer.Option(None, help="Triple of the max mode (default: the mapping's costliest)."),
-    confidence: float | None = typer.Option(None, help="Below this confidence use the costlier of the top two."),
-    smoothing: str = typer.Option("none", help="none | grammar | hysteresis | grammar+hysteresis"),
-    hold: int = typer.Option(2, help="Hysteresis: control steps a new label must persist."),
-    hold_up: int | None = typer.Option(None, help="Hysteresis for a costlier label (default: --hold)."),
-    escalate: str | None = typer.Option(None, help="Adaptive: LABEL:N[,...]: a label kept more than N control "
-                                                   "steps in a row gets --escalate-triple (e.g. E:3)."),
-    escalate_triple: str | None = typer.Option(None, help="Triple of an escalated step (default: the max triple)."),
-    frame_size: int = typer.Option(96, help="Size the classifier's frame is rendered at."),
-    no_batch: bool = typer.Option(False, "--no-batch", help="One policy call per environment (no grouping)."),
-    max_steps: int | None = typer.Option(None, help="Override the task's step limit."),
-    action_steps: int | None = typer.Option(None, help=ACTION_STEPS_HELP),
-    threads: int | None = typer.Option(None, help="torch threads."),
-    device: str = typer.Option("cpu", help="cpu | cuda | auto"),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar and no tables."),
 ) -> None:
-    """Roll out a policy in every mode on the same seeds; write JSON + CSV and print the paper's two tables."""
-    from policy.runtime import RolloutConfig, RuntimeConfigError, run_rollouts, success_table, time_table
+    """Roll out a policy in every mode on the same seeds; write JSON + CSV and print the paper's two tables.
 
-    _threads(threads)
+    Every setting of policy.runtime.RolloutConfig is an option (docs/runtime.md); --config FILE.json reads
+    them from a file (a result JSON reruns its configuration) and the options given override it."""
+    from policy.runtime import RuntimeConfigError, run_rollouts, success_table, time_table
+
     check_output_file(json_out, "--json")  # before the run, not after it
     if video is not None:
         check_output_dir(video, "--video")
     specs = classifier_specs(classifier)
-    cfg = RolloutConfig(env=env, ckpt=str(ckpt), classifiers=specs, modes=modes, episodes=episodes, seed=seed,
-                        sample_seeds=_ints(sample_seeds, "--sample-seeds"), vector=vector,
-                        mapping=_mapping_option(mapping), max_triple=max_triple, confidence_threshold=confidence,
-                        smoothing=smoothing, hold=hold, hold_up=hold_up, escalate=escalate,
-                        escalate_triple=escalate_triple, frame_size=frame_size,
-                        batched=not no_batch, max_steps=max_steps, action_steps=action_steps,
-                        video_dir=str(video) if video else None, video_episodes=video_episodes, threads=threads,
-                        device=device)
     bar = _Bar("rollout", quiet)
     try:
-        result = run_rollouts(cfg, progress=bar)
+        result = run_rollouts(settings, str(ckpt), specs, video_dir=video, progress=bar)
     except RuntimeConfigError as exc:
-        raise CliError(str(exc)) from None
+        raise _cli(exc, rollout_command) from None
     finally:
         bar.close()
     paths = write_result_files(result, json_out)
@@ -206,73 +171,52 @@ def rollout_command(
     typer.echo("wrote " + ", ".join(str(p) for p in paths))
 
 
+def _seed_sugar(given: dict[str, Any], options: dict[str, Any]) -> None:
+    """--seeds / --test-seeds START:COUNT: the validation and test seed ranges as seed + episodes."""
+    for option, first, count in (("seeds", "seed", "episodes"), ("test_seeds", "test_seed", "test_episodes")):
+        text = options.pop(option)
+        if text is not None:
+            given[first], given[count] = _seed_range(text, f"--{option.replace('_', '-')}")
+
+
 @root.command("calibrate")
+@config_options(CalibrationConfig, names=SEEDS, flags={"verify": "--verify/--no-verify"}, parsers=PARSERS,
+                sugar=_seed_sugar)
 def calibrate_command(
+    settings: CalibrationConfig,
     ckpt: Path = typer.Option(..., "--ckpt", help="Policy checkpoint folder."),
     classifier: str = typer.Option(..., "--classifier", help="Artifact folder whose mapping is calibrated."),
-    env: str = typer.Option("pusht", "--env"),
-    seeds: str = typer.Option("300000:50", "--seeds", help="Validation seeds START:COUNT (not the test seeds)."),
-    test_seeds: str = typer.Option("100000:50", "--test-seeds", help="Test seeds the validation seeds must avoid."),
-    tolerance: float = typer.Option(0.02, help="Allowed success loss against all-max (fraction: 0.02 = 2 points)."),
-    min_share: float = typer.Option(0.0, "--min-share", help="Labels below this share of the all-max calls skip "
-                                    "their search: cheapest candidate, the whole-mapping check decides."),
-    margin_se: float = typer.Option(0.0, "--margin-se", help="Raise the floor by this many standard errors of a "
-                                    "success-rate difference (1: within the tolerance with some confidence)."),
-    backoff_slack: int = typer.Option(1, "--backoff-slack", min=0, help="Episodes a costlier back-off step "
-                                      "must win back beyond the cheaper steps' best (1: a one-episode lead is noise)."),
-    grid: str | None = typer.Option(None, help="Candidate triples, comma-separated (default: the ablation grid)."),
-    mapping: str | None = typer.Option(None, help="Base mapping instead of the artifact's (preset, file, JSON)."),
-    max_triple: str | None = typer.Option(None, help="The max triple (default: the base mapping's costliest)."),
-    sample_seeds: str = typer.Option("0", "--sample-seeds"),
-    vector: int = typer.Option(8, "--vector"),
-    confidence: float | None = typer.Option(None),
-    smoothing: str = typer.Option("none"),
-    hold: int = typer.Option(2),
-    escalate: str | None = typer.Option(None, help="Calibrate under this escalation (LABEL:N, as dasip rollout)."),
-    escalate_triple: str | None = typer.Option(None, help="Triple of an escalated step (default: the max triple)."),
-    frame_size: int = typer.Option(96),
-    max_steps: int | None = typer.Option(None),
-    action_steps: int | None = typer.Option(None, help=ACTION_STEPS_HELP),
-    no_verify: bool = typer.Option(False, "--no-verify", help="Skip the final run of the whole new mapping."),
+    seeds: str | None = typer.Option(None, "--seeds", help="Validation seeds START:COUNT or FIRST-LAST (not the "
+                                     "test seeds) [default: 300000:50]; or --seed and --episodes."),
+    test_seeds: str | None = typer.Option(None, "--test-seeds", help="Test seeds the validation seeds must avoid "
+                                          "[default: 100000:50]; or --test-seed and --test-episodes."),
     json_out: Path | None = typer.Option(None, "--json", help="Write the evidence here."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Do not write the new mapping into the artifact."),
     journal: Path | None = typer.Option(None, "--journal", help="Record every finished run in this file; "
                                         "rerun the same command to resume an interrupted calibration."),
-    threads: int | None = typer.Option(None),
-    device: str = typer.Option("cpu"),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
-    """Cheapest triple per label within --tolerance of all-max success on validation seeds -> new mapping version."""
-    from classifiers.artifact import ArtifactError, update_mapping
-    from policy.runtime import CalibrationConfig, RuntimeConfigError, calibrate
+    """Cheapest triple per label within --tolerance of all-max success on validation seeds -> new mapping version.
 
-    _threads(threads)
+    Every setting of policy.runtime.CalibrationConfig is an option (docs/runtime.md); --config FILE.json reads
+    them from a file and the options given override it."""
+    from classifiers.artifact import ArtifactError, update_mapping
+    from policy.runtime import RuntimeConfigError, calibrate
+
     if json_out is not None:
         check_output_file(json_out, "--json")
     (spec,) = classifier_specs([classifier])
-    start, count = _seed_range(seeds, "--seeds")
-    t_start, t_count = _seed_range(test_seeds, "--test-seeds")
-    cfg = CalibrationConfig(env=env, ckpt=str(ckpt), classifier=spec, mapping=_mapping_option(mapping),
-                            max_triple=max_triple, grid=[t for t in grid.split(",") if t.strip()] if grid else None,
-                            seed=start, episodes=count, sample_seeds=_ints(sample_seeds, "--sample-seeds"),
-                            tolerance=tolerance, min_share=min_share, margin_se=margin_se,
-                            backoff_slack=backoff_slack, test_seed=t_start,
-                            test_episodes=t_count,
-                            verify=not no_verify,
-                            vector=vector, confidence_threshold=confidence, smoothing=smoothing, hold=hold,
-                            escalate=escalate, escalate_triple=escalate_triple,
-                            frame_size=frame_size, max_steps=max_steps, action_steps=action_steps,
-                            device=device, journal=journal)
+    start, count = settings.seed, settings.episodes
     bar = _Bar("calibrate", quiet)
     try:
-        out = calibrate(cfg, progress=bar)
+        out = calibrate(settings, str(ckpt), spec, journal=journal, progress=bar)
     except RuntimeConfigError as exc:
-        raise CliError(str(exc)) from None
+        raise _cli(exc, calibrate_command) from None
     finally:
         bar.close()
     if not dry_run:
-        note = (f"calibrated on {env} seeds {start}..{start + count - 1}, tolerance {tolerance:g}, "
-                f"checkpoint {ckpt}")
+        note = (f"calibrated on {settings.env} seeds {start}..{start + count - 1}, tolerance "
+                f"{settings.tolerance:g}, checkpoint {ckpt}")
         try:
             manifest = update_mapping(spec.source, out["mapping"], note=note)
         except ArtifactError as exc:

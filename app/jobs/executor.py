@@ -79,7 +79,7 @@ def execute_job(
                 ctx.log(f"attempt {ctx.attempt}: resuming from {ctx.checkpoint_dir.name}/ where the last attempt "
                         "left it")
             kind = get_kind(job.kind)
-            result = kind.runner(dict(job.params), ctx) or {}
+            result = kind.runner(kind.load(job.params), ctx) or {}
         except BaseException as exc:  # noqa: BLE001 - every ending is recorded, none is lost
             final = _ended_by_exception(db, settings, ctx, exc)
             if isinstance(exc, KeyboardInterrupt | SystemExit):

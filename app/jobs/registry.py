@@ -1,26 +1,33 @@
 """Job kinds: a registry of kind name -> what it takes (parameters), where it runs (queue) and its runner.
 
-A kind is registered once at import time (app.jobs.kinds imports the built-in ones)::
+A kind is registered once at import time (app.jobs.kinds imports the built-in ones). Its parameters are a
+pydantic model (policy.configs.Config): the model validates a request, its JSON schema draws the new-job form
+(GET /api/jobs/kinds), and the runner gets an instance of it::
 
-    from app.jobs.registry import JobKind, Param, Prepared, register_kind
+    from app.jobs.registry import JobKind, Prepared, not_from_web, register_kind
 
-    def run_my_kind(params: dict, ctx: JobContext) -> dict:      # the runner, on a worker
-        ctx.progress(0.5, "half way")                             # fraction 0..1 + message (also a log line)
-        if ctx.should_stop(): ...                                 # or ctx.check_stop(): raises JobCancelled
-        ctx.add_artifact(folder)                                   # a classifier artifact folder in ctx.work_dir
-        return {"summary": ...}                                    # the job's result (JSON)
+    class MyParams(Config):
+        project: str
+        steps: int = Field(10, ge=1, description="...")
+        resolved: str | None = not_from_web()                      # set by prepare(), never by a request
+
+    def run_my_kind(params: MyParams, ctx: JobContext) -> dict:   # the runner, on a worker
+        ctx.progress(0.5, "half way")                              # fraction 0..1 + message (also a log line)
+        if ctx.should_stop(): ...                                  # or ctx.check_stop(): raises JobCancelled
+        ctx.add_artifact(folder)                                    # a classifier artifact folder in ctx.work_dir
+        return {"summary": ...}                                     # the job's result (JSON)
 
     register_kind(JobKind(
-        name="my-kind", title="My kind", description="...",
-        params=(Param("project", "project", required=True), Param("steps", "int", default=10, minimum=1)),
-        runner=run_my_kind,
+        name="my-kind", title="My kind", description="...", config=MyParams, runner=run_my_kind,
         prepare=None,          # optional: (params, SubmitContext) -> Prepared (resolve ids, pick the queue)
         queue="cpu",
     ))
 
 Parameters are checked when the job is submitted (unknown names, types, ranges), so a bad request is a 422
-naming ``params.<name>``, never a failed job. ``Param(..., api=False)`` is accepted only from the CLI (e.g. a
-server-side path): requests from the web name things by id only.
+naming ``params.<name>``, never a failed job; what is stored is the model's JSON (with what prepare() added),
+and it is validated again when a worker loads it. A field marked ``not_from_web()`` is accepted only from the
+CLI or set by prepare() (e.g. a server-side path): requests from the web name things by id only. A field
+marked ``form=False`` (``Field(json_schema_extra={"form": False})``) is left to the form's JSON box.
 """
 
 from __future__ import annotations
@@ -31,8 +38,11 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from pydantic import BaseModel, Field, ValidationError
+
 from app.models import Role
 from app.services.errors import Invalid, NotFound
+from policy.configs import Config, one_line
 
 if TYPE_CHECKING:
     from app.core.config import Settings
@@ -82,15 +92,34 @@ class SubmitContext:
 class Prepared:
     """prepare()'s answer: the params to store (ids resolved, defaults filled) and where the job runs."""
 
-    params: dict[str, Any]
+    params: BaseModel | dict[str, Any]  # a model instance is stored as its JSON
     queue: str = "cpu"
     project_id: int | None = None
     snapshot_id: str | None = None
     notes: list[str] = field(default_factory=list)  # first log lines of the job (e.g. "snapshot created")
 
 
-Runner = Callable[[dict[str, Any], "JobContext"], dict[str, Any] | None]
-Prepare = Callable[[dict[str, Any], SubmitContext], Prepared]
+Runner = Callable[[Any, "JobContext"], dict[str, Any] | None]
+Prepare = Callable[[Any, SubmitContext], Prepared]
+
+
+def not_from_web(default: Any = None, **kw: Any) -> Any:
+    """A field a web request may not set (a server path, or what prepare() resolves); the form never shows it."""
+    return Field(default, json_schema_extra={"api": False}, **kw)
+
+
+def _web_fields(config: type[Config]) -> set[str]:
+    return {name for name, info in config.model_fields.items()
+            if not (isinstance(info.json_schema_extra, dict) and info.json_schema_extra.get("api") is False)}
+
+
+def web_schema(config: type[Config]) -> dict[str, Any]:
+    """The model's JSON schema without the fields a web request may not set (what the new-job form draws)."""
+    schema = config.model_json_schema()
+    keep = _web_fields(config)
+    schema["properties"] = {k: v for k, v in schema.get("properties", {}).items() if k in keep}
+    schema["required"] = [k for k in schema.get("required", []) if k in keep]
+    return schema
 
 
 @dataclass(frozen=True)
@@ -99,6 +128,7 @@ class JobKind:
     title: str
     runner: Runner
     params: tuple[Param, ...] = ()
+    config: type[Config] | None = None  # the parameters' model (kinds without one still list Params)
     description: str = ""
     prepare: Prepare | None = None
     queue: str = "cpu"  # when prepare() does not choose
@@ -108,9 +138,42 @@ class JobKind:
     form: bool = True  # offered on the new-job form (False: started elsewhere, e.g. imports by the Import page)
 
     def describe(self) -> dict[str, Any]:
+        schema = web_schema(self.config) if self.config is not None else _params_schema(self.params)
         return {"kind": self.name, "title": self.title, "description": self.description, "queue": self.queue,
-                "params": [p.describe() for p in self.params if p.api], "produces_artifacts": self.produces_artifacts,
-                "form": self.form}
+                "schema": schema, "produces_artifacts": self.produces_artifacts, "form": self.form}
+
+    def load(self, params: Mapping[str, Any]) -> Any:
+        """Stored params as the runner takes them: an instance of the model (validated again), else a dict."""
+        return self.config.parse(params) if self.config is not None else dict(params)
+
+
+def _params_schema(params: tuple[Param, ...]) -> dict[str, Any]:
+    """A JSON schema for a kind still described by Params (the form reads schemas only)."""
+    item = {"int-list": "integer", "float-list": "number", "str-list": "string",
+            "int-list-or-bool": "integer", "float-list-or-bool": "number"}
+    props: dict[str, Any] = {}
+    for p in params:
+        if not p.api:
+            continue
+        if p.type == "choice":
+            s: dict[str, Any] = {"enum": list(p.choices)}
+        elif p.type in item:
+            s = {"type": "array", "items": {"type": item[p.type]}}
+            if p.type.endswith("-or-bool"):
+                s = {"anyOf": [s, {"type": "boolean"}]}
+        elif p.type == "mapping":
+            s = {"anyOf": [{"enum": ["paper", "paper-3level"]}, {"type": "object"}]}
+        else:
+            s = {"type": {"int": "integer", "float": "number", "bool": "boolean", "object": "object"}.get(p.type,
+                                                                                                          "string")}
+        if p.minimum is not None:
+            s["minimum"] = p.minimum
+        if p.maximum is not None:
+            s["maximum"] = p.maximum
+        if p.nullable:
+            s = {"anyOf": [s, {"type": "null"}]}
+        props[p.name] = {**s, "default": p.default, "description": p.help, **({} if p.form else {"form": False})}
+    return {"type": "object", "properties": props, "required": [p.name for p in params if p.required and p.api]}
 
 
 _KINDS: dict[str, JobKind] = {}
@@ -251,12 +314,32 @@ def parse_mapping_param(value: Any, where: str = "params.mapping") -> tuple[dict
         raise Invalid(f"{where}: {exc}") from None
 
 
-def check_params(kind: JobKind, raw: Any, via: str = "api") -> dict[str, Any]:
-    """The kind's parameters from a request: unknown names refused, defaults filled, values checked."""
+def _check_config(kind: JobKind, config: type[Config], raw: Mapping[str, Any], via: str) -> Config:
+    names = config.field_names()
+    web = _web_fields(config)
+    unknown = sorted(set(raw) - names)
+    if unknown:
+        raise Invalid(f"params: unknown parameter(s) {', '.join(unknown)} for {kind.name} "
+                      f"(known: {', '.join(sorted(web if via == 'api' else config.model_fields))})")
+    if via == "api":
+        hidden = sorted(n for n in raw if n in config.model_fields and n not in web)
+        if hidden:
+            raise Invalid(f"params.{hidden[0]}: cannot be set through the web API (use the CLI on the server)")
+    try:
+        return config.model_validate(dict(raw))
+    except ValidationError as exc:
+        raise Invalid(one_line(exc, "params.")) from None
+
+
+def check_params(kind: JobKind, raw: Any, via: str = "api") -> Any:
+    """The kind's parameters from a request: unknown names refused, defaults filled, values checked (an
+    instance of the kind's model; a dict for a kind still described by Params)."""
     if raw is None:
         raw = {}
     if not isinstance(raw, Mapping):
         raise Invalid("params: must be an object")
+    if kind.config is not None:
+        return _check_config(kind, kind.config, raw, via)
     allowed = {p.name: p for p in kind.params if p.api or via != "api"}
     unknown = sorted(set(raw) - set(allowed))
     if unknown:

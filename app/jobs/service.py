@@ -20,6 +20,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from pydantic import BaseModel
 from sqlalchemy import delete, func, update
 from sqlmodel import Session, col, select
 
@@ -95,6 +96,7 @@ def submit_job(
     checked = check_params(kind, params, via)
     ctx = SubmitContext(db=db, settings=settings, user_id=owner_id, via=via)
     prepared = kind.prepare(checked, ctx) if kind.prepare is not None else Prepared(checked, kind.queue)
+    stored = prepared.params.model_dump(mode="json") if isinstance(prepared.params, BaseModel) else prepared.params
     if prepared.queue not in queues.QUEUES:
         raise Invalid(f"params.queue: {prepared.queue!r} is not a queue ({', '.join(queues.QUEUES)})")
     cfg = job_config(settings)
@@ -103,7 +105,7 @@ def submit_job(
         raise Invalid(f"max_attempts: must be an integer from 1 to {MAX_ATTEMPTS_LIMIT}, got {attempts!r}")
 
     def tx(session: Session) -> int:
-        job = Job(kind=kind.name, queue=prepared.queue, params=prepared.params, owner_id=owner_id,
+        job = Job(kind=kind.name, queue=prepared.queue, params=stored, owner_id=owner_id,
                   project_id=prepared.project_id, snapshot_id=prepared.snapshot_id, max_attempts=attempts,
                   message="queued" if enqueue else "created", enqueued_at=utcnow() if enqueue else None)
         session.add(job)

@@ -1,38 +1,45 @@
 """The DASIP adaptive runtime: classifier labels pick the SIP's inference triple at every control step.
 
     from policy.runtime import RolloutConfig, ClassifierSpec, run_rollouts, calibrate
-    result = run_rollouts(RolloutConfig(env="pusht", ckpt=..., classifiers=[ClassifierSpec("cnn", clf, mapping)]))
+    result = run_rollouts(RolloutConfig(env="pusht", modes="max,adaptive"), ckpt_folder,
+                          [ClassifierSpec("cnn", clf, mapping)])
 
-See docs/runtime.md (options, modes, the result schema, calibration).
+See docs/runtime.md (options, modes, the result schema, calibration). The names below are imported on first
+use, so `policy.runtime.config` (the settings models, no torch) loads without the rest.
 """
 
-from policy.runtime.calibration import CalibrationConfig, calibrate, search_label
-from policy.runtime.controller import ClassifierSource, Controller, EpisodeState, OracleSource, RandomSource
-from policy.runtime.errors import RolloutCancelled, RuntimeConfigError
-from policy.runtime.grouping import GroupResult, episode_generator, group_by_triple, sample_group
-from policy.runtime.modes import ABLATION_GRID, KINDS, ModeSpec, matched_triple, parse_modes
-from policy.runtime.protocol import Classifier, ClassifierSpec
-from policy.runtime.results import (
-    episodes_csv,
-    modes_csv,
-    paper_tables,
-    plot_compute_along_episode,
-    plot_success_vs_compute,
-    steps_along_episode,
-    success_table,
-    summarise,
-    time_table,
-)
-from policy.runtime.rollout import RolloutConfig, run_episodes, run_rollouts
-from policy.runtime.smoothing import GRAMMAR_LEVEL, SMOOTHING, LabelSmoother, grammar_allows
+from __future__ import annotations
 
-__all__ = [
-    "ABLATION_GRID", "GRAMMAR_LEVEL", "KINDS", "SMOOTHING",
-    "CalibrationConfig", "Classifier", "ClassifierSource", "ClassifierSpec", "Controller", "EpisodeState",
-    "GroupResult", "LabelSmoother", "ModeSpec", "OracleSource", "RandomSource", "RolloutCancelled",
-    "RolloutConfig", "RuntimeConfigError",
-    "calibrate", "episode_generator", "episodes_csv", "grammar_allows", "group_by_triple", "matched_triple",
-    "modes_csv", "paper_tables", "parse_modes", "plot_compute_along_episode", "plot_success_vs_compute",
-    "run_episodes", "run_rollouts", "sample_group", "search_label", "steps_along_episode", "success_table",
-    "summarise", "time_table",
-]
+import importlib
+from typing import Any
+
+_WHERE = {
+    "calibration": ("calibrate", "search_label"),
+    "config": ("CalibrationConfig", "RolloutConfig", "RunSettings", "ClassifierInfo", "CheckpointInfo", "plan_run"),
+    "controller": ("ClassifierSource", "Controller", "EpisodeState", "OracleSource", "RandomSource"),
+    "errors": ("RolloutCancelled", "RuntimeConfigError"),
+    "grouping": ("GroupResult", "episode_generator", "group_by_triple", "sample_group"),
+    "modes": ("ABLATION_GRID", "KINDS", "ModeSpec", "matched_triple", "parse_modes"),
+    "protocol": ("Classifier", "ClassifierSpec"),
+    "results": ("episodes_csv", "modes_csv", "paper_tables", "plot_compute_along_episode", "plot_success_vs_compute",
+                "steps_along_episode", "success_table", "summarise", "time_table"),
+    "rollout": ("run_episodes", "run_rollouts"),
+    "smoothing": ("GRAMMAR_LEVEL", "SMOOTHING", "LabelSmoother", "grammar_allows"),
+}
+_MODULE_OF = {name: module for module, names in _WHERE.items() for name in names}
+
+__all__ = sorted(_MODULE_OF)
+
+
+def __getattr__(name: str) -> Any:
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module 'policy.runtime' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"policy.runtime.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__
+

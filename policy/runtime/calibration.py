@@ -57,60 +57,23 @@ import math
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 
+from policy.runtime.config import CalibrationConfig
 from policy.runtime.controller import ClassifierSource, Controller, OracleSource
 from policy.runtime.errors import RuntimeConfigError
 from policy.runtime.journal import RunJournal, run_key, tensor_digest
 from policy.runtime.modes import ABLATION_GRID, label_histogram
 from policy.runtime.protocol import ClassifierSpec
 from policy.runtime.results import code_version, now_iso
-from policy.runtime.rollout import RolloutConfig, _check, _int, _make_envs, _triple, run_episodes
+from policy.runtime.rollout import EnvFactory, _check, _make_envs, run_episodes
 from policy.triple import Triple
 from policy.vocab import LAST_STEPS
 
 Progress = Callable[[float, str], None]
 ShouldStop = Callable[[], bool]
-
-
-@dataclass
-class CalibrationConfig:
-    env: str = "pusht"
-    ckpt: str | None = None
-    policy: Any = None
-    classifier: ClassifierSpec | None = None  # None: oracle labels
-    mapping: dict[str, str] | None = None  # base mapping (default: the classifier's)
-    max_triple: str | None = None  # default: the base mapping's most expensive triple
-    grid: list[str] | None = None  # candidate triples (default: the ablation grid)
-    seed: int = 300000  # validation seeds: seed .. seed + episodes - 1
-    episodes: int = 50
-    sample_seeds: list[int] = field(default_factory=lambda: [0])
-    tolerance: float = 0.02  # allowed success loss against all-max, as a fraction (0.02 = 2 points)
-    min_share: float = 0.0  # labels below this share of the all-max run's calls skip the per-label search
-    margin_se: float = 0.0  # the floor rises by this many standard errors of a success-rate difference
-    backoff_slack: int = 1  # episodes a costlier back-off step must win back beyond the cheaper ones' best
-    test_seed: int = 100000  # the test seeds the validation seeds must avoid
-    test_episodes: int = 50
-    verify: bool = True
-    vector: int = 8
-    confidence_threshold: float | None = None
-    smoothing: str = "none"
-    hold: int = 2
-    hold_up: int | None = None
-    # the controller's escalation (policy.runtime.controller), as the mapping will be run with it
-    escalate: dict[str, int] | str | None = None
-    escalate_triple: str | None = None
-    frame_size: int = 96
-    max_steps: int | None = None
-    action_steps: int | None = None  # actions executed per policy call (default: the checkpoint's)
-    threads: int | None = None
-    device: str = "cpu"
-    env_factory: Callable[[], Any] | None = None
-    # a file of finished runs (policy.runtime.journal): a rerun of an interrupted calibration replays them
-    journal: str | os.PathLike[str] | None = None
 
 
 def _candidates(grid: list[Triple], base: Triple, max_triple: Triple) -> list[Triple]:
@@ -233,24 +196,17 @@ def _needed(floor: float, total: int) -> int:
     return max(0, math.ceil(floor * total - 1e-9))
 
 
-def _in_range(value: Any, what: str, high: float = 1.0, closed: bool = False) -> None:
-    """value in [0, high) (or [0, high] when closed), else a RuntimeConfigError naming `what`."""
-    if (not isinstance(value, int | float) or isinstance(value, bool) or not 0 <= value <= high
-            or (value == high and not closed)):
-        raise RuntimeConfigError(f"{what} in [0, {high:g}{']' if closed else ')'}, got {value!r}")
-
-
-def _fingerprint(c: CalibrationConfig, plan: Any, seeds: Sequence[int], max_t: Triple) -> dict[str, Any]:
+def _fingerprint(c: CalibrationConfig, plan: Any, spec: ClassifierSpec | None, seeds: Sequence[int],
+                 max_t: Triple) -> dict[str, Any]:
     """What a run's result depends on besides its mapping and needed successes (the grid, tolerance, margin,
     min_share and back-off slack only choose which runs are made, so a calibration that changes them reuses
     the runs). The envs stepped together are min(vector, episodes), as `calibrate` makes them."""
-    spec = c.classifier
     return {
         "env": c.env, "policy": tensor_digest(plan.policy.state_dict()),
         "action_steps": plan.policy.config.n_action_steps,
         "classifier": None if spec is None else {"source": spec.source, "kind": spec.kind, "env": spec.env,
                                                  "classes": list(spec.classifier.classes)},
-        "seeds": [seeds[0], seeds[-1]], "sample_seeds": list(plan.sample_seeds),
+        "seeds": [seeds[0], seeds[-1]], "sample_seeds": list(plan.inference_seeds),  # the journals' key
         "vector": min(c.vector, c.episodes),
         "max_triple": str(max_t), "confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing,
         "hold": c.hold, "hold_up": c.hold_up, "frame_size": c.frame_size, "max_steps": c.max_steps,
@@ -260,50 +216,35 @@ def _fingerprint(c: CalibrationConfig, plan: Any, seeds: Sequence[int], max_t: T
     }
 
 
-def calibrate(config: CalibrationConfig, progress: Progress | None = None,
-              should_stop: ShouldStop | None = None) -> dict[str, Any]:
-    """Search every label's cheapest triple within `tolerance` of all-max success; returns mapping + evidence."""
-    c = config
-    _in_range(c.tolerance, "tolerance: a success fraction")
-    _in_range(c.min_share, "min_share: a share of the calls")
-    _in_range(c.margin_se, "margin_se: standard errors", high=5, closed=True)
-    _int(c.backoff_slack, "backoff_slack", 0)
-    if c.min_share > 0 and not c.verify:
-        raise RuntimeConfigError("min_share: skipping a rare label's search needs the whole-mapping check "
-                                 "(verify), which is what decides its triple")
-    _int(c.seed, "seed", 0)
-    _int(c.episodes, "episodes", 1)
-    _int(c.test_seed, "test_seed", 0)
-    _int(c.test_episodes, "test_episodes", 0)
+def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classifier: ClassifierSpec | None = None,
+              *, journal: str | os.PathLike[str] | None = None, env_factory: EnvFactory | None = None,
+              progress: Progress | None = None, should_stop: ShouldStop | None = None) -> dict[str, Any]:
+    """Search every label's cheapest triple within `tolerance` of all-max success; returns mapping + evidence.
+
+    `policy`: a loaded policy or its checkpoint folder; `classifier`: whose labels pick the triples (None:
+    the oracle phase, with `config.mapping` as the base); `journal`: a file of finished runs (a rerun of an
+    interrupted calibration replays them); `env_factory`: builds the environments instead of make_env.
+    """
+    c = CalibrationConfig.parse(config)
+    ckpt = str(policy) if isinstance(policy, str | os.PathLike) else None
     val = range(c.seed, c.seed + c.episodes)
     test = range(c.test_seed, c.test_seed + c.test_episodes)
-    if val.start < test.stop and test.start < val.stop:
-        raise RuntimeConfigError(f"seeds: validation seeds {val.start}..{val.stop - 1} overlap the test seeds "
-                                 f"{test.start}..{test.stop - 1}; calibrate on other seeds")
-    if c.classifier is None and c.mapping is None:
+    if classifier is None and c.mapping is None:
         raise RuntimeConfigError("mapping: give a base mapping (or a classifier, whose mapping is the base)")
-    rc = RolloutConfig(env=c.env, ckpt=c.ckpt, policy=c.policy, classifiers=[c.classifier] if c.classifier else [],
-                       modes="max", episodes=c.episodes, seed=c.seed, sample_seeds=list(c.sample_seeds),
-                       vector=c.vector, mapping=c.mapping, max_triple=c.max_triple,
-                       confidence_threshold=c.confidence_threshold, smoothing=c.smoothing, hold=c.hold,
-                       hold_up=c.hold_up, escalate=c.escalate, escalate_triple=c.escalate_triple,
-                       frame_size=c.frame_size, max_steps=c.max_steps, action_steps=c.action_steps, device=c.device,
-                       env_factory=c.env_factory)
-    plan = _check(rc)
+    rc = c.rollout()
+    plan = _check(rc, policy, [classifier] if classifier else [], env_factory, classifier_field="classifier")
     if c.threads is not None:
-        torch.set_num_threads(_int(c.threads, "threads", 1))
-    base = dict(plan.clf_mappings[c.classifier.name]) if c.classifier else dict(plan.run_mapping)
+        torch.set_num_threads(c.threads)
+    base = dict(plan.clf_mappings[classifier.name]) if classifier else dict(plan.run_mapping)
     max_t = plan.max_triple
-    grid = [_triple(t, f"grid[{i}]") for i, t in enumerate(c.grid)] if c.grid is not None else list(ABLATION_GRID)
-    if not grid:
-        raise RuntimeConfigError("grid: give at least one candidate triple")
+    grid = [Triple.parse(t) for t in c.grid] if c.grid is not None else list(ABLATION_GRID)
     tell = progress or (lambda fraction, message: None)
     seeds = list(val)
     try:
-        journal = RunJournal(c.journal, _fingerprint(c, plan, seeds, max_t)) if c.journal is not None else None
+        runs = RunJournal(journal, _fingerprint(c, plan, classifier, seeds, max_t)) if journal is not None else None
     except OSError as exc:
-        raise RuntimeConfigError(f"journal: cannot use {c.journal}: {exc}") from None
-    envs = _make_envs(rc, plan.policy, min(c.vector, c.episodes))
+        raise RuntimeConfigError(f"journal: cannot use {journal}: {exc}") from None
+    envs = _make_envs(rc, plan.policy, min(c.vector, c.episodes), env_factory)
     labels = list(base)
     runs_done = 0
     # progress = runs done / (runs done + runs still expected): a label's search usually ends at its first
@@ -315,13 +256,13 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         return min(runs_done / (runs_done + labels_left + int(c.verify)), 0.999)
     started = time.perf_counter()
 
-    total = len(seeds) * len(plan.sample_seeds)
+    total = len(seeds) * len(plan.inference_seeds)
 
     def run(mapping: Mapping[str, Triple], what: str, floor: float | None = None) -> dict[str, Any]:
         """All validation episodes; with `floor`, stop as soon as success >= floor is certain either way."""
         nonlocal runs_done
-        if c.classifier is not None:
-            source: Any = ClassifierSource(c.classifier.classifier, c.frame_size)
+        if classifier is not None:
+            source: Any = ClassifierSource(classifier.classifier, c.frame_size)
         else:
             source = OracleSource()
         ctl = Controller(plan.policy, source=source, mapping=mapping, max_triple=max_t,
@@ -336,7 +277,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
             return {"success_rate": None, "n_success": 0, "episodes": 0, "nfe_per_call": None, "label_calls": {},
                     "passed": True, "needed_successes": 0}
         key = run_key(mapping, need)
-        replay = journal.get(key) if journal is not None else None
+        replay = runs.get(key) if runs is not None else None
         if replay is not None:
             runs_done += 1
             tell(fraction(), f"{what}: {replay['n_success']}/{replay['episodes']} successes (replayed from the "
@@ -350,7 +291,7 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
             n = len(episodes) + len(records)
             return k >= need or (n - k) > total - need
 
-        for s in plan.sample_seeds:
+        for s in plan.inference_seeds:
             episodes += run_episodes(ctl, envs, seeds, s, title=what, should_stop=should_stop, decided=decided)
             if decided([]):
                 break
@@ -366,8 +307,8 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
             out["needed_successes"] = need
         tell(fraction(), f"{what}: {k}/{n} successes" +
              ("" if need is None else f" (needed {need} of {total}: {'pass' if k >= need else 'fail'})"))
-        if journal is not None:
-            journal.record(key, out)
+        if runs is not None:
+            runs.record(key, out)
         return out
 
     try:
@@ -426,10 +367,10 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
     tell(1.0, "done")
     return {
         "format": "dasip-calibration", "format_version": 1, "created_at": now_iso(), "code_version": code_version(),
-        "env": c.env, "checkpoint": str(c.ckpt) if c.ckpt else None,
-        "classifier": c.classifier.describe() if c.classifier else None,
-        "label_source": "classifier" if c.classifier else "oracle",
-        "seeds": {"validation": seeds, "sample_seeds": plan.sample_seeds,
+        "env": c.env, "checkpoint": ckpt,
+        "classifier": classifier.describe() if classifier else None,
+        "label_source": "classifier" if classifier else "oracle",
+        "seeds": {"validation": seeds, "sample_seeds": plan.inference_seeds,
                   "test_avoided": [test.start, test.stop - 1] if len(test) else []},
         "tolerance": c.tolerance, "min_share": c.min_share, "margin_se": c.margin_se,
         "backoff_slack": c.backoff_slack, "floor": floor,
@@ -441,6 +382,6 @@ def calibrate(config: CalibrationConfig, progress: Progress | None = None,
         "options": {"confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing, "hold": c.hold,
                     "hold_up": c.hold_up, "frame_size": c.frame_size,
                     "action_steps": plan.policy.config.n_action_steps, **plan.escalation()},
-        "runs": runs_done, "replayed_runs": journal.replayed if journal is not None else 0,
+        "runs": runs_done, "replayed_runs": runs.replayed if runs is not None else 0,
         "wall_s": time.perf_counter() - started,
     }

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from policy.runtime.config import check_escalate, parse_escalate
 from policy.runtime.errors import RuntimeConfigError
 from policy.runtime.grouping import episode_generator, group_by_triple, sample_group
 from policy.runtime.protocol import Classifier
@@ -114,38 +115,6 @@ class RandomSource:
 
 LOG_KEYS = ("t", "label", "raw_label", "confidence", "fallback", "escalated", "phase", "triple", "nfe", "batch",
             "frame_s", "classifier_s", "policy_s", "sim_s")
-
-
-def parse_escalate(value: Any) -> dict[str, int]:
-    """`escalate` from "E:3,S:5" or {"E": 3}: label -> control steps in a row before the escalation triple."""
-    if value is None or value == "":
-        return {}
-    if isinstance(value, str):
-        items = []
-        for part in value.split(","):
-            label, sep, n = part.strip().partition(":")
-            if not sep or not n.strip().isdigit():
-                raise RuntimeConfigError(f"escalate: {part.strip()!r} is not LABEL:STEPS (e.g. E:3)")
-            items.append((label.strip(), int(n)))
-    elif isinstance(value, Mapping):
-        items = list(value.items())
-    else:
-        raise RuntimeConfigError(f"escalate: expected LABEL:STEPS[,...] or an object, got {value!r}")
-    out: dict[str, int] = {}
-    for label, n in items:
-        if not isinstance(label, str) or not label:
-            raise RuntimeConfigError(f"escalate: bad label {label!r}")
-        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
-            raise RuntimeConfigError(f"escalate: {label}: the steps in a row must be an integer >= 1, got {n!r}")
-        out[label] = int(n)
-    return out
-
-
-def check_escalate(escalate: Mapping[str, int], labels: Sequence[str], where: str = "the mapping") -> None:
-    """Every escalated label must be one of `labels` (a mapping's, or a classifier's classes)."""
-    unknown = sorted(set(escalate) - set(labels))
-    if unknown:
-        raise RuntimeConfigError(f"escalate: label(s) {', '.join(unknown)} not in {where} ({', '.join(labels)})")
 
 
 @dataclass

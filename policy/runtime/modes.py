@@ -53,15 +53,38 @@ class ModeSpec:
         return {"max": "Max compute", "min": "Min compute", "oracle": "Oracle labels"}[self.kind]
 
 
+def mode_items(modes: str | Sequence[str]) -> list[str]:
+    """The modes of 'max,min,fixed:10:heun:ode' (or a list), each checked on its own: a known kind, a fixed
+    triple that parses, no argument elsewhere. A bad one raises ValueError (the caller names the field)."""
+    if not isinstance(modes, str | list | tuple) or not all(isinstance(m, str) for m in modes):
+        raise ValueError(f"expected comma-separated modes, got {modes!r}")
+    items = [m.strip() for m in (modes.split(",") if isinstance(modes, str) else modes) if m and m.strip()]
+    if not items:
+        raise ValueError("give at least one of " + ", ".join(KINDS))
+    for item in items:
+        kind, _, rest = item.partition(":")
+        if kind.lower() not in KINDS:
+            raise ValueError(f"unknown mode {item!r} (choose from {', '.join(KINDS)}, fixed:TRIPLE)")
+        if kind.lower() == "fixed":
+            try:
+                Triple.parse(rest)
+            except TripleError as exc:
+                raise ValueError(f"{item!r}: {exc}") from None
+        elif rest:
+            raise ValueError(f"{item!r}: only fixed takes an argument")
+    return items
+
+
 def parse_modes(modes: str | Sequence[str], classifiers: Sequence[str]) -> list[ModeSpec]:
     """'max,min,adaptive,oracle,random,matched,fixed:10:heun:ode' -> ModeSpecs in run order.
 
     Adaptive modes run first (random and matched need their label histograms and NFE), then the oracle, the
     fixed budgets, and last random/matched.
     """
-    items = [m.strip() for m in (modes.split(",") if isinstance(modes, str) else modes) if m and m.strip()]
-    if not items:
-        raise RuntimeConfigError("modes: give at least one of " + ", ".join(KINDS))
+    try:
+        items = mode_items(modes)
+    except ValueError as exc:
+        raise RuntimeConfigError(f"modes: {exc}") from None
     seen: dict[str, ModeSpec] = {}
     wants = {k: False for k in ("adaptive", "oracle", "random", "matched")}
     fixed: list[ModeSpec] = []
@@ -69,16 +92,9 @@ def parse_modes(modes: str | Sequence[str], classifiers: Sequence[str]) -> list[
     for item in items:
         kind, _, rest = item.partition(":")
         kind = kind.lower()
-        if kind not in KINDS:
-            raise RuntimeConfigError(f"modes: unknown mode {item!r} (choose from {', '.join(KINDS)}, fixed:TRIPLE)")
         if kind == "fixed":
-            try:
-                t = Triple.parse(rest)
-            except TripleError as exc:
-                raise RuntimeConfigError(f"modes: {item!r}: {exc}") from None
+            t = Triple.parse(rest)
             fixed.append(ModeSpec(f"fixed:{t}", "fixed", t))
-        elif rest:
-            raise RuntimeConfigError(f"modes: {item!r}: only fixed takes an argument")
         elif kind in wants:
             wants[kind] = True
         else:

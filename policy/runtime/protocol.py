@@ -13,8 +13,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from policy.runtime.config import ClassifierInfo
 from policy.runtime.errors import RuntimeConfigError
-from policy.triple import Triple, TripleError, parse_mapping
 
 
 @runtime_checkable
@@ -38,21 +38,16 @@ class ClassifierSpec:
     info: dict[str, Any] = field(default_factory=dict)  # anything else worth keeping (mapping_version ...)
     env: str = ""  # the task whose frames it learned from ("" unknown): a run on another task is refused
 
-    def check(self) -> dict[str, Triple]:
+    def to_info(self) -> ClassifierInfo:
+        """This classifier as plain data (the configuration checks its mapping); a classifier without
+        `classes` and `predict` is refused here."""
         where = f"classifier {self.name!r}"
         if not isinstance(self.classifier, Classifier):
             raise RuntimeConfigError(f"{where}: needs 'classes' and 'predict(images)'")
         classes = list(self.classifier.classes)
         if not classes or not all(isinstance(c, str) for c in classes):
             raise RuntimeConfigError(f"{where}: 'classes' must be a non-empty list of label strings")
-        try:
-            mapping = parse_mapping(self.mapping)
-        except TripleError as exc:
-            raise RuntimeConfigError(f"{where}: mapping: {exc}") from None
-        missing = [c for c in classes if c not in mapping]
-        if missing:
-            raise RuntimeConfigError(f"{where}: mapping has no triple for classes {missing}")
-        return mapping
+        return ClassifierInfo(self.name, tuple(classes), dict(self.mapping), env=self.env, source=self.source)
 
     def describe(self) -> dict[str, Any]:
         return {"name": self.name, "source": self.source, "kind": self.kind, "env": self.env,

@@ -1,5 +1,6 @@
-/* The jobs pages: /jobs (new-job form built from /api/jobs/kinds, workers, the live job list) and /jobs/{id}
- * (progress bar, live log polled with log_after, cancel, the result with metrics and the confusion plot). */
+/* The jobs pages: /jobs (new-job form drawn from each kind's JSON schema in /api/jobs/kinds, workers, the live
+ * job list) and /jobs/{id} (progress bar, live log polled with log_after, cancel, the result with metrics and
+ * the confusion plot). */
 (function () {
   "use strict";
   const { api, el, fmt, toast } = DASIP;
@@ -36,26 +37,59 @@
     let kinds = [];
     const kindSel = $("job-kind"), projSel = $("job-project"), snapSel = $("job-snapshot");
 
-    function fieldInput(p) {
-      const id = "f-" + p.name;
-      let input;
-      if (p.type === "choice") {
-        input = el("select", { id: id, name: p.name }, p.default === null ? el("option", { value: "", text: "default" }) : null,
-          p.choices.map((c) => el("option", { value: c, text: c, selected: c === p.default })));
-      } else if (p.type === "bool") {
-        input = el("input", { id: id, name: p.name, type: "checkbox", checked: p.default === true });
-      } else if (p.type.endsWith("-or-bool")) {
-        input = el("select", { id: id, name: p.name },
-          el("option", { value: "false", text: "off", selected: !p.default }),
-          el("option", { value: "true", text: "the paper's", selected: p.default === true }));
-      } else {
-        input = el("input", { id: id, name: p.name, type: p.type === "int" || p.type === "float" ? "number" : "text",
-          step: p.type === "float" ? "any" : null, value: p.default === null || p.default === undefined ? "" : String(p.default),
-          placeholder: p.nullable ? "default" : null });
+    // The form is drawn from each kind's JSON schema (its parameters' pydantic model): one widget per
+    // property, chosen by its type; a null member of anyOf means "leave empty for the default".
+    function widget(prop) {
+      const options = (prop.anyOf || [prop]).filter((o) => o.type !== "null");
+      const nullable = (prop.anyOf || []).some((o) => o.type === "null");
+      const w = { nullable: nullable, def: prop.default === undefined ? null : prop.default, help: prop.description || "" };
+      if (prop.form === false) return { ...w, kind: "skip" };
+      const types = options.map((o) => (o.enum ? "enum" : o.type));
+      const one = options.length === 1 ? options[0] : null;
+      if (types.includes("array") && types.includes("boolean")) return { ...w, kind: "orbool" };
+      if (one && one.enum) return { ...w, kind: "select", choices: one.enum };
+      if (types.includes("enum") && types.includes("object")) return { ...w, kind: "select", choices: options.find((o) => o.enum).enum, nullable: true };
+      if (one && one.type === "boolean") return { ...w, kind: "check" };
+      if (one && (one.type === "integer" || one.type === "number")) {
+        return { ...w, kind: "number", integer: one.type === "integer", min: one.minimum, max: one.maximum };
       }
-      return el("label", { class: "field", title: p.help || "" }, el("span", { text: p.name.replace(/_/g, " ") }), input,
-        p.help ? el("small", { text: p.help }) : null);
+      if (one && one.type === "array") return { ...w, kind: "list", numbers: ["integer", "number"].includes((one.items || {}).type) };
+      if (types.includes("string")) return { ...w, kind: "text" };
+      return { ...w, kind: "skip" }; // an object: the JSON box
     }
+
+    function fields(k) {
+      const props = (k.schema && k.schema.properties) || {};
+      return Object.keys(props).filter((name) => !fixedHere(k, name))
+        .map((name) => ({ name: name, w: widget(props[name]) })).filter((f) => f.w.kind !== "skip");
+    }
+
+    function fieldInput(name, w) {
+      const id = "f-" + name;
+      const text = (v) => (v === null || v === undefined ? "" : Array.isArray(v) ? v.join(",") : String(v));
+      let input;
+      if (w.kind === "select") {
+        input = el("select", { id: id, name: name }, w.nullable || w.def === null ? el("option", { value: "", text: "default" }) : null,
+          w.choices.map((c) => el("option", { value: c, text: c, selected: c === w.def })));
+      } else if (w.kind === "check") {
+        input = el("input", { id: id, name: name, type: "checkbox", checked: w.def === true });
+      } else if (w.kind === "orbool") {
+        input = el("select", { id: id, name: name },
+          el("option", { value: "false", text: "off", selected: !w.def }),
+          el("option", { value: "true", text: "the paper's", selected: w.def === true }));
+      } else {
+        const number = w.kind === "number";
+        input = el("input", { id: id, name: name, type: number ? "number" : "text", step: number && !w.integer ? "any" : null,
+          min: number && w.min !== undefined ? w.min : null, max: number && w.max !== undefined ? w.max : null,
+          value: text(w.def), placeholder: w.nullable || w.def === null ? "default" : (w.kind === "list" ? "comma-separated" : null) });
+      }
+      return el("label", { class: "field", title: w.help }, el("span", { text: name.replace(/_/g, " ") }), input,
+        w.help ? el("small", { text: w.help }) : null);
+    }
+
+    function has(k, name) { return Boolean(k.schema && k.schema.properties && k.schema.properties[name]); }
+    // project and snapshot have their own selects; the mapping select too where a snapshot's labels decide it
+    function fixedHere(k, name) { return name === "project" || name === "snapshot" || (name === "mapping" && FIXED.every((n) => has(k, n))); }
 
     function showKind() {
       const k = kinds.find((x) => x.kind === kindSel.value);
@@ -64,30 +98,28 @@
       if (!k) return;
       $("job-kind-help").textContent = k.description + (k.queue === "gpu" ? " Runs on a GPU worker when one is up, else on the CPU (slowly)." : "");
       // kinds without a project/snapshot/mapping (policy-train, rollout, calibrate) hide those controls
-      const has = (name) => k.params.some((p) => p.name === name);
-      FIXED.forEach((name) => { $("job-" + name).closest("label").hidden = !(name === "mapping" ? FIXED.every(has) : has(name)); });
-      k.params.filter((p) => p.form && !FIXED.includes(p.name)).forEach((p) => box.appendChild(fieldInput(p)));
+      FIXED.forEach((name) => { $("job-" + name).closest("label").hidden = !(name === "mapping" ? FIXED.every((n) => has(k, n)) : has(k, name)); });
+      fields(k).forEach((f) => box.appendChild(fieldInput(f.name, f.w)));
     }
 
     function readFields(k) {
       const out = {};
-      k.params.filter((p) => p.form && !FIXED.includes(p.name)).forEach((p) => {
-        const node = $("f-" + p.name);
+      fields(k).forEach(({ name, w }) => {
+        const node = $("f-" + name);
         if (!node) return;
         let v;
-        if (p.type === "bool") v = node.checked;
-        else if (p.type.endsWith("-or-bool")) v = node.value === "true";
-        else if (p.type === "int" || p.type === "float") {
-          if (node.value === "") { if (p.nullable) v = null; else return; }
+        if (w.kind === "check") v = node.checked;
+        else if (w.kind === "orbool") v = node.value === "true";
+        else if (w.kind === "number") {
+          if (node.value === "") { if (w.nullable) v = null; else return; }
           else v = Number(node.value);
-        } else if (p.type === "choice") { if (node.value === "") return; v = node.value; }
-        else if (p.type === "str-list" || p.type === "int-list") {
+        } else if (w.kind === "list") {
           v = node.value.split(",").map((x) => x.trim()).filter(Boolean);
-          if (!v.length) return; // the default
-          if (p.type === "int-list") v = v.map(Number);
-        }
+          if (!v.length) { if (w.nullable) v = null; else return; }
+          else if (w.numbers) v = v.map(Number);
+        } else if (w.kind === "select") { if (node.value === "") return; v = node.value; }
         else { if (node.value.trim() === "") return; v = node.value.trim(); }
-        if (JSON.stringify(v) !== JSON.stringify(p.default)) out[p.name] = v;
+        if (JSON.stringify(v) !== JSON.stringify(w.def)) out[name] = v;
       });
       return out;
     }
@@ -126,10 +158,9 @@
       const k = kinds.find((x) => x.kind === kindSel.value);
       if (!k) return;
       const params = readFields(k);
-      const has = (name) => k.params.some((p) => p.name === name);
-      if (has("snapshot") && snapSel.value) params.snapshot = snapSel.value;
-      else if (has("project") && projSel.value) params.project = projSel.value;
-      if (has("mapping") && FIXED.every(has)) params.mapping = $("job-mapping").value;
+      if (has(k, "snapshot") && snapSel.value) params.snapshot = snapSel.value;
+      else if (has(k, "project") && projSel.value) params.project = projSel.value;
+      if (fixedHere(k, "mapping")) params.mapping = $("job-mapping").value;
       const extra = $("job-extra").value.trim();
       if (extra) {
         let obj;

@@ -7,7 +7,17 @@
   const page = DASIP.pageData();
   const $ = (id) => document.getElementById(id);
   const BADGE = { queued: "", running: "warn", succeeded: "ok", failed: "bad", cancelled: "" };
-  const MODES = ["max", "min", "adaptive", "oracle", "random", "matched"];
+  // the forms' inputs -> the job kinds' parameters: choices, defaults and bounds come from their JSON schema
+  const FROM_SCHEMA = {
+    rollout: { "r-episodes": "episodes", "r-seed": "seed", "r-sample-seeds": "inference_seeds", "r-vector": "vector",
+      "r-smoothing": "smoothing", "r-hold": "hold", "r-confidence": "confidence_threshold", "r-max-steps": "max_steps",
+      "r-action-steps": "action_steps", "r-video-episodes": "video_episodes", "r-escalate": "escalate",
+      "r-escalate-triple": "escalate_triple" },
+    calibrate: { "c-seed": "seed", "c-episodes": "episodes", "c-tolerance": "tolerance", "c-min-share": "min_share",
+      "c-margin-se": "margin_se", "c-backoff-slack": "backoff_slack", "c-vector": "vector", "c-max-steps": "max_steps",
+      "c-action-steps": "action_steps", "c-grid": "grid" },
+    "policy-train": { "t-obs": "obs", "t-interpolant": "interpolant", "t-target": "target", "t-epochs": "epochs", "t-seed": "seed" },
+  };
   const dash = (x) => x === null || x === undefined;
   const num = (x, d) => (dash(x) ? "–" : fmt.fixed(x, d));
   const pct = (x, d) => (dash(x) ? "–" : fmt.pct(x, d === undefined ? 1 : d));
@@ -38,12 +48,36 @@
         text: p.id + " · " + (p.config.task || "?") + " " + (p.config.obs_type || "") + " · " + p.name })));
     }
 
+    function fillFromSchema(kinds) {
+      Object.entries(FROM_SCHEMA).forEach(([kind, inputs]) => {
+        const k = kinds.find((x) => x.kind === kind);
+        const props = (k && k.schema && k.schema.properties) || {};
+        Object.entries(inputs).forEach(([id, name]) => {
+          const node = $(id), prop = props[name];
+          if (!node || !prop) return;
+          const one = (prop.anyOf || [prop]).find((o) => o.type !== "null") || prop;
+          if (prop.description) node.title = prop.description;
+          const def = prop.default === undefined || prop.default === null ? "" : prop.default;
+          if (node.tagName === "SELECT") {
+            node.replaceChildren(...(one.enum || []).map((c) => el("option", { value: c, text: c, selected: c === def })));
+            return;
+          }
+          if (one.minimum !== undefined) node.min = one.minimum;
+          if (one.maximum !== undefined) node.max = one.maximum;
+          node.value = Array.isArray(def) ? def.join(",") : String(def);
+        });
+      });
+      const modes = (((kinds.find((x) => x.kind === "rollout") || {}).schema || {}).properties || {}).modes;
+      return (modes && modes.default ? modes.default : "max").split(",");
+    }
+
     async function setup() {
-      let policies = [], artifacts = [], stores = [];
+      let policies = [], artifacts = [], stores = [], kinds = [];
       try {
-        [policies, artifacts, stores] = await Promise.all([api("GET", "/api/policies"), api("GET", "/api/artifacts"),
-          api("GET", "/api/policies/datasets")]);
+        [policies, artifacts, stores, kinds] = await Promise.all([api("GET", "/api/policies"), api("GET", "/api/artifacts"),
+          api("GET", "/api/policies/datasets"), api("GET", "/api/jobs/kinds")]);
       } catch (err) { toast(err.message, "error"); }
+      const MODES = fillFromSchema(kinds);
       policyOptions($("r-policy"), policies);
       policyOptions($("c-policy"), policies);
       const box = $("r-classifiers");
@@ -119,7 +153,7 @@
         .filter((m) => classifiers.length || m !== "adaptive");
       strList($("r-fixed").value).forEach((t) => modes.push("fixed:" + t));
       const params = { policy: $("r-policy").value, classifiers: classifiers, modes: modes.join(","),
-        episodes: Number($("r-episodes").value), seed: Number($("r-seed").value), sample_seeds: intList($("r-sample-seeds").value),
+        episodes: Number($("r-episodes").value), seed: Number($("r-seed").value), inference_seeds: intList($("r-sample-seeds").value),
         vector: Number($("r-vector").value), smoothing: $("r-smoothing").value, hold: Number($("r-hold").value),
         video: $("r-video").checked };
       const conf = intOrNull("r-confidence"); if (conf !== null) params.confidence_threshold = conf;

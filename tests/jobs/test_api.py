@@ -87,7 +87,7 @@ def test_roles(clients) -> None:
     kinds = {k["kind"]: k for k in clients["res"].get("/api/jobs/kinds").json()}
     assert {"train-cnn", "train-resnet18", "fewshot-vlm", "lora-vlm"} <= set(kinds)
     # a CLI-only parameter (a server path) is not offered to the web
-    assert "model_path" not in {p["name"] for p in kinds["lora-vlm"]["params"]}
+    assert "model_path" not in kinds["lora-vlm"]["schema"]["properties"]
 
 
 BAD = [

@@ -153,3 +153,26 @@ def test_cancel_a_running_job_from_its_page(page) -> None:  # type: ignore[no-un
     assert page.locator("#worker-hint").count() == 1 and page.locator("#worker-hint").is_hidden()
     page.screenshot(path=str(OUTPUT / "jobs.png"), full_page=True)
     assert page.js_errors == []  # type: ignore[attr-defined]
+
+
+def test_the_form_is_drawn_from_the_kinds_schema(page) -> None:  # type: ignore[no-untyped-def]
+    """A rollout job on the generic form: its fields, choices and defaults come from the kind's JSON schema
+    (the runtime's RolloutConfig), a server-set field is not offered, and the server's 422 is shown."""
+    page.goto("/jobs")
+    page.wait_for_selector("#job-kind option[value=rollout]", state="attached")
+    page.select_option("#job-kind", "rollout")
+    assert page.input_value("#f-inference_seeds") == "0" and page.input_value("#f-episodes") == "50"
+    assert page.locator("#f-smoothing option").all_inner_texts() == ["none", "grammar", "hysteresis",
+                                                                    "grammar+hysteresis"]
+    assert page.locator("#f-batched").is_checked()
+    assert page.locator("#f-classifier_names").count() == 0 and page.locator("#job-project").is_hidden()
+    page.fill("#f-policy", "pol-0000000000000000")
+    page.fill("#f-episodes", "0")
+    page.click("[data-testid=job-submit]")
+    page.wait_for_selector("#job-error:not([hidden])")
+    assert page.inner_text("#job-error").startswith("params.episodes: must be at least 1")
+    page.fill("#f-episodes", "2")
+    page.click("[data-testid=job-submit]")
+    page.wait_for_function("document.querySelector('#job-error').innerText.startsWith('params.policy')")
+    assert "no policy checkpoint" in page.inner_text("#job-error")
+    assert page.js_errors == []  # type: ignore[attr-defined]

@@ -153,6 +153,12 @@ def test_bad_params_are_422_and_annotators_403(app, db: Database, settings: Sett
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "backoff_slack": -1}, "params.backoff_slack"),
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "backoff_slack": 0.5},
          "params.backoff_slack"),
+        ("rollout", {"policy": policy_id, "modes": "max", "episodes": "5"}, "params.episodes: must be an integer"),
+        ("rollout", {"policy": policy_id, "modes": "max", "inference_seeds": [1, 1]}, "params.inference_seeds"),
+        ("rollout", {"policy": policy_id, "modes": "max", "classifier_names": ["x"]},
+         "params.classifier_names: cannot be set through the web API"),
+        ("rollout", {"policy": policy_id, "modes": "max", "video_dir": "/tmp"}, "params: unknown parameter(s) video_dir"),
+        ("calibrate", {"policy": policy_id, "classifier": "x"}, "params.classifier: 'x' is not an artifact id"),
         ("policy-train", {}, "params"),
         ("policy-train", {"project": "nope"}, "params.project"),
     ]
@@ -172,6 +178,37 @@ def test_bad_params_are_422_and_annotators_403(app, db: Database, settings: Sett
     assert page.status_code == 403 and "researcher" in page.text
     assert client.get("/api/rollouts/1/files/../../dasip.db").status_code == 404
     assert client.get("/api/policies/..%2F..%2Fdasip.db").status_code == 404
+
+
+def test_the_job_params_are_the_runtime_configuration(app, db: Database, settings: Settings, researcher: str,
+                                                       policy_id: str, artifact_id: str) -> None:
+    """The rollout and calibrate kinds' params are the runtime's models (plus the ids they resolve): the
+    form's schema lists every setting with its default, and what is stored validates as the runtime's
+    configuration again (an older request's sample_seeds is read as inference_seeds)."""
+    from app.jobs.kinds.rollout import CalibrateJob, RolloutJob
+    from policy.runtime import CalibrationConfig, RolloutConfig
+
+    client = client_for(app, researcher)
+    kinds = {k["kind"]: k for k in client.get("/api/jobs/kinds").json()}
+    for kind, model in (("rollout", RolloutConfig), ("calibrate", CalibrationConfig)):
+        props = kinds[kind]["schema"]["properties"]
+        assert set(model.model_fields) <= set(props), kind
+        assert "classifier_names" not in props and "classifier_name" not in props  # resolved by the server
+    rollout = kinds["rollout"]["schema"]["properties"]
+    assert rollout["inference_seeds"]["default"] == [0] and rollout["episodes"]["minimum"] == 1
+    assert rollout["smoothing"]["enum"] == ["none", "grammar", "hysteresis", "grammar+hysteresis"]
+    assert kinds["rollout"]["schema"]["required"] == ["policy"]
+    job = _submit(client, "rollout", {"policy": policy_id, "classifiers": [artifact_id], "modes": "max,adaptive",
+                                      "sample_seeds": [0, 1], "escalate": "E:2", "mapping": "paper"})
+    params = client.get(f"/api/jobs/{job['id']}").json()["params"]
+    assert params["inference_seeds"] == [0, 1] and "sample_seeds" not in params
+    assert params["escalate"] == {"E": 2} and params["mapping"]["C"] == "100:heun:sde:tweedie"
+    assert params["env"] == "pusht" and params["classifier_names"] == [f"cnn-{artifact_id[4:10]}"]
+    stored = RolloutJob.parse(params)
+    assert RolloutConfig.parse(stored.model_dump(include=set(RolloutConfig.model_fields))).inference_seeds == [0, 1]
+    job = _submit(client, "calibrate", {"policy": policy_id, "classifier": artifact_id, "grid": ["1:euler:ode"]})
+    params = client.get(f"/api/jobs/{job['id']}").json()["params"]
+    assert params["grid"] == ["1:euler:ode:none"] and CalibrateJob.parse(params).classifier == artifact_id
 
 
 def test_policy_train_resumes_after_a_graceful_worker_stop(app, db: Database, settings: Settings, researcher: str,

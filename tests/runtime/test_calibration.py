@@ -40,9 +40,8 @@ def test_candidates_are_cheaper_than_max_and_sorted() -> None:
 
 def test_calibration_returns_a_valid_mapping(ckpt: Path, cnn_spec: ClassifierSpec) -> None:
     progress: list[float] = []
-    out = calibrate(CalibrationConfig(env="pusht", ckpt=str(ckpt), classifier=cnn_spec, grid=GRID, seed=300000,
-                                      episodes=2, vector=2, max_steps=16, tolerance=0.05),
-                    progress=lambda f, m: progress.append(f))
+    out = calibrate(CalibrationConfig(env="pusht", grid=GRID, seed=300000, episodes=2, vector=2, max_steps=16,
+                                      tolerance=0.05), str(ckpt), cnn_spec, progress=lambda f, m: progress.append(f))
     mapping = parse_mapping(out["mapping"])
     assert set(mapping) == set(cnn_spec.mapping)
     max_t = Triple.parse(out["max_triple"])
@@ -73,8 +72,8 @@ def test_calibration_returns_a_valid_mapping(ckpt: Path, cnn_spec: ClassifierSpe
 def test_trials_stop_once_their_verdict_is_certain(policy) -> None:
     """Oracle labels, 4 validation episodes: a random tiny policy never succeeds, so S = 0 and any candidate
     passes without a single episode; the all-max baseline and the final check run every episode."""
-    out = calibrate(CalibrationConfig(env="pusht", policy=policy, mapping=MAPPING, grid=GRID[:2], seed=500000,
-                                      episodes=4, vector=2, max_steps=8))
+    out = calibrate(CalibrationConfig(env="pusht", mapping=MAPPING, grid=GRID[:2], seed=500000, episodes=4, vector=2,
+                                      max_steps=8), policy)
     assert out["baseline"]["episodes"] == 4 and out["baseline"]["success_rate"] == 0.0
     assert out["combined"]["episodes"] == 4
     for ev in out["labels"].values():
@@ -83,15 +82,17 @@ def test_trials_stop_once_their_verdict_is_certain(policy) -> None:
 
 
 def test_calibration_with_oracle_labels_and_seed_checks(policy) -> None:
-    base = {"env": "pusht", "policy": policy, "mapping": MAPPING, "grid": GRID[:2], "episodes": 1, "vector": 1,
+    base = {"env": "pusht", "mapping": MAPPING, "grid": GRID[:2], "episodes": 1, "vector": 1,
             "max_steps": 8, "verify": False}
-    out = calibrate(CalibrationConfig(**base, seed=400000))
+    out = calibrate(CalibrationConfig(**base, seed=400000), policy)
     assert out["label_source"] == "oracle" and out["combined"] is None and out["backoff"] is None
     parse_mapping(out["mapping"])
     with pytest.raises(RuntimeConfigError, match="overlap the test seeds"):
-        calibrate(CalibrationConfig(**base, seed=100010))
+        CalibrationConfig(**base, seed=100010)
     with pytest.raises(RuntimeConfigError, match="tolerance"):
-        calibrate(CalibrationConfig(**base, seed=400000, tolerance=1.5))
+        CalibrationConfig(**base, seed=400000, tolerance=1.5)
+    with pytest.raises(RuntimeConfigError, match="mapping: give a base mapping"):
+        calibrate(CalibrationConfig(**{**base, "mapping": None}, seed=400000), policy)  # oracle labels need one
 
 
 def _kept(steps):
@@ -251,8 +252,8 @@ def test_rare_labels_skip_their_search_and_the_whole_mapping_decides(ckpt: Path)
     """min_share: a label seen on fewer than that share of the all-max calls takes the cheapest candidate
     without a run of its own; the whole-mapping check (with its back-off) still has the last word."""
     spec = ClassifierSpec("mostly-c", _MostlyC(), MAPPING)
-    out = calibrate(CalibrationConfig(env="pusht", ckpt=str(ckpt), classifier=spec, grid=GRID, seed=300000,
-                                      episodes=4, vector=2, max_steps=48, tolerance=0.05, min_share=0.5))
+    out = calibrate(CalibrationConfig(env="pusht", grid=GRID, seed=300000, episodes=4, vector=2, max_steps=48,
+                                      tolerance=0.05, min_share=0.5), str(ckpt), spec)
     max_t = Triple.parse(out["max_triple"])
     calls = out["baseline"]["label_calls"]
     assert out["min_share"] == 0.5 and 0 < calls.get("I", 0) < calls["C"], calls
@@ -270,10 +271,10 @@ def test_rare_labels_skip_their_search_and_the_whole_mapping_decides(ckpt: Path)
 
 def test_min_share_is_checked() -> None:
     base = {"env": "pusht", "mapping": MAPPING, "grid": GRID[:2], "episodes": 1, "vector": 1, "seed": 400000}
-    with pytest.raises(RuntimeConfigError, match="min_share: a share"):
-        calibrate(CalibrationConfig(**base, min_share=1.5))
-    with pytest.raises(RuntimeConfigError, match="needs the whole-mapping check"):
-        calibrate(CalibrationConfig(**base, min_share=0.05, verify=False))
+    with pytest.raises(RuntimeConfigError, match="min_share: must be less than 1"):
+        CalibrationConfig(**base, min_share=1.5)
+    with pytest.raises(RuntimeConfigError, match="min_share: .*needs the whole-mapping check"):
+        CalibrationConfig(**base, min_share=0.05, verify=False)
 
 
 def test_the_margin_raises_the_floor_by_standard_errors_up_to_the_all_max_rate() -> None:
@@ -290,8 +291,8 @@ def test_the_margin_raises_the_floor_by_standard_errors_up_to_the_all_max_rate()
 def test_calibration_reports_the_floor_it_used(policy) -> None:
     """A random tiny policy never succeeds: the margin cannot lift the floor above all-max's 0%, and the
     evidence says which floor and how many successes of how many episodes every verdict used."""
-    out = calibrate(CalibrationConfig(env="pusht", policy=policy, mapping=MAPPING, grid=GRID[:1], seed=500000,
-                                      episodes=2, vector=2, max_steps=4, margin_se=1.0))
+    out = calibrate(CalibrationConfig(env="pusht", mapping=MAPPING, grid=GRID[:1], seed=500000, episodes=2, vector=2,
+                                      max_steps=4, margin_se=1.0), policy)
     assert out["margin_se"] == 1.0 and out["floor"] == 0.0 and out["needed_successes"] == 0
     assert out["episodes_per_run"] == 2 and out["combined"]["passed"]
 
@@ -300,22 +301,22 @@ def test_calibration_runs_under_the_escalation_it_is_given(policy, tmp_path: Pat
     """The mapping is calibrated with the controller options it will run with: escalation included, in the
     evidence and in the journal's fingerprint (a journal of runs without it is not replayed)."""
     spec = ClassifierSpec("s", Scripted(["I", "N", "C", "E"], [[0, 0, 0, 1]]), MAPPING)  # E at every step
-    base = {"env": "pusht", "policy": policy, "classifier": spec, "grid": GRID[:1], "seed": 500000, "episodes": 1,
-            "vector": 1, "max_steps": 32, "journal": tmp_path / "j.jsonl"}
-    plain = calibrate(CalibrationConfig(**base))
+    base = {"env": "pusht", "grid": GRID[:1], "seed": 500000, "episodes": 1, "vector": 1, "max_steps": 32}
+    journal = tmp_path / "j.jsonl"
+    plain = calibrate(CalibrationConfig(**base), policy, spec, journal=journal)
     assert plain["options"]["escalate"] is None
-    esc = calibrate(CalibrationConfig(**base, escalate="E:1"))
+    esc = calibrate(CalibrationConfig(**base, escalate="E:1"), policy, spec, journal=journal)
     assert esc["options"]["escalate"] == {"E": 1} and esc["options"]["escalate_triple"] == esc["max_triple"]
     assert esc["replayed_runs"] == 0 and (tmp_path / "j.jsonl.stale").is_file()
     with pytest.raises(RuntimeConfigError, match="escalate"):
-        calibrate(CalibrationConfig(**base, escalate="G:1"))
+        calibrate(CalibrationConfig(**base, escalate="G:1"), policy, spec, journal=journal)
 
 
 @pytest.mark.parametrize("bad", [-0.5, 6, True, "1"])
 def test_margin_is_checked(bad) -> None:
     base = {"env": "pusht", "mapping": MAPPING, "grid": GRID[:1], "episodes": 1, "vector": 1, "seed": 400000}
-    with pytest.raises(RuntimeConfigError, match="margin_se: standard errors"):
-        calibrate(CalibrationConfig(**base, margin_se=bad))
+    with pytest.raises(RuntimeConfigError, match="margin_se: must be"):
+        CalibrationConfig(**base, margin_se=bad)
 
 
 def test_an_interrupted_calibration_resumes_from_its_journal(ckpt: Path, cnn_spec: ClassifierSpec,
@@ -323,9 +324,9 @@ def test_an_interrupted_calibration_resumes_from_its_journal(ckpt: Path, cnn_spe
     """Every finished run is in the journal; a rerun replays them (a line cut by a kill is ignored) and ends
     with the same evidence; another configuration does not replay them, and keeps the old file aside."""
     journal = tmp_path / "calib.jsonl"
-    cfg = {"env": "pusht", "ckpt": str(ckpt), "classifier": cnn_spec, "grid": GRID, "seed": 300000,
-           "episodes": 2, "vector": 2, "max_steps": 16, "tolerance": 0.05}
-    first = calibrate(CalibrationConfig(**cfg, journal=journal))
+    cfg = {"env": "pusht", "grid": GRID, "seed": 300000, "episodes": 2, "vector": 2, "max_steps": 16, "tolerance": 0.05}
+    things = (str(ckpt), cnn_spec)
+    first = calibrate(CalibrationConfig(**cfg), *things, journal=journal)
     lines = journal.read_text().splitlines()
     recorded = len(lines) - 1  # the first line is the configuration's fingerprint
     assert first["replayed_runs"] == 0 and recorded == 2 and first["runs"] >= recorded
@@ -338,19 +339,19 @@ def test_an_interrupted_calibration_resumes_from_its_journal(ckpt: Path, cnn_spe
     # every candidate passes without a run: the all-max run and the whole-mapping check are the runs here)
     journal.write_text("\n".join(lines[:2]) + "\n" + lines[2][: len(lines[2]) // 2])
     messages: list[str] = []
-    resumed = calibrate(CalibrationConfig(**cfg, journal=journal), progress=lambda f, m: messages.append(m))
+    resumed = calibrate(CalibrationConfig(**cfg), *things, journal=journal, progress=lambda f, m: messages.append(m))
     assert resumed["replayed_runs"] == 1 and same(first, resumed)
     assert [m for m in messages if "replayed from the journal" in m][0].startswith("all labels at max")
-    again = calibrate(CalibrationConfig(**cfg, journal=journal))
+    again = calibrate(CalibrationConfig(**cfg), *things, journal=journal)
     assert again["replayed_runs"] == recorded and same(first, again)
     # the grid and tolerance only choose runs: a run with the same mapping and need is reused
-    other_grid = calibrate(CalibrationConfig(**{**cfg, "grid": GRID[:1]}, journal=journal))
+    other_grid = calibrate(CalibrationConfig(**{**cfg, "grid": GRID[:1]}), *things, journal=journal)
     assert other_grid["replayed_runs"] >= 1  # the all-max baseline at least
     # other seeds give other results: nothing replayed, the old journal kept as .stale
-    moved = calibrate(CalibrationConfig(**{**cfg, "seed": 300100}, journal=journal))
+    moved = calibrate(CalibrationConfig(**{**cfg, "seed": 300100}), *things, journal=journal)
     assert moved["replayed_runs"] == 0 and (tmp_path / "calib.jsonl.stale").is_file()
     with pytest.raises(RuntimeConfigError, match="journal: cannot use"):
-        calibrate(CalibrationConfig(**cfg, journal=tmp_path / "calib.jsonl" / "inside-a-file"))
+        calibrate(CalibrationConfig(**cfg), *things, journal=tmp_path / "calib.jsonl" / "inside-a-file")
 
 
 def test_back_off_skips_labels_the_current_mapping_never_produced() -> None:

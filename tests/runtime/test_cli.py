@@ -47,6 +47,37 @@ def test_rollout_errors_are_one_line(ckpt: Path, cnn_artifact: Path, tmp_path: P
     assert not (tmp_path / "r.json").exists()
 
 
+def test_rollout_options_come_from_the_model_and_a_config_file(ckpt: Path, tmp_path: Path) -> None:
+    """Every RolloutConfig field is an option; --config reads settings from a file (a result JSON reruns its
+    configuration; an older config's sample_seeds still reads) and the options given override it."""
+    first = tmp_path / "a.json"
+    base = ["rollout", "--ckpt", str(ckpt), "--quiet"]
+    res = runner.invoke(root, [*base, "--modes", "min", "--episodes", "1", "--max-steps", "8", "--vector", "1",
+                               "--inference-seeds", "3", "--record-phase", "--json", str(first)])
+    assert res.exit_code == 0, res.output
+    config = json.loads(first.read_text())["config"]
+    assert config["inference_seeds"] == [3] and config["max_steps"] == 8 and config["ckpt"] == str(ckpt)
+    second = tmp_path / "b.json"
+    res = runner.invoke(root, [*base, "--config", str(first), "--seed", "100005", "--json", str(second)])
+    assert res.exit_code == 0, res.output
+    again = json.loads(second.read_text())["config"]
+    assert again["seed"] == 100005 and {**again, "seed": config["seed"]} == config
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps({"modes": "min", "sample_seeds": [4], "episodes": 1, "max_steps": 8, "vector": 1}))
+    res = runner.invoke(root, [*base, "--config", str(old), "--json", str(tmp_path / "c.json")])
+    assert res.exit_code == 0 and json.loads((tmp_path / "c.json").read_text())["seeds"]["sample_seeds"] == [4]
+    for extra, match in ((["--smoothing", "median"], "--smoothing: must be one of"),
+                         (["--inference-seeds", "1,1"], "--inference-seeds/--sample-seeds: repeated seeds"),
+                         (["--config", str(tmp_path / "none.json")], "--config"),
+                         (["--modes", "fixed:3:warp:ode"], "--modes: 'fixed:3:warp:ode': unknown solver")):
+        res = runner.invoke(root, [*base, "--json", str(tmp_path / "d.json"), *extra])
+        assert isinstance(res.exception, CliError) and str(res.exception).startswith(match), (extra, res.exception)
+    old.write_text(json.dumps({"modes": "min", "ckpt": "/elsewhere"}))  # a setting file names settings only
+    res = runner.invoke(root, [*base, "--json", str(tmp_path / "d.json"), "--config", str(old)])
+    assert isinstance(res.exception, CliError) and "unknown setting(s) ckpt" in str(res.exception)
+    assert not (tmp_path / "d.json").exists()
+
+
 def test_calibrate_writes_a_new_mapping_version(ckpt: Path, cnn_artifact: Path, tmp_path: Path) -> None:
     from classifiers.artifact import load_artifact, read_manifest
     from policy.triple import parse_mapping
@@ -86,8 +117,10 @@ def test_calibrate_writes_a_new_mapping_version(ckpt: Path, cnn_artifact: Path, 
     assert isinstance(res.exception, CliError) and "START:COUNT" in str(res.exception)
     res = runner.invoke(root, [*args, "--min-share", "0.05"])  # args has --no-verify: refused, nothing written
     assert isinstance(res.exception, CliError) and "needs the whole-mapping check" in str(res.exception)
-    res = runner.invoke(root, [*args, "--margin-se", "-1"])
-    assert isinstance(res.exception, CliError) and "margin_se: standard errors" in str(res.exception)
+    res = runner.invoke(root, [*args, "--margin-se", "-1"])  # the field's bounds are the option's
+    assert res.exit_code == 2 and "--margin-se" in res.output
+    res = runner.invoke(root, [*args, "--tolerance", "1"])  # an open bound: the model's message, by option
+    assert isinstance(res.exception, CliError) and str(res.exception).startswith("--tolerance: must be less than 1")
     res = runner.invoke(root, [*args, "--backoff-slack", "-1"])
     assert res.exit_code == 2 and "--backoff-slack" in res.output
     assert read_manifest(art).mapping_version == after.mapping_version

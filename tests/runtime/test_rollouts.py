@@ -35,11 +35,10 @@ MAX = Triple.parse(MAPPING["C"])
 def result(ckpt: Path, cnn_spec: ClassifierSpec, tmp_path_factory: pytest.TempPathFactory) -> dict:
     videos = tmp_path_factory.mktemp("videos")
     progress: list[tuple[float, str]] = []
-    res = run_rollouts(RolloutConfig(env="pusht", ckpt=str(ckpt), classifiers=[cnn_spec],
-                                     modes="max,min,adaptive,oracle,random,matched,fixed:2:heun:ode",
-                                     episodes=3, seed=100000, sample_seeds=[0, 1], vector=2, max_steps=24,
-                                     video_dir=str(videos), video_episodes=1, video_size=64),
-                       progress=lambda f, m: progress.append((f, m)))
+    res = run_rollouts(RolloutConfig(env="pusht", modes="max,min,adaptive,oracle,random,matched,fixed:2:heun:ode",
+                                     episodes=3, seed=100000, inference_seeds=[0, 1], vector=2, max_steps=24,
+                                     video_episodes=1, video_size=64),
+                       str(ckpt), [cnn_spec], video_dir=str(videos), progress=lambda f, m: progress.append((f, m)))
     res["_progress"] = progress
     return res
 
@@ -175,9 +174,8 @@ def test_plots(result: dict, tmp_path: Path) -> None:
 
 
 def test_same_configuration_repeats_exactly(ckpt: Path, cnn_spec: ClassifierSpec) -> None:
-    cfg = {"env": "pusht", "ckpt": str(ckpt), "classifiers": [cnn_spec], "modes": "adaptive", "episodes": 2,
-           "vector": 2, "max_steps": 16, "sample_seeds": [5]}
-    a, b = run_rollouts(cfg), run_rollouts(cfg)
+    cfg = {"env": "pusht", "modes": "adaptive", "episodes": 2, "vector": 2, "max_steps": 16, "inference_seeds": [5]}
+    a, b = run_rollouts(cfg, str(ckpt), [cnn_spec]), run_rollouts(cfg, str(ckpt), [cnn_spec])
     for ea, eb in zip(a["modes"]["adaptive:cnn"]["episodes"], b["modes"]["adaptive:cnn"]["episodes"], strict=True):
         assert ea["log"]["triple"] == eb["log"]["triple"] and ea["max_coverage"] == eb["max_coverage"]
 
@@ -186,15 +184,14 @@ def test_confidence_fallback_and_mapping_override(policy) -> None:
     # I 0.45 is the top label, C 0.40 the second: below a 0.5 threshold the costlier C triple is used
     clf = Scripted(CLASSES, [[0.45, 0.05, 0.40, 0.10]])
     spec = ClassifierSpec("scripted", clf, MAPPING)
-    base = {"policy": policy, "classifiers": [spec], "modes": "adaptive", "episodes": 1, "vector": 1,
-            "max_steps": 16}
-    fell = run_rollouts({**base, "confidence_threshold": 0.5})["modes"]["adaptive:scripted"]["episodes"][0]["log"]
+    base = {"modes": "adaptive", "episodes": 1, "vector": 1, "max_steps": 16}
+    fell = run_rollouts({**base, "confidence_threshold": 0.5}, policy, [spec])["modes"]["adaptive:scripted"]["episodes"][0]["log"]
     assert set(fell["label"]) == {"C"} and set(fell["raw_label"]) == {"I"} and all(fell["fallback"])
     assert set(fell["triple"]) == {str(MAX)}
-    kept = run_rollouts({**base, "confidence_threshold": 0.4})["modes"]["adaptive:scripted"]["episodes"][0]["log"]
+    kept = run_rollouts({**base, "confidence_threshold": 0.4}, policy, [spec])["modes"]["adaptive:scripted"]["episodes"][0]["log"]
     assert set(kept["label"]) == {"I"} and not any(kept["fallback"])
     override = {**MAPPING, "I": "3:euler:ode:none"}
-    res = run_rollouts({**base, "mapping": override})
+    res = run_rollouts({**base, "mapping": override}, policy, [spec])
     assert set(res["modes"]["adaptive:scripted"]["episodes"][0]["log"]["triple"]) == {"3:euler:ode:none"}
     assert res["mapping"]["I"] == "3:euler:ode:none"
 
@@ -202,20 +199,19 @@ def test_confidence_fallback_and_mapping_override(policy) -> None:
 def test_smoothing_in_closed_loop(policy) -> None:
     # the classifier jumps I -> C -> I: with the grammar the budget goes through N, with hysteresis it holds
     clf = Scripted(CLASSES, [[1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 1, 0], [1, 0, 0, 0]])
-    base = {"policy": policy, "classifiers": [ClassifierSpec("s", clf, MAPPING)], "modes": "adaptive",
-            "episodes": 1, "vector": 1, "max_steps": 32, "smoothing": "grammar"}
-    log = run_rollouts(base)["modes"]["adaptive:s"]["episodes"][0]["log"]
+    base = {"modes": "adaptive", "episodes": 1, "vector": 1, "max_steps": 32, "smoothing": "grammar"}
+    log = run_rollouts(base, policy, [ClassifierSpec("s", clf, MAPPING)])["modes"]["adaptive:s"]["episodes"][0]["log"]
     assert log["raw_label"] == ["I", "C", "C", "I"] and log["label"] == ["I", "N", "C", "N"]
 
 
 def test_escalation_after_a_label_overstays(policy) -> None:
     # I E E E E I E: with E:2 the third and later E of a run get the escalation triple; a new run starts over
     rows = [[1, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 1], [0, 0, 0, 1], [0, 0, 0, 1], [1, 0, 0, 0], [0, 0, 0, 1]]
-    base = {"policy": policy, "modes": "adaptive", "episodes": 1, "vector": 1, "max_steps": 56}
+    base = {"modes": "adaptive", "episodes": 1, "vector": 1, "max_steps": 56}
 
     def run(**options):  # type: ignore[no-untyped-def]
         spec = ClassifierSpec("s", Scripted(CLASSES, rows), MAPPING)
-        return run_rollouts({**base, "classifiers": [spec], **options})
+        return run_rollouts({**base, **options}, policy, [spec])
 
     plain = run()["modes"]["adaptive:s"]["episodes"][0]["log"]
     assert plain["label"] == list("IEEEEIE") and not any(plain["escalated"])
@@ -240,8 +236,7 @@ def test_escalation_after_a_label_overstays(policy) -> None:
 def test_bad_escalation_is_one_clear_error(policy, escalate, match: str) -> None:
     spec = ClassifierSpec("s", Scripted(CLASSES, [[1, 0, 0, 0]]), MAPPING)
     with pytest.raises(RuntimeConfigError, match=match):
-        run_rollouts({"policy": policy, "classifiers": [spec], "modes": "adaptive", "episodes": 1,
-                      "escalate": escalate})
+        run_rollouts({"modes": "adaptive", "episodes": 1, "escalate": escalate}, policy, [spec])
 
 
 def test_cancel(policy) -> None:
@@ -252,13 +247,11 @@ def test_cancel(policy) -> None:
         return len(calls) > 2
 
     with pytest.raises(RolloutCancelled):
-        run_rollouts({"policy": policy, "modes": "min", "episodes": 2, "vector": 1, "max_steps": 40},
-                     should_stop=stop)
+        run_rollouts({"modes": "min", "episodes": 2, "vector": 1, "max_steps": 40}, policy, should_stop=stop)
 
 
 def test_action_steps_changes_the_calls_not_the_callers_policy(policy) -> None:
-    res = run_rollouts({"policy": policy, "modes": "min", "episodes": 1, "vector": 1, "max_steps": 24,
-                        "action_steps": 3})
+    res = run_rollouts({"modes": "min", "episodes": 1, "vector": 1, "max_steps": 24, "action_steps": 3}, policy)
     assert res["checkpoint"]["action_steps"] == 3 and res["config"]["action_steps"] == 3
     assert res["modes"]["min"]["episodes"][0]["calls"] == 8  # 24 steps / 3
     assert policy.config.n_action_steps == 8
@@ -269,29 +262,47 @@ def test_action_steps_changes_the_calls_not_the_callers_policy(policy) -> None:
     ({"modes": "max,best"}, "unknown mode 'best'"),
     ({"modes": "adaptive"}, "adaptive needs at least one classifier"),
     ({"modes": "fixed:ten:euler:ode"}, "steps"),
-    ({"sample_seeds": [1, 1]}, "repeated"),
-    ({"smoothing": "median"}, "smoothing"),
+    ({"inference_seeds": [1, 1]}, "inference_seeds: repeated"),
+    ({"sample_seeds": [1, 1]}, "sample_seeds: repeated"),  # the older name of the setting is still read
+    ({"smoothing": "median"}, "smoothing: must be one of"),
     ({"mapping": {"I": "1:euler"}}, "mapping"),
-    ({"policy": None, "ckpt": "/nonexistent/ckpt"}, "no such checkpoint"),
     ({"env": "lift"}, "trained on 'pusht'"),
     ({"action_steps": 16}, r"action_steps: must be an integer in 1\.\.15"),
+    ({"episodes": True}, "episodes: must be an integer, got True"),  # a flag is not a count
+    ({"vector": 2.0}, "vector: must be an integer"),
+    ({"video_dir": "/tmp/x"}, "video_dir: is not a setting"),  # a folder is an argument, not a setting
 ])
 def test_bad_configuration_is_one_clear_error(policy, change: dict, match: str) -> None:
-    cfg = {"policy": policy, "modes": "max", "episodes": 1, **change}
+    cfg = {"modes": "max", "episodes": 1, **change}
     with pytest.raises(RuntimeConfigError, match=match):
-        run_rollouts(cfg)
+        run_rollouts(cfg, policy)
+
+
+def test_a_missing_checkpoint_is_one_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(RuntimeConfigError, match="ckpt: .*no such checkpoint"):
+        run_rollouts({"modes": "max", "episodes": 1}, str(tmp_path / "nonexistent"))
+
+
+def test_the_configuration_is_stored_with_the_result(policy) -> None:
+    """The stored config: the settings under their current names, plus what the run was given (checkpoint
+    folder, classifier names, video folder) under the keys results have always used."""
+    res = run_rollouts({"modes": "min", "episodes": 1, "vector": 1, "max_steps": 8, "sample_seeds": [3]}, policy)
+    config = res["config"]
+    assert config["inference_seeds"] == [3] and "sample_seeds" not in config
+    assert (config["ckpt"], config["classifiers"], config["video_dir"]) == (None, [], None)
+    assert RolloutConfig.parse({k: v for k, v in config.items() if k in RolloutConfig.model_fields}) == \
+        RolloutConfig(modes="min", episodes=1, vector=1, max_steps=8, inference_seeds=[3])
 
 
 def test_classifier_of_another_task_is_refused(policy, cnn_spec: ClassifierSpec) -> None:
     """An artifact that learned from Lift frames on a Push-T run: refused before any episode, by name."""
     lift = dataclasses.replace(cnn_spec, name="liftcnn", env="lift")
-    with pytest.raises(RuntimeConfigError, match=r"classifier 'liftcnn': it learned from 'lift' frames.*'pusht'"):
-        run_rollouts({"policy": policy, "classifiers": [lift], "modes": "max,adaptive", "episodes": 1})
+    with pytest.raises(RuntimeConfigError, match=r"classifiers\[0\]: artifact .* learned from 'lift' frames.*'pusht'"):
+        run_rollouts({"modes": "max,adaptive", "episodes": 1}, policy, [lift])
     # the same task, or a task not recorded (older artifacts), runs
     for env in ("pusht", ""):
         ok = dataclasses.replace(cnn_spec, env=env)
-        res = run_rollouts({"policy": policy, "classifiers": [ok], "modes": "adaptive", "episodes": 1,
-                            "max_steps": 8})
+        res = run_rollouts({"modes": "adaptive", "episodes": 1, "max_steps": 8}, policy, [ok])
         assert res["classifiers"][0]["env"] == env
 
 
@@ -311,8 +322,8 @@ def test_lift_oracle_mode_runs() -> None:
     cfg = SIPConfig(task="lift", state_dim=state_dim, action_dim=action_dim, **TINY)
     pol = SIPPolicy(cfg, Normalizer({"state": MinMax(-np.ones(state_dim), np.ones(state_dim)),
                                      "action": MinMax(-np.ones(action_dim), np.ones(action_dim))})).eval()
-    res = run_rollouts({"env": "lift", "policy": pol, "modes": "oracle,min", "episodes": 1, "vector": 1,
-                        "max_steps": 16, "mapping": {k: MAPPING.get(k, "5:euler:ode") for k in "INGSCE"}})
+    res = run_rollouts({"env": "lift", "modes": "oracle,min", "episodes": 1, "vector": 1,
+                        "max_steps": 16, "mapping": {k: MAPPING.get(k, "5:euler:ode") for k in "INGSCE"}}, pol)
     oracle = res["modes"]["oracle"]["episodes"][0]
     assert oracle["max_coverage"] is None and oracle["steps"] == 16
     assert all(lab == ph for lab, ph in zip(oracle["log"]["label"], oracle["log"]["phase"], strict=True))
@@ -340,8 +351,8 @@ def test_image_policy_reuses_the_observation_frame(cnn_spec: ClassifierSpec) -> 
     from tests.runtime.conftest import tiny_policy
 
     pol = tiny_policy(obs_type="image")
-    res = run_rollouts({"policy": pol, "classifiers": [cnn_spec], "modes": "adaptive,min", "episodes": 1,
-                        "vector": 1, "max_steps": 16, "frame_size": 24})
+    res = run_rollouts({"modes": "adaptive,min", "episodes": 1, "vector": 1, "max_steps": 16, "frame_size": 24},
+                       pol, [cnn_spec])
     ep = res["modes"]["adaptive:cnn"]["episodes"][0]
     assert ep["steps"] == 16 and ep["calls"] == 2
     assert res["checkpoint"]["obs_type"] == "image"
