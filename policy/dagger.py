@@ -153,7 +153,7 @@ def dagger(
     all_data = [Path(d) for d in data]
     current = Path(checkpoint)
     saved = load_train_state(current)
-    base = TrainConfig(**{**saved["train_config"], "betas": tuple(saved["train_config"]["betas"])}) if saved else None
+    base = TrainConfig.parse(saved["train_config"]) if saved else None
     out: list[DaggerRound] = []
     for r in range(1, rounds + 1):
         rdir = work / f"round_{r}"

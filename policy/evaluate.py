@@ -19,7 +19,7 @@ import contextlib
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,13 +28,10 @@ import numpy as np
 import torch
 
 from policy.modeling_sip import with_action_steps
+from policy.run_config import EvalConfig, EvaluationError
 from policy.triple import Triple
 
 Progress = Callable[[float, str], None]
-
-
-class EvaluationError(ValueError):
-    """Bad evaluation arguments (one line naming the problem)."""
 
 
 @dataclass
@@ -136,32 +133,29 @@ def _history_batch(slots: list[_Slot], keys: list[str]) -> dict[str, np.ndarray]
 
 def evaluate(
     policy: Any,
-    env_name: str,
+    config: EvalConfig | Mapping[str, Any] | str,
     *,
-    episodes: int = 50,
-    seed: int = 100000,
-    triple: str | Triple = "10:heun:ode:euler",  # without :euler Heun reads the field at t = 0 (docs/sip.md)
-    vector: int = 8,
-    sample_seed: int = 0,
     video_dir: str | Path | None = None,
-    video_size: int = 256,
-    max_steps: int | None = None,
     progress: Progress | None = None,
     env_factory: Callable[[], Any] | None = None,
-    action_steps: int | None = None,
+    **settings: Any,
 ) -> dict[str, Any]:
     """Roll out `policy` (a SIPPolicy or anything with .config and .act) and return the results as a dict.
 
-    `action_steps`: actions executed per policy call (default: the checkpoint's n_action_steps).
+    `config`: an EvalConfig (policy/run_config.py), a dict of its fields, or the task's name with the other
+    settings as keyword arguments (`evaluate(policy, "pusht", episodes=10, triple="5:euler:ode")`); a bad
+    setting raises EvaluationError naming it. `video_dir`: one mp4 per episode; `env_factory`: builds the
+    environments instead of make_env.
     """
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise EvaluationError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if isinstance(vector, bool) or not isinstance(vector, int) or vector < 1:
-        raise EvaluationError(f"vector must be an integer >= 1, got {vector!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise EvaluationError(f"seed must be a non-negative integer, got {seed!r}")
-    triple = Triple.parse(triple)
-    policy = with_action_steps(policy, action_steps, EvaluationError)
+    if isinstance(config, str):
+        c = EvalConfig(env=config, **settings)
+    elif settings:
+        raise TypeError(f"evaluate: settings {sorted(settings)} beside a configuration object")
+    else:
+        c = EvalConfig.parse(config)
+    env_name, episodes, seed, vector, max_steps = c.env, c.episodes, c.seed, c.vector, c.max_steps
+    sample_seed, video_size, triple = c.inference_seed, c.video_size, Triple.parse(c.triple)
+    policy = with_action_steps(policy, c.action_steps, EvaluationError)
     cfg = policy.config
     if cfg.task not in ("unknown", env_name):
         raise EvaluationError(f"the checkpoint was trained on {cfg.task!r}, not {env_name!r}")

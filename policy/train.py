@@ -20,17 +20,18 @@ import copy
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from policy.configuration_sip import OBS_TYPES, SIPConfig
+from policy.configuration_sip import SIPConfig
 from policy.dataset import DatasetError, WindowDataset
 from policy.modeling_sip import SIPPolicy
 from policy.normalize import Normalizer
+from policy.run_config import TrainConfig, TrainingError
 
 TRAIN_STATE_NAME = "train_state.pt"
 LOSS_PNG_NAME = "loss.png"
@@ -38,47 +39,8 @@ LOSS_PNG_NAME = "loss.png"
 Progress = Callable[[float, str], None]
 
 
-class TrainingError(ValueError):
-    """Bad training arguments or an unusable resume state."""
-
-
 class TrainingCancelled(RuntimeError):
     """should_stop() returned True; the resumable state was saved to the checkpoint folder."""
-
-
-@dataclass
-class TrainConfig:
-    interpolant: str = "linear"
-    target: str = "velocity"
-    obs_type: str = "state"
-    epochs: int = 100
-    batch_size: int = 256
-    lr: float = 1e-4
-    weight_decay: float = 1e-6
-    betas: tuple[float, float] = (0.95, 0.999)
-    warmup_steps: int = 500
-    grad_clip: float = 1.0
-    ema_power: float = 0.75
-    ema_max: float = 0.9999
-    checkpoint_every: int = 50  # epochs
-    seed: int = 0
-    # SIPConfig fields to override (network sizes, horizons, image sizes ...).
-    policy: dict[str, Any] = field(default_factory=dict)
-
-    def validate(self) -> None:
-        if self.obs_type not in OBS_TYPES:
-            raise TrainingError(f"obs type {self.obs_type!r} is not one of {', '.join(OBS_TYPES)}")
-        for name in ("epochs", "batch_size", "checkpoint_every"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise TrainingError(f"{name} must be an integer >= 1, got {v!r}")
-        if self.warmup_steps < 0 or not self.lr > 0 or not self.grad_clip > 0:
-            raise TrainingError("warmup_steps >= 0, lr > 0 and grad_clip > 0 are required")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["betas"] = list(self.betas)
-        return d
 
 
 @dataclass
@@ -209,26 +171,24 @@ def train(
     overwritten). `init_from`: start a new run (fresh optimiser, warm-up and schedule) from another
     checkpoint's weights, network config and normaliser, e.g. a DAgger round on the enlarged data.
     """
-    config = copy.deepcopy(config or TrainConfig())
-    config.validate()
+    config = TrainConfig.parse(config) if config is not None else TrainConfig()
     out = Path(out)
     ckpt_dir = Path(checkpoint_dir) if checkpoint_dir is not None else out
     saved = load_train_state(ckpt_dir) if resume else None
     if not resume and (ckpt_dir / TRAIN_STATE_NAME).exists():
         raise TrainingError(f"{ckpt_dir}: holds a training run already (resume it, or choose another folder)")
     if saved is not None:
-        epochs = config.epochs
-        config = TrainConfig(**{**saved["train_config"], "betas": tuple(saved["train_config"]["betas"])})
-        config.epochs = max(epochs, config.epochs)
+        config = TrainConfig.parse({**saved["train_config"], "epochs": max(config.epochs,
+                                                                           saved["train_config"]["epochs"])})
 
     init = _load_init(init_from) if saved is None and init_from is not None else None
     if saved is not None:
         horizons = saved["policy_config"]
     elif init is not None:
         horizons = init["config"].to_dict()
-        config.obs_type = init["config"].obs_type
+        config = config.model_copy(update={"obs_type": init["config"].obs_type})
     else:
-        horizons = config.policy
+        horizons = config.network()
     ds = dataset or WindowDataset(data, obs_type=config.obs_type,
                                   n_obs_steps=horizons.get("n_obs_steps", 2),
                                   horizon=horizons.get("horizon", 16),
@@ -251,7 +211,7 @@ def train(
         task = str(getattr(ds.sources[0].store, "attrs", {}).get("env", "unknown"))
         fields = {"task": task, "obs_type": config.obs_type, "state_dim": ds.state_dim,
                   "action_dim": ds.action_dim, "interpolant": config.interpolant, "target": config.target,
-                  **config.policy}
+                  **config.network()}
         policy_cfg = SIPConfig.from_dict(fields, source="training options")
         normalizer = ds.fit_normalizer()
 

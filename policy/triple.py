@@ -9,6 +9,9 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Annotated, Any
+
+from pydantic import BeforeValidator, WithJsonSchema
 
 from policy.vocab import LAST_STEPS, MAPPING_PRESET_NAMES, SOLVERS, Last, SdeMode, Solver
 from policy.vocab import SDE_MODES as MODES
@@ -116,3 +119,46 @@ def format_mapping(mapping: Mapping[str, Triple | str]) -> dict[str, str]:
 def most_expensive(mapping: Mapping[str, Triple]) -> Triple:
     """The triple of a mapping with the highest NFE (ties: the later in sort order)."""
     return max(mapping.values(), key=lambda t: (t.nfe, t))
+
+
+# ------------------------------------------------------------------------------------------- pydantic field types
+
+
+def _triple_text(value: Any) -> str:
+    return str(Triple.parse(value))  # TripleError is a ValueError: pydantic reports it at the field
+
+
+def _mapping_text(value: Any) -> dict[str, str]:
+    if isinstance(value, str):
+        if value not in MAPPING_PRESETS:
+            raise ValueError(f"unknown preset {value!r} (choose from {', '.join(MAPPING_PRESETS)})")
+        value = MAPPING_PRESETS[value]
+    if not isinstance(value, Mapping):
+        raise ValueError(f"a preset name ({', '.join(MAPPING_PRESETS)}) or an object of label -> triple, "
+                         f"got {value!r}")
+    return format_mapping(parse_mapping(value))
+
+
+# A triple setting: any form Triple.parse reads, stored as "steps:solver:mode:last".
+TripleText = Annotated[str, BeforeValidator(_triple_text), WithJsonSchema({"type": "string", "format": "triple"})]
+# A mapping setting: a preset's name or label -> triple, stored as the full object of normalised triples.
+TripleMapping = Annotated[
+    dict[str, str], BeforeValidator(_mapping_text),
+    WithJsonSchema({"anyOf": [{"enum": list(MAPPING_PRESETS)},
+                              {"type": "object", "additionalProperties": {"type": "string", "format": "triple"}}]}),
+]
+
+
+def _mapping_choice(value: Any) -> str | dict[str, str]:
+    if isinstance(value, str):
+        _mapping_text(value)  # a known preset
+        return value
+    return _mapping_text(value)
+
+
+# The same, but a preset keeps its name (a classifier's training resolves it against its snapshot's labels).
+MappingChoice = Annotated[
+    str | dict[str, str], BeforeValidator(_mapping_choice),
+    WithJsonSchema({"anyOf": [{"enum": list(MAPPING_PRESETS)},
+                              {"type": "object", "additionalProperties": {"type": "string", "format": "triple"}}]}),
+]

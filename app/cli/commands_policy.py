@@ -7,9 +7,10 @@ from typing import Any
 
 import typer
 
-from app.cli.groups import ACTION_STEPS_HELP, CliError, check_output_dir, check_output_file, policy
+from app.cli.groups import CliError, check_output_dir, check_output_file, policy
+from app.cli.options import cli_message, config_options
 from app.core.files import write_json_atomic
-from policy.vocab import INTERPOLANTS, OBS_TYPES, TARGETS, TASKS
+from policy.run_config import EvalConfig, EvaluationError, TrainConfig
 
 
 def _set_threads(threads: int | None) -> None:
@@ -19,25 +20,6 @@ def _set_threads(threads: int | None) -> None:
         import torch
 
         torch.set_num_threads(threads)
-
-
-def _choice(value: str, choices: tuple[str, ...], option: str) -> str:
-    v = value.strip().lower()
-    if v not in choices:
-        raise CliError(f"{option} {value!r}: choose from {', '.join(choices)}")
-    return v
-
-
-def _int_list(text: str | None, option: str) -> list[int] | None:
-    if text is None:
-        return None
-    try:
-        values = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise CliError(f"{option} {text!r}: expected comma-separated integers, e.g. 64,128,256") from None
-    if not values:
-        raise CliError(f"{option}: needs at least one integer")
-    return values
 
 
 class _Bar:
@@ -63,39 +45,26 @@ class _Bar:
 
 
 @policy.command("train")
+@config_options(TrainConfig, names={"obs_type": ("--obs",)})
 def train_command(
+    settings: TrainConfig,
     data: list[Path] = typer.Option(..., "--data", help="Episode store folder (repeat for several)."),
     out: Path = typer.Option(..., "--out", help="Checkpoint folder to write."),
-    interpolant: str = typer.Option("linear", help=" | ".join(INTERPOLANTS)),
-    target: str = typer.Option("velocity", help=" | ".join(TARGETS)),
-    epochs: int = typer.Option(100, help="Epochs (with --resume: the total to reach)."),
-    obs: str = typer.Option("state", help=" | ".join(OBS_TYPES)),
-    resume: bool = typer.Option(False, "--resume", help="Continue the run saved in --out."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run saved in --out (its settings; "
+                                "--epochs: the total to reach)."),
     init_from: Path | None = typer.Option(None, help="Start from another checkpoint's weights (new schedule)."),
-    batch_size: int = typer.Option(256),
-    lr: float = typer.Option(1e-4, help="AdamW learning rate."),
-    checkpoint_every: int = typer.Option(50, help="Save a resumable checkpoint every N epochs."),
-    seed: int = typer.Option(0),
-    down_dims: str | None = typer.Option(None, help="U-Net widths, e.g. 64,128,256."),
-    kernel_size: int | None = typer.Option(None),
-    image_size: int | None = typer.Option(None, help="Image side of the dataset (--obs image)."),
-    crop_size: int | None = typer.Option(None, help="Random-crop side (--obs image)."),
-    threads: int | None = typer.Option(None, help="torch threads (default: torch's)."),
+    threads: int | None = typer.Option(None, min=1, help="torch threads (default: torch's)."),
 ) -> None:
-    """Train a SIP policy on episode stores; writes config.json, model.safetensors (EMA), normalizer.json, loss.png."""
+    """Train a SIP policy on episode stores; writes config.json, model.safetensors (EMA), normalizer.json, loss.png.
+
+    Every setting of policy.run_config.TrainConfig is an option; --config FILE.json reads them from a file
+    and the options given override it."""
     from policy.configuration_sip import SIPConfigError
     from policy.dataset import DatasetError
     from policy.normalize import NormalizerError
-    from policy.train import TRAIN_STATE_NAME, TrainConfig, TrainingError, train
+    from policy.train import TRAIN_STATE_NAME, TrainingError, train
 
     _set_threads(threads)
-    overrides: dict[str, Any] = {}
-    dims = _int_list(down_dims, "--down-dims")
-    if dims:
-        overrides["down_dims"] = dims
-    for name, value in (("kernel_size", kernel_size), ("image_size", image_size), ("crop_size", crop_size)):
-        if value is not None:
-            overrides[name] = value
     for d in data:
         if not d.exists():
             raise CliError(f"--data {d}: no such folder")
@@ -104,15 +73,11 @@ def train_command(
         raise CliError(f"--out {out}: exists and is not empty (use --resume to continue it)")
     if resume and not (out / TRAIN_STATE_NAME).is_file():
         typer.echo(f"note: --resume: no {TRAIN_STATE_NAME} in {out}, so this is a new run", err=True)
-    cfg = TrainConfig(interpolant=_choice(interpolant, INTERPOLANTS, "--interpolant"),
-                      target=_choice(target, TARGETS, "--target"), obs_type=_choice(obs, OBS_TYPES, "--obs"),
-                      epochs=epochs, batch_size=batch_size, lr=lr, checkpoint_every=checkpoint_every, seed=seed,
-                      policy=overrides)
     bar = _Bar("train")
     try:
-        result = train([str(d) for d in data], out, cfg, progress=bar, resume=resume, init_from=init_from)
+        result = train([str(d) for d in data], out, settings, progress=bar, resume=resume, init_from=init_from)
     except (TrainingError, DatasetError, SIPConfigError, NormalizerError) as exc:
-        raise CliError(str(exc)) from None
+        raise CliError(cli_message(str(exc), train_command.option_labels)) from None
     finally:
         bar.close()
     typer.echo(f"{out}: {result.steps} steps, {result.epochs} epochs, final loss {result.final_loss:.4f}, "
@@ -120,33 +85,21 @@ def train_command(
 
 
 @policy.command("eval")
+@config_options(EvalConfig, names={"inference_seed": ("--sample-seed",)})
 def eval_command(
+    settings: EvalConfig,
     ckpt: Path = typer.Option(..., "--ckpt", help="Checkpoint folder."),
-    env: str = typer.Option(..., "--env", help=" | ".join(TASKS)),
-    episodes: int = typer.Option(50),
-    seed: int = typer.Option(100000, help="First env seed (episode i uses seed + i)."),
-    triple: str = typer.Option("10:heun:ode:euler", help="steps:solver:ode|sde[:none|euler|tweedie]; Heun/RK4 "
-                               "on a learned velocity want the :euler last step (docs/sip.md)."),
-    vector: int = typer.Option(8, help="Environments stepped together (one batched policy call)."),
     json_out: Path = typer.Option(..., "--json", help="Where to write the results."),
     video: Path | None = typer.Option(None, "--video", help="Folder for one mp4 per episode."),
-    sample_seed: int = typer.Option(0, help="Seed of the sampler's noise."),
-    max_steps: int | None = typer.Option(None, help="Episode step limit (default: the task's)."),
-    action_steps: int | None = typer.Option(None, help=ACTION_STEPS_HELP),
-    threads: int | None = typer.Option(None),
+    threads: int | None = typer.Option(None, min=1),
 ) -> None:
-    """Closed-loop rollouts at one fixed triple: success, coverage, NFE and wall time per call and per episode."""
-    from policy.evaluate import EvaluationError, evaluate
+    """Closed-loop rollouts at one fixed triple: success, coverage, NFE and wall time per call and per episode.
+
+    Every setting of policy.run_config.EvalConfig is an option; --config FILE.json reads them from a file."""
+    from policy.evaluate import evaluate
     from policy.modeling_sip import CheckpointError, SIPPolicy
-    from policy.triple import Triple, TripleError
 
     _set_threads(threads)
-    try:
-        t = Triple.parse(triple)
-    except TripleError as exc:
-        raise CliError(f"--triple: {exc}") from None
-    if env not in TASKS:
-        raise CliError(f"--env {env!r}: choose from {', '.join(TASKS)}")
     check_output_file(json_out, "--json")  # before the run, not after it
     if video is not None:
         check_output_dir(video, "--video")
@@ -154,19 +107,18 @@ def eval_command(
         pol = SIPPolicy.from_pretrained(ckpt)
     except CheckpointError as exc:
         raise CliError(str(exc)) from None
-    bar = _Bar(f"eval {t}")
+    bar = _Bar(f"eval {settings.triple}")
     try:
-        result = evaluate(pol, env, episodes=episodes, seed=seed, triple=t, vector=vector, sample_seed=sample_seed,
-                          video_dir=video, max_steps=max_steps, progress=bar, action_steps=action_steps)
+        result = evaluate(pol, settings, video_dir=video, progress=bar)
     except EvaluationError as exc:
-        raise CliError(str(exc)) from None
+        raise CliError(cli_message(str(exc), eval_command.option_labels)) from None
     finally:
         bar.close()
     result["ckpt"] = str(ckpt)
     write_json_atomic(json_out, result, indent=2)
     cov = result["mean_max_coverage"]
-    typer.echo(f"{env} {t}: success {result['n_success']}/{result['episodes']} ({result['success_rate']:.0%})"
-               + (f", mean max coverage {cov:.3f}" if cov is not None else "")
+    typer.echo(f"{settings.env} {settings.triple}: success {result['n_success']}/{result['episodes']} "
+               f"({result['success_rate']:.0%})" + (f", mean max coverage {cov:.3f}" if cov is not None else "")
                + f", {result['per_call']['wall_ms_median']:.1f} ms per call (median) -> {json_out}")
 
 

@@ -30,8 +30,6 @@ root.add_typer(train, name="train")
 root.add_typer(policy, name="policy")
 root.add_typer(artifact, name="artifact")
 
-# shared by `policy eval`, `rollout` and `calibrate`
-ACTION_STEPS_HELP = "Actions executed per policy call (default: the checkpoint's n_action_steps)."
 
 
 class CliError(Exception):

@@ -51,6 +51,13 @@ def _ints(text: str, label: str) -> list[int]:
         raise CliError(f"{label} {text!r}: expected comma-separated integers") from None
 
 
+def _floats(text: str, label: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise CliError(f"{label} {text!r}: expected comma-separated numbers") from None
+
+
 def _strs(text: str, label: str) -> list[str]:
     return [x.strip() for x in text.split(",") if x.strip()]
 
@@ -78,6 +85,8 @@ def _kind(info: FieldInfo) -> tuple[type, Parser | None]:
     if origin is list:
         (item,) = typing.get_args(ann) or (str,)
         return str, _ints if _bare(item) is int else _strs
+    if origin is tuple:
+        return str, _floats
     if origin is dict:
         return str, _json_or_text
     if ann in (int, float, bool):
@@ -100,8 +109,8 @@ def _help(info: FieldInfo) -> str:
     choices = typing.get_args(_bare(info.annotation)) if typing.get_origin(_bare(info.annotation)) is Literal else ()
     if choices:
         text += f"; one of {', '.join(choices)}"
-    if not info.is_required() and info.default is not None and not isinstance(info.default, bool):
-        default = ",".join(map(str, info.default)) if isinstance(info.default, list) else info.default
+    if info.default not in (None, {}, []) and not info.is_required() and not isinstance(info.default, bool):
+        default = ",".join(map(str, info.default)) if isinstance(info.default, list | tuple) else info.default
         text += f" (default: {default})"  # not [..]: rich would take it for markup
     return text
 

@@ -23,7 +23,7 @@ from policy.configs import Config, FieldError
 from policy.configuration_sip import max_action_steps
 from policy.runtime.errors import RuntimeConfigError
 from policy.runtime.modes import ModeSpec, max_triple_of, mode_items, parse_modes
-from policy.triple import MAPPING_PRESETS, PAPER_MAPPING, Triple, TripleError, format_mapping, parse_mapping
+from policy.triple import PAPER_MAPPING, Triple, TripleError, TripleMapping, TripleText, parse_mapping
 from policy.vocab import DEFAULT_MODES, Device, Smoothing, Task
 
 SEED_MAX = 2**31 - 1
@@ -31,21 +31,6 @@ NAME_RE = re.compile(r"[\w.\-]+")  # a classifier's name in the results (a mode 
 
 
 # ------------------------------------------------------------------------------------------- field types
-
-
-def _triple_text(value: Any) -> str:
-    return str(Triple.parse(value))  # TripleError is a ValueError: pydantic reports it at the field
-
-
-def _mapping_text(value: Any) -> dict[str, str]:
-    if isinstance(value, str):
-        if value not in MAPPING_PRESETS:
-            raise ValueError(f"unknown preset {value!r} (choose from {', '.join(MAPPING_PRESETS)})")
-        value = MAPPING_PRESETS[value]
-    if not isinstance(value, Mapping):
-        raise ValueError(f"a preset name ({', '.join(MAPPING_PRESETS)}) or an object of label -> triple, "
-                         f"got {value!r}")
-    return format_mapping(parse_mapping(value))
 
 
 def _listed(value: Any) -> Any:
@@ -99,13 +84,6 @@ def check_escalate(escalate: Mapping[str, int], labels: Sequence[str], where: st
         raise RuntimeConfigError(f"escalate: label(s) {', '.join(unknown)} not in {where} ({', '.join(labels)})")
 
 
-TRIPLE_HELP = "steps:solver:ode|sde[:none|euler|tweedie], e.g. 10:heun:ode:euler"
-TripleText = Annotated[str, BeforeValidator(_triple_text), WithJsonSchema({"type": "string", "format": "triple"})]
-TripleMapping = Annotated[
-    dict[str, str], BeforeValidator(_mapping_text),
-    WithJsonSchema({"anyOf": [{"enum": list(MAPPING_PRESETS)},
-                              {"type": "object", "additionalProperties": {"type": "string", "format": "triple"}}]}),
-]
 Escalation = Annotated[
     dict[str, int], BeforeValidator(escalation),
     WithJsonSchema({"anyOf": [{"type": "string", "format": "escalation"},

@@ -16,7 +16,7 @@
     calibrate: { "c-seed": "seed", "c-episodes": "episodes", "c-tolerance": "tolerance", "c-min-share": "min_share",
       "c-margin-se": "margin_se", "c-backoff-slack": "backoff_slack", "c-vector": "vector", "c-max-steps": "max_steps",
       "c-action-steps": "action_steps", "c-grid": "grid" },
-    "policy-train": { "t-obs": "obs", "t-interpolant": "interpolant", "t-target": "target", "t-epochs": "epochs", "t-seed": "seed" },
+    "policy-train": { "t-obs": "obs_type", "t-interpolant": "interpolant", "t-target": "target", "t-epochs": "epochs", "t-seed": "seed" },
   };
   const dash = (x) => x === null || x === undefined;
   const num = (x, d) => (dash(x) ? "–" : fmt.fixed(x, d));
@@ -181,7 +181,7 @@
     $("train-form").addEventListener("submit", (ev) => {
       ev.preventDefault();
       const params = { datasets: [...$("t-datasets").querySelectorAll("input:checked")].map((i) => i.value),
-        obs: $("t-obs").value, interpolant: $("t-interpolant").value, target: $("t-target").value,
+        obs_type: $("t-obs").value, interpolant: $("t-interpolant").value, target: $("t-target").value,
         epochs: Number($("t-epochs").value), seed: Number($("t-seed").value) };
       if ($("t-name").value.trim()) params.name = $("t-name").value.trim();
       submit("policy-train", params, "t-error", (id) => "/jobs/" + id);

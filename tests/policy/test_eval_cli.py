@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from app.cli import commands_policy  # noqa: F401  (registers the commands)
 from app.cli.groups import CliError, root
 from policy.episodes import EpisodeStore
-from policy.evaluate import evaluate, wilson_interval
+from policy.evaluate import EvaluationError, evaluate, wilson_interval
 from policy.modeling_sip import SIPPolicy
 from policy.train import TrainConfig, train
 from tests.policy.conftest import TINY
@@ -57,6 +57,12 @@ def test_cli_errors_are_one_line(synthetic_store, tmp_path) -> None:
     res = _invoke(["policy", "eval", "--ckpt", str(tmp_path / "none"), "--env", "pusht", "--json",
                    str(tmp_path / "r.json")])
     assert isinstance(res.exception, CliError) and "no such checkpoint" in str(res.exception)
+    # the options are EvalConfig's fields: the model's message, naming the option, before anything loads
+    res = _invoke(["policy", "eval", "--ckpt", str(tmp_path / "none"), "--env", "pusht", "--json",
+                   str(tmp_path / "r.json"), "--triple", "3:warp:ode"])
+    assert isinstance(res.exception, CliError) and str(res.exception).startswith("--triple: unknown solver 'warp'")
+    res = _invoke(["policy", "eval", "--ckpt", str(tmp_path / "none"), "--json", str(tmp_path / "r.json")])
+    assert isinstance(res.exception, CliError) and str(res.exception) == "--env: is required"
     assert not (tmp_path / "r.json").exists()
 
 
@@ -84,6 +90,8 @@ def test_cli_eval_runs_pusht_and_writes_json_and_videos(pusht_ckpt, tmp_path) ->
 
 def test_evaluate_is_reproducible_and_batched(pusht_ckpt) -> None:
     pol = SIPPolicy.from_pretrained(pusht_ckpt)
+    with pytest.raises(EvaluationError, match="episodes: must be an integer, got True"):
+        evaluate(pol, "pusht", episodes=True)
     a = evaluate(pol, "pusht", episodes=3, vector=3, triple="1:euler:ode", max_steps=16, sample_seed=5)
     b = evaluate(pol, "pusht", episodes=3, vector=3, triple="1:euler:ode", max_steps=16, sample_seed=5)
     assert [e["max_coverage"] for e in a["per_episode"]] == [e["max_coverage"] for e in b["per_episode"]]
@@ -160,8 +168,9 @@ def test_action_steps_sets_how_many_actions_a_call_executes(pusht_ckpt, tmp_path
                    str(out), "--max-steps", "12", "--action-steps", "3", "--triple", "1:euler:ode"])
     assert res.exit_code == 0, res.output
     assert json.loads(out.read_text())["per_episode"][0]["calls"] == 4
-    for bad in ("0", "16"):  # horizon 16, 2 observed steps: 1..15
-        res = _invoke(["policy", "eval", "--ckpt", str(pusht_ckpt), "--env", "pusht", "--json",
-                       str(tmp_path / "bad.json"), "--action-steps", bad])
-        assert isinstance(res.exception, CliError) and "action_steps: must be an integer in 1..15" in str(res.exception)
+    bad = ["policy", "eval", "--ckpt", str(pusht_ckpt), "--env", "pusht", "--json", str(tmp_path / "bad.json")]
+    res = _invoke([*bad, "--action-steps", "0"])  # below the setting's own bound: the option refuses it
+    assert res.exit_code == 2 and "--action-steps" in res.output
+    res = _invoke([*bad, "--action-steps", "16"])  # horizon 16, 2 observed steps: 1..15 for this checkpoint
+    assert isinstance(res.exception, CliError) and "--action-steps: must be an integer in 1..15" in str(res.exception)
     assert not (tmp_path / "bad.json").exists()

@@ -161,6 +161,9 @@ def test_bad_params_are_422_and_annotators_403(app, db: Database, settings: Sett
         ("calibrate", {"policy": policy_id, "classifier": "x"}, "params.classifier: 'x' is not an artifact id"),
         ("policy-train", {}, "params"),
         ("policy-train", {"project": "nope"}, "params.project"),
+        ("policy-train", {"datasets": ["x"], "interpolant": "cosine"}, "params.interpolant: must be one of"),
+        ("policy-train", {"datasets": ["x"], "down_dims": [8], "policy": {"down_dims": [16]}},
+         "params.policy: ['down_dims'] given twice"),
     ]
     for kind, params, where in cases:
         r = client.post("/api/jobs", json={"kind": kind, "params": params})
@@ -182,15 +185,17 @@ def test_bad_params_are_422_and_annotators_403(app, db: Database, settings: Sett
 
 def test_the_job_params_are_the_runtime_configuration(app, db: Database, settings: Settings, researcher: str,
                                                        policy_id: str, artifact_id: str) -> None:
-    """The rollout and calibrate kinds' params are the runtime's models (plus the ids they resolve): the
-    form's schema lists every setting with its default, and what is stored validates as the runtime's
-    configuration again (an older request's sample_seeds is read as inference_seeds)."""
+    """The rollout, calibrate and policy-train kinds' params are the runtime's and the trainer's models (plus
+    the ids and data they resolve): the form's schema lists every setting with its default, and what is
+    stored validates as the runtime's configuration again (a request's sample_seeds is read as
+    inference_seeds)."""
     from app.jobs.kinds.rollout import CalibrateJob, RolloutJob
+    from policy.run_config import TrainConfig
     from policy.runtime import CalibrationConfig, RolloutConfig
 
     client = client_for(app, researcher)
     kinds = {k["kind"]: k for k in client.get("/api/jobs/kinds").json()}
-    for kind, model in (("rollout", RolloutConfig), ("calibrate", CalibrationConfig)):
+    for kind, model in (("rollout", RolloutConfig), ("calibrate", CalibrationConfig), ("policy-train", TrainConfig)):
         props = kinds[kind]["schema"]["properties"]
         assert set(model.model_fields) <= set(props), kind
         assert "classifier_names" not in props and "classifier_name" not in props  # resolved by the server

@@ -1,5 +1,8 @@
 """The ``policy-train`` job kind: the trainer of ``dasip policy train`` (policy.train.train) as a background job.
 
+Its params are the trainer's own configuration (policy.train.TrainConfig) plus the data it names and a name
+for the checkpoint; the form, the 422s and the trainer all use that model.
+
 Training data are episode stores of the data dir's ``datasets/``: named directly (``datasets``: folder names,
 e.g. the ``store_dir`` of an import) or through a project (``project``: every store imported into it). They are
 checked on submission (a store without state/action arrays cannot train a policy: 422 naming the parameter).
@@ -16,16 +19,31 @@ import re
 from pathlib import Path
 from typing import Any
 
+from pydantic import Field
 from sqlmodel import select
 
 from app.jobs.context import JobContext
 from app.jobs.policies import publish_policy
-from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, register_kind
+from app.jobs.registry import JobKind, Prepared, SubmitContext, register_kind
 from app.models import Dataset, Project
 from app.services.errors import Invalid
-from policy.vocab import INTERPOLANTS, OBS_TYPES, TARGETS
+from policy.run_config import TrainConfig
 
 STORE_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,254}$")
+
+
+class PolicyTrainJob(TrainConfig):
+    """A policy-train job: the trainer's settings plus the episode stores it reads and the checkpoint's name."""
+
+    project: str | None = Field(None, min_length=1, max_length=200,
+                                description="use every episode store imported into this project")
+    datasets: list[str] = Field([], max_length=100,
+                                description="episode store folder names in the data dir's datasets/")
+    name: str | None = Field(None, min_length=1, max_length=200,
+                             description="a name for the checkpoint (default: obs, interpolant, data, job)")
+    checkpoint_every: int = Field(10, ge=1, le=100000, description="epochs between resumable checkpoints (a "
+                                                                   "requeued job resumes from the last one)")
+    threads: int | None = Field(None, ge=1, le=256, description="torch threads")
 
 
 def training_stores(db: Any, settings: Any) -> list[dict[str, Any]]:
@@ -68,54 +86,43 @@ def _check_store(settings: Any, name: str, where: str) -> None:
                       "from states and actions; image-only imports cannot train one)")
 
 
-def _prepare(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
-    out = dict(params)
-    stores = list(out.get("datasets") or [])
+def _prepare(params: PolicyTrainJob, ctx: SubmitContext) -> Prepared:
+    stores = list(params.datasets)
     project_id = None
     for i, name in enumerate(stores):
         _check_store(ctx.settings, name, f"params.datasets[{i}]")
-    if out.get("project"):
+    if params.project:
         with ctx.db.read() as session:
-            project = session.exec(select(Project).where(Project.name == out["project"])).first()
+            project = session.exec(select(Project).where(Project.name == params.project)).first()
             if project is None:
-                raise Invalid(f"params.project: no project {out['project']!r}")
+                raise Invalid(f"params.project: no project {params.project!r}")
             project_id = project.id
             dirs = [d.store_dir for d in session.exec(select(Dataset).where(Dataset.project_id == project.id)
                                                       .order_by(Dataset.id)).all()]
         if not dirs:
-            raise Invalid(f"params.project: project {out['project']!r} has no imported episodes")
+            raise Invalid(f"params.project: project {params.project!r} has no imported episodes")
         for name in dirs:
             _check_store(ctx.settings, name, "params.project")
             if name not in stores:
                 stores.append(name)
     if not stores:
         raise Invalid("params: give datasets (episode stores of the data dir) or a project whose episodes to use")
-    if out.get("down_dims") is not None and (not out["down_dims"] or any(d < 1 for d in out["down_dims"])):
-        raise Invalid("params.down_dims: a non-empty list of positive widths, e.g. [64, 128, 256]")
-    out["datasets"] = stores
     notes = [f"training on {len(stores)} episode store(s): {', '.join(stores)}"]
-    return Prepared(out, "cpu", project_id=project_id, notes=notes)
+    return Prepared(params.model_copy(update={"datasets": stores}), "cpu", project_id=project_id, notes=notes)
 
 
-def _run(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
+def _run(params: PolicyTrainJob, ctx: JobContext) -> dict[str, Any]:
     from policy.configuration_sip import SIPConfigError
     from policy.dataset import DatasetError
     from policy.normalize import NormalizerError
-    from policy.train import TRAIN_STATE_NAME, TrainConfig, TrainingError, train
+    from policy.train import TRAIN_STATE_NAME, TrainingError, train
 
-    if params.get("threads"):
+    if params.threads:
         import torch
 
-        torch.set_num_threads(int(params["threads"]))
-    overrides: dict[str, Any] = {}
-    if params.get("down_dims"):
-        overrides["down_dims"] = list(params["down_dims"])
-    if params.get("kernel_size"):
-        overrides["kernel_size"] = int(params["kernel_size"])
-    cfg = TrainConfig(interpolant=params["interpolant"], target=params["target"], obs_type=params["obs"],
-                      epochs=int(params["epochs"]), batch_size=int(params["batch_size"]), lr=float(params["lr"]),
-                      checkpoint_every=int(params["checkpoint_every"]), seed=int(params["seed"]), policy=overrides)
-    data = [str(ctx.settings.datasets_dir / name) for name in params["datasets"]]
+        torch.set_num_threads(params.threads)
+    cfg = TrainConfig(**params.model_dump(include=set(TrainConfig.model_fields)))
+    data = [str(ctx.settings.datasets_dir / name) for name in params.datasets]
     for path in data:
         if not Path(path).is_dir():
             raise FileNotFoundError(f"episode store {Path(path).name!r} is gone from the data dir's datasets/")
@@ -128,11 +135,11 @@ def _run(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
                        checkpoint_dir=ctx.checkpoint_dir, resume=resume)
     except (DatasetError, SIPConfigError, NormalizerError) as exc:
         raise TrainingError(str(exc)) from None
-    name = params.get("name") or (f"{params['obs']} {params['interpolant']}/{params['target']} · "
-                                  f"{', '.join(params['datasets'])[:80]} · job {ctx.job_id}")
+    name = params.name or (f"{params.obs_type} {params.interpolant}/{params.target} · "
+                           f"{', '.join(params.datasets)[:80]} · job {ctx.job_id}")
     train_info = {"epochs": result.epochs, "steps": result.steps, "final_loss": result.final_loss,
-                  "parameters": result.n_parameters, "seconds": result.elapsed_s, "datasets": params["datasets"],
-                  "seed": params["seed"]}
+                  "parameters": result.n_parameters, "seconds": result.elapsed_s, "datasets": params.datasets,
+                  "seed": params.seed}
     policy_id = publish_policy(ctx.settings, out, name=name, source="job", job_id=ctx.job_id,
                                extra={"train": train_info})
     ctx.progress(1.0, f"checkpoint {policy_id}: {result.epochs} epochs, final loss {result.final_loss:.4f}")
@@ -143,23 +150,6 @@ register_kind(JobKind(
     name="policy-train", title="SIP policy training",
     description="Trains a stochastic interpolant policy on episode stores (the trainer of `dasip policy train`); "
                 "the checkpoint appears under Rollouts once the job succeeds.",
-    params=(
-        Param("project", "project", help="use every episode store imported into this project"),
-        Param("datasets", "str-list", default=[], help="episode store folder names in the data dir's datasets/"),
-        Param("name", "str", help="a name for the checkpoint (default: obs, interpolant, data, job)"),
-        Param("obs", "choice", default="state", choices=OBS_TYPES),
-        Param("interpolant", "choice", default="linear", choices=INTERPOLANTS),
-        Param("target", "choice", default="velocity", choices=TARGETS),
-        Param("epochs", "int", default=100, minimum=1, maximum=100000),
-        Param("batch_size", "int", default=256, minimum=1, maximum=65536),
-        Param("lr", "float", default=1e-4, minimum=1e-9, maximum=1.0),
-        Param("checkpoint_every", "int", default=10, minimum=1, maximum=100000,
-              help="epochs between resumable checkpoints (a requeued job resumes from the last one)"),
-        Param("seed", "int", default=0, minimum=0, maximum=2**31 - 1),
-        Param("down_dims", "int-list", default=None, nullable=True, minimum=1, maximum=4096,
-              help="U-Net widths (default 64,128,256)"),
-        Param("kernel_size", "int", default=None, nullable=True, minimum=1, maximum=31),
-        Param("threads", "int", default=None, nullable=True, minimum=1, maximum=256, help="torch threads"),
-    ),
+    config=PolicyTrainJob,
     prepare=_prepare, runner=_run,
 ))
