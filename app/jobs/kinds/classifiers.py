@@ -1,26 +1,32 @@
 """Classifier training jobs: train-cnn, train-resnet18 (classifiers.training), fewshot-vlm and lora-vlm
 (classifiers.vlm). Each trains on a label snapshot and hands one artifact to the registry.
 
-Submitting checks everything that can be checked without training: the project or snapshot (a job started from
-a project freezes its current consensus labels into a snapshot right then, so every attempt of the job sees
-the same labels), the mapping (a preset or label -> triple, parsed with policy.triple.parse_mapping and covering
-every class), the trainer's parameters and, for the VLM kinds, the model folder when one is named.
+Each kind's params are a pydantic model (the form's schema, the 422s): the label snapshot, the mapping, the
+trainer's main options as fields and the rest of the trainer's parameters as one object (``train``, ``lora``),
+which classifiers.training.TrainParams / classifiers.vlm.lora.LoraParams check. Submitting checks everything
+that can be checked without training: the project or snapshot (a job started from a project freezes its
+current consensus labels into a snapshot right then, so every attempt of the job sees the same labels), the
+mapping (a preset or label -> triple covering every class), the trainer's parameters and, for the VLM kinds,
+the model folder when one is named.
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
+from pydantic import BeforeValidator, Field, WithJsonSchema
 
 from app.jobs.context import JobContext
-from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, parse_mapping_param, register_kind
+from app.jobs.registry import JobKind, Prepared, SubmitContext, not_from_web, register_kind
 from app.models import Project
 from app.services import snapshots as snapshot_service
 from app.services.errors import Invalid, NotFound
 from app.services.projects import DEFAULT_LABELS, get_project
+from policy.configs import Config
+from policy.triple import MAPPING_PRESETS, MappingChoice, format_mapping, parse_mapping
 
 MAPPING_HELP = "label -> triple: a preset (paper, paper-3level) or an object like {\"I\": \"1:euler:ode:none\"}"
 MODELS_DIR = "models"  # under the data dir: model folders (VLMs) and weight files (ResNet-18) jobs may name
@@ -30,24 +36,50 @@ class JobInputError(ValueError):
     """A job's input that turned out unusable on the worker (a frame file gone, no model folder there)."""
 
 
-def _common() -> tuple[Param, ...]:
-    return (
-        Param("project", "project", help="project name: its current consensus labels are frozen into a snapshot"),
-        Param("snapshot", "snapshot", help="train on this snapshot (snap-...) instead of a new one"),
-        Param("mapping", "mapping", default="paper", help=MAPPING_HELP),
-        Param("labels", "choice", default="soft", choices=("soft", "hard"),
-              help="soft: the vote distribution of each frame; hard: its consensus label"),
-        Param("seed", "int", default=0, minimum=0, maximum=2**31 - 1),
-    )
+def _study(item: type, low: float, high: float | None = None):  # type: ignore[no-untyped-def]
+    """A study option: false (skip), true (the paper's values) or the values to study, each in [low, high]."""
+    what = "an integer" if item is int else "a number"
+
+    def check(value: Any) -> Any:
+        if isinstance(value, bool):
+            return value
+        if not isinstance(value, list) or len(value) > 100:
+            raise ValueError(f"true, false or a list of values, got {value!r}")
+        for i, v in enumerate(value):
+            ok = isinstance(v, int) if item is int else isinstance(v, int | float)
+            if isinstance(v, bool) or not ok or v < low or (high is not None and v > high):
+                bounds = f"from {low:g}" + (f" to {high:g}" if high is not None else "")
+                raise ValueError(f"item {i}: must be {what} {bounds}, got {v!r}")
+        return [item(v) for v in value]
+
+    schema = {"type": "array", "items": {"type": "integer" if item is int else "number", "minimum": low}}
+    return Annotated[bool | list[item], BeforeValidator(check),  # type: ignore[valid-type]
+                     WithJsonSchema({"anyOf": [schema, {"type": "boolean"}]})]
+
+
+class SnapshotTraining(Config):
+    """What every classifier training takes: the labels (a project's, frozen now, or a snapshot), the mapping."""
+
+    project: str | None = Field(None, min_length=1, max_length=200,
+                                description="project name: its current consensus labels are frozen into a snapshot")
+    snapshot: str | None = Field(None, min_length=1, max_length=200,
+                                 description="train on this snapshot (snap-...) instead of a new one")
+    mapping: MappingChoice = Field("paper", description=MAPPING_HELP)
+    labels: Literal["soft", "hard"] = Field("soft", description="soft: the vote distribution of each frame; hard: "
+                                                                "its consensus label")
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    # set on submission
+    snapshot_hash: str | None = not_from_web()
+    mapping_preset: str | None = not_from_web()
 
 
 # ------------------------------------------------------------------------------------------- submit side
 
 
-def _mapping(value: Any, classes: list[str]) -> tuple[dict[str, str], str | None]:
-    from policy.triple import format_mapping
-
-    parsed, preset = parse_mapping_param(value)
+def _mapping(value: str | dict[str, str], classes: list[str]) -> tuple[dict[str, str], str | None]:
+    """The mapping for the snapshot's labels (a preset may name more labels than a snapshot has)."""
+    preset = value if isinstance(value, str) else None
+    parsed = parse_mapping(MAPPING_PRESETS[value] if isinstance(value, str) else value)  # checked by the model
     missing = [c for c in classes if c not in parsed]
     if missing:
         raise Invalid(f"params.mapping: no triple for labels {missing} of the snapshot (its labels: {classes})")
@@ -57,21 +89,21 @@ def _mapping(value: Any, classes: list[str]) -> tuple[dict[str, str], str | None
     return format_mapping({c: parsed[c] for c in classes}), preset
 
 
-def _snapshot(params: dict[str, Any], ctx: SubmitContext) -> tuple[snapshot_service.SnapshotInfo, int, list[str]]:
+def _snapshot(params: SnapshotTraining, ctx: SubmitContext) -> tuple[snapshot_service.SnapshotInfo, int, list[str]]:
     notes: list[str] = []
-    if params.get("snapshot"):
+    if params.snapshot:
         try:
-            info = snapshot_service.get_snapshot(params["snapshot"], ctx.db)
+            info = snapshot_service.get_snapshot(params.snapshot, ctx.db)
         except NotFound:
-            raise Invalid(f"params.snapshot: no snapshot {params['snapshot']!r}") from None
-        if params.get("project") and params["project"] != info.project:
-            raise Invalid(f"params.snapshot: {info.id} belongs to project {info.project!r}, not {params['project']!r}")
+            raise Invalid(f"params.snapshot: no snapshot {params.snapshot!r}") from None
+        if params.project and params.project != info.project:
+            raise Invalid(f"params.snapshot: {info.id} belongs to project {info.project!r}, not {params.project!r}")
         notes.append(f"training on snapshot {info.id} of project {info.project} ({info.n_frames} frames)")
-    elif params.get("project"):
+    elif params.project:
         try:
-            info = snapshot_service.create_snapshot(params["project"], ctx.db, created_by=ctx.user_id)
+            info = snapshot_service.create_snapshot(params.project, ctx.db, created_by=ctx.user_id)
         except NotFound:
-            raise Invalid(f"params.project: no project {params['project']!r}") from None
+            raise Invalid(f"params.project: no project {params.project!r}") from None
         notes.append(f"froze the consensus labels of project {info.project}: snapshot {info.id} "
                      f"({info.n_frames} frames, sha256 {info.content_hash[:12]}...)")
     else:
@@ -86,13 +118,13 @@ def _snapshot(params: dict[str, Any], ctx: SubmitContext) -> tuple[snapshot_serv
     return info, int(project.id), notes  # type: ignore[arg-type]
 
 
-def _base_prepare(params: dict[str, Any], ctx: SubmitContext) -> tuple[dict[str, Any], Prepared]:
+def _base_prepare(params: SnapshotTraining, ctx: SubmitContext, **update: Any) -> Prepared:
+    """The snapshot frozen or found, the mapping resolved for its labels; `update`: the kind's own additions."""
     info, project_id, notes = _snapshot(params, ctx)
-    mapping, preset = _mapping(params["mapping"], list(info.classes))
-    out = dict(params)
-    out.update({"project": info.project, "snapshot": info.id, "snapshot_hash": info.content_hash,
-                "mapping": mapping, "mapping_preset": preset})
-    return out, Prepared(out, "cpu", project_id=project_id, snapshot_id=info.id, notes=notes)
+    mapping, preset = _mapping(params.mapping, list(info.classes))
+    out = params.model_copy(update={"project": info.project, "snapshot": info.id, "snapshot_hash": info.content_hash,
+                                    "mapping": mapping, "mapping_preset": preset, **update})
+    return Prepared(out, "cpu", project_id=project_id, snapshot_id=info.id, notes=notes)
 
 
 def _models_file(settings: Any, name: str, what: str) -> Path:
@@ -102,57 +134,57 @@ def _models_file(settings: Any, name: str, what: str) -> Path:
     return settings.data_dir / MODELS_DIR / name
 
 
+class CnnTraining(SnapshotTraining):
+    """train-cnn: the paper's lightweight CNN; the main options as fields, the rest of TrainParams in train."""
+
+    epochs: int = Field(100, ge=1, le=10000)
+    patience: int = Field(15, ge=0, le=10000, description="early stopping on the val loss")
+    batch_size: int = Field(64, ge=2, le=4096)
+    lr: float = Field(1e-3, ge=1e-8, le=10.0)
+    image_size: int | None = Field(None, ge=8, le=1024, description="input side (default 32 for the CNN, 96 for "
+                                                                    "ResNet-18)")
+    data_efficiency: _study(int, 2) = Field(False, description="also train on 100, 200, 300, 500, 2000 images "  # type: ignore[valid-type]
+                                                                "(true) or the sizes given")
+    noise_robustness: _study(float, 0) = Field(False, description="also test with Gaussian noise sigma 0, 0.05, "  # type: ignore[valid-type]
+                                                                   "0.15, 0.30, 2.0 (true) or the sigmas given")
+    train: dict[str, Any] = Field({}, json_schema_extra={"form": False},
+                                  description="any other training parameter of classifiers.training.TrainParams "
+                                              "(augment, class_weighting, ...)")
+    train_params: dict[str, Any] | None = not_from_web(description="what the trainer gets (checked on submission)")
+
+
+class ResnetTraining(CnnTraining):
+    """train-resnet18: torchvision's ResNet-18, optionally from a local weights file."""
+
+    pretrained_weights: str | None = Field(None, min_length=1, max_length=200,
+                                           description=f"a torchvision ResNet-18 weights file under the data dir's "
+                                                       f"{MODELS_DIR}/ (default: random init)")
+
+
 CNN_FIELDS = ("epochs", "patience", "batch_size", "lr", "image_size", "data_efficiency", "noise_robustness")
 
 
-def _cnn_params(kind: str) -> tuple[Param, ...]:
-    extra: tuple[Param, ...] = ()
-    if kind == "resnet18":
-        extra = (Param("pretrained_weights", "str",
-                       help=f"a torchvision ResNet-18 weights file under the data dir's {MODELS_DIR}/ (default: "
-                            "random init)"),)
-    return (
-        *_common(),
-        Param("epochs", "int", default=100, minimum=1, maximum=10000),
-        Param("patience", "int", default=15, minimum=0, maximum=10000, help="early stopping on the val loss"),
-        Param("batch_size", "int", default=64, minimum=2, maximum=4096),
-        Param("lr", "float", default=1e-3, minimum=1e-8, maximum=10.0),
-        Param("image_size", "int", default=None, nullable=True, minimum=8, maximum=1024,
-              help="input side (default 32 for the CNN, 96 for ResNet-18)"),
-        Param("data_efficiency", "int-list-or-bool", default=False, minimum=2,
-              help="also train on 100, 200, 300, 500, 2000 images (true) or the sizes given"),
-        Param("noise_robustness", "float-list-or-bool", default=False, minimum=0,
-              help="also test with Gaussian noise sigma 0, 0.05, 0.15, 0.30, 2.0 (true) or the sigmas given"),
-        *extra,
-        Param("train", "object", default={}, form=False,
-              help="any other training parameter of classifiers.training.TrainParams (augment, class_weighting, ...)"),
-    )
-
-
-def _train_params(params: dict[str, Any]) -> dict[str, Any]:
-    train = dict(params.get("train") or {})
-    clash = sorted(set(train) & set(CNN_FIELDS + ("pretrained_weights",)))
+def _train_params(params: CnnTraining) -> dict[str, Any]:
+    train = dict(params.train)
+    clash = sorted(set(train) & {*CNN_FIELDS, "pretrained_weights"})
     if clash:
         raise Invalid(f"params.train: {clash} are parameters of their own (params.{clash[0]}), not of train")
     for name in CNN_FIELDS:
-        if name in params:
-            train[name] = params[name]
-    if train.get("data_efficiency") is False:
-        train["data_efficiency"] = None
-    if train.get("noise_robustness") is False:
-        train["noise_robustness"] = None
+        train[name] = getattr(params, name)
+    for name in ("data_efficiency", "noise_robustness"):
+        if train.get(name) is False:
+            train[name] = None
     return train
 
 
 def _prepare_cnn(kind: str):  # type: ignore[no-untyped-def]
-    def prepare(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
-        out, prep = _base_prepare(params, ctx)
-        train = _train_params(out)
-        if out.get("pretrained_weights"):
-            path = _models_file(ctx.settings, out["pretrained_weights"], "pretrained_weights")
+    def prepare(params: CnnTraining, ctx: SubmitContext) -> Prepared:
+        train = _train_params(params)
+        weights = getattr(params, "pretrained_weights", None)
+        if weights:
+            path = _models_file(ctx.settings, weights, "pretrained_weights")
             if not path.is_file():
-                raise Invalid(f"params.pretrained_weights: no file {out['pretrained_weights']!r} in the data dir's "
-                              f"{MODELS_DIR}/")
+                raise Invalid(f"params.pretrained_weights: no file {weights!r} in the data dir's {MODELS_DIR}/")
             train["pretrained_weights"] = str(path)
         if kind == "cnn" and train.get("image_size") and train["image_size"] % 8:
             raise Invalid(f"params.image_size: the cnn needs a multiple of 8, got {train['image_size']}")
@@ -165,12 +197,7 @@ def _prepare_cnn(kind: str):  # type: ignore[no-untyped-def]
             except TrainingError as exc:
                 raise Invalid(str(exc)) from None
             train = {k: v for k, v in checked.items() if k in train}  # what was asked, checked
-        out["train"] = train
-        for name in CNN_FIELDS:
-            out.pop(name, None)
-        out.pop("pretrained_weights", None)
-        prep.params = out
-        return prep
+        return _base_prepare(params, ctx, train_params=train)
 
     return prepare
 
@@ -178,9 +205,9 @@ def _prepare_cnn(kind: str):  # type: ignore[no-untyped-def]
 # ------------------------------------------------------------------------------------------- worker side
 
 
-def _load(params: dict[str, Any], ctx: JobContext) -> tuple[snapshot_service.LoadedSnapshot, list[np.ndarray]]:
-    snap = snapshot_service.load_snapshot(params["snapshot"], ctx.db, ctx.settings)
-    if snap.info.content_hash != params.get("snapshot_hash", snap.info.content_hash):
+def _load(params: SnapshotTraining, ctx: JobContext) -> tuple[snapshot_service.LoadedSnapshot, list[np.ndarray]]:
+    snap = snapshot_service.load_snapshot(str(params.snapshot), ctx.db, ctx.settings)
+    if snap.info.content_hash != (params.snapshot_hash or snap.info.content_hash):
         raise JobInputError(f"snapshot {snap.info.id}: its content hash changed since the job was submitted")
     n = len(snap.rows)
     ctx.progress(0.0, f"loading {n} frames of snapshot {snap.info.id} from the frames store")
@@ -225,15 +252,17 @@ def _snapshot_ref(snap: snapshot_service.LoadedSnapshot) -> dict[str, Any]:
 
 
 def _run_cnn(kind: str):  # type: ignore[no-untyped-def]
-    def run(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
+    def run(params: CnnTraining, ctx: JobContext) -> dict[str, Any]:
         from classifiers.training import train_classifier
 
         snap, images = _load(params, ctx)
         out = ctx.work_dir / "artifact"
         train_classifier(
-            images, _targets(snap, params["labels"]), [r.split for r in snap.rows], list(snap.info.classes),
-            params["mapping"], out, kind=kind, snapshot=_snapshot_ref(snap), params=params.get("train") or {},
-            seed=int(params["seed"]), progress=_scaled(ctx, 0.02, 1.0), should_stop=ctx.should_stop,
+            images, _targets(snap, params.labels), [r.split for r in snap.rows], list(snap.info.classes),
+            params.mapping, out, kind=kind, snapshot=_snapshot_ref(snap),
+            # train_params: what submission checked; jobs stored by earlier versions kept it in train
+            params=params.train_params if params.train_params is not None else params.train,
+            seed=params.seed, progress=_scaled(ctx, 0.02, 1.0), should_stop=ctx.should_stop,
             checkpoint_dir=ctx.checkpoint_dir,
         )
         ctx.add_artifact(out, name=f"{kind} · {snap.info.project} · {snap.info.id} · job {ctx.job_id}")
@@ -245,37 +274,65 @@ def _run_cnn(kind: str):  # type: ignore[no-untyped-def]
 # ------------------------------------------------------------------------------------------- VLM kinds
 
 
-def _vlm_common() -> tuple[Param, ...]:
-    return (
-        Param("model", "str", help=f"a model folder name under the data dir's {MODELS_DIR}/ (default: the "
-                                   "worker's DASIP_VLM_PATH)"),
-        Param("model_path", "str", api=False, form=False, help="CLI only: a model folder or hub id on the worker"),
-        Param("queue", "choice", default="auto", choices=("auto", "gpu", "cpu"),
-              help="auto: the gpu queue when a GPU worker is up, else cpu"),
-        Param("image_size", "int", default=224, minimum=28, maximum=1024),
-        Param("precision", "choice", default="auto", choices=("auto", "fp32", "fp16", "bf16")),
-    )
+class VlmTraining(SnapshotTraining):
+    """What both VLM kinds take: the model, where the job runs, the image size and precision."""
+
+    model: str | None = Field(None, min_length=1, max_length=200,
+                              description=f"a model folder name under the data dir's {MODELS_DIR}/ (default: the "
+                                          "worker's DASIP_VLM_PATH)")
+    model_path: str | None = not_from_web(description="CLI only: a model folder or hub id on the worker")
+    queue: Literal["auto", "gpu", "cpu"] = Field("auto", description="auto: the gpu queue when a GPU worker is up, "
+                                                                     "else cpu")
+    image_size: int = Field(224, ge=28, le=1024)
+    precision: Literal["auto", "fp32", "fp16", "bf16"] = "auto"
+    meanings: dict[str, str] | None = not_from_web(description="prompt meanings of the project's custom labels")
 
 
-def _prepare_vlm(params: dict[str, Any], ctx: SubmitContext) -> tuple[dict[str, Any], Prepared]:
+class FewshotTraining(VlmTraining):
+    """fewshot-vlm: Qwen2.5-VL prompted with exemplar frames of each label."""
+
+    shots: int = Field(3, ge=1, le=3, description="exemplar images per label")
+    study_shots: _study(int, 1, 3) = Field(False, description="also evaluate with 1, 2 and 3 exemplars per "  # type: ignore[valid-type]
+                                                               "label (true) or the counts given")
+
+
+class LoraTraining(VlmTraining):
+    """lora-vlm: Qwen2.5-VL with LoRA adapters; the main options as fields, the rest of LoraParams in lora."""
+
+    epochs: int = Field(12, ge=1, le=1000)
+    lr: float = Field(2e-5, ge=1e-9, le=1.0)
+    batch_size: int = Field(32, ge=1, le=4096, description="effective, by accumulation")
+    micro_batch_size: int = Field(4, ge=1, le=512)
+    max_steps: int | None = Field(None, ge=1, le=10**7, description="stop after this many steps")
+    quantization: Literal["none", "8bit", "nf4"] = Field("none", description="bitsandbytes, only on a CUDA worker")
+    checkpoint_every: int = Field(50, ge=1, le=10**6, description="optimizer steps between checkpoints")
+    export_merged: bool = Field(False, description="also store base + adapter merged")
+    lora: dict[str, Any] = Field({}, json_schema_extra={"form": False},
+                                 description="other classifiers.vlm.lora.LoraParams fields (rank, alpha, vision_rank, "
+                                             "...)")
+
+
+def _prepare_vlm(params: VlmTraining, ctx: SubmitContext, **update: Any) -> Prepared:
     from app.jobs.service import gpu_worker_alive
 
-    out, prep = _base_prepare(params, ctx)
-    if out.get("model"):
-        folder = _models_file(ctx.settings, out["model"], "model")
+    if params.model:
+        folder = _models_file(ctx.settings, params.model, "model")
         if not (folder / "config.json").is_file():
-            raise Invalid(f"params.model: {out['model']!r} is not a model folder (with config.json) in the data "
+            raise Invalid(f"params.model: {params.model!r} is not a model folder (with config.json) in the data "
                           f"dir's {MODELS_DIR}/")
-    if out["queue"] == "auto":
+    prep = _base_prepare(params, ctx, **update)
+    if params.queue == "auto":
         prep.queue = "gpu" if gpu_worker_alive(ctx.db, ctx.settings) else "cpu"
     else:
-        prep.queue = out["queue"]
-    prep.notes.append(f"runs on the {prep.queue} queue" + (" (no GPU worker is up)" if out["queue"] == "auto"
+        prep.queue = params.queue
+    prep.notes.append(f"runs on the {prep.queue} queue" + (" (no GPU worker is up)" if params.queue == "auto"
                                                             and prep.queue == "cpu" else ""))
     with ctx.db.read() as session:
         project = session.get(Project, prep.project_id)
-        out["meanings"] = _meanings(project.labels if project else [])
-    return out, prep
+        meanings = _meanings(project.labels if project else [])
+    assert isinstance(prep.params, VlmTraining)
+    prep.params = prep.params.model_copy(update={"meanings": meanings})
+    return prep
 
 
 def _meanings(labels: list[dict[str, Any]]) -> dict[str, str]:
@@ -289,11 +346,11 @@ def _meanings(labels: list[dict[str, Any]]) -> dict[str, str]:
     return out
 
 
-def _model_source(params: dict[str, Any], ctx: JobContext) -> str:
-    if params.get("model_path"):
-        return str(params["model_path"])
-    if params.get("model"):
-        return str(ctx.settings.data_dir / MODELS_DIR / params["model"])
+def _model_source(params: VlmTraining, ctx: JobContext) -> str:
+    if params.model_path:
+        return params.model_path
+    if params.model:
+        return str(ctx.settings.data_dir / MODELS_DIR / params.model)
     env = ctx.settings.vlm_path or os.environ.get("DASIP_VLM_PATH")
     if env:
         return env
@@ -312,31 +369,28 @@ def _device(ctx: JobContext) -> str:
     return "cpu"
 
 
-def _prepare_fewshot(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
-    out, prep = _prepare_vlm(params, ctx)
-    if out["study_shots"] is True:
-        out["study_shots"] = [1, 2, 3]
-    elif out["study_shots"] is False:
-        out["study_shots"] = []
-    prep.params = out
-    return prep
+def _prepare_fewshot(params: FewshotTraining, ctx: SubmitContext) -> Prepared:
+    shots = params.study_shots
+    if isinstance(shots, bool):  # true: the paper's study of 1, 2 and 3 exemplars; false: none
+        shots = [1, 2, 3] if shots else []
+    return _prepare_vlm(params, ctx, study_shots=shots)
 
 
-def _run_fewshot(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
+def _run_fewshot(params: FewshotTraining, ctx: JobContext) -> dict[str, Any]:
     from classifiers.vlm.fewshot import build_fewshot
 
     snap, images = _load(params, ctx)
     device = _device(ctx)
     out = ctx.work_dir / "artifact"
     build_fewshot(
-        images, _targets(snap, params["labels"]), [r.split for r in snap.rows], list(snap.info.classes),
-        params["mapping"], out, agreement=[r.agreement for r in snap.rows], episodes=[r.episode for r in snap.rows],
-        shots=int(params["shots"]), model_path=_model_source(params, ctx), meanings=params.get("meanings") or None,
-        image_size=int(params["image_size"]), snapshot=_snapshot_ref(snap), device=device,
-        precision=params["precision"], study_shots=tuple(params.get("study_shots") or ()),
+        images, _targets(snap, params.labels), [r.split for r in snap.rows], list(snap.info.classes),
+        params.mapping, out, agreement=[r.agreement for r in snap.rows], episodes=[r.episode for r in snap.rows],
+        shots=params.shots, model_path=_model_source(params, ctx), meanings=params.meanings or None,
+        image_size=params.image_size, snapshot=_snapshot_ref(snap), device=device,
+        precision=params.precision, study_shots=tuple(params.study_shots or ()),  # type: ignore[arg-type]
         progress=_scaled(ctx, 0.02, 1.0), should_stop=ctx.should_stop,
     )
-    ctx.add_artifact(out, name=f"fewshot-vlm ({params['shots']} shots) · {snap.info.project} · {snap.info.id} · "
+    ctx.add_artifact(out, name=f"fewshot-vlm ({params.shots} shots) · {snap.info.project} · {snap.info.id} · "
                                f"job {ctx.job_id}")
     return {"summary": _summary(out), "snapshot": snap.info.id}
 
@@ -345,24 +399,23 @@ LORA_FIELDS = ("epochs", "lr", "batch_size", "micro_batch_size", "max_steps", "q
                "precision")
 
 
-def _lora_overrides(params: dict[str, Any]) -> dict[str, Any]:
-    extra = dict(params.get("lora") or {})
-    clash = sorted(set(extra) & set(LORA_FIELDS + ("seed",)))
+def _lora_overrides(params: LoraTraining) -> dict[str, Any]:
+    extra = dict(params.lora)
+    clash = sorted(set(extra) & {*LORA_FIELDS, "seed"})
     if clash:
         raise Invalid(f"params.lora: {clash} are parameters of their own (params.{clash[0]}), not of lora")
-    extra.update({k: params[k] for k in LORA_FIELDS if k in params})
-    extra["seed"] = params["seed"]
+    extra.update({k: getattr(params, k) for k in LORA_FIELDS})
+    extra["seed"] = params.seed
     return extra
 
 
-def _prepare_lora(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
+def _prepare_lora(params: LoraTraining, ctx: SubmitContext) -> Prepared:
     from dataclasses import asdict
 
     from classifiers.vlm.errors import VLMError
     from classifiers.vlm.lora import LoraParams
 
-    out, prep = _prepare_vlm(params, ctx)
-    overrides = _lora_overrides(out)
+    overrides = _lora_overrides(params)
     unknown = sorted(set(overrides) - set(asdict(LoraParams())))
     if unknown:
         raise Invalid(f"params.lora: unknown LoRA parameter(s) {unknown}")
@@ -370,11 +423,10 @@ def _prepare_lora(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
         LoraParams(**overrides).check()
     except (VLMError, TypeError, ValueError) as exc:
         raise Invalid(f"params: {exc}") from None
-    prep.params = out
-    return prep
+    return _prepare_vlm(params, ctx)
 
 
-def _run_lora(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
+def _run_lora(params: LoraTraining, ctx: JobContext) -> dict[str, Any]:
     from classifiers.vlm.lora import train_lora
 
     snap, images = _load(params, ctx)
@@ -384,11 +436,11 @@ def _run_lora(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
         ctx.log(f"quantization {overrides['quantization']!r} needs CUDA: training unquantised on the CPU", "warn")
     out = ctx.work_dir / "artifact"
     train_lora(
-        images, _targets(snap, params["labels"]), [r.split for r in snap.rows], list(snap.info.classes),
-        params["mapping"], out, model_path=_model_source(params, ctx), snapshot=_snapshot_ref(snap),
-        meanings=params.get("meanings") or None, device=device, progress=_scaled(ctx, 0.02, 1.0),
+        images, _targets(snap, params.labels), [r.split for r in snap.rows], list(snap.info.classes),
+        params.mapping, out, model_path=_model_source(params, ctx), snapshot=_snapshot_ref(snap),
+        meanings=params.meanings or None, device=device, progress=_scaled(ctx, 0.02, 1.0),
         should_stop=ctx.should_stop, checkpoint_dir=ctx.checkpoint_dir,
-        checkpoint_every=int(params["checkpoint_every"]), export_merged=bool(params["export_merged"]), **overrides,
+        checkpoint_every=params.checkpoint_every, export_merged=params.export_merged, **overrides,
     )
     ctx.add_artifact(out, name=f"lora-vlm · {snap.info.project} · {snap.info.id} · job {ctx.job_id}")
     return {"summary": _summary(out), "snapshot": snap.info.id}
@@ -399,37 +451,20 @@ def _run_lora(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
 register_kind(JobKind(
     name="train-cnn", title="CNN difficulty classifier",
     description="The paper's lightweight CNN (32x32 input) trained on a label snapshot.",
-    params=_cnn_params("cnn"), prepare=_prepare_cnn("cnn"), runner=_run_cnn("cnn"), produces_artifacts=True,
+    config=CnnTraining, prepare=_prepare_cnn("cnn"), runner=_run_cnn("cnn"), produces_artifacts=True,
 ))
 register_kind(JobKind(
     name="train-resnet18", title="ResNet-18 difficulty classifier",
     description="torchvision ResNet-18 (96x96 input, random init unless a local weights file is named).",
-    params=_cnn_params("resnet18"), prepare=_prepare_cnn("resnet18"), runner=_run_cnn("resnet18"),
-    produces_artifacts=True,
+    config=ResnetTraining, prepare=_prepare_cnn("resnet18"), runner=_run_cnn("resnet18"), produces_artifacts=True,
 ))
 register_kind(JobKind(
     name="fewshot-vlm", title="Few-shot VLM classifier",
     description="Qwen2.5-VL prompted with 1-3 exemplar frames per label from the snapshot; constrained scoring.",
-    params=(*_common(), *_vlm_common(),
-            Param("shots", "int", default=3, minimum=1, maximum=3, help="exemplar images per label"),
-            Param("study_shots", "int-list-or-bool", default=False, minimum=1, maximum=3,
-                  help="also evaluate with 1, 2 and 3 exemplars per label (true) or the counts given")),
-    prepare=_prepare_fewshot, runner=_run_fewshot, queue="gpu", produces_artifacts=True,
+    config=FewshotTraining, prepare=_prepare_fewshot, runner=_run_fewshot, queue="gpu", produces_artifacts=True,
 ))
 register_kind(JobKind(
     name="lora-vlm", title="LoRA fine-tuned VLM classifier",
     description="Qwen2.5-VL with LoRA adapters (language rank 16, vision rank 8) fine-tuned on the snapshot.",
-    params=(*_common(), *_vlm_common(),
-            Param("epochs", "int", default=12, minimum=1, maximum=1000),
-            Param("lr", "float", default=2e-5, minimum=1e-9, maximum=1.0),
-            Param("batch_size", "int", default=32, minimum=1, maximum=4096, help="effective, by accumulation"),
-            Param("micro_batch_size", "int", default=4, minimum=1, maximum=512),
-            Param("max_steps", "int", default=None, nullable=True, minimum=1, help="stop after this many steps"),
-            Param("quantization", "choice", default="none", choices=("none", "8bit", "nf4"),
-                  help="bitsandbytes, only on a CUDA worker"),
-            Param("checkpoint_every", "int", default=50, minimum=1, help="optimizer steps between checkpoints"),
-            Param("export_merged", "bool", default=False, help="also store base + adapter merged"),
-            Param("lora", "object", default={}, form=False,
-                  help="other classifiers.vlm.lora.LoraParams fields (rank, alpha, vision_rank, ...)")),
-    prepare=_prepare_lora, runner=_run_lora, queue="gpu", produces_artifacts=True,
+    config=LoraTraining, prepare=_prepare_lora, runner=_run_lora, queue="gpu", produces_artifacts=True,
 ))

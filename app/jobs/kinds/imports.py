@@ -2,7 +2,7 @@
 
 The upload route saves and checks the file first (type, size, project, a zip's directory: answered while the
 sender waits, as 4xx), then submits this job naming the upload by its token. Web clients cannot submit it
-through ``POST /api/jobs``: the upload token is set only by the server (``Param(api=False)``).
+through ``POST /api/jobs``: every parameter, the upload token first, is set only by the server (``not_from_web``).
 
 On its first attempt the runner moves the upload into the job's checkpoint folder, so the executor removes it
 when the job ends however it ends (succeeded, failed, cancelled), and a requeued attempt (a worker that stopped
@@ -13,35 +13,49 @@ upload whose job was cancelled before it ran is removed by the reaper's sweep (a
 from __future__ import annotations
 
 import shutil
-from typing import Any
+from typing import Any, Literal
 
 from sqlmodel import select
 
 from app.jobs.context import JobContext
-from app.jobs.registry import JobKind, Param, Prepared, SubmitContext, register_kind
+from app.jobs.registry import JobKind, Prepared, SubmitContext, not_from_web, register_kind
 from app.models import Job, JobStatus, Project
 from app.services import imports as import_service
 from app.services.errors import Invalid
+from policy.configs import Config
 
 KIND = "import"
+Suffix = Literal[tuple(sorted(import_service.UPLOAD_SUFFIXES))]  # type: ignore[valid-type]
 
 
-def _prepare(params: dict[str, Any], ctx: SubmitContext) -> Prepared:
+class ImportJob(Config):
+    """What the upload route hands the job; a web request sets none of it."""
+
+    upload: str = not_from_web(..., min_length=1, max_length=200, description="the saved upload's token")
+    project: str = not_from_web(..., min_length=1, max_length=200)
+    filename: str = not_from_web(..., min_length=1, max_length=500)
+    suffix: Suffix = not_from_web(...)
+    every: int = not_from_web(5, ge=1, le=100000)
+    adaptive: bool = not_from_web(True)
+    create: bool = not_from_web(False)
+
+
+def _prepare(params: ImportJob, ctx: SubmitContext) -> Prepared:
     if ctx.via == "api":
         raise Invalid("import jobs start from an upload: POST /api/projects/{project}/imports with background=true "
                       "(the Import page does it for large files)")
-    import_service.upload_folder(ctx.settings, params["upload"])  # a token, never a path
+    import_service.upload_folder(ctx.settings, params.upload)  # a token, never a path
     with ctx.db.read() as session:
-        project = session.exec(select(Project).where(Project.name == params["project"])).first()
-    if project is None and not params["create"]:
-        raise Invalid(f"params.project: no project {params['project']!r}")
-    note = f"importing {params['filename']!r} into project {params['project']!r}" + (
-        " (created by the import if missing)" if params["create"] else "")
-    return Prepared(dict(params), "cpu", project_id=project.id if project is not None else None, notes=[note])
+        project = session.exec(select(Project).where(Project.name == params.project)).first()
+    if project is None and not params.create:
+        raise Invalid(f"params.project: no project {params.project!r}")
+    note = f"importing {params.filename!r} into project {params.project!r}" + (
+        " (created by the import if missing)" if params.create else "")
+    return Prepared(params, "cpu", project_id=project.id if project is not None else None, notes=[note])
 
 
-def _run(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
-    saved = import_service.SavedUpload(params["upload"], params["filename"], params["suffix"])
+def _run(params: ImportJob, ctx: JobContext) -> dict[str, Any]:
+    saved = import_service.SavedUpload(params.upload, params.filename, params.suffix)
     folder = ctx.checkpoint_dir / "upload"
     waiting = import_service.upload_folder(ctx.settings, saved.token)
     if not folder.is_dir():
@@ -49,9 +63,9 @@ def _run(params: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
             raise Invalid(f"{saved.display}: the uploaded file is gone from the server (removed before the job ran)")
         shutil.move(str(waiting), str(folder))  # a rename on the data dir's file system
     result = import_service.import_saved(
-        ctx.db, ctx.settings, params["project"], saved, folder, every=int(params["every"]),
-        adaptive=bool(params["adaptive"]), created_by=ctx.owner_id, limit=ctx.settings.upload_max_bytes,
-        create=bool(params["create"]), progress=lambda f, m: ctx.progress(0.98 * f, m), check=ctx.check_stop,
+        ctx.db, ctx.settings, params.project, saved, folder, every=params.every,
+        adaptive=params.adaptive, created_by=ctx.owner_id, limit=ctx.settings.upload_max_bytes,
+        create=params.create, progress=lambda f, m: ctx.progress(0.98 * f, m), check=ctx.check_stop,
     )
     ctx.progress(1.0, f"{saved.display}: {result.episodes} episodes, {result.frames} frames "
                       f"({result.new_images} new images) in project {result.project}")
@@ -70,14 +84,6 @@ register_kind(JobKind(
     name=KIND, title="Dataset import",
     description="Imports an uploaded dataset file into a project (episodes, frames to label) in the background; "
                 "started by the Import page or POST /api/projects/{project}/imports with background=true.",
-    params=(
-        Param("project", "str", required=True, api=False),
-        Param("upload", "str", required=True, api=False, help="the saved upload's token (set by the server)"),
-        Param("filename", "str", required=True, api=False),
-        Param("suffix", "choice", required=True, api=False, choices=tuple(sorted(import_service.UPLOAD_SUFFIXES))),
-        Param("every", "int", default=5, minimum=1, maximum=100000, api=False),
-        Param("adaptive", "bool", default=True, api=False),
-        Param("create", "bool", default=False, api=False),
-    ),
+    config=ImportJob,
     prepare=_prepare, runner=_run, form=False,
 ))
