@@ -10,7 +10,7 @@ classifier's frame (policy/envs render, bench/dasip.py FRAME_SIZE: Push-T 96 px,
 train/test shift. Frames: every 5th step of Push-T (10 Hz, ~150 steps) and every 2nd of Lift (20 Hz, ~40
 steps), plus the adaptive picks of policy.episodes.extract.extract_frames, as the labelling app would take
 them. Labels are the oracle's phases recomputed from the stored simulator state (so a cached recording follows
-the current oracle), or the "legacy" oracle this work replaced (Push-T: contact = a gap of 1 px, no bridging;
+the current oracle), or for comparison the "legacy" rules (Push-T: contact = a gap of 1 px, no bridging;
 Lift: grabbing starts at the close command). Episodes are split once (seeded): 25 % test, 15 % validation
 (early stopping), the rest train; every configuration sees the same test episodes.
 
@@ -257,7 +257,7 @@ def _split_of(frames: Frames, split_eps: dict[str, list[int]]) -> np.ndarray:
 
 def train_once(cfg: Config, seed: int, frames: Frames, split_eps: dict[str, list[int]], key: str) -> dict[str, Any]:
     from classifiers.artifact import read_manifest
-    from classifiers.training import train_classifier
+    from classifiers.training import LabelledFrames, train_classifier
 
     split = _split_of(frames, split_eps)
     classes = CLASSES[cfg.task]
@@ -267,7 +267,8 @@ def train_once(cfg: Config, seed: int, frames: Frames, split_eps: dict[str, list
     dest = WORK / "artifacts" / key
     shutil.rmtree(dest, ignore_errors=True)  # a run killed before its result was written left no record
     t0 = time.perf_counter()
-    train_classifier(frames.images, targets, split, classes, {k: PAPER_MAPPING[k] for k in classes}, dest,
+    data = LabelledFrames(frames.images, targets, split, classes, {k: PAPER_MAPPING[k] for k in classes})
+    train_classifier(data, dest,
                      kind=cfg.kind, seed=seed, latency_runs=50, device="cpu",
                      snapshot={"id": f"oracle-{cfg.labels}:{frames.data_id}", "hash": label_hash, "env": cfg.task},
                      **cfg.overrides())

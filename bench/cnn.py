@@ -58,6 +58,7 @@ def run_task(task: str, args: argparse.Namespace, work: Path) -> dict[str, Any]:
     from app.core.db import get_database, migrate
     from app.jobs import service
     from app.jobs.executor import execute_job
+    from app.jobs.submit import submit_job
     from app.services.imports import import_path
     from app.services.projects import create_project
     from app.services.simulate import simulate_annotators
@@ -86,7 +87,7 @@ def run_task(task: str, args: argparse.Namespace, work: Path) -> dict[str, Any]:
                               "train": {"latency_runs": 200, **json.loads(args.train)}}
     if args.image_size:
         params["image_size"] = args.image_size
-    job_id = service.submit_job(db, settings, "train-cnn", params, owner_id=None, via="cli", enqueue=False)
+    job_id = submit_job(db, settings, "train-cnn", params, owner_id=None, via="cli", enqueue=False)
     t0 = time.perf_counter()
     last = [0.0]
 
@@ -161,7 +162,7 @@ def latency(clf: Any, frame: np.ndarray, runs: int = 300) -> dict[str, float]:
 def train_time_2000(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     """Seconds to train on 2,000 images (32x32 after preprocessing), a fixed number of epochs, 1 thread."""
     from classifiers.artifact import read_manifest
-    from classifiers.training import train_classifier
+    from classifiers.training import LabelledFrames, train_classifier
 
     rng = np.random.default_rng(0)
     store = recorded("pusht", args.pusht_episodes, args.seed)
@@ -179,7 +180,8 @@ def train_time_2000(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     epochs = 10
     out = work / "time-2000"
     t0 = time.perf_counter()
-    train_classifier(images, labels, split, classes, {c: "1:euler:ode" for c in classes}, out, epochs=epochs,
+    train_classifier(LabelledFrames(images, labels, split, classes, {c: "1:euler:ode" for c in classes}),
+                     out, epochs=epochs,
                      latency_runs=5, image_size=args.image_size or 32)
     total = time.perf_counter() - t0
     tr = read_manifest(out).metrics["training"]

@@ -19,7 +19,7 @@ Solver = Literal["euler", "heun", "rk4"]
 SdeMode = Literal["ode", "sde"]
 Last = Literal["none", "euler", "tweedie"]
 Smoothing = Literal["none", "grammar", "hysteresis", "grammar+hysteresis"]
-RolloutMode = Literal["max", "min", "fixed", "adaptive", "oracle", "random", "matched"]
+RolloutMode = Literal["max", "min", "fixed", "adaptive", "oracle", "random", "matched", "frontier"]
 MappingPreset = Literal["paper", "paper-3level"]
 Device = Literal["cpu", "cuda", "auto"]
 

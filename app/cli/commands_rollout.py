@@ -1,8 +1,8 @@
 """`dasip rollout` (compare modes in closed loop) and `dasip calibrate` (a new mapping version for an artifact).
 
 The app side of policy/runtime: classifier artifacts are loaded here with `classifiers.load_artifact` and
-handed to the runtime with their manifest's mapping (policy never imports classifiers). The helpers
-`classifier_specs` and `write_result_files` are what a rollout job needs too.
+handed to the runtime with their manifest's mapping (policy never imports classifiers). policy.runtime is
+imported inside the commands: it loads torch, which `dasip --help` and the other commands do not need.
 """
 
 from __future__ import annotations
@@ -95,18 +95,6 @@ def _seed_range(text: str, option: str) -> tuple[int, int]:
     return start, count
 
 
-def write_result_files(result: dict[str, Any], json_path: Path) -> list[Path]:
-    """OUT.json plus OUT.csv (one row per mode) and OUT.episodes.csv, each written atomically."""
-    from policy.runtime import episodes_csv, modes_csv
-
-    stem = json_path.with_suffix("")
-    paths = [json_path, stem.with_name(stem.name + ".csv"), stem.with_name(stem.name + ".episodes.csv")]
-    write_text_atomic(paths[0], json.dumps(result, indent=1) + "\n")
-    write_text_atomic(paths[1], modes_csv(result))
-    write_text_atomic(paths[2], episodes_csv(result))
-    return paths
-
-
 class _Bar:
     """A tqdm bar made on the first report (a configuration error then prints no empty bar)."""
 
@@ -147,11 +135,19 @@ def rollout_command(
     video: Path | None = typer.Option(None, "--video", help="Folder for episode videos with label and triple."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar and no tables."),
 ) -> None:
-    """Roll out a policy in every mode on the same seeds; write JSON + CSV and print the paper's two tables.
+    """Roll out a policy in every mode on the same seeds; write JSON + CSV and print the paper's tables (time,
+    success, and the fixed-budget frontier).
 
     Every setting of policy.runtime.RolloutConfig is an option (docs/runtime.md); --config FILE.json reads
     them from a file (a result JSON reruns its configuration) and the options given override it."""
-    from policy.runtime import RuntimeConfigError, run_rollouts, success_table, time_table
+    from policy.runtime import (
+        RuntimeConfigError,
+        frontier_table,
+        run_rollouts,
+        success_table,
+        time_table,
+        write_result_files,
+    )
 
     check_output_file(json_out, "--json")  # before the run, not after it
     if video is not None:
@@ -168,6 +164,7 @@ def rollout_command(
     if not quiet:
         typer.echo(time_table(result))
         typer.echo(success_table(result))
+        typer.echo(frontier_table(result))
     typer.echo("wrote " + ", ".join(str(p) for p in paths))
 
 

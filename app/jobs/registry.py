@@ -1,10 +1,11 @@
-"""Job kinds: a registry of kind name -> what it takes (parameters), where it runs (queue) and its runner.
+"""Job kinds: what a kind takes (parameters), where it runs (queue) and its runner; parameter checks.
 
-A kind is registered once at import time (app.jobs.kinds imports the built-in ones). Its parameters are a
-pydantic model (policy.configs.Config): the model validates a request, its JSON schema draws the new-job form
-(GET /api/jobs/kinds), and the runner gets an instance of it::
+A kind is a ``JobKind`` constant in a module of app.jobs.kinds, listed in ``app.jobs.kinds.KINDS`` (the one
+catalogue; ``get_kind``/``all_kinds`` live there). Its parameters are a pydantic model (policy.configs.Config):
+the model validates a request, its JSON schema draws the new-job form (GET /api/jobs/kinds), and the runner
+gets an instance of it::
 
-    from app.jobs.registry import JobKind, Prepared, not_from_web, register_kind
+    from app.jobs.registry import JobKind, Prepared, not_from_web
 
     class MyParams(Config):
         project: str
@@ -17,11 +18,11 @@ pydantic model (policy.configs.Config): the model validates a request, its JSON 
         ctx.add_artifact(folder)                                    # a classifier artifact folder in ctx.work_dir
         return {"summary": ...}                                     # the job's result (JSON)
 
-    register_kind(JobKind(
+    MY_KIND = JobKind(
         name="my-kind", title="My kind", description="...", config=MyParams, runner=run_my_kind,
         prepare=None,          # optional: (params, SubmitContext) -> Prepared (resolve ids, pick the queue)
         queue="cpu",
-    ))
+    )                                                              # and MY_KIND added to app.jobs.kinds.KINDS
 
 Parameters are checked when the job is submitted (unknown names, types, ranges), so a bad request is a 422
 naming ``params.<name>``, never a failed job; what is stored is the model's JSON (with what prepare() added),
@@ -32,7 +33,6 @@ marked ``form=False`` (``Field(json_schema_extra={"form": False})``) is left to 
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 from pydantic import Field, ValidationError
 
 from app.models import Role
-from app.services.errors import Invalid, NotFound
+from app.services.errors import Invalid
 from policy.configs import Config, one_line
 
 if TYPE_CHECKING:
@@ -114,45 +114,6 @@ class JobKind:
     def load(self, params: Mapping[str, Any]) -> Config:
         """Stored params as the runner takes them: an instance of the model, validated again."""
         return self.config.parse(params)
-
-
-_KINDS: dict[str, JobKind] = {}
-_lock = threading.Lock()
-_load_lock = threading.Lock()
-_loaded = False
-
-
-def register_kind(kind: JobKind, *, replace: bool = False) -> JobKind:
-    """Add a kind to the registry (a second kind of the same name is an error unless replace=True)."""
-    with _lock:
-        if kind.name in _KINDS and not replace and _KINDS[kind.name] is not kind:
-            raise ValueError(f"job kind {kind.name!r} is registered already")
-        _KINDS[kind.name] = kind
-    return kind
-
-
-def _load_builtin() -> None:
-    global _loaded
-    if _loaded:
-        return
-    with _load_lock:  # two job threads asking at once must both see the whole registry
-        if not _loaded:
-            import app.jobs.kinds  # noqa: F401  (registers the built-in kinds)
-
-            _loaded = True
-
-
-def get_kind(name: str) -> JobKind:
-    _load_builtin()
-    kind = _KINDS.get(name)
-    if kind is None:
-        raise NotFound(f"no job kind {name!r} (known: {', '.join(sorted(_KINDS))})")
-    return kind
-
-
-def all_kinds() -> list[JobKind]:
-    _load_builtin()
-    return [_KINDS[k] for k in sorted(_KINDS)]
 
 
 # ------------------------------------------------------------------------------------------- validation

@@ -20,18 +20,23 @@ import contextlib
 import logging
 import math
 import os
+import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
 import uuid
 from collections.abc import Sequence
 
 from app.core.config import Settings
-from app.core.db import get_database
+from app.core.db import get_database, migrate
 from app.jobs import queues, service
 from app.jobs.config import job_config
 from app.jobs.executor import execute_job
+from app.jobs.kinds.imports import waiting_uploads
 from app.models import JobWorker
+from app.services.imports import sweep_uploads
 
 log = logging.getLogger(__name__)
 UPLOAD_SWEEP_S = 600.0  # how often the reaper looks for abandoned uploads
@@ -103,9 +108,6 @@ class Reaper:
 
     def sweep_uploads(self) -> list[str]:
         """Remove day-old uploads that no queued import job needs (a job cancelled before it ran left them)."""
-        from app.jobs.kinds.imports import waiting_uploads
-        from app.services.imports import sweep_uploads
-
         removed = sweep_uploads(self.settings, waiting_uploads(self.db))
         if removed:
             log.info("reaper: removed %d abandoned upload(s): %s", len(removed), ", ".join(removed))
@@ -249,10 +251,6 @@ def preload_triton() -> None:
 def run_worker(settings: Settings, queues_arg: str | None = None, threads: int = 1,
                parent_pid: int | None = None) -> None:
     """Run a worker in this process until SIGINT/SIGTERM (or until ``parent_pid`` exits); the CLI's body."""
-    import signal
-
-    from app.core.db import migrate
-
     preload_triton()
     migrate(settings)
     worker = Worker(settings, parse_queues(queues_arg), threads=threads).start()
@@ -275,9 +273,6 @@ def run_worker(settings: Settings, queues_arg: str | None = None, threads: int =
 
 def start_embedded_worker(settings: Settings, queues_arg: str = "auto", threads: int = 1):  # type: ignore[no-untyped-def]
     """The worker of `dasip serve`: a child process (`python -m app.jobs worker`) on the same settings."""
-    import subprocess
-    import sys
-
     cfg = job_config(settings)
     env = {**os.environ, "DASIP_DATA_DIR": str(settings.data_dir), "DASIP_DATABASE_URL": settings.database_url,
            "DASIP_QUEUE_URL": settings.queue_url, "DASIP_QUEUE_NAME": cfg.queue_name,
@@ -290,8 +285,6 @@ def start_embedded_worker(settings: Settings, queues_arg: str = "auto", threads:
 
 def stop_embedded_worker(proc, timeout: float = 60.0) -> None:  # type: ignore[no-untyped-def]
     """SIGTERM (running jobs go back to the queue), then SIGKILL if it does not leave in time."""
-    import subprocess
-
     if proc is None or proc.poll() is not None:
         return
     proc.terminate()

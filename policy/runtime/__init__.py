@@ -19,10 +19,11 @@ _WHERE = {
     "controller": ("ClassifierSource", "Controller", "EpisodeState", "OracleSource", "RandomSource"),
     "errors": ("RolloutCancelled", "RuntimeConfigError"),
     "grouping": ("GroupResult", "episode_generator", "group_by_triple", "sample_group"),
-    "modes": ("ABLATION_GRID", "KINDS", "ModeSpec", "matched_triple", "parse_modes"),
+    "modes": ("ABLATION_GRID", "FRONTIER_GRID", "KINDS", "ModeSpec", "matched_triple", "parse_modes"),
     "protocol": ("Classifier", "ClassifierSpec"),
-    "results": ("episodes_csv", "modes_csv", "paper_tables", "plot_compute_along_episode", "plot_success_vs_compute",
-                "steps_along_episode", "success_table", "summarise", "time_table"),
+    "results": ("FRONTIER_TOLERANCE_POINTS", "episodes_csv", "frontier", "frontier_table", "modes_csv",
+                "paper_tables", "plot_compute_along_episode", "plot_success_vs_compute", "steps_along_episode",
+                "success_table", "summarise", "time_table", "write_result_files"),
     "rollout": ("run_episodes", "run_rollouts"),
     "smoothing": ("GRAMMAR_LEVEL", "SMOOTHING", "LabelSmoother", "grammar_allows"),
 }
@@ -42,4 +43,3 @@ def __getattr__(name: str) -> Any:
 
 def __dir__() -> list[str]:
     return __all__
-

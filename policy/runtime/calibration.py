@@ -2,43 +2,40 @@
 
 For each label L of the base mapping, the candidate triples (the ablation grid, cheapest first) are tried
 with L mapped to the candidate and every other label at the max triple; the first candidate whose success on
-the VALIDATION seeds is at least (all-max success - tolerance) is L's new triple. A candidate's run stops as
-soon as its verdict is certain (enough successes, or too many failures), which gives the same verdict as the
-full run at a fraction of its cost; its evidence then lists the episodes it ran. Labels are taken from the
+the VALIDATION seeds is at least the floor (all-max success - tolerance) is L's new triple. A candidate's run
+stops as soon as its verdict is certain (enough successes, or too many failures): the same verdict as the
+full run at a fraction of its cost; its evidence then lists the episodes it ran. Labels come from the
 classifier that will use the mapping (or the oracle phase when no classifier is given), through the same
 controller as an adaptive rollout. Validation seeds must not overlap the test seeds (100000.. by default).
 
-With `margin_se` > 0 the floor rises by that many standard errors of a difference of two success rates over
-the validation episodes (at the all-max rate, smoothed as (k + 1) / (n + 2) so that a perfect baseline still
-has an error; never above the all-max rate itself): a candidate must then be within the tolerance with some
-confidence, not by luck of the seeds. At 50 episodes and 97% success one episode is 2 points, and a candidate
-5 points worse passes a 2-point tolerance about two times in five; at 150 episodes with margin_se 1 (the
-floor is then all-max's own rate), about one time in fifty, and one as good as all-max three times in five.
+`margin_se` > 0 raises the floor by that many standard errors of a difference of two success rates over the
+validation episodes (at the all-max rate, smoothed as (k + 1) / (n + 2) so that a perfect baseline still has
+an error; never above the all-max rate itself), so that a candidate passes within the tolerance with some
+confidence, not by luck of the seeds: at 50 episodes and 97% success one episode is 2 points, and a candidate
+5 points worse passes a 2-point tolerance about two times in five; at 150 episodes with margin_se 1 (the floor
+is then all-max's own rate), about one time in fifty, and one as good as all-max three times in five.
 
-A label the label source never produced during the all-max validation run keeps its base triple (nothing
-was learned about it), and a label for which no cheaper candidate passes keeps the max triple. With
-`min_share`, a label seen on fewer than that fraction of the all-max run's calls skips its search and takes
-the cheapest candidate: with so few calls its candidates' runs (each with every other label at max, the
-costliest runs of a calibration) differ by sampling noise, not by the candidate; the whole-mapping check and
-its back-off (which `min_share` requires) then decide its triple in runs that cost far less. With
-`verify`, the calibrated mapping is finally run as a whole (all labels at once) on the same seeds: the
-per-label test does not promise that the savings add up without a success loss. When the whole mapping falls
-below the floor, it backs off in rounds: each label's next rung is tried in turn, the step that adds the least
-compute (the batched calls that carry the label x added NFE; see `_backoff_steps`) first (labels never seen
-at max last), and the first whole mapping that passes is kept. When none passes, the step that won back the
-most successes is kept and the next round starts from it: a climb that buys no success is not paid for (the
-earlier rule kept the cheapest step blindly, and a rarely seen label climbed to 25 Euler steps while its
-climbs changed nothing). A costlier step must beat every cheaper one by more than `backoff_slack` episodes
-(default 1): the runs share their seeds, and a one-episode difference between two whole mappings is noise
-(a paired test would not call even two significant; in the v2 Push-T benchmark one C step scored 136 to
-144 of 150 across four rounds as only rare labels changed around it). A label's ladder climbs from
-its chosen triple through the grid's step counts of the same solver, mode and last step (when the grid has
-none above it, of the same solver and mode), with its base triple and the max triple as rungs too (1 -> 5
--> 10 -> ... Euler steps, not 1 -> max in one jump). All
-labels at max is the all-max run itself, so the back-off ends with a mapping that passed on the validation
-seeds; `evidence["backoff"]` lists every step tried, its round, its result and whether it was kept. A label
-the current whole mapping's run never produced gets no rung (without confidence fallback or smoothing its climb
-cannot change a single control step: the run would repeat itself).
+A label the label source never produced during the all-max run keeps its base triple (nothing was learned
+about it); a label for which no cheaper candidate passes keeps the max triple. With `min_share`, a label seen
+on fewer than that fraction of the all-max run's calls skips its search and takes the cheapest candidate:
+with so few calls its candidates' runs (each with every other label at max, the costliest runs of a
+calibration) differ by sampling noise, not by the candidate; the whole-mapping check and its back-off (which
+`min_share` requires) decide its triple in runs that cost far less.
+
+With `verify`, the calibrated mapping is finally run as a whole on the same seeds, because the per-label test
+does not promise that the savings add up. Below the floor it backs off in rounds (`back_off`): each label's
+next rung is tried in turn, the least added compute first (the batched calls that carry the label x added
+NFE, `_backoff_steps`; labels never seen at max last), and the first whole mapping that passes is kept. When
+none passes, the step that won back the most successes is kept and the next round starts from it, so a climb
+that buys no success is not paid for. A costlier step must beat every cheaper one by more than
+`backoff_slack` episodes (default 1): the runs share their seeds, and a difference of an episode between two
+whole mappings is noise (a paired test would not call even two significant). A label's ladder (`_next_rung`)
+climbs from its chosen triple through the grid's step counts of the same solver, mode and last step (when the
+grid has none above it, of the same solver and mode), with its base triple and the max triple as rungs too.
+All labels at max is the all-max run itself, so the back-off ends with a mapping that passed on the
+validation seeds; `evidence["backoff"]` lists every step tried, its round, its result and whether it was
+kept. A label the current whole mapping's run never produced gets no rung when the labels cannot depend on
+the mapping (no confidence fallback, no smoothing): its climb would repeat the run step for step.
 
 With `journal` (a file path), every finished run is recorded (policy.runtime.journal) and a rerun of the
 same configuration replays the recorded runs instead of making them: an interrupted calibration (a killed
@@ -104,8 +101,7 @@ def _next_rung(cur: Triple, base: Triple, max_t: Triple, grid: Sequence[Triple])
     """The cheapest rung above `cur`: more steps of its own solver, mode and last step, its base, or max.
     When the grid has no more steps of that family, more steps of the same solver and mode with another last
     step: a label whose base triple is outside the grid (1:euler:ode against a grid of Euler-last triples)
-    climbs that grid's steps instead of jumping to max (measured: E -> max added a 201-NFE call to most
-    control steps of the v2 Push-T run)."""
+    climbs that grid's steps instead of jumping to max, whose call would join most control steps."""
     def above(triples: Sequence[Triple]) -> list[Triple]:
         return [t for t in triples if cur.nfe < t.nfe <= max_t.nfe]
     family = above([t for t in grid if (t.solver, t.mode, t.last) == (cur.solver, cur.mode, cur.last)])
@@ -129,10 +125,9 @@ def _backoff_steps(chosen: Mapping[str, Triple], base: Mapping[str, Triple], max
     """Every label's next rung as (added compute, label, rung), the least added compute first; without a grid
     the ladder is chosen -> base -> max. Added compute = batched calls carrying the label (`_batched_calls`)
     x added NFE: with one env (vector 1) that is calls x added NFE; with 50 envs a label on 4% of the calls
-    is in 87% of the control steps, and its climb to max costs nearly a max call at each (measured: adaptive
-    95.7 ms a call against 52 ms for a fixed triple of the same mean NFE). Labels never produced in the
-    all-max run come last: their climb looks free, but a whole run to try it is not, and it can win back
-    only what noise gives."""
+    is in 87% of the control steps, and its climb to max costs nearly a max call at each. Labels never
+    produced in the all-max run come last: their climb looks free, but a whole run to try it is not, and it
+    can win back only what noise gives."""
     total = sum(int(v) for v in calls_at_max.values())
     steps = []
     for lab, cur in chosen.items():
@@ -182,6 +177,37 @@ def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Tripl
     return result, steps
 
 
+def flat_search(grid: Sequence[Triple], combined: Mapping[str, Any],
+                evaluate: Callable[[Triple, bool], Mapping[str, Any]]) -> dict[str, Any]:
+    """The cheapest single triple that passes the floor with every label mapped to it, compared with the
+    calibrated mapping's whole run (`combined`) on NFE per episode (NFE per call x calls per episode).
+
+    `evaluate(t, full)` runs every label at t; the search runs stop once their verdict is certain, and the one
+    that passes is then run on every episode (`full`), because an early stop keeps the quick successes and
+    would understate its calls per episode. Candidates are tried cheapest first while their NFE per call is
+    below twice the mapping's: a uniform budget dearer per call would have to finish episodes in half the
+    calls to tie. `won`: the flat mapping costs no more, so the classifier adds nothing for this policy."""
+    mapping_cost = float(combined["nfe_per_call"]) * float(combined["calls_per_episode"])
+    limit = 2 * float(combined["nfe_per_call"])
+    tried: list[dict[str, Any]] = []
+    for t in sorted({t for t in grid if t.nfe < limit}, key=lambda t: (t.nfe, t.mode == "sde", t.last, str(t))):
+        r = evaluate(t, False)
+        tried.append({"triple": str(t), "nfe": t.nfe, **{k: v for k, v in r.items() if k != "label_calls"}})
+        if not r["passed"]:
+            continue
+        full = evaluate(t, True)
+        cost = t.nfe * float(full["calls_per_episode"])
+        won = bool(full["passed"]) and cost <= mapping_cost
+        return {"triple": str(t), "cost_nfe_per_episode": cost, "mapping_cost_nfe_per_episode": mapping_cost,
+                "full_run": {k: v for k, v in full.items() if k != "label_calls"}, "won": won, "tried": tried,
+                "note": ("one triple for every label does as well at no more compute: the classifier adds nothing "
+                         "for this policy, and the mapping is flat") if won else
+                        "the calibrated mapping is cheaper than the cheapest flat mapping that passes"}
+    return {"triple": None, "cost_nfe_per_episode": None, "mapping_cost_nfe_per_episode": mapping_cost,
+            "won": False, "tried": tried,
+            "note": "no single triple below twice the mapping's NFE per call passed the floor"}
+
+
 def floor_of(n_success: int, n: int, tolerance: float, margin_se: float) -> float:
     """The success rate a candidate must reach: all-max rate - tolerance + margin_se x the standard error of a
     difference of two independent rates over n episodes each, at the smoothed all-max rate; never above the
@@ -224,6 +250,8 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
     `policy`: a loaded policy or its checkpoint folder; `classifier`: whose labels pick the triples (None:
     the oracle phase, with `config.mapping` as the base); `journal`: a file of finished runs (a rerun of an
     interrupted calibration replays them); `env_factory`: builds the environments instead of make_env.
+    With `flat` (and `verify`) one triple for every label is a candidate too (`flat_search`): when it is as
+    cheap, the mapping returned is flat and `evidence["flat"]["won"]` says the classifier adds nothing.
     """
     c = CalibrationConfig.parse(config)
     ckpt = str(policy) if isinstance(policy, str | os.PathLike) else None
@@ -301,6 +329,7 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
         calls = sum(e["calls"] for e in episodes)
         out: dict[str, Any] = {"success_rate": k / n if n == total else None, "n_success": k, "episodes": n,
                                "nfe_per_call": sum(e["nfe"] for e in episodes) / max(calls, 1),
+                               "calls_per_episode": calls / max(n, 1),
                                "label_calls": label_histogram(lab for e in episodes for lab in e["log"]["label"])}
         if need is not None:
             out["passed"] = k >= need
@@ -343,7 +372,7 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
             entry["chosen"] = str(chosen[lab])
             evidence[lab] = entry
             labels_left -= 1
-        combined = backoff = None
+        combined = backoff = flat = None
         if c.verify:
             def whole(mapping: Mapping[str, Triple], what: str) -> dict[str, Any]:
                 r = run(mapping, what)  # every episode: the whole mapping's success is reported, not just a verdict
@@ -360,6 +389,18 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
                 evidence[step["label"]]["chosen"] = step["to"]
                 evidence[step["label"]]["reason"] = ("backed off: the whole mapping fell below the floor on the "
                                                      "validation seeds")
+            if c.flat and combined is not None:
+                def every_label(t: Triple, full: bool) -> dict[str, Any]:
+                    if full:
+                        return whole(dict.fromkeys(labels, t), f"every label -> {t}, all episodes")
+                    return run(dict.fromkeys(labels, t), f"every label -> {t}", floor)
+
+                flat = flat_search(grid, combined, every_label)
+                if flat["won"]:
+                    chosen = dict.fromkeys(labels, Triple.parse(flat["triple"]))
+                    for entry in evidence.values():
+                        entry["chosen"] = flat["triple"]
+                        entry["reason"] = "flat: one triple for every label is as cheap as the calibrated mapping"
     finally:
         for env in envs:
             with contextlib.suppress(Exception):
@@ -378,7 +419,7 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
         "base_mapping": {k: str(v) for k, v in base.items()}, "max_triple": str(max_t),
         "grid": [str(t) for t in grid],
         "mapping": {k: str(v) for k, v in chosen.items()},
-        "baseline": baseline, "labels": evidence, "combined": combined, "backoff": backoff,
+        "baseline": baseline, "labels": evidence, "combined": combined, "backoff": backoff, "flat": flat,
         "options": {"confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing, "hold": c.hold,
                     "hold_up": c.hold_up, "frame_size": c.frame_size,
                     "action_steps": plan.policy.config.n_action_steps, **plan.escalation()},

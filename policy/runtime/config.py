@@ -24,7 +24,7 @@ from policy.configuration_sip import max_action_steps
 from policy.runtime.errors import RuntimeConfigError
 from policy.runtime.modes import ModeSpec, max_triple_of, mode_items, parse_modes
 from policy.triple import PAPER_MAPPING, Triple, TripleError, TripleMapping, TripleText, parse_mapping
-from policy.vocab import DEFAULT_MODES, Device, Smoothing, Task
+from policy.vocab import DEFAULT_MODES, ROLLOUT_MODES, Device, Smoothing, Task
 
 SEED_MAX = 2**31 - 1
 NAME_RE = re.compile(r"[\w.\-]+")  # a classifier's name in the results (a mode is named adaptive:NAME)
@@ -151,7 +151,9 @@ class RolloutConfig(RunSettings):
     """Every mode of a rollout run on the same env seeds (seed .. seed + episodes - 1) and inference seeds."""
 
     modes: Modes = Field(DEFAULT_MODES, description="comma-separated: max, min, adaptive, oracle, random, "
-                                                    "matched, fixed:TRIPLE")
+                                                    "matched, frontier, fixed:TRIPLE",
+                         # the modes a form offers as checkboxes (the default ones ticked); fixed:T is typed
+                         json_schema_extra={"choices": [m for m in ROLLOUT_MODES if m != "fixed"]})
     episodes: int = Field(50, ge=1, le=10000, description="episodes per mode and inference seed")
     seed: Seed = Field(100000, description="env seed of the first episode (Push-T test states from 100000)")
     batched: bool = Field(True, description="group environments by triple (one sampler call per group)")
@@ -185,6 +187,8 @@ class CalibrationConfig(RunSettings):
                                description="episodes a costlier back-off step must win back beyond the cheaper "
                                            "steps' best (a one-episode lead on the same seeds is noise)")
     verify: bool = Field(True, description="finally run the whole new mapping once (and back off if it fails)")
+    flat: bool = Field(True, description="also try one triple for every label (needs verify): when that is as "
+                                         "cheap, the mapping returned is flat and the classifier adds nothing")
 
     @field_validator("grid")
     @classmethod

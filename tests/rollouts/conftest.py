@@ -43,19 +43,20 @@ def tiny_ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def tiny_cnn(tmp_path_factory: pytest.TempPathFactory) -> Path:
     import numpy as np
 
-    from classifiers.training import train_classifier
+    from classifiers.training import LabelledFrames, train_classifier
     from tests.runtime.conftest import CLASSES, MAPPING, expert_frames
 
     images, labels = expert_frames(episodes=2, every=3)
     split = np.random.default_rng(0).choice(["train", "val", "test"], size=len(labels), p=[0.7, 0.15, 0.15])
     out = tmp_path_factory.mktemp("artifacts") / "cnn"
-    return train_classifier(images, labels, split, CLASSES, MAPPING, out, kind="cnn", seed=0, epochs=2, patience=2,
+    return train_classifier(LabelledFrames(images, labels, split, CLASSES, MAPPING),
+                            out, kind="cnn", seed=0, epochs=2, patience=2,
                             latency_runs=2, device="cpu")
 
 
 @pytest.fixture
 def policy_id(settings: Settings, tiny_ckpt: Path) -> str:  # noqa: F811
-    from app.jobs.policies import import_policy
+    from app.services.policies import import_policy
 
     return import_policy(settings, tiny_ckpt, "tiny push-t")
 
@@ -63,8 +64,8 @@ def policy_id(settings: Settings, tiny_ckpt: Path) -> str:  # noqa: F811
 @pytest.fixture
 def artifact_id(db: Database, settings: Settings, tiny_cnn: Path) -> str:  # noqa: F811
     """The CNN copied into the registry (folder + row), as a finished train-cnn job would leave it."""
-    from app.jobs.artifacts import new_artifact_id, summarize_metrics
     from app.models import Artifact
+    from app.services.artifacts import new_artifact_id, summarize_metrics
     from classifiers.artifact import read_manifest
 
     art_id = new_artifact_id()

@@ -29,8 +29,9 @@ CKPT = CheckpointInfo("pusht", horizon=16, n_obs_steps=2)
 
 def test_validating_and_describing_the_configurations_loads_no_torch() -> None:
     """The web process checks job params with these models; torch (seconds to import) stays out of it."""
-    code = ("import sys, app.jobs.kinds\n"
-            "from app.jobs.registry import all_kinds, check_params, get_kind\n"
+    code = ("import sys\n"
+            "from app.jobs.kinds import all_kinds, get_kind\n"
+            "from app.jobs.registry import check_params\n"
             "[k.describe() for k in all_kinds()]\n"
             "check_params(get_kind('rollout'), {'policy': 'p', 'escalate': 'E:2', 'mapping': 'paper'})\n"
             "check_params(get_kind('policy-train'), {'datasets': ['d'], 'down_dims': [8, 16]})\n"

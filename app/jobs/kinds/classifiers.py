@@ -20,13 +20,18 @@ import numpy as np
 from pydantic import BeforeValidator, Field, WithJsonSchema
 
 from app.jobs.context import JobContext
-from app.jobs.registry import JobKind, Prepared, SubmitContext, not_from_web, register_kind
+from app.jobs.registry import JobKind, Prepared, SubmitContext, not_from_web
+from app.jobs.service import gpu_worker_alive
 from app.models import Project
 from app.services import snapshots as snapshot_service
+from app.services.artifacts import summarize_metrics
 from app.services.errors import Invalid, NotFound
 from app.services.projects import DEFAULT_LABELS, get_project
+from classifiers.artifact import read_manifest
 from policy.configs import Config
 from policy.triple import MAPPING_PRESETS, MappingChoice, format_mapping, parse_mapping
+
+# The trainers (classifiers.training, classifiers.vlm: torch, transformers) are imported inside the runners.
 
 MAPPING_HELP = "label -> triple: a preset (paper, paper-3level) or an object like {\"I\": \"1:euler:ode:none\"}"
 MODELS_DIR = "models"  # under the data dir: model folders (VLMs) and weight files (ResNet-18) jobs may name
@@ -241,9 +246,6 @@ def _scaled(ctx: JobContext, start: float, end: float):  # type: ignore[no-untyp
 
 
 def _summary(folder: Path) -> dict[str, Any]:
-    from app.jobs.artifacts import summarize_metrics
-    from classifiers.artifact import read_manifest
-
     return summarize_metrics(read_manifest(folder, verify=False).metrics)
 
 
@@ -253,13 +255,14 @@ def _snapshot_ref(snap: snapshot_service.LoadedSnapshot) -> dict[str, Any]:
 
 def _run_cnn(kind: str):  # type: ignore[no-untyped-def]
     def run(params: CnnTraining, ctx: JobContext) -> dict[str, Any]:
-        from classifiers.training import train_classifier
+        from classifiers.training import LabelledFrames, train_classifier
 
         snap, images = _load(params, ctx)
         out = ctx.work_dir / "artifact"
         train_classifier(
-            images, _targets(snap, params.labels), [r.split for r in snap.rows], list(snap.info.classes),
-            params.mapping, out, kind=kind, snapshot=_snapshot_ref(snap),
+            LabelledFrames(images, _targets(snap, params.labels), [r.split for r in snap.rows],
+                           list(snap.info.classes), params.mapping), out,
+            kind=kind, snapshot=_snapshot_ref(snap),
             # train_params: what submission checked; jobs stored by earlier versions kept it in train
             params=params.train_params if params.train_params is not None else params.train,
             seed=params.seed, progress=_scaled(ctx, 0.02, 1.0), should_stop=ctx.should_stop,
@@ -313,8 +316,6 @@ class LoraTraining(VlmTraining):
 
 
 def _prepare_vlm(params: VlmTraining, ctx: SubmitContext, **update: Any) -> Prepared:
-    from app.jobs.service import gpu_worker_alive
-
     if params.model:
         folder = _models_file(ctx.settings, params.model, "model")
         if not (folder / "config.json").is_file():
@@ -377,14 +378,16 @@ def _prepare_fewshot(params: FewshotTraining, ctx: SubmitContext) -> Prepared:
 
 
 def _run_fewshot(params: FewshotTraining, ctx: JobContext) -> dict[str, Any]:
+    from classifiers.data import LabelledFrames
     from classifiers.vlm.fewshot import build_fewshot
 
     snap, images = _load(params, ctx)
     device = _device(ctx)
     out = ctx.work_dir / "artifact"
     build_fewshot(
-        images, _targets(snap, params.labels), [r.split for r in snap.rows], list(snap.info.classes),
-        params.mapping, out, agreement=[r.agreement for r in snap.rows], episodes=[r.episode for r in snap.rows],
+        LabelledFrames(images, _targets(snap, params.labels), [r.split for r in snap.rows],
+                       list(snap.info.classes), params.mapping, agreement=[r.agreement for r in snap.rows],
+                       episodes=[r.episode for r in snap.rows]), out,
         shots=params.shots, model_path=_model_source(params, ctx), meanings=params.meanings or None,
         image_size=params.image_size, snapshot=_snapshot_ref(snap), device=device,
         precision=params.precision, study_shots=tuple(params.study_shots or ()),  # type: ignore[arg-type]
@@ -427,6 +430,7 @@ def _prepare_lora(params: LoraTraining, ctx: SubmitContext) -> Prepared:
 
 
 def _run_lora(params: LoraTraining, ctx: JobContext) -> dict[str, Any]:
+    from classifiers.data import LabelledFrames
     from classifiers.vlm.lora import train_lora
 
     snap, images = _load(params, ctx)
@@ -436,8 +440,9 @@ def _run_lora(params: LoraTraining, ctx: JobContext) -> dict[str, Any]:
         ctx.log(f"quantization {overrides['quantization']!r} needs CUDA: training unquantised on the CPU", "warn")
     out = ctx.work_dir / "artifact"
     train_lora(
-        images, _targets(snap, params.labels), [r.split for r in snap.rows], list(snap.info.classes),
-        params.mapping, out, model_path=_model_source(params, ctx), snapshot=_snapshot_ref(snap),
+        LabelledFrames(images, _targets(snap, params.labels), [r.split for r in snap.rows],
+                       list(snap.info.classes), params.mapping), out,
+        model_path=_model_source(params, ctx), snapshot=_snapshot_ref(snap),
         meanings=params.meanings or None, device=device, progress=_scaled(ctx, 0.02, 1.0),
         should_stop=ctx.should_stop, checkpoint_dir=ctx.checkpoint_dir,
         checkpoint_every=params.checkpoint_every, export_merged=params.export_merged, **overrides,
@@ -448,23 +453,23 @@ def _run_lora(params: LoraTraining, ctx: JobContext) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------------- registration
 
-register_kind(JobKind(
+TRAIN_CNN = JobKind(
     name="train-cnn", title="CNN difficulty classifier",
     description="The paper's lightweight CNN (32x32 input) trained on a label snapshot.",
     config=CnnTraining, prepare=_prepare_cnn("cnn"), runner=_run_cnn("cnn"), produces_artifacts=True,
-))
-register_kind(JobKind(
+)
+TRAIN_RESNET18 = JobKind(
     name="train-resnet18", title="ResNet-18 difficulty classifier",
     description="torchvision ResNet-18 (96x96 input, random init unless a local weights file is named).",
     config=ResnetTraining, prepare=_prepare_cnn("resnet18"), runner=_run_cnn("resnet18"), produces_artifacts=True,
-))
-register_kind(JobKind(
+)
+FEWSHOT_VLM = JobKind(
     name="fewshot-vlm", title="Few-shot VLM classifier",
     description="Qwen2.5-VL prompted with 1-3 exemplar frames per label from the snapshot; constrained scoring.",
     config=FewshotTraining, prepare=_prepare_fewshot, runner=_run_fewshot, queue="gpu", produces_artifacts=True,
-))
-register_kind(JobKind(
+)
+LORA_VLM = JobKind(
     name="lora-vlm", title="LoRA fine-tuned VLM classifier",
     description="Qwen2.5-VL with LoRA adapters (language rank 16, vision rank 8) fine-tuned on the snapshot.",
     config=LoraTraining, prepare=_prepare_lora, runner=_run_lora, queue="gpu", produces_artifacts=True,
-))
+)

@@ -1,7 +1,7 @@
 """The ``rollout`` and ``calibrate`` job kinds: policy.runtime.run_rollouts / calibrate on a worker.
 
 A job's params are the runtime's configuration model (policy.runtime.config: RolloutConfig, CalibrationConfig)
-plus what the job resolves: the policy checkpoint by its registry id (app.jobs.policies) and classifier
+plus what the job resolves: the policy checkpoint by its registry id (app.services.policies) and classifier
 artifacts by their artifact ids. Submission validates the model and then runs the runtime's own check of the
 settings against the checkpoint's config and the artifacts' manifests (plan_run: tasks, labels covered by a
 given mapping, escalated labels, the execution horizon), so a bad request is a 422 naming ``params.<name>``
@@ -9,7 +9,7 @@ before anything runs (no torch is imported in the web process for that). The run
 folders and reports progress after every episode; ``should_stop`` is checked before every control step, so a
 cancel stops within one step.
 
-Outputs (app.jobs.rollouts): ``rollouts/<job id>/`` with the result JSON/CSV, the plots, the videos and the
+Outputs (app.services.rollouts): ``rollouts/<job id>/`` with the result JSON/CSV, the plots, the videos and the
 page's ``view.json``, renamed there as the runner's last step. Stored results name the checkpoint and the
 classifiers by id, never by server path.
 
@@ -29,12 +29,14 @@ from pydantic import AfterValidator, Field
 from sqlmodel import select
 
 from app.core.files import write_json_atomic
-from app.jobs import rollouts as store
-from app.jobs.artifacts import ARTIFACT_ID_RE
 from app.jobs.context import JobContext
-from app.jobs.registry import JobKind, Prepared, SubmitContext, not_from_web, register_kind
+from app.jobs.registry import JobKind, Prepared, SubmitContext, not_from_web
 from app.models import Artifact
+from app.services import rollouts as store
+from app.services.artifacts import ARTIFACT_ID_RE, artifact_folder
 from app.services.errors import Invalid, NotFound
+from app.services.policies import get_policy, policy_folder
+from classifiers.artifact import ArtifactError, load_artifact, read_manifest, update_mapping
 from policy.runtime.config import (
     CalibrationConfig,
     CheckpointInfo,
@@ -45,6 +47,9 @@ from policy.runtime.config import (
 )
 from policy.runtime.errors import RuntimeConfigError
 from policy.vocab import TASKS, Task
+
+# policy.runtime.config imports no torch; the rest of policy.runtime (torch) is imported inside the runners
+# only: submission runs in the web process.
 
 
 def _artifact_id(value: str) -> str:
@@ -92,8 +97,6 @@ def _settings(params: RunSettings, model: type[S]) -> S:
 
 
 def _policy(policy_id: str, ctx: SubmitContext) -> dict[str, Any]:
-    from app.jobs.policies import get_policy
-
     try:
         return get_policy(ctx.db, ctx.settings, policy_id)
     except NotFound:
@@ -101,9 +104,6 @@ def _policy(policy_id: str, ctx: SubmitContext) -> dict[str, Any]:
 
 
 def _artifact(ctx: SubmitContext, art_id: str, where: str) -> tuple[Artifact, Any]:
-    from app.jobs.artifacts import artifact_folder
-    from classifiers.artifact import ArtifactError, read_manifest
-
     with ctx.db.read() as session:
         row = session.get(Artifact, art_id)
     if row is None:
@@ -175,14 +175,10 @@ def _prepare_calibrate(params: CalibrateJob, ctx: SubmitContext) -> Prepared:
 
 
 def _load_policy_folder(ctx: JobContext, policy_id: str) -> Path:
-    from app.jobs.policies import policy_folder
-
     return policy_folder(ctx.db, ctx.settings, policy_id, verify=True)
 
 
 def _load_classifier(ctx: JobContext, art_id: str, name: str) -> Any:
-    from app.jobs.artifacts import artifact_folder
-    from classifiers.artifact import load_artifact, read_manifest
     from policy.runtime import ClassifierSpec
 
     folder = artifact_folder(ctx.db, ctx.settings, art_id)
@@ -205,7 +201,13 @@ def _scrub(result: dict[str, Any], policy_id: str) -> dict[str, Any]:
 
 
 def _view(result: dict[str, Any], params: RolloutJob, policy_id: str, out: Path) -> dict[str, Any]:
-    from policy.runtime import plot_compute_along_episode, plot_success_vs_compute, success_table, time_table
+    from policy.runtime import (
+        frontier_table,
+        plot_compute_along_episode,
+        plot_success_vs_compute,
+        success_table,
+        time_table,
+    )
 
     plots_dir = out / "plots"
     plots_dir.mkdir(parents=True, exist_ok=True)
@@ -236,15 +238,14 @@ def _view(result: dict[str, Any], params: RolloutJob, policy_id: str, out: Path)
         "max_triple": result["max_triple"], "options": result["options"], "torch_threads": result["torch_threads"],
         "device": result["device"], "vector": result["vector"], "wall_s": result["wall_s"],
         "order": result["order"], "modes": modes, "summary": result["summary"], "episodes": per_episode,
-        "tables": {"time": time_table(result), "success": success_table(result)},
+        "tables": {"time": time_table(result), "success": success_table(result), "frontier": frontier_table(result)},
         "plots": plots, "videos": videos,
         "downloads": ["result.json", "result.csv", "result.episodes.csv"],
     }
 
 
 def _run_rollout(params: RolloutJob, ctx: JobContext) -> dict[str, Any]:
-    from app.cli.commands_rollout import write_result_files
-    from policy.runtime import run_rollouts
+    from policy.runtime import run_rollouts, write_result_files
 
     folder = _load_policy_folder(ctx, params.policy)
     specs = [_load_classifier(ctx, a, n) for a, n in zip(params.classifiers, params.classifier_names or [],
@@ -272,9 +273,6 @@ def _run_rollout(params: RolloutJob, ctx: JobContext) -> dict[str, Any]:
 
 def _write_mapping(ctx: JobContext, art_id: str, mapping: dict[str, str], note: str) -> tuple[int, int]:
     """New mapping version in the registry's copy of the artifact + its row, in one write transaction."""
-    from app.jobs.artifacts import artifact_folder
-    from classifiers.artifact import read_manifest, update_mapping
-
     folder = artifact_folder(ctx.db, ctx.settings, art_id)
 
     def tx(session: Any) -> tuple[int, int]:
@@ -324,15 +322,16 @@ def _run_calibrate(params: CalibrateJob, ctx: JobContext) -> dict[str, Any]:
 # ------------------------------------------------------------------------------------------- registration
 
 
-register_kind(JobKind(
+ROLLOUT = JobKind(
     name="rollout", title="Rollouts: compare modes",
     description="Runs the policy in every mode (max, min, adaptive per classifier, oracle, random, matched, "
-                "fixed:T) on the same seeds; the result page has the paper's tables, plots and videos.",
+                "fixed:T, the frontier) on the same seeds; the result page has the paper's tables, plots and "
+                "videos.",
     config=RolloutJob, prepare=_prepare_rollout, runner=_run_rollout,
-))
-register_kind(JobKind(
+)
+CALIBRATE = JobKind(
     name="calibrate", title="Mapping calibration",
     description="Per label, the cheapest triple whose success (other labels at max) stays within the tolerance "
                 "of all-max on validation seeds; written as a new mapping version of the artifact.",
     config=CalibrateJob, prepare=_prepare_calibrate, runner=_run_calibrate,
-))
+)
