@@ -175,4 +175,7 @@ def test_the_form_is_drawn_from_the_kinds_schema(page) -> None:  # type: ignore[
     page.click("[data-testid=job-submit]")
     page.wait_for_function("document.querySelector('#job-error').innerText.startsWith('params.policy')")
     assert "no policy checkpoint" in page.inner_text("#job-error")
+    # a field of the runtime's CalibrationConfig is a widget of the calibrate kind with nothing else to list it
+    page.select_option("#job-kind", "calibrate")
+    assert page.locator("#f-flat").get_attribute("type") == "checkbox" and page.locator("#f-flat").is_checked()
     assert page.js_errors == []  # type: ignore[attr-defined]

@@ -165,6 +165,9 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
         assert lift.is_disabled() and not lift.is_checked() and not lift.is_visible()
         assert page.locator(f"#r-classifiers input[value='{artifact_id}']").is_checked()
         assert page.locator(f"#c-classifier option[value='{lift_id}']").is_disabled()
+        # the modes come from the rollout kind's schema: the frontier (a slow grid of runs) offered, not ticked
+        frontier = page.locator("#r-modes input[value=frontier]")
+        assert frontier.count() == 1 and not frontier.is_checked()
         for mode in ("min", "adaptive", "oracle", "random", "matched"):
             page.locator(f"#r-modes input[value={mode}]").uncheck()
         page.fill("#r-episodes", "1")
