@@ -159,6 +159,10 @@ def test_bad_params_are_422_and_annotators_403(app, db: Database, settings: Sett
          "params.classifier_names: cannot be set through the web API"),
         ("rollout", {"policy": policy_id, "modes": "max", "video_dir": "/tmp"}, "params: unknown parameter(s) video_dir"),
         ("calibrate", {"policy": policy_id, "classifier": "x"}, "params.classifier: 'x' is not an artifact id"),
+        ("calibrate", {"policy": policy_id, "classifier": artifact_id, "flat": "no"},
+         "params.flat: must be true or false"),
+        ("rollout", {"policy": policy_id, "modes": "max,frontier:5:euler:ode"},
+         "params.modes: 'frontier:5:euler:ode': frontier takes no argument"),
         ("policy-train", {}, "params"),
         ("policy-train", {"project": "nope"}, "params.project"),
         ("policy-train", {"datasets": ["x"], "interpolant": "cosine"}, "params.interpolant: must be one of"),
@@ -211,9 +215,13 @@ def test_the_job_params_are_the_runtime_configuration(app, db: Database, setting
     assert params["env"] == "pusht" and params["classifier_names"] == [f"cnn-{artifact_id[4:10]}"]
     stored = RolloutJob.parse(params)
     assert RolloutConfig.parse(stored.model_dump(include=set(RolloutConfig.model_fields))).inference_seeds == [0, 1]
-    job = _submit(client, "calibrate", {"policy": policy_id, "classifier": artifact_id, "grid": ["1:euler:ode"]})
+    assert "frontier" in rollout["modes"]["choices"] and "frontier" not in rollout["modes"]["default"].split(",")
+    assert kinds["calibrate"]["schema"]["properties"]["flat"]["default"] is True
+    job = _submit(client, "calibrate", {"policy": policy_id, "classifier": artifact_id, "grid": ["1:euler:ode"],
+                                        "flat": False})
     params = client.get(f"/api/jobs/{job['id']}").json()["params"]
     assert params["grid"] == ["1:euler:ode:none"] and CalibrateJob.parse(params).classifier == artifact_id
+    assert params["flat"] is False and not CalibrateJob.parse(params).flat
 
 
 def test_policy_train_resumes_after_a_graceful_worker_stop(app, db: Database, settings: Settings, researcher: str,
