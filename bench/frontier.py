@@ -113,9 +113,9 @@ def main() -> None:
     t0 = time.time()
     log(f"{args.env}: {args.modes} on seeds {args.seed}..{args.seed + args.episodes - 1} x {seeds}")
     result = run_rollouts(RolloutConfig(
-        env=args.env, ckpt=str(ckpt), classifiers=[run_spec], modes=args.modes, episodes=args.episodes,
-        seed=args.seed, sample_seeds=seeds, vector=args.vector, max_triple=args.max_triple, frame_size=frame,
-        threads=args.threads, record_phase=False, max_steps=args.max_steps), progress=progress_printer(f"{args.env} frontier"))
+        env=args.env, modes=args.modes, episodes=args.episodes, seed=args.seed, inference_seeds=seeds,
+        vector=args.vector, max_triple=args.max_triple, frame_size=frame, threads=args.threads, record_phase=False,
+        max_steps=args.max_steps), str(ckpt), [run_spec], progress=progress_printer(f"{args.env} frontier"))
     wall = time.time() - t0
     cmd = ("`.venv/bin/python bench/frontier.py " + " ".join(a for a in sys.argv[1:]) + "`").replace(" `", "`")
     md = [f"# {args.env}: adaptive against max and the fixed-budget frontier", "", cmd, "",

@@ -20,17 +20,18 @@ import copy
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from policy.configuration_sip import OBS_TYPES, SIPConfig
+from policy.configuration_sip import SIPConfig
 from policy.dataset import DatasetError, WindowDataset
 from policy.modeling_sip import SIPPolicy
 from policy.normalize import Normalizer
+from policy.run_config import TrainConfig, TrainingError
 
 TRAIN_STATE_NAME = "train_state.pt"
 LOSS_PNG_NAME = "loss.png"
@@ -38,47 +39,8 @@ LOSS_PNG_NAME = "loss.png"
 Progress = Callable[[float, str], None]
 
 
-class TrainingError(ValueError):
-    """Bad training arguments or an unusable resume state."""
-
-
 class TrainingCancelled(RuntimeError):
     """should_stop() returned True; the resumable state was saved to the checkpoint folder."""
-
-
-@dataclass
-class TrainConfig:
-    interpolant: str = "linear"
-    target: str = "velocity"
-    obs_type: str = "state"
-    epochs: int = 100
-    batch_size: int = 256
-    lr: float = 1e-4
-    weight_decay: float = 1e-6
-    betas: tuple[float, float] = (0.95, 0.999)
-    warmup_steps: int = 500
-    grad_clip: float = 1.0
-    ema_power: float = 0.75
-    ema_max: float = 0.9999
-    checkpoint_every: int = 50  # epochs
-    seed: int = 0
-    # SIPConfig fields to override (network sizes, horizons, image sizes ...).
-    policy: dict[str, Any] = field(default_factory=dict)
-
-    def validate(self) -> None:
-        if self.obs_type not in OBS_TYPES:
-            raise TrainingError(f"obs type {self.obs_type!r} is not one of {', '.join(OBS_TYPES)}")
-        for name in ("epochs", "batch_size", "checkpoint_every"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise TrainingError(f"{name} must be an integer >= 1, got {v!r}")
-        if self.warmup_steps < 0 or not self.lr > 0 or not self.grad_clip > 0:
-            raise TrainingError("warmup_steps >= 0, lr > 0 and grad_clip > 0 are required")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["betas"] = list(self.betas)
-        return d
 
 
 @dataclass
@@ -209,13 +171,12 @@ def train(
     overwritten). `init_from`: start a new run (fresh optimiser, warm-up and schedule) from another
     checkpoint's weights, network config and normaliser, e.g. a DAgger round on the enlarged data.
     """
-    config = copy.deepcopy(config or TrainConfig())
-    config.validate()
+    config = TrainConfig.parse(config) if config is not None else TrainConfig()
     out = Path(out)
     ckpt_dir = Path(checkpoint_dir) if checkpoint_dir is not None else out
     saved, config = _saved_run(ckpt_dir, config, resume)
     init = _load_init(init_from) if saved is None and init_from is not None else None
-    horizons = _horizons(config, saved, init)
+    horizons, config = _horizons(config, saved, init)
     ds = dataset or WindowDataset(data, obs_type=config.obs_type,
                                   n_obs_steps=horizons.get("n_obs_steps", 2),
                                   horizon=horizons.get("horizon", 16),
@@ -245,21 +206,19 @@ def _saved_run(ckpt_dir: Path, config: TrainConfig, resume: bool) -> tuple[dict[
         raise TrainingError(f"{ckpt_dir}: holds a training run already (resume it, or choose another folder)")
     if saved is None:
         return None, config
-    epochs = config.epochs
-    config = TrainConfig(**{**saved["train_config"], "betas": tuple(saved["train_config"]["betas"])})
-    config.epochs = max(epochs, config.epochs)
-    return saved, config
+    stored = saved["train_config"]
+    return saved, TrainConfig.parse({**stored, "epochs": max(config.epochs, stored["epochs"])})
 
 
-def _horizons(config: TrainConfig, saved: dict[str, Any] | None, init: dict[str, Any] | None) -> dict[str, Any]:
+def _horizons(config: TrainConfig, saved: dict[str, Any] | None,
+              init: dict[str, Any] | None) -> tuple[dict[str, Any], TrainConfig]:
     """Where the window horizons come from: the saved run, the init checkpoint (whose obs type the run then
-    takes) or the config's policy overrides."""
+    takes, hence the config returned) or the config's network settings."""
     if saved is not None:
-        return saved["policy_config"]
+        return saved["policy_config"], config
     if init is not None:
-        config.obs_type = init["config"].obs_type
-        return init["config"].to_dict()
-    return config.policy
+        return init["config"].to_dict(), config.model_copy(update={"obs_type": init["config"].obs_type})
+    return config.network(), config
 
 
 def _policy_setup(ds: WindowDataset, config: TrainConfig, saved: dict[str, Any] | None, init: dict[str, Any] | None,
@@ -277,7 +236,7 @@ def _policy_setup(ds: WindowDataset, config: TrainConfig, saved: dict[str, Any] 
         task = str(getattr(ds.sources[0].store, "attrs", {}).get("env", "unknown"))
         fields = {"task": task, "obs_type": config.obs_type, "state_dim": ds.state_dim,
                   "action_dim": ds.action_dim, "interpolant": config.interpolant, "target": config.target,
-                  **config.policy}
+                  **config.network()}
         return SIPConfig.from_dict(fields, source="training options"), ds.fit_normalizer()
     if policy_cfg.state_dim != ds.state_dim or policy_cfg.action_dim != ds.action_dim:
         what = "saved policy" if saved is not None else "policy"

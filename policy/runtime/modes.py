@@ -21,13 +21,14 @@ from dataclasses import dataclass
 
 from policy.runtime.errors import RuntimeConfigError
 from policy.triple import MIN_TRIPLE, Triple, TripleError
+from policy.vocab import LAST_STEPS, ROLLOUT_MODES
 
-KINDS: tuple[str, ...] = ("max", "min", "fixed", "adaptive", "oracle", "random", "matched", "frontier")
+KINDS: tuple[str, ...] = ROLLOUT_MODES
 
 # The SIP ablation grid (bench/sip_ablation.py): steps x {Euler, Heun} x {ODE, SDE} x last step.
 GRID_STEPS: tuple[int, ...] = (1, 5, 10, 25, 50, 100)
 GRID_METHODS: tuple[tuple[str, str], ...] = (("euler", "ode"), ("heun", "ode"), ("euler", "sde"), ("heun", "sde"))
-GRID_LASTS: tuple[str, ...] = ("none", "euler", "tweedie")
+GRID_LASTS: tuple[str, ...] = LAST_STEPS
 ABLATION_GRID: tuple[Triple, ...] = tuple(
     Triple(s, solver, mode, last)  # type: ignore[arg-type]
     for s in GRID_STEPS for solver, mode in GRID_METHODS for last in GRID_LASTS
@@ -61,15 +62,40 @@ class ModeSpec:
         return {"max": "Max compute", "min": "Min compute", "oracle": "Oracle labels"}[self.kind]
 
 
+def mode_items(modes: str | Sequence[str]) -> list[str]:
+    """The modes of 'max,min,fixed:10:heun:ode' (or a list), each checked on its own: a known kind, a fixed
+    triple that parses, no argument elsewhere. A bad one raises ValueError (the caller names the field)."""
+    if not isinstance(modes, str | list | tuple) or not all(isinstance(m, str) for m in modes):
+        raise ValueError(f"expected comma-separated modes, got {modes!r}")
+    items = [m.strip() for m in (modes.split(",") if isinstance(modes, str) else modes) if m and m.strip()]
+    if not items:
+        raise ValueError("give at least one of " + ", ".join(KINDS))
+    for item in items:
+        kind, _, rest = item.partition(":")
+        if kind.lower() not in KINDS:
+            raise ValueError(f"unknown mode {item!r} (choose from {', '.join(KINDS)}, fixed:TRIPLE)")
+        if kind.lower() == "fixed":
+            try:
+                Triple.parse(rest)
+            except TripleError as exc:
+                raise ValueError(f"{item!r}: {exc}") from None
+        elif kind.lower() == "frontier" and rest:
+            raise ValueError(f"{item!r}: frontier takes no argument (its grid is FRONTIER_GRID)")
+        elif rest:
+            raise ValueError(f"{item!r}: only fixed takes an argument")
+    return items
+
+
 def parse_modes(modes: str | Sequence[str], classifiers: Sequence[str]) -> list[ModeSpec]:
     """'max,min,adaptive,oracle,random,matched,fixed:10:heun:ode' -> ModeSpecs in run order.
 
     Adaptive modes run first (random and matched need their label histograms and NFE), then the oracle, the
     fixed budgets, and last random/matched.
     """
-    items = [m.strip() for m in (modes.split(",") if isinstance(modes, str) else modes) if m and m.strip()]
-    if not items:
-        raise RuntimeConfigError("modes: give at least one of " + ", ".join(KINDS))
+    try:
+        items = mode_items(modes)
+    except ValueError as exc:
+        raise RuntimeConfigError(f"modes: {exc}") from None
     seen: dict[str, ModeSpec] = {}
     wants = {k: False for k in ("adaptive", "oracle", "random", "matched")}
     fixed: list[ModeSpec] = []
@@ -78,20 +104,11 @@ def parse_modes(modes: str | Sequence[str], classifiers: Sequence[str]) -> list[
     for item in items:
         kind, _, rest = item.partition(":")
         kind = kind.lower()
-        if kind not in KINDS:
-            raise RuntimeConfigError(f"modes: unknown mode {item!r} (choose from {', '.join(KINDS)}, fixed:TRIPLE)")
         if kind == "fixed":
-            try:
-                t = Triple.parse(rest)
-            except TripleError as exc:
-                raise RuntimeConfigError(f"modes: {item!r}: {exc}") from None
+            t = Triple.parse(rest)
             fixed.append(ModeSpec(f"fixed:{t}", "fixed", t))
         elif kind == "frontier":
-            if rest:
-                raise RuntimeConfigError(f"modes: {item!r}: frontier takes no argument (its grid is FRONTIER_GRID)")
             frontier = True
-        elif rest:
-            raise RuntimeConfigError(f"modes: {item!r}: only fixed takes an argument")
         elif kind in wants:
             wants[kind] = True
         else:
@@ -132,8 +149,7 @@ def matched_triple(mean_nfe: float, candidates: Iterable[Triple] = ABLATION_GRID
     pool = sorted(set(candidates))
     if not pool:
         raise RuntimeConfigError("matched mode: no candidate triples")
-    lasts = {"none": 0, "euler": 1, "tweedie": 2}
-    return min(pool, key=lambda t: (abs(t.nfe - mean_nfe), t.nfe, t.mode == "sde", lasts[t.last], str(t)))
+    return min(pool, key=lambda t: (abs(t.nfe - mean_nfe), t.nfe, t.mode == "sde", LAST_STEPS.index(t.last), str(t)))
 
 
 def label_histogram(labels: Iterable[str | None]) -> dict[str, int]:

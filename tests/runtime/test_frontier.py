@@ -92,9 +92,8 @@ def test_frontier_mode_expands_to_the_grid_with_max() -> None:
 
 
 def test_frontier_on_real_pushT_episodes(ckpt: Path, cnn_spec: ClassifierSpec) -> None:
-    res = run_rollouts(RolloutConfig(env="pusht", ckpt=str(ckpt), classifiers=[cnn_spec],
-                                     modes="adaptive,frontier", episodes=2, seed=100000, vector=2, max_steps=8,
-                                     record_phase=False))
+    res = run_rollouts(RolloutConfig(env="pusht", modes="adaptive,frontier", episodes=2, seed=100000, vector=2,
+                                     max_steps=8, record_phase=False), str(ckpt), [cnn_spec])
     summ = res["summary"]
     assert summ["frontier"] is not None
     assert {c["mode"] for c in summ["frontier"]["candidates"]} == {"max"} | {f"fixed:{t}" for t in FRONTIER_GRID}
