@@ -8,6 +8,7 @@ with posterior component weights r_k(x). The velocity is d_alpha E[x*|x] + d_sig
 the score -sum_k r_k (x - alpha mu_k) / S_k^2: each quantity is written from the posterior directly, never
 through policy.sip's conversions, so the tests check those conversions against independent answers.
 The probability-flow map is known too: affine for one Gaussian, the quantile map F_t1^-1(F_t0(x)) in 1-D.
+`sample_marginal` draws exact samples of I_t (any dimension), for laws no quadrature here gives.
 """
 
 from __future__ import annotations
@@ -55,10 +56,12 @@ class Mixture:
         else:
             a, s, da, ds = (c[:, None, None] for c in interp.coefficients(t64))  # (B, 1, 1)
         m = a * self.mu[None]  # (B, K, D)
-        s2 = a**2 * self.c[None] ** 2 + s**2
+        # a point mass (c = 0) at t = 0 has S = 0: its posterior is the point, E[eps | x] = 0
+        s2 = torch.clamp_min(a**2 * self.c[None] ** 2 + s**2, torch.finfo(T64).tiny)
         diff = x64[:, None, :] - m
         if self.w.shape[0] == 1:
             r: float | Tensor = 1.0
+            diff = torch.where(s2 > torch.finfo(T64).tiny, diff, torch.zeros_like(diff))
         else:  # posterior component weights (B, K, 1)
             logp = -0.5 * (diff**2 / s2 + torch.log(2 * math.pi * s2)).sum(-1) + torch.log(self.w)[None]
             r = torch.softmax(logp, dim=1)[:, :, None]
@@ -120,6 +123,13 @@ class Mixture:
             hi = torch.where(below, hi, mid)
         return 0.5 * (lo + hi)
 
+    def sample_marginal(self, interp: str | Interpolant, t: float, n: int, generator: torch.Generator) -> Tensor:
+        """n exact draws of I_t = alpha x* + sigma eps, shape (n, D)."""
+        m, s = self.marginal(interp, t)
+        k = torch.multinomial(self.w, n, replacement=True, generator=generator)
+        z = torch.randn(n, self.dim, generator=generator, dtype=T64)
+        return m[k] + s[k] * z
+
     def moments_after(
         self, interp: str | Interpolant, t: float, fn: Callable[[Tensor, Tensor], Tensor] | None = None
     ) -> tuple[Tensor, Tensor]:
@@ -156,4 +166,7 @@ class CountingModel:
 
 GAUSSIAN = Mixture([1.0], [[1.0, -0.5]], [[0.5, 0.8]])
 GAUSSIAN_1D = Mixture([1.0], [[1.0]], [[0.5]])
+WIDE_1D = Mixture([1.0], [[-0.7]], [[2.0]])  # the SDE issue's example
 MIXTURE_1D = Mixture([0.3, 0.7], [[-1.0], [1.5]], [[0.3], [0.5]])
+MIXTURE_2D = Mixture([0.5, 0.2, 0.3], [[-1.0, 0.5], [1.0, 1.0], [0.5, -1.0]], [[0.4, 0.3], [0.3, 0.6], [0.5, 0.4]])
+POINT_2D = Mixture([1.0], [[0.6, -0.4]], [[0.0, 0.0]])  # every data estimate is exact: E[x* | x] = (0.6, -0.4)

@@ -48,16 +48,13 @@ def test_nfe_at_large_step_counts() -> None:
 
 
 def test_grid_ends_per_configuration() -> None:
+    """The ends depend on (interpolant, target, last step) only: SDE grids equal ODE grids for every diffusion."""
     lo, hi = SAMPLE_EPS, 1.0 - SAMPLE_EPS
     for name in ("linear", "gvp"):
-        assert grid_ends(name, "velocity", "ode") == GridEnds(1.0, 0.0, 0.0)
-        assert grid_ends(name, "velocity", "sde", diffusion="sigma") == GridEnds(1.0, 0.0, 0.0)
-        assert grid_ends(name, "velocity", "sde", diffusion="sbdm") == GridEnds(hi, 0.0, 0.0)  # w ~ 1/alpha
-        assert grid_ends(name, "velocity", "sde", diffusion="constant") == GridEnds(
-            1.0, lo, lo
-        )  # k ~ 1/sigma
-        for target in ("score", "noise"):
-            assert grid_ends(name, target, "ode") == GridEnds(hi, lo, lo)
+        for mode, diff in [("ode", "sbdm"), *(("sde", d) for d in DIFFUSIONS), ("sde", "sbdm:0")]:
+            assert grid_ends(name, "velocity", mode, diffusion=diff) == GridEnds(1.0, 0.0, 0.0)
+            for target in ("score", "noise"):  # v and x0 divide by alpha, alpha_1 = 0
+                assert grid_ends(name, target, mode, diffusion=diff) == GridEnds(hi, lo, lo)
     for target in TARGETS:
         assert grid_ends("vp", target, "ode") == GridEnds(1.0, lo, lo)
         for diff in DIFFUSIONS:
@@ -67,6 +64,8 @@ def test_grid_ends_per_configuration() -> None:
         assert grid_ends("vp", "noise", "sde", last, last_step_size=0.01) == GridEnds(1.0, 0.01, 0.0)
     with pytest.raises(SIPError, match="last_step_size must lie in"):
         grid_ends("vp", "noise", "ode", "tweedie", last_step_size=1e-4)  # below VP's SAMPLE_EPS
+    with pytest.raises(SIPError, match="unknown diffusion"):
+        grid_ends("vp", "noise", "sde", diffusion="brownian")
 
 
 @pytest.mark.parametrize("name", INTERPOLANTS)
@@ -202,3 +201,22 @@ def test_bad_last_step_size() -> None:
         sample(ok, x, "1:euler:ode:tweedie", "linear", "velocity", last_step_size="big")  # type: ignore[arg-type]
     with pytest.raises(SIPError, match="last_step_size must lie in"):
         sample(ok, x, "1:euler:ode:tweedie", "linear", "velocity", last_step_size=1.0)
+
+
+def test_noise_function_draws_every_sde_gaussian() -> None:
+    """`noise(x)` replaces the generator: one draw per (sub)step that ends above sigma = 0 (rk4: two per step),
+    none for ODE triples; a wrong shape is one clear error."""
+    x = torch.randn(6, 2, dtype=torch.float64)
+    for triple, draws in [("4:euler:sde", 3), ("4:heun:sde:tweedie", 4), ("3:rk4:sde", 5), ("4:heun:ode", 0)]:
+        calls = []
+
+        def noise(y: torch.Tensor) -> torch.Tensor:
+            calls.append(y.shape)  # noqa: B023
+            return torch.zeros_like(y)
+
+        a = sample(GAUSSIAN.model("linear", "velocity"), x, triple, "linear", "velocity", noise=noise).x
+        b = sample(GAUSSIAN.model("linear", "velocity"), x, triple, "linear", "velocity", noise=noise).x
+        assert torch.equal(a, b) and len(calls) == 2 * draws and all(s == x.shape for s in calls), triple
+    with pytest.raises(SIPError, match=r"noise returned shape \(6, 3\), expected \(6, 2\)"):
+        sample(GAUSSIAN.model("linear", "velocity"), x, "2:euler:sde", "linear", "velocity",
+               noise=lambda y: torch.zeros(6, 3, dtype=y.dtype))
