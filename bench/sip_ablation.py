@@ -121,7 +121,9 @@ def main() -> None:
             "target": policy.config.target, "parameters": policy.num_parameters(), "episodes": args.episodes,
             "seed": args.seed, "sample_seed": args.sample_seed, "threads": args.threads,
             "vector": min(args.vector, args.episodes),
-            "diffusion": f"{policy.config.diffusion}:{policy.config.diffusion_scale:g}"}
+            "diffusion": f"{policy.config.diffusion}:{policy.config.diffusion_scale:g}",
+            # cells cached by an earlier SDE scheme (explicit Euler-Maruyama / SiT Heun) are not reused
+            "sde_step": "exponential"}
     cells: list[dict] = []
     if json_path.exists() and not args.fresh:
         old = json.loads(json_path.read_text())

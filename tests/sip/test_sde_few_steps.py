@@ -1,19 +1,19 @@
 """Few-step SDE sampling with exact fields: the terminal law's mean and std at 5, 10 and 25 steps.
 
 Every interpolant x target x solver x last step runs with the default diffusion (sbdm) on the issue's Gaussian
-N(-0.7, 2^2); every interpolant x target x solver (last steps rotating) on a 1-D and a 2-D Gaussian mixture and a
-2-D Gaussian (float64, N_SAMPLES samples, fixed seeds). The expected law is the exact law of what the sampler returns: the interpolant's marginal
-at t_stop pushed through the last step (quadrature in 1-D, REF_SAMPLES exact draws in 2-D). Per dimension:
+N(-0.7, 2^2); every interpolant x target x solver (last steps rotating) on a 1-D and a 2-D Gaussian mixture and
+a 2-D Gaussian; other diffusions run every interpolant x solver on the Gaussian (float64, N_SAMPLES samples,
+fixed seeds). The expected law is the exact law of what the sampler returns: the interpolant's marginal at
+t_stop pushed through the last step (quadrature in 1-D, REF_SAMPLES exact draws in 2-D). Per coordinate:
 
     |mean - m| / s  <=  Z * se_mean + C_mean / N^p        |std / s - 1|  <=  Z * se_std + C_std / N^p
 
-with se_mean = 1 / sqrt(n) and se_std = sqrt((kurtosis - 1) / (4 n)) (the sample's own kurtosis), Z = 4, plus the
-2-D reference's own sampling error. (C_mean, C_std, p) = TOL[solver] is the stated discretisation tolerance: the
-schemes keep the data estimate's posterior mean where the exact SDE would draw from the posterior, so the samples
-come out too narrow by an amount that falls with N (Euler about as 1 / sqrt(N) at these N, Heun and RK4 about as
-1 / N). The worst cases measured are in docs/sip.md (VP on the 2-D Gaussian's std-0.5 coordinate). Other diffusions run every interpolant x
-solver on the Gaussian. Point-mass data makes every data estimate exact, and there the schemes are exact at any
-step count.
+with se_mean = 1 / sqrt(n), se_std = sqrt((kurtosis - 1) / (4 n)) (the sample's own kurtosis) and Z = 4, plus
+the 2-D reference's own sampling error. (C_mean, C_std, p) = TOL[solver] is the stated discretisation
+tolerance: the schemes keep the data estimate's posterior mean where the exact SDE would draw from the
+posterior, so the samples come out too narrow by an amount that falls with N. The worst cases measured are in
+docs/sip.md (VP on the 2-D Gaussian's std-0.5 coordinate). With point-mass data every data estimate is exact,
+and there the schemes are exact at any step count.
 """
 
 from __future__ import annotations
