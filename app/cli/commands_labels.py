@@ -58,6 +58,7 @@ def export_labels(
     typer.echo(
         f"{result.rows} frames -> {result.path} (snapshot {result.snapshot.id}, sha256 {result.snapshot.content_hash})"
     )
+    typer.echo(export_service.describe_left_out(result.left_out))
 
 
 @root.command("simulate-annotators")

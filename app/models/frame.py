@@ -12,6 +12,7 @@ class Frame(SQLModel, table=True):
         # The queue's breadth-first order: fewest votes first, then episode order.
         Index("ix_frame_queue", "project_id", "n_votes", "seq"),
         CheckConstraint("n_votes >= 0", name="n_votes_nonnegative"),
+        Index("ix_frame_k_override", "k_override"),  # the few frames with a lowered k, for the progress count
     )
     id: int | None = Field(default=None, primary_key=True)
     project_id: int = Field(foreign_key="project.id", ondelete="CASCADE")
@@ -26,6 +27,9 @@ class Frame(SQLModel, table=True):
     phase: str | None = Field(default=None, max_length=8)
     pick_reason: str = Field(default="", max_length=64)  # why extract_frames chose it
     n_votes: int = 0  # kept equal to the number of vote rows inside each vote transaction
+    # A researcher lowered this frame's k below the project's (it could not get its votes); None: the project's.
+    # The reason is in frame_action. The frame's slot rows are kept equal to 0..k-1 of its own k.
+    k_override: int | None = None
 
 
 class FrameSlot(SQLModel, table=True):

@@ -108,3 +108,18 @@ class Consensus(SQLModel, table=True):
     adjudicated_by: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
     adjudicated_at: dt.datetime | None = None
     updated_at: dt.datetime = Field(default_factory=utcnow)
+
+
+class FrameAction(SQLModel, table=True):
+    """What a researcher did to a frame outside the votes: reassign (clear a skip), lower its k, adjudicate,
+    undo an adjudication, accept or reject its votes. One row each, with the details (reason, old and new)."""
+
+    __tablename__ = "frame_action"
+    __table_args__ = (Index("ix_frame_action_project_at", "project_id", "at"),)
+    id: int | None = Field(default=None, primary_key=True)
+    project_id: int = Field(foreign_key="project.id", ondelete="CASCADE")
+    frame_id: int = Field(foreign_key="frame.id", index=True, ondelete="CASCADE")
+    user_id: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
+    action: str = Field(max_length=32)
+    detail: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))
+    at: dt.datetime = Field(default_factory=utcnow)

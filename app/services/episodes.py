@@ -12,6 +12,7 @@ from app.models import Episode, Frame, Project, Vote
 from app.services.errors import NotFound
 from app.services.projects import get_project
 from app.services.queue import image_url
+from app.services.votes import effective_k
 
 
 def list_episodes(db: Database, project_name: str, user_id: int) -> list[dict[str, Any]]:
@@ -22,6 +23,7 @@ def list_episodes(db: Database, project_name: str, user_id: int) -> list[dict[st
                 Episode,
                 func.count(Frame.id),
                 func.coalesce(func.sum(Frame.n_votes), 0),
+                func.coalesce(func.sum(project.k - Frame.k_override), 0),
             )
             .join(Frame, Frame.episode_id == Episode.id, isouter=True)
             .where(Episode.project_id == project.id)
@@ -39,10 +41,11 @@ def list_episodes(db: Database, project_name: str, user_id: int) -> list[dict[st
     return [
         {
             "id": ep.id, "name": ep.name, "position": ep.position, "length": ep.length, "env": ep.env,
-            "success": ep.success, "frames": n_frames, "votes": int(n_votes), "votes_needed": n_frames * project.k,
+            "success": ep.success, "frames": n_frames, "votes": int(n_votes),
+            "votes_needed": n_frames * project.k - int(lowered),
             "my_votes": mine.get(ep.id, 0),
         }
-        for ep, n_frames, n_votes in rows
+        for ep, n_frames, n_votes, lowered in rows
     ]
 
 
@@ -71,12 +74,13 @@ def episode_detail(db: Database, episode_id: int, user_id: int) -> dict[str, Any
         "name": episode.name,
         "position": episode.position,
         "length": episode.length,
-        "k": project.k,
+        "k": project.k,  # each frame's own k is in its row (lower where a researcher lowered it)
         "previous_id": by_pos.get(episode.position - 1),
         "next_id": by_pos.get(episode.position + 1),
         "frames": [
             {"id": f.id, "index": f.index, "image_url": image_url(f.id), "n_votes": f.n_votes,
-             "full": f.n_votes >= project.k, "my_vote": mine.get(f.id)}
+             "k": effective_k(project.k, f.k_override),
+             "full": f.n_votes >= effective_k(project.k, f.k_override), "my_vote": mine.get(f.id)}
             for f in frames
         ],
     }

@@ -27,7 +27,9 @@ from app.core.files import atomic_path, temp_beside
 from app.models import Frame, User, Vote
 from app.services import images
 from app.services.errors import Invalid
+from app.services.projects import get_project, project_counts
 from app.services.snapshots import SnapshotInfo, create_snapshot, load_snapshot
+from app.services.stuck import left_out
 
 FORMATS = ("jsonl", "csv", "parquet", "imagefolder")
 MEDIA_TYPES = {
@@ -44,6 +46,7 @@ class ExportResult:
     path: Path
     rows: int
     format: str
+    left_out: dict[str, int]  # frames without a consensus label: {total, waiting, stuck, review}
 
 
 def check_format(fmt: str) -> str:
@@ -168,4 +171,17 @@ def export_labels(
     check_format(fmt)
     snap, rows = export_rows(db, settings, project, created_by)
     path = write_export(rows, fmt, out, settings)
-    return ExportResult(snapshot=snap, path=path, rows=len(rows), format=fmt)
+    with db.read() as session:
+        proj = get_project(session, project)
+        missing = left_out(session, proj, project_counts(session, proj))
+    return ExportResult(snapshot=snap, path=path, rows=len(rows), format=fmt, left_out=missing)
+
+
+def describe_left_out(missing: dict[str, int]) -> str:
+    """For people: "3 frames left out: 1 waiting for votes, 1 stuck, 1 in review" (or "no frame left out")."""
+    if not missing.get("total"):
+        return "no frame left out"
+    parts = [f"{missing[key]} {what}" for key, what in
+             (("waiting", "waiting for votes"), ("stuck", "stuck (cannot get k votes)"), ("review", "in review"))
+             if missing.get(key)]
+    return f"{missing['total']} frame{'s' if missing['total'] != 1 else ''} left out: {', '.join(parts)}"

@@ -5,14 +5,14 @@ from __future__ import annotations
 import re
 from typing import Any
 
-from sqlalchemy import bindparam, delete, func
+from sqlalchemy import bindparam, delete, func, update
 from sqlmodel import Session, select
 
 from app.core.db import Database
 from app.models import Consensus, ConsensusStatus, Episode, Frame, FrameSlot, Lease, Project, Vote
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.labels import letters
-from app.services.votes import recompute_consensus_in
+from app.services.votes import effective_k, recompute_consensus_in
 
 PROJECT_NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 MAX_K = 16
@@ -183,10 +183,11 @@ def update_project(
 
 
 def _resize_slots(session: Session, project: Project, k: int) -> None:
-    frame_ids = list(session.exec(select(Frame.id).where(Frame.project_id == project.id)).all())
+    """Every frame's slot rows follow its own k: the project's, or the lower one a researcher set for it."""
     if k > project.k:
-        for fid in frame_ids:
-            for slot in range(project.k, k):
+        rows = session.exec(select(Frame.id, Frame.k_override).where(Frame.project_id == project.id)).all()
+        for fid, own in rows:
+            for slot in range(effective_k(project.k, own), effective_k(k, own)):
                 session.add(FrameSlot(frame_id=fid, slot=slot))
         return
     busy = session.exec(
@@ -203,6 +204,10 @@ def _resize_slots(session: Session, project: Project, k: int) -> None:
             FrameSlot.slot >= k, FrameSlot.frame_id.in_(select(Frame.id).where(Frame.project_id == project.id))
         )
     )
+    # a frame's own k at or above the new project k lowers nothing any more
+    session.execute(
+        update(Frame).where(Frame.project_id == project.id, Frame.k_override >= k).values(k_override=None)
+    )
 
 
 def list_projects(db: Database) -> list[Project]:
@@ -213,8 +218,9 @@ def list_projects(db: Database) -> list[Project]:
 def project_counts(session: Session, project: Project) -> dict[str, int]:
     frames = session.exec(select(func.count()).select_from(Frame).where(Frame.project_id == project.id)).one()
     episodes = session.exec(select(func.count()).select_from(Episode).where(Episode.project_id == project.id)).one()
-    votes = session.exec(
-        select(func.coalesce(func.sum(Frame.n_votes), 0)).where(Frame.project_id == project.id)
+    votes, lowered = session.exec(
+        select(func.coalesce(func.sum(Frame.n_votes), 0),
+               func.coalesce(func.sum(project.k - Frame.k_override), 0)).where(Frame.project_id == project.id)
     ).one()
     by_status = dict(
         session.exec(
@@ -227,7 +233,7 @@ def project_counts(session: Session, project: Project) -> dict[str, int]:
         "episodes": episodes,
         "frames": frames,
         "votes": int(votes),
-        "votes_needed": frames * project.k,
+        "votes_needed": frames * project.k - int(lowered),  # frames with a lowered k need fewer
         "resolved": by_status.get(ConsensusStatus.resolved.value, 0),
         "review": by_status.get(ConsensusStatus.review.value, 0),
         "open": by_status.get(ConsensusStatus.open.value, 0),

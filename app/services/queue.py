@@ -36,6 +36,7 @@ from app.services.votes import (
     add_lease,
     cast_vote_in,
     consensus_dict,
+    effective_k,
     load_state,
     skip_in,
     take_slot,
@@ -72,7 +73,8 @@ _CANDIDATE = (
         _frame_t.c.n_votes < bindparam("k"),
         ~exists().where(and_(_vote_t.c.frame_id == _frame_t.c.id, _vote_t.c.user_id == bindparam("user"))),
         ~exists().where(and_(_skip_t.c.frame_id == _frame_t.c.id, _skip_t.c.user_id == bindparam("user"))),
-        _frame_t.c.n_votes + _OTHERS_LEASING < bindparam("k"),
+        # a frame's own k, where a researcher lowered it (never above the project's: the range above holds)
+        _frame_t.c.n_votes + _OTHERS_LEASING < func.coalesce(_frame_t.c.k_override, bindparam("k")),
         _frame_t.c.id.not_in(bindparam("tried", expanding=True)),
     )
     .order_by(_frame_t.c.n_votes, _frame_t.c.seq)
@@ -236,7 +238,8 @@ def progress(db: Database, user_id: int, project_name: str) -> dict[str, Any]:
 
 # Each count is driven by the annotator's own rows (EXISTS on the frame), and "remaining" is the project's open
 # frames (a covering-index count) minus the ones this annotator voted or skipped: written as joins, SQLite's
-# planner scanned every frame of the project instead, ~20 ms a call at 20,000 frames on this machine.
+# planner scanned every frame of the project instead, ~20 ms a call at 20,000 frames on this machine. Frames whose
+# k a researcher lowered are few: the second count finds them through their own index (ix_frame_k_override).
 _PROGRESS = text(
     """
     SELECT
@@ -245,10 +248,12 @@ _PROGRESS = text(
       (SELECT count(*) FROM vote v WHERE v.user_id = :user AND v.created_at >= :today
          AND EXISTS (SELECT 1 FROM frame f WHERE f.id = v.frame_id AND f.project_id = :project)),
       (SELECT count(*) FROM frame f WHERE f.project_id = :project AND f.n_votes < :k)
+      - (SELECT count(*) FROM frame f WHERE f.k_override IS NOT NULL AND f.project_id = :project
+           AND f.n_votes >= f.k_override AND f.n_votes < :k)
       - (SELECT count(*) FROM vote v WHERE v.user_id = :user
-           AND EXISTS (SELECT 1 FROM frame f WHERE f.id = v.frame_id AND f.project_id = :project AND f.n_votes < :k))
+           AND EXISTS (SELECT 1 FROM frame f WHERE f.id = v.frame_id AND f.project_id = :project AND f.n_votes < COALESCE(f.k_override, :k)))
       - (SELECT count(*) FROM skip s WHERE s.user_id = :user
-           AND EXISTS (SELECT 1 FROM frame f WHERE f.id = s.frame_id AND f.project_id = :project AND f.n_votes < :k)
+           AND EXISTS (SELECT 1 FROM frame f WHERE f.id = s.frame_id AND f.project_id = :project AND f.n_votes < COALESCE(f.k_override, :k))
            AND NOT EXISTS (SELECT 1 FROM vote v WHERE v.frame_id = s.frame_id AND v.user_id = :user)),
       (SELECT count(*) FROM skip s WHERE s.user_id = :user
          AND EXISTS (SELECT 1 FROM frame f WHERE f.id = s.frame_id AND f.project_id = :project))
@@ -274,7 +279,7 @@ def frame_detail(db: Database, frame_id: int, user_id: int, *, with_voters: bool
         project = session.get(Project, frame.project_id)
         out = frame_payload(db, session, frame, project, user_id)
         row = session.get(Consensus, frame.id)
-        out["k"] = project.k
+        out["k"] = effective_k(project.k, frame.k_override)
         out["n_votes"] = frame.n_votes
         out["consensus"] = consensus_dict(row, project)
         if with_voters:

@@ -1,4 +1,5 @@
-"""Frames waiting for a researcher: ties and frames with too many "unsure" votes."""
+"""Frames waiting for a researcher: ties, frames with too many "unsure" votes, and stuck frames (open frames
+that cannot get their k votes any more: app.services.stuck)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from app.core.db import Database
 from app.models import Consensus, ConsensusStatus, Episode, Frame, User, Vote
 from app.services.projects import get_project
 from app.services.queue import image_url
+from app.services.stuck import find_stuck
 
 
 def review_queue(db: Database, project_name: str, limit: int = 200) -> dict[str, Any]:
@@ -36,6 +38,7 @@ def review_queue(db: Database, project_name: str, limit: int = 200) -> dict[str,
                 select(Vote, User).join(User, User.id == Vote.user_id).where(Vote.frame_id.in_(ids)).order_by(Vote.slot)
             ).all():
                 votes.setdefault(v.frame_id, []).append({"user": u.name, "simulated": u.is_simulated, "label": v.label})
+        stuck = find_stuck(session, project, limit=limit)
     frames = []
     for frame, cons, episode in rows:
         ranked = sorted(cons.counts.values(), reverse=True)
@@ -45,4 +48,7 @@ def review_queue(db: Database, project_name: str, limit: int = 200) -> dict[str,
              "index": frame.index, "counts": cons.counts, "unsure": cons.n_unsure, "reason": reason,
              "votes": votes.get(frame.id, [])}
         )
-    return {"project": project.name, "total": total, "frames": frames}
+    for item in stuck["frames"]:
+        frames.append({**item, "reason": "stuck", "counts": {}, "unsure": 0, "votes": []})
+    return {"project": project.name, "total": total + stuck["total"], "in_review": total, "stuck": stuck["total"],
+            "frames": frames}

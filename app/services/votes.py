@@ -21,6 +21,7 @@ from app.models import (
     Consensus,
     Episode,
     Frame,
+    FrameAction,
     Lease,
     Project,
     Skip,
@@ -63,6 +64,7 @@ class FrameRow:
     width: int
     height: int
     n_votes: int
+    k_override: int | None = None  # a lowered k for this frame (None: the project's)
 
 
 @dataclass
@@ -113,7 +115,7 @@ class FrameState:
 _LOCK_FRAME = (
     select(
         _frame_t.c.id, _frame_t.c.project_id, _frame_t.c.episode_id, _frame_t.c.index, _frame_t.c.width,
-        _frame_t.c.height, _frame_t.c.n_votes, _cons_t.c.frame_id.label("has_consensus"),
+        _frame_t.c.height, _frame_t.c.n_votes, _frame_t.c.k_override, _cons_t.c.frame_id.label("has_consensus"),
         *[_cons_t.c[name].label(f"c_{name}") for name in _CONSENSUS_COLS],
     )
     .select_from(_frame_t.outerjoin(_cons_t, _cons_t.c.frame_id == _frame_t.c.id))
@@ -163,7 +165,8 @@ def load_state(session: Session, frame_id: int, project: Project | None = None) 
     if row is None:
         raise NotFound(f"no frame with id {frame_id}")
     m = row._mapping
-    frame = FrameRow(m["id"], m["project_id"], m["episode_id"], m["index"], m["width"], m["height"], m["n_votes"])
+    frame = FrameRow(m["id"], m["project_id"], m["episode_id"], m["index"], m["width"], m["height"], m["n_votes"],
+                     m["k_override"])
     cons = ConsensusRow(*(m[f"c_{name}"] for name in _CONSENSUS_COLS)) if m["has_consensus"] is not None else None
     if project is None or project.id != frame.project_id:
         project = session.get(Project, frame.project_id)
@@ -172,16 +175,25 @@ def load_state(session: Session, frame_id: int, project: Project | None = None) 
     return FrameState(frame, project, cons, votes, leases)
 
 
+def effective_k(project_k: int, k_override: int | None) -> int:
+    """The votes a frame needs: the project's k, or less where a researcher lowered it for that frame."""
+    return project_k if k_override is None else min(project_k, k_override)
+
+
+def frame_k(state: FrameState) -> int:
+    return effective_k(state.project.k, state.frame.k_override)
+
+
 def free_slot(state: FrameState, user_id: int, now: dt.datetime) -> int | None:
     """The slot this user may take: their own leased slot, else the lowest slot nobody votes or holds.
 
-    Slots are 0..k-1: the frame's slot rows (the foreign key every vote needs) are kept equal to that range.
+    Slots are 0..k-1 of the frame's own k: its slot rows (the foreign key every vote needs) are that range.
     """
     for lease in state.leases:
         if lease.user_id == user_id:
             return lease.slot
     taken = {v.slot for v in state.votes} | {lease.slot for lease in state.leases if lease.expires_at > now}
-    return next((slot for slot in range(state.project.k) if slot not in taken), None)
+    return next((slot for slot in range(frame_k(state)) if slot not in taken), None)
 
 
 def take_slot(session: Session, state: FrameState, user_id: int, now: dt.datetime) -> int | None:
@@ -214,10 +226,10 @@ def add_lease(session: Session, state: FrameState, user_id: int, slot: int, expi
 
 def refresh_consensus(session: Session, state: FrameState) -> ConsensusRow:
     """Recompute the frame's consensus and vote count from its votes (inside the caller's transaction)."""
-    frame, project = state.frame, state.project
+    frame = state.frame
     row = state.consensus
     adjudicated = row.adjudicated_label if row is not None else None
-    res = consensus_rules.resolve([v.label for v in state.votes], project.k, adjudicated)
+    res = consensus_rules.resolve([v.label for v in state.votes], frame_k(state), adjudicated)
     now = utcnow()
     conn = session.connection()
     if row is None:
@@ -304,7 +316,7 @@ def cast_vote_in(
     value = check_label(state.project, label)
     outcome = _apply(session, state, user_id, value, mode, now)
     if outcome == "full":
-        raise Conflict(f"frame {frame_id} has all its {state.project.k} votes already")
+        raise Conflict(f"frame {frame_id} has all its {frame_k(state)} votes already")
     row = refresh_consensus(session, state) if outcome != "same" else state.consensus
     result = VoteResult(frame_id, value, outcome != "same", len(state.votes), consensus_dict(row, state.project))
     return result, state
@@ -390,14 +402,23 @@ def apply_timeline(db: Database, user_id: int, episode_id: int, segments: Iterab
     return db.run_write(tx)
 
 
+def record_action(session: Session, state: FrameState, user_id: int | None, action: str,
+                  detail: dict[str, Any]) -> None:
+    """One row of `frame_action` (what a researcher did to the frame), in the caller's transaction."""
+    session.add(FrameAction(project_id=state.frame.project_id, frame_id=state.frame.id, user_id=user_id,
+                            action=action, detail=detail))
+
+
 def adjudicate(db: Database, researcher_id: int, frame_id: int, label: str | None) -> dict[str, Any]:
-    """A researcher's decision for a frame (usually one in review); None withdraws it."""
+    """A researcher's decision for a frame (usually one in review); None withdraws it. Logged in frame_action
+    with the decision it replaced."""
 
     def tx(session: Session) -> dict[str, Any]:
         state = load_state(session, frame_id)
         if state.consensus is None:  # every imported frame has one; written by refresh_consensus below
             refresh_consensus(session, state)
         row = state.consensus
+        before = row.adjudicated_label
         if label is None:
             row.adjudicated_label, row.adjudicated_by, row.adjudicated_at = None, None, None
         else:
@@ -405,6 +426,8 @@ def adjudicate(db: Database, researcher_id: int, frame_id: int, label: str | Non
             if value == "unsure":
                 raise Invalid("label: an adjudication must be one of the project's letters")
             row.adjudicated_label, row.adjudicated_by, row.adjudicated_at = value, researcher_id, utcnow()
+        record_action(session, state, researcher_id, "adjudicate" if label is not None else "withdraw",
+                      {"from": before, "to": row.adjudicated_label})
         return consensus_dict(refresh_consensus(session, state), state.project)
 
     return db.run_write(tx)
@@ -440,7 +463,8 @@ def consensus_mismatches(db: Database, project_id: int) -> list[int]:
     bad = []
     for frame, row in rows:
         labels = votes.get(frame.id, [])
-        expect = consensus_rules.resolve(labels, project.k, row.adjudicated_label if row else None)
+        expect = consensus_rules.resolve(labels, effective_k(project.k, frame.k_override),
+                                         row.adjudicated_label if row else None)
         if (
             row is None
             or frame.n_votes != len(labels)

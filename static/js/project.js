@@ -16,15 +16,24 @@
     const complete = (pr.resolved || 0) + (pr.review || 0);
     $("s-complete").textContent = fmt.int(complete) + " / " + fmt.int(total);
     $("s-complete-bar").style.width = (total ? (100 * complete) / total : 0).toFixed(1) + "%";
-    $("s-complete-hint").textContent = total ? fmt.pct(complete / total, 1) + " of the project's frames" : "";
+    $("s-complete-hint").textContent = total ? fmt.pct(complete / total, 1) + " of the project's frames" +
+      (pr.stuck ? " · " + fmt.int(pr.stuck) + " stuck" : "") : "";
+    // Stuck: open frames the project's annotators can no longer give their k votes (someone skipped them).
+    $("p-stuck").hidden = !pr.stuck;
+    if (pr.stuck) {
+      $("p-stuck-count").textContent = fmt.int(pr.stuck) + (pr.stuck === 1 ? " frame is" : " frames are") + " stuck:";
+      $("p-stuck-text").textContent = "the annotators who may label here cannot give " + (pr.stuck === 1 ? "it" : "them") +
+        " the " + p.k + " votes each frame needs (someone skipped " + (pr.stuck === 1 ? "it" : "them") + "). " +
+        (me.is_researcher ? "Reassign, lower the frame's k with a reason, or adjudicate." : "A researcher resolves them.");
+    }
     const mine = p.progress || {};
     $("s-today").textContent = fmt.int(mine.done_today);
     $("s-remaining").textContent = fmt.int(mine.remaining) + " frames remaining for you";
     $("s-votes").textContent = fmt.int(pr.votes);
     const review = pr.review;
-    $("s-review").textContent = fmt.int(review) + " frames in review";
+    $("s-review").textContent = fmt.int(review) + " frames in review" + (pr.stuck ? " · " + fmt.int(pr.stuck) + " stuck" : "");
     const link = $("review-link");
-    if (link && review) link.textContent = "Review queue (" + review + ")";
+    if (link && (review || pr.stuck)) link.textContent = "Review queue (" + ((review || 0) + (pr.stuck || 0)) + ")";
     // Everyone's votes per minute by mode (people only, active time): GET /api/projects/{p} gives it to annotators too.
     if (p.votes_per_minute) showRates(p.votes_per_minute.frame, p.votes_per_minute.timeline);
 
@@ -77,6 +86,20 @@
     }
   }
 
+  // What an export leaves out and why (X-DASIP-Left-Out: N, X-DASIP-Left-Out-Why: waiting=a; stuck=b; review=c).
+  function leftOut(headers) {
+    const total = Number(headers.get("x-dasip-left-out") || 0);
+    if (!total) return "No frame left out.";
+    const why = {};
+    (headers.get("x-dasip-left-out-why") || "").split(";").forEach((part) => {
+      const [key, value] = part.split("=");
+      if (key && value) why[key.trim()] = Number(value);
+    });
+    const words = [["waiting", "waiting for votes"], ["stuck", "stuck"], ["review", "in review"]]
+      .filter(([key]) => why[key]).map(([key, text]) => fmt.int(why[key]) + " " + text);
+    return fmt.int(total) + " frame" + (total === 1 ? "" : "s") + " left out (no consensus yet): " + words.join(", ") + ".";
+  }
+
   // Downloads go through fetch, so a failed export shows its message instead of a JSON file download.
   async function download(format, button) {
     button.disabled = true;
@@ -101,7 +124,7 @@
       a.remove();
       setTimeout(() => URL.revokeObjectURL(url), 10000);
       const snap = resp.headers.get("x-dasip-snapshot");
-      toast("Exported " + name + (snap ? " (snapshot " + snap + ")" : "") + ".", "ok");
+      toast("Exported " + name + (snap ? " (snapshot " + snap + ")" : "") + ". " + leftOut(resp.headers), "ok", 8000);
       loadSnapshots();
     } catch (err) {
       toast("Export failed: " + err.message, "error");

@@ -51,9 +51,10 @@
     $("frame-info").textContent = epName + " · step " + (f.index !== undefined ? f.index : "?") + " · frame " + id;
     show("frame");
     const c = f.consensus || {};
-    const reasons = { tie: "tied votes", unsure: "too many “unsure”" };
+    const reasons = { tie: "tied votes", unsure: "too many “unsure”", stuck: "stuck" };
     const reason = item.reason || c.reason;
     $("r-reason").textContent = reasons[reason] || reason || "in review";
+    showStuck(reason === "stuck" ? item : null);
     const counts = f.distribution || c.counts || item.counts || {};
     const total = Object.values(counts).reduce((s, v) => s + Number(v || 0), 0);
     const dist = $("r-dist");
@@ -75,6 +76,55 @@
     (f.neighbours || []).forEach((n) => strip.appendChild(el("div", { class: "thumb" + (n.id === id || n.current ? " current" : "") },
       el("img", { src: n.image_url, alt: "" }), el("span", { class: "idx", text: String(n.index) }))));
   }
+
+  // A stuck frame: who skipped it (give it back to them), or lower its own k with a reason.
+  function showStuck(item) {
+    $("r-stuck").hidden = !item;
+    if (!item) return;
+    $("r-stuck-why").textContent = "It has " + item.n_votes + " of its " + item.k + " votes and " + item.why + ".";
+    const box = $("r-reassign");
+    box.replaceChildren();
+    (item.skipped_by || []).forEach((name) => box.appendChild(el("button", {
+      type: "button", class: "btn small", "data-reassign": name, text: "Give back to " + name,
+      onclick: () => act(() => api("POST", "/api/frames/" + encodeURIComponent(item.id) + "/reassign", { user: name }),
+        "Frame " + item.id + " goes back to " + name + "'s queue."),
+    })));
+    const k = $("r-lower-k");
+    k.max = String(item.k - 1);
+    k.value = String(Math.max(1, item.n_votes));
+    $("r-lower-reason").value = "";
+  }
+
+  // One remedy for the current frame; on success it leaves the queue.
+  async function act(request, message) {
+    if (!state.current || state.busy) return;
+    state.busy = true;
+    try {
+      await request();
+      state.done += 1;
+      $("r-done").textContent = String(state.done);
+      const left = Math.max(0, Number($("r-left").textContent.replace(/,/g, "")) - 1);
+      $("r-left").textContent = fmt.int(left);
+      toast(message, "ok", 2000);
+      state.queue.splice(state.at, 1);
+      state.at -= 1;
+      await advance();
+    } catch (err) {
+      if (err.status !== 401) toast("Not saved: " + err.message, "error");
+    } finally {
+      state.busy = false;
+    }
+  }
+
+  $("r-lower").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    if (!state.current) return;
+    const id = state.current.id;
+    const k = Number($("r-lower-k").value);
+    const reason = $("r-lower-reason").value;
+    act(() => api("PUT", "/api/frames/" + encodeURIComponent(id) + "/k", { k: k, reason: reason }),
+      "Frame " + id + " now needs " + k + " vote" + (k === 1 ? "" : "s") + ".");
+  });
 
   async function loadQueue() {
     try {

@@ -29,3 +29,47 @@ def test_sqlite_connection_settings(settings) -> None:
         assert conn.execute(text("PRAGMA journal_mode")).scalar() == "wal"
         assert conn.execute(text("PRAGMA foreign_keys")).scalar() == 1
         assert conn.execute(text("PRAGMA busy_timeout")).scalar() >= 5000
+
+
+def _alembic(settings, command_name: str, revision: str) -> None:  # type: ignore[no-untyped-def]
+    from alembic import command
+
+    from app.core.db import alembic_config
+
+    db = get_database(settings)
+    with db.engine.begin() as conn:
+        cfg = alembic_config(settings.database_url)
+        cfg.attributes["connection"] = conn
+        getattr(command, command_name)(cfg, revision)
+
+
+def _schema_diff(settings) -> list:  # type: ignore[no-untyped-def, type-arg]
+    with get_database(settings).engine.connect() as conn:
+        ctx = MigrationContext.configure(conn, opts={"compare_type": True, "compare_server_default": False})
+        return compare_metadata(ctx, models.metadata)
+
+
+def test_0004_stuck_frames_downgrades_keeping_votes_and_upgrades_again(settings, db, toy_project, tokens) -> None:
+    """Down to 0003 and up again: a frame with a lowered k gets its slot rows back, no vote is lost."""
+    from sqlmodel import select
+
+    from app.models import FrameSlot, Vote
+    from app.services import stuck, votes
+    from app.services.users import user_for_token
+
+    ids = [user_for_token(db, tokens[n]).id for n in ("a1", "a2", "researcher")]
+    votes.cast_vote(db, ids[0], 1, "I")
+    votes.cast_vote(db, ids[1], 1, "I")
+    stuck.lower_k(db, ids[2], 1, 2, "test")
+    _alembic(settings, "downgrade", "0003")
+    with db.engine.connect() as conn:
+        assert "frame_action" not in inspect(conn).get_table_names()
+        assert "k_override" not in {c["name"] for c in inspect(conn).get_columns("frame")}
+        assert conn.execute(text("SELECT count(*) FROM vote")).scalar() == 2
+        assert sorted(r[0] for r in conn.execute(text("SELECT slot FROM frame_slot WHERE frame_id = 1"))) == [0, 1, 2]
+        assert conn.execute(text("SELECT status FROM consensus WHERE frame_id = 1")).scalar() == "open"
+    _alembic(settings, "upgrade", "head")
+    assert _schema_diff(settings) == []
+    with db.read() as s:
+        assert len(s.exec(select(Vote)).all()) == 2
+        assert len(s.exec(select(FrameSlot).where(FrameSlot.frame_id == 1)).all()) == 3

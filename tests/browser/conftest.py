@@ -39,6 +39,7 @@ class Live:
     episodes: list[int] = field(default_factory=list)  # episode ids of `project`, in order
     review_frames: list[int] = field(default_factory=list)  # frames put in review by the fixture
     upload_zip: Path | None = None  # a zipped one-episode episode store, for the import page
+    tiny_store: Path | None = None  # that episode store itself, for tests that import it into their own project
     settings: Settings | None = None  # the server's: a test may start a job worker on them
 
     def log_tail(self, n: int = 40) -> str:
@@ -122,7 +123,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
             cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
         )
     live = Live(base_url=f"http://127.0.0.1:{port}", data_dir=data_dir, log_path=log_path, episodes=episode_ids,
-                review_frames=review, upload_zip=upload_zip, settings=settings)
+                review_frames=review, upload_zip=upload_zip, settings=settings, tiny_store=tiny_store)
     try:
         deadline = time.monotonic() + 60
         while True:

@@ -21,7 +21,8 @@ _SUFFIX = {"jsonl": "jsonl", "csv": "csv", "parquet": "parquet", "imagefolder": 
 @router.get("/{project}/export", response_class=FileResponse)
 def export(project: ProjectName, user: ResearcherUser, db: DbDep, settings: SettingsDep, format: str = "jsonl") -> FileResponse:
     """The project's resolved frames as a file. The snapshot id and content hash are in every row and in the
-    X-DASIP-Snapshot / X-DASIP-Snapshot-Hash headers."""
+    X-DASIP-Snapshot / X-DASIP-Snapshot-Hash headers; X-DASIP-Left-Out counts the frames without a consensus
+    label and X-DASIP-Left-Out-Why says why (`waiting=N; stuck=N; review=N`)."""
     export_service.check_format(format)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=".export-", dir=settings.data_dir))
@@ -37,6 +38,11 @@ def export(project: ProjectName, user: ResearcherUser, db: DbDep, settings: Sett
         result.path,
         media_type=export_service.MEDIA_TYPES[format],
         filename=filename,
-        headers={"X-DASIP-Snapshot": result.snapshot.id, "X-DASIP-Snapshot-Hash": result.snapshot.content_hash},
+        headers={
+            "X-DASIP-Snapshot": result.snapshot.id, "X-DASIP-Snapshot-Hash": result.snapshot.content_hash,
+            # what the file does not hold: frames without a consensus label, and why
+            "X-DASIP-Left-Out": str(result.left_out["total"]),
+            "X-DASIP-Left-Out-Why": "; ".join(f"{key}={result.left_out[key]}" for key in ("waiting", "stuck", "review")),
+        },
         background=BackgroundTask(shutil.rmtree, work, ignore_errors=True),
     )

@@ -12,6 +12,7 @@ from app.api.deps import CurrentUser, DbDep, RowId, SettingsDep
 from app.models import Frame, Role
 from app.services import images
 from app.services import queue as queue_service
+from app.services import stuck as stuck_service
 from app.services import votes as vote_service
 from app.services.errors import NotFound
 
@@ -42,8 +43,14 @@ def _vote_dict(result: vote_service.VoteResult) -> dict:
 
 @router.get("/{frame_id}")
 def get_frame(frame_id: RowId, user: CurrentUser, db: DbDep) -> dict:
-    """Votes count, distribution and consensus; researchers also see who voted what and the history."""
-    return queue_service.frame_detail(db, frame_id, user.id, with_voters=user.has_role(Role.researcher))
+    """Votes count, distribution and consensus; researchers also see who voted what, the history, who skipped it
+    and what researchers did to it (`actions`: reassign, lower_k, adjudicate, ...)."""
+    out = queue_service.frame_detail(db, frame_id, user.id, with_voters=user.has_role(Role.researcher))
+    if user.has_role(Role.researcher):
+        with db.read() as session:
+            out["skipped_by"] = stuck_service.skipped_by(session, frame_id)
+            out["actions"] = stuck_service.frame_actions(session, frame_id)
+    return out
 
 
 @router.get("/{frame_id}/image", response_class=FileResponse)

@@ -10,8 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from app.api.deps import MAX_ID, DbDep, JobId, PlainInt, ResearcherUser, SettingsDep
 from app.jobs import service as job_service
 from app.jobs.kinds import all_kinds, get_kind
-from app.jobs.submit import MAX_ATTEMPTS_LIMIT
-from app.jobs.submit import submit_job
+from app.jobs.submit import MAX_ATTEMPTS_LIMIT, submit_job
 from app.services.errors import Forbidden
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"])

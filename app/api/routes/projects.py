@@ -12,6 +12,7 @@ from app.api.deps import AdminUser, CurrentUser, DbDep, ProjectName, ResearcherU
 from app.services import agreement as agreement_service
 from app.services import projects as project_service
 from app.services import queue as queue_service
+from app.services import stuck as stuck_service
 from app.services.episodes import list_episodes as list_eps
 
 router = APIRouter(prefix="/api/projects", tags=["projects"])
@@ -66,11 +67,13 @@ def create_project(body: NewProject, admin: AdminUser, db: DbDep) -> dict:
 
 @router.get("/{project}")
 def get_project(project: ProjectName, user: CurrentUser, db: DbDep) -> dict:
-    """The project's label set (letters, names, descriptions), k, counts, votes per minute by mode (everyone's,
+    """The project's label set (letters, names, descriptions), k, counts (with `stuck`: open frames that cannot
+    get their k votes from the project's annotators), votes per minute by mode (everyone's,
     simulated annotators left out), and the caller's progress with their own votes per minute by mode."""
     with db.read() as session:
         row = project_service.get_project(session, project)
         out = project_service.project_dict(row, project_service.project_counts(session, row))
+        out["counts"]["stuck"] = stuck_service.stuck_count(session, row)  # open frames that cannot get k votes
         out["votes_per_minute"] = agreement_service.votes_per_minute(agreement_service.mode_rates(session, row.id))
         out["progress"] = queue_service.progress_in(session, row, user.id)
         mine = agreement_service.mode_rates(session, row.id, user.id)

@@ -1,4 +1,5 @@
-"""The review queue: frames with a tie or too many "unsure" votes, and researchers' adjudications."""
+"""The review queue: frames with a tie or too many "unsure" votes and stuck frames; researchers' adjudications
+and the remedies for stuck frames (reassign, a frame's own k)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,9 @@ from fastapi import APIRouter, Query
 from pydantic import BaseModel, Field
 
 from app.api.deps import DbDep, PlainInt, ProjectName, ResearcherUser, RowId
+from app.services import projects as project_service
 from app.services import review as review_service
+from app.services import stuck as stuck_service
 from app.services import votes as vote_service
 
 router = APIRouter(prefix="/api", tags=["review"])
@@ -34,3 +37,33 @@ def adjudicate(frame_id: RowId, body: AdjudicationBody, user: ResearcherUser, db
 def withdraw(frame_id: RowId, user: ResearcherUser, db: DbDep) -> dict:
     """Withdraw the adjudication: the frame resolves from its votes again."""
     return vote_service.adjudicate(db, user.id, frame_id, None)
+
+
+class ReassignBody(BaseModel):
+    user: str | None = Field(None, max_length=64, description="whose skip to clear (everyone's when left out)")
+
+
+class FrameKBody(BaseModel):
+    k: int = Field(ge=1, le=16, description="the frame's own k: at least its votes so far, below its k now")
+    reason: str = Field(max_length=stuck_service.REASON_MAX, description="why the frame may have fewer votes")
+
+
+@router.get("/projects/{project}/stuck")
+def stuck_frames(project: ProjectName, _user: ResearcherUser, db: DbDep,
+                 limit: Annotated[int, Query(ge=0, le=2000), PlainInt] = 200) -> dict:
+    """Open frames that cannot get their k votes from the project's annotators (who voted, who skipped, how
+    many can still vote), in episode order."""
+    with db.read() as session:
+        return stuck_service.find_stuck(session, project_service.get_project(session, project), limit=limit)
+
+
+@router.post("/frames/{frame_id}/reassign")
+def reassign(frame_id: RowId, body: ReassignBody, user: ResearcherUser, db: DbDep) -> dict:
+    """Clear a skip (one annotator's, or everyone's): the queue hands the frame to them again."""
+    return stuck_service.reassign(db, user.id, frame_id, body.user)
+
+
+@router.put("/frames/{frame_id}/k")
+def lower_k(frame_id: RowId, body: FrameKBody, user: ResearcherUser, db: DbDep) -> dict:
+    """Lower this frame's k (it needs fewer votes than the project's k), with the reason recorded."""
+    return stuck_service.lower_k(db, user.id, frame_id, body.k, body.reason)
