@@ -26,6 +26,7 @@ from app.services.artifacts import import_artifact
 from app.services.errors import ServiceError
 from app.services.imports import import_path
 from app.services.policies import REPO_CHECKPOINTS
+from app.services.presets import PRESETS
 from app.services.projects import create_project
 from app.services.users import create_user
 
@@ -89,7 +90,8 @@ def make_demo(settings: Settings, out=sys.stdout) -> str:  # type: ignore[no-unt
             return f"skipped: the Push-T recorder is not available ({exc})"
         db = get_database(settings)
         create_project(
-            db, DEMO_PROJECT, title="Push-T demo", exist_ok=True,
+            db, DEMO_PROJECT, title="Push-T demo", exist_ok=True, labels=PRESETS["pusht"]["labels"],
+            guidelines=PRESETS["pusht"]["guidelines"],
             description=f"{DEMO_EPISODES} episodes of the scripted Push-T expert, recorded on first start.",
         )
         result = import_path(db, settings, DEMO_PROJECT, store, display_name="pusht-demo")

@@ -65,6 +65,7 @@ def _routers() -> list:
         users.router,
         tokens.router,
         projects.router,
+        projects.presets_router,
         episodes.router,
         frames.router,
         review.router,

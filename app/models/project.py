@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import JSON, Column, UniqueConstraint
+from sqlalchemy import JSON, Column, Text, UniqueConstraint
 from sqlmodel import Field, SQLModel
 
 from app.models.base import utcnow
@@ -16,9 +16,17 @@ class Project(SQLModel, table=True):
     name: str = Field(max_length=64, unique=True, index=True)  # the URL id
     title: str = Field(default="", max_length=200)
     description: str = Field(default="")
-    # [{"letter": "I", "name": "Initial", "description": "..."}, ...] in display order
+    # [{"letter": "I", "name": "Initial", "description": "...", "examples": [frame ids]}, ...] in display order
     labels: list[dict[str, Any]] = Field(default_factory=list, sa_column=Column(JSON, nullable=False))
     k: int = 3  # votes from distinct annotators each frame needs
+    # How k votes resolve (app/services/consensus.py): "majority" (strict: more than half of the votes) or
+    # "plurality" (the most votes, with at least `min_share` of them).
+    consensus_rule: str = Field(default="majority", max_length=16)
+    min_share: float = 0.0
+    guidelines: str = Field(default="", sa_column=Column(Text, nullable=False))  # markdown, no HTML
+    # Ids of the accounts that may label here; None: every account (app/services/stuck.py, "the project's
+    # annotators"). Read with the project row, so the queue checks it without a query.
+    labellers: list[int] | None = Field(default=None, sa_column=Column(JSON, nullable=True))
     created_at: dt.datetime = Field(default_factory=utcnow)
     created_by: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
 

@@ -87,8 +87,9 @@ class ConsensusStatus(StrEnum):
 
 
 class ConsensusMethod(StrEnum):
-    unanimous = "unanimous"
-    majority = "majority"
+    unanimous = "unanimous"  # every vote is the label
+    majority = "majority"  # more than half of the votes
+    plurality = "plurality"  # the most votes, but not more than half (only the plurality rule resolves it)
     adjudicated = "adjudicated"
 
 

@@ -35,6 +35,7 @@ from app.core.db import Database
 from app.models import Consensus, Dataset, Episode, Frame, FrameSlot, Project
 from app.services import images
 from app.services.errors import BadRequest, Invalid, NotFound, ServiceError, TooLarge, UnsupportedType
+from app.services.presets import preset_for_env
 from app.services.projects import DEFAULT_LABELS, check_project_name, get_project
 
 log = logging.getLogger(__name__)
@@ -143,7 +144,7 @@ def import_path(
         say(0.92, f"{label}: writing {store.n_episodes} episodes and {len(frame_rows)} frames to the database")
 
         def tx(session: Session) -> ImportResult:
-            project = _project_for_import(session, project_name, create, created_by)
+            project = _project_for_import(session, project_name, create, created_by, str(store.attrs.get("env") or ""))
             dataset = Dataset(
                 project_id=project.id, name=name[:255], store_dir=store_dir, source_format=fmt, every=every,
                 adaptive=adaptive, created_by=created_by,
@@ -198,15 +199,19 @@ def import_path(
         raise
 
 
-def _project_for_import(session: Session, name: str, create: bool, created_by: int | None) -> Project:
-    """The project to import into; with `create`, a missing one is made here (default label set, k = 3), so a
-    failed import rolls it back too and leaves no empty project."""
+def _project_for_import(session: Session, name: str, create: bool, created_by: int | None, env: str = "") -> Project:
+    """The project to import into; with `create`, a missing one is made here (k = 3; the label set and
+    guidelines of the recorded task's preset, else the paper's), so a failed import rolls it back too and leaves
+    no empty project."""
     try:
         return get_project(session, name)
     except NotFound:
         if not create:
             raise
-    project = Project(name=name, title=name, labels=[dict(x) for x in DEFAULT_LABELS], k=3, created_by=created_by)
+    preset = preset_for_env(env)
+    labels = preset["labels"] if preset else DEFAULT_LABELS
+    project = Project(name=name, title=name, labels=[dict(x) for x in labels], k=3, created_by=created_by,
+                      guidelines=preset["guidelines"] if preset else "")
     session.add(project)
     session.flush()
     return project

@@ -7,11 +7,18 @@ service, which in turn uses the votes' consensus code when k changes.
 from __future__ import annotations
 
 from app.models import UNSURE, Project
-from app.services.errors import Invalid
+from app.services.errors import Forbidden, Invalid
 
 
 def letters(project: Project) -> list[str]:
     return [item["letter"] for item in project.labels]
+
+
+def check_may_label(project: Project, user_id: int) -> None:
+    """403 unless the project lets this account label (`labellers` None: everyone). No query: the list is on
+    the project row the caller already holds."""
+    if project.labellers is not None and user_id not in project.labellers:
+        raise Forbidden(f"you are not one of the annotators of project {project.name!r} (an admin sets who may label)")
 
 
 def check_label(project: Project, label: str) -> str:

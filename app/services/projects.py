@@ -1,4 +1,13 @@
-"""Projects: a name (the URL id), a label set and an overlap k."""
+"""Projects: a name (the URL id), a label set, an overlap k, the consensus rule, guidelines, who may label.
+
+Settings rules (each change is one transaction; bad values are 4xx with a message):
+- the letters of the label set (and their order) are fixed once the project has votes; names, descriptions and
+  example frames can change any time; examples are frames of the project (at most MAX_EXAMPLES a label);
+- k and who may label: k may not exceed the number of annotators who may label (app.services.stuck's
+  "project's annotators"); a changed k adds or frees vote slots;
+- a changed k or consensus rule recomputes every frame's consensus in the same transaction;
+- guidelines and descriptions are markdown without HTML: a tag or a javascript:/data: link is refused.
+"""
 
 from __future__ import annotations
 
@@ -9,9 +18,11 @@ from sqlalchemy import bindparam, delete, func, update
 from sqlmodel import Session, select
 
 from app.core.db import Database
-from app.models import Consensus, ConsensusStatus, Episode, Frame, FrameSlot, Lease, Project, Vote
+from app.models import Consensus, ConsensusStatus, Episode, Frame, FrameSlot, Lease, Project, User, Vote
+from app.services.consensus import Rule, describe_rule
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.labels import letters
+from app.services.stuck import project_annotators
 from app.services.votes import effective_k, recompute_consensus_in
 
 PROJECT_NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
@@ -67,8 +78,38 @@ def check_project_name(name: str) -> str:
     return name
 
 
-def check_labels(labels: list[dict[str, Any]]) -> list[dict[str, str]]:
-    """Letters: one upper-case letter or digit each, unique, never "unsure"."""
+GUIDELINES_MAX = 20_000
+DESCRIPTION_MAX = 2000
+MAX_EXAMPLES = 8
+LABELLERS_MAX = 500
+# An HTML tag or comment, and the link schemes a browser would run: refused in markdown (pages render text only,
+# never HTML, so this is the second line of defence and a clear message for the writer).
+_HTML_RE = re.compile(r"<\s*/?\s*[A-Za-z!?][^>]*>|<!--")
+_BAD_LINK_RE = re.compile(r"\]\(\s*(javascript|data|vbscript)\s*:", re.IGNORECASE)
+
+
+def check_markdown(text: str, field: str, limit: int) -> str:
+    value = str(text or "")
+    if len(value) > limit:
+        raise Invalid(f"{field}: at most {limit} characters, not {len(value)}")
+    if (match := _HTML_RE.search(value)) is not None:
+        raise Invalid(f"{field}: HTML is not allowed ({match.group(0)[:40]!r}); write markdown")
+    if _BAD_LINK_RE.search(value):
+        raise Invalid(f"{field}: links may only be http(s) or relative, not javascript:, data: or vbscript:")
+    return value
+
+
+def check_rule(rule: str, min_share: float) -> tuple[str, float]:
+    if rule not in (Rule.majority.value, Rule.plurality.value):
+        raise Invalid(f"consensus.rule: {rule!r} is not 'majority' (strict) or 'plurality'")
+    if not isinstance(min_share, int | float) or not 0.0 <= float(min_share) <= 1.0:
+        raise Invalid(f"consensus.min_share: a share from 0 to 1, not {min_share!r}")
+    return rule, float(min_share) if rule == Rule.plurality.value else 0.0
+
+
+def check_labels(labels: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Letters: one upper-case letter or digit each, unique, never "unsure"; descriptions markdown without HTML;
+    examples a list of frame ids (checked against the project by update_project)."""
     if not labels:
         raise Invalid("labels: a project needs at least one label")
     seen: set[str] = set()
@@ -80,11 +121,17 @@ def check_labels(labels: list[dict[str, Any]]) -> list[dict[str, str]]:
         if letter in seen:
             raise Invalid(f"labels[{i}].letter: {letter!r} appears twice")
         seen.add(letter)
+        examples = item.get("examples") or []
+        if not isinstance(examples, list) or len(examples) > MAX_EXAMPLES or not all(
+                isinstance(x, int) and not isinstance(x, bool) for x in examples):
+            raise Invalid(f"labels[{i}].examples: at most {MAX_EXAMPLES} frame ids")
         out.append(
             {
                 "letter": letter,
                 "name": str(item.get("name") or letter)[:64],
-                "description": str(item.get("description") or "")[:2000],
+                "description": check_markdown(item.get("description") or "", f"labels[{i}].description",
+                                              DESCRIPTION_MAX),
+                "examples": list(dict.fromkeys(examples)),
             }
         )
     return out
@@ -117,10 +164,14 @@ def create_project(
     k: int = 3,
     created_by: int | None = None,
     exist_ok: bool = False,
+    guidelines: str = "",
 ) -> Project:
     check_project_name(name)
     label_set = check_labels(labels) if labels is not None else [dict(x) for x in DEFAULT_LABELS]
     check_k(k)
+    check_markdown(guidelines, "guidelines", GUIDELINES_MAX)
+    if any(x.get("examples") for x in label_set):
+        raise Invalid("labels: a new project has no frames yet, so no examples")
 
     def tx(session: Session) -> Project:
         existing = session.exec(select(Project).where(Project.name == name)).first()
@@ -129,13 +180,17 @@ def create_project(
                 return existing
             raise Conflict(f"a project named {name!r} exists already")
         project = Project(
-            name=name, title=title or name, description=description, labels=label_set, k=k, created_by=created_by
+            name=name, title=title or name, description=description, labels=label_set, k=k, created_by=created_by,
+            guidelines=guidelines,
         )
         session.add(project)
         session.flush()
         return project
 
     return db.run_write(tx)
+
+
+_UNSET: Any = object()
 
 
 def update_project(
@@ -146,12 +201,21 @@ def update_project(
     description: str | None = None,
     labels: list[dict[str, Any]] | None = None,
     k: int | None = None,
+    consensus_rule: str | None = None,
+    min_share: float | None = None,
+    guidelines: str | None = None,
+    labellers: list[str] | None = _UNSET,
 ) -> Project:
-    """Change a project. Letters that votes already use cannot be removed; k adds or frees vote slots and every
-    frame's consensus is recomputed for it, in the same transaction (k and the consensus never disagree)."""
+    """Change a project's settings (rules in the module docstring), in one transaction: k and the vote slots,
+    the rule and the consensus never disagree. `labellers`: names of the accounts that may label, or None for
+    every account; left out, unchanged."""
     new_labels = check_labels(labels) if labels is not None else None
     if k is not None:
         check_k(k)
+    if guidelines is not None:
+        check_markdown(guidelines, "guidelines", GUIDELINES_MAX)
+    if labellers is not _UNSET and labellers is not None and len(labellers) > LABELLERS_MAX:
+        raise Invalid(f"labellers: at most {LABELLERS_MAX} accounts")
 
     def tx(session: Session) -> Project:
         project = get_project(session, name)
@@ -159,27 +223,67 @@ def update_project(
             project.title = title[:200]
         if description is not None:
             project.description = description
+        if guidelines is not None:
+            project.guidelines = guidelines
         if new_labels is not None:
-            removed = set(letters(project)) - {x["letter"] for x in new_labels}
-            if removed:
-                used = session.exec(
-                    select(Vote.label)
-                    .join(Frame, Frame.id == Vote.frame_id)
-                    .where(Frame.project_id == project.id, Vote.label.in_(sorted(removed)))
-                    .limit(1)
-                ).first()
-                if used is not None:
-                    raise Conflict(f"labels: votes use {used!r}, so it cannot be removed")
+            _check_label_change(session, project, new_labels)
             project.labels = new_labels
-        if k is not None and k != project.k:
+        if labellers is not _UNSET:
+            project.labellers = None if labellers is None else _account_ids(session, labellers)
+        if k is not None or labellers is not _UNSET:
+            _check_enough_annotators(session, project, project.k if k is None else k)
+        rule_changed = False
+        if consensus_rule is not None or min_share is not None:
+            rule, share = check_rule(consensus_rule or project.consensus_rule,
+                                     project.min_share if min_share is None else min_share)
+            rule_changed = (rule, share) != (project.consensus_rule, project.min_share)
+            project.consensus_rule, project.min_share = rule, share
+        k_changed = k is not None and k != project.k
+        if k_changed:
             _resize_slots(session, project, k)
             project.k = k
         session.add(project)
-        if k is not None:
+        if k_changed or rule_changed:
+            session.flush()
             recompute_consensus_in(session, project)
         return project
 
     return db.run_write(tx)
+
+
+def _check_label_change(session: Session, project: Project, new_labels: list[dict[str, Any]]) -> None:
+    """Letters (and their order) only before the first vote; example frames must be the project's."""
+    if [x["letter"] for x in new_labels] != letters(project):
+        has_votes = session.exec(
+            select(Vote.id).join(Frame, Frame.id == Vote.frame_id).where(Frame.project_id == project.id).limit(1)
+        ).first()
+        if has_votes is not None:
+            raise Conflict("labels: the project has votes, so its letters cannot change any more (names, "
+                           "descriptions and examples can)")
+    wanted = {fid for x in new_labels for fid in x["examples"]}
+    if wanted:
+        found = set(session.exec(select(Frame.id).where(Frame.id.in_(wanted), Frame.project_id == project.id)).all())
+        if missing := sorted(wanted - found):
+            raise Invalid(f"labels: example frames {missing[:10]} are not frames of project {project.name!r}")
+
+
+def _account_ids(session: Session, names: list[str]) -> list[int]:
+    rows = {n: (uid, active) for uid, n, active in session.exec(
+        select(User.id, User.name, User.is_active).where(User.name.in_(set(names)))).all()}
+    if unknown := sorted(set(names) - set(rows)):
+        raise Invalid(f"labellers: no account named {', '.join(map(repr, unknown[:10]))}")
+    if inactive := sorted(n for n, (_uid, active) in rows.items() if not active):
+        raise Invalid(f"labellers: {', '.join(map(repr, inactive[:10]))} is deactivated")
+    return sorted({rows[n][0] for n in names})
+
+
+def _check_enough_annotators(session: Session, project: Project, k: int) -> None:
+    """k votes from distinct annotators need at least k annotators who may label here."""
+    n = len(project_annotators(session, project))
+    if k > n:
+        who = "listed as the project's annotators" if project.labellers is not None else "who may label here"
+        raise Invalid(f"k: each frame needs {k} votes from distinct annotators, but only {n} active "
+                      f"account{'s' if n != 1 else ''} {'are' if n != 1 else 'is'} {who}")
 
 
 def _resize_slots(session: Session, project: Project, k: int) -> None:
@@ -245,8 +349,12 @@ def project_dict(project: Project, counts: dict[str, int] | None = None) -> dict
         "name": project.name,
         "title": project.title,
         "description": project.description,
-        "labels": project.labels,
+        "labels": [{**x, "examples": x.get("examples") or []} for x in project.labels],
         "k": project.k,
+        "consensus": {"rule": project.consensus_rule, "min_share": project.min_share,
+                      "text": describe_rule(project.consensus_rule, project.min_share)},
+        "guidelines": project.guidelines,
+        "labellers": project.labellers,  # account ids, or None: everyone (the API answers names)
         "created_at": project.created_at.isoformat(),
     }
     if counts is not None:

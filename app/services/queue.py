@@ -29,6 +29,7 @@ from app.models import (
     utcnow,
 )
 from app.services.errors import NotFound
+from app.services.labels import check_may_label
 from app.services.projects import get_project
 from app.services.votes import (
     FrameRow,
@@ -112,6 +113,7 @@ def next_frame(
 
     def tx(session: Session) -> dict[str, Any] | None:
         project = get_project(session, project_name)
+        check_may_label(project, user_id)
         return lease_next(db, session, project, user_id, lease_s, with_progress=with_progress)
 
     return db.run_write(tx)

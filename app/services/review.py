@@ -1,5 +1,6 @@
-"""Frames waiting for a researcher: ties, frames with too many "unsure" votes, and stuck frames (open frames
-that cannot get their k votes any more: app.services.stuck)."""
+"""Frames waiting for a researcher: ties, too many "unsure" votes, no majority / below the plurality's minimum
+share (the project's consensus rule), and stuck frames (open frames that cannot get their k votes any more:
+app.services.stuck)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from sqlmodel import select
 
 from app.core.db import Database
 from app.models import Consensus, ConsensusStatus, Episode, Frame, User, Vote
+from app.services.consensus import review_reason
 from app.services.projects import get_project
 from app.services.queue import image_url
 from app.services.stuck import find_stuck
@@ -41,8 +43,7 @@ def review_queue(db: Database, project_name: str, limit: int = 200) -> dict[str,
         stuck = find_stuck(session, project, limit=limit)
     frames = []
     for frame, cons, episode in rows:
-        ranked = sorted(cons.counts.values(), reverse=True)
-        reason = "tie" if len(ranked) > 1 and ranked[0] == ranked[1] else "unsure"
+        reason = review_reason(cons.counts, cons.n_unsure, project.k, project.consensus_rule, project.min_share)
         frames.append(
             {"id": frame.id, "image_url": image_url(frame.id), "episode": episode.name, "episode_id": episode.id,
              "index": frame.index, "counts": cons.counts, "unsure": cons.n_unsure, "reason": reason,

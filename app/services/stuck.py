@@ -56,9 +56,9 @@ REASON_MAX = 500
 
 def project_annotators(session: Session, project: Project) -> list[int]:
     """Ids of the active accounts that may label in the project (see the module docstring)."""
-    allowed = getattr(project, "labellers", None)
-    if allowed is not None:
-        return list(session.exec(select(User.id).where(User.is_active, User.id.in_(allowed or [-1]))).all())
+    if project.labellers is not None:
+        return list(session.exec(
+            select(User.id).where(User.is_active, User.id.in_(project.labellers or [-1]))).all())
     voted = exists().where(
         and_(Vote.user_id == User.id, exists().where(and_(Frame.id == Vote.frame_id, Frame.project_id == project.id)))
     )

@@ -32,7 +32,7 @@ from app.models import (
 )
 from app.services import consensus as consensus_rules
 from app.services.errors import Conflict, Invalid, NotFound
-from app.services.labels import check_label, letters
+from app.services.labels import check_label, check_may_label, letters
 
 
 @dataclass(frozen=True)
@@ -226,10 +226,11 @@ def add_lease(session: Session, state: FrameState, user_id: int, slot: int, expi
 
 def refresh_consensus(session: Session, state: FrameState) -> ConsensusRow:
     """Recompute the frame's consensus and vote count from its votes (inside the caller's transaction)."""
-    frame = state.frame
+    frame, project = state.frame, state.project
     row = state.consensus
     adjudicated = row.adjudicated_label if row is not None else None
-    res = consensus_rules.resolve([v.label for v in state.votes], frame_k(state), adjudicated)
+    res = consensus_rules.resolve([v.label for v in state.votes], frame_k(state), adjudicated,
+                                  project.consensus_rule, project.min_share)
     now = utcnow()
     conn = session.connection()
     if row is None:
@@ -313,6 +314,7 @@ def cast_vote_in(
     mode = VoteMode(mode).value
     now = utcnow()
     state = load_state(session, frame_id)
+    check_may_label(state.project, user_id)
     value = check_label(state.project, label)
     outcome = _apply(session, state, user_id, value, mode, now)
     if outcome == "full":
@@ -346,6 +348,7 @@ def skip_frame(db: Database, user_id: int, frame_id: int) -> None:
 def skip_in(session: Session, user_id: int, frame_id: int) -> FrameState:
     """`skip_frame` inside the caller's write transaction."""
     state = load_state(session, frame_id)
+    check_may_label(state.project, user_id)
     conn = session.connection()
     if conn.execute(_HAS_SKIP, {"u": user_id, "f": frame_id}).first() is None:
         conn.execute(_INSERT_SKIP, {"user_id": user_id, "frame_id": frame_id, "at": utcnow()})
@@ -378,6 +381,7 @@ def apply_timeline(db: Database, user_id: int, episode_id: int, segments: Iterab
         if episode is None:
             raise NotFound(f"no episode with id {episode_id}")
         project = session.get(Project, episode.project_id)
+        check_may_label(project, user_id)
         labels = [check_label(project, seg.label) for seg in segs]
         # Lock in id order, so two timelines over the same frames cannot deadlock.
         frame_ids = session.exec(
@@ -435,7 +439,8 @@ def adjudicate(db: Database, researcher_id: int, frame_id: int, label: str | Non
 
 def recompute_consensus_in(session: Session, project: Project) -> int:
     """Every frame's consensus and vote count recomputed from its votes, inside the caller's write transaction
-    (after the project's k changed: the same votes may now resolve, or no longer). Returns the number of frames."""
+    (after the project's k or consensus rule changed: the same votes may now resolve, or no longer). Returns the
+    number of frames."""
     ids = session.exec(
         select(Frame.id).where(Frame.project_id == project.id).order_by(Frame.id).with_for_update()
     ).all()
@@ -464,7 +469,8 @@ def consensus_mismatches(db: Database, project_id: int) -> list[int]:
     for frame, row in rows:
         labels = votes.get(frame.id, [])
         expect = consensus_rules.resolve(labels, effective_k(project.k, frame.k_override),
-                                         row.adjudicated_label if row else None)
+                                         row.adjudicated_label if row else None, project.consensus_rule,
+                                         project.min_share)
         if (
             row is None
             or frame.n_votes != len(labels)

@@ -245,6 +245,11 @@ async def agreement_page(request: Request, user: OptionalUser, project: str) -> 
     return await _project_page(request, user, project, "agreement.html", "agreement", Role.researcher)
 
 
+@router.get("/projects/{project}/settings")
+async def settings_page(request: Request, user: OptionalUser, project: str) -> Response:
+    return await _project_page(request, user, project, "settings.html", "projects", Role.admin)
+
+
 @router.get("/projects/{project}/review")
 async def review_page(request: Request, user: OptionalUser, project: str) -> Response:
     return await _project_page(request, user, project, "review.html", "review", Role.researcher)

@@ -8,6 +8,7 @@
  *   DASIP.toast(message, kind?)          kind: "info" | "ok" | "warn" | "error"
  *   DASIP.pageData()                     the JSON the server put in <script id="page-data">
  *   DASIP.labelColor(i), DASIP.fmt.*     shared formatting
+ *   DASIP.markdown(text) -> DocumentFragment   guidelines as DOM (never HTML): headings, lists, bold, links
  */
 (function () {
   "use strict";
@@ -235,10 +236,69 @@
     }
   }
 
+  // Markdown for guidelines and label descriptions, built as DOM nodes: text only ever becomes text nodes, so
+  // nothing a writer types is parsed as HTML. Blocks: # to ### headings, "-"/"*" and "1." lists, paragraphs
+  // (blank lines between). Inline: **bold**, *italic* or _italic_, `code`, [text](url) for http(s) and
+  // same-site URLs only (anything else stays plain text).
+  function inlineMarkdown(text) {
+    const out = [];
+    const re = /(\*\*([^*]+)\*\*)|(`([^`]+)`)|(\[([^\]]+)\]\(([^)\s]+)\))|(\*([^*]+)\*)|(\b_([^_]+)_\b)/g;
+    let last = 0;
+    let m;
+    while ((m = re.exec(text)) !== null) {
+      if (m.index > last) out.push(text.slice(last, m.index));
+      if (m[1]) out.push(el("strong", { text: m[2] }));
+      else if (m[3]) out.push(el("code", { text: m[4] }));
+      else if (m[5]) {
+        const url = m[7];
+        const safe = /^(https?:\/\/|\/(?!\/)|#)/i.test(url);
+        out.push(safe ? el("a", { href: url, text: m[6], rel: "noopener noreferrer", target: /^https?:/i.test(url) ? "_blank" : null }) : m[0]);
+      } else if (m[8]) out.push(el("em", { text: m[9] }));
+      else if (m[10]) out.push(el("em", { text: m[11] }));
+      last = re.lastIndex;
+    }
+    if (last < text.length) out.push(text.slice(last));
+    return out;
+  }
+
+  function markdown(source) {
+    const root = document.createDocumentFragment();
+    const lines = String(source || "").replace(/\r\n?/g, "\n").split("\n");
+    let para = [];
+    let list = null;
+    const flush = () => {
+      if (para.length) root.appendChild(el("p", {}, inlineMarkdown(para.join(" "))));
+      para = [];
+    };
+    for (const raw of lines) {
+      const line = raw.trimEnd();
+      const heading = /^(#{1,3})\s+(.*)$/.exec(line);
+      const bullet = /^\s*[-*]\s+(.*)$/.exec(line);
+      const numbered = /^\s*\d+[.)]\s+(.*)$/.exec(line);
+      if (!line.trim()) { flush(); list = null; continue; }
+      if (heading) {
+        flush(); list = null;
+        root.appendChild(el("h" + (heading[1].length + 1), {}, inlineMarkdown(heading[2])));
+      } else if (bullet || numbered) {
+        flush();
+        const tag = bullet ? "ul" : "ol";
+        if (!list || list.tagName.toLowerCase() !== tag) { list = el(tag, {}); root.appendChild(list); }
+        list.appendChild(el("li", {}, inlineMarkdown((bullet || numbered)[1])));
+      } else if (list && /^\s+/.test(raw) && list.lastChild) {
+        list.lastChild.append(" ", ...inlineMarkdown(line.trim()));  // a wrapped list item
+      } else {
+        list = null;
+        para.push(line.trim());
+      }
+    }
+    flush();
+    return root;
+  }
+
   document.addEventListener("DOMContentLoaded", setupUserMenu);
 
   window.DASIP = {
     ApiError, api, upload, el, toast, pageData, labelColor, fmt, isTyping, csrfToken, setCsrfToken, loginUrl,
-    messageFrom,
+    messageFrom, markdown,
   };
 })();

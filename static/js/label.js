@@ -396,6 +396,25 @@
     const target = state.keyMap[ev.key.toLowerCase()];
     if (target) { ev.preventDefault(); vote(target); }
   });
+  // Guidelines and each label's example frames (from the project settings), over the page; Esc closes.
+  function renderGuide(project) {
+    $("guide-text").replaceChildren(project.guidelines ? DASIP.markdown(project.guidelines)
+      : el("p", { class: "muted", text: "This project has no guidelines yet: the label descriptions are all there is." }));
+    $("guide-labels").replaceChildren(...state.labels.map((l, i) => el("div", { class: "guide-label", "data-letter": l.letter },
+      el("div", {}, el("span", { class: "chip", style: { "--chip": labelColor(i) }, text: l.letter }), " ", el("strong", { text: l.name || l.letter })),
+      el("div", { class: "small guide-text" }, DASIP.markdown(l.description || "")),
+      (l.examples || []).length ? el("div", { class: "examples" }, l.examples.map((fid) => el("div", { class: "ex" },
+        el("img", { src: "/api/frames/" + encodeURIComponent(fid) + "/image", alt: "example of " + l.letter, loading: "lazy" })))) : null)));
+  }
+  function toggleGuide(open) {
+    const panel = $("guide");
+    panel.hidden = open === undefined ? !panel.hidden : !open;
+    $("btn-guide").setAttribute("aria-expanded", String(!panel.hidden));
+  }
+  $("btn-guide").addEventListener("click", () => toggleGuide());
+  $("guide-close").addEventListener("click", () => toggleGuide(false));
+  document.addEventListener("keydown", (ev) => { if (ev.key === "Escape" && !$("guide").hidden) toggleGuide(false); });
+
   $("btn-unsure").addEventListener("click", () => vote("unsure"));
   $("btn-skip").addEventListener("click", skip);
   $("btn-undo").addEventListener("click", undo);
@@ -412,6 +431,7 @@
       state.labels.forEach((l, i) => { state.letterIndex[l.letter] = i; });
       buildKeyMap();
       renderLabels();
+      renderGuide(project);
       applyProgress(project.progress);
       renderProgress();
       await loadNext();

@@ -39,9 +39,16 @@
 
     const body = $("label-table").querySelector("tbody");
     body.replaceChildren();
-    (p.labels || []).forEach((l, i) => body.appendChild(el("tr", {},
+    (p.labels || []).forEach((l, i) => body.appendChild(el("tr", { "data-letter": l.letter },
       el("td", { style: { width: "36px" } }, el("span", { class: "chip", style: { "--chip": labelColor(i) }, text: l.letter })),
-      el("td", {}, el("strong", { text: l.name || l.letter }), el("div", { class: "small muted", text: l.description || "" })))));
+      el("td", {}, el("strong", { text: l.name || l.letter }),
+        el("div", { class: "small muted guide-text" }, DASIP.markdown(l.description || "")),
+        (l.examples || []).length ? el("div", { class: "examples" }, l.examples.map((fid) => el("div", { class: "ex" },
+          el("img", { src: "/api/frames/" + encodeURIComponent(fid) + "/image", alt: "example of " + l.letter })))) : null))));
+    // The consensus rule, named as what it is.
+    $("rule-text").textContent = p.consensus ? "Consensus: " + p.consensus.text + "." : "";
+    $("guide-card").hidden = !p.guidelines;
+    $("guide-text").replaceChildren(DASIP.markdown(p.guidelines || ""));
   }
 
   function showRates(frame, timeline) {

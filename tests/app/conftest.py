@@ -108,13 +108,13 @@ def app(settings: Settings):  # type: ignore[no-untyped-def]
     return create_app(settings)
 
 
-def write_toy_store(path: Path, episodes: int = 2, steps: int = 40, size: int = 32) -> Path:
+def write_toy_store(path: Path, episodes: int = 2, steps: int = 40, size: int = 32, env: str = "toy") -> Path:
     """A native episode store with oracle phases I(10) N(10) C(15) E(5); every image differs."""
     from policy.episodes import EpisodeWriter
 
     rng = np.random.default_rng(0)
     phase = np.array([0] * 10 + [1] * 10 + [4] * 15 + [5] * (steps - 35), np.uint8)[:steps]
-    with EpisodeWriter(path, attrs={"env": "toy", "fps": 10, "phase_letters": "INGSCE"}) as w:
+    with EpisodeWriter(path, attrs={"env": env, "fps": 10, "phase_letters": "INGSCE"}) as w:
         for e in range(episodes):
             img = np.zeros((steps, size, size, 3), np.uint8)
             for t in range(steps):

@@ -224,6 +224,8 @@ def test_changing_k_adds_and_frees_slots(app, db, toy_project, tokens) -> None:
     for c in cs:
         c.put(f"/api/frames/{f}/vote", json={"label": "I"})
     assert admin.patch("/api/projects/toy", json={"k": 2}).status_code == 409
+    assert admin.patch("/api/projects/toy", json={"k": 4}).status_code == 422  # only three annotators
+    make_user(db, "a4")
     assert admin.patch("/api/projects/toy", json={"k": 4}).json()["k"] == 4
     assert client_for(app, tokens["a1"]).get(f"/api/frames/{f}").json()["consensus"]["status"] == "open"
     r = client_for(app, tokens["researcher"]).put(f"/api/frames/{f}/vote", json={"label": "I"})

@@ -6,6 +6,7 @@ import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import inspect, text
+from sqlmodel import select
 
 import app.models as models
 from app.core.db import get_database, migrate
@@ -51,8 +52,6 @@ def _schema_diff(settings) -> list:  # type: ignore[no-untyped-def, type-arg]
 
 def test_0004_stuck_frames_downgrades_keeping_votes_and_upgrades_again(settings, db, toy_project, tokens) -> None:
     """Down to 0003 and up again: a frame with a lowered k gets its slot rows back, no vote is lost."""
-    from sqlmodel import select
-
     from app.models import FrameSlot, Vote
     from app.services import stuck, votes
     from app.services.users import user_for_token
@@ -73,3 +72,32 @@ def test_0004_stuck_frames_downgrades_keeping_votes_and_upgrades_again(settings,
     with db.read() as s:
         assert len(s.exec(select(Vote)).all()) == 2
         assert len(s.exec(select(FrameSlot).where(FrameSlot.frame_id == 1)).all()) == 3
+
+
+def test_0005_consensus_rule_downgrades_and_upgrades_naming_the_plurality(settings, db, toy_project, tokens) -> None:
+    """2 of 4 votes: in review under the strict majority; down to 0004 (one rule: the most votes) it resolves
+    as "majority"; up again the project keeps that rule, now named "plurality", and so does the frame."""
+    from app.services import projects, votes
+    from app.services.users import create_user, user_for_token
+
+    create_user(db, "a4", "annotator", None)
+    projects.update_project(db, "toy", k=4)
+    ids = [user_for_token(db, tokens[n]).id for n in ("a1", "a2", "a3")]
+    with db.read() as s:
+        ids.append(s.exec(select(models.User.id).where(models.User.name == "a4")).one())
+    for uid, label in zip(ids, ["N", "N", "G", "S"], strict=True):
+        votes.cast_vote(db, uid, 1, label)
+    with db.read() as s:
+        assert s.get(models.Consensus, 1).status == "review"
+    _alembic(settings, "downgrade", "0004")
+    with db.engine.connect() as conn:
+        assert "consensus_rule" not in {c["name"] for c in inspect(conn).get_columns("project")}
+        row = conn.execute(text("SELECT status, label, method FROM consensus WHERE frame_id = 1")).one()
+        assert tuple(row) == ("resolved", "N", "majority")
+        assert conn.execute(text("SELECT count(*) FROM vote")).scalar() == 4
+    _alembic(settings, "upgrade", "head")
+    assert _schema_diff(settings) == []
+    with db.read() as s:
+        assert s.exec(select(models.Project.consensus_rule)).one() == "plurality"
+        assert s.get(models.Consensus, 1).method == "plurality"
+    assert votes.consensus_mismatches(db, 1) == []

@@ -96,3 +96,84 @@ def test_stuck_frames_are_shown_exported_reassigned_and_lowered(new_page, live: 
     page.wait_for_selector('#project-app[data-state="ready"]')
     assert not page.is_visible('[data-testid="stuck"]')
     assert page.js_errors == []
+
+
+def test_project_settings_presets_guidelines_examples_and_who_may_label(new_page, live: Live) -> None:
+    from app.core.db import get_database
+    from app.services import votes
+
+    frames = _project(live, "setp")
+    page = new_page("admin")
+    page.goto("/projects/setp")
+    page.click("#settings-link")
+    page.wait_for_selector('#settings-app[data-state="ready"]')
+    assert page.is_enabled('#s-labels tr[data-letter="I"] .s-letter')  # no votes yet: letters can change
+
+    page.select_option("#s-preset", "pusht")
+    page.click("#s-apply-preset")
+    assert "Does not occur on Push-T" in page.input_value('#s-labels tr[data-letter="G"] .s-desc')
+    assert "Push-T" in page.text_content("#s-preview h3")
+
+    # HTML is shown as text in the preview and refused by the API
+    page.fill("#s-guidelines", "Watch the disk. <script>window.__owned = 1</script>")
+    assert page.locator("#s-preview script").count() == 0 and "<script>" in page.inner_text("#s-preview")
+    page.click("#s-save")
+    page.wait_for_selector("#s-error:not([hidden])")
+    assert "HTML is not allowed" in page.inner_text("#s-error")
+    assert api(page, "/api/projects/setp")["guidelines"] == ""
+    page.fill("#s-guidelines", "## Look at the disk\n\n- it **touches** the T: C\n- [the task](https://example.org/pusht)")
+
+    page.fill("#s-k", "40")  # the API bounds k (16); then more than the annotators
+    page.click("#s-save")
+    page.wait_for_selector("#s-error:not([hidden])")
+    page.fill("#s-k", "9")
+    page.click("#s-save")
+    page.wait_for_function("() => document.getElementById('s-error').textContent.includes('only')")
+    assert "votes from distinct annotators" in page.inner_text("#s-error")
+    page.fill("#s-k", "3")
+    page.select_option("#s-rule", "plurality")
+    page.fill("#s-share", "40")
+    assert "at least 40%" in page.inner_text("#s-rule-text")
+    page.select_option("#s-ex-label", "C")
+    page.click(f'#s-ex-frames .thumb[data-frame="{frames[1]}"]')
+    assert page.locator(f'#s-labels tr[data-letter="C"] .ex[data-frame="{frames[1]}"]').count() == 1
+    page.check("#s-who-list")
+    for name in ("ann", "bob", "cleo"):
+        page.check(f'#s-users label[data-user="{name}"] input')
+    page.click("#s-save")
+    page.wait_for_selector("#s-saved:not([hidden])")
+    saved = api(page, "/api/projects/setp")
+    assert saved["consensus"] == {"rule": "plurality", "min_share": 0.4, "text": "plurality: the most votes, at least 40% of them"}
+    assert saved["labellers"] == ["ann", "bob", "cleo"] and saved["k"] == 3
+    assert saved["labels"][4]["examples"] == [frames[1]] and "Does not occur" in saved["labels"][2]["description"]
+    assert saved["guidelines"].startswith("## Look at the disk")
+
+    # once a vote exists the letters are fixed
+    people = _users(live)
+    votes.cast_vote(get_database(live.settings), people["ann"], frames[0], "I")
+    page.reload()
+    page.wait_for_selector('#settings-app[data-state="ready"]')
+    assert not page.is_enabled('#s-labels tr[data-letter="I"] .s-letter')
+    assert "letters are fixed" in page.inner_text("#s-letters-note")
+
+    # annotators read the guidelines and the examples; one not on the list cannot label
+    ann = new_page("ann")
+    ann.goto("/projects/setp/label")
+    ann.wait_for_selector('#label-app[data-state="frame"]')
+    ann.click("#btn-guide")
+    assert ann.is_visible('[data-testid="guide"]')
+    assert ann.text_content("#guide-text h3") == "Look at the disk" and ann.inner_text("#guide-text strong") == "touches"
+    assert ann.get_attribute("#guide-text a", "href") == "https://example.org/pusht"
+    assert ann.locator('#guide-labels [data-letter="C"] .ex img').count() == 1
+    ann.keyboard.press("Escape")
+    assert not ann.is_visible('[data-testid="guide"]')
+    ann.goto("/projects/setp")
+    ann.wait_for_selector('#project-app[data-state="ready"]')
+    assert "Look at the disk" in ann.text_content('[data-testid="guidelines"]')
+    assert "plurality" in ann.inner_text("#rule-text")
+    dave = new_page("dave")
+    dave.goto("/projects/setp/label")
+    dave.wait_for_selector('#label-app[data-state="error"]')
+    assert "not one of the annotators" in dave.inner_text("#stage-error-text")
+    for p in (page, ann, dave):
+        assert p.js_errors == []

@@ -2,20 +2,24 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
+from sqlmodel import select
 
-from app.api.deps import AdminUser, CurrentUser, DbDep, ProjectName, ResearcherUser
+from app.api.deps import MAX_ID, AdminUser, CurrentUser, DbDep, ProjectName, ResearcherUser
+from app.models import User
 from app.services import agreement as agreement_service
+from app.services import presets as preset_service
 from app.services import projects as project_service
 from app.services import queue as queue_service
 from app.services import stuck as stuck_service
 from app.services.episodes import list_episodes as list_eps
 
 router = APIRouter(prefix="/api/projects", tags=["projects"])
+presets_router = APIRouter(prefix="/api", tags=["projects"])
 
 
 # Every text has a bound: a project is in every `GET /api/projects` answer.
@@ -25,7 +29,15 @@ TITLE_MAX, DESCRIPTION_MAX = 200, 4000
 class LabelIn(BaseModel):
     letter: str = Field(max_length=8, description="one upper-case letter or digit")
     name: str | None = Field(None, max_length=64)
-    description: str | None = Field(None, max_length=2000)
+    description: str | None = Field(None, max_length=2000, description="markdown, no HTML")
+    examples: list[Annotated[int, Field(ge=1, le=MAX_ID)]] | None = Field(
+        None, max_length=project_service.MAX_EXAMPLES, description="ids of frames of the project that show it")
+
+
+class ConsensusIn(BaseModel):
+    rule: Literal["majority", "plurality"] = Field(
+        description='"majority": more than half of the votes; "plurality": the most votes, at least min_share')
+    min_share: float = Field(0.0, ge=0.0, le=1.0, description="plurality only: the least share of the votes")
 
 
 class NewProject(BaseModel):
@@ -41,10 +53,30 @@ class ProjectPatch(BaseModel):
     description: str | None = Field(None, max_length=DESCRIPTION_MAX)
     labels: list[LabelIn] | None = Field(None, max_length=36)
     k: int | None = Field(None, ge=1, le=project_service.MAX_K)
+    consensus: ConsensusIn | None = None
+    guidelines: str | None = Field(None, max_length=project_service.GUIDELINES_MAX, description="markdown, no HTML")
+    labellers: list[Annotated[str, Field(max_length=64)]] | None = Field(
+        None, max_length=project_service.LABELLERS_MAX,
+        description="names of the accounts that may label (null: every account; left out: unchanged)")
 
 
 def _labels(labels: list[LabelIn] | None) -> list[dict[str, Any]] | None:
     return None if labels is None else [label.model_dump(exclude_none=True) for label in labels]
+
+
+def _public(session: Any, row: Any, counts: dict[str, int] | None = None) -> dict[str, Any]:
+    """project_dict with `labellers` as names (None: every account may label)."""
+    out = project_service.project_dict(row, counts)
+    if row.labellers is not None:
+        out["labellers"] = sorted(session.exec(select(User.name).where(User.id.in_(row.labellers or [-1]))).all())
+    return out
+
+
+@presets_router.get("/label-presets")
+def label_presets(_user: CurrentUser) -> list[dict]:
+    """Label-set presets: what each letter means on a task (Push-T, Lift, the paper's generic descriptions),
+    with guidelines; the settings page applies one to the form."""
+    return preset_service.list_presets()
 
 
 @router.get("")
@@ -72,7 +104,7 @@ def get_project(project: ProjectName, user: CurrentUser, db: DbDep) -> dict:
     simulated annotators left out), and the caller's progress with their own votes per minute by mode."""
     with db.read() as session:
         row = project_service.get_project(session, project)
-        out = project_service.project_dict(row, project_service.project_counts(session, row))
+        out = _public(session, row, project_service.project_counts(session, row))
         out["counts"]["stuck"] = stuck_service.stuck_count(session, row)  # open frames that cannot get k votes
         out["votes_per_minute"] = agreement_service.votes_per_minute(agreement_service.mode_rates(session, row.id))
         out["progress"] = queue_service.progress_in(session, row, user.id)
@@ -83,10 +115,19 @@ def get_project(project: ProjectName, user: CurrentUser, db: DbDep) -> dict:
 
 @router.patch("/{project}")
 def update_project(project: ProjectName, body: ProjectPatch, _admin: AdminUser, db: DbDep) -> dict:
+    """Change the project's settings: title, description, label set (letters only before the first vote;
+    descriptions markdown without HTML; example frames of the project), k (at most the annotators who may
+    label), the consensus rule, guidelines (markdown without HTML) and who may label."""
+    extra: dict[str, Any] = {}
+    if "labellers" in body.model_fields_set:
+        extra["labellers"] = body.labellers
     row = project_service.update_project(
-        db, project, title=body.title, description=body.description, labels=_labels(body.labels), k=body.k
+        db, project, title=body.title, description=body.description, labels=_labels(body.labels), k=body.k,
+        consensus_rule=body.consensus.rule if body.consensus else None,
+        min_share=body.consensus.min_share if body.consensus else None, guidelines=body.guidelines, **extra,
     )
-    return project_service.project_dict(row)
+    with db.read() as session:
+        return _public(session, row)
 
 
 @router.get("/{project}/next", responses={204: {"description": "nothing left to label for you"}})
