@@ -108,6 +108,9 @@ class Consensus(SQLModel, table=True):
     adjudicated_label: str | None = Field(default=None, max_length=16)
     adjudicated_by: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
     adjudicated_at: dt.datetime | None = None
+    # A reviewer's decision on the frame's votes ("accepted" / "rejected"; the comment is in frame_review): a
+    # rejected frame is in review until a researcher adjudicates it or withdraws the rejection.
+    review_decision: str | None = Field(default=None, max_length=16)
     updated_at: dt.datetime = Field(default_factory=utcnow)
 
 
@@ -123,4 +126,30 @@ class FrameAction(SQLModel, table=True):
     user_id: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
     action: str = Field(max_length=32)
     detail: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))
+    at: dt.datetime = Field(default_factory=utcnow)
+
+
+class GoldLabel(SQLModel, table=True):
+    """A researcher's known answer for a frame. The frame stays in the queue like any other (annotators are never
+    told it is gold); votes on it measure each annotator's accuracy."""
+
+    __tablename__ = "gold_label"
+    frame_id: int = Field(foreign_key="frame.id", primary_key=True, ondelete="CASCADE")
+    project_id: int = Field(foreign_key="project.id", index=True, ondelete="CASCADE")
+    label: str = Field(max_length=16)
+    created_by: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
+    created_at: dt.datetime = Field(default_factory=utcnow)
+
+
+class FrameReview(SQLModel, table=True):
+    """A reviewer's current decision on a frame's votes, with the comment its annotators see (the history of
+    decisions is in frame_action)."""
+
+    __tablename__ = "frame_review"
+    frame_id: int = Field(foreign_key="frame.id", primary_key=True, ondelete="CASCADE")
+    project_id: int = Field(foreign_key="project.id", index=True, ondelete="CASCADE")
+    decision: str = Field(max_length=16)  # accepted / rejected
+    comment: str = Field(default="", max_length=1000)
+    reviewer_id: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
+    label: str | None = Field(default=None, max_length=16)  # the consensus label the decision was about
     at: dt.datetime = Field(default_factory=utcnow)

@@ -22,9 +22,10 @@ from sqlalchemy import text
 from sqlmodel import Session, select
 
 from app.core.db import Database
-from app.models import UNSURE, Consensus, ConsensusStatus, Episode, Frame, User, Vote, VoteEvent
+from app.models import UNSURE, Consensus, ConsensusStatus, Episode, Frame, GoldLabel, User, Vote, VoteEvent
 from app.services.labels import letters
 from app.services.projects import get_project, project_counts
+from app.services.quality import reviews_by_voter
 
 # Expected order of the paper's phases; G, S and C are one stage (a task uses one or several of them).
 PHASE_RANK = {"I": 0, "N": 1, "G": 2, "S": 2, "C": 2, "E": 3}
@@ -148,6 +149,8 @@ class _ProjectVotes:
     events: list[Any]  # (user_id, mode, at, old_label, new_label), in time order
     users: dict[int, User]
     by_mode: dict[str, dict[str, Any]]
+    gold: dict[int, str]  # frame id -> a researcher's known answer
+    reviews: dict[int, Counter]  # annotator id -> {"accepted": n, "rejected": n} of the frames they voted
 
 
 FrameInfo = tuple[int, int, str | None, str | None, str | None]  # episode_id, index, phase, status, consensus
@@ -217,8 +220,10 @@ def _read(db: Database, project_name: str) -> _ProjectVotes:
         ).all()
         ids = {v[1] for v in votes} | {e[0] for e in events}
         users = {u.id: u for u in session.exec(select(User).where(User.id.in_(ids))).all()}
+        gold = dict(session.exec(select(GoldLabel.frame_id, GoldLabel.label).where(GoldLabel.project_id == project.id)).all())
         return _ProjectVotes(project=project, counts=counts, letters=letter_list, votes=votes, frames=frames, episodes=episodes, events=events, users=users,
-                             by_mode=mode_rates(session, project.id))
+                             by_mode=mode_rates(session, project.id), gold=gold,
+                             reviews=reviews_by_voter(session, project.id))
 
 
 def _vote_counts(by_frame: dict[int, list[tuple[int, str]]], fids: list[int], col: dict[str, int],
@@ -282,6 +287,9 @@ def _annotators(by_frame: dict[int, list[tuple[int, str]]], fids: list[int], inf
             if phase is not None:
                 c["with_oracle"] += 1
                 c["oracle_agree"] += label == phase
+            if fid in data.gold:
+                c["gold"] += 1
+                c["gold_correct"] += label == data.gold[fid]
     times: dict[int, list[float]] = defaultdict(list)
     for uid, _mode, at, _old, _new in data.events:
         times[uid].append(at.timestamp())
@@ -299,6 +307,10 @@ def _annotators(by_frame: dict[int, list[tuple[int, str]]], fids: list[int], inf
                 "agreement_with_consensus": _num(c["agree"] / c["with_consensus"]) if c["with_consensus"] else None,
                 "agreement_with_oracle": _num(c["oracle_agree"] / c["with_oracle"]) if c["with_oracle"] else None,
                 "votes_per_hour": _num(c["votes"] / hours) if hours > 0 else None,
+                "gold_votes": c["gold"],
+                "gold_accuracy": _num(c["gold_correct"] / c["gold"]) if c["gold"] else None,
+                "accepted": data.reviews.get(uid, Counter())["accepted"],
+                "rejected": data.reviews.get(uid, Counter())["rejected"],
             }
         )
     return annotators

@@ -3,6 +3,7 @@
 - fewer than k votes: "open" (no label yet);
 - an adjudicated label (a researcher's decision) wins whatever the votes say: "resolved", method "adjudicated";
 - a tie for the most votes, or at least as many "unsure" votes as the leading label has: "review";
+- votes a reviewer rejected: "review" until a researcher adjudicates the frame or the rejection is withdrawn;
 - else the project's rule decides whether the leading label resolves the frame:
   - "majority" (strict): it has more than half of the frame's votes ("unsure" votes count in the total), else
     "review" (no majority: with k = 5, N N G S C is 2 of 5);
@@ -34,6 +35,7 @@ RULE_NAMES = {
 
 # Why a frame with all its votes is in review.
 TIE, UNSURE_REASON, NO_MAJORITY, BELOW_SHARE = "tie", "unsure", "no majority", "below minimum share"
+REJECTED = "rejected"  # a reviewer rejected the votes
 
 
 @dataclass(frozen=True)
@@ -57,8 +59,9 @@ def describe_rule(rule: str, min_share: float) -> str:
 
 def resolve(
     votes: Iterable[str], k: int, adjudicated: str | None = None, rule: str = Rule.plurality.value,
-    min_share: float = 0.0,
+    min_share: float = 0.0, rejected: bool = False,
 ) -> Resolution:
+    """`rejected`: a reviewer rejected the frame's votes, so they resolve nothing until a researcher decides."""
     labels = list(votes)
     n_unsure = sum(1 for v in labels if v == UNSURE)
     counts = Counter(v for v in labels if v != UNSURE)
@@ -68,6 +71,8 @@ def resolve(
     if len(labels) < k:
         return Resolution(ConsensusStatus.open.value, None, None, **base)
     review = ConsensusStatus.review.value
+    if rejected:
+        return Resolution(review, None, None, **base, reason=REJECTED)
     if not counts:
         return Resolution(review, None, None, **base, reason=UNSURE_REASON)
     ranked = counts.most_common()
@@ -90,10 +95,11 @@ def resolve(
     return Resolution(ConsensusStatus.resolved.value, top_label, method.value, **base)
 
 
-def review_reason(counts: dict[str, int], n_unsure: int, k: int, rule: str, min_share: float) -> str | None:
+def review_reason(counts: dict[str, int], n_unsure: int, k: int, rule: str, min_share: float,
+                  rejected: bool = False) -> str | None:
     """Why a stored consensus (counts, unsure votes) is in review, recomputed from what it stores."""
     votes = [label for label, n in counts.items() for _ in range(n)] + [UNSURE] * n_unsure
-    return resolve(votes, min(k, len(votes)), rule=rule, min_share=min_share).reason
+    return resolve(votes, min(k, len(votes)), rule=rule, min_share=min_share, rejected=rejected).reason
 
 
 def soft_labels(counts: dict[str, int], letters: Sequence[str]) -> dict[str, float]:

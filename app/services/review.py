@@ -43,7 +43,8 @@ def review_queue(db: Database, project_name: str, limit: int = 200) -> dict[str,
         stuck = find_stuck(session, project, limit=limit)
     frames = []
     for frame, cons, episode in rows:
-        reason = review_reason(cons.counts, cons.n_unsure, project.k, project.consensus_rule, project.min_share)
+        reason = review_reason(cons.counts, cons.n_unsure, project.k, project.consensus_rule, project.min_share,
+                               cons.review_decision == "rejected")
         frames.append(
             {"id": frame.id, "image_url": image_url(frame.id), "episode": episode.name, "episode_id": episode.id,
              "index": frame.index, "counts": cons.counts, "unsure": cons.n_unsure, "reason": reason,

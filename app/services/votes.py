@@ -93,11 +93,12 @@ class ConsensusRow:
     adjudicated_label: str | None
     adjudicated_by: int | None
     adjudicated_at: dt.datetime | None
+    review_decision: str | None = None  # "accepted" / "rejected" by a reviewer (app.services.quality)
 
 
 _CONSENSUS_COLS = [c.name for c in (
     _cons_t.c.status, _cons_t.c.label, _cons_t.c.method, _cons_t.c.counts, _cons_t.c.n_votes, _cons_t.c.n_unsure,
-    _cons_t.c.adjudicated_label, _cons_t.c.adjudicated_by, _cons_t.c.adjudicated_at,
+    _cons_t.c.adjudicated_label, _cons_t.c.adjudicated_by, _cons_t.c.adjudicated_at, _cons_t.c.review_decision,
 )]
 
 
@@ -229,13 +230,14 @@ def refresh_consensus(session: Session, state: FrameState) -> ConsensusRow:
     frame, project = state.frame, state.project
     row = state.consensus
     adjudicated = row.adjudicated_label if row is not None else None
+    rejected = row is not None and row.review_decision == "rejected"
     res = consensus_rules.resolve([v.label for v in state.votes], frame_k(state), adjudicated,
-                                  project.consensus_rule, project.min_share)
+                                  project.consensus_rule, project.min_share, rejected)
     now = utcnow()
     conn = session.connection()
     if row is None:
         row = state.consensus = ConsensusRow(res.status, res.label, res.method, res.counts, res.n_votes, res.n_unsure,
-                                             None, None, None)
+                                             None, None, None, None)
         conn.execute(
             _INSERT_CONSENSUS,
             {"frame_id": frame.id, "project_id": frame.project_id, "updated_at": now,
@@ -470,7 +472,7 @@ def consensus_mismatches(db: Database, project_id: int) -> list[int]:
         labels = votes.get(frame.id, [])
         expect = consensus_rules.resolve(labels, effective_k(project.k, frame.k_override),
                                          row.adjudicated_label if row else None, project.consensus_rule,
-                                         project.min_share)
+                                         project.min_share, bool(row and row.review_decision == "rejected"))
         if (
             row is None
             or frame.n_votes != len(labels)

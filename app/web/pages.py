@@ -250,6 +250,11 @@ async def settings_page(request: Request, user: OptionalUser, project: str) -> R
     return await _project_page(request, user, project, "settings.html", "projects", Role.admin)
 
 
+@router.get("/projects/{project}/quality")
+async def quality_page(request: Request, user: OptionalUser, project: str) -> Response:
+    return await _project_page(request, user, project, "quality.html", "review", Role.researcher)
+
+
 @router.get("/projects/{project}/review")
 async def review_page(request: Request, user: OptionalUser, project: str) -> Response:
     return await _project_page(request, user, project, "review.html", "review", Role.researcher)

@@ -432,6 +432,10 @@
       buildKeyMap();
       renderLabels();
       renderGuide(project);
+      // Your agreement with the consensus (once at the start: it changes slowly).
+      api("GET", "/api/projects/" + P + "/my-quality").then((q) => {
+        $("my-agree").textContent = q.agreement_with_consensus === null ? "–" : fmt.pct(q.agreement_with_consensus, 0);
+      }).catch(() => { /* the number is optional */ });
       applyProgress(project.progress);
       renderProgress();
       await loadNext();

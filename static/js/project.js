@@ -76,6 +76,27 @@
     }
   }
 
+  // The caller's own quality: agreement with the consensus, accuracy on gold frames (which ones is never said),
+  // and reviewers' decisions with their comments on frames they voted.
+  async function loadMine() {
+    try {
+      const q = await api("GET", "/api/projects/" + P + "/my-quality");
+      $("m-agree").textContent = q.agreement_with_consensus === null ? "–" : fmt.pct(q.agreement_with_consensus, 0);
+      $("m-agree-hint").textContent = "over " + fmt.int(q.resolved_voted) + " resolved frames you voted";
+      $("m-gold").textContent = q.gold.accuracy === null ? "–" : fmt.pct(q.gold.accuracy, 0);
+      $("m-gold-hint").textContent = q.gold.votes ? q.gold.correct + " of " + q.gold.votes + " right" : "none voted yet";
+      $("m-reviews").textContent = fmt.int(q.reviews.accepted) + " · " + fmt.int(q.reviews.rejected);
+      $("m-feedback").replaceChildren(...q.feedback.slice(0, 10).map((f) => el("div", { class: "row feedback", "data-frame": f.frame_id },
+        el("img", { src: f.image_url, alt: "", style: { width: "48px", height: "48px", imageRendering: "pixelated", borderRadius: "4px" } }),
+        el("div", { style: { flex: "1" } },
+          el("span", { class: "badge " + (f.decision === "rejected" ? "bad" : "ok"), text: f.decision }),
+          " your vote " + f.my_label + (f.consensus ? " · consensus " + f.consensus : "") + (f.reviewer ? " · " + f.reviewer : ""),
+          f.comment ? el("div", { class: "small comment", text: "“" + f.comment + "”" }) : null))));
+    } catch (err) {
+      if (err.status !== 401) $("m-feedback").replaceChildren(el("span", { class: "muted", text: "Unavailable: " + err.message }));
+    }
+  }
+
   async function loadSnapshots() {
     const table = $("snap-table");
     if (!table) return;
@@ -169,6 +190,7 @@
       return;
     }
     loadEpisodes();
+    loadMine();
     if (me.is_researcher) loadSnapshots();
   }
   start();

@@ -155,6 +155,8 @@
       const left = Math.max(0, Number($("r-left").textContent.replace(/,/g, "")) - 1);
       $("r-left").textContent = fmt.int(left);
       toast("Frame " + state.current.id + " decided: " + letter + ".", "ok", 1500);
+      state.last = { id: state.current.id, item: state.queue[state.at], letter: letter };
+      showLast();
       state.queue.splice(state.at, 1);
       state.at -= 1;
       await advance();
@@ -165,7 +167,39 @@
     }
   }
 
+  // The last decision of this page can be taken back: the frame gets what the decision replaced, and comes back.
+  function showLast() {
+    $("r-last").hidden = !state.last;
+    if (state.last) $("r-last-text").textContent = "Frame " + state.last.id + " decided: " + state.last.letter;
+  }
+  async function undoLast() {
+    const last = state.last;
+    if (!last || state.busy) return;
+    state.busy = true;
+    try {
+      const c = await api("POST", "/api/frames/" + encodeURIComponent(last.id) + "/adjudication/undo");
+      state.last = null;
+      showLast();
+      state.done = Math.max(0, state.done - 1);
+      $("r-done").textContent = String(state.done);
+      toast("Decision on frame " + last.id + " undone (" + (c.label ? c.label : c.status) + ").", "ok", 1500);
+      if (c.status !== "resolved" && last.item) {  // back in review: show it again, the current frame comes next
+        const pos = Math.max(0, Math.min(state.at, state.queue.length));
+        state.queue.splice(pos, 0, last.item);
+        state.at = pos;
+        $("r-left").textContent = fmt.int(Number($("r-left").textContent.replace(/,/g, "")) + 1);
+        await showFrame(last.item);
+      }
+    } catch (err) {
+      if (err.status !== 401) toast("Not undone: " + err.message, "error");
+    } finally {
+      state.busy = false;
+    }
+  }
+  $("r-undo").addEventListener("click", undoLast);
+
   document.addEventListener("keydown", (ev) => {
+    if (!DASIP.isTyping(ev) && ev.key === "Backspace" && !ev.repeat && state.last) { ev.preventDefault(); undoLast(); return; }
     if (DASIP.isTyping(ev) || ev.ctrlKey || ev.metaKey || ev.altKey || ev.repeat || app.dataset.state !== "frame") return;
     if (ev.key === " ") { ev.preventDefault(); advance(); return; }
     const letter = state.keyMap[ev.key.toLowerCase()];

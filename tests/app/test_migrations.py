@@ -101,3 +101,25 @@ def test_0005_consensus_rule_downgrades_and_upgrades_naming_the_plurality(settin
         assert s.exec(select(models.Project.consensus_rule)).one() == "plurality"
         assert s.get(models.Consensus, 1).method == "plurality"
     assert votes.consensus_mismatches(db, 1) == []
+
+
+def test_0006_quality_control_downgrades_and_upgrades_again(settings, db, toy_project, tokens) -> None:
+    """A frame whose votes a reviewer rejected is in review; down to 0005 (no rejections) it resolves from its
+    votes again, gold labels and reviews go, no vote is lost."""
+    from app.services import quality, votes
+    from app.services.users import user_for_token
+
+    ids = [user_for_token(db, tokens[n]).id for n in ("a1", "a2", "a3", "researcher")]
+    for uid in ids[:3]:
+        votes.cast_vote(db, uid, 1, "N")
+    quality.review_frame(db, ids[3], 1, "reject", "wrong")
+    quality.set_gold(db, ids[3], 2, "I")
+    _alembic(settings, "downgrade", "0005")
+    with db.engine.connect() as conn:
+        assert not {"gold_label", "frame_review"} & set(inspect(conn).get_table_names())
+        row = conn.execute(text("SELECT status, label, method FROM consensus WHERE frame_id = 1")).one()
+        assert tuple(row) == ("resolved", "N", "unanimous")
+        assert conn.execute(text("SELECT count(*) FROM vote")).scalar() == 3
+    _alembic(settings, "upgrade", "head")
+    assert _schema_diff(settings) == []
+    assert votes.consensus_mismatches(db, 1) == []

@@ -177,3 +177,72 @@ def test_project_settings_presets_guidelines_examples_and_who_may_label(new_page
     assert "not one of the annotators" in dave.inner_text("#stage-error-text")
     for p in (page, ann, dave):
         assert p.js_errors == []
+
+
+def test_quality_control_spot_check_gold_undo_and_own_agreement(new_page, live: Live) -> None:
+    from app.core.db import get_database
+    from app.services import votes
+
+    db = get_database(live.settings)
+    frames = _project(live, "qcp")
+    people = _users(live)
+    ann, bob, cleo = people["ann"], people["bob"], people["cleo"]
+    for uid, label in zip((ann, bob, cleo), ("I", "N", "unsure"), strict=True):
+        votes.cast_vote(db, uid, frames[0], label)  # a tie: in review
+    for uid, label in zip((ann, bob, cleo), ("N", "I", "I"), strict=True):
+        votes.cast_vote(db, uid, frames[1], label)  # agreed on I: the one frame to spot-check
+    for uid, label in zip((ann, bob, cleo), ("N", "N", "I"), strict=True):
+        votes.cast_vote(db, uid, frames[2], label)
+    from app.models import User
+
+    with db.read() as session:
+        rita_id = session.exec(select(User.id).where(User.name == "rita")).one()
+    votes.adjudicate(db, rita_id, frames[2], "N")  # decided: not in the spot-check
+    rita = new_page("rita")
+
+    rita.goto("/projects/qcp/quality")
+    rita.wait_for_selector('#quality-app[data-state="ready"]')
+    assert rita.get_attribute("#spot-img", "data-frame-id") == str(frames[1])
+    rita.click("#spot-reject")  # a rejection needs a comment
+    rita.wait_for_selector(".toast.error")
+    assert "comment" in rita.inner_text(".toast.error")
+    rita.fill("#spot-comment", "Look again: the disk is still a gap away from the T")
+    rita.click("#spot-reject")
+    rita.wait_for_selector("#spot-empty:not([hidden])")
+    assert api(rita, f"/api/frames/{frames[1]}")["review"]["decision"] == "rejected"
+
+    rita.select_option("#gold-label", "I")  # frames[1] becomes gold with answer I: ann said N
+    rita.click(f'#gold-frames .thumb[data-frame="{frames[1]}"]')
+    rita.wait_for_selector(f'#gold-table tr[data-frame="{frames[1]}"]')
+    rita.reload()
+    rita.wait_for_selector('#quality-app[data-state="ready"]')
+    assert rita.inner_text('#q-annotators tr[data-user="ann"] .gold-acc') == "0% (1)"
+    assert rita.locator(f'#adj-table tr[data-frame="{frames[2]}"]').count() == 1
+
+    # the review queue: the tie, then the rejected frame; a decision is undone with Backspace
+    rita.goto("/projects/qcp/review")
+    rita.wait_for_selector('#review-app[data-state="frame"]')
+    assert rita.get_attribute("#frame-img", "data-frame-id") == str(frames[0])
+    rita.keyboard.press("c")
+    rita.wait_for_function(f"() => document.getElementById('frame-img').dataset.frameId === '{frames[1]}'")
+    assert rita.inner_text("#r-reason") == "rejected"
+    assert api(rita, f"/api/frames/{frames[0]}")["consensus"]["method"] == "adjudicated"
+    assert rita.is_visible('[data-testid="last-decision"]')
+    rita.keyboard.press("Backspace")
+    rita.wait_for_function(f"() => document.getElementById('frame-img').dataset.frameId === '{frames[0]}'")
+    consensus = api(rita, f"/api/frames/{frames[0]}")["consensus"]
+    assert (consensus["status"], consensus["method"]) == ("review", None)
+    assert not rita.is_visible('[data-testid="last-decision"]')
+
+    # ann sees her own agreement, her accuracy on check frames, and the reviewer's comment
+    page = new_page("ann")
+    page.goto("/projects/qcp")
+    page.wait_for_selector('#project-app[data-state="ready"]')
+    page.wait_for_function("() => document.getElementById('m-gold').textContent !== '–'")
+    assert page.inner_text("#m-gold") == "0%" and page.inner_text("#m-agree") == "100%"
+    feedback = page.locator(f'#m-feedback .feedback[data-frame="{frames[1]}"]')
+    assert "rejected" in feedback.inner_text() and "still a gap away" in feedback.inner_text()
+    page.goto("/projects/qcp/label")
+    page.wait_for_function("() => document.getElementById('my-agree').textContent === '100%'")
+    for p in (rita, page):
+        assert p.js_errors == []

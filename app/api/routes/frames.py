@@ -9,7 +9,7 @@ from fastapi.responses import FileResponse, JSONResponse, Response
 from pydantic import BaseModel, Field
 
 from app.api.deps import CurrentUser, DbDep, RowId, SettingsDep
-from app.models import Frame, Role
+from app.models import Frame, FrameReview, GoldLabel, Role
 from app.services import images
 from app.services import queue as queue_service
 from app.services import stuck as stuck_service
@@ -50,6 +50,11 @@ def get_frame(frame_id: RowId, user: CurrentUser, db: DbDep) -> dict:
         with db.read() as session:
             out["skipped_by"] = stuck_service.skipped_by(session, frame_id)
             out["actions"] = stuck_service.frame_actions(session, frame_id)
+            gold = session.get(GoldLabel, frame_id)
+            out["gold"] = gold.label if gold else None  # researchers only: annotators are never told
+            review = session.get(FrameReview, frame_id)
+            out["review"] = ({"decision": review.decision, "comment": review.comment, "at": review.at.isoformat()}
+                             if review else None)
     return out
 
 
