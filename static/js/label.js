@@ -62,6 +62,7 @@
   // ---- rendering ----
   function setState(name) { app.dataset.state = name; }
   function showOnly(which) {
+    if (which !== "frame") stopClip();
     $("stage-loading").hidden = which !== "loading";
     $("stage-done").hidden = which !== "done";
     $("stage-error").hidden = which !== "error";
@@ -120,6 +121,7 @@
   }
 
   async function renderFrame(frame) {
+    stopClip();
     state.current = frame;
     // Decode before swapping so the old frame never blinks to an empty box.
     const next = new Image();
@@ -392,10 +394,65 @@
     if (app.dataset.state !== "frame") return;
     if (ev.key === " " || ev.key === "Spacebar") { ev.preventDefault(); if (!ev.repeat) skip(); return; }
     if (ev.key === "Backspace") { ev.preventDefault(); if (!ev.repeat) undo(); return; }
+    if (ev.key === "Enter") { ev.preventDefault(); if (!ev.repeat) togglePlay(); return; }
     if (ev.repeat) return; // a held key must not cast a vote on every frame that follows
     const target = state.keyMap[ev.key.toLowerCase()];
     if (target) { ev.preventDefault(); vote(target); }
   });
+  // ---- motion context: play the episode's steps around the frame (GET /api/episodes/{id}/clip) ----
+  // The clip is fetched only when asked for (Enter or the button), its images decoded before it starts, then
+  // shown over the frame at the recorded rate, in a loop, until Enter again, a vote, or another frame.
+  const clip = { token: 0, timer: null, steps: [], at: 0, center: null };
+  function stopClip() {
+    clip.token += 1;
+    if (clip.timer) clearInterval(clip.timer);
+    clip.timer = null;
+    $("clip-img").hidden = true;
+    $("clip-bar").hidden = true;
+    app.dataset.playing = "off";
+    $("btn-play").setAttribute("aria-pressed", "false");
+    $("play-text").textContent = "Play ±1 s";
+  }
+  function showStep() {
+    const s = clip.steps[clip.at];
+    const view = $("clip-img");
+    view.src = s.image_url;
+    view.dataset.step = String(s.index);
+    const here = s.index === clip.center;
+    $("clip-caption").textContent = "step " + s.index + (here ? " · this frame" : " · " + (s.offset_s > 0 ? "+" : "") + s.offset_s.toFixed(1) + " s");
+    $("clip-bar").classList.toggle("at-frame", here);
+    $("clip-progress").style.width = (clip.steps.length > 1 ? (100 * clip.at) / (clip.steps.length - 1) : 100) + "%";
+  }
+  async function startClip() {
+    const frame = state.current;
+    if (!frame || frame.episode === null || frame.episode === undefined) return;
+    const token = ++clip.token;
+    app.dataset.playing = "loading";
+    $("btn-play").setAttribute("aria-pressed", "true");
+    $("play-text").textContent = "Loading…";
+    let data;
+    try {
+      data = await api("GET", "/api/episodes/" + encodeURIComponent(frame.episode) + "/clip?center=" + encodeURIComponent(frame.index));
+      const loaded = data.steps.map((s) => { const im = new Image(); im.src = s.image_url; return im; });
+      await Promise.all(loaded.map((im) => im.decode().catch(() => null)));
+    } catch (err) {
+      if (token === clip.token) { stopClip(); if (err.status !== 401) toast("Cannot play the episode: " + err.message, "error"); }
+      return;
+    }
+    if (token !== clip.token || state.current !== frame || !data.steps.length) return;
+    clip.steps = data.steps;
+    clip.center = data.center;
+    clip.at = 0;
+    showStep();
+    $("clip-img").hidden = false;
+    $("clip-bar").hidden = false;
+    app.dataset.playing = "on";
+    $("play-text").textContent = "Stop";
+    clip.timer = setInterval(() => { clip.at = (clip.at + 1) % clip.steps.length; showStep(); }, 1000 / (data.fps || 10));
+  }
+  function togglePlay() { if (app.dataset.playing === "on" || app.dataset.playing === "loading") stopClip(); else startClip(); }
+  $("btn-play").addEventListener("click", togglePlay);
+
   // Guidelines and each label's example frames (from the project settings), over the page; Esc closes.
   function renderGuide(project) {
     $("guide-text").replaceChildren(project.guidelines ? DASIP.markdown(project.guidelines)

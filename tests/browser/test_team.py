@@ -246,3 +246,39 @@ def test_quality_control_spot_check_gold_undo_and_own_agreement(new_page, live: 
     page.wait_for_function("() => document.getElementById('my-agree').textContent === '100%'")
     for p in (rita, page):
         assert p.js_errors == []
+
+
+def test_enter_plays_the_second_around_the_frame(new_page, live: Live) -> None:
+    _project(live, "clipp")
+    page = new_page("ann")
+    page.goto("/projects/clipp/label")
+    page.wait_for_selector('#label-app[data-state="frame"]')
+    frame = api(page, f"/api/frames/{page.get_attribute('#frame-img', 'data-frame-id')}")
+    requests: list[str] = []
+    page.on("request", lambda r: requests.append(r.url) if "/api/episodes/" in r.url else None)
+
+    page.keyboard.press("Enter")
+    page.wait_for_selector('#label-app[data-playing="on"]')
+    assert page.is_visible('[data-testid="clip"]')
+    seen = set()
+    for _ in range(30):  # 10 steps a second: a second of playing shows many different steps
+        seen.add(int(page.get_attribute("#clip-img", "data-step")))
+        page.wait_for_timeout(60)
+    clip = [r for r in requests if "/clip?center=" in r]
+    assert len(clip) == 1 and f"center={frame['index']}" in clip[0]
+    assert len(seen) >= 5 and all(abs(s - frame["index"]) <= 10 for s in seen)
+    assert any("/steps/" in r and r.endswith("/image") for r in requests)
+    assert page.get_attribute("#frame-img", "data-frame-id") == str(frame["id"])  # the frame itself stays
+
+    page.keyboard.press("Enter")  # again: stop
+    page.wait_for_selector('#label-app[data-playing="off"]')
+    assert not page.is_visible('[data-testid="clip"]')
+    page.keyboard.press("Enter")
+    page.wait_for_selector('#label-app[data-playing="on"]')
+    old = page.get_attribute("#frame-img", "data-frame-id")
+    page.keyboard.press("i")  # a vote while playing: the next frame, and the clip stops
+    page.wait_for_function("old => document.getElementById('frame-img').dataset.frameId !== old", arg=old)
+    assert page.get_attribute("#label-app", "data-playing") == "off"
+    assert api(page, f"/api/frames/{old}")["my_vote"] == "I"
+    assert page.locator("#filmstrip .thumb").count() >= 1 and page.locator("#tl-track .cell").count() >= 1
+    assert page.js_errors == []
