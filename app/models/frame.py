@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from sqlalchemy import CheckConstraint, Index, UniqueConstraint
+from sqlalchemy import CheckConstraint, Index, UniqueConstraint, text
 from sqlmodel import Field, SQLModel
 
 
@@ -12,7 +12,10 @@ class Frame(SQLModel, table=True):
         # The queue's breadth-first order: fewest votes first, then episode order.
         Index("ix_frame_queue", "project_id", "n_votes", "seq"),
         CheckConstraint("n_votes >= 0", name="n_votes_nonnegative"),
-        Index("ix_frame_k_override", "k_override"),  # the few frames with a lowered k, for the progress count
+        # The few frames with a lowered k, for the progress count: partial and covering, so the count reads
+        # only them (a plain index on k_override lost to ix_frame_queue in SQLite's planner).
+        Index("ix_frame_lowered", "project_id", "n_votes", "k_override", sqlite_where=text("k_override IS NOT NULL"),
+              postgresql_where=text("k_override IS NOT NULL")),
     )
     id: int | None = Field(default=None, primary_key=True)
     project_id: int = Field(foreign_key="project.id", ondelete="CASCADE")

@@ -131,9 +131,10 @@ def check_labels(labels: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "name": str(item.get("name") or letter)[:64],
                 "description": check_markdown(item.get("description") or "", f"labels[{i}].description",
                                               DESCRIPTION_MAX),
-                "examples": list(dict.fromkeys(examples)),
             }
         )
+        if "examples" in item:  # left out: a change keeps the label's examples (update_project)
+            out[-1]["examples"] = list(dict.fromkeys(examples))
     return out
 
 
@@ -252,7 +253,11 @@ def update_project(
 
 
 def _check_label_change(session: Session, project: Project, new_labels: list[dict[str, Any]]) -> None:
-    """Letters (and their order) only before the first vote; example frames must be the project's."""
+    """Letters (and their order) only before the first vote; example frames must be the project's; a label
+    given without examples keeps the ones it had."""
+    before = {x["letter"]: x.get("examples") or [] for x in project.labels}
+    for x in new_labels:
+        x.setdefault("examples", before.get(x["letter"], []))
     if [x["letter"] for x in new_labels] != letters(project):
         has_votes = session.exec(
             select(Vote.id).join(Frame, Frame.id == Vote.frame_id).where(Frame.project_id == project.id).limit(1)

@@ -241,7 +241,7 @@ def progress(db: Database, user_id: int, project_name: str) -> dict[str, Any]:
 # Each count is driven by the annotator's own rows (EXISTS on the frame), and "remaining" is the project's open
 # frames (a covering-index count) minus the ones this annotator voted or skipped: written as joins, SQLite's
 # planner scanned every frame of the project instead, ~20 ms a call at 20,000 frames on this machine. Frames whose
-# k a researcher lowered are few: the second count finds them through their own index (ix_frame_k_override).
+# k a researcher lowered are few: the second count reads only them (the partial covering index ix_frame_lowered).
 _PROGRESS = text(
     """
     SELECT

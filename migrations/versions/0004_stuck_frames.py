@@ -37,7 +37,9 @@ def upgrade() -> None:
     # a plain ADD COLUMN (no table copy on SQLite)
     with op.batch_alter_table('frame', schema=None) as batch_op:
         batch_op.add_column(sa.Column('k_override', sa.Integer(), nullable=True))
-        batch_op.create_index('ix_frame_k_override', ['k_override'], unique=False)
+        batch_op.create_index('ix_frame_lowered', ['project_id', 'n_votes', 'k_override'], unique=False,
+                              sqlite_where=sa.text('k_override IS NOT NULL'),
+                              postgresql_where=sa.text('k_override IS NOT NULL'))
 
 
 def downgrade() -> None:
@@ -55,7 +57,7 @@ def downgrade() -> None:
             "UPDATE consensus SET status = 'open', label = NULL, method = NULL "
             "WHERE frame_id = :f AND adjudicated_label IS NULL AND n_votes < :k"), {"f": frame_id, "k": project_k})
     with op.batch_alter_table('frame', schema=None) as batch_op:
-        batch_op.drop_index('ix_frame_k_override')
+        batch_op.drop_index('ix_frame_lowered')
     if conn.dialect.name == "sqlite":
         # batch mode would copy the frame table, and dropping the old one cascades to every vote (foreign keys
         # are on); SQLite >= 3.35 drops a plain column in place

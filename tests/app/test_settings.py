@@ -83,6 +83,9 @@ def test_bad_settings_are_refused_with_a_message(app, db, five) -> None:
     assert r.status_code == 200, r.text
     project = client_for(app, tokens["a2"]).get("/api/projects/toy").json()
     assert project["labels"][0]["examples"] == [2, 3] and project["guidelines"].startswith("## Push-T")
+    # a label set given without examples (an older client) keeps them
+    bare = [{"letter": x["letter"], "name": x["name"], "description": x["description"]} for x in project["labels"]]
+    assert admin.patch("/api/projects/toy", json={"labels": bare}).json()["labels"][0]["examples"] == [2, 3]
     assert client_for(app, tokens["researcher"]).patch("/api/projects/toy", json={"guidelines": "x"}).status_code == 403
 
 
