@@ -87,8 +87,9 @@ class ConsensusStatus(StrEnum):
 
 
 class ConsensusMethod(StrEnum):
-    unanimous = "unanimous"
-    majority = "majority"
+    unanimous = "unanimous"  # every vote is the label
+    majority = "majority"  # more than half of the votes
+    plurality = "plurality"  # the most votes, but not more than half (only the plurality rule resolves it)
     adjudicated = "adjudicated"
 
 
@@ -107,4 +108,48 @@ class Consensus(SQLModel, table=True):
     adjudicated_label: str | None = Field(default=None, max_length=16)
     adjudicated_by: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
     adjudicated_at: dt.datetime | None = None
+    # A reviewer's decision on the frame's votes ("accepted" / "rejected"; the comment is in frame_review): a
+    # rejected frame is in review until a researcher adjudicates it or withdraws the rejection.
+    review_decision: str | None = Field(default=None, max_length=16)
     updated_at: dt.datetime = Field(default_factory=utcnow)
+
+
+class FrameAction(SQLModel, table=True):
+    """What a researcher did to a frame outside the votes: reassign (clear a skip), lower its k, adjudicate,
+    undo an adjudication, accept or reject its votes. One row each, with the details (reason, old and new)."""
+
+    __tablename__ = "frame_action"
+    __table_args__ = (Index("ix_frame_action_project_at", "project_id", "at"),)
+    id: int | None = Field(default=None, primary_key=True)
+    project_id: int = Field(foreign_key="project.id", ondelete="CASCADE")
+    frame_id: int = Field(foreign_key="frame.id", index=True, ondelete="CASCADE")
+    user_id: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
+    action: str = Field(max_length=32)
+    detail: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))
+    at: dt.datetime = Field(default_factory=utcnow)
+
+
+class GoldLabel(SQLModel, table=True):
+    """A researcher's known answer for a frame. The frame stays in the queue like any other (annotators are never
+    told it is gold); votes on it measure each annotator's accuracy."""
+
+    __tablename__ = "gold_label"
+    frame_id: int = Field(foreign_key="frame.id", primary_key=True, ondelete="CASCADE")
+    project_id: int = Field(foreign_key="project.id", index=True, ondelete="CASCADE")
+    label: str = Field(max_length=16)
+    created_by: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
+    created_at: dt.datetime = Field(default_factory=utcnow)
+
+
+class FrameReview(SQLModel, table=True):
+    """A reviewer's current decision on a frame's votes, with the comment its annotators see (the history of
+    decisions is in frame_action)."""
+
+    __tablename__ = "frame_review"
+    frame_id: int = Field(foreign_key="frame.id", primary_key=True, ondelete="CASCADE")
+    project_id: int = Field(foreign_key="project.id", index=True, ondelete="CASCADE")
+    decision: str = Field(max_length=16)  # accepted / rejected
+    comment: str = Field(default="", max_length=1000)
+    reviewer_id: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
+    label: str | None = Field(default=None, max_length=16)  # the consensus label the decision was about
+    at: dt.datetime = Field(default_factory=utcnow)

@@ -16,23 +16,39 @@
     const complete = (pr.resolved || 0) + (pr.review || 0);
     $("s-complete").textContent = fmt.int(complete) + " / " + fmt.int(total);
     $("s-complete-bar").style.width = (total ? (100 * complete) / total : 0).toFixed(1) + "%";
-    $("s-complete-hint").textContent = total ? fmt.pct(complete / total, 1) + " of the project's frames" : "";
+    $("s-complete-hint").textContent = total ? fmt.pct(complete / total, 1) + " of the project's frames" +
+      (pr.stuck ? " · " + fmt.int(pr.stuck) + " stuck" : "") : "";
+    // Stuck: open frames the project's annotators can no longer give their k votes (someone skipped them).
+    $("p-stuck").hidden = !pr.stuck;
+    if (pr.stuck) {
+      $("p-stuck-count").textContent = fmt.int(pr.stuck) + (pr.stuck === 1 ? " frame is" : " frames are") + " stuck:";
+      $("p-stuck-text").textContent = "the annotators who may label here cannot give " + (pr.stuck === 1 ? "it" : "them") +
+        " the " + p.k + " votes each frame needs (someone skipped " + (pr.stuck === 1 ? "it" : "them") + "). " +
+        (me.is_researcher ? "Reassign, lower the frame's k with a reason, or adjudicate." : "A researcher resolves them.");
+    }
     const mine = p.progress || {};
     $("s-today").textContent = fmt.int(mine.done_today);
     $("s-remaining").textContent = fmt.int(mine.remaining) + " frames remaining for you";
     $("s-votes").textContent = fmt.int(pr.votes);
     const review = pr.review;
-    $("s-review").textContent = fmt.int(review) + " frames in review";
+    $("s-review").textContent = fmt.int(review) + " frames in review" + (pr.stuck ? " · " + fmt.int(pr.stuck) + " stuck" : "");
     const link = $("review-link");
-    if (link && review) link.textContent = "Review queue (" + review + ")";
+    if (link && (review || pr.stuck)) link.textContent = "Review queue (" + ((review || 0) + (pr.stuck || 0)) + ")";
     // Everyone's votes per minute by mode (people only, active time): GET /api/projects/{p} gives it to annotators too.
     if (p.votes_per_minute) showRates(p.votes_per_minute.frame, p.votes_per_minute.timeline);
 
     const body = $("label-table").querySelector("tbody");
     body.replaceChildren();
-    (p.labels || []).forEach((l, i) => body.appendChild(el("tr", {},
+    (p.labels || []).forEach((l, i) => body.appendChild(el("tr", { "data-letter": l.letter },
       el("td", { style: { width: "36px" } }, el("span", { class: "chip", style: { "--chip": labelColor(i) }, text: l.letter })),
-      el("td", {}, el("strong", { text: l.name || l.letter }), el("div", { class: "small muted", text: l.description || "" })))));
+      el("td", {}, el("strong", { text: l.name || l.letter }),
+        el("div", { class: "small muted guide-text" }, DASIP.markdown(l.description || "")),
+        (l.examples || []).length ? el("div", { class: "examples" }, l.examples.map((fid) => el("div", { class: "ex" },
+          el("img", { src: "/api/frames/" + encodeURIComponent(fid) + "/image", alt: "example of " + l.letter })))) : null))));
+    // The consensus rule, named as what it is.
+    $("rule-text").textContent = p.consensus ? "Consensus: " + p.consensus.text + "." : "";
+    $("guide-card").hidden = !p.guidelines;
+    $("guide-text").replaceChildren(DASIP.markdown(p.guidelines || ""));
   }
 
   function showRates(frame, timeline) {
@@ -60,6 +76,27 @@
     }
   }
 
+  // The caller's own quality: agreement with the consensus, accuracy on gold frames (which ones is never said),
+  // and reviewers' decisions with their comments on frames they voted.
+  async function loadMine() {
+    try {
+      const q = await api("GET", "/api/projects/" + P + "/my-quality");
+      $("m-agree").textContent = q.agreement_with_consensus === null ? "–" : fmt.pct(q.agreement_with_consensus, 0);
+      $("m-agree-hint").textContent = "over " + fmt.int(q.resolved_voted) + " resolved frames you voted";
+      $("m-gold").textContent = q.gold.accuracy === null ? "–" : fmt.pct(q.gold.accuracy, 0);
+      $("m-gold-hint").textContent = q.gold.votes ? q.gold.correct + " of " + q.gold.votes + " right" : "none voted yet";
+      $("m-reviews").textContent = fmt.int(q.reviews.accepted) + " · " + fmt.int(q.reviews.rejected);
+      $("m-feedback").replaceChildren(...q.feedback.slice(0, 10).map((f) => el("div", { class: "row feedback", "data-frame": f.frame_id },
+        el("img", { src: f.image_url, alt: "", style: { width: "48px", height: "48px", imageRendering: "pixelated", borderRadius: "4px" } }),
+        el("div", { style: { flex: "1" } },
+          el("span", { class: "badge " + (f.decision === "rejected" ? "bad" : "ok"), text: f.decision }),
+          " your vote " + f.my_label + (f.consensus ? " · consensus " + f.consensus : "") + (f.reviewer ? " · " + f.reviewer : ""),
+          f.comment ? el("div", { class: "small comment", text: "“" + f.comment + "”" }) : null))));
+    } catch (err) {
+      if (err.status !== 401) $("m-feedback").replaceChildren(el("span", { class: "muted", text: "Unavailable: " + err.message }));
+    }
+  }
+
   async function loadSnapshots() {
     const table = $("snap-table");
     if (!table) return;
@@ -75,6 +112,20 @@
     } catch (err) {
       if (err.status !== 401) body.replaceChildren(el("tr", {}, el("td", { colspan: 4, class: "muted", text: "Snapshots unavailable: " + err.message })));
     }
+  }
+
+  // What an export leaves out and why (X-DASIP-Left-Out: N, X-DASIP-Left-Out-Why: waiting=a; stuck=b; review=c).
+  function leftOut(headers) {
+    const total = Number(headers.get("x-dasip-left-out") || 0);
+    if (!total) return "No frame left out.";
+    const why = {};
+    (headers.get("x-dasip-left-out-why") || "").split(";").forEach((part) => {
+      const [key, value] = part.split("=");
+      if (key && value) why[key.trim()] = Number(value);
+    });
+    const words = [["waiting", "waiting for votes"], ["stuck", "stuck"], ["review", "in review"]]
+      .filter(([key]) => why[key]).map(([key, text]) => fmt.int(why[key]) + " " + text);
+    return fmt.int(total) + " frame" + (total === 1 ? "" : "s") + " left out (no consensus yet): " + words.join(", ") + ".";
   }
 
   // Downloads go through fetch, so a failed export shows its message instead of a JSON file download.
@@ -101,7 +152,7 @@
       a.remove();
       setTimeout(() => URL.revokeObjectURL(url), 10000);
       const snap = resp.headers.get("x-dasip-snapshot");
-      toast("Exported " + name + (snap ? " (snapshot " + snap + ")" : "") + ".", "ok");
+      toast("Exported " + name + (snap ? " (snapshot " + snap + ")" : "") + ". " + leftOut(resp.headers), "ok", 8000);
       loadSnapshots();
     } catch (err) {
       toast("Export failed: " + err.message, "error");
@@ -139,6 +190,7 @@
       return;
     }
     loadEpisodes();
+    loadMine();
     if (me.is_researcher) loadSnapshots();
   }
   start();

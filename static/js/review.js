@@ -51,9 +51,10 @@
     $("frame-info").textContent = epName + " · step " + (f.index !== undefined ? f.index : "?") + " · frame " + id;
     show("frame");
     const c = f.consensus || {};
-    const reasons = { tie: "tied votes", unsure: "too many “unsure”" };
+    const reasons = { tie: "tied votes", unsure: "too many “unsure”", stuck: "stuck" };
     const reason = item.reason || c.reason;
     $("r-reason").textContent = reasons[reason] || reason || "in review";
+    showStuck(reason === "stuck" ? item : null);
     const counts = f.distribution || c.counts || item.counts || {};
     const total = Object.values(counts).reduce((s, v) => s + Number(v || 0), 0);
     const dist = $("r-dist");
@@ -75,6 +76,55 @@
     (f.neighbours || []).forEach((n) => strip.appendChild(el("div", { class: "thumb" + (n.id === id || n.current ? " current" : "") },
       el("img", { src: n.image_url, alt: "" }), el("span", { class: "idx", text: String(n.index) }))));
   }
+
+  // A stuck frame: who skipped it (give it back to them), or lower its own k with a reason.
+  function showStuck(item) {
+    $("r-stuck").hidden = !item;
+    if (!item) return;
+    $("r-stuck-why").textContent = "It has " + item.n_votes + " of its " + item.k + " votes and " + item.why + ".";
+    const box = $("r-reassign");
+    box.replaceChildren();
+    (item.skipped_by || []).forEach((name) => box.appendChild(el("button", {
+      type: "button", class: "btn small", "data-reassign": name, text: "Give back to " + name,
+      onclick: () => act(() => api("POST", "/api/frames/" + encodeURIComponent(item.id) + "/reassign", { user: name }),
+        "Frame " + item.id + " goes back to " + name + "'s queue."),
+    })));
+    const k = $("r-lower-k");
+    k.max = String(item.k - 1);
+    k.value = String(Math.max(1, item.n_votes));
+    $("r-lower-reason").value = "";
+  }
+
+  // One remedy for the current frame; on success it leaves the queue.
+  async function act(request, message) {
+    if (!state.current || state.busy) return;
+    state.busy = true;
+    try {
+      await request();
+      state.done += 1;
+      $("r-done").textContent = String(state.done);
+      const left = Math.max(0, Number($("r-left").textContent.replace(/,/g, "")) - 1);
+      $("r-left").textContent = fmt.int(left);
+      toast(message, "ok", 2000);
+      state.queue.splice(state.at, 1);
+      state.at -= 1;
+      await advance();
+    } catch (err) {
+      if (err.status !== 401) toast("Not saved: " + err.message, "error");
+    } finally {
+      state.busy = false;
+    }
+  }
+
+  $("r-lower").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    if (!state.current) return;
+    const id = state.current.id;
+    const k = Number($("r-lower-k").value);
+    const reason = $("r-lower-reason").value;
+    act(() => api("PUT", "/api/frames/" + encodeURIComponent(id) + "/k", { k: k, reason: reason }),
+      "Frame " + id + " now needs " + k + " vote" + (k === 1 ? "" : "s") + ".");
+  });
 
   async function loadQueue() {
     try {
@@ -105,6 +155,8 @@
       const left = Math.max(0, Number($("r-left").textContent.replace(/,/g, "")) - 1);
       $("r-left").textContent = fmt.int(left);
       toast("Frame " + state.current.id + " decided: " + letter + ".", "ok", 1500);
+      state.last = { id: state.current.id, item: state.queue[state.at], letter: letter };
+      showLast();
       state.queue.splice(state.at, 1);
       state.at -= 1;
       await advance();
@@ -115,7 +167,39 @@
     }
   }
 
+  // The last decision of this page can be taken back: the frame gets what the decision replaced, and comes back.
+  function showLast() {
+    $("r-last").hidden = !state.last;
+    if (state.last) $("r-last-text").textContent = "Frame " + state.last.id + " decided: " + state.last.letter;
+  }
+  async function undoLast() {
+    const last = state.last;
+    if (!last || state.busy) return;
+    state.busy = true;
+    try {
+      const c = await api("POST", "/api/frames/" + encodeURIComponent(last.id) + "/adjudication/undo");
+      state.last = null;
+      showLast();
+      state.done = Math.max(0, state.done - 1);
+      $("r-done").textContent = String(state.done);
+      toast("Decision on frame " + last.id + " undone (" + (c.label ? c.label : c.status) + ").", "ok", 1500);
+      if (c.status !== "resolved" && last.item) {  // back in review: show it again, the current frame comes next
+        const pos = Math.max(0, Math.min(state.at, state.queue.length));
+        state.queue.splice(pos, 0, last.item);
+        state.at = pos;
+        $("r-left").textContent = fmt.int(Number($("r-left").textContent.replace(/,/g, "")) + 1);
+        await showFrame(last.item);
+      }
+    } catch (err) {
+      if (err.status !== 401) toast("Not undone: " + err.message, "error");
+    } finally {
+      state.busy = false;
+    }
+  }
+  $("r-undo").addEventListener("click", undoLast);
+
   document.addEventListener("keydown", (ev) => {
+    if (!DASIP.isTyping(ev) && ev.key === "Backspace" && !ev.repeat && state.last) { ev.preventDefault(); undoLast(); return; }
     if (DASIP.isTyping(ev) || ev.ctrlKey || ev.metaKey || ev.altKey || ev.repeat || app.dataset.state !== "frame") return;
     if (ev.key === " ") { ev.preventDefault(); advance(); return; }
     const letter = state.keyMap[ev.key.toLowerCase()];
