@@ -5,7 +5,8 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 PIP    := $(BIN)/python -m pip
-PYTEST_ARGS ?=
+# pytest-xdist: one worker per core; a test file stays on one worker (its module fixtures are built once)
+PYTEST_ARGS ?= -n 2 --dist loadfile
 
 # Tests and CI: one thread per process (the machine is shared), nothing from a model hub,
 # MuJoCo renders offscreen through OSMesa on machines without a GPU.
