@@ -86,10 +86,6 @@ def import_path(
 
     `progress(fraction, message)` hears of each stage and of the frames stored; `check()` is called between
     frames and may raise to stop the import (a cancelled job): everything written so far is removed."""
-    from policy.episodes import EpisodeFormatError
-    from policy.episodes.extract import extract_frames
-    from policy.episodes.importers import detect_format, import_to_store
-
     if every < 1:
         raise Invalid(f"every: must be at least 1, not {every}")
     source = Path(source)
@@ -106,89 +102,13 @@ def import_path(
     label = display_name or source.name
     say = progress or (lambda _f, _m: None)
     try:
-        try:
-            fmt = detect_format(source)
-            say(0.05, f"{label}: reading it as {fmt} into an episode store")
-            store = import_to_store(source, dest)
-            picks = extract_frames(store, every=every, adaptive=adaptive)
-        except EpisodeFormatError as exc:
-            raise Invalid(str(exc)) from None
-        if not store.image_keys:
-            raise Invalid(f"{display_name or source.name}: holds no image array, so there is nothing to label")
-        image_key = "img" if "img" in store.image_keys else store.image_keys[0]
-        letters = store.phase_letters
-        phases = store.load(["phase"])["phase"] if "phase" in store.keys else None
-
-        frame_rows: list[dict] = []
-        say(0.3, f"{label}: {store.n_episodes} episodes; storing {len(picks)} frames")
-        # a stop is looked for at every 2% of the frames, progress said at every 10% (each message is a log line)
-        check_every, say_every = max(len(picks) // 50, 1), max(len(picks) // 10, 1)
-        for n, pick in enumerate(picks):
-            if check is not None and n % check_every == 0:
-                check()
-            if n and n % say_every == 0:
-                say(0.3 + 0.6 * n / len(picks), f"{label}: {n} of {len(picks)} frames stored")
-            img = store.frame(pick.episode, pick.index, image_key)
-            digest, ext, new = images.store_image(settings.frames_dir, img)
-            if new:
-                new_files.append(images.image_path(settings.frames_dir, digest, ext))
-            phase = None
-            if phases is not None:
-                code = int(phases[store.episodes[pick.episode].start + pick.index])
-                phase = letters[code] if 0 <= code < len(letters) else None
-            frame_rows.append(
-                {"episode": pick.episode, "index": pick.index, "reason": pick.reason, "hash": digest, "ext": ext,
-                 "h": int(img.shape[0]), "w": int(img.shape[1]), "phase": phase}
-            )
-        name = label
+        fmt, store, picks = _read_source(source, dest, every, adaptive, label, say)
+        frame_rows = _store_frames(settings, store, picks, new_files, label, say, check)
         say(0.92, f"{label}: writing {store.n_episodes} episodes and {len(frame_rows)} frames to the database")
+        batch = _ImportBatch(label, store_dir, fmt, every, adaptive, created_by, store, frame_rows, len(new_files))
 
         def tx(session: Session) -> ImportResult:
-            project = _project_for_import(session, project_name, create, created_by, str(store.attrs.get("env") or ""))
-            dataset = Dataset(
-                project_id=project.id, name=name[:255], store_dir=store_dir, source_format=fmt, every=every,
-                adaptive=adaptive, created_by=created_by,
-            )
-            session.add(dataset)
-            session.flush()
-            next_pos = session.exec(
-                select(func.coalesce(func.max(Episode.position), -1)).where(Episode.project_id == project.id)
-            ).one() + 1
-            seq = session.exec(
-                select(func.coalesce(func.max(Frame.seq), -1)).where(Frame.project_id == project.id)
-            ).one() + 1
-            stem = _unique_stem(session, project, _store_name(Path(name)))
-            episode_ids: dict[int, int] = {}
-            for offset, info in enumerate(store.episodes):
-                ep = Episode(
-                    project_id=project.id, dataset_id=dataset.id, source_index=info.index,
-                    position=next_pos + offset, name=f"{stem}/ep{info.index:04d}", length=info.length,
-                    env=str(info.env or store.attrs.get("env") or "")[:64],
-                    seed=int(info.seed) if isinstance(info.seed, int) else None,
-                    success=bool(info.success) if info.success is not None else None,
-                )
-                session.add(ep)
-                session.flush()
-                episode_ids[info.index] = ep.id
-            frames = []
-            for row in sorted(frame_rows, key=lambda r: (r["episode"], r["index"])):
-                frame = Frame(
-                    project_id=project.id, episode_id=episode_ids[row["episode"]], index=row["index"], seq=seq,
-                    image_hash=row["hash"], image_ext=row["ext"], width=row["w"], height=row["h"],
-                    phase=row["phase"], pick_reason=row["reason"][:64],
-                )
-                seq += 1
-                frames.append(frame)
-            session.add_all(frames)
-            session.flush()
-            session.add_all(
-                [FrameSlot(frame_id=f.id, slot=s) for f in frames for s in range(project.k)]
-                + [Consensus(frame_id=f.id, project_id=project.id) for f in frames]
-            )
-            dataset.n_episodes, dataset.n_frames = len(episode_ids), len(frames)
-            session.add(dataset)
-            session.flush()
-            return ImportResult(project.name, dataset.id, name, fmt, len(episode_ids), len(frames), len(new_files))
+            return _insert_import(session, project_name, create, batch)
 
         # With `create`, two imports may race to create the same project: the loser runs again and finds it.
         return db.run_write(tx, attempts=3 if create else 1)
@@ -197,6 +117,119 @@ def import_path(
         for path in new_files:
             path.unlink(missing_ok=True)
         raise
+
+
+def _read_source(source: Path, dest: Path, every: int, adaptive: bool, label: str, say: Progress) -> tuple:
+    """Convert the source into an episode store at `dest` and pick its frames: (format, store, picks)."""
+    from policy.episodes import EpisodeFormatError
+    from policy.episodes.extract import extract_frames
+    from policy.episodes.importers import detect_format, import_to_store
+
+    try:
+        fmt = detect_format(source)
+        say(0.05, f"{label}: reading it as {fmt} into an episode store")
+        store = import_to_store(source, dest)
+        picks = extract_frames(store, every=every, adaptive=adaptive)
+    except EpisodeFormatError as exc:
+        raise Invalid(str(exc)) from None
+    if not store.image_keys:
+        raise Invalid(f"{label}: holds no image array, so there is nothing to label")
+    return fmt, store, picks
+
+
+def _store_frames(settings: Settings, store, picks: list, new_files: list[Path], label: str, say: Progress,
+                  check: Callable[[], None] | None) -> list[dict]:
+    """Store each picked frame's image (content-addressed, once) and return one row per frame; images new to
+    the frame store are appended to `new_files` as they are written, so a failure can remove them."""
+    image_key = "img" if "img" in store.image_keys else store.image_keys[0]
+    letters = store.phase_letters
+    phases = store.load(["phase"])["phase"] if "phase" in store.keys else None
+    frame_rows: list[dict] = []
+    say(0.3, f"{label}: {store.n_episodes} episodes; storing {len(picks)} frames")
+    # a stop is looked for at every 2% of the frames, progress said at every 10% (each message is a log line)
+    check_every, say_every = max(len(picks) // 50, 1), max(len(picks) // 10, 1)
+    for n, pick in enumerate(picks):
+        if check is not None and n % check_every == 0:
+            check()
+        if n and n % say_every == 0:
+            say(0.3 + 0.6 * n / len(picks), f"{label}: {n} of {len(picks)} frames stored")
+        img = store.frame(pick.episode, pick.index, image_key)
+        digest, ext, new = images.store_image(settings.frames_dir, img)
+        if new:
+            new_files.append(images.image_path(settings.frames_dir, digest, ext))
+        phase = None
+        if phases is not None:
+            code = int(phases[store.episodes[pick.episode].start + pick.index])
+            phase = letters[code] if 0 <= code < len(letters) else None
+        frame_rows.append(
+            {"episode": pick.episode, "index": pick.index, "reason": pick.reason, "hash": digest, "ext": ext,
+             "h": int(img.shape[0]), "w": int(img.shape[1]), "phase": phase}
+        )
+    return frame_rows
+
+
+@dataclass(frozen=True)
+class _ImportBatch:
+    """What one import writes to the database, gathered before its transaction."""
+
+    name: str
+    store_dir: str
+    fmt: str
+    every: int
+    adaptive: bool
+    created_by: int | None
+    store: object  # policy.episodes.store.EpisodeStore
+    frame_rows: list[dict]
+    new_images: int
+
+
+def _insert_import(session: Session, project_name: str, create: bool, b: _ImportBatch) -> ImportResult:
+    """Dataset, episodes, frames, slots and empty consensus rows of one import (inside its one transaction)."""
+    store = b.store
+    project = _project_for_import(session, project_name, create, b.created_by, str(store.attrs.get("env") or ""))
+    dataset = Dataset(
+        project_id=project.id, name=b.name[:255], store_dir=b.store_dir, source_format=b.fmt, every=b.every,
+        adaptive=b.adaptive, created_by=b.created_by,
+    )
+    session.add(dataset)
+    session.flush()
+    next_pos = session.exec(
+        select(func.coalesce(func.max(Episode.position), -1)).where(Episode.project_id == project.id)
+    ).one() + 1
+    seq = session.exec(
+        select(func.coalesce(func.max(Frame.seq), -1)).where(Frame.project_id == project.id)
+    ).one() + 1
+    stem = _unique_stem(session, project, _store_name(Path(b.name)))
+    episode_ids: dict[int, int] = {}
+    for offset, info in enumerate(store.episodes):
+        ep = Episode(
+            project_id=project.id, dataset_id=dataset.id, source_index=info.index,
+            position=next_pos + offset, name=f"{stem}/ep{info.index:04d}", length=info.length,
+            env=str(info.env or store.attrs.get("env") or "")[:64],
+            seed=int(info.seed) if isinstance(info.seed, int) else None,
+            success=bool(info.success) if info.success is not None else None,
+        )
+        session.add(ep)
+        session.flush()
+        episode_ids[info.index] = ep.id
+    frames = []
+    for row in sorted(b.frame_rows, key=lambda r: (r["episode"], r["index"])):
+        frames.append(Frame(
+            project_id=project.id, episode_id=episode_ids[row["episode"]], index=row["index"], seq=seq,
+            image_hash=row["hash"], image_ext=row["ext"], width=row["w"], height=row["h"],
+            phase=row["phase"], pick_reason=row["reason"][:64],
+        ))
+        seq += 1
+    session.add_all(frames)
+    session.flush()
+    session.add_all(
+        [FrameSlot(frame_id=f.id, slot=s) for f in frames for s in range(project.k)]
+        + [Consensus(frame_id=f.id, project_id=project.id) for f in frames]
+    )
+    dataset.n_episodes, dataset.n_frames = len(episode_ids), len(frames)
+    session.add(dataset)
+    session.flush()
+    return ImportResult(project.name, dataset.id, b.name, b.fmt, len(episode_ids), len(frames), b.new_images)
 
 
 def _project_for_import(session: Session, name: str, create: bool, created_by: int | None, env: str = "") -> Project:
