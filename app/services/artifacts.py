@@ -154,10 +154,22 @@ def import_artifact(db: Database, settings: Settings, src: Path, *, name: str | 
 # ------------------------------------------------------------------------------------------- reading
 
 
+def beats_baseline(metrics: dict[str, Any] | None) -> bool | None:
+    """Whether the held-out accuracy is above always answering the training split's majority label (None when
+    either number is missing). A classifier that does not beat it carries no information about the frame, so the
+    pages flag it and the Rollouts page never ticks it for the user."""
+    m = metrics or {}
+    acc, base = m.get("accuracy"), m.get("baseline_accuracy")
+    if not isinstance(acc, int | float) or not isinstance(base, int | float):
+        return None
+    return bool(acc > base)
+
+
 def artifact_dict(a: Artifact, project: str | None = None) -> dict[str, Any]:
     return {
         "id": a.id, "kind": a.kind, "name": a.name, "project": project, "snapshot_id": a.snapshot_id,
         "snapshot_hash": a.snapshot_hash, "env": a.env, "classes": a.classes, "metrics": a.metrics,
+        "beats_baseline": beats_baseline(a.metrics),
         "mapping_version": a.mapping_version, "size_bytes": a.size_bytes, "job_id": a.job_id,
         "created_at": a.created_at.isoformat() if a.created_at else None,
     }

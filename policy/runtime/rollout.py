@@ -126,11 +126,14 @@ def run_episodes(controller: Controller, envs: Sequence[Any], seeds: Sequence[in
                  video_episodes: int | None = None, video_prefix: str = "",
                  on_episode: Callable[[dict[str, Any]], None] | None = None,
                  should_stop: ShouldStop | None = None,
-                 decided: Callable[[list[dict[str, Any]]], bool] | None = None) -> list[dict[str, Any]]:
+                 decided: Callable[[list[dict[str, Any]]], bool] | None = None,
+                 on_step: Callable[[float], None] | None = None) -> list[dict[str, Any]]:
     """Run one episode per env seed with `controller`, `len(envs)` at a time; episode records in seed order.
 
     `decided(records so far)` is asked after every finished episode: True ends the run there (the episodes
-    still running are dropped; only finished ones are returned, in seed order).
+    still running are dropped; only finished ones are returned, in seed order). `on_step(episodes done)` is
+    called after every control step with the finished episodes plus each running one's share of its step
+    limit, so a long episode shows progress before it ends.
     """
     pending = deque(int(s) for s in seeds)
     video_seeds = set(list(seeds)[: len(seeds) if video_episodes is None else video_episodes]) if video_dir else set()
@@ -214,6 +217,9 @@ def run_episodes(controller: Controller, envs: Sequence[Any], seeds: Sequence[in
                 log["sim_s"][-1] = sim
                 if done:
                     finish(slot)
+            if on_step is not None:
+                on_step(len(records) + sum(min(1.0, ep.env.t / max(1, ep.env.max_steps))
+                                           for ep in running if ep is not None))
     except _Decided:
         pass  # the caller has what it needs: the episodes still running are dropped
     return [records[int(s)] for s in seeds if int(s) in records]
@@ -273,6 +279,7 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], policy: Any,
     total = len(plan.modes) * len(plan.inference_seeds) * len(seeds)
     done_units = 0
     mode_results: dict[str, dict[str, Any]] = {}
+    tell(0.0, f"starting {min(cfg.vector, cfg.episodes)} {cfg.env} environments")
     envs = _make_envs(cfg, plan.policy, min(cfg.vector, cfg.episodes), env_factory)
     started = time.perf_counter()
     try:
@@ -301,17 +308,28 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], policy: Any,
             t_mode = time.perf_counter()
             episodes: list[dict[str, Any]] = []
             for si, sample_seed in enumerate(plan.inference_seeds):
-                def on_episode(rec: dict[str, Any], _mode: ModeSpec = mode, _s: int = sample_seed) -> None:
+                # one message per finished episode (each is a log line); the fraction moves every control step
+                where = f"{mode.title}, inference seed {sample_seed}"
+                status = [f"{where}: episodes 1-{min(len(envs), len(seeds))} of {len(seeds)} running"]
+                base = done_units
+                tell(base / total, status[0])
+
+                def on_episode(rec: dict[str, Any], _where: str = where, _status: list[str] = status,
+                               _b: int = base) -> None:
                     nonlocal done_units
                     done_units += 1
-                    tell(done_units / total, f"{_mode.title}, inference seed {_s}: episode seed {rec['seed']} "
-                                             f"{'success' if rec['success'] else 'failure'}")
+                    _status[0] = (f"{_where}: episode {done_units - _b} of {len(seeds)} done (seed {rec['seed']}, "
+                                  f"{'success' if rec['success'] else 'failure'})")
+                    tell(done_units / total, _status[0])
+
+                def on_step(done: float, _b: int = base, _status: list[str] = status) -> None:
+                    tell(min(total, _b + done) / total, _status[0])
 
                 episodes += run_episodes(
                     controller, envs, seeds, sample_seed, title=mode.title,
                     video_dir=video_dir if si == 0 else None, video_size=cfg.video_size,
                     video_episodes=cfg.video_episodes, video_prefix=f"{_slug(mode.name)}_s{sample_seed}_",
-                    on_episode=on_episode, should_stop=should_stop)
+                    on_episode=on_episode, should_stop=should_stop, on_step=on_step)
             mapping = None if controller.source is None else {k: str(v) for k, v in controller.mapping.items()}
             mode_results[mode.name] = {
                 "name": mode.name, "kind": mode.kind, "title": mode.title,

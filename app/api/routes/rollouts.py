@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Query
 from fastapi.responses import FileResponse
+from pydantic import BaseModel, ConfigDict
 
 from app.api.deps import MAX_ID, DbDep, PlainInt, ResearcherUser, SettingsDep
 from app.jobs import service as job_service
+from app.jobs.kinds import get_kind
+from app.jobs.kinds.rollout import RolloutJob, planned_rollout
+from app.jobs.registry import SubmitContext, check_params
+from app.services import rollout_plan as plan_service
 from app.services import rollouts as rollout_service
 
 router = APIRouter(prefix="/api/rollouts", tags=["rollouts"])
@@ -28,6 +33,30 @@ def list_rollouts(_user: ResearcherUser, db: DbDep,
         out += job_service.list_jobs(db, kind=kind, limit=limit)
     out.sort(key=lambda j: j["id"], reverse=True)
     return out[:limit]
+
+
+class EstimateRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    params: dict[str, Any] = {}
+
+
+@router.get("/defaults")
+def rollout_defaults(_user: ResearcherUser, db: DbDep, settings: SettingsDep,
+                     policy: Annotated[str | None, Query(max_length=200)] = None) -> dict:
+    """The Rollouts form's starting values for a checkpoint (default: repo-pusht_lowdim_v2): episodes, modes,
+    the classifier pre-selected (never one at or below its majority baseline: those are in `flagged`) and the
+    calibrated mapping for the pair when there is one."""
+    return plan_service.defaults(db, settings, policy or None)
+
+
+@router.post("/estimate")
+def rollout_estimate(body: EstimateRequest, user: ResearcherUser, db: DbDep, settings: SettingsDep) -> dict:
+    """How long a rollout with these params (those of `POST /api/jobs` kind `rollout`) would take, mode by mode,
+    with the source of every cost; the same checks (and 422s) as a submission, and nothing is started."""
+    params = check_params(get_kind("rollout"), body.params, "api")
+    assert isinstance(params, RolloutJob)
+    ctx = SubmitContext(db=db, settings=settings, user_id=user.id, via="api")
+    return plan_service.estimate(db, settings, planned_rollout(params, ctx))
 
 
 @router.get("/{job_id}")

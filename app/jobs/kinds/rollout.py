@@ -25,7 +25,7 @@ import json
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
-from pydantic import AfterValidator, Field
+from pydantic import AfterValidator, Field, model_validator
 from sqlmodel import select
 
 from app.core.files import write_json_atomic
@@ -36,12 +36,15 @@ from app.services import rollouts as store
 from app.services.artifacts import ARTIFACT_ID_RE, artifact_folder
 from app.services.errors import Invalid, NotFound
 from app.services.policies import get_policy, policy_folder
+from app.services.rollout_plan import PlannedMode, PlannedRun
 from classifiers.artifact import ArtifactError, load_artifact, read_manifest, update_mapping
+from policy.configs import FieldError
 from policy.runtime.config import (
     CalibrationConfig,
     CheckpointInfo,
     ClassifierInfo,
     RolloutConfig,
+    RunPlan,
     RunSettings,
     plan_run,
 )
@@ -76,6 +79,18 @@ class RolloutJob(RolloutConfig):
     video_episodes: int | None = Field(2, ge=0, le=10000,
                                        description="videos per mode (first inference seed); empty: all")
     classifier_names: list[str] | None = not_from_web(description="the classifiers' names in the results")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _one_video_setting(cls, data: Any) -> Any:
+        """Asking for N videos per mode turns videos on (0: off): one setting, never a silent "none recorded";
+        naming both with videos off and a number above 0 is refused."""
+        if isinstance(data, dict) and data.get("video_episodes") not in (None, 0):
+            if "video" not in data:
+                return {**data, "video": True}
+            if data["video"] is False:
+                raise FieldError("video_episodes", "videos are off (video: false): give 0, or video: true")
+        return data
 
 
 class CalibrateJob(CalibrationConfig):
@@ -135,16 +150,18 @@ def _env(env: str | None, pol: dict[str, Any]) -> str:
     return env
 
 
-def _plan(cfg: RunSettings, infos: list[ClassifierInfo], pol: dict[str, Any], **kw: Any) -> None:
+def _plan(cfg: RunSettings, infos: list[ClassifierInfo], pol: dict[str, Any], **kw: Any) -> RunPlan:
     """The runtime's own check of the settings against the checkpoint and the classifiers (policy.runtime.
     config.plan_run, plain data: nothing is loaded), as a 422 naming the parameter."""
     try:
-        plan_run(cfg, infos, CheckpointInfo.of(pol.get("config") or {}), **kw)
+        return plan_run(cfg, infos, CheckpointInfo.of(pol.get("config") or {}), **kw)
     except RuntimeConfigError as exc:
         raise Invalid(f"params.{exc}") from None
 
 
-def _prepare_rollout(params: RolloutJob, ctx: SubmitContext) -> Prepared:
+def _resolve_rollout(params: RolloutJob, ctx: SubmitContext) -> tuple[RolloutJob, RunPlan, dict[str, Any], list[Any]]:
+    """The params with the task and the classifiers' names filled in, the checked plan, the checkpoint's entry
+    and the artifacts' manifests."""
     pol = _policy(params.policy, ctx)
     ids = list(params.classifiers)
     if len(set(ids)) != len(ids):
@@ -152,11 +169,42 @@ def _prepare_rollout(params: RolloutJob, ctx: SubmitContext) -> Prepared:
     found = [_artifact(ctx, a, f"params.classifiers[{i}]") for i, a in enumerate(ids)]
     names = _names([row for row, _ in found])
     out = params.model_copy(update={"env": _env(params.env, pol), "classifier_names": names})
-    _plan(out, [ClassifierInfo(n, tuple(m.classes), dict(m.mapping), m.env or "", a)
-                for n, a, (_, m) in zip(names, ids, found, strict=True)], pol)
+    plan = _plan(out, [ClassifierInfo(n, tuple(m.classes), dict(m.mapping), m.env or "", a)
+                       for n, a, (_, m) in zip(names, ids, found, strict=True)], pol)
+    return out, plan, pol, [m for _, m in found]
+
+
+def _prepare_rollout(params: RolloutJob, ctx: SubmitContext) -> Prepared:
+    out, _, pol, _ = _resolve_rollout(params, ctx)
+    pairs = zip(out.classifier_names or [], out.classifiers, strict=True)
     notes = [f"policy {pol['id']} ({pol.get('name')}), {out.env}, classifiers "
-             f"{', '.join(f'{n}={a}' for n, a in zip(names, ids, strict=True)) or 'none'}"]
+             f"{', '.join(f'{n}={a}' for n, a in pairs) or 'none'}"]
     return Prepared(out, "cpu", notes=notes)
+
+
+def planned_rollout(params: RolloutJob, ctx: SubmitContext) -> PlannedRun:
+    """A rollout's params as the plain plan the run-time estimate needs (the same checks as a submission)."""
+    out, plan, pol, manifests = _resolve_rollout(params, ctx)
+    by_name = dict(zip(out.classifier_names or [], out.classifiers, strict=True))
+    cfg = pol.get("config") or {}
+    action_steps = out.action_steps or int(cfg.get("n_action_steps") or 8)
+    modes = []
+    for m in plan.modes:
+        ref = (m.reference or "").partition(":")[2] if (m.reference or "").startswith("adaptive:") else None
+        clf = m.classifier if m.kind == "adaptive" else ref
+        mapping = plan.clf_mappings.get(clf or "", plan.run_mapping)
+        triple = plan.max_triple if m.kind == "max" else m.triple
+        labelled = triple is None
+        modes.append(PlannedMode(
+            m.name, m.kind, m.title, nfe=None if labelled else triple.nfe,
+            mapping={k: t.nfe for k, t in mapping.items()} if labelled else None,
+            mapping_key=json.dumps({k: str(t) for k, t in sorted(mapping.items())}) if labelled else None,
+            artifact=by_name.get(clf or "")))
+    metrics = {a: man.metrics for a, man in zip(out.classifiers, manifests, strict=True)}
+    videos = 0 if not out.video else (out.episodes if out.video_episodes is None else out.video_episodes)
+    return PlannedRun(policy=pol["id"], task=out.env or "pusht", modes=modes, episodes=out.episodes,
+                      inference_seeds=len(out.inference_seeds), action_steps=action_steps,
+                      max_steps=out.max_steps, videos=videos, artifacts=metrics)
 
 
 def _prepare_calibrate(params: CalibrateJob, ctx: SubmitContext) -> Prepared:
@@ -245,16 +293,20 @@ def _view(result: dict[str, Any], params: RolloutJob, policy_id: str, out: Path)
 
 
 def _run_rollout(params: RolloutJob, ctx: JobContext) -> dict[str, Any]:
+    ctx.progress(0.005, f"loading the policy checkpoint {params.policy}")  # the page shows a phase at once
     from policy.runtime import run_rollouts, write_result_files
 
     folder = _load_policy_folder(ctx, params.policy)
+    if params.classifiers:
+        ctx.progress(0.01, f"loading {len(params.classifiers)} classifier(s)")
     specs = [_load_classifier(ctx, a, n) for a, n in zip(params.classifiers, params.classifier_names or [],
                                                          strict=True)]
     out = ctx.work_dir / "out"
     out.mkdir(parents=True, exist_ok=True)
     cfg = _settings(params, RolloutConfig)
+    # 2 % for loading, 95 % for the episodes (they report every control step), 3 % for the result files
     result = run_rollouts(cfg, str(folder), specs, video_dir=str(out / "videos") if params.video else None,
-                          progress=lambda f, m: ctx.progress(0.97 * f, m), should_stop=ctx.should_stop)
+                          progress=lambda f, m: ctx.progress(0.02 + 0.95 * f, m), should_stop=ctx.should_stop)
     ctx.check_stop()
     ctx.progress(0.97, "writing the result files, plots and tables")
     _scrub(result, params.policy)
