@@ -37,9 +37,9 @@ from classifiers.artifact import ArtifactError, read_manifest, sha256_file
 
 DEFAULT_POLICY = "repo-pusht_lowdim_v2"
 DEFAULT_EPISODES = 10
-# max is the reference every other mode is compared with; min, the adaptive classifier and the oracle cost a
-# few NFE a call. random / matched / frontier are one tick away (they add minutes, the estimate says how many).
-DEFAULT_MODES = "max,min,adaptive,oracle"
+# max is the reference, min the floor, matched the uniform budget at adaptive's NFE (does the classifier help?);
+# oracle, random and frontier are one tick away (the estimate says what each adds).
+DEFAULT_MODES = "max,min,adaptive,matched"
 CALIBRATIONS_FILE = "calibrations.json"
 HISTORY_RUNS = 30  # newest succeeded rollouts read for measured costs
 TASK_MAX_STEPS = {"pusht": 300, "lift": 400}  # the tasks' own step limits (policy/envs): the calls' upper bound
@@ -211,7 +211,8 @@ def defaults(db: Database, settings: Settings, policy_id: str | None = None, *,
     out["classifiers"] = [chosen["id"]]
     cal = calibration_for(db, settings, pol["id"], chosen["id"], repo_dir=repo_dir)
     if cal is not None:
-        out.update(calibration=cal, mapping=cal["mapping"], max_triple=cal["max_triple"])
+        # max stays the mapping's costliest triple (a minute's run); the calibration's own max is named beside it
+        out.update(calibration=cal, mapping=cal["mapping"])
     else:
         out["notes"].append(f"no calibrated mapping for {chosen['name']} with this checkpoint: the artifact's "
                             "own mapping is used (a calibration job makes one)")

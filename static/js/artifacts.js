@@ -56,7 +56,8 @@
               return el("tr", { dataset: { artifact: a.id } },
                 el("td", {}, el("a", { class: "mono", href: "/artifacts/" + a.id, text: a.id })),
                 el("td", { text: a.kind + (a.env ? " · " + a.env : "") }),
-                el("td", { class: "num" + (m.accuracy === best && best >= 0 && arts.length > 1 ? " best" : ""), text: pct(m.accuracy) }),
+                el("td", { class: "num" + (m.accuracy === best && best >= 0 && arts.length > 1 ? " best" : "") }, pct(m.accuracy),
+                  a.beats_baseline === false ? el("span", { class: "badge bad", style: { marginLeft: "4px" }, title: baselineWarning(m), dataset: { testid: "below-baseline" }, text: "below majority" }) : null),
                 el("td", { class: "num", text: fmt.fixed(m.macro_f1, 3) }),
                 el("td", { class: "num", text: pct(m.baseline_accuracy) }),
                 el("td", { class: "num", text: ms(m.latency_median_ms) }),
@@ -83,6 +84,10 @@
       $("a-download").hidden = true;
     }
     const m = a.metrics || {};
+    if (a.beats_baseline === false) {
+      $("a-baseline").hidden = false;
+      $("a-baseline").textContent = baselineWarning(m);
+    }
     const stat = (label, value, hint) => el("div", { class: "card stat" }, el("span", { class: "label", text: label }),
       el("span", { class: "value", text: value }), hint ? el("span", { class: "hint", text: hint }) : null);
     $("a-stats").replaceChildren(
@@ -126,6 +131,12 @@
     const det = $("a-details").querySelector("tbody");
     det.replaceChildren(...rows.map(([k, v]) => el("tr", {}, el("td", { text: k }), el("td", { class: k === "files" || k === "snapshot hash" ? "small mono" : null, text: String(v) }))),
       el("tr", {}, el("td", { text: "job" }), el("td", {}, a.job_id ? el("a", { href: "/jobs/" + a.job_id, text: "#" + a.job_id + (a.job ? " (" + a.job.kind + ")" : "") }) : "–")));
+  }
+
+  function baselineWarning(m) {
+    return "Below its majority baseline: " + pct(m.accuracy) + " held-out accuracy against " + pct(m.baseline_accuracy) +
+      " for always answering " + (m.baseline_label || "the most common label") + ". Its labels say nothing the majority answer " +
+      "does not, so an adaptive rollout with it is not a test of DASIP; the Rollouts page never ticks it for you.";
   }
 
   function table(title, head, rows) {

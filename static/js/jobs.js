@@ -276,6 +276,11 @@
             el("span", { class: "value", text: m.latency_median_ms === null || m.latency_median_ms === undefined ? "–" : fmt.fixed(m.latency_median_ms, 2) + " ms" }),
             el("span", { class: "hint", text: "median, 1 thread; p95 " + fmt.fixed(m.latency_p95_ms, 2) + " ms" }))));
         box.appendChild(el("p", { class: "small muted", text: "macro F1 " + fmt.fixed(m.macro_f1, 3) + (m.val_accuracy !== undefined ? " · val accuracy " + pct(m.val_accuracy) : "") }));
+        if (a.beats_baseline === false) {
+          box.appendChild(el("div", { class: "alert warn", dataset: { testid: "artifact-baseline" }, text: "Below its majority baseline: " +
+            pct(m.accuracy) + " against " + pct(m.baseline_accuracy) + " for always answering " + (m.baseline_label || "the most common label") +
+            ". Its labels carry no information; the Rollouts page never ticks it for you." }));
+        }
         if (a.has_confusion_png) box.appendChild(el("img", { class: "confusion", src: "/api/artifacts/" + aid + "/confusion.png", alt: "confusion matrix" }));
         box.appendChild(el("div", { class: "row", style: { marginTop: "10px" } },
           el("a", { class: "btn", href: "/artifacts/" + aid, text: "Artifact " + aid }),

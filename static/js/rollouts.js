@@ -11,8 +11,7 @@
   const FROM_SCHEMA = {
     rollout: { "r-episodes": "episodes", "r-seed": "seed", "r-sample-seeds": "inference_seeds", "r-vector": "vector",
       "r-smoothing": "smoothing", "r-hold": "hold", "r-confidence": "confidence_threshold", "r-max-steps": "max_steps",
-      "r-action-steps": "action_steps", "r-video-episodes": "video_episodes", "r-escalate": "escalate",
-      "r-escalate-triple": "escalate_triple" },
+      "r-action-steps": "action_steps", "r-escalate": "escalate", "r-escalate-triple": "escalate_triple" },
     calibrate: { "c-seed": "seed", "c-episodes": "episodes", "c-tolerance": "tolerance", "c-min-share": "min_share",
       "c-margin-se": "margin_se", "c-backoff-slack": "backoff_slack", "c-vector": "vector", "c-max-steps": "max_steps",
       "c-action-steps": "action_steps", "c-grid": "grid" },
@@ -33,12 +32,27 @@
 
   // ------------------------------------------------------------------------------------------ /rollouts
   function listPage() {
-    async function submit(kind, params, errId, go) {
+    // Start: the button shows a spinner and stays disabled until the job page opens (a second click or Enter
+    // while the request is out does nothing); a refusal gives the button back with the API's message
+    function setBusy(btn, on) {
+      if (on) {
+        btn.dataset.label = btn.textContent;
+        btn.replaceChildren(el("span", { class: "spinner", "aria-hidden": "true" }), "Starting…");
+      } else if (btn.dataset.label) {
+        btn.textContent = btn.dataset.label;
+      }
+      btn.disabled = on;
+      btn.setAttribute("aria-busy", on ? "true" : "false");
+    }
+    async function submit(kind, params, errId, go, form) {
+      const btn = form.querySelector("[type=submit]");
+      if (btn.disabled) return;
       showError(errId, "");
+      setBusy(btn, true);
       try {
         const job = await api("POST", "/api/jobs", { kind: kind, params: params });
         window.location.assign(go(job.id));
-      } catch (err) { showError(errId, err.message); }
+      } catch (err) { showError(errId, err.message); setBusy(btn, false); }
     }
 
     function policyOptions(sel, policies) {
@@ -74,10 +88,10 @@
     }
 
     async function setup() {
-      let policies = [], artifacts = [], stores = [], kinds = [];
+      let policies = [], artifacts = [], stores = [], kinds = [], defaults = null;
       try {
-        [policies, artifacts, stores, kinds] = await Promise.all([api("GET", "/api/policies"), api("GET", "/api/artifacts"),
-          api("GET", "/api/policies/datasets"), api("GET", "/api/jobs/kinds")]);
+        [policies, artifacts, stores, kinds, defaults] = await Promise.all([api("GET", "/api/policies"), api("GET", "/api/artifacts"),
+          api("GET", "/api/policies/datasets"), api("GET", "/api/jobs/kinds"), api("GET", "/api/rollouts/defaults")]);
       } catch (err) { toast(err.message, "error"); }
       const MODES = fillFromSchema(kinds);
       policyOptions($("r-policy"), policies);
@@ -88,9 +102,14 @@
       box.appendChild(el("span", { id: "r-classifiers-none", class: "small muted", hidden: true }));
       // name first (people pick by it), then kind, task and test accuracy; the id stays in the tooltip
       const artText = (a) => (a.name || a.id) + " · " + a.kind + (a.env ? " · " + a.env : "");
-      artifacts.forEach((a) => box.appendChild(el("label", { title: a.id, dataset: { env: a.env || "" } },
+      const scores = (m) => (m && !dash(m.accuracy) ? " (test accuracy " + pct(m.accuracy, 0) +
+        (dash(m.baseline_accuracy) ? "" : " vs majority " + pct(m.baseline_accuracy, 0)) + ")" : "");
+      artifacts.forEach((a) => box.appendChild(el("label", { title: a.id, dataset: { env: a.env || "", beats: String(a.beats_baseline) } },
         el("input", { type: "checkbox", value: a.id, dataset: { artifact: a.id } }),
-        " " + artText(a) + (a.metrics && !dash(a.metrics.accuracy) ? " (test accuracy " + pct(a.metrics.accuracy, 0) + ")" : ""))));
+        " " + artText(a) + scores(a.metrics),
+        a.beats_baseline === false ? el("span", { class: "badge bad", style: { marginLeft: "4px" }, dataset: { testid: "below-baseline" },
+          title: "its held-out accuracy is not above always answering " + ((a.metrics || {}).baseline_label || "the majority label") + ": its labels carry no information",
+          text: "below majority baseline" }) : null)));
       const csel = $("c-classifier");
       csel.replaceChildren();
       if (!artifacts.length) csel.appendChild(el("option", { value: "", text: "no classifier artifact yet: train one on the Jobs page" }));
@@ -99,21 +118,30 @@
       const taskOf = (sel) => { const p = policies.find((x) => x.id === sel.value); return p ? p.config.task || "" : ""; };
       const fitsTask = (node, task) => !task || !node.dataset.env || node.dataset.env === task;
       // a classifier learned on another task's frames is refused by the server: offer only those that fit the
-      // chosen checkpoint (artifacts of unknown task stay), and pre-tick the newest that fits
-      const fitRollout = () => {
+      // chosen checkpoint (artifacts of unknown task stay); tick what the server's defaults pre-select (the
+      // newest that beats its majority baseline, never one that does not) and their calibrated mapping
+      const fitRollout = async () => {
         const task = taskOf($("r-policy"));
-        let first = true;
+        let d = null;
+        if ($("r-policy").value) {
+          try { d = await api("GET", "/api/rollouts/defaults?policy=" + encodeURIComponent($("r-policy").value)); }
+          catch (err) { toast(err.message, "error"); }
+        }
+        const pick = new Set((d && d.classifiers) || []);
+        let fitting = 0;
         box.querySelectorAll("label[data-env]").forEach((lab) => {
           const input = lab.querySelector("input");
           const fits = fitsTask(lab, task);
           lab.hidden = !fits;
           input.disabled = !fits;
-          input.checked = fits && first;
-          if (fits) first = false;
+          input.checked = fits && pick.has(input.value);
+          if (fits) fitting += 1;
         });
         const none = $("r-classifiers-none");
-        none.hidden = !first || !artifacts.length;
+        none.hidden = fitting > 0 || !artifacts.length;
         none.textContent = "no classifier artifact for " + (task || "this task") + " yet (train one on the Jobs page): the adaptive mode needs one";
+        applyMapping(d);
+        scheduleEstimate();
       };
       const fitCalibrate = () => {
         const task = taskOf($("c-policy"));
@@ -126,11 +154,18 @@
         const cur = csel.selectedOptions[0];
         if (!cur || cur.disabled) csel.value = pick === null ? "" : pick;
       };
+      const start = defaults || {};
+      if (start.policy && policies.some((p) => p.id === start.policy)) $("r-policy").value = start.policy;
+      if (start.episodes) $("r-episodes").value = start.episodes;
+      if (start.vector) $("r-vector").value = start.vector;
+      $("r-video-episodes").value = start.video_episodes || 0;
+      const ticked = start.modes ? start.modes.split(",") : MODES.ticked;
+      $("r-modes").replaceChildren(...MODES.offered.map((m) => el("label", {}, el("input", { type: "checkbox", value: m, checked: ticked.includes(m), title: m === "frontier" ? "every triple of the frontier grid (12 uniform budgets, and max): slow" : null }), " " + m)));
       $("r-policy").addEventListener("change", fitRollout);
       $("c-policy").addEventListener("change", fitCalibrate);
+      box.addEventListener("change", keepMapping);
       fitRollout();
       fitCalibrate();
-      $("r-modes").replaceChildren(...MODES.offered.map((m) => el("label", {}, el("input", { type: "checkbox", value: m, checked: MODES.ticked.includes(m), title: m === "frontier" ? "every triple of the frontier grid (12 uniform budgets, and max): slow" : null }), " " + m)));
       const tbox = $("t-datasets");
       tbox.replaceChildren();
       const usable = stores.filter((s) => s.trainable);
@@ -147,25 +182,116 @@
         el("td", { class: "small", text: fmt.date(p.created_at) }))));
     }
 
-    $("rollout-form").addEventListener("submit", (ev) => {
-      ev.preventDefault();
-      if (!$("r-policy").value) { showError("r-error", "Choose a policy checkpoint first: train one here (Train a policy) or `dasip policy import PATH`."); return; }
+    // the mapping: the calibrated one for the chosen checkpoint and classifier when the server knows one
+    let calib = null;
+    function applyMapping(d) {
+      const sel = $("r-mapping");
+      [...sel.querySelectorAll("option[data-calibrated]")].forEach((o) => o.remove());
+      sel.options[0].textContent = "the artifact's";
+      calib = d && d.calibration ? d.calibration : null;
+      const note = [];
+      if (calib && calib.mapping) {
+        sel.insertBefore(el("option", { value: "calibrated", text: "calibrated for this checkpoint", dataset: { calibrated: "1" } }), sel.options[0]);
+        sel.value = "calibrated";
+      } else if (calib) {
+        sel.options[0].textContent = "the artifact's (calibrated, version " + calib.mapping_version + ")";
+        sel.value = "";
+      } else {
+        sel.value = "";
+      }
+      if (calib) {
+        note.push("Calibrated mapping: " + calib.text + ".");
+        if (calib.mapping) note.push(Object.entries(calib.mapping).map(([k, v]) => k + " → " + v).join(", ") + ".");
+        if (calib.max_triple) note.push("Max is the mapping's costliest triple unless set; the calibration compared with " + calib.max_triple + " (slower).");
+      }
+      ((d && d.notes) || []).forEach((n) => note.push(n.charAt(0).toUpperCase() + n.slice(1) + "."));
+      $("r-mapping-note").textContent = note.join(" ");
+      if (d && d.flagged && d.flagged.length) {
+        $("r-mapping-note").appendChild(el("div", { class: "warn", dataset: { testid: "flagged-note" },
+          text: d.flagged.length + " classifier(s) of this task do not beat their majority baseline and are not ticked: " + d.flagged.map((f) => f.name).join(", ") }));
+      }
+    }
+    function keepMapping() {
+      // the calibrated mapping belongs to its artifact: without that artifact ticked, use each artifact's own
+      const sel = $("r-mapping");
+      if (!calib || !calib.mapping) return;
+      const ticked = [...$("r-classifiers").querySelectorAll("input:checked")].map((i) => i.value);
+      const opt = sel.querySelector("option[data-calibrated]");
+      if (opt) opt.disabled = !ticked.includes(calib.artifact);
+      if (opt && opt.disabled && sel.value === "calibrated") sel.value = "";
+    }
+
+    // the rollout form's params (the same for Start and for the estimate); a missing checkpoint throws
+    function rolloutParams() {
+      if (!$("r-policy").value) throw new Error("Choose a policy checkpoint first: train one here (Train a policy) or `dasip policy import PATH`.");
       const classifiers = [...$("r-classifiers").querySelectorAll("input:checked")].map((i) => i.value);
       const modes = [...$("r-modes").querySelectorAll("input:checked")].map((i) => i.value)
         .filter((m) => classifiers.length || m !== "adaptive");
       strList($("r-fixed").value).forEach((t) => modes.push("fixed:" + t));
       const params = { policy: $("r-policy").value, classifiers: classifiers, modes: modes.join(","),
         episodes: Number($("r-episodes").value), seed: Number($("r-seed").value), inference_seeds: intList($("r-sample-seeds").value),
-        vector: Number($("r-vector").value), smoothing: $("r-smoothing").value, hold: Number($("r-hold").value),
-        video: $("r-video").checked };
+        vector: Number($("r-vector").value), smoothing: $("r-smoothing").value, hold: Number($("r-hold").value) };
       const conf = intOrNull("r-confidence"); if (conf !== null) params.confidence_threshold = conf;
       const steps = intOrNull("r-max-steps"); if (steps !== null) params.max_steps = steps;
       const act = intOrNull("r-action-steps"); if (act !== null) params.action_steps = act;
-      const vids = intOrNull("r-video-episodes"); params.video_episodes = vids;
-      if ($("r-mapping").value) params.mapping = $("r-mapping").value;
+      // one video setting: N episode videos per mode, 0 none
+      const vids = intOrNull("r-video-episodes");
+      params.video_episodes = vids === null ? 0 : vids;
+      params.video = params.video_episodes !== 0;
+      const mapping = $("r-mapping").value;
+      if (mapping === "calibrated" && calib && calib.mapping) params.mapping = calib.mapping;
+      else if (mapping) params.mapping = mapping;
+      if ($("r-max-triple").value.trim()) params.max_triple = $("r-max-triple").value.trim();
       if ($("r-escalate").value.trim()) params.escalate = $("r-escalate").value.trim();
       if ($("r-escalate-triple").value.trim()) params.escalate_triple = $("r-escalate-triple").value.trim();
-      submit("rollout", params, "r-error", (id) => "/rollouts/" + id);
+      return params;
+    }
+
+    // the run-time estimate, asked again (debounced) whenever the form changes; a late answer is dropped
+    let estTimer = null, estSeq = 0;
+    function scheduleEstimate() {
+      clearTimeout(estTimer);
+      $("r-estimate").classList.add("stale");
+      estTimer = setTimeout(estimate, 350);
+    }
+    async function estimate() {
+      const box = $("r-estimate"), seq = ++estSeq;
+      let params;
+      try { params = rolloutParams(); } catch (err) { box.replaceChildren(el("span", { class: "muted", text: err.message })); box.classList.remove("stale"); return; }
+      let e;
+      try { e = await api("POST", "/api/rollouts/estimate", { params: params }); } catch (err) {
+        if (seq !== estSeq) return;
+        box.classList.remove("stale");
+        box.dataset.seconds = "";
+        box.replaceChildren(el("span", { class: "warn", dataset: { testid: "estimate-error" }, text: "Cannot estimate: " + err.message }));
+        return;
+      }
+      if (seq !== estSeq) return;
+      box.classList.remove("stale");
+      box.dataset.seconds = String(e.seconds);
+      const c = e.costs;
+      const src = (name, cost, unit) => el("li", {}, name + ": " + fmt.fixed(cost.value, 2) + unit + " — " + cost.source);
+      box.replaceChildren(
+        el("div", {}, "Estimated run time: ", el("strong", { dataset: { testid: "estimate-text" }, text: e.text }),
+          el("span", { class: "muted", text: " (" + fmt.int(Math.round(e.seconds)) + " s; " + e.note + ")" })),
+        el("details", { dataset: { testid: "estimate-details" } }, el("summary", { text: "How this is computed" }),
+          el("p", { class: "small", text: e.formula + "." }),
+          table(["Mode", "Runs", "Calls / episode", "NFE / call", "Policy (s)", "Classifier (s)", "Simulator (s)", "Videos (s)", "Total (s)"],
+            e.modes.map((m) => ({ dataset: { mode: m.mode }, cells: [m.title, String(m.runs), num(m.calls_per_episode, 1), num(m.nfe_per_call, 1),
+              num(m.policy_s, 1), num(m.classifier_s, 1), num(m.sim_s, 1), num(m.video_s, 1), num(m.seconds, 1)] })), { id: "r-estimate-table" }),
+          el("ul", { class: "small" }, src("policy per NFE", c.policy_ms_per_nfe, " ms"), src("calls per episode", c.calls_per_episode, ""),
+            src("simulator per step", c.sim_ms_per_step, " ms"), src("video per step", c.video_ms_per_step, " ms"), src("start-up and result files", c.overhead_s, " s"),
+            ...Object.entries(c.classifier_ms_per_call).map(([a, v]) => src("classifier " + a + " per call (with its frame)", v, " ms"))),
+          el("p", { class: "small muted", text: "NFE per call of the label-driven modes: " + (e.modes.filter((m) => m.nfe_source !== "the triple's NFE").map((m) => m.title + ": " + m.nfe_source).join("; ") || "none in this run") + "." })));
+    }
+
+    $("rollout-form").addEventListener("input", scheduleEstimate);
+    $("rollout-form").addEventListener("change", scheduleEstimate);
+    $("rollout-form").addEventListener("submit", (ev) => {
+      ev.preventDefault();
+      let params;
+      try { params = rolloutParams(); } catch (err) { showError("r-error", err.message); return; }
+      submit("rollout", params, "r-error", (id) => "/rollouts/" + id, $("rollout-form"));
     });
     $("calibrate-form").addEventListener("submit", (ev) => {
       ev.preventDefault();
@@ -178,7 +304,7 @@
       const steps = intOrNull("c-max-steps"); if (steps !== null) params.max_steps = steps;
       const act = intOrNull("c-action-steps"); if (act !== null) params.action_steps = act;
       const grid = strList($("c-grid").value); if (grid.length) params.grid = grid;
-      submit("calibrate", params, "c-error", (id) => "/rollouts/" + id);
+      submit("calibrate", params, "c-error", (id) => "/rollouts/" + id, $("calibrate-form"));
     });
     $("train-form").addEventListener("submit", (ev) => {
       ev.preventDefault();
@@ -186,7 +312,7 @@
         obs_type: $("t-obs").value, interpolant: $("t-interpolant").value, target: $("t-target").value,
         epochs: Number($("t-epochs").value), seed: Number($("t-seed").value) };
       if ($("t-name").value.trim()) params.name = $("t-name").value.trim();
-      submit("policy-train", params, "t-error", (id) => "/jobs/" + id);
+      submit("policy-train", params, "t-error", (id) => "/jobs/" + id, $("train-form"));
     });
 
     async function refresh() {
@@ -324,25 +450,73 @@
         ["options", e.options], ["runs", String(e.runs)], ["wall time", num(e.wall_s, 1) + " s"]])));
   }
 
+  function clock(seconds) {
+    const s = Math.max(0, Math.round(seconds));
+    const h = Math.floor(s / 3600), m = Math.floor((s % 3600) / 60), r = s % 60;
+    return (h ? h + ":" + String(m).padStart(2, "0") : String(m)) + ":" + String(r).padStart(2, "0");
+  }
+
   function detailPage() {
     const id = page.job_id;
-    async function poll() {
-      let j;
-      try { j = await api("GET", "/api/jobs/" + id + "?log_after=0&log_limit=1"); } catch (err) {
-        if (err.status !== 401) showError("ro-error", err.message);
-        setTimeout(poll, 4000);
-        return;
-      }
+    let timer = null;
+    // while the job runs: what it does now (a phase from its first second), elapsed time, a rough time left
+    // from the progress so far, and Cancel
+    function showProgress(j) {
       const st = $("ro-status");
       st.className = "badge " + (BADGE[j.status] || "");
       st.textContent = j.status;
       st.dataset.status = j.status;
-      $("ro-message").textContent = j.message || j.status;
-      $("ro-percent").textContent = fmt.pct(j.progress || 0, 1);
-      $("ro-bar").style.width = (100 * (j.progress || 0)).toFixed(1) + "%";
+      const p = j.progress || 0;
+      const waiting = j.status === "queued";
+      $("ro-message").textContent = waiting ? "queued: waiting for a worker to pick the job up" : (j.message || j.status);
+      $("ro-percent").textContent = fmt.pct(p, 1);
+      $("ro-bar").style.width = (j.finished ? 100 * p : Math.max(2, 100 * p)).toFixed(1) + "%";
+      $("ro-bar-box").classList.toggle("working", !j.finished);
+      const since = Date.parse(waiting ? j.created_at : (j.started_at || j.created_at));
+      const elapsed = (Date.now() - since) / 1000;
+      let meta = "";
+      if (!j.finished && !Number.isNaN(since)) {
+        meta = (waiting ? "queued for " : "running for ") + clock(elapsed);
+        if (!waiting && p >= 0.05 && p < 1) meta += " · about " + clock(elapsed * (1 - p) / p) + " left at this pace";
+      } else if (j.finished && j.started_at && j.finished_at) {
+        meta = j.status + " after " + clock((Date.parse(j.finished_at) - Date.parse(j.started_at)) / 1000);
+      }
+      $("ro-elapsed").textContent = meta;
+      const cancel = $("ro-cancel");
+      cancel.hidden = j.finished;
+      if (j.cancel_requested && !j.finished) { cancel.disabled = true; cancel.textContent = "Cancelling…"; }
+    }
+    $("ro-cancel").addEventListener("click", async () => {
+      const btn = $("ro-cancel");
+      if (btn.disabled) return;
+      btn.disabled = true;
+      btn.textContent = "Cancelling…";
+      try {
+        const j = await api("POST", "/api/jobs/" + id + "/cancel");
+        toast(j.status === "cancelled" ? "Job " + id + " cancelled." : "Cancel requested: job " + id + " stops within seconds.", "ok");
+        clearTimeout(timer);
+        poll();
+      } catch (err) {
+        showError("ro-error", err.message);
+        btn.disabled = false;
+        btn.textContent = "Cancel";
+      }
+    });
+    async function poll() {
+      let j;
+      try { j = await api("GET", "/api/jobs/" + id + "?log_after=0&log_limit=1"); } catch (err) {
+        if (err.status !== 401) showError("ro-error", err.message);
+        timer = setTimeout(poll, 4000);
+        return;
+      }
+      showProgress(j);
       if (j.status === "failed") showError("ro-error", "Failed: " + (j.error || ""));
-      if (!j.finished) { setTimeout(poll, 1500); return; }
-      if (j.status !== "succeeded") { $("rollout-app").dataset.state = j.status; return; }
+      if (!j.finished) { timer = setTimeout(poll, 1000); return; }
+      if (j.status !== "succeeded") {
+        if (j.status === "cancelled") $("ro-message").textContent = "cancelled: no results were kept";
+        $("rollout-app").dataset.state = j.status;
+        return;
+      }
       let v;
       try { v = await api("GET", "/api/rollouts/" + id); } catch (err) { showError("ro-error", err.message); return; }
       $("ro-progress").hidden = true;

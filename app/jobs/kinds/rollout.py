@@ -38,7 +38,6 @@ from app.services.errors import Invalid, NotFound
 from app.services.policies import get_policy, policy_folder
 from app.services.rollout_plan import PlannedMode, PlannedRun
 from classifiers.artifact import ArtifactError, load_artifact, read_manifest, update_mapping
-from policy.configs import FieldError
 from policy.runtime.config import (
     CalibrationConfig,
     CheckpointInfo,
@@ -83,13 +82,10 @@ class RolloutJob(RolloutConfig):
     @model_validator(mode="before")
     @classmethod
     def _one_video_setting(cls, data: Any) -> Any:
-        """Asking for N videos per mode turns videos on (0: off): one setting, never a silent "none recorded";
-        naming both with videos off and a number above 0 is refused."""
-        if isinstance(data, dict) and data.get("video_episodes") not in (None, 0):
-            if "video" not in data:
-                return {**data, "video": True}
-            if data["video"] is False:
-                raise FieldError("video_episodes", "videos are off (video: false): give 0, or video: true")
+        """Asking for N videos per mode without naming `video` turns videos on (0: off), so the number alone is
+        the one setting and never records none in silence (a stored job names both and keeps them)."""
+        if isinstance(data, dict) and "video" not in data and "video_episodes" in data:
+            return {**data, "video": data["video_episodes"] != 0}
         return data
 
 
