@@ -78,3 +78,22 @@ def artifact_id(db: Database, settings: Settings, tiny_cnn: Path) -> str:  # noq
                              classes=list(manifest.classes), metrics=summarize_metrics(manifest.metrics),
                              mapping_version=manifest.mapping_version))
     return art_id
+
+
+def worse_artifact(db: Database, settings: Settings, src: Path, name: str = "worse cnn") -> str:  # noqa: F811
+    """A registry copy of `src` whose row says 50 % held-out accuracy against a 61.5 % majority baseline."""
+    from app.models import Artifact
+    from app.services.artifacts import new_artifact_id, summarize_metrics
+    from classifiers.artifact import read_manifest
+
+    art_id = new_artifact_id()
+    dest = settings.artifacts_dir / art_id
+    settings.artifacts_dir.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(src, dest)
+    manifest = read_manifest(dest)
+    metrics = summarize_metrics(manifest.metrics) | {"accuracy": 0.5, "baseline_accuracy": 0.615,
+                                                     "baseline_label": "C"}
+    with db.write() as session:
+        session.add(Artifact(id=art_id, kind=manifest.kind, name=name, path=f"artifacts/{art_id}", env="pusht",
+                             classes=list(manifest.classes), metrics=metrics, mapping_version=1))
+    return art_id

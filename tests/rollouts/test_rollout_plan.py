@@ -8,8 +8,6 @@ the in-process worker for the measured costs."""
 from __future__ import annotations
 
 import json
-import shutil
-from pathlib import Path
 
 import pytest
 
@@ -17,28 +15,9 @@ from app.core.config import Settings
 from app.core.db import Database
 from tests.app.conftest import client_for, make_user
 from tests.jobs.conftest import ROOT
-from tests.rollouts.conftest import MAX_STEPS, wait_finished
+from tests.rollouts.conftest import MAX_STEPS, wait_finished, worse_artifact
 
 CALIBRATED = json.loads((ROOT / "checkpoints" / "calibrations.json").read_text())["calibrations"][0]
-
-
-def _worse_artifact(db: Database, settings: Settings, src: Path, name: str = "worse cnn") -> str:
-    """A registry copy of `src` whose row says 50 % held-out accuracy against a 61.5 % majority baseline."""
-    from app.models import Artifact
-    from app.services.artifacts import new_artifact_id, summarize_metrics
-    from classifiers.artifact import read_manifest
-
-    art_id = new_artifact_id()
-    dest = settings.artifacts_dir / art_id
-    settings.artifacts_dir.mkdir(parents=True, exist_ok=True)
-    shutil.copytree(src, dest)
-    manifest = read_manifest(dest)
-    metrics = summarize_metrics(manifest.metrics) | {"accuracy": 0.5, "baseline_accuracy": 0.615,
-                                                     "baseline_label": "C"}
-    with db.write() as session:
-        session.add(Artifact(id=art_id, kind=manifest.kind, name=name, path=f"artifacts/{art_id}", env="pusht",
-                             classes=list(manifest.classes), metrics=metrics, mapping_version=1))
-    return art_id
 
 
 def test_defaults_pick_the_pusht_pair_with_its_calibrated_mapping_and_never_a_worse_classifier(
@@ -47,7 +26,7 @@ def test_defaults_pick_the_pusht_pair_with_its_calibrated_mapping_and_never_a_wo
 
     client = client_for(app, researcher)
     good = import_artifact(db, settings, ROOT / "checkpoints" / "pusht_cnn")["id"]
-    worse = _worse_artifact(db, settings, ROOT / "checkpoints" / "pusht_cnn")  # newer than the good one
+    worse = worse_artifact(db, settings, ROOT / "checkpoints" / "pusht_cnn")  # newer than the good one
     d = client.get("/api/rollouts/defaults").json()
     assert d["policy"] == "repo-pusht_lowdim_v2" and d["task"] == "pusht"
     assert d["episodes"] == 10 and d["video_episodes"] == 0 and "max" in d["modes"].split(",")
