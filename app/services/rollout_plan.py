@@ -56,22 +56,23 @@ class Cost:
         return {"value": round(self.value, 4), "source": self.source}
 
 
-# Stated defaults, used when no earlier rollout of this data dir measured the number: measured with the
-# committed Push-T checkpoint and CNN (docs/ui.md "Rollouts", the command there), 1 torch thread, 10 envs.
+# Stated defaults, used when no earlier rollout of this data dir measured the number (docs/ui.md "Rollouts" says
+# where each comes from): the committed Push-T checkpoint with 10 envs side by side, 1 torch thread, on a quiet
+# 2-core machine. The first run of a checkpoint replaces them with what it measured.
 DEFAULT_COSTS: dict[str, dict[str, Cost]] = {
     "pusht": {
-        "policy_ms_per_nfe": Cost(0.9, "default: repo-pusht_lowdim_v2, 10 envs side by side, 1 thread"),
-        "calls_per_episode": Cost(16.0, "default: repo-pusht_lowdim_v2 on seeds 100000.., 8 actions a call"),
-        "sim_ms_per_step": Cost(0.5, "default: gym-pusht, state observation"),
+        "policy_ms_per_nfe": Cost(2.0, "default: repo-pusht_lowdim_v2, 10 envs side by side, 1 thread, quiet machine"),
+        "calls_per_episode": Cost(24.0, "default: repo-pusht_lowdim_v2 on seeds 100000..100009, 8 actions a call"),
+        "sim_ms_per_step": Cost(1.0, "default: gym-pusht, state observation"),
         "frame_ms": Cost(1.0, "default: a 96 px Push-T frame for the classifier"),
-        "video_ms_per_step": Cost(4.0, "default: a 256 px Push-T frame with its caption"),
+        "video_ms_per_step": Cost(4.0, "default: a 256 px Push-T frame with its caption, and its encoding"),
     },
     "lift": {
-        "policy_ms_per_nfe": Cost(0.9, "default: the Push-T figure (no Lift run measured yet)"),
+        "policy_ms_per_nfe": Cost(2.0, "default: the Push-T figure (no Lift run measured here yet)"),
         "calls_per_episode": Cost(7.0, "default: repo-lift_lowdim, about 47 steps an episode, 8 actions a call"),
         "sim_ms_per_step": Cost(5.0, "default: robosuite Lift, low-dim observation"),
         "frame_ms": Cost(35.0, "default: an 84 px robosuite camera frame for the classifier"),
-        "video_ms_per_step": Cost(40.0, "default: a 256 px robosuite camera frame"),
+        "video_ms_per_step": Cost(40.0, "default: a 256 px robosuite camera frame, and its encoding"),
     },
 }
 DEFAULT_OVERHEAD = Cost(10.0, "default: loading the checkpoint and classifiers, making the envs, writing plots")

@@ -113,19 +113,23 @@
       const csel = $("c-classifier");
       csel.replaceChildren();
       if (!artifacts.length) csel.appendChild(el("option", { value: "", text: "no classifier artifact yet: train one on the Jobs page" }));
-      artifacts.forEach((a) => csel.appendChild(el("option", { value: a.id, title: a.id, dataset: { env: a.env || "" },
-        text: artText(a) + " · mapping v" + a.mapping_version })));
+      if (artifacts.length) csel.appendChild(el("option", { value: "", text: "choose a classifier artifact", dataset: { placeholder: "1" } }));
+      artifacts.forEach((a) => csel.appendChild(el("option", { value: a.id, title: a.id, dataset: { env: a.env || "", beats: String(a.beats_baseline) },
+        text: artText(a) + " · mapping v" + a.mapping_version + (a.beats_baseline === false ? " · below majority baseline" : "") })));
+      let chosenByHand = false;
+      csel.addEventListener("change", () => { chosenByHand = true; });
       const taskOf = (sel) => { const p = policies.find((x) => x.id === sel.value); return p ? p.config.task || "" : ""; };
       const fitsTask = (node, task) => !task || !node.dataset.env || node.dataset.env === task;
       // a classifier learned on another task's frames is refused by the server: offer only those that fit the
       // chosen checkpoint (artifacts of unknown task stay); tick what the server's defaults pre-select (the
       // newest that beats its majority baseline, never one that does not) and their calibrated mapping
       const fitRollout = async () => {
-        const task = taskOf($("r-policy"));
+        const task = taskOf($("r-policy")), asked = $("r-policy").value;
         let d = null;
-        if ($("r-policy").value) {
-          try { d = await api("GET", "/api/rollouts/defaults?policy=" + encodeURIComponent($("r-policy").value)); }
+        if (asked) {
+          try { d = await api("GET", "/api/rollouts/defaults?policy=" + encodeURIComponent(asked)); }
           catch (err) { toast(err.message, "error"); }
+          if ($("r-policy").value !== asked) return;  // another checkpoint was chosen meanwhile
         }
         const pick = new Set((d && d.classifiers) || []);
         let fitting = 0;
@@ -141,18 +145,24 @@
         none.hidden = fitting > 0 || !artifacts.length;
         none.textContent = "no classifier artifact for " + (task || "this task") + " yet (train one on the Jobs page): the adaptive mode needs one";
         applyMapping(d);
+        $("rollout-form").dataset.defaultsFor = asked;  // the ticks and the mapping are this checkpoint's
         scheduleEstimate();
       };
+      // the first artifact of the checkpoint's task that beats its majority baseline; never one that does not
+      // (those stay selectable by hand, marked)
       const fitCalibrate = () => {
         const task = taskOf($("c-policy"));
         let pick = null;
         [...csel.options].forEach((o) => {
+          if (o.dataset.placeholder) return;
           const fits = fitsTask(o, task);
           o.hidden = !fits; o.disabled = !fits;
-          if (fits && pick === null) pick = o.value;
+          if (fits && o.dataset.beats !== "false" && pick === null) pick = o.value;
         });
         const cur = csel.selectedOptions[0];
-        if (!cur || cur.disabled) csel.value = pick === null ? "" : pick;
+        if (!cur || cur.disabled || cur.dataset.placeholder || (cur.dataset.beats === "false" && !chosenByHand)) {
+          csel.value = pick === null ? "" : pick;
+        }
       };
       const start = defaults || {};
       if (start.policy && policies.some((p) => p.id === start.policy)) $("r-policy").value = start.policy;

@@ -160,10 +160,17 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
         page.get_by_role("link", name="Rollouts").click()
         page.wait_for_selector(f"#ro-runs tr[data-job='{job_id}']", timeout=15000)
         page.wait_for_selector(f"#r-policy option[value='{policy_id}']", state="attached", timeout=15000)
+        page.select_option("#r-policy", policy_id)  # the page starts from repo-pusht_lowdim_v2
+        page.wait_for_selector(f"#rollout-form[data-defaults-for='{policy_id}']", state="attached", timeout=15000)
         # the Lift artifact is not offered for the Push-T checkpoint (the server would refuse it), in either form
         lift = page.locator(f"#r-classifiers input[value='{lift_id}']")
         assert lift.is_disabled() and not lift.is_checked() and not lift.is_visible()
-        assert page.locator(f"#r-classifiers input[value='{artifact_id}']").is_checked()
+        # the tiny CNN (2 epochs) is ticked only when it beats its majority baseline (tests/rollouts/
+        # test_rollout_form.py has the rule); here it is ticked by hand
+        tiny = page.locator(f"#r-classifiers input[value='{artifact_id}']")
+        beats = client.get(f"/api/artifacts/{artifact_id}").json()["beats_baseline"]
+        assert tiny.is_checked() == (beats is True)
+        tiny.check()
         assert page.locator(f"#c-classifier option[value='{lift_id}']").is_disabled()
         # the modes come from the rollout kind's schema: the frontier (a slow grid of runs) offered, not ticked
         frontier = page.locator("#r-modes input[value=frontier]")

@@ -30,6 +30,8 @@ def test_rollout_form_defaults_estimate_and_busy_start(app, db: Database, settin
         posts: list[str] = []
         page.on("request", lambda r: posts.append(r.url) if r.method == "POST" and r.url.endswith("/api/jobs") else None)
         page.goto("/rollouts")
+        page.wait_for_selector("#rollout-form[data-defaults-for='repo-pusht_lowdim_v2']", state="attached",
+                               timeout=30000)
         page.wait_for_selector("[data-testid=estimate-text]", timeout=30000)
         assert page.input_value("#r-policy") == "repo-pusht_lowdim_v2"
         assert page.input_value("#r-episodes") == "10" and page.input_value("#r-video-episodes") == "0"
@@ -41,6 +43,8 @@ def test_rollout_form_defaults_estimate_and_busy_start(app, db: Database, settin
         note = page.inner_text("[data-testid=rollout-mapping-note]")
         assert "300000..300149" in note and "C → 25:euler:ode:euler" in note and "worse cnn" in note
         assert page.locator("#r-video").count() == 0  # one video setting
+        page.select_option("#c-policy", "repo-pusht_lowdim_v2")
+        assert page.input_value("#c-classifier") == good  # the calibration form never pre-selects it either
         ticked = page.locator("#r-modes input:checked").evaluate_all("xs => xs.map(x => x.value)")
         assert ticked == ["max", "min", "adaptive", "matched"]
         # the estimate: one row per planned mode, and it follows the form
@@ -67,7 +71,8 @@ def test_rollout_form_defaults_estimate_and_busy_start(app, db: Database, settin
 
         # the tiny checkpoint: its own defaults (the tiny CNN is not in the registry here: no classifier)
         page.select_option("#r-policy", policy_id)
-        page.wait_for_function("() => document.querySelector('#r-mapping').value === ''", timeout=20000)
+        page.wait_for_selector(f"#rollout-form[data-defaults-for='{policy_id}']", state="attached", timeout=20000)
+        assert page.input_value("#r-mapping") == ""
         for mode in ("min", "adaptive", "matched"):
             page.locator(f"#r-modes input[value={mode}]").uncheck()
         page.fill("#r-episodes", "1")
