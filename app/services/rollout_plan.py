@@ -267,13 +267,20 @@ def _views(db: Database, settings: Settings) -> list[tuple[Job, dict[str, Any]]]
                             .order_by(col(Job.id).desc()).limit(HISTORY_RUNS)).all()
     out = []
     for job in jobs:
+        path = rollouts_dir(settings) / str(job.id) / VIEW
         try:
-            view = json.loads((rollouts_dir(settings) / str(job.id) / VIEW).read_text())
+            view = _read_view(str(path), path.stat().st_mtime_ns)
         except (OSError, json.JSONDecodeError):
             continue
         if isinstance(view, dict) and view.get("kind") == "rollout":
             out.append((job, view))
     return out
+
+
+@lru_cache(maxsize=HISTORY_RUNS)
+def _read_view(path: str, mtime_ns: int) -> Any:
+    """A result's view.json, parsed once per version (the estimate is asked on every change of the form)."""
+    return json.loads(Path(path).read_text())
 
 
 def _mapping_key(mapping: dict[str, Any] | None) -> str:
