@@ -218,7 +218,7 @@ def run_episodes(controller: Controller, envs: Sequence[Any], seeds: Sequence[in
                 if done:
                     finish(slot)
             if on_step is not None:
-                on_step(len(records) + sum(min(1.0, ep.env.t / max(1, ep.env.max_steps))
+                on_step(len(records) + sum(min(1.0, ep.env.t / max(1, getattr(ep.env, "max_steps", 1000)))
                                            for ep in running if ep is not None))
     except _Decided:
         pass  # the caller has what it needs: the episodes still running are dropped
@@ -308,7 +308,8 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], policy: Any,
             t_mode = time.perf_counter()
             episodes: list[dict[str, Any]] = []
             for si, sample_seed in enumerate(plan.inference_seeds):
-                # one message per finished episode (each is a log line); the fraction moves every control step
+                # one message per finished episode (each is a log line), reported with the fraction after every
+                # control step: finished episodes plus the running ones' shares (so it never goes back)
                 where = f"{mode.title}, inference seed {sample_seed}"
                 status = [f"{where}: episodes 1-{min(len(envs), len(seeds))} of {len(seeds)} running"]
                 base = done_units
@@ -320,7 +321,6 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], policy: Any,
                     done_units += 1
                     _status[0] = (f"{_where}: episode {done_units - _b} of {len(seeds)} done (seed {rec['seed']}, "
                                   f"{'success' if rec['success'] else 'failure'})")
-                    tell(done_units / total, _status[0])
 
                 def on_step(done: float, _b: int = base, _status: list[str] = status) -> None:
                     tell(min(total, _b + done) / total, _status[0])
@@ -341,6 +341,7 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], policy: Any,
         for env in envs:
             with contextlib.suppress(Exception):  # best effort: the results are in memory already
                 env.close()
+    tell(1.0, f"{len(plan.modes)} mode(s) x {len(seeds)} episodes x {len(plan.inference_seeds)} inference seed(s) done")
     pcfg = plan.policy.config
     result = {
         "format": RESULT_FORMAT,

@@ -63,6 +63,11 @@ def test_every_mode_runs_the_same_seeds(result: dict) -> None:
     assert result["code_version"] and result["config"]["episodes"] == 3
     fractions = [f for f, _ in result["_progress"]]
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    # a phase before the first episode, then a report after every control step (not only per episode)
+    assert result["_progress"][0] == (0.0, f"starting {result['vector']} pusht environments")
+    calls = sum(e["calls"] for m in result["modes"].values() for e in m["episodes"])
+    episodes = sum(len(m["episodes"]) for m in result["modes"].values())
+    assert len(fractions) >= calls / result["vector"] and len(fractions) > episodes
 
 
 def test_fixed_budget_modes(result: dict) -> None:
