@@ -481,6 +481,7 @@
       $("ro-message").textContent = waiting ? "queued: waiting for a worker to pick the job up" : (j.message || j.status);
       $("ro-percent").textContent = fmt.pct(p, 1);
       $("ro-bar").style.width = (j.finished ? 100 * p : Math.max(2, 100 * p)).toFixed(1) + "%";
+      $("ro-bar").dataset.progress = String(p);
       $("ro-bar-box").classList.toggle("working", !j.finished);
       const since = Date.parse(waiting ? j.created_at : (j.started_at || j.created_at));
       const elapsed = (Date.now() - since) / 1000;

@@ -14,7 +14,7 @@ from app.core.db import Database
 from tests.app.conftest import client_for, make_user
 from tests.jobs.conftest import ROOT
 from tests.rollouts.conftest import MAX_STEPS, wait_finished, worse_artifact
-from tests.rollouts.test_rollout_browser import PASSWORD, _browser, server  # noqa: F401
+from tests.rollouts.test_rollout_browser import OUTPUT, PASSWORD, _browser, server  # noqa: F401
 
 pytestmark = [pytest.mark.browser]
 
@@ -50,6 +50,8 @@ def test_rollout_form_defaults_estimate_and_busy_start(app, db: Database, settin
         # the estimate: one row per planned mode, and it follows the form
         assert re.match(r"about \d", page.inner_text("[data-testid=estimate-text]"))
         page.click("[data-testid=estimate-details] summary")
+        OUTPUT.mkdir(exist_ok=True)
+        page.locator("#rollout-form").screenshot(path=str(OUTPUT / "rollouts_form.png"))
         rows = page.locator("#r-estimate-table tbody tr").evaluate_all("rs => rs.map(r => r.dataset.mode)")
         assert rows[:2] == [rows[0], "max"] and rows[0].startswith("adaptive:") and len(rows) == 4
         first = float(page.get_attribute("#r-estimate", "data-seconds"))
@@ -102,9 +104,9 @@ def test_rollout_form_defaults_estimate_and_busy_start(app, db: Database, settin
 def test_running_page_progress_and_cancel(app, db: Database, settings: Settings, worker,
                                          policy_id: str, server: str, chromium) -> None:  # type: ignore[no-untyped-def]  # noqa: F811
     client = client_for(app, make_user(db, "remy", "researcher", PASSWORD))
-    # one env at a time over full-length episodes: the first episode takes many control steps
+    # one env at a time over full-length episodes (300 steps): the first episode takes many control steps
     job = client.post("/api/jobs", json={"kind": "rollout", "params": {
-        "policy": policy_id, "modes": "max", "episodes": 200, "vector": 1}}).json()
+        "policy": policy_id, "modes": "min", "episodes": 200, "vector": 1}}).json()
     with _browser(chromium, server, "remy") as (page, errors, _open):
         page.goto(f"/rollouts/{job['id']}")
         page.wait_for_selector("[data-testid=rollout-status][data-status=queued]", timeout=20000)
@@ -114,9 +116,10 @@ def test_running_page_progress_and_cancel(app, db: Database, settings: Settings,
         # a phase at once, then the bar moves while the first episode still runs (episodes 1-1 of 200 running)
         page.wait_for_function("() => /loading|starting|running|done/.test(document.querySelector("
                                "'[data-testid=rollout-message]').textContent)", timeout=30000)
+        # (above the 2 % of the loading phase while the message still says no episode has ended)
         page.wait_for_function("() => { const t = document.querySelector('[data-testid=rollout-message]').textContent; "
-                               "const p = parseFloat(document.querySelector('[data-testid=rollout-percent]').textContent); "
-                               "return /of 200 running/.test(t) && p > 2; }", timeout=60000)
+                               "const p = Number(document.getElementById('ro-bar').dataset.progress); "
+                               "return /episodes 1-1 of 200 running/.test(t) && p > 0.02; }", timeout=120000)
         assert "running for" in page.inner_text("[data-testid=rollout-elapsed]")
         page.click("[data-testid=rollout-cancel]")
         page.wait_for_selector("[data-testid=rollout-status][data-status=cancelled]", timeout=60000)
