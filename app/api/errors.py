@@ -3,9 +3,10 @@
 A browser asking for a page path that no route matches gets an HTML 404 page instead: its renderer belongs to
 the web pages (a layer above this one), so ``create_app`` hands it in.
 
-`ErrorOut` is that body in the OpenAPI schema: `ERROR_RESPONSES` declares it for every operation's 4xx and 5xx
-answers (FastAPI's own validation-error array is never sent, so it is not declared either). A message is cut to
-`DETAIL_MAX` characters: messages quote what the client sent, and that must not come back unbounded.
+That body is `app.schemas.common.ErrorOut` in the OpenAPI schema: each route declares the 4xx statuses it can
+answer with `errors(...)`, and `ERROR_RESPONSES` (every operation) the 5xx ones. FastAPI's own validation-error
+array is never sent, so it is declared nowhere. A message is cut to `DETAIL_MAX` characters: messages quote what
+the client sent, and that must not come back unbounded.
 """
 
 from __future__ import annotations
@@ -17,9 +18,9 @@ from urllib.parse import quote
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, RedirectResponse, Response
-from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from app.schemas.common import SERVER_ERRORS
 from app.services.errors import NotAuthenticated, ServiceError, Throttled
 
 log = logging.getLogger("app.api")
@@ -28,17 +29,7 @@ PageRenderer = Callable[[Request], Awaitable[Response]]
 DETAIL_MAX = 1000
 
 
-class ErrorOut(BaseModel):
-    """The body of every error answer."""
-
-    detail: str = Field(description="what went wrong, for a person to read")
-
-
-ERROR_RESPONSES: dict[int | str, dict] = {
-    "4XX": {"model": ErrorOut, "description": "refused: 401 not logged in, 403 no right or CSRF, 404 unknown, "
-            "409 conflict, 413 too large, 415 file type, 422 wrong value, 429 throttled"},
-    "5XX": {"model": ErrorOut, "description": "a server error (logged on the server) or a service it needs is down"},
-}
+ERROR_RESPONSES = SERVER_ERRORS
 
 
 def _short(message: str) -> str:

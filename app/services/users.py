@@ -35,17 +35,6 @@ class AuthUser:
         return ROLE_RANK[self.role] >= ROLE_RANK[role]
 
 
-def user_dict(user: User) -> dict:
-    return {
-        "id": user.id,
-        "name": user.name,
-        "role": user.role,
-        "is_active": user.is_active,
-        "simulated": user.is_simulated,
-        "created_at": user.created_at.isoformat(),
-    }
-
-
 def parse_role(role: str) -> Role:
     try:
         return Role(role)
@@ -428,15 +417,3 @@ def revoke_token(db: Database, token_id: int, *, owner_id: int | None = None) ->
             session.add(row)
 
     db.run_write(tx)
-
-
-def token_dict(token: ApiToken) -> dict:
-    return {
-        "id": token.id,
-        "name": token.name,
-        "prefix": token.prefix,
-        "user_id": token.user_id,
-        "created_at": token.created_at.isoformat(),
-        "last_used_at": token.last_used_at.isoformat() if token.last_used_at else None,
-        "revoked": token.revoked_at is not None,
-    }

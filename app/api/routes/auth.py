@@ -8,6 +8,8 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import CurrentUser, DbDep, SettingsDep, check_same_origin, client_ip
 from app.core import security
+from app.schemas.common import Ok, errors
+from app.schemas.users import LoginPublic, MePublic, PasswordChanged, UserPublic
 from app.services import users as user_service
 from app.services.errors import BadRequest
 
@@ -49,8 +51,9 @@ async def _login_body(request: Request) -> LoginBody:
         raise BadRequest("send {\"username\": ..., \"password\": ...} as JSON") from None
 
 
-@router.post("/login", openapi_extra={"requestBody": {"content": {"application/json": {"schema": LoginBody.model_json_schema()}}}})
-async def login(request: Request, response: Response, db: DbDep, settings: SettingsDep) -> dict:
+@router.post("/login", response_model=LoginPublic, responses=errors(400, 401, 403, 413, 429),
+             openapi_extra={"requestBody": {"content": {"application/json": {"schema": LoginBody.model_json_schema()}}}})
+async def login(request: Request, response: Response, db: DbDep, settings: SettingsDep) -> LoginPublic:
     """Start a session: sets the HttpOnly session cookie; send `csrf_token` back as X-CSRF-Token on writes.
     A browser's login from another site's page (its Origin or Referer) is refused with 403."""
     check_same_origin(request, settings)
@@ -67,39 +70,32 @@ async def login(request: Request, response: Response, db: DbDep, settings: Setti
         window_s=settings.login_window_s,
     )
     _set_cookie(response, request, raw, settings.session_days)
-    return {"csrf_token": user.csrf_token, "user": {"id": user.id, "name": user.name, "role": user.role}}
+    return LoginPublic(csrf_token=user.csrf_token, user=UserPublic.of(user))
 
 
-@router.post("/logout")
-def logout(response: Response, user: CurrentUser, db: DbDep) -> dict:
+@router.post("/logout", response_model=Ok, responses=errors(401, 403))
+def logout(response: Response, user: CurrentUser, db: DbDep) -> Ok:
     if user.session_id is not None:
         user_service.logout(db, user.session_id)
     response.delete_cookie(security.SESSION_COOKIE, path="/")
-    return {"ok": True}
+    return Ok()
 
 
-@router.get("/me")
-def me(user: CurrentUser) -> dict:
-    return {
-        "id": user.id,
-        "name": user.name,
-        "role": user.role,
-        "simulated": user.is_simulated,
-        "via": user.via,
-        "csrf_token": user.csrf_token,
-    }
+@router.get("/me", response_model=MePublic, responses=errors(401))
+def me(user: CurrentUser) -> MePublic:
+    return MePublic.of(user)
 
 
-@router.post("/password")
+@router.post("/password", response_model=PasswordChanged, responses=errors(401, 403, 413, 422))
 def change_password(
     body: PasswordBody, request: Request, response: Response, user: CurrentUser, db: DbDep, settings: SettingsDep
-) -> dict:
+) -> PasswordChanged:
     """Change your password: every session of yours ends; a session login gets a fresh one. Your API tokens keep
     working unless `revoke_tokens` is true; the answer says how many were revoked and how many are still active."""
     check_same_origin(request, settings)
     tokens = user_service.change_password(db, user.id, body.old_password, body.new_password,
                                           revoke_tokens=body.revoke_tokens)
-    out = {"ok": True, "csrf_token": None, "tokens_revoked": tokens.revoked, "tokens_active": tokens.active}
+    out = PasswordChanged(csrf_token=None, tokens_revoked=tokens.revoked, tokens_active=tokens.active)
     if user.via != "session":
         return out
     raw, fresh = user_service.start_session(
@@ -107,4 +103,4 @@ def change_password(
         session_days=settings.session_days,
     )
     _set_cookie(response, request, raw, settings.session_days)
-    return {**out, "csrf_token": fresh.csrf_token}
+    return out.model_copy(update={"csrf_token": fresh.csrf_token})
