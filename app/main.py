@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import FastAPI
 
-from app.api.errors import ERROR_RESPONSES, install_error_handlers
+from app.api.errors import ERROR_RESPONSES, install_error_handlers, install_openapi
 from app.api.limits import BodyLimits
 from app.api.routes import (
     artifacts,
@@ -97,6 +97,7 @@ def create_app(settings: Settings | None = None, *, run_migrations: bool = True)
     app.state.settings = settings
     app.state.db = get_database(settings)
     install_error_handlers(app, not_found_page=not_found_page)
+    install_openapi(app)
     for router in _routers():
         app.include_router(router)
     app.include_router(pages_router)

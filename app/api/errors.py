@@ -30,6 +30,29 @@ DETAIL_MAX = 1000
 
 
 ERROR_RESPONSES = SERVER_ERRORS
+_VALIDATION_REF = "#/components/schemas/HTTPValidationError"
+
+
+def install_openapi(app: FastAPI) -> None:
+    """The app's OpenAPI schema without FastAPI's validation-error array (never sent: a bad path id answers
+    404, any other bad value 422 with the ErrorOut body, which the routes declare)."""
+    plain = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = plain()
+            for ops in schema.get("paths", {}).values():
+                for op in ops.values():
+                    answers = op.get("responses", {})
+                    body = answers.get("422", {}).get("content", {}).get("application/json", {})
+                    if body.get("schema", {}).get("$ref") == _VALIDATION_REF:
+                        del answers["422"]
+            for name in ("HTTPValidationError", "ValidationError"):
+                schema.get("components", {}).get("schemas", {}).pop(name, None)
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def _short(message: str) -> str:

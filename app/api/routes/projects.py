@@ -5,12 +5,21 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Response
-from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 from sqlmodel import select
 
 from app.api.deps import MAX_ID, AdminUser, CurrentUser, DbDep, ProjectName, ResearcherUser
 from app.models import User
+from app.schemas.common import errors
+from app.schemas.frames import QueuedFrame
+from app.schemas.projects import (
+    AgreementPublic,
+    EpisodeSummary,
+    PresetPublic,
+    ProgressPublic,
+    ProjectDetail,
+    ProjectPublic,
+)
 from app.services import agreement as agreement_service
 from app.services import presets as preset_service
 from app.services import projects as project_service
@@ -18,8 +27,12 @@ from app.services import queue as queue_service
 from app.services import stuck as stuck_service
 from app.services.episodes import list_episodes as list_eps
 
-router = APIRouter(prefix="/api/projects", tags=["projects"])
-presets_router = APIRouter(prefix="/api", tags=["projects"])
+# Every route: 401 without a login; 404 for a project name that names none (a malformed one included).
+router = APIRouter(prefix="/api/projects", tags=["projects"], responses=errors(401))
+presets_router = APIRouter(prefix="/api", tags=["projects"], responses=errors(401))
+# The services answer dicts: they are sent with exactly their keys (a field the model makes optional is left
+# out where the service leaves it out, not sent as null).
+_AS_IS = {"response_model_exclude_unset": True}
 
 
 # Every text has a bound: a project is in every `GET /api/projects` answer.
@@ -72,32 +85,33 @@ def _public(session: Any, row: Any, counts: dict[str, int] | None = None) -> dic
     return out
 
 
-@presets_router.get("/label-presets")
+@presets_router.get("/label-presets", response_model=list[PresetPublic], **_AS_IS)
 def label_presets(_user: CurrentUser) -> list[dict]:
     """Label-set presets: what each letter means on a task (Push-T, Lift, the paper's generic descriptions),
     with guidelines; the settings page applies one to the form."""
     return preset_service.list_presets()
 
 
-@router.get("")
+@router.get("", response_model=list[ProjectPublic], **_AS_IS)
 def list_projects(user: CurrentUser, db: DbDep) -> list[dict]:
     out = []
     with db.read() as session:
         for project in project_service.list_projects(db):
-            out.append(project_service.project_dict(project, project_service.project_counts(session, project)))
+            out.append(_public(session, project, project_service.project_counts(session, project)))
     return out
 
 
-@router.post("", status_code=201)
+@router.post("", status_code=201, response_model=ProjectPublic, responses=errors(403, 409, 413, 422), **_AS_IS)
 def create_project(body: NewProject, admin: AdminUser, db: DbDep) -> dict:
     project = project_service.create_project(
         db, body.name, title=body.title, description=body.description, labels=_labels(body.labels), k=body.k,
         created_by=admin.id,
     )
-    return project_service.project_dict(project)
+    with db.read() as session:
+        return _public(session, project)
 
 
-@router.get("/{project}")
+@router.get("/{project}", response_model=ProjectDetail, responses=errors(404), **_AS_IS)
 def get_project(project: ProjectName, user: CurrentUser, db: DbDep) -> dict:
     """The project's label set (letters, names, descriptions), k, counts (with `stuck`: open frames that cannot
     get their k votes from the project's annotators), votes per minute by mode (everyone's,
@@ -113,7 +127,7 @@ def get_project(project: ProjectName, user: CurrentUser, db: DbDep) -> dict:
     return out
 
 
-@router.patch("/{project}")
+@router.patch("/{project}", response_model=ProjectPublic, responses=errors(403, 404, 409, 413, 422), **_AS_IS)
 def update_project(project: ProjectName, body: ProjectPatch, _admin: AdminUser, db: DbDep) -> dict:
     """Change the project's settings: title, description, label set (letters only before the first vote;
     descriptions markdown without HTML; example frames of the project), k (at most the annotators who may
@@ -130,27 +144,29 @@ def update_project(project: ProjectName, body: ProjectPatch, _admin: AdminUser, 
         return _public(session, row)
 
 
-@router.get("/{project}/next", responses={204: {"description": "nothing left to label for you"}})
+@router.get("/{project}/next", response_model=QueuedFrame, **_AS_IS,
+            responses={204: {"description": "nothing left to label for you"}, **errors(403, 404)})
 def next_frame(project: ProjectName, user: CurrentUser, db: DbDep) -> Any:
-    """The next frame to label (leased to you for a short while), or 204 when nothing is left for you."""
+    """The next frame to label (leased to you for a short while), or 204 when nothing is left for you. 403
+    when the project names who may label and you are not one of them."""
     frame = queue_service.next_frame(db, user.id, project, with_progress=True)
     if frame is None:
         return Response(status_code=204)
-    return JSONResponse(frame)
+    return frame
 
 
-@router.get("/{project}/progress")
+@router.get("/{project}/progress", response_model=ProgressPublic, responses=errors(404), **_AS_IS)
 def progress(project: ProjectName, user: CurrentUser, db: DbDep) -> dict:
     """Your progress: done today (UTC), done in all, frames still open to you."""
     return queue_service.progress(db, user.id, project)
 
 
-@router.get("/{project}/episodes")
+@router.get("/{project}/episodes", response_model=list[EpisodeSummary], responses=errors(404), **_AS_IS)
 def list_episodes(project: ProjectName, user: CurrentUser, db: DbDep) -> list[dict]:
     return list_eps(db, project, user.id)
 
 
-@router.get("/{project}/agreement")
+@router.get("/{project}/agreement", response_model=AgreementPublic, responses=errors(403, 404), **_AS_IS)
 def agreement(project: ProjectName, _user: ResearcherUser, db: DbDep) -> dict:
     """Fleiss' kappa, Krippendorff's alpha (overall and per label), annotator-vs-annotator confusion,
     per-annotator agreement with consensus and votes per hour, votes per minute by mode, frames in review,
