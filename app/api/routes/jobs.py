@@ -11,10 +11,13 @@ from app.api.deps import MAX_ID, DbDep, JobId, PlainInt, ResearcherUser, Setting
 from app.jobs import service as job_service
 from app.jobs.kinds import all_kinds, get_kind
 from app.jobs.submit import MAX_ATTEMPTS_LIMIT, submit_job
+from app.schemas.common import errors
+from app.schemas.jobs import JobDetail, JobKindPublic, JobPublic, WorkerPublic
 from app.services.errors import Forbidden
 
-router = APIRouter(prefix="/api/jobs", tags=["jobs"])
-
+# Every route: researchers only (401, 403).
+router = APIRouter(prefix="/api/jobs", tags=["jobs"], responses=errors(401, 403))
+_AS_IS = {"response_model_exclude_unset": True}  # the services' dicts go out with exactly their keys
 
 
 class NewJob(BaseModel):
@@ -24,19 +27,19 @@ class NewJob(BaseModel):
     max_attempts: int | None = Field(None, ge=1, le=MAX_ATTEMPTS_LIMIT)  # default DASIP_JOB_MAX_ATTEMPTS
 
 
-@router.get("/kinds")
+@router.get("/kinds", response_model=list[JobKindPublic], **_AS_IS)
 def kinds(_user: ResearcherUser) -> list[dict]:
     """The job kinds and their parameters (what the new-job form shows)."""
     return [k.describe() for k in all_kinds()]
 
 
-@router.get("/workers")
+@router.get("/workers", response_model=list[WorkerPublic], **_AS_IS)
 def workers(_user: ResearcherUser, db: DbDep, settings: SettingsDep) -> list[dict]:
     """Workers that have not stopped: queues, GPUs, heartbeat, running jobs."""
     return job_service.workers(db, settings)
 
 
-@router.get("")
+@router.get("", response_model=list[JobPublic], responses=errors(404, 422), **_AS_IS)
 def list_jobs(
     _user: ResearcherUser, db: DbDep, status: str | None = None, kind: str | None = None,
     project: str | None = None, mine: bool = False, limit: Annotated[int, Query(ge=1, le=500), PlainInt] = 50,
@@ -47,7 +50,7 @@ def list_jobs(
                                  owner_id=_user.id if mine else None, limit=limit, before=before)
 
 
-@router.post("", status_code=201)
+@router.post("", status_code=201, response_model=JobPublic, responses=errors(404, 409, 413, 422, 503), **_AS_IS)
 def create_job(body: NewJob, user: ResearcherUser, db: DbDep, settings: SettingsDep) -> dict:
     """Check the params and queue the job; 422 names the bad parameter, 503 when the queue is unreachable."""
     kind = get_kind(body.kind)
@@ -58,7 +61,7 @@ def create_job(body: NewJob, user: ResearcherUser, db: DbDep, settings: Settings
     return job_service.get_job(db, job_id)
 
 
-@router.get("/{job_id}")
+@router.get("/{job_id}", response_model=JobDetail, responses=errors(404, 422), **_AS_IS)
 def get_job(
     _user: ResearcherUser, db: DbDep, job_id: JobId,
     log_after: Annotated[int, Query(ge=0, le=MAX_ID, description="log line id to start after"), PlainInt] = 0,
@@ -68,7 +71,7 @@ def get_job(
     return job_service.get_job(db, job_id, log_after=log_after, log_limit=log_limit)
 
 
-@router.post("/{job_id}/cancel")
+@router.post("/{job_id}/cancel", response_model=JobPublic, responses=errors(404, 409), **_AS_IS)
 def cancel_job(user: ResearcherUser, db: DbDep, job_id: JobId) -> dict:
     """A queued job is cancelled at once; a running one stops at its next check (within seconds)."""
     job_service.cancel_job(db, job_id, user.id, user.role)
