@@ -11,14 +11,17 @@ from fastapi.responses import FileResponse
 from starlette.background import BackgroundTask
 
 from app.api.deps import DbDep, ProjectName, ResearcherUser, SettingsDep
+from app.schemas.common import errors, file_response
 from app.services import exports as export_service
 
-router = APIRouter(prefix="/api/projects", tags=["exports"])
+router = APIRouter(prefix="/api/projects", tags=["exports"], responses=errors(401, 403, 404))
 
 _SUFFIX = {"jsonl": "jsonl", "csv": "csv", "parquet": "parquet", "imagefolder": "zip"}
 
 
-@router.get("/{project}/export", response_class=FileResponse)
+@router.get("/{project}/export", response_class=FileResponse, responses={
+    **file_response(*export_service.MEDIA_TYPES.values(), description="the labels in the asked format"),
+    **errors(409, 422)})
 def export(project: ProjectName, user: ResearcherUser, db: DbDep, settings: SettingsDep, format: str = "jsonl") -> FileResponse:
     """The project's resolved frames as a file. The snapshot id and content hash are in every row and in the
     X-DASIP-Snapshot / X-DASIP-Snapshot-Hash headers; X-DASIP-Left-Out counts the frames without a consensus

@@ -16,10 +16,13 @@ from fastapi.responses import JSONResponse
 from app.api.deps import DbDep, ProjectName, ResearcherUser, SettingsDep
 from app.jobs import service as job_service
 from app.jobs.submit import submit_job
+from app.schemas.common import errors
+from app.schemas.imports import DatasetPublic, ImportPublic, ImportQueued
 from app.services import imports as import_service
 from app.services.projects import get_project
 
-router = APIRouter(prefix="/api/projects", tags=["imports"])
+# Every route: researchers only (401, 403); 404 for a project that is not there.
+router = APIRouter(prefix="/api/projects", tags=["imports"], responses=errors(401, 403, 404))
 
 
 @dataclass(frozen=True)
@@ -44,12 +47,14 @@ def import_target(
 Target = Annotated[ImportTarget, Depends(import_target)]
 
 
-@router.get("/{project}/imports")
+@router.get("/{project}/imports", response_model=list[DatasetPublic])
 def list_imports(project: ProjectName, _user: ResearcherUser, db: DbDep) -> list[dict]:
     return import_service.list_datasets(db, project)
 
 
-@router.post("/{project}/imports", status_code=201, response_model=None)
+@router.post("/{project}/imports", status_code=201, response_model=ImportPublic, responses={
+    202: {"model": ImportQueued, "description": "with background=true: the import job, queued"},
+    **errors(400, 409, 413, 415, 422, 503)})
 def upload(
     user: ResearcherUser,
     target: Target,
@@ -76,8 +81,9 @@ def upload(
         except BaseException:
             shutil.rmtree(import_service.upload_folder(settings, saved.token), ignore_errors=True)
             raise
-        job = job_service.get_job(db, job_id, log_after=None)
-        return JSONResponse({"job": job, "url": f"/jobs/{job_id}", "file": saved.display}, status_code=202)
+        queued = ImportQueued(job=job_service.get_job(db, job_id, log_after=None), url=f"/jobs/{job_id}",
+                              file=saved.display)
+        return JSONResponse(queued.model_dump(mode="json"), status_code=202)
     result = import_service.import_upload(
         db, settings, target.project, file.filename or "upload", file.file, every=every, adaptive=adaptive,
         created_by=user.id, limit=limit, create=target.create,
