@@ -11,28 +11,33 @@ from fastapi.responses import FileResponse
 from starlette.background import BackgroundTask
 
 from app.api.deps import DbDep, ResearcherUser, SettingsDep
+from app.schemas.artifacts import ArtifactDetail, ArtifactPublic
+from app.schemas.common import errors, file_response
 from app.services import artifacts as artifact_service
 
-router = APIRouter(prefix="/api/artifacts", tags=["artifacts"])
+# Every route: researchers only (401, 403); 404 for an artifact that is not there.
+router = APIRouter(prefix="/api/artifacts", tags=["artifacts"], responses=errors(401, 403, 404))
+_AS_IS = {"response_model_exclude_unset": True}  # the services' dicts go out with exactly their keys
 
 ArtifactId = Path(pattern=artifact_service.ARTIFACT_ID_RE.pattern, description="artifact id (art-...)")
 
 
-@router.get("")
+@router.get("", response_model=list[ArtifactPublic], **_AS_IS)
 def list_artifacts(_user: ResearcherUser, db: DbDep, project: str | None = None, snapshot: str | None = None,
                    kind: str | None = None) -> list[dict]:
     """Newest first, each with its metrics summary (accuracy, macro F1, majority baseline, latency)."""
     return artifact_service.list_artifacts(db, project=project, snapshot=snapshot, kind=kind)
 
 
-@router.get("/{artifact_id}")
+@router.get("/{artifact_id}", response_model=ArtifactDetail, responses=errors(409), **_AS_IS)
 def get_artifact(_user: ResearcherUser, db: DbDep, settings: SettingsDep, artifact_id: str = ArtifactId) -> dict:
     """The registry row plus the manifest (full metrics, mapping, preprocessing, params); `damaged` if it fails
     its checks."""
     return artifact_service.get_artifact(db, settings, artifact_id)
 
 
-@router.get("/{artifact_id}/download", response_class=FileResponse)
+@router.get("/{artifact_id}/download", response_class=FileResponse,
+            responses={**file_response("application/zip", description="the artifact folder"), **errors(409)})
 def download(_user: ResearcherUser, db: DbDep, settings: SettingsDep,
              artifact_id: str = ArtifactId) -> FileResponse:
     """The artifact folder as a zip (verified first: a damaged artifact answers 409 naming the file)."""
@@ -47,7 +52,8 @@ def download(_user: ResearcherUser, db: DbDep, settings: SettingsDep,
                         background=BackgroundTask(shutil.rmtree, work, ignore_errors=True))
 
 
-@router.get("/{artifact_id}/confusion.png", response_class=FileResponse)
+@router.get("/{artifact_id}/confusion.png", response_class=FileResponse,
+            responses={**file_response("image/png", description="the plot"), **errors(409)})
 def confusion(_user: ResearcherUser, db: DbDep, settings: SettingsDep,
               artifact_id: str = ArtifactId) -> FileResponse:
     """The confusion-matrix plot of the held-out split."""
