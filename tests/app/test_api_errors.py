@@ -23,20 +23,39 @@ def test_api_docs_page_sends_a_browser_to_login(app) -> None:  # type: ignore[no
     assert client.get("/api/openapi.json", headers={"accept": "text/html"}).status_code == 401  # the schema stays API
 
 
-def test_the_schema_declares_the_error_body_everywhere(app) -> None:  # type: ignore[no-untyped-def]
-    """Every operation documents its 4xx and 5xx answers as ErrorOut ({"detail": str}); FastAPI's validation
-    array, which the API never sends, is declared nowhere."""
+def _typed(schema: dict) -> bool:
+    """A named model, a list of them, or a file (binary text); not a bare object or `{}`."""
+    if "$ref" in schema:
+        return True
+    if schema.get("type") == "array":
+        return _typed(schema.get("items") or {})
+    return schema.get("type") == "string" and schema.get("format") == "binary"
+
+
+def test_every_operation_declares_its_answer_and_its_errors(app) -> None:  # type: ignore[no-untyped-def]
+    """Every operation of the schema documents a 2xx answer with a schema (a JSON model, or a file's media
+    types) and the 4xx statuses it can answer, each with the one error body ErrorOut ({"detail": str}), plus
+    5XX. FastAPI's validation array, which the API never sends, is declared nowhere."""
     schema = app.openapi()
+    error_ref = "#/components/schemas/ErrorOut"
     assert schema["components"]["schemas"]["ErrorOut"]["properties"] == {
         "detail": {"type": "string", "title": "Detail", "description": "what went wrong, for a person to read"}}
     assert not {"HTTPValidationError", "ValidationError"} & set(schema["components"]["schemas"])
     operations = 0
     for path, ops in schema["paths"].items():
         for method, op in ops.items():
+            where = (method, path)
             codes = op["responses"]
-            assert "422" not in codes, (method, path)
-            for code in ("4XX", "5XX"):
-                ref = codes[code]["content"]["application/json"]["schema"]["$ref"]
-                assert ref == "#/components/schemas/ErrorOut", (method, path, code)
+            ok = [c for c in codes if c.startswith("2") and c != "204"]
+            assert ok, where
+            for code in ok:
+                content = codes[code].get("content") or {}
+                assert content, (*where, code)
+                for media, body in content.items():
+                    assert _typed(body.get("schema") or {}), (*where, code, media, body)
+            refused = [c for c in codes if c.startswith("4")]
+            assert refused and "4XX" not in codes, where  # each status named, no catch-all
+            for code in [*refused, "5XX"]:
+                assert codes[code]["content"]["application/json"]["schema"]["$ref"] == error_ref, (*where, code)
             operations += 1
-    assert operations > 40
+    assert operations > 60
