@@ -50,7 +50,7 @@ def list_jobs(
                                  owner_id=_user.id if mine else None, limit=limit, before=before)
 
 
-@router.post("", status_code=201, response_model=JobPublic, responses=errors(404, 409, 413, 422, 503), **_AS_IS)
+@router.post("", status_code=201, response_model=JobDetail, responses=errors(404, 409, 413, 422, 503), **_AS_IS)
 def create_job(body: NewJob, user: ResearcherUser, db: DbDep, settings: SettingsDep) -> dict:
     """Check the params and queue the job; 422 names the bad parameter, 503 when the queue is unreachable."""
     kind = get_kind(body.kind)
