@@ -1,4 +1,5 @@
-"""A bounded property-based run over the OpenAPI schema (schemathesis): no request may answer 5xx.
+"""A bounded property-based run over the OpenAPI schema (schemathesis): no request may answer 5xx, and every
+answer is the one the schema declares.
 
 Every operation of `/api/openapi.json` gets schemathesis's coverage phase (each parameter's boundaries and
 wrong types: the largest id, an integer just past it, "0.5", a missing field ...) and `MAX_EXAMPLES` generated
@@ -12,7 +13,10 @@ fuzzer creates, changes and revokes real objects, its own admin token and accoun
 goes through `FreshAdmin`, which puts a live admin token on it (a new admin when the last one was revoked,
 deactivated or demoted).
 
-Every 4xx answer must also be the declared `ErrorOut` body, `{"detail": "<message>"}` and nothing else.
+Every 4xx answer must also be the declared `ErrorOut` body, `{"detail": "<message>"}` and nothing else, and
+schemathesis's response checks hold for every answer (`RESPONSE_CHECKS`): its status is one the operation
+documents, its content type too, its body validates against the status's schema (the response models of
+app/schemas, which forbid undeclared keys) and its declared headers are there.
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ from app.services import users as user_service
 from tests.app.conftest import make_user
 
 MAX_EXAMPLES = 10  # generated cases per operation in the fuzzing phase
+RESPONSE_CHECKS = ("status_code_conformance", "content_type_conformance", "response_schema_conformance",
+                   "response_headers_conformance")
 EDGE_INTEGERS = [0, 1, 2, 2**31 - 1, 2**31, 2**53 + 1, 2**63 - 1, 2**63, 2**64, 10**20, -(2**63) - 1]
 
 
@@ -91,7 +97,8 @@ def _config(seed: int, integers: dict[str, str], *, fuzzing: bool) -> Any:
         "dictionaries": {"ids": {"values": [1, 2, 3]}, "edges": {"values": EDGE_INTEGERS}},
         "parameters": {key: {"dictionary": name, "probability": probability[name]} for key, name in integers.items()},
         "generation": {"max-examples": MAX_EXAMPLES},
-        "checks": {"enabled": False, "not_a_server_error": {"enabled": True}},
+        "checks": {"enabled": False, "not_a_server_error": {"enabled": True},
+                   **{name: {"enabled": True} for name in RESPONSE_CHECKS}},
         "phases": {
             "examples": {"enabled": False},
             "coverage": {"enabled": True, "unexpected-methods": []},
@@ -118,6 +125,7 @@ class Outcome:
     cases: int = 0
     server_errors: list[str] = dataclasses.field(default_factory=list)  # 5xx answers and unhandled exceptions
     bad_error_bodies: list[str] = dataclasses.field(default_factory=list)
+    contract: list[str] = dataclasses.field(default_factory=list)  # failed response checks
     stop: Any = None
 
 
@@ -142,11 +150,29 @@ def _run(asgi: Any, token: str, seed: int, *, fuzzing: bool) -> Outcome:
                     out.server_errors.append(f"{what} body={str(case.body)[:200]}")
                 elif (problem := _error_body_problem(response.content)) is not None:
                     out.bad_error_bodies.append(f"{what}: {problem}")
+            out.contract += _failed_checks(event.recorder)
         elif isinstance(event, events.NonFatalError | events.FatalError):
             # The test client re-raises an exception the app let through (its answer was a 500).
             out.server_errors.append(str(getattr(event, "info", event))[:600])
         elif isinstance(event, events.EngineFinished):
             out.stop = event.stop_reason
+    return out
+
+
+def _failed_checks(recorder: Any) -> list[str]:
+    """`check: status method path: what` for every response check that failed in a scenario."""
+    from schemathesis.engine import Status
+
+    out = []
+    for case_id, nodes in recorder.checks.items():
+        case = recorder.cases[case_id].value
+        interaction = recorder.interactions.get(case_id)
+        status = interaction.response.status_code if interaction and interaction.response else "-"
+        for node in nodes:
+            if node.name in RESPONSE_CHECKS and node.status == Status.FAILURE:
+                failure = node.failure_info.failure if node.failure_info else None
+                why = f"{getattr(failure, 'title', '')}: {getattr(failure, 'message', '')}" if failure else ""
+                out.append(f"{node.name} {status} {case.method} {case.path}: {why}"[:400])
     return out
 
 
@@ -162,5 +188,6 @@ def test_no_operation_answers_a_server_error(app, db, backend, toy_project) -> N
     out = _run(wrapped, wrapped.token, seed=20261201, fuzzing=backend == "sqlite")
     assert not out.server_errors, "\n".join(sorted(set(out.server_errors))[:30])
     assert not out.bad_error_bodies, "\n".join(sorted(set(out.bad_error_bodies))[:30])
+    assert not out.contract, "\n".join(sorted(set(out.contract))[:30])
     assert out.stop == StopReason.COMPLETED, out.stop
     assert out.cases > 500  # every operation was exercised, not just a few
