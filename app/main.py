@@ -21,6 +21,7 @@ from app.api.routes import (
     review,
     rollouts,
     snapshots,
+    suggestions,
     tokens,
     users,
 )
@@ -30,6 +31,7 @@ from app.web.pages import not_found_page
 from app.web.pages import router as pages_router
 from app.web.pages_jobs import router as jobs_pages_router
 from app.web.pages_rollouts import router as rollouts_pages_router
+from app.web.pages_suggest import router as suggest_pages_router
 
 _SECURITY_HEADERS = [
     (b"x-content-type-options", b"nosniff"),
@@ -78,6 +80,7 @@ def _routers() -> list:
         artifacts.router,
         policies.router,
         rollouts.router,
+        suggestions.router,
         docs.router,
     ]
 
@@ -102,6 +105,7 @@ def create_app(settings: Settings | None = None, *, run_migrations: bool = True)
     app.include_router(pages_router)
     app.include_router(jobs_pages_router)
     app.include_router(rollouts_pages_router)
+    app.include_router(suggest_pages_router)
     # Added last = outermost: forwarded headers first, then the security headers on every answer (the body
     # limits' own 401/403/413 included).
     app.add_middleware(BodyLimits)

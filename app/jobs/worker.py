@@ -31,7 +31,7 @@ from collections.abc import Sequence
 
 from app.core.config import Settings
 from app.core.db import get_database, migrate
-from app.jobs import queues, service
+from app.jobs import active_learning, queues, service
 from app.jobs.config import job_config
 from app.jobs.executor import execute_job
 from app.jobs.kinds.imports import waiting_uploads
@@ -104,6 +104,10 @@ class Reaper:
         if time.monotonic() - self._last_sweep >= UPLOAD_SWEEP_S:
             self._last_sweep = time.monotonic()
             self.sweep_uploads()
+        try:  # retrain every N new consensus labels, then refresh the suggestions (app.jobs.active_learning)
+            active_learning.tick(self.db, self.settings)
+        except Exception:  # noqa: BLE001 - active learning must never stop the reaper
+            log.exception("active learning round failed")
         return out
 
     def sweep_uploads(self) -> list[str]:

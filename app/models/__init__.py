@@ -13,6 +13,7 @@ from app.models.frame import Frame, FrameSlot
 from app.models.job import Job, JobLog, JobStatus, JobWorker
 from app.models.project import Dataset, Episode, Project
 from app.models.snapshot import Snapshot, SnapshotRow
+from app.models.suggestion import QueueOrder, Suggester, Suggestion, SuggestionDisplay, SuggestionSource
 from app.models.user import ROLE_RANK, ApiToken, AuthSession, LoginFailure, Role, User
 from app.models.vote import (
     UNSURE,
@@ -55,10 +56,15 @@ __all__ = [
     "Lease",
     "LoginFailure",
     "Project",
+    "QueueOrder",
     "Role",
     "Skip",
     "Snapshot",
     "SnapshotRow",
+    "Suggester",
+    "Suggestion",
+    "SuggestionDisplay",
+    "SuggestionSource",
     "User",
     "Vote",
     "VoteEvent",

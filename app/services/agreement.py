@@ -4,7 +4,8 @@ Fleiss' kappa (statsmodels) over frames with k label votes (no "unsure"); Krippe
 nominal) over every frame with at least two label votes; both also per label, one-vs-rest. The annotator-vs-
 annotator confusion matrix counts, for every frame, each ordered pair of different annotators' answers (so it is
 symmetric; the paper's N vs G boundary shows as a large N/G cell). Per annotator: votes, agreement with the
-consensus, agreement with the oracle phase where the source had one, votes per hour. Votes per minute by mode
+consensus, agreement with the oracle phase where the source had one, votes per hour. Annotators against the
+machine suggestions and the suggester against the consensus (app.services.suggestions). Votes per minute by mode
 (frame vs episode-timeline; `mode_rates`, which GET /api/projects/{project} also serves to annotators). The
 phase-grammar check flags episodes whose consensus sequence breaks
 I -> N -> G/S/C -> E and says where.
@@ -26,6 +27,7 @@ from app.models import UNSURE, Consensus, ConsensusStatus, Episode, Frame, GoldL
 from app.services.labels import letters
 from app.services.projects import get_project, project_counts
 from app.services.quality import reviews_by_voter
+from app.services.suggestions import agreement_report
 
 # Expected order of the paper's phases; G, S and C are one stage (a task uses one or several of them).
 PHASE_RANK = {"I": 0, "N": 1, "G": 2, "S": 2, "C": 2, "E": 3}
@@ -194,6 +196,9 @@ def agreement(db: Database, project_name: str) -> dict[str, Any]:
             "episodes_flagged": len(grammar),
             "flagged": grammar,
         },
+        # annotators vs the machine suggestions, and the suggester vs the consensus (never part of the above)
+        "suggester": agreement_report(db, project, data.votes, info,
+                                      {uid: u.name for uid, u in data.users.items()}),
     }
 
 

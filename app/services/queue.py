@@ -1,7 +1,8 @@
-"""The labelling queue: which frame an annotator gets next, breadth-first, with a short lease.
+"""The labelling queue: which frame an annotator gets next, breadth-first or by uncertainty, with a short lease.
 
 `next_frame` hands out the frame with the fewest votes (then episode order) that the annotator has neither voted
-nor skipped and that still has a slot free of votes and of other annotators' unexpired leases. It leases that slot
+nor skipped (with the project's queue order "uncertainty" or "margin": the frame its suggester is least sure of,
+app.services.suggestions; frames without a suggestion come after them, breadth-first) and that still has a slot free of votes and of other annotators' unexpired leases. It leases that slot
 to the annotator for `LEASE_S` seconds (the lease row's primary key (frame, slot) keeps two annotators from holding
 the same slot); asking again before voting returns the same frame. Votes and skips end the lease; leases expire.
 """
@@ -21,7 +22,9 @@ from app.models import (
     Frame,
     Lease,
     Project,
+    QueueOrder,
     Skip,
+    Suggestion,
     User,
     Vote,
     VoteEvent,
@@ -31,6 +34,7 @@ from app.models import (
 from app.services.errors import NotFound
 from app.services.labels import check_may_label
 from app.services.projects import get_project
+from app.services.suggestions import for_annotator, get_suggester
 from app.services.votes import (
     FrameRow,
     VoteResult,
@@ -57,6 +61,7 @@ _frame_t = Frame.__table__
 _lease_t = Lease.__table__
 _vote_t = Vote.__table__
 _skip_t = Skip.__table__
+_sugg_t = Suggestion.__table__
 _OTHERS_LEASING = (
     select(func.count())
     .select_from(_lease_t)
@@ -67,20 +72,31 @@ _OTHERS_LEASING = (
     )
     .scalar_subquery()
 )
+_OPEN_TO_USER = (
+    _frame_t.c.project_id == bindparam("project"),
+    _frame_t.c.n_votes < bindparam("k"),
+    ~exists().where(and_(_vote_t.c.frame_id == _frame_t.c.id, _vote_t.c.user_id == bindparam("user"))),
+    ~exists().where(and_(_skip_t.c.frame_id == _frame_t.c.id, _skip_t.c.user_id == bindparam("user"))),
+    # a frame's own k, where a researcher lowered it (never above the project's: the range above holds)
+    _frame_t.c.n_votes + _OTHERS_LEASING < func.coalesce(_frame_t.c.k_override, bindparam("k")),
+    _frame_t.c.id.not_in(bindparam("tried", expanding=True)),
+)
 _CANDIDATE = (
     select(_frame_t.c.id)
-    .where(
-        _frame_t.c.project_id == bindparam("project"),
-        _frame_t.c.n_votes < bindparam("k"),
-        ~exists().where(and_(_vote_t.c.frame_id == _frame_t.c.id, _vote_t.c.user_id == bindparam("user"))),
-        ~exists().where(and_(_skip_t.c.frame_id == _frame_t.c.id, _skip_t.c.user_id == bindparam("user"))),
-        # a frame's own k, where a researcher lowered it (never above the project's: the range above holds)
-        _frame_t.c.n_votes + _OTHERS_LEASING < func.coalesce(_frame_t.c.k_override, bindparam("k")),
-        _frame_t.c.id.not_in(bindparam("tried", expanding=True)),
-    )
+    .where(*_OPEN_TO_USER)
     .order_by(_frame_t.c.n_votes, _frame_t.c.seq)
     .limit(1)
     # PostgreSQL: frames another transaction is leasing or voting right now are passed over, not waited for.
+    .with_for_update(skip_locked=True, of=_frame_t)
+)
+# Active learning: the most uncertain frame first (ix_suggestion_order), its votes finished before the next
+# frame's start, so consensus labels arrive where the classifier needs them.
+_CANDIDATE_UNCERTAIN = (
+    select(_frame_t.c.id)
+    .select_from(_sugg_t.join(_frame_t, _frame_t.c.id == _sugg_t.c.frame_id))
+    .where(_sugg_t.c.project_id == bindparam("project"), _sugg_t.c.source == bindparam("source"), *_OPEN_TO_USER)
+    .order_by(_sugg_t.c.uncertainty.desc(), _frame_t.c.n_votes.desc(), _frame_t.c.seq)
+    .limit(1)
     .with_for_update(skip_locked=True, of=_frame_t)
 )
 _MY_LEASES = (
@@ -100,9 +116,13 @@ _MY_VOTES_AMONG = select(_vote_t.c.frame_id, _vote_t.c.label).where(
 
 
 def _candidate(session: Session, project: Project, user_id: int, now: dt.datetime, tried: list[int]) -> int | None:
-    return session.connection().execute(
-        _CANDIDATE, {"project": project.id, "k": project.k, "user": user_id, "now": now, "tried": tried or [-1]}
-    ).scalar()
+    params = {"project": project.id, "k": project.k, "user": user_id, "now": now, "tried": tried or [-1]}
+    setting = get_suggester(session, project)
+    if setting.queue_order != QueueOrder.breadth_first.value:
+        found = session.connection().execute(_CANDIDATE_UNCERTAIN, {**params, "source": setting.source}).scalar()
+        if found is not None:
+            return found
+    return session.connection().execute(_CANDIDATE, params).scalar()
 
 
 def next_frame(
@@ -213,6 +233,7 @@ def frame_payload(
     my_votes = dict(
         session.connection().execute(_MY_VOTES_AMONG, {"user": user_id, "frames": [fid for fid, _ in window]}).all()
     )
+    suggestion, after_vote = for_annotator(session, project, frame.id, my_votes.get(frame.id))
     return {
         "id": frame.id,
         "project": project.name,
@@ -229,6 +250,9 @@ def frame_payload(
             for fid, idx in window
         ],
         "lease_expires_at": lease_expires_at.isoformat() if lease_expires_at else None,
+        # a machine label, never a vote: before the vote or only after it, as the project decides
+        "suggestion": suggestion,
+        "suggestion_after_vote": after_vote,  # the page may ask for it (GET /api/frames/{id}/suggestion) after voting
     }
 
 

@@ -48,6 +48,8 @@
       index: raw.index !== undefined ? raw.index : raw.step,
       length: raw.episode_length !== undefined ? raw.episode_length : (raw.episode && raw.episode.length),
       mine: raw.my_vote !== undefined ? raw.my_vote : null,
+      suggestion: raw.suggestion || null, // a machine label (before the vote or only after it, per project)
+      suggestionAfter: !!raw.suggestion_after_vote, // one is shown once this annotator has voted
       neighbours: neighbours,
     };
   }
@@ -136,6 +138,7 @@
       (state.revisiting ? " · revisiting" : "");
     showOnly("frame");
     renderVoteBadge(frame);
+    renderSuggestion(frame);
     renderFilmstrip(frame);
     renderTimeline(frame); // not awaited: a new episode's list must not hold up the next key press
   }
@@ -150,6 +153,32 @@
       voteBox.hidden = true;
     }
     document.querySelectorAll(".label-btn").forEach((b) => b.classList.toggle("selected", b.dataset.label === frame.mine));
+  }
+
+  // The machine suggestion, marked as a machine label (never a vote): the API sends it only when the project
+  // shows it before the vote, or once this annotator has voted the frame.
+  function suggestionText(s) {
+    return "machine label " + s.label + " · " + labelName(s.label) + " (" + fmt.pct(s.confidence, 0) + " sure)";
+  }
+  function renderSuggestion(frame) {
+    const box = $("frame-suggest");
+    const s = frame.suggestion;
+    box.hidden = !s;
+    box.replaceChildren(...(s ? [el("span", { text: "🤖" }), el("span", { text: suggestionText(s) })] : []));
+    box.dataset.label = s ? s.label : "";
+    document.querySelectorAll(".label-btn").forEach((b) => b.classList.toggle("machine-pick", !!s && b.dataset.label === s.label));
+  }
+  // After a vote: what the machine said about that frame (when the project shows it after the vote).
+  function revealAfterVote(frame, letter) {
+    api("GET", "/api/frames/" + encodeURIComponent(frame.id) + "/suggestion").then((res) => {
+      const s = res && res.suggestion;
+      if (!s) return;
+      frame.suggestion = s;
+      const box = $("last-suggest");
+      box.textContent = "Last frame: you said " + labelName(letter) + "; " + suggestionText(s) + ".";
+      box.dataset.frame = String(frame.id);
+      box.hidden = false;
+    }).catch(() => { /* optional */ });
   }
 
   function renderFilmstrip(frame) {
@@ -299,6 +328,7 @@
       state.voteTimes.push(Date.now());
       frame.mine = letter;
       rememberMine(frame, letter);
+      if (frame.suggestionAfter) revealAfterVote(frame, letter);
       // The answer's progress (counted after this vote) replaces the local guess above.
       await showQueued(res ? res.next : null);
     } catch (err) {

@@ -7,7 +7,7 @@ the web app offers cannot differ by which modules happened to be imported.
 
 from __future__ import annotations
 
-from app.jobs.kinds import classifiers, imports, policy, rollout
+from app.jobs.kinds import classifiers, imports, policy, rollout, suggest
 from app.jobs.registry import JobKind
 from app.services.errors import NotFound
 
@@ -20,6 +20,7 @@ KINDS: tuple[JobKind, ...] = (
     policy.POLICY_TRAIN,
     rollout.ROLLOUT,
     rollout.CALIBRATE,
+    suggest.SUGGEST,
 )
 
 _BY_NAME: dict[str, JobKind] = {kind.name: kind for kind in KINDS}

@@ -1,0 +1,112 @@
+"""Machine suggestions and active learning: a project's suggester (researchers), the suggestions, one frame's.
+
+    GET   /api/projects/{project}/suggester            settings and state (researchers)
+    PUT   /api/projects/{project}/suggester            attach / detach an artifact, display, queue order, retrain N
+    POST  /api/projects/{project}/suggester/refresh    recompute every frame's suggestion (a suggest job)
+    POST  /api/projects/{project}/suggester/retrain    retrain the CNN now (a train-cnn job), then refresh
+    GET   /api/projects/{project}/suggestions          the suggestions, most uncertain first (researchers)
+    GET   /api/frames/{frame_id}/suggestion            one frame's, under the project's display rule
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Query
+from pydantic import BaseModel, Field
+from sqlmodel import select
+
+from app.api.deps import CurrentUser, DbDep, PlainInt, ProjectName, ResearcherUser, RowId, SettingsDep
+from app.jobs import active_learning
+from app.models import Frame, Project, QueueOrder, SuggestionDisplay, Vote
+from app.services import suggestions as suggestion_service
+from app.services.errors import NotFound
+from app.services.labels import check_may_label
+
+router = APIRouter(prefix="/api", tags=["suggestions"])
+
+Display = Literal[tuple(d.value for d in SuggestionDisplay)]  # type: ignore[valid-type]
+Order = Literal[tuple(o.value for o in QueueOrder)]  # type: ignore[valid-type]
+
+
+class SuggesterPatch(BaseModel):
+    artifact: str | None = Field(None, max_length=32, description="artifact id (art-...) whose classes are the "
+                                 "project's letters; null detaches it; left out: unchanged")
+    display: Display | None = Field(None, description='"before": annotators see it before they vote; "after": only '
+                                    'on frames they voted; "hidden": never on the labelling page')
+    queue_order: Order | None = Field(None, description='"breadth-first", or the active-learning orders '
+                                      '"uncertainty" (lowest top probability first) and "margin"')
+    retrain_every: int | None = Field(None, ge=1, le=suggestion_service.RETRAIN_EVERY_MAX,
+                                      description="retrain the CNN after this many new consensus labels; null: never")
+    retrain_epochs: int | None = Field(None, ge=1, le=suggestion_service.RETRAIN_EPOCHS_MAX)
+
+
+def _state(db: Any, project: str) -> dict[str, Any]:
+    return active_learning.status(db, project)
+
+
+@router.get("/projects/{project}/suggester")
+def get_suggester(project: ProjectName, _user: ResearcherUser, db: DbDep) -> dict:
+    """The project's suggester: its artifact, when annotators see suggestions, the queue order, active learning
+    (retrain every N new consensus labels, the running jobs, what it last did)."""
+    return _state(db, project)
+
+
+@router.put("/projects/{project}/suggester")
+def put_suggester(project: ProjectName, body: SuggesterPatch, user: ResearcherUser, db: DbDep,
+                  settings: SettingsDep) -> dict:
+    """Change the suggester settings (fields left out stay). A new artifact must name exactly the project's
+    labels (422 otherwise); its suggestions are then computed by a suggest job (`suggest_job` in the answer)."""
+    given = body.model_fields_set
+    extra: dict[str, Any] = {}
+    if "artifact" in given:
+        extra["artifact"] = body.artifact
+    if "retrain_every" in given:
+        extra["retrain_every"] = body.retrain_every
+    _row, changed = suggestion_service.update_suggester(
+        db, settings, project, user.id, display=body.display, queue_order=body.queue_order,
+        retrain_epochs=body.retrain_epochs, **extra)
+    if changed and body.artifact is not None:
+        active_learning.refresh(db, settings, project, owner_id=user.id)
+    return _state(db, project)
+
+
+@router.post("/projects/{project}/suggester/refresh", status_code=202)
+def refresh(project: ProjectName, user: ResearcherUser, db: DbDep, settings: SettingsDep) -> dict:
+    """Recompute every frame's suggestion with the project's suggester artifact (a suggest job)."""
+    job_id = active_learning.refresh(db, settings, project, owner_id=user.id)
+    return {"job_id": job_id, **_state(db, project)}
+
+
+@router.post("/projects/{project}/suggester/retrain", status_code=202)
+def retrain(project: ProjectName, user: ResearcherUser, db: DbDep, settings: SettingsDep) -> dict:
+    """Retrain the CNN on the project's consensus labels now (a snapshot and a train-cnn job); when it succeeds,
+    its artifact becomes the suggester and the suggestions are refreshed. 409 while a retrain runs."""
+    job_id = active_learning.start_retrain(db, settings, project, owner_id=user.id)
+    return {"job_id": job_id, **_state(db, project)}
+
+
+@router.get("/projects/{project}/suggestions")
+def list_suggestions(
+    project: ProjectName, _user: ResearcherUser, db: DbDep,
+    order: Annotated[Literal["uncertainty", "frame"], Query(description="most uncertain first, or frame order")]
+    = "uncertainty",
+    limit: Annotated[int, Query(ge=1, le=5000), PlainInt] = 500,
+) -> dict:
+    """Each frame's suggestion (label, confidence, margin, uncertainty, probabilities) beside its consensus."""
+    return suggestion_service.list_suggestions(db, project, limit=limit, order=order)
+
+
+@router.get("/frames/{frame_id}/suggestion")
+def frame_suggestion(frame_id: RowId, user: CurrentUser, db: DbDep) -> dict:
+    """The frame's machine suggestion as the labelling page may show it to you: with the project's display
+    "after", only once you voted on the frame; `suggestion` is null when there is none to show."""
+    with db.read() as session:
+        frame = session.get(Frame, frame_id)
+        if frame is None:
+            raise NotFound(f"no frame with id {frame_id}")
+        project = session.get(Project, frame.project_id)
+        check_may_label(project, user.id)
+        mine = session.exec(select(Vote.label).where(Vote.frame_id == frame_id, Vote.user_id == user.id)).first()
+        suggestion, after_vote = suggestion_service.for_annotator(session, project, frame_id, mine)
+        return {"frame_id": frame_id, "my_vote": mine, "suggestion": suggestion, "suggestion_after_vote": after_vote}

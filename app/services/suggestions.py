@@ -1,0 +1,374 @@
+"""Machine suggestions: a classifier artifact (a project's suggester) labels every frame, with its confidence.
+
+Rules:
+- a suggestion is stored in its own table (app.models.suggestion), never as a vote: it takes no slot, never
+  counts towards k, never enters a consensus, a snapshot or an export of votes;
+- the suggester is an artifact whose classes are exactly the project's letters (order may differ); attaching
+  one, choosing when annotators see it and the queue order are a researcher's (the API checks the role);
+- annotators see a frame's suggestion before their vote (`display` "before"), only on frames they have voted
+  ("after": no anchoring), or never ("hidden"); researchers read every suggestion through the API;
+- the active-learning queue orders (`uncertainty`, `margin`) serve frames by the stored `uncertainty` column,
+  which follows the order chosen (1 - top probability, or 1 - the margin between the top two);
+- the rows keep a `source` ("artifact" now; the policy-derived difficulty labels can be another source) and the
+  artifact they came from, so a newer artifact replaces them in one transaction.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, defaultdict
+from collections.abc import Callable
+from typing import Any
+
+from sqlalchemy import bindparam, delete, func, update
+from sqlmodel import Session, select
+
+from app.core.config import Settings
+from app.core.db import Database
+from app.models import (
+    UNSURE,
+    Artifact,
+    Consensus,
+    ConsensusStatus,
+    Frame,
+    Job,
+    Project,
+    QueueOrder,
+    Suggester,
+    Suggestion,
+    SuggestionDisplay,
+    SuggestionSource,
+    utcnow,
+)
+from app.services import images
+from app.services.artifacts import ARTIFACT_ID_RE, ArtifactDamaged, artifact_folder
+from app.services.errors import Invalid
+from app.services.labels import letters
+from app.services.projects import get_project
+from classifiers.artifact import ArtifactError, read_manifest
+from classifiers.uncertainty import predict_in_batches, score
+
+RETRAIN_EVERY_MAX = 100_000
+RETRAIN_EPOCHS_MAX = 1000
+_UNSET: Any = object()
+
+
+def get_suggester(session: Session, project: Project) -> Suggester:
+    """The project's suggester settings (defaults, not stored, when nobody set them)."""
+    row = session.get(Suggester, project.id)
+    return row if row is not None else Suggester(project_id=project.id)
+
+
+def measure(order: str) -> str:
+    """The uncertainty measure a queue order sorts on (breadth-first keeps "uncertainty" for the stats)."""
+    return "margin" if order == QueueOrder.margin.value else "uncertainty"
+
+
+def _uncertainty(confidence: float, margin: float, order: str) -> float:
+    return round(1.0 - (margin if measure(order) == "margin" else confidence), 6)
+
+
+def resolved_count(session: Session, project_id: int) -> int:
+    """Consensus labels of the project now (the covering index ix_consensus_project_status counts them)."""
+    return int(session.exec(select(func.count()).select_from(Consensus).where(
+        Consensus.project_id == project_id, Consensus.status == ConsensusStatus.resolved.value)).one())
+
+
+# ------------------------------------------------------------------------------------------- settings
+
+
+def check_artifact(db: Database, settings: Settings, session: Session, project: Project, artifact_id: str) -> Artifact:
+    """An artifact may suggest for a project when it exists, is intact and names exactly the project's letters."""
+    if not ARTIFACT_ID_RE.match(artifact_id or ""):
+        raise Invalid(f"artifact: {artifact_id!r} is not an artifact id (art-<16 hex>)")
+    row = session.get(Artifact, artifact_id)
+    if row is None:
+        raise Invalid(f"artifact: no artifact {artifact_id!r}")
+    want = letters(project)
+    if sorted(row.classes) != sorted(want):
+        raise Invalid(f"artifact: {artifact_id} labels {' '.join(row.classes)}, but project {project.name!r} "
+                      f"labels {' '.join(want)}: a suggester must name exactly the project's labels")
+    folder = artifact_folder(db, settings, artifact_id)
+    try:
+        read_manifest(folder)
+    except ArtifactError as exc:
+        raise ArtifactDamaged(str(exc).replace(str(folder), f"artifact {artifact_id}")) from None
+    return row
+
+
+def update_suggester(
+    db: Database, settings: Settings, project_name: str, user_id: int | None, *, artifact: str | None = _UNSET,
+    display: str | None = None, queue_order: str | None = None, retrain_every: int | None = _UNSET,
+    retrain_epochs: int | None = None,
+) -> tuple[Suggester, bool]:
+    """Change a project's suggester settings in one transaction; returns (row, whether the artifact changed:
+    the caller then computes its suggestions). `artifact` None detaches it and removes its suggestions."""
+    if display is not None and display not in {d.value for d in SuggestionDisplay}:
+        raise Invalid(f"display: {display!r} is not one of {', '.join(d.value for d in SuggestionDisplay)}")
+    if queue_order is not None and queue_order not in {o.value for o in QueueOrder}:
+        raise Invalid(f"queue_order: {queue_order!r} is not one of {', '.join(o.value for o in QueueOrder)}")
+    if retrain_every is not _UNSET and retrain_every is not None and not 1 <= retrain_every <= RETRAIN_EVERY_MAX:
+        raise Invalid(f"retrain_every: from 1 to {RETRAIN_EVERY_MAX} new consensus labels, or null (never)")
+    if retrain_epochs is not None and not 1 <= retrain_epochs <= RETRAIN_EPOCHS_MAX:
+        raise Invalid(f"retrain_epochs: from 1 to {RETRAIN_EPOCHS_MAX}")
+
+    def tx(session: Session) -> tuple[Suggester, bool]:
+        project = get_project(session, project_name)
+        row = session.get(Suggester, project.id)
+        if row is None:
+            row = Suggester(project_id=project.id, retrain_base=resolved_count(session, project.id))
+        changed = False
+        if artifact is not _UNSET:
+            if artifact is not None:
+                check_artifact(db, settings, session, project, artifact)
+            changed = artifact != row.artifact_id
+            row.artifact_id = artifact
+            if artifact is None:
+                session.execute(delete(Suggestion).where(Suggestion.project_id == project.id,
+                                                         Suggestion.source == SuggestionSource.artifact.value))
+                row.computed_at = None
+        if display is not None:
+            row.display = display
+        if queue_order is not None and queue_order != row.queue_order:
+            row.queue_order = queue_order
+            _reorder(session, project.id, queue_order)
+        if retrain_every is not _UNSET:
+            if retrain_every is not None and row.retrain_every is None:
+                row.retrain_base = resolved_count(session, project.id)  # count from now on
+            row.retrain_every = retrain_every
+        if retrain_epochs is not None:
+            row.retrain_epochs = retrain_epochs
+        row.updated_by, row.updated_at = user_id, utcnow()
+        session.add(row)
+        session.flush()
+        return row, changed
+
+    return db.run_write(tx)
+
+
+def _reorder(session: Session, project_id: int, order: str) -> None:
+    """The stored uncertainty follows the queue order's measure (one UPDATE, no model run)."""
+    value = (1.0 - Suggestion.margin) if measure(order) == "margin" else (1.0 - Suggestion.confidence)
+    session.execute(update(Suggestion).where(Suggestion.project_id == project_id).values(uncertainty=value))
+
+
+def suggester_dict(session: Session, project: Project) -> dict[str, Any]:
+    row = get_suggester(session, project)
+    art = session.get(Artifact, row.artifact_id) if row.artifact_id else None
+    n = int(session.exec(select(func.count()).select_from(Suggestion).where(
+        Suggestion.project_id == project.id, Suggestion.source == row.source)).one())
+    resolved = resolved_count(session, project.id)
+
+    def job(job_id: int | None) -> dict[str, Any] | None:
+        j = session.get(Job, job_id) if job_id else None
+        return None if j is None else {"id": j.id, "kind": j.kind, "status": j.status, "progress": j.progress,
+                                       "message": j.message, "error": j.error}
+
+    return {
+        "project": project.name,
+        "source": row.source,
+        "artifact": None if art is None else {"id": art.id, "name": art.name, "kind": art.kind,
+                                               "classes": art.classes, "accuracy": art.metrics.get("accuracy")},
+        "display": row.display,
+        "queue_order": row.queue_order,
+        "suggestions": n,
+        "frames": int(session.exec(select(func.count()).select_from(Frame).where(Frame.project_id == project.id)).one()),
+        "computed_at": row.computed_at.isoformat() if row.computed_at else None,
+        "retrain_every": row.retrain_every,
+        "retrain_epochs": row.retrain_epochs,
+        "consensus_labels": resolved,
+        "new_since_retrain": max(0, resolved - row.retrain_base),
+        "retrain_job": job(row.retrain_job_id),
+        "suggest_job": job(row.suggest_job_id),
+        "message": row.message,
+    }
+
+
+# ------------------------------------------------------------------------------------------- computing
+
+
+def compute_suggestions(
+    db: Database, settings: Settings, project_name: str, artifact_id: str, *,
+    progress: Callable[[float, str], None] | None = None, should_stop: Callable[[], bool] | None = None,
+    batch: int = 256,
+) -> dict[str, Any]:
+    """Run the artifact over every frame of the project and replace the project's artifact suggestions with its
+    answers, in one transaction. Nothing is written when the project's suggester changed meanwhile."""
+    from classifiers.artifact import load_artifact  # torch: only where suggestions are computed
+
+    with db.read() as session:
+        project = get_project(session, project_name)
+        check_artifact(db, settings, session, project, artifact_id)
+        frames = session.exec(select(Frame.id, Frame.image_hash, Frame.image_ext)
+                              .where(Frame.project_id == project.id).order_by(Frame.seq)).all()
+        order = get_suggester(session, project).queue_order
+    clf = load_artifact(artifact_folder(db, settings, artifact_id))
+    total = len(frames)
+
+    def on_batch(done: int) -> None:
+        if should_stop is not None and should_stop():
+            raise InterruptedError("stopped while computing suggestions")
+        if progress is not None:
+            progress(0.95 * done / max(total, 1), f"{done} of {total} frames")
+
+    probs = predict_in_batches(clf.predict, (images.load_image(settings.frames_dir, h, ext) for _fid, h, ext in frames),
+                               batch=batch, on_batch=on_batch)
+    scored = score(probs, list(clf.classes)) if total else []
+    now = utcnow()
+    rows = [
+        {"frame_id": fid, "source": SuggestionSource.artifact.value, "project_id": project.id, "label": s.label,
+         "confidence": s.confidence, "margin": s.margin, "uncertainty": _uncertainty(s.confidence, s.margin, order),
+         "probs": s.probs, "artifact_id": artifact_id, "created_at": now}
+        for (fid, _h, _e), s in zip(frames, scored, strict=True)
+    ]
+
+    def tx(session: Session) -> bool:
+        row = session.get(Suggester, project.id)
+        if row is None or row.artifact_id != artifact_id:
+            return False
+        session.execute(delete(Suggestion).where(Suggestion.project_id == project.id,
+                                                 Suggestion.source == SuggestionSource.artifact.value))
+        if rows:
+            session.execute(Suggestion.__table__.insert(), rows)
+        row.computed_at = now
+        row.message = f"suggestions of {artifact_id} for {len(rows)} frames"
+        session.add(row)
+        return True
+
+    written = db.run_write(tx)
+    labels = Counter(r["label"] for r in rows)
+    return {"project": project.name, "artifact": artifact_id, "frames": len(rows), "written": written,
+            "by_label": dict(sorted(labels.items())),
+            "mean_confidence": round(sum(r["confidence"] for r in rows) / len(rows), 4) if rows else None}
+
+
+# ------------------------------------------------------------------------------------------- reading
+
+
+def suggestion_dict(row: Suggestion) -> dict[str, Any]:
+    return {"label": row.label, "confidence": row.confidence, "margin": row.margin, "source": row.source,
+            "artifact_id": row.artifact_id, "machine": True}
+
+
+_ONE = select(Suggestion).where(Suggestion.frame_id == bindparam("frame"), Suggestion.source == bindparam("source"))
+
+
+def for_annotator(session: Session, project: Project, frame_id: int, my_vote: str | None,
+                  ) -> tuple[dict[str, Any] | None, bool]:
+    """(the frame's suggestion as the labelling page may show it to this annotator, or None; whether one is
+    waiting to be shown after the vote). The label itself never reaches an annotator before their vote unless
+    the project shows suggestions before votes."""
+    setting = get_suggester(session, project)
+    if setting.display == SuggestionDisplay.hidden.value:
+        return None, False
+    row = session.exec(_ONE, params={"frame": frame_id, "source": setting.source}).first()
+    if row is None:
+        return None, False
+    if setting.display == SuggestionDisplay.after.value and my_vote is None:
+        return None, True
+    return {**suggestion_dict(row), "display": setting.display}, False
+
+
+def list_suggestions(db: Database, project_name: str, *, limit: int = 500, order: str = "uncertainty",
+                     ) -> dict[str, Any]:
+    """A researcher's view: the project's suggestions, most uncertain first (or in frame order)."""
+    with db.read() as session:
+        project = get_project(session, project_name)
+        setting = get_suggester(session, project)
+        q = (select(Suggestion, Frame.seq, Consensus.label, Consensus.status)
+             .join(Frame, Frame.id == Suggestion.frame_id)
+             .join(Consensus, Consensus.frame_id == Suggestion.frame_id, isouter=True)
+             .where(Suggestion.project_id == project.id, Suggestion.source == setting.source))
+        q = q.order_by(Suggestion.uncertainty.desc(), Frame.seq) if order == "uncertainty" else q.order_by(Frame.seq)
+        rows = session.exec(q.limit(max(1, min(limit, 5000)))).all()
+    return {"project": project.name, "source": setting.source, "suggestions": [
+        {"frame_id": s.frame_id, **suggestion_dict(s), "uncertainty": s.uncertainty, "probs": s.probs,
+         "consensus": label if status == ConsensusStatus.resolved.value else None}
+        for s, _seq, label, status in rows]}
+
+
+def _share(pairs: list[tuple[str, str]]) -> float | None:
+    return round(sum(a == b for a, b in pairs) / len(pairs), 4) if pairs else None
+
+
+def agreement_report(db: Database, project: Project, votes: list[Any], info: dict[int, Any],
+                     user_names: dict[int, str]) -> dict[str, Any]:
+    """Annotator vs suggester (per annotator: their label votes on frames with a suggestion that equal it) and
+    suggester vs consensus (resolved frames) and vs the oracle phase. `votes`: (frame, user, label, mode);
+    `info`: frame -> (episode, index, phase, status, consensus label), as the agreement report reads them."""
+    with db.read() as session:
+        setting = get_suggester(session, project)
+        sugg = dict(session.exec(select(Suggestion.frame_id, Suggestion.label).where(
+            Suggestion.project_id == project.id, Suggestion.source == setting.source)).all())
+    per_user: dict[int, Counter] = defaultdict(Counter)
+    for fid, uid, label, _mode in votes:
+        if fid in sugg and label != UNSURE:
+            per_user[uid]["n"] += 1
+            per_user[uid]["agree"] += label == sugg[fid]
+    cons = [(sugg[fid], v[4]) for fid, v in info.items() if fid in sugg and v[3] == ConsensusStatus.resolved.value
+            and v[4] is not None]
+    oracle = [(sugg[fid], v[2]) for fid, v in info.items() if fid in sugg and v[2] is not None]
+    return {
+        "source": setting.source,
+        "artifact_id": setting.artifact_id,
+        "display": setting.display,  # "before": annotators saw it first, so their agreement with it is anchored
+        "frames_with_suggestion": len(sugg),
+        "vs_consensus": _share(cons),
+        "vs_consensus_frames": len(cons),
+        "vs_oracle": _share(oracle),
+        "annotators": [
+            {"user": user_names.get(uid, str(uid)), "votes": c["n"], "agreement": round(c["agree"] / c["n"], 4)}
+            for uid, c in sorted(per_user.items(), key=lambda kv: user_names.get(kv[0], ""))
+        ],
+    }
+
+
+# ------------------------------------------------------------------------------------------- active learning
+
+
+def retrain_due(session: Session, project: Project) -> int | None:
+    """The consensus-label count when the project is due a retrain (every N new labels, none running), else None."""
+    row = session.get(Suggester, project.id)
+    if row is None or row.retrain_every is None or row.retrain_job_id is not None:
+        return None
+    now = resolved_count(session, project.id)
+    return now if now - row.retrain_base >= row.retrain_every else None
+
+
+def claim_retrain(db: Database, project_id: int, base: int | None) -> bool:
+    """Move the retrain base to the current count, once: of two callers that saw the same due count, one wins
+    (a compare-and-set on the row), so one retrain is submitted. `base` None: a researcher asked, no check."""
+
+    def tx(session: Session) -> bool:
+        row = session.get(Suggester, project_id)
+        if row is None:
+            row = Suggester(project_id=project_id)
+        count = resolved_count(session, project_id)
+        if base is not None and (row.retrain_job_id is not None or count != base):
+            return False
+        row.retrain_base = count
+        session.add(row)
+        return True
+
+    return db.run_write(tx)
+
+
+def set_state(db: Database, project_id: int, **values: Any) -> None:
+    """Record active-learning state (retrain_job_id, suggest_job_id, artifact_id, message) in one transaction."""
+
+    def tx(session: Session) -> None:
+        row = session.get(Suggester, project_id) or Suggester(project_id=project_id)
+        for name, value in values.items():
+            setattr(row, name, value)
+        if "message" in values:
+            row.message = str(values["message"])[:500]
+        session.add(row)
+
+    db.run_write(tx)
+
+
+def retrain_mapping(project: Project) -> dict[str, str]:
+    """label -> triple for a retrained CNN: the paper's triple where the letter is one of the paper's, else the
+    largest budget of the paper's mapping (a safe default for a label the paper does not name)."""
+    from policy.triple import PAPER_MAPPING
+
+    return {x: PAPER_MAPPING.get(x, PAPER_MAPPING["C"]) for x in letters(project)}
