@@ -1,0 +1,288 @@
+"""Active learning against random-order labelling: votes needed for the CNN to reach full-labelling accuracy.
+
+    .venv/bin/python bench/active_learning.py [--tasks pusht,lift] [--seeds 0,1] [--retrain-every 25]
+                                              [--epochs 15] [--annotators 3] [--accuracy 0.85] [--quick]
+
+For each task: scripted-expert episodes (policy.record, cached under bench/out/cache/) for the labelling pool and,
+from other seeds, for a held-out test set (oracle phases). The pool is imported into a project (k = 3) of a
+temporary data dir (SQLite); simulated annotators (app.services.simulate: 85 % accurate, neighbouring-phase
+confusions) label it through the studio's queue, one order per run:
+
+- random: the queue's uncertainty order over random scores, so frames come in a random order (each frame gets its
+  k votes before the next one starts, as in the active-learning order);
+- uncertainty: the same random scores until the first retrain, then the active-learning loop of the studio: every
+  N new consensus labels a train-cnn job on a fresh snapshot (app.jobs.active_learning.start_retrain), its artifact
+  attached as the suggester and every frame's suggestion recomputed, so the queue serves the least confident frames.
+
+Both orders train the same CNN on the same schedule (every N consensus labels) and evaluate it on the test set
+against the oracle. The target is the random order's accuracy once every frame is labelled; reported: the votes
+the uncertainty order needed to reach it (and within 1 and 2 points of it), against the votes random order
+needed and the votes of labelling every frame. Writes bench/out/active_learning.json and .md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import random
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+OUT = Path(__file__).resolve().parent / "out"
+EVERY = {"pusht": 5, "lift": 2}
+POOL = {"pusht": (16, 0), "lift": (5, 0)}  # (episodes, seed) of the labelling pool
+TEST = {"pusht": (6, 1000), "lift": (2, 1000)}  # of the held-out test set
+K = 3
+
+
+def recorded(task: str, episodes: int, seed: int) -> Path:
+    from policy.record import record
+
+    cache = OUT / "cache" / f"al-{task}-{episodes}-seed{seed}"
+    if not cache.exists():
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        record(task, episodes, cache, seed=seed, image_size=96 if task == "pusht" else 84, progress=False)
+    return cache
+
+
+def test_set(store_dir: Path, every: int) -> tuple[list[np.ndarray], list[str]]:
+    from policy.episodes import EpisodeStore
+
+    store = EpisodeStore.open(store_dir)
+    letters = store.attrs["phase_letters"]
+    phase = np.asarray(store.array("phase"))
+    images, labels = [], []
+    for e in range(store.n_episodes):
+        sl = store.episode_slice(e)
+        for t in range(0, sl.stop - sl.start, every):
+            images.append(np.asarray(store.frame(e, t)))
+            labels.append(letters[int(phase[sl.start + t])])
+    return images, labels
+
+
+def pool_letters(*stores: Path) -> list[str]:
+    from policy.episodes import EpisodeStore
+
+    seen: set[str] = set()
+    order = ""
+    for path in stores:
+        store = EpisodeStore.open(path)
+        order = store.attrs["phase_letters"]
+        seen |= {order[int(i)] for i in np.unique(np.asarray(store.array("phase")))}
+    return [x for x in order if x in seen]
+
+
+class Run:
+    """One labelling run of one order: a data dir, a project, simulated annotators, the retrain schedule."""
+
+    def __init__(self, task: str, order: str, seed: int, args: argparse.Namespace, work: Path, letters: list[str]):
+        from app.core.config import Settings
+        from app.core.db import get_database, migrate
+        from app.services.imports import import_path
+        from app.services.projects import create_project
+
+        self.task, self.order, self.seed, self.args = task, order, seed, args
+        data_dir = work / f"{task}-{order}-{seed}"
+        self.settings = dataclasses.replace(
+            Settings.from_env(), data_dir=data_dir, database_url=f"sqlite:///{data_dir}/dasip.db",
+            queue_url=f"sqlite:///{data_dir}/queue.db", demo=False, admin_password=None)
+        migrate(self.settings)
+        self.db = get_database(self.settings)
+        create_project(self.db, task, k=K, labels=[{"letter": x} for x in letters])
+        import_path(self.db, self.settings, task, recorded(task, *POOL[task]), every=EVERY[task], adaptive=False)
+        self._random_scores()
+
+    def _random_scores(self) -> None:
+        """Suggestions with random scores and the uncertainty order: a random frame order through the queue."""
+        from sqlmodel import select
+
+        from app.models import Frame, Suggestion
+        from app.services import suggestions
+        from app.services.projects import get_project
+
+        rng = random.Random(self.seed)
+        with self.db.write() as session:
+            project = get_project(session, self.task)
+            self.project_id = int(project.id)
+            ids = session.exec(select(Frame.id).where(Frame.project_id == project.id)).all()
+            for fid in ids:
+                session.add(Suggestion(frame_id=fid, source="artifact", project_id=project.id, label="?",
+                                       confidence=0.0, margin=0.0, uncertainty=rng.random(), probs={}))
+        self.n_frames = len(ids)
+        suggestions.update_suggester(self.db, self.settings, self.task, None, queue_order="uncertainty",
+                                     retrain_epochs=self.args.epochs)
+
+    def label_until(self, target: int, sims: list[Any], ctx: dict[int, Any], letters: list[str],
+                    order_rng: random.Random) -> int:
+        """Simulated votes through the queue until `target` consensus labels (or nothing is left); votes cast."""
+        from app.services import queue, simulate, suggestions, votes
+
+        cast = 0
+        while True:
+            with self.db.read() as session:
+                if suggestions.resolved_count(session, self.project_id) >= target:
+                    return cast
+            order_rng.shuffle(sims)
+            moved = False
+            for user in sims:
+                frame = queue.next_frame(self.db, user.id, self.task)
+                if frame is None:
+                    continue
+                votes.cast_vote(self.db, user.id, frame["id"], simulate.answer(user, ctx[frame["id"]], letters,
+                                                                             "neighbour"))
+                cast += 1
+                moved = True
+            if not moved:
+                return cast
+
+    def retrain(self, test_images: list[np.ndarray], test_labels: list[str]) -> float:
+        """A train-cnn job on the current consensus labels (run here), its test accuracy; for the uncertainty
+        order its artifact becomes the suggester and the suggestions are recomputed (the studio's loop)."""
+        from sqlmodel import select
+
+        from app.jobs import active_learning
+        from app.jobs.executor import execute_job
+        from app.models import Artifact
+        from app.services import suggestions
+        from classifiers.artifact import load_artifact
+
+        job_id = active_learning.start_retrain(self.db, self.settings, self.task, owner_id=None)
+        status = execute_job(self.db, self.settings, int(job_id), "bench")
+        if status != "succeeded":
+            raise SystemExit(f"[{self.task}/{self.order}] train-cnn job {job_id} {status}")
+        with self.db.read() as session:
+            art = session.exec(select(Artifact).where(Artifact.job_id == job_id)).one()
+        suggestions.set_state(self.db, self.project_id, retrain_job_id=None)
+        clf = load_artifact(self.settings.data_dir / art.path)
+        pred = clf.predict(test_images).argmax(axis=1)
+        acc = float(np.mean([clf.classes[p] == y for p, y in zip(pred, test_labels, strict=True)]))
+        if self.order == "uncertainty":
+            suggestions.set_state(self.db, self.project_id, artifact_id=art.id)
+            suggestions.compute_suggestions(self.db, self.settings, self.task, art.id)
+        return acc
+
+
+def run_order(task: str, order: str, seed: int, args: argparse.Namespace, work: Path,
+              test: tuple[list[np.ndarray], list[str]], letters: list[str]) -> dict[str, Any]:
+    from app.services import simulate
+
+    t0 = time.perf_counter()
+    run = Run(task, order, seed, args, work, letters)
+    sims = simulate.simulated_users(run.db, args.annotators, args.accuracy, seed)
+    ctx = simulate._context(run.db, run.project_id)
+    order_rng = random.Random(seed + 1)
+    curve: list[dict[str, Any]] = []
+    votes = labels = 0
+    while labels < run.n_frames:
+        votes += run.label_until(labels + args.retrain_every, sims, ctx, letters, order_rng)
+        with run.db.read() as session:
+            from app.services.suggestions import resolved_count
+
+            now = resolved_count(session, run.project_id)
+        if now == labels:  # nothing left that can resolve (frames in review)
+            break
+        labels = now
+        acc = run.retrain(*test)
+        curve.append({"votes": votes, "labels": labels, "accuracy": round(acc, 4)})
+        print(f"[{task}/{order}/seed {seed}] {votes} votes, {labels} labels: accuracy {acc:.3f}", flush=True)
+    return {"order": order, "seed": seed, "frames": run.n_frames, "curve": curve,
+            "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def first_reaching(curve: list[dict[str, Any]], target: float) -> int | None:
+    return next((p["votes"] for p in curve if p["accuracy"] >= target - 1e-9), None)
+
+
+def summarize(task: str, seed: int, random_run: dict[str, Any], al_run: dict[str, Any]) -> dict[str, Any]:
+    target = random_run["curve"][-1]["accuracy"]
+    full = random_run["curve"][-1]["votes"]
+    out: dict[str, Any] = {"task": task, "seed": seed, "frames": random_run["frames"], "target": target,
+                           "votes_all_frames": full}
+    for name, tol in (("", 0.0), ("_1pt", 0.01), ("_2pt", 0.02)):
+        r, a = first_reaching(random_run["curve"], target - tol), first_reaching(al_run["curve"], target - tol)
+        out[f"random_votes{name}"] = r
+        out[f"uncertainty_votes{name}"] = a
+        out[f"ratio{name}"] = round(a / full, 3) if a is not None else None
+    return out
+
+
+def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
+    lines = [
+        f"Active learning vs random order ({meta['when']}; `{meta['command']}`; {meta['annotators']} simulated "
+        f"annotators at {meta['accuracy']:.0%}, k = {K}; CNN {meta['epochs']} epochs, retrained every "
+        f"{meta['retrain_every']} consensus labels; {meta['threads']} thread; load average {meta['load']}).",
+        "",
+        "| task | seed | frames | target acc (random, all frames) | votes, all frames | random: votes to target | "
+        "uncertainty: votes to target | share | within 1 pt | within 2 pt |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        def v(x: Any) -> str:
+            return "not reached" if x is None else str(x)
+
+        share = "–" if r["ratio"] is None else f"{r['ratio']:.0%}"
+        lines.append(
+            f"| {r['task']} | {r['seed']} | {r['frames']} | {r['target']:.3f} | {r['votes_all_frames']} | "
+            f"{v(r['random_votes'])} | {v(r['uncertainty_votes'])} | {share} | "
+            f"{v(r['uncertainty_votes_1pt'])} ({'–' if r['ratio_1pt'] is None else format(r['ratio_1pt'], '.0%')}) | "
+            f"{v(r['uncertainty_votes_2pt'])} ({'–' if r['ratio_2pt'] is None else format(r['ratio_2pt'], '.0%')}) |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tasks", default="pusht,lift")
+    ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--retrain-every", type=int, default=25)
+    ap.add_argument("--epochs", type=int, default=15)
+    ap.add_argument("--annotators", type=int, default=3)
+    ap.add_argument("--accuracy", type=float, default=0.85)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--quick", action="store_true", help="Push-T only, one seed, 3 epochs (a smoke run)")
+    args = ap.parse_args()
+    if args.quick:
+        args.tasks, args.seeds, args.epochs = "pusht", "0", 3
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    import torch
+    import torchvision.ops  # noqa: F401  (before MuJoCo: importing triton after OSMesa crashes, docs/jobs.md)
+
+    torch.set_num_threads(args.threads)
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    OUT.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="al-bench-", dir=OUT))
+    runs, rows = [], []
+    try:
+        for task in tasks:
+            pool, test_dir = recorded(task, *POOL[task]), recorded(task, *TEST[task])
+            letters = pool_letters(pool, test_dir)
+            test = test_set(test_dir, EVERY[task])
+            for seed in seeds:
+                pair = {o: run_order(task, o, seed, args, work, test, letters) for o in ("random", "uncertainty")}
+                runs.append({"task": task, **{o: r for o, r in pair.items()}})
+                rows.append(summarize(task, seed, pair["random"], pair["uncertainty"]))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    meta = {"when": time.strftime("%Y-%m-%d"), "command": "python bench/active_learning.py " + " ".join(sys.argv[1:]),
+            "threads": args.threads, "epochs": args.epochs, "retrain_every": args.retrain_every,
+            "annotators": args.annotators, "accuracy": args.accuracy, "load": round(os.getloadavg()[0], 1),
+            "torch": torch.__version__}
+    (OUT / "active_learning.json").write_text(json.dumps({"meta": meta, "summary": rows, "runs": runs}, indent=1) + "\n")
+    md = markdown(rows, meta)
+    (OUT / "active_learning.md").write_text(md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+"""Machine suggestions in Chromium: the labelling page shows the machine label only after the vote when the
+project says "after", and before it when a researcher switches the setting on the suggester page."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from sqlmodel import select
+
+from tests.browser.conftest import Live
+
+pytestmark = pytest.mark.browser
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _project_with_suggestions(live: Live, name: str) -> tuple[list[int], str]:
+    """A project labelled I N C E (the committed Push-T CNN's classes) with the tiny store's frames, that CNN
+    attached as its suggester, and a suggestion "C" (83 %) on every frame, as the suggest job writes them."""
+    from app.core.db import get_database
+    from app.models import Frame, Suggestion
+    from app.services import imports, projects, suggestions
+    from app.services.artifacts import import_artifact
+
+    db = get_database(live.settings)
+    projects.create_project(db, name, title=name, k=3, labels=[{"letter": x} for x in "INCE"])
+    imports.import_path(db, live.settings, name, live.tiny_store, every=10, adaptive=False)
+    art = import_artifact(db, live.settings, ROOT / "checkpoints" / "pusht_cnn", name="pusht cnn (browser test)")["id"]
+    suggestions.update_suggester(db, live.settings, name, None, artifact=art, display="after")
+    with db.write() as session:
+        project = projects.get_project(session, name)
+        frames = list(session.exec(select(Frame.id).where(Frame.project_id == project.id).order_by(Frame.seq)).all())
+        for fid in frames:
+            session.add(Suggestion(frame_id=fid, source="artifact", project_id=project.id, label="C", confidence=0.83,
+                                   margin=0.7, uncertainty=0.17, probs={"C": 0.83}, artifact_id=art))
+    return frames, art
+
+
+def test_suggestion_after_the_vote_then_before_it(new_page, live: Live) -> None:
+    frames, art = _project_with_suggestions(live, "suggp")
+    page = new_page("ann")
+    page.goto("/projects/suggp/label")
+    page.wait_for_selector('#label-app[data-state="frame"]')
+    first = page.get_attribute("#frame-img", "data-frame-id")
+    assert int(first) in frames
+    assert not page.is_visible('[data-testid="suggestion"]')  # "after": nothing before the vote
+    assert page.locator(".label-btn.machine-pick").count() == 0
+    page.keyboard.press("i")
+    page.wait_for_function("old => document.getElementById('frame-img').dataset.frameId !== old", arg=first)
+    last = page.wait_for_selector('[data-testid="last-suggestion"]', state="visible")
+    assert "you said Initial" in last.inner_text() and "machine label C" in last.inner_text()
+    assert "83%" in last.inner_text() and last.get_attribute("data-frame") == first
+    assert not page.is_visible('[data-testid="suggestion"]')  # the new frame: not voted yet, still hidden
+    page.click(f'#tl-track .cell[data-frame="{first}"]')  # revisit the voted frame: its machine label shows
+    page.wait_for_function("f => document.getElementById('frame-img').dataset.frameId === f", arg=first)
+    page.wait_for_selector('[data-testid="suggestion"]', state="visible")
+    assert "machine label C" in page.inner_text('[data-testid="suggestion"]')
+
+    # a researcher shows suggestions before the vote, on the suggester page
+    rita = new_page("rita")
+    rita.goto("/projects/suggp/suggester")
+    rita.wait_for_selector('#suggester-app[data-state="ready"]')
+    assert rita.input_value("#g-artifact") == art and rita.input_value("#g-display") == "after"
+    assert rita.locator("#g-table tbody tr").count() == len(frames)
+    rita.select_option("#g-display", "before")
+    rita.click("#g-save")
+    rita.wait_for_selector('#suggester-app[data-state="saved"]')
+    assert rita.js_errors == []
+
+    page.goto("/projects/suggp/label")
+    page.wait_for_selector('#label-app[data-state="frame"]')
+    current = page.get_attribute("#frame-img", "data-frame-id")
+    assert current != first
+    badge = page.wait_for_selector('[data-testid="suggestion"]', state="visible")
+    assert "machine label C" in badge.inner_text() and "83%" in badge.inner_text()
+    assert page.get_attribute('.label-btn.machine-pick', "data-label") == "C"
+    # the suggestion is no vote: the frame has none until the annotator's own
+    detail = page.request.get(f"/api/frames/{current}").json()
+    assert detail["n_votes"] == 0 and detail["my_vote"] is None
+    assert page.js_errors == []
