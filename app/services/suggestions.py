@@ -52,9 +52,18 @@ RETRAIN_EPOCHS_MAX = 1000
 _UNSET: Any = object()
 
 
+def stored_suggester(session: Session, project: Project) -> Suggester | None:
+    """The project's stored suggester row, read once per transaction: the queue asks for it on every `next`
+    (its order, then the display rule), and the identity map does not remember a row that is not there."""
+    seen = session.info.setdefault("suggester", {})
+    if project.id not in seen:
+        seen[project.id] = session.get(Suggester, project.id)
+    return seen[project.id]
+
+
 def get_suggester(session: Session, project: Project) -> Suggester:
     """The project's suggester settings (defaults, not stored, when nobody set them)."""
-    row = session.get(Suggester, project.id)
+    row = stored_suggester(session, project)
     return row if row is not None else Suggester(project_id=project.id)
 
 
@@ -257,8 +266,8 @@ def for_annotator(session: Session, project: Project, frame_id: int, my_vote: st
     """(the frame's suggestion as the labelling page may show it to this annotator, or None; whether one is
     waiting to be shown after the vote). The label itself never reaches an annotator before their vote unless
     the project shows suggestions before votes."""
-    setting = get_suggester(session, project)
-    if setting.display == SuggestionDisplay.hidden.value:
+    setting = stored_suggester(session, project)
+    if setting is None or setting.display == SuggestionDisplay.hidden.value:
         return None, False
     row = session.exec(_ONE, params={"frame": frame_id, "source": setting.source}).first()
     if row is None:

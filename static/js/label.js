@@ -158,7 +158,8 @@
   // The machine suggestion, marked as a machine label (never a vote): the API sends it only when the project
   // shows it before the vote, or once this annotator has voted the frame.
   function suggestionText(s) {
-    return "machine label " + s.label + " · " + labelName(s.label) + " (" + fmt.pct(s.confidence, 0) + " sure)";
+    const name = labelName(s.label);
+    return "machine label " + s.label + (name !== s.label ? " · " + name : "") + " (" + fmt.pct(s.confidence, 0) + " sure)";
   }
   function renderSuggestion(frame) {
     const box = $("frame-suggest");

@@ -23,7 +23,7 @@ def _project_with_suggestions(live: Live, name: str) -> tuple[list[int], str]:
     from app.services.artifacts import import_artifact
 
     db = get_database(live.settings)
-    projects.create_project(db, name, title=name, k=3, labels=[{"letter": x} for x in "INCE"])
+    projects.create_project(db, name, title=name, k=3, labels=[{"letter": x, "name": n} for x, n in zip("INCE", ["Initial", "Near", "Contact", "End"], strict=True)])
     imports.import_path(db, live.settings, name, live.tiny_store, every=10, adaptive=False)
     art = import_artifact(db, live.settings, ROOT / "checkpoints" / "pusht_cnn", name="pusht cnn (browser test)")["id"]
     suggestions.update_suggester(db, live.settings, name, None, artifact=art, display="after")
@@ -54,7 +54,7 @@ def test_suggestion_after_the_vote_then_before_it(new_page, live: Live) -> None:
     page.click(f'#tl-track .cell[data-frame="{first}"]')  # revisit the voted frame: its machine label shows
     page.wait_for_function("f => document.getElementById('frame-img').dataset.frameId === f", arg=first)
     page.wait_for_selector('[data-testid="suggestion"]', state="visible")
-    assert "machine label C" in page.inner_text('[data-testid="suggestion"]')
+    assert "machine label C · Contact" in page.inner_text('[data-testid="suggestion"]')
 
     # a researcher shows suggestions before the vote, on the suggester page
     rita = new_page("rita")
