@@ -1,6 +1,6 @@
 """Active learning against random-order labelling: votes needed for the CNN to reach full-labelling accuracy.
 
-    .venv/bin/python bench/active_learning.py [--tasks pusht,lift] [--seeds 0,1] [--retrain-every 25]
+    .venv/bin/python bench/active_learning.py [--tasks pusht,lift] [--seeds 0] [--retrain-every 25]
                                               [--epochs 15] [--annotators 3] [--accuracy 0.85] [--quick]
 
 For each task: scripted-expert episodes (policy.record, cached under bench/out/cache/) for the labelling pool and,
@@ -39,7 +39,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 OUT = Path(__file__).resolve().parent / "out"
-EVERY = {"pusht": 5, "lift": 2}
+EVERY = {"pusht": 10, "lift": 2}  # a few hundred frames: Push-T ~250 of 2,488 steps, Lift ~105 of 209
 POOL = {"pusht": (16, 0), "lift": (5, 0)}  # (episodes, seed) of the labelling pool
 TEST = {"pusht": (6, 1000), "lift": (2, 1000)}  # of the held-out test set
 K = 3
@@ -124,10 +124,12 @@ class Run:
 
     def label_until(self, target: int, sims: list[Any], ctx: dict[int, Any], letters: list[str],
                     order_rng: random.Random) -> int:
-        """Simulated votes through the queue until `target` consensus labels (or nothing is left); votes cast."""
-        from app.services import queue, simulate, suggestions, votes
+        """Simulated votes through the queue until `target` consensus labels (or nothing is left); votes cast.
+        Each vote leases the annotator's next frame in the same transaction (the labelling page's round trip)."""
+        from app.services import queue, simulate, suggestions
 
         cast = 0
+        held: dict[int, Any] = {}
         while True:
             with self.db.read() as session:
                 if suggestions.resolved_count(session, self.project_id) >= target:
@@ -135,11 +137,11 @@ class Run:
             order_rng.shuffle(sims)
             moved = False
             for user in sims:
-                frame = queue.next_frame(self.db, user.id, self.task)
+                frame = held.get(user.id) or queue.next_frame(self.db, user.id, self.task)
                 if frame is None:
                     continue
-                votes.cast_vote(self.db, user.id, frame["id"], simulate.answer(user, ctx[frame["id"]], letters,
-                                                                             "neighbour"))
+                label = simulate.answer(user, ctx[frame["id"]], letters, "neighbour")
+                _result, held[user.id] = queue.vote_then_next(self.db, user.id, frame["id"], label)
                 cast += 1
                 moved = True
             if not moved:
@@ -173,7 +175,10 @@ class Run:
 
 
 def run_order(task: str, order: str, seed: int, args: argparse.Namespace, work: Path,
-              test: tuple[list[np.ndarray], list[str]], letters: list[str]) -> dict[str, Any]:
+              test: tuple[list[np.ndarray], list[str]], letters: list[str], stop_at: float | None = None,
+              ) -> dict[str, Any]:
+    """One labelling run; `stop_at`: stop once the CNN reaches this accuracy (the uncertainty order stops at the
+    random order's final accuracy: the votes after that point cannot change the result)."""
     from app.services import simulate
 
     t0 = time.perf_counter()
@@ -195,6 +200,8 @@ def run_order(task: str, order: str, seed: int, args: argparse.Namespace, work: 
         acc = run.retrain(*test)
         curve.append({"votes": votes, "labels": labels, "accuracy": round(acc, 4)})
         print(f"[{task}/{order}/seed {seed}] {votes} votes, {labels} labels: accuracy {acc:.3f}", flush=True)
+        if stop_at is not None and acc >= stop_at - 1e-9:
+            break
     return {"order": order, "seed": seed, "frames": run.n_frames, "curve": curve,
             "seconds": round(time.perf_counter() - t0, 1)}
 
@@ -242,16 +249,16 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tasks", default="pusht,lift")
-    ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--seeds", default="0")
     ap.add_argument("--retrain-every", type=int, default=25)
     ap.add_argument("--epochs", type=int, default=15)
     ap.add_argument("--annotators", type=int, default=3)
     ap.add_argument("--accuracy", type=float, default=0.85)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--quick", action="store_true", help="Push-T only, one seed, 3 epochs (a smoke run)")
+    ap.add_argument("--quick", action="store_true", help="Lift only, 3 epochs, retrain every 40 (a smoke run)")
     args = ap.parse_args()
     if args.quick:
-        args.tasks, args.seeds, args.epochs = "pusht", "0", 3
+        args.tasks, args.seeds, args.epochs, args.retrain_every = "lift", "0", 3, 40
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
@@ -269,7 +276,9 @@ def main() -> None:
             letters = pool_letters(pool, test_dir)
             test = test_set(test_dir, EVERY[task])
             for seed in seeds:
-                pair = {o: run_order(task, o, seed, args, work, test, letters) for o in ("random", "uncertainty")}
+                pair = {"random": run_order(task, "random", seed, args, work, test, letters)}
+                target = pair["random"]["curve"][-1]["accuracy"]
+                pair["uncertainty"] = run_order(task, "uncertainty", seed, args, work, test, letters, stop_at=target)
                 runs.append({"task": task, **{o: r for o, r in pair.items()}})
                 rows.append(summarize(task, seed, pair["random"], pair["uncertainty"]))
     finally:

@@ -126,6 +126,7 @@
         el("td", { class: "num", text: fmt.fixed(p.votes_per_hour, 0) })));
     });
     renderModes(a.votes_per_minute_by_mode || {});
+    renderSuggester(a.suggester);
 
     const gb = $("grammar").querySelector("tbody");
     gb.replaceChildren();
@@ -142,6 +143,19 @@
         el("td", { class: "small", text: breaks.slice(0, 3).join("; ") + (breaks.length > 3 ? "; +" + (breaks.length - 3) + " more" : "") }),
         el("td", { class: "right" }, el("a", { class: "btn small", href: "/projects/" + P + "/timeline?episode=" + encodeURIComponent(f.episode_id), text: "Open timeline" }))));
     });
+  }
+
+  // The machine suggestions against people and the consensus (a suggestion is never a vote: nothing above counts it).
+  function renderSuggester(sg) {
+    const card = $("suggester-card");
+    card.hidden = !sg || !sg.frames_with_suggestion;
+    if (card.hidden) return;
+    $("sg-summary").textContent = fmt.int(sg.frames_with_suggestion) + " frames have a suggestion (" + (sg.artifact_id || sg.source) +
+      "). It equals the consensus on " + fmt.pct(sg.vs_consensus, 1) + " of " + fmt.int(sg.vs_consensus_frames) + " resolved frames" +
+      (sg.vs_oracle === null ? "" : " and the oracle phase on " + fmt.pct(sg.vs_oracle, 1)) + "." +
+      (sg.display === "before" ? " Annotators see it before they vote, so their agreement with it is anchored." : "");
+    $("sg-annotators").querySelector("tbody").replaceChildren(...(sg.annotators || []).map((p) => el("tr", { "data-user": p.user },
+      el("td", { text: p.user }), el("td", { class: "num", text: fmt.int(p.votes) }), el("td", { class: "num", text: fmt.pct(p.agreement, 1) }))));
   }
 
   function renderModes(modes) {

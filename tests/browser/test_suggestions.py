@@ -78,3 +78,10 @@ def test_suggestion_after_the_vote_then_before_it(new_page, live: Live) -> None:
     detail = page.request.get(f"/api/frames/{current}").json()
     assert detail["n_votes"] == 0 and detail["my_vote"] is None
     assert page.js_errors == []
+
+    # the agreement page compares the annotators with the machine (ann's one vote, I, against C)
+    rita.goto("/projects/suggp/agreement")
+    card = rita.wait_for_selector('[data-testid="suggester-agreement"]', state="visible")
+    assert f"{len(frames)} frames have a suggestion" in card.inner_text() and "anchored" in card.inner_text()
+    assert rita.inner_text('#sg-annotators tr[data-user="ann"]').split() == ["ann", "1", "0.0%"]
+    assert rita.js_errors == []

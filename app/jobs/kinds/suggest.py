@@ -55,5 +55,5 @@ def _run(params: SuggestParams, ctx: JobContext) -> dict[str, Any]:
 SUGGEST = JobKind(
     name="suggest", title="Machine suggestions",
     description="The project's suggester artifact labels every frame (label and confidence, never a vote).",
-    config=SuggestParams, prepare=_prepare, runner=_run,
+    config=SuggestParams, prepare=_prepare, runner=_run, form=False,
 )
