@@ -1,7 +1,7 @@
 """Active learning against random-order labelling: votes needed for the CNN to reach full-labelling accuracy.
 
-    .venv/bin/python bench/active_learning.py [--tasks pusht,lift] [--seeds 0] [--retrain-every 25]
-                                              [--epochs 15] [--annotators 3] [--accuracy 0.85] [--quick]
+    .venv/bin/python bench/active_learning.py [--tasks lift,pusht] [--seeds 0] [--retrain-every 20]
+                                              [--epochs 10] [--annotators 3] [--accuracy 0.85] [--quick]
 
 For each task: scripted-expert episodes (policy.record, cached under bench/out/cache/) for the labelling pool and,
 from other seeds, for a held-out test set (oracle phases). The pool is imported into a project (k = 3) of a
@@ -16,8 +16,9 @@ confusions) label it through the studio's queue, one order per run:
 
 Both orders train the same CNN on the same schedule (every N consensus labels) and evaluate it on the test set
 against the oracle. The target is the random order's accuracy once every frame is labelled; reported: the votes
-the uncertainty order needed to reach it (and within 1 and 2 points of it), against the votes random order
-needed and the votes of labelling every frame. Writes bench/out/active_learning.json and .md.
+the uncertainty order needed to reach it (and within 1 and 2 points of it; the run stops at the target), against
+the votes random order needed and the votes of labelling every frame. Writes bench/out/active_learning.json and
+.md. Sized for a shared 2-core machine: a few hundred frames, a 10-epoch CNN, one thread.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 OUT = Path(__file__).resolve().parent / "out"
-EVERY = {"pusht": 10, "lift": 2}  # a few hundred frames: Push-T ~250 of 2,488 steps, Lift ~105 of 209
+EVERY = {"pusht": 20, "lift": 2}  # a few hundred frames: Push-T ~125 of 2,488 steps, Lift ~105 of 209
 POOL = {"pusht": (16, 0), "lift": (5, 0)}  # (episodes, seed) of the labelling pool
 TEST = {"pusht": (6, 1000), "lift": (2, 1000)}  # of the held-out test set
 K = 3
@@ -248,10 +249,10 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--tasks", default="pusht,lift")
+    ap.add_argument("--tasks", default="lift,pusht")
     ap.add_argument("--seeds", default="0")
-    ap.add_argument("--retrain-every", type=int, default=25)
-    ap.add_argument("--epochs", type=int, default=15)
+    ap.add_argument("--retrain-every", type=int, default=20)
+    ap.add_argument("--epochs", type=int, default=10)
     ap.add_argument("--annotators", type=int, default=3)
     ap.add_argument("--accuracy", type=float, default=0.85)
     ap.add_argument("--threads", type=int, default=1)
@@ -269,7 +270,11 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     OUT.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="al-bench-", dir=OUT))
-    runs, rows = [], []
+    runs: list[dict[str, Any]] = []
+    rows: list[dict[str, Any]] = []
+    meta = {"when": time.strftime("%Y-%m-%d"), "command": "python bench/active_learning.py " + " ".join(sys.argv[1:]),
+            "threads": args.threads, "epochs": args.epochs, "retrain_every": args.retrain_every,
+            "annotators": args.annotators, "accuracy": args.accuracy, "torch": torch.__version__}
     try:
         for task in tasks:
             pool, test_dir = recorded(task, *POOL[task]), recorded(task, *TEST[task])
@@ -279,18 +284,20 @@ def main() -> None:
                 pair = {"random": run_order(task, "random", seed, args, work, test, letters)}
                 target = pair["random"]["curve"][-1]["accuracy"]
                 pair["uncertainty"] = run_order(task, "uncertainty", seed, args, work, test, letters, stop_at=target)
-                runs.append({"task": task, **{o: r for o, r in pair.items()}})
+                runs.append({"task": task, "test_frames": len(test[0]), **pair})
                 rows.append(summarize(task, seed, pair["random"], pair["uncertainty"]))
+                write(meta, rows, runs)  # after each pair: a run cut short keeps what it measured
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    meta = {"when": time.strftime("%Y-%m-%d"), "command": "python bench/active_learning.py " + " ".join(sys.argv[1:]),
-            "threads": args.threads, "epochs": args.epochs, "retrain_every": args.retrain_every,
-            "annotators": args.annotators, "accuracy": args.accuracy, "load": round(os.getloadavg()[0], 1),
-            "torch": torch.__version__}
+    print(write(meta, rows, runs))
+
+
+def write(meta: dict[str, Any], rows: list[dict[str, Any]], runs: list[dict[str, Any]]) -> str:
+    meta = {**meta, "load": round(os.getloadavg()[0], 1)}
     (OUT / "active_learning.json").write_text(json.dumps({"meta": meta, "summary": rows, "runs": runs}, indent=1) + "\n")
     md = markdown(rows, meta)
     (OUT / "active_learning.md").write_text(md)
-    print(md)
+    return md
 
 
 if __name__ == "__main__":
