@@ -81,6 +81,8 @@ def test_suggestion_after_the_vote_then_before_it(new_page, live: Live) -> None:
 
     # the agreement page compares the annotators with the machine (ann's one vote, I, against C)
     rita.goto("/projects/suggp/agreement")
+    rita.wait_for_selector('#agreement-app[data-state="ready"]', timeout=60_000)  # the report imports statsmodels
+    assert rita.js_errors == [] and not rita.is_visible("#a-error")
     card = rita.wait_for_selector('[data-testid="suggester-agreement"]', state="visible")
     assert f"{len(frames)} frames have a suggestion" in card.inner_text() and "anchored" in card.inner_text()
     assert rita.inner_text('#sg-annotators tr[data-user="ann"]').split() == ["ann", "1", "0.0%"]
