@@ -3,8 +3,9 @@
 `next_frame` hands out the frame with the fewest votes (then episode order) that the annotator has neither voted
 nor skipped and that still has a slot free of votes and of other annotators' unexpired leases (with the project's
 queue order "uncertainty" or "margin": the frame its suggester is least sure of first, app.services.suggestions;
-frames without a suggestion come after those, breadth-first). It leases that slot to the annotator for `LEASE_S` seconds (the lease row's primary key (frame, slot) keeps two annotators from holding
-the same slot); asking again before voting returns the same frame. Votes and skips end the lease; leases expire.
+frames without a suggestion come after those, breadth-first). It leases that slot to the annotator for
+`LEASE_S` seconds (the lease row's primary key (frame, slot) keeps two annotators from holding the same slot);
+asking again before voting returns the same frame. Votes and skips end the lease; leases expire.
 """
 
 from __future__ import annotations
