@@ -13,6 +13,7 @@ from app.api.routes import (
     episodes,
     exports,
     frames,
+    health,
     imports,
     jobs,
     policies,
@@ -79,6 +80,7 @@ def _routers() -> list:
         policies.router,
         rollouts.router,
         docs.router,
+        health.router,
     ]
 
 
@@ -111,3 +113,9 @@ def create_app(settings: Settings | None = None, *, run_migrations: bool = True)
 
         app.add_middleware(ProxyHeadersMiddleware, trusted_hosts=list(settings.trusted_proxies))
     return app
+
+
+def served_app() -> FastAPI:
+    """The app of one `dasip serve --workers N` process (a uvicorn factory): the settings come from the same
+    DASIP_* environment as the supervisor's, which has migrated the database already."""
+    return create_app(get_settings(), run_migrations=False)

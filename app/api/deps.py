@@ -20,6 +20,7 @@ from urllib.parse import urlsplit
 
 from fastapi import Depends, Path, Request
 from pydantic import BeforeValidator
+from starlette.concurrency import run_in_threadpool
 
 from app.core import security
 from app.core.config import Settings
@@ -53,11 +54,18 @@ def _bearer(request: Request) -> str | None:
     return None
 
 
+def _check_csrf(request: Request, user: AuthUser | None) -> None:
+    if user is not None and request.method not in SAFE_METHODS and user.via == "session" and not security.same(
+        request.headers.get(security.CSRF_HEADER), user.csrf_token
+    ):
+        raise Forbidden("missing or wrong CSRF token (send the X-CSRF-Token header)")
+
+
 def resolve_user(request: Request) -> AuthUser | None:
     """Who is asking, from a Bearer token or the session cookie; checks CSRF for cookie writes.
 
-    A plain function: FastAPI runs it in the thread pool, so the DB lookup never blocks the event loop.
-    Cached on the request, so pages and routes can depend on it several times.
+    A plain function (it may query the database): callers run it in the thread pool. Cached on the request, so
+    pages and routes can depend on it several times.
     """
     if hasattr(request.state, "auth_user"):
         return request.state.auth_user
@@ -72,20 +80,37 @@ def resolve_user(request: Request) -> AuthUser | None:
         raw = request.cookies.get(security.SESSION_COOKIE)
         if raw:
             user = user_service.user_for_session(db, raw)
-        unsafe = request.method not in SAFE_METHODS
-        if user is not None and unsafe and not security.same(request.headers.get(security.CSRF_HEADER), user.csrf_token):
-            raise Forbidden("missing or wrong CSRF token (send the X-CSRF-Token header)")
+        _check_csrf(request, user)
     request.state.auth_user = user
     return user
 
 
-async def require_user(user: Annotated[AuthUser | None, Depends(resolve_user)]) -> AuthUser:
+async def resolve_user_dep(request: Request) -> AuthUser | None:
+    """`resolve_user` as a dependency: a login this process verified a moment ago (app.core.auth_cache) is
+    answered on the event loop; anything else goes to the database in the thread pool."""
+    if hasattr(request.state, "auth_user"):
+        return request.state.auth_user
+    db: Database = request.app.state.db
+    bearer = _bearer(request)
+    if bearer is not None:
+        user = user_service.cached_token_user(db, bearer)
+    else:
+        raw = request.cookies.get(security.SESSION_COOKIE)
+        user = user_service.cached_session_user(db, raw) if raw else None
+    if user is None:
+        return await run_in_threadpool(resolve_user, request)
+    _check_csrf(request, user)
+    request.state.auth_user = user
+    return user
+
+
+async def require_user(user: Annotated[AuthUser | None, Depends(resolve_user_dep)]) -> AuthUser:
     if user is None:
         raise NotAuthenticated("log in first")
     return user
 
 
-OptionalUser = Annotated[AuthUser | None, Depends(resolve_user)]
+OptionalUser = Annotated[AuthUser | None, Depends(resolve_user_dep)]
 CurrentUser = Annotated[AuthUser, Depends(require_user)]
 
 

@@ -22,6 +22,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 from sqlmodel import Session
 
+from app.core.auth_cache import EPOCH_FILE, AuthCache
 from app.core.config import Settings
 
 log = logging.getLogger(__name__)
@@ -85,7 +86,7 @@ def _retryable(exc: Exception) -> bool:
 class Database:
     """One engine per URL. `read()` for plain reads, `write()` / `run_write()` for every change."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, epoch_path: Path | None = None) -> None:
         self.url = url
         self.engine = make_engine(url)
         self.is_sqlite = url.startswith("sqlite")
@@ -97,6 +98,8 @@ class Database:
         self._write_lock = threading.Lock() if self.is_sqlite else None
         # Per-database caches of things that never change once written (e.g. an episode's frame list).
         self.cache: dict[str, dict] = {}
+        # Verified logins of this process (app.core.auth_cache); the epoch file lives in the data dir.
+        self.auth_cache = AuthCache(epoch_path)
 
     @contextlib.contextmanager
     def read(self) -> Iterator[Session]:
@@ -145,7 +148,8 @@ def get_database(settings: Settings) -> Database:
     with _lock:
         db = _databases.get(settings.database_url)
         if db is None:
-            db = _databases[settings.database_url] = Database(settings.database_url)
+            db = _databases[settings.database_url] = Database(settings.database_url,
+                                                               settings.data_dir / EPOCH_FILE)
         return db
 
 

@@ -164,7 +164,9 @@ def update_user(
         session.add(user)
         return user
 
-    return db.run_write(tx)
+    user = db.run_write(tx)
+    db.auth_cache.changed()  # a role, the active flag or the sessions changed
+    return user
 
 
 def _keep_one_admin(session: Session, leaving: int) -> None:
@@ -298,23 +300,56 @@ _TOKEN_LOOKUP = (
 )
 
 
+def _session_key(raw: str) -> str:
+    return "s:" + security.token_hash(raw)
+
+
+def _token_key(raw: str) -> str:
+    return "t:" + security.token_hash(raw)
+
+
+def cached_session_user(db: Database, raw: str) -> AuthUser | None:
+    """The user of a session cookie from this process's auth cache, without a query; None: ask user_for_session."""
+    hit = db.auth_cache.get(_session_key(raw))
+    if hit is None:
+        return None
+    user, expires_at = hit
+    return user if expires_at > utcnow() else None
+
+
+def cached_token_user(db: Database, raw: str) -> AuthUser | None:
+    """The user of an API token from the auth cache; None: ask user_for_token (which also records its use)."""
+    return db.auth_cache.get(_token_key(raw))
+
+
 def user_for_session(db: Database, raw: str) -> AuthUser | None:
-    """The user of a live session cookie (plain columns, no ORM objects: this runs on every request)."""
-    now = utcnow()
+    """The user of a live session cookie (plain columns, no ORM objects: this runs on every request). A live
+    one is kept in the auth cache (app.core.auth_cache) for the requests that follow."""
+    cached = cached_session_user(db, raw)
+    if cached is not None:
+        return cached
+    key, epoch, now = _session_key(raw), db.auth_cache.epoch(), utcnow()
     with db.read() as session:
-        row = session.execute(_SESSION_LOOKUP, {"hash": security.token_hash(raw)}).first()
+        row = session.execute(_SESSION_LOOKUP, {"hash": key[2:]}).first()
     if row is None:
         return None
     active, session_id, revoked_at, expires_at = row[4:]
     if revoked_at is not None or expires_at <= now or not active:
         return None
-    return _auth_from_row(row, "session", session_id, security.csrf_for(raw))
+    user = _auth_from_row(row, "session", session_id, security.csrf_for(raw))
+    db.auth_cache.put(key, (user, expires_at), epoch)
+    return user
 
 
 def user_for_token(db: Database, raw: str) -> AuthUser | None:
-    now = utcnow()
+    """The user of a live API token; records its use at most every TOKEN_TOUCH_S (the cache's TTL is shorter,
+    so a token in use is looked up, and touched, again in time)."""
+    cached = cached_token_user(db, raw)
+    if cached is not None:
+        return cached
+    key, epoch, now = _token_key(raw), db.auth_cache.epoch(), utcnow()
     with db.read() as session:
-        row = session.execute(_TOKEN_LOOKUP, {"hash": security.token_hash(raw)}).first()
+        row = session.execute(_TOKEN_LOOKUP, {"hash": key[2:]}).first()
     if row is None:
         return None
     active, token_id, revoked_at, last_used_at = row[4:]
@@ -326,7 +361,9 @@ def user_for_token(db: Database, raw: str) -> AuthUser | None:
             session.execute(update(ApiToken).where(ApiToken.id == token_id).values(last_used_at=now))
 
         db.run_write(touch)
-    return _auth_from_row(row, "token")
+    user = _auth_from_row(row, "token")
+    db.auth_cache.put(key, user, epoch)
+    return user
 
 
 def logout(db: Database, session_id: int) -> None:
@@ -336,6 +373,7 @@ def logout(db: Database, session_id: int) -> None:
         )
 
     db.run_write(tx)
+    db.auth_cache.changed()
 
 
 def change_password(
@@ -359,7 +397,9 @@ def change_password(
         revoked = _revoke_tokens(session, user_id) if revoke_tokens else 0
         return TokenCount(revoked=revoked, active=_active_tokens(session, user_id))
 
-    return db.run_write(tx)
+    counts = db.run_write(tx)
+    db.auth_cache.changed()
+    return counts
 
 
 def token_counts(db: Database, user_id: int) -> int:
@@ -428,6 +468,7 @@ def revoke_token(db: Database, token_id: int, *, owner_id: int | None = None) ->
             session.add(row)
 
     db.run_write(tx)
+    db.auth_cache.changed()
 
 
 def token_dict(token: ApiToken) -> dict:

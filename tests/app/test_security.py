@@ -17,7 +17,8 @@ from app.models import Dataset, Episode, Frame
 from app.services import users
 from tests.app.conftest import client_for, make_user
 
-PUBLIC = {("POST", "/api/auth/login"), ("GET", "/login")}
+# The login, and the health probe (app/api/routes/health.py: booleans and a worker count, nothing about the data).
+PUBLIC = {("POST", "/api/auth/login"), ("GET", "/login"), ("GET", "/api/health")}
 PARAM_VALUES = {"project": "toy", "frame_id": "1", "episode_id": "1", "user_id": "1", "token_id": "1",
                 "snapshot_id": "snap-0000000000000000"}
 

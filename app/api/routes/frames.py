@@ -7,8 +7,12 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import FileResponse, JSONResponse, Response
 from pydantic import BaseModel, Field
+from sqlalchemy import bindparam
+from sqlmodel import select
+from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import CurrentUser, DbDep, RowId, SettingsDep
+from app.core.db import Database
 from app.models import Frame, FrameReview, GoldLabel, Role
 from app.services import images
 from app.services import queue as queue_service
@@ -58,21 +62,53 @@ def get_frame(frame_id: RowId, user: CurrentUser, db: DbDep) -> dict:
     return out
 
 
+IMAGE_REFS_MAX = 200_000  # cached frame -> image references per process (about 100 bytes each)
+
+
+def _image_ref(db: Database, frame_id: int) -> tuple[str, str] | None:
+    """(hash, extension) of a frame's image. A frame's image never changes and frames are never deleted, so the
+    answers are kept per database, and a miss loads the whole episode's frames at once (the queue hands frames
+    out in episode order, and another server process may have leased them): the image route then needs no
+    query for most frames."""
+    refs = db.cache.setdefault("frame_images", {})
+    ref = refs.get(frame_id)
+    if ref is None:
+        with db.read() as session:
+            rows = session.execute(_EPISODE_IMAGE_REFS, {"id": frame_id}).all()
+        if len(refs) + len(rows) > IMAGE_REFS_MAX:
+            refs.clear()
+        for fid, image_hash, ext in rows:
+            refs[fid] = (image_hash, ext)
+        ref = refs.get(frame_id)
+    return ref
+
+
+_EPISODE_IMAGE_REFS = select(Frame.id, Frame.image_hash, Frame.image_ext).where(
+    Frame.episode_id == select(Frame.episode_id).where(Frame.id == bindparam("id")).scalar_subquery()
+)
+
+
 @router.get("/{frame_id}/image", response_class=FileResponse)
-def frame_image(frame_id: RowId, request: Request, _user: CurrentUser, db: DbDep, settings: SettingsDep) -> Response:
-    """The frame's image (PNG or JPEG). Content never changes, so it is cached; ETag is the content hash."""
-    with db.read() as session:
-        frame = session.get(Frame, frame_id)
-    if frame is None:
+async def frame_image(frame_id: RowId, request: Request, _user: CurrentUser, db: DbDep,
+                      settings: SettingsDep) -> Response:
+    """The frame's image (PNG or JPEG). Content never changes, so it is cached; ETag is the content hash.
+
+    On the event loop for a frame this process has served before (no query); the path is built only from the
+    stored hash and extension (app.services.images.image_path checks both), never from the request."""
+    ref = db.cache.get("frame_images", {}).get(frame_id) or await run_in_threadpool(_image_ref, db, frame_id)
+    if ref is None:
         raise NotFound(f"no frame with id {frame_id}")
-    etag = f'"{frame.image_hash}"'
+    image_hash, ext = ref
+    etag = f'"{image_hash}"'
     headers = {"ETag": etag, "Cache-Control": "private, max-age=31536000, immutable"}
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
-    path = images.image_path(settings.frames_dir, frame.image_hash, frame.image_ext)
-    if not path.is_file():
-        raise NotFound(f"the image of frame {frame_id} is missing on the server")
-    return FileResponse(path, media_type=images.EXTENSIONS[frame.image_ext], headers=headers)
+    path = images.image_path(settings.frames_dir, image_hash, ext)
+    try:  # frames are small (tens of KB): one read in the thread pool beats FileResponse's several
+        data = await run_in_threadpool(path.read_bytes)
+    except OSError:
+        raise NotFound(f"the image of frame {frame_id} is missing on the server") from None
+    return Response(data, media_type=images.EXTENSIONS[ext], headers=headers)
 
 
 @router.put("/{frame_id}/vote")
