@@ -593,6 +593,81 @@ def bench_loop(kind: str, workers_list: list[int], annotators_list: list[int], t
     return rows
 
 
+# ------------------------------------------------------------------------------------------ CPU per request
+
+
+class _ServerClock:
+    """ASGI wrapper that adds up the process CPU time spent inside the app, per request kind. The client awaits
+    each answer before it sends the next request, so that time is the server's alone (thread-pool work
+    included: process time counts every thread)."""
+
+    def __init__(self, app) -> None:  # type: ignore[no-untyped-def]
+        self.app = app
+        self.cpu: dict[str, list[float]] = {"next": [], "image": [], "vote": []}
+
+    async def __call__(self, scope, receive, send) -> None:  # type: ignore[no-untyped-def]
+        t0 = time.process_time()
+        await self.app(scope, receive, send)
+        path = scope.get("path", "")
+        kind = "next" if path.endswith("/next") else "image" if path.endswith("/image") else "vote"
+        self.cpu[kind].append(time.process_time() - t0)
+
+
+def cpu_per_request(kind: str, loops: int, frames: int = 1000, image_size: int = 256, top: int = 0) -> dict:
+    """The server's CPU per next, image and vote request, in this process (no HTTP server, no other load in
+    the process): `loops` closed loops by 3 annotators in turn, after a warm-up. `top` > 0: also cProfile's
+    heaviest functions (cumulative)."""
+    import asyncio
+    import cProfile
+    import dataclasses
+    import io
+    import pstats
+
+    import httpx
+
+    from app.core.config import Settings
+    from app.main import create_app
+
+    tmp = Path(tempfile.mkdtemp(prefix="dasip-cpu-"))
+    try:
+        store = write_store(tmp / "store", max(1, frames // 100), 100, size=image_size, smooth=True)
+        with database(kind, tmp / "data") as url:
+            settings = dataclasses.replace(Settings.from_env(), data_dir=tmp / "data", database_url=url, demo=False)
+            tokens = list(prepare(settings, store, "load", 3, every=1, k=3).values())
+            clock = _ServerClock(create_app(settings, run_migrations=False))
+
+            async def run(n: int) -> None:
+                transport = httpx.ASGITransport(app=clock)
+                clients = [httpx.AsyncClient(transport=transport, base_url="http://bench",
+                                             headers={"Authorization": f"Bearer {t}"}) for t in tokens]
+                for i in range(n):
+                    c = clients[i % len(clients)]
+                    frame = (await c.get("/api/projects/load/next")).json()
+                    assert (await c.get(frame["image_url"])).status_code == 200
+                    r = await c.put(f"/api/frames/{frame['id']}/vote", json={"label": "N"})
+                    assert r.status_code == 200, r.text
+
+            asyncio.run(run(min(50, loops)))  # warm-up: imports, pools, statement caches, the login cache
+            for values in clock.cpu.values():
+                values.clear()
+            profiler = cProfile.Profile() if top else None
+            if profiler:
+                profiler.enable()
+            asyncio.run(run(loops))
+            if profiler:
+                profiler.disable()
+        out: dict = {"db": kind, "loops": loops, "frames": frames,
+                     **{f"{name}_cpu_ms": round(1000 * float(np.mean(v)), 3) for name, v in clock.cpu.items()},
+                     "profiled": bool(profiler)}
+        if profiler:
+            buf = io.StringIO()
+            pstats.Stats(profiler, stream=buf).sort_stats("cumulative").print_stats(top)
+            out["profile"] = buf.getvalue()
+        return out
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def _pp(stats: dict) -> str:
     return f"{stats['p50_ms']}/{stats['p99_ms']}" if stats["n"] else "–"
 
@@ -674,9 +749,25 @@ def main() -> None:
     ap.add_argument("--workers", default=None, help="comma-separated server process counts (default: 1,2 in "
                     "the loop, 1 draining)")
     ap.add_argument("--image-size", type=int, default=256, help="frame side in pixels (the loop)")
+    ap.add_argument("--cpu", type=int, default=0, help="LOOPS: instead, the server's CPU per next, image and "
+                    "vote request in this process (no HTTP server), over LOOPS loops; bench/out/labelling_cpu.*")
+    ap.add_argument("--profile", type=int, default=0, help="with --cpu: also cProfile's heaviest N functions")
     ap.add_argument("--flow", default="page", help="draining only, comma-separated: page (vote?next=1, what the "
                     "labelling page does) and/or two-step (vote, then GET next: the flow before ?next=1)")
     args = ap.parse_args()
+    if args.cpu:
+        rows = [cpu_per_request(kind, args.cpu, frames=args.frames or 1000, image_size=args.image_size,
+                                top=args.profile) for kind in args.db.split(",")]
+        lines = ["Server CPU per request in one process (`bench/labelling_load.py " + " ".join(sys.argv[1:])
+                 + "`), ms, mean over the loops" + (" (under cProfile: inflated)" if args.profile else "") + ":",
+                 "", "| DB | next | image | vote |", "|---|---|---|---|"]
+        lines += [f"| {r['db']} | {r['next_cpu_ms']} | {r['image_cpu_ms']} | {r['vote_cpu_ms']} |" for r in rows]
+        table = "\n".join(lines) + "\n"
+        _write("labelling_cpu", rows, table)
+        print(table)
+        for r in rows:
+            print(r.get("profile", ""))
+        return
     loop = args.duration > 0
     annotators = _ints(args.annotators or ("1,10,50" if loop else "50"))
     thinks = [float(x) for x in (args.think or ("0,1" if loop else "0,1,2")).split(",")]

@@ -144,7 +144,8 @@ _lock = threading.Lock()
 
 
 def get_database(settings: Settings) -> Database:
-    """The process-wide Database for the settings' URL (engines and pools are shared)."""
+    """The process-wide Database for the settings' URL (engines and pools are shared). The first settings given
+    for a URL decide where its auth epoch lives (`DATA_DIR/auth-epoch`): one process serves one data dir."""
     with _lock:
         db = _databases.get(settings.database_url)
         if db is None:

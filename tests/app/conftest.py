@@ -69,9 +69,14 @@ def _empty_postgres(url: str) -> None:
     import app.models as models
 
     names = ", ".join(f'"{t.name}"' for t in models.metadata.sorted_tables)
-    db = get_database(base_settings(Path("."), url))
-    with db.engine.begin() as conn:
-        conn.execute(text(f"TRUNCATE {names} RESTART IDENTITY CASCADE"))
+    # Its own engine, not get_database's: the test's Database must be made from the test's settings (its data
+    # dir holds the auth epoch of app.core.auth_cache).
+    db = Database(url)
+    try:
+        with db.engine.begin() as conn:
+            conn.execute(text(f"TRUNCATE {names} RESTART IDENTITY CASCADE"))
+    finally:
+        db.dispose()
 
 
 @pytest.fixture(params=BACKENDS)
