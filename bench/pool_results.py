@@ -9,7 +9,8 @@ interval and McNemar's test use all of them.
 
 A RESULT is what `dasip rollout --json`, a rollout job or bench/dasip.py (bench/out/dasip_ENV_rollouts.json)
 writes. Modes missing from a run, or whose fixed triple differs between runs (the matched mode picks its
-triple from each run's adaptive NFE), are left out with a note. Writes bench/out/NAME.json and NAME.md.
+triple from each run's adaptive NFE), are left out with a note. The joining is policy.runtime.shards.
+pool_results, which also pools the shards of a sharded rollout job. Writes bench/out/NAME.json and NAME.md.
 """
 
 from __future__ import annotations
@@ -26,10 +27,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from dasip import OUT, write_text  # noqa: E402
 
-from policy.runtime import frontier_table, success_table, summarise, time_table  # noqa: E402
-
-# what must agree for two runs' episodes to be one sample (seeds may differ: that is the point)
-SAME = ("env", "mapping", "max_triple", "options")
+from policy.runtime import frontier_table, success_table, time_table  # noqa: E402
+from policy.runtime.shards import PoolError, pool_results  # noqa: E402
 
 
 def fail(message: str) -> None:
@@ -48,44 +47,12 @@ def load(path: Path) -> dict[str, Any]:
 
 
 def pool(results: list[dict[str, Any]], names: list[str]) -> tuple[dict[str, Any], list[str]]:
-    first = results[0]
-    notes: list[str] = []
-    def same(k: str, a: Any, b: Any) -> bool:
-        if k == "options":  # an option added later is stored as None by newer runs and missing from older ones
-            a, b = ({o: v for o, v in (x or {}).items() if v is not None} for x in (a, b))
-        return a == b
-
-    for r, name in zip(results[1:], names[1:], strict=True):
-        for k in SAME:
-            if not same(k, r.get(k), first.get(k)):
-                fail(f"{name}: {k} differs from {names[0]}'s ({r.get(k)!r} vs {first.get(k)!r})")
-        if r["checkpoint"].get("path") != first["checkpoint"].get("path"):
-            fail(f"{name}: another checkpoint ({r['checkpoint'].get('path')})")
-    modes: dict[str, Any] = {}
-    for mode in first["order"]:
-        if any(mode not in r["modes"] for r in results):
-            notes.append(f"{mode}: not in every run, left out")
-            continue
-        triples = {r["modes"][mode].get("triple") for r in results}
-        if len(triples) > 1:
-            notes.append(f"{mode}: its triple differs between runs ({', '.join(map(str, sorted(triples)))}), left out")
-            continue
-        episodes = [e for r in results for e in r["modes"][mode]["episodes"]]
-        keys = [(int(e["sample_seed"]), int(e["seed"])) for e in episodes]
-        if len(set(keys)) != len(keys):
-            fail(f"{mode}: the runs share episodes (the same inference and env seed): pool disjoint seeds only")
-        modes[mode] = {**first["modes"][mode], "episodes": episodes,
-                       "wall_s": sum(r["modes"][mode].get("wall_s", 0.0) for r in results)}
-    if "max" not in modes:
-        fail("no max mode in every run: nothing to compare with")
-    env_seeds = sorted({int(s) for r in results for s in r["seeds"]["env"]})
-    pooled = {k: first[k] for k in ("format", "format_version", "env", "checkpoint", "mapping", "max_triple",
-                                    "options", "classifiers")}
-    pooled.update({"pooled_from": names, "code_versions": sorted({r.get("code_version", "") for r in results}),
-                   "seeds": {"env": env_seeds, "sample_seeds": first["seeds"]["sample_seeds"]},
-                   "order": list(modes), "modes": modes})
-    pooled["summary"] = summarise(pooled)
-    return pooled, notes
+    """policy.runtime.shards.pool_results (the one the sharded jobs use), a refusal as a one-line exit."""
+    try:
+        return pool_results(results, names)
+    except PoolError as exc:
+        fail(str(exc))
+        raise  # unreachable: fail() exits
 
 
 def main() -> None:

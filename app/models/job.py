@@ -55,6 +55,10 @@ class Job(SQLModel, table=True):
     enqueued_at: dt.datetime | None = None  # last time a message for it went to the queue
     started_at: dt.datetime | None = None  # start of the current (or last) attempt
     finished_at: dt.datetime | None = None
+    # A shard of a sharded rollout or calibration (app/jobs/shards.py): its parent job and which shard it is
+    # (unique among the parent's children). No foreign key, like snapshot_id.
+    parent_id: int | None = Field(default=None, index=True)
+    shard_key: str | None = Field(default=None, max_length=64)
 
 
 class JobLog(SQLModel, table=True):

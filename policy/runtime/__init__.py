@@ -14,7 +14,7 @@ import importlib
 from typing import Any
 
 _WHERE = {
-    "calibration": ("calibrate", "search_label"),
+    "calibration": ("calibrate", "run_calibration_shard", "search_label"),
     "config": ("CalibrationConfig", "RolloutConfig", "RunSettings", "ClassifierInfo", "CheckpointInfo", "plan_run"),
     "controller": ("ClassifierSource", "Controller", "EpisodeState", "OracleSource", "RandomSource"),
     "errors": ("RolloutCancelled", "RuntimeConfigError"),
@@ -25,6 +25,8 @@ _WHERE = {
                 "paper_tables", "plot_compute_along_episode", "plot_success_vs_compute", "steps_along_episode",
                 "success_table", "summarise", "time_table", "write_result_files"),
     "rollout": ("run_episodes", "run_rollouts"),
+    "shards": ("PoolError", "Shard", "calibration_runs", "compare_episodes", "plan_shards", "pool_results",
+               "reference_stats", "shard_config", "sharded_rollouts"),
     "smoothing": ("GRAMMAR_LEVEL", "SMOOTHING", "LabelSmoother", "grammar_allows"),
 }
 _MODULE_OF = {name: module for module, names in _WHERE.items() for name in names}

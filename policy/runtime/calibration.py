@@ -62,10 +62,11 @@ from policy.runtime.config import CalibrationConfig
 from policy.runtime.controller import ClassifierSource, Controller, OracleSource
 from policy.runtime.errors import RuntimeConfigError
 from policy.runtime.journal import RunJournal, run_key, tensor_digest
-from policy.runtime.modes import ABLATION_GRID, label_histogram
+from policy.runtime.modes import ABLATION_GRID
 from policy.runtime.protocol import ClassifierSpec
 from policy.runtime.results import code_version, now_iso
 from policy.runtime.rollout import EnvFactory, _check, _make_envs, run_episodes
+from policy.runtime.shards import reference_stats
 from policy.triple import Triple
 from policy.vocab import LAST_STEPS
 
@@ -242,9 +243,80 @@ def _fingerprint(c: CalibrationConfig, plan: Any, spec: ClassifierSpec | None, s
     }
 
 
+def _controller(c: CalibrationConfig, plan: Any, classifier: ClassifierSpec | None,
+                mapping: Mapping[str, Triple]) -> Controller:
+    """The controller of one validation run: the classifier's labels (or the oracle's) through `mapping`."""
+    source: Any = ClassifierSource(classifier.classifier, c.frame_size) if classifier is not None else OracleSource()
+    return Controller(plan.policy, source=source, mapping=mapping, max_triple=plan.max_triple,
+                      confidence_threshold=c.confidence_threshold, smoothing=c.smoothing, hold=c.hold,
+                      hold_up=c.hold_up, record_phase=False, escalate=plan.escalate,
+                      escalate_triple=plan.escalate_triple)
+
+
+def _certain(need: int | None, total: int, records: Sequence[Mapping[str, Any]], more: tuple[int, int] = (0, 0),
+             ) -> bool:
+    """The run's verdict (>= `need` successes of `total`) is settled by these records (+ `more` = (successes,
+    episodes) counted elsewhere, e.g. by sibling shards)."""
+    if need is None:
+        return False
+    k = sum(bool(e["success"]) for e in records) + more[0]
+    n = len(records) + more[1]
+    return k >= need or (n - k) > total - need
+
+
+def slim(episode: Mapping[str, Any]) -> dict[str, Any]:
+    """What a calibration keeps of an episode (a shard sends these back, not the per-step logs)."""
+    return {k: episode[k] for k in ("seed", "sample_seed", "success", "steps", "calls", "nfe", "labels")}
+
+
+def run_calibration_shard(config: CalibrationConfig | Mapping[str, Any], policy: Any,
+                          classifier: ClassifierSpec | None, mapping: Mapping[str, str], *,
+                          need: int | None = None, total: int | None = None,
+                          others: Callable[[], tuple[int, int]] | None = None,
+                          on_episode: Callable[[list[dict[str, Any]]], None] | None = None,
+                          env_factory: EnvFactory | None = None, should_stop: ShouldStop | None = None,
+                          ) -> list[dict[str, Any]]:
+    """One shard of one validation run: `config`'s seeds (the shard's) with `mapping`; slim episode records.
+
+    With `need` (successes of the whole run's `total` episodes that pass), the shard stops once the verdict
+    is certain from its own episodes plus `others()` = (successes, episodes) of its sibling shards so far, as
+    the unsharded run stops. `on_episode(records so far)` after every episode (siblings read the tally)."""
+    c = CalibrationConfig.parse(config)
+    plan = _check(c.rollout(), policy, [classifier] if classifier else [], env_factory,
+                  classifier_field="classifier")
+    if c.threads is not None:
+        torch.set_num_threads(c.threads)
+    ctl = _controller(c, plan, classifier, {k: Triple.parse(v) for k, v in mapping.items()})
+    seeds = list(range(c.seed, c.seed + c.episodes))
+    whole = total if total is not None else len(seeds) * len(plan.inference_seeds)
+    done: list[dict[str, Any]] = []
+
+    def decided(records: list[dict[str, Any]]) -> bool:
+        now = [*done, *records]
+        if on_episode is not None:
+            on_episode([slim(e) for e in now])
+        return _certain(need, whole, now, others() if others is not None else (0, 0))
+
+    envs = _make_envs(c.rollout(), plan.policy, min(c.vector, c.episodes), env_factory)
+    try:
+        for s in plan.inference_seeds:
+            done += run_episodes(ctl, envs, seeds, s, title="shard", should_stop=should_stop, decided=decided)
+            if decided([]):
+                break
+    finally:
+        for env in envs:
+            with contextlib.suppress(Exception):
+                env.close()
+    return [slim(e) for e in done]
+
+
+RunsVia = Callable[[Mapping[str, Triple], "int | None", str], Sequence[Mapping[str, Any]]]
+
+
 def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classifier: ClassifierSpec | None = None,
               *, journal: str | os.PathLike[str] | None = None, env_factory: EnvFactory | None = None,
-              progress: Progress | None = None, should_stop: ShouldStop | None = None) -> dict[str, Any]:
+              progress: Progress | None = None, should_stop: ShouldStop | None = None,
+              runs_via: RunsVia | None = None) -> dict[str, Any]:
     """Search every label's cheapest triple within `tolerance` of all-max success; returns mapping + evidence.
 
     `policy`: a loaded policy or its checkpoint folder; `classifier`: whose labels pick the triples (None:
@@ -252,6 +324,8 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
     interrupted calibration replays them); `env_factory`: builds the environments instead of make_env.
     With `flat` (and `verify`) one triple for every label is a candidate too (`flat_search`): when it is as
     cheap, the mapping returned is flat and `evidence["flat"]["won"]` says the classifier adds nothing.
+    `runs_via(mapping, need, what)`: runs one validation run elsewhere (in shards: `run_calibration_shard` on
+    each, pooled) and returns its episodes (at least `slim` records); the search is the same.
     """
     c = CalibrationConfig.parse(config)
     ckpt = str(policy) if isinstance(policy, str | os.PathLike) else None
@@ -272,7 +346,9 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
         runs = RunJournal(journal, _fingerprint(c, plan, classifier, seeds, max_t)) if journal is not None else None
     except OSError as exc:
         raise RuntimeConfigError(f"journal: cannot use {journal}: {exc}") from None
-    envs = _make_envs(rc, plan.policy, min(c.vector, c.episodes), env_factory)
+    # shards make their own environments
+    envs = _make_envs(rc, plan.policy, min(c.vector, c.episodes), env_factory) if runs_via is None else []
+    stepped = min(c.vector, c.episodes)
     labels = list(base)
     runs_done = 0
     # progress = runs done / (runs done + runs still expected): a label's search usually ends at its first
@@ -289,14 +365,6 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
     def run(mapping: Mapping[str, Triple], what: str, floor: float | None = None) -> dict[str, Any]:
         """All validation episodes; with `floor`, stop as soon as success >= floor is certain either way."""
         nonlocal runs_done
-        if classifier is not None:
-            source: Any = ClassifierSource(classifier.classifier, c.frame_size)
-        else:
-            source = OracleSource()
-        ctl = Controller(plan.policy, source=source, mapping=mapping, max_triple=max_t,
-                         confidence_threshold=c.confidence_threshold, smoothing=c.smoothing, hold=c.hold,
-                         hold_up=c.hold_up, record_phase=False, escalate=plan.escalate,
-                         escalate_triple=plan.escalate_triple)
         need = None if floor is None else _needed(floor, total)
         episodes: list[dict[str, Any]] = []
         if need == 0:  # all-max success is within the tolerance of zero: every candidate passes unseen
@@ -312,17 +380,18 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
                              "journal)")
             return dict(replay)
 
-        def decided(records: list[dict[str, Any]]) -> bool:
-            if need is None:
-                return False
-            k = sum(e["success"] for e in episodes) + sum(e["success"] for e in records)
-            n = len(episodes) + len(records)
-            return k >= need or (n - k) > total - need
+        if runs_via is not None:  # shards elsewhere run the episodes (policy/runtime/shards.py)
+            episodes = list(runs_via(mapping, need, what))
+        else:
+            ctl = _controller(c, plan, classifier, mapping)
 
-        for s in plan.inference_seeds:
-            episodes += run_episodes(ctl, envs, seeds, s, title=what, should_stop=should_stop, decided=decided)
-            if decided([]):
-                break
+            def decided(records: list[dict[str, Any]]) -> bool:
+                return _certain(need, total, episodes + records)
+
+            for s in plan.inference_seeds:
+                episodes += run_episodes(ctl, envs, seeds, s, title=what, should_stop=should_stop, decided=decided)
+                if decided([]):
+                    break
         runs_done += 1
         n = len(episodes)
         k = int(sum(e["success"] for e in episodes))
@@ -330,7 +399,7 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
         out: dict[str, Any] = {"success_rate": k / n if n == total else None, "n_success": k, "episodes": n,
                                "nfe_per_call": sum(e["nfe"] for e in episodes) / max(calls, 1),
                                "calls_per_episode": calls / max(n, 1),
-                               "label_calls": label_histogram(lab for e in episodes for lab in e["log"]["label"])}
+                               "label_calls": reference_stats(episodes)["labels"]}
         if need is not None:
             out["passed"] = k >= need
             out["needed_successes"] = need
@@ -381,7 +450,7 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
             # without fallback or smoothing a label is the source's alone, so an unproduced label's climb is a no-op
             # (the oracle never says E during a Push-T episode: each round climbed E and replayed the same run)
             combined, backoff = back_off(chosen, base, max_t, baseline["label_calls"], whole, grid,
-                                         vector=len(envs), slack=c.backoff_slack,
+                                         vector=stepped, slack=c.backoff_slack,
                                          skip_unused=c.confidence_threshold is None and c.smoothing == "none")
             for step in backoff:
                 if not step["kept"]:

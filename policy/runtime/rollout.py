@@ -41,6 +41,7 @@ from policy.runtime.errors import RolloutCancelled, RuntimeConfigError
 from policy.runtime.modes import ABLATION_GRID, ModeSpec, label_histogram, matched_triple
 from policy.runtime.protocol import ClassifierSpec
 from policy.runtime.results import RESULT_FORMAT, RESULT_VERSION, code_version, now_iso, summarise
+from policy.runtime.shards import reference_stats
 from policy.runtime.video import LABEL_COLOURS, caption, overlay, write_episode_video
 from policy.triple import MIN_TRIPLE, Triple
 
@@ -248,10 +249,28 @@ def _reference_mapping(plan: _Plan, mode: ModeSpec) -> dict[str, Triple]:
     return plan.run_mapping
 
 
+DERIVED_KINDS = ("random", "matched")  # modes that follow a reference mode's labels or NFE
+
+
+def _derived(cfg: RolloutConfig, plan: _Plan, mode: ModeSpec, stats: Mapping[str, Any],
+             ) -> tuple[Triple | None, dict[str, float] | None, dict[str, Any]]:
+    """random: the reference's label histogram; matched: the triple nearest its mean NFE per call."""
+    if mode.kind == "random":
+        histogram = dict(stats["labels"])
+        return mode.triple, histogram, {"label_histogram": histogram}
+    mean_nfe = stats["nfe"] / max(stats["calls"], 1)
+    pool = ([Triple.parse(t) for t in cfg.matched_candidates]
+            if cfg.matched_candidates else [*ABLATION_GRID, *_reference_mapping(plan, mode).values(),
+                                            MIN_TRIPLE, plan.max_triple])
+    pool = [t for t in pool if t.nfe <= plan.max_triple.nfe] or pool
+    return matched_triple(mean_nfe, pool), None, {"reference_mean_nfe_per_call": mean_nfe}
+
+
 def run_rollouts(config: RolloutConfig | Mapping[str, Any], policy: Any,
                  classifiers: Sequence[ClassifierSpec] = (), *, video_dir: str | os.PathLike[str] | None = None,
                  env_factory: EnvFactory | None = None, progress: Progress | None = None,
-                 should_stop: ShouldStop | None = None) -> dict[str, Any]:
+                 should_stop: ShouldStop | None = None, phase: str = "all",
+                 references: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
     """Run every mode of `config` and return the result dict (see docs/runtime.md for its schema).
 
     `policy`: a loaded policy or its checkpoint folder; `classifiers`: one adaptive mode each; `video_dir`:
@@ -259,10 +278,24 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], policy: Any,
     (tests). `progress(fraction, message)` is called after every episode; `should_stop()` before every
     control step (True: RolloutCancelled is raised, nothing is returned). Bad settings raise
     RuntimeConfigError naming the field.
+
+    Shards (policy/runtime/shards.py) run a run in two phases: `phase="base"` runs every mode but random and
+    matched (the result's `derived` lists those, with their references); `phase="derived"` runs only them,
+    from `references` (mode name -> `reference_stats` of its pooled episodes) instead of this run's episodes.
     """
     cfg = RolloutConfig.parse(config)
+    if phase not in ("all", "base", "derived"):
+        raise RuntimeConfigError(f"phase: {phase!r} is not all, base or derived")
     ckpt = str(policy) if isinstance(policy, str | os.PathLike) else None
     plan = _check(cfg, policy, classifiers, env_factory)
+    derived = {m.name: m.reference for m in plan.modes if m.kind in DERIVED_KINDS}
+    if phase == "base":
+        plan.modes = [m for m in plan.modes if m.kind not in DERIVED_KINDS]
+    elif phase == "derived":
+        plan.modes = [m for m in plan.modes if m.kind in DERIVED_KINDS]
+        missing = sorted({str(m.reference) for m in plan.modes} - set(references or {}))
+        if missing:
+            raise RuntimeConfigError(f"references: the derived phase needs the stats of {', '.join(missing)}")
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     tell = progress or (lambda fraction, message: None)
@@ -281,22 +314,12 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], policy: Any,
             if mode.kind == "max":
                 triple = plan.max_triple
             ref_summary: dict[str, Any] = {}
-            if mode.kind in ("random", "matched"):
-                ref = mode_results[mode.reference or ""]
-                episodes_ref = ref["episodes"]
-                labels = [lab for e in episodes_ref for lab in e["log"]["label"]]
-                calls = sum(e["calls"] for e in episodes_ref)
-                mean_nfe = sum(e["nfe"] for e in episodes_ref) / max(calls, 1)
-                if mode.kind == "random":
-                    histogram = label_histogram(labels)
-                    ref_summary = {"label_histogram": histogram}
-                else:
-                    pool = ([Triple.parse(t) for t in cfg.matched_candidates]
-                            if cfg.matched_candidates else [*ABLATION_GRID, *_reference_mapping(plan, mode).values(),
-                                                            MIN_TRIPLE, plan.max_triple])
-                    pool = [t for t in pool if t.nfe <= plan.max_triple.nfe] or pool
-                    triple = matched_triple(mean_nfe, pool)
-                    ref_summary = {"reference_mean_nfe_per_call": mean_nfe}
+            if mode.kind in DERIVED_KINDS:
+                ref = mode.reference or ""
+                stats = (references or {}).get(ref) if phase == "derived" else None
+                if stats is None:
+                    stats = reference_stats(mode_results[ref]["episodes"])
+                triple, histogram, ref_summary = _derived(cfg, plan, mode, stats)
             controller = _controller(cfg, plan, mode, triple, histogram)
             t_mode = time.perf_counter()
             episodes: list[dict[str, Any]] = []
@@ -351,6 +374,9 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], policy: Any,
         "modes": mode_results,
         "video_dir": str(video_dir) if video_dir is not None else None,
     }
+    if phase != "all":
+        result["phase"] = phase
+        result["derived"] = derived if phase == "base" else {}
     result["summary"] = summarise(result)
     tell(1.0, "done")
     return result
