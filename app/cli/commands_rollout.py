@@ -8,7 +8,7 @@ imported inside the commands: it loads torch, which `dasip --help` and the other
 from __future__ import annotations
 
 import json
-import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -16,42 +16,9 @@ import typer
 
 from app.cli.groups import CliError, check_output_dir, check_output_file, root
 from app.cli.options import cli_message, config_options
+from app.cli.specs import classifier_specs
 from app.core.files import write_text_atomic
 from policy.runtime.config import CalibrationConfig, RolloutConfig
-
-
-def _parse_classifier(text: str) -> tuple[str | None, Path]:
-    # NAME=PATH names the classifier in the results; a bare PATH is named after its folder
-    name, sep, path = text.partition("=")
-    if sep and name and os.sep not in name:
-        return name, Path(path)
-    return None, Path(text)
-
-
-def classifier_specs(items: list[str]) -> list[Any]:
-    """Load artifacts ('PATH' or 'NAME=PATH') into ClassifierSpecs with their manifest mappings."""
-    from classifiers.artifact import ArtifactError, load_artifact, read_manifest
-    from policy.runtime import ClassifierSpec
-
-    specs: list[ClassifierSpec] = []
-    used: set[str] = set()
-    for item in items:
-        name, path = _parse_classifier(item)
-        try:
-            manifest = read_manifest(path)
-            clf = load_artifact(path)
-        except ArtifactError as exc:
-            raise CliError(f"--classifier {item}: {exc}") from None
-        base = name or path.resolve().name
-        name, i = base, 2
-        while name in used:
-            name, i = f"{base}-{i}", i + 1
-        used.add(name)
-        specs.append(ClassifierSpec(name, clf, dict(manifest.mapping), source=str(path), kind=manifest.kind,
-                                    env=manifest.env,
-                                    info={"mapping_version": manifest.mapping_version,
-                                          "snapshot": manifest.snapshot}))
-    return specs
 
 
 def _mapping_option(text: str | None) -> dict[str, str] | None:
@@ -121,8 +88,84 @@ def _cli(exc: Exception, command: Any) -> CliError:
     return CliError(cli_message(str(exc), command.option_labels))
 
 
+SHARDS_HELP = ("Split the run into N shards (env seeds x inference seeds): a job on the queue when --ckpt and "
+               "--classifier are registry ids (pol-/repo-, art-) and a worker is up, else N local processes.")
+
+
+def _registry(ckpt: str, classifiers: list[str]) -> bool:
+    """--ckpt and --classifier name registry ids (not folders here): the run can go to the queue."""
+    return (not Path(ckpt).exists() and ckpt.startswith(("pol-", "repo-"))
+            and all(c.startswith("art-") and not Path(c).exists() for c in classifiers))
+
+
+def _queue_or_folders(ckpt: str, classifiers: list[str], quiet: bool) -> tuple[Any, str, list[str]]:
+    """(database when a live cpu worker will take a job, else None; the checkpoint and artifact folders)."""
+    from app.cli.groups import database
+    from app.core.config import get_settings
+    from app.jobs import service
+    from app.services.artifacts import artifact_folder
+    from app.services.errors import ServiceError
+    from app.services.policies import policy_folder
+
+    settings = get_settings()
+    with database() as db:
+        try:
+            if any(w["alive"] and "cpu" in w["queues"] for w in service.workers(db, settings)):
+                return db, ckpt, classifiers
+            folders = [str(artifact_folder(db, settings, c)) for c in classifiers]
+            ckpt_dir = str(policy_folder(db, settings, ckpt, verify=True))
+        except ServiceError as exc:
+            raise CliError(exc.message) from None
+    if not quiet:
+        typer.echo("note: no worker is listening on the cpu queue: the shards run in local processes", err=True)
+    return None, ckpt_dir, folders
+
+
+def _submit(db: Any, kind: str, params: dict[str, Any], quiet: bool) -> dict[str, Any]:
+    """Submit a sharded job, follow it to its end; its finished job dict (exit 1 unless it succeeded)."""
+    from app.cli.commands_jobs import _summary_line, _wait
+    from app.core.config import get_settings
+    from app.jobs.submit import submit_job
+    from app.services.errors import ServiceError
+
+    try:
+        job_id = submit_job(db, get_settings(), kind, params, owner_id=None, via="cli")
+    except ServiceError as exc:
+        raise CliError(exc.message) from None
+    if not quiet:
+        typer.echo(f"job {job_id} ({kind}, {params['shards']} shards) queued; follow it on /rollouts/{job_id}",
+                   err=True)
+    job = _wait(db, job_id, quiet)
+    typer.echo(_summary_line(job))
+    if job["status"] != "succeeded":
+        raise typer.Exit(1)
+    return job
+
+
 SEEDS = {"inference_seeds": ("--sample-seeds",), "confidence_threshold": ("--confidence",)}
 PARSERS = {"mapping": lambda text, label: _mapping_option(text)}
+
+
+def _local_rollout(settings: RolloutConfig, ckpt: str, classifiers: list[str], shards: int, video: Path | None,
+                   quiet: bool) -> dict[str, Any]:
+    """The run in this process, or in `shards` local processes (app.cli.local_shards), pooled."""
+    from app.cli.local_shards import LocalShards
+    from policy.runtime import RuntimeConfigError, run_rollouts, sharded_rollouts
+
+    specs = classifier_specs(classifiers)  # a bad artifact is an error before anything runs
+    bar = _Bar("rollout", quiet)
+    try:
+        if shards == 1:
+            return run_rollouts(settings, ckpt, specs, video_dir=video, progress=bar)
+        with LocalShards(shards, ckpt, classifiers, settings.threads, bar) as pool:
+            started = time.perf_counter()
+            result = sharded_rollouts(settings, shards, pool.rollouts(video, settings))
+        result["wall_s"] = time.perf_counter() - started
+        return result
+    except RuntimeConfigError as exc:
+        raise _cli(exc, rollout_command) from None
+    finally:
+        bar.close()
 
 
 @root.command("rollout")
@@ -133,6 +176,7 @@ def rollout_command(
     classifier: list[str] = typer.Option([], "--classifier", help="Artifact folder, or NAME=FOLDER (repeat)."),
     json_out: Path = typer.Option(..., "--json", help="Result JSON (CSV files are written beside it)."),
     video: Path | None = typer.Option(None, "--video", help="Folder for episode videos with label and triple."),
+    shards: int = typer.Option(1, "--shards", min=1, max=64, help=SHARDS_HELP),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar and no tables."),
 ) -> None:
     """Roll out a policy in every mode on the same seeds; write JSON + CSV and print the paper's tables (time,
@@ -141,9 +185,7 @@ def rollout_command(
     Every setting of policy.runtime.RolloutConfig is an option (docs/runtime.md); --config FILE.json reads
     them from a file (a result JSON reruns its configuration) and the options given override it."""
     from policy.runtime import (
-        RuntimeConfigError,
         frontier_table,
-        run_rollouts,
         success_table,
         time_table,
         write_result_files,
@@ -152,14 +194,22 @@ def rollout_command(
     check_output_file(json_out, "--json")  # before the run, not after it
     if video is not None:
         check_output_dir(video, "--video")
-    specs = classifier_specs(classifier)
-    bar = _Bar("rollout", quiet)
-    try:
-        result = run_rollouts(settings, str(ckpt), specs, video_dir=video, progress=bar)
-    except RuntimeConfigError as exc:
-        raise _cli(exc, rollout_command) from None
-    finally:
-        bar.close()
+    result = None
+    ckpt_text, folders = str(ckpt), list(classifier)
+    if shards > 1 and _registry(ckpt_text, folders):
+        db, ckpt_text, folders = _queue_or_folders(ckpt_text, folders, quiet)
+        if db is not None:
+            if video is not None:
+                raise CliError("--video: a queued run keeps its videos on its result page (/rollouts/ID); "
+                               "leave --video out")
+            params = {**settings.model_dump(mode="json"), "policy": ckpt_text, "classifiers": folders,
+                      "shards": shards}
+            job = _submit(db, "rollout", params, quiet)
+            from app.core.config import get_settings
+
+            result = json.loads((get_settings().data_dir / "rollouts" / str(job["id"]) / "result.json").read_text())
+    if result is None:
+        result = _local_rollout(settings, ckpt_text, folders, shards, video, quiet)
     paths = write_result_files(result, json_out)
     if not quiet:
         typer.echo(time_table(result))
@@ -191,6 +241,7 @@ def calibrate_command(
     dry_run: bool = typer.Option(False, "--dry-run", help="Do not write the new mapping into the artifact."),
     journal: Path | None = typer.Option(None, "--journal", help="Record every finished run in this file; "
                                         "rerun the same command to resume an interrupted calibration."),
+    shards: int = typer.Option(1, "--shards", min=1, max=64, help=SHARDS_HELP),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Cheapest triple per label within --tolerance of all-max success on validation seeds -> new mapping version.
@@ -202,11 +253,37 @@ def calibrate_command(
 
     if json_out is not None:
         check_output_file(json_out, "--json")
-    (spec,) = classifier_specs([classifier])
     start, count = settings.seed, settings.episodes
+    ckpt_text, folder = str(ckpt), classifier
+    if shards > 1 and _registry(ckpt_text, [classifier]):
+        db, ckpt_text, folders = _queue_or_folders(ckpt_text, [classifier], quiet)
+        if db is not None:
+            if journal is not None:
+                raise CliError("--journal: a queued calibration keeps its own journal; leave --journal out")
+            params = {**settings.model_dump(mode="json"), "policy": ckpt_text, "classifier": classifier,
+                      "shards": shards, "dry_run": dry_run}
+            job = _submit(db, "calibrate", params, quiet)
+            from app.core.config import get_settings
+
+            out = json.loads((get_settings().data_dir / "rollouts" / str(job["id"]) / "calibration.json").read_text())
+            if json_out is not None:
+                write_text_atomic(json_out, json.dumps(out, indent=1) + "\n")
+            typer.echo(f"mapping {json.dumps(out['mapping'])}" + ("" if out.get("written") is None else
+                       f" written as version {out['written']['mapping_version']} of {classifier}"))
+            return
+        folder = folders[0]
+    (spec,) = classifier_specs([folder])
     bar = _Bar("calibrate", quiet)
     try:
-        out = calibrate(settings, str(ckpt), spec, journal=journal, progress=bar)
+        if shards == 1:
+            out = calibrate(settings, ckpt_text, spec, journal=journal, progress=bar)
+        else:
+            from app.cli.local_shards import LocalShards
+            from policy.runtime import calibration_runs
+
+            with LocalShards(shards, ckpt_text, [folder], settings.threads) as pool:
+                out = calibrate(settings, ckpt_text, spec, journal=journal, progress=bar,
+                                runs_via=calibration_runs(settings, shards, pool.calibrations()))
     except RuntimeConfigError as exc:
         raise _cli(exc, calibrate_command) from None
     finally:

@@ -45,6 +45,8 @@ class JobContext:
         self.owner_id = job.owner_id
         self.project_id = job.project_id
         self.snapshot_id = job.snapshot_id
+        self.parent_id = job.parent_id
+        self.shard_key = job.shard_key
         self.worker_id = worker_id
         self.job_dir = settings.jobs_dir / str(self.job_id)
         # Survives requeues: a trainer's resume state lives here.
@@ -64,6 +66,8 @@ class JobContext:
         self._last_check = time.monotonic()
         self.cancel_requested = False
         self.lost = False
+        # Runs another queued job (a shard of this one) in this thread, as the worker would (set by the executor).
+        self.run_inline: Callable[[int], str | None] | None = None
 
     # ----------------------------------------------------------------------------------------- reporting
 
@@ -142,6 +146,10 @@ class JobContext:
                     self.lost = True
                 self.cancel_requested = self.cancel_requested or cancel
         return self.stop_reason() is not None
+
+    def pause(self, seconds: float) -> None:
+        """Sleep up to `seconds`, less when the worker starts shutting down."""
+        self._stopping.wait(seconds)
 
     def check_stop(self) -> None:
         if self.should_stop():

@@ -64,6 +64,8 @@ def execute_job(
     if job is None:
         return None
     ctx = JobContext(db, settings, job, worker_id, stopping=stopping, on_progress=on_progress)
+    # a sharded job runs its own queued shards in this thread while it waits (app/jobs/shards.py)
+    ctx.run_inline = lambda child: execute_job(db, settings, child, worker_id, stopping=stopping, running=running)
     if running is not None:
         running.add(job_id)
     final: str | None = None

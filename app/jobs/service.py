@@ -258,15 +258,29 @@ def cancel_job(db: Database, job_id: int, user_id: int | None, role: Role | None
             raise Forbidden(f"job {job_id} belongs to another user: only its owner or an admin may cancel it")
         if job.status in FINISHED:
             raise Conflict(f"job {job_id} has already {job.status}")
-        if job.status == JobStatus.queued.value:
-            job.status, job.finished_at, job.message = JobStatus.cancelled.value, utcnow(), "cancelled before it started"
-            add_lines(session, job, [LogLine("cancelled before it started", "warn")])
-        elif not job.cancel_requested:
-            job.cancel_requested = True
-            job.message = "cancel requested"
-            add_lines(session, job, [LogLine("cancel requested: the job stops at its next check", "warn")])
+        _cancel_one(session, job)
+        cancel_children(session, job_id, f"its parent job {job_id} was cancelled")
 
     db.run_write(tx)
+
+
+def _cancel_one(session: Session, job: Job, why: str = "") -> None:
+    if job.status == JobStatus.queued.value:
+        job.status, job.finished_at, job.message = JobStatus.cancelled.value, utcnow(), "cancelled before it started"
+        add_lines(session, job, [LogLine(f"cancelled before it started{': ' + why if why else ''}", "warn")])
+    elif job.status == JobStatus.running.value and not job.cancel_requested:
+        job.cancel_requested = True
+        job.message = "cancel requested"
+        add_lines(session, job, [LogLine(f"cancel requested{' (' + why + ')' if why else ''}: the job stops at its "
+                                         "next check", "warn")])
+
+
+def cancel_children(session: Session, parent_id: int, why: str) -> None:
+    """Cancel the unfinished shards of a job (inside the caller's transaction)."""
+    for child in session.exec(select(Job).where(Job.parent_id == parent_id,
+                                                col(Job.status).in_([JobStatus.queued.value,
+                                                                     JobStatus.running.value]))).all():
+        _cancel_one(session, child, why)
 
 
 def _iso(t: dt.datetime | None) -> str | None:
@@ -283,6 +297,7 @@ def job_dict(job: Job, owner: str | None = None, project: str | None = None,
         "worker_id": job.worker_id, "heartbeat_at": _iso(job.heartbeat_at), "created_at": _iso(job.created_at),
         "started_at": _iso(job.started_at), "finished_at": _iso(job.finished_at), "log_lines": job.log_lines,
         "artifacts": list(artifacts), "finished": job.status in FINISHED,
+        "parent_id": job.parent_id, "shard_key": job.shard_key,
     }
 
 
@@ -302,13 +317,16 @@ def _names(session: Session, jobs: Sequence[Job]) -> tuple[dict[int, str], dict[
 
 
 def list_jobs(db: Database, *, status: str | None = None, kind: str | None = None, project: str | None = None,
-              owner_id: int | None = None, limit: int = 50, before: int | None = None) -> list[dict[str, Any]]:
-    """Newest first; ``before`` pages back (jobs with a smaller id)."""
+              owner_id: int | None = None, limit: int = 50, before: int | None = None,
+              parent: int | None = None) -> list[dict[str, Any]]:
+    """Newest first; ``before`` pages back (jobs with a smaller id). Shards are listed only with their
+    ``parent`` (the job page shows them under it), so a sharded run is one row of the list."""
     if status is not None and status not in {s.value for s in JobStatus}:
         raise Invalid(f"status: {status!r} is not one of {', '.join(s.value for s in JobStatus)}")
     limit = max(1, min(int(limit), 500))
     with db.read() as session:
-        q = select(Job)
+        q = select(Job).where(Job.parent_id == parent) if parent is not None else \
+            select(Job).where(col(Job.parent_id).is_(None))
         if status:
             q = q.where(Job.status == status)
         if kind:
@@ -335,6 +353,10 @@ def get_job(db: Database, job_id: int, *, log_after: int | None = 0, log_limit: 
             raise NotFound(f"no job {job_id}")
         users, projs, arts = _names(session, [job])
         out = job_dict(job, users.get(job.owner_id), projs.get(job.project_id), arts.get(job.id, []))
+        out["shards"] = [{k: c[k] for k in ("id", "shard_key", "status", "progress", "message", "attempts",
+                                            "worker_id", "error")}
+                         for c in (job_dict(c) for c in session.exec(
+                             select(Job).where(Job.parent_id == job_id).order_by(col(Job.id))).all())]
         if log_after is not None:
             rows = session.exec(
                 select(JobLog).where(JobLog.job_id == job_id, JobLog.id > log_after)

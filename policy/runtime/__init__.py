@@ -25,7 +25,7 @@ _WHERE = {
                 "paper_tables", "plot_compute_along_episode", "plot_success_vs_compute", "steps_along_episode",
                 "success_table", "summarise", "time_table", "write_result_files"),
     "rollout": ("run_episodes", "run_rollouts"),
-    "shards": ("PoolError", "Shard", "calibration_runs", "compare_episodes", "plan_shards", "pool_results",
+    "shards": ("FileTally", "PoolError", "Shard", "shard_videos", "calibration_runs", "compare_episodes", "plan_shards", "pool_results",
                "reference_stats", "shard_config", "sharded_rollouts"),
     "smoothing": ("GRAMMAR_LEVEL", "SMOOTHING", "LabelSmoother", "grammar_allows"),
 }

@@ -25,11 +25,14 @@ Nothing here imports torch: the shards run wherever the caller sends them (`shar
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypeVar
 
+from policy.atomic import write_text_atomic
 from policy.runtime.config import CalibrationConfig, RolloutConfig, RunSettings
 from policy.runtime.results import summarise
 
@@ -263,3 +266,41 @@ def calibration_runs(c: CalibrationConfig, n: int, run: RunCalibrations) -> Runs
         return sorted(episodes, key=lambda e: (rank[int(e["sample_seed"])], int(e["seed"])))
 
     return runs_via
+
+
+def shard_videos(cfg: RolloutConfig, shard: RolloutConfig, video: bool = True) -> tuple[bool, int | None]:
+    """(videos on, video_episodes) of a shard: the episodes the unsharded run films (its first inference seed,
+    the first `video_episodes` env seeds of every mode)."""
+    if not video or shard.inference_seeds[0] != cfg.inference_seeds[0]:
+        return False, None
+    if cfg.video_episodes is None:
+        return True, None
+    left = cfg.video_episodes - (shard.seed - cfg.seed)
+    return left > 0, max(0, min(left, shard.episodes))
+
+
+class FileTally:
+    """The shards of one calibration run tell each other their (successes, episodes) through small files in
+    one folder (a shared data dir, or a temporary folder for local processes), so each stops as soon as the
+    whole run's verdict is certain. A stale count is still true: every episode is deterministic."""
+
+    def __init__(self, folder: Path, name: str) -> None:
+        self.folder = Path(folder)
+        self.mine = self.folder / f"{name}.json"
+
+    def record(self, records: Sequence[Mapping[str, Any]]) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        data = {"k": sum(bool(e["success"]) for e in records), "n": len(records)}
+        write_text_atomic(self.mine, json.dumps(data))
+
+    def others(self) -> tuple[int, int]:
+        k = n = 0
+        for path in self.folder.glob("*.json"):
+            if path == self.mine:
+                continue
+            try:
+                data = json.loads(path.read_text())
+            except (OSError, ValueError):
+                continue  # being replaced: counted at the next look
+            k, n = k + int(data.get("k", 0)), n + int(data.get("n", 0))
+        return k, n

@@ -12,10 +12,10 @@
     rollout: { "r-episodes": "episodes", "r-seed": "seed", "r-sample-seeds": "inference_seeds", "r-vector": "vector",
       "r-smoothing": "smoothing", "r-hold": "hold", "r-confidence": "confidence_threshold", "r-max-steps": "max_steps",
       "r-action-steps": "action_steps", "r-video-episodes": "video_episodes", "r-escalate": "escalate",
-      "r-escalate-triple": "escalate_triple" },
+      "r-escalate-triple": "escalate_triple", "r-shards": "shards" },
     calibrate: { "c-seed": "seed", "c-episodes": "episodes", "c-tolerance": "tolerance", "c-min-share": "min_share",
       "c-margin-se": "margin_se", "c-backoff-slack": "backoff_slack", "c-vector": "vector", "c-max-steps": "max_steps",
-      "c-action-steps": "action_steps", "c-grid": "grid" },
+      "c-action-steps": "action_steps", "c-grid": "grid", "c-shards": "shards" },
     "policy-train": { "t-obs": "obs_type", "t-interpolant": "interpolant", "t-target": "target", "t-epochs": "epochs", "t-seed": "seed" },
   };
   const dash = (x) => x === null || x === undefined;
@@ -162,6 +162,7 @@
       const steps = intOrNull("r-max-steps"); if (steps !== null) params.max_steps = steps;
       const act = intOrNull("r-action-steps"); if (act !== null) params.action_steps = act;
       const vids = intOrNull("r-video-episodes"); params.video_episodes = vids;
+      const shards = intOrNull("r-shards"); if (shards !== null) params.shards = shards;
       if ($("r-mapping").value) params.mapping = $("r-mapping").value;
       if ($("r-escalate").value.trim()) params.escalate = $("r-escalate").value.trim();
       if ($("r-escalate-triple").value.trim()) params.escalate_triple = $("r-escalate-triple").value.trim();
@@ -178,6 +179,7 @@
       const steps = intOrNull("c-max-steps"); if (steps !== null) params.max_steps = steps;
       const act = intOrNull("c-action-steps"); if (act !== null) params.action_steps = act;
       const grid = strList($("c-grid").value); if (grid.length) params.grid = grid;
+      const shards = intOrNull("c-shards"); if (shards !== null) params.shards = shards;
       submit("calibrate", params, "c-error", (id) => "/rollouts/" + id);
     });
     $("train-form").addEventListener("submit", (ev) => {

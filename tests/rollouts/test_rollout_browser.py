@@ -172,6 +172,8 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
             page.locator(f"#r-modes input[value={mode}]").uncheck()
         page.fill("#r-episodes", "1")
         page.fill("#r-max-steps", str(MAX_STEPS))
+        assert page.input_value("#r-shards") == "1"  # the kind's default, from its schema
+        page.fill("#r-shards", "2")  # one episode: one shard job, run under its parent
         page.fill("#r-escalate", "Q:2")  # not a class of the artifact: the server's 422, shown on the form
         page.click("[data-testid=rollout-submit]")
         page.wait_for_selector("[data-testid=rollout-error]:not([hidden])", timeout=15000)
@@ -185,6 +187,7 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
         assert page.locator("[data-testid=time-table] tbody tr").count() == 1
         params = client.get(f"/api/jobs/{second}").json()["params"]
         assert params["classifiers"] == [artifact_id] and params["escalate"] == {"E": 2}
+        assert params["shards"] == 2 and client.get(f"/api/jobs?parent={second}").json()[0]["kind"] == "rollout-shard"
 
 
 def test_calibration_page_shows_evidence_and_back_off(app, db: Database, settings: Settings, worker, policy_id: str,
@@ -233,13 +236,14 @@ def test_calibration_page_shows_evidence_and_back_off(app, db: Database, setting
         page.fill("#c-grid", "1:euler:ode:none")
         page.fill("#c-margin-se", "1.5")
         page.fill("#c-backoff-slack", "2")
+        page.fill("#c-shards", "2")
         page.check("#c-dry-run")
         page.locator("#calibrate-form [type=submit]").click()
         page.wait_for_url("**/rollouts/*", timeout=15000)
         second = int(page.url.rsplit("/", 1)[1])
         params = client.get(f"/api/jobs/{second}").json()["params"]
         assert second != job_id and params["margin_se"] == 1.5 and params["dry_run"] is True
-        assert params["backoff_slack"] == 2
+        assert params["backoff_slack"] == 2 and params["shards"] == 2
         page.wait_for_selector("#rollout-app[data-state=ready]", timeout=60000)
         assert "margin 1.5 SE" in page.locator("#ro-sub").inner_text()
         assert "back-off slack 2" in page.locator("#ro-sub").inner_text()

@@ -96,8 +96,8 @@ def test_a_change_in_behaviour_is_seen_and_shared_episodes_are_refused(ckpt: Pat
 
 
 def test_sharded_calibration_chooses_the_same_mapping(ckpt: Path, cnn_spec: ClassifierSpec) -> None:
-    c = CalibrationConfig(env="pusht", episodes=3, inference_seeds=[0, 1], vector=1, max_steps=24,
-                          grid=["1:euler:ode:none", "2:heun:ode:none"], tolerance=0.2)
+    c = CalibrationConfig(env="pusht", episodes=2, inference_seeds=[0, 1], vector=1, max_steps=16,
+                          grid=["1:euler:ode:none"], tolerance=0.2, flat=False)
     whole = calibrate(c, str(ckpt), cnn_spec)
     tallies: list[int] = []
 

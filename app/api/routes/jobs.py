@@ -41,10 +41,11 @@ def list_jobs(
     _user: ResearcherUser, db: DbDep, status: str | None = None, kind: str | None = None,
     project: str | None = None, mine: bool = False, limit: Annotated[int, Query(ge=1, le=500), PlainInt] = 50,
     before: Annotated[int | None, Query(ge=1, le=MAX_ID, description="only jobs with a smaller id"), PlainInt] = None,
+    parent: Annotated[int | None, Query(ge=1, le=MAX_ID, description="the shards of this job"), PlainInt] = None,
 ) -> list[dict]:
-    """Newest first; `before=<id>` pages back."""
+    """Newest first; `before=<id>` pages back. Shards of a sharded run are listed only with `parent=<id>`."""
     return job_service.list_jobs(db, status=status, kind=kind, project=project,
-                                 owner_id=_user.id if mine else None, limit=limit, before=before)
+                                 owner_id=_user.id if mine else None, limit=limit, before=before, parent=parent)
 
 
 @router.post("", status_code=201)

@@ -20,6 +20,8 @@ KINDS: tuple[JobKind, ...] = (
     policy.POLICY_TRAIN,
     rollout.ROLLOUT,
     rollout.CALIBRATE,
+    rollout.ROLLOUT_SHARD,
+    rollout.CALIBRATE_SHARD,
 )
 
 _BY_NAME: dict[str, JobKind] = {kind.name: kind for kind in KINDS}

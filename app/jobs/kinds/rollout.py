@@ -21,9 +21,12 @@ database transaction, which also serialises two calibrations of one artifact.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import shutil
+import time
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import AfterValidator, Field
 from sqlmodel import select
@@ -31,6 +34,7 @@ from sqlmodel import select
 from app.core.files import write_json_atomic
 from app.jobs.context import JobContext
 from app.jobs.registry import JobKind, Prepared, SubmitContext, not_from_web
+from app.jobs.shards import ChildSpec, parent_checkpoint, run_children, write_output
 from app.models import Artifact
 from app.services import rollouts as store
 from app.services.artifacts import ARTIFACT_ID_RE, artifact_folder
@@ -62,6 +66,9 @@ ArtifactId = Annotated[str, AfterValidator(_artifact_id)]
 PolicyId = Annotated[str, Field(min_length=1, max_length=200)]
 S = TypeVar("S", bound=RunSettings)
 POLICY_HELP = "policy checkpoint id (pol-... or repo-...; GET /api/policies)"
+MAX_SHARDS = 64
+SHARDS_HELP = ("split the run into this many shards (env seeds x inference seeds), each a job any worker takes; "
+               "1: one job")
 ENV_HELP = "the task (default: the checkpoint's)"
 
 
@@ -76,6 +83,7 @@ class RolloutJob(RolloutConfig):
     video_episodes: int | None = Field(2, ge=0, le=10000,
                                        description="videos per mode (first inference seed); empty: all")
     classifier_names: list[str] | None = not_from_web(description="the classifiers' names in the results")
+    shards: int = Field(1, ge=1, le=MAX_SHARDS, description=SHARDS_HELP)
 
 
 class CalibrateJob(CalibrationConfig):
@@ -86,6 +94,23 @@ class CalibrateJob(CalibrationConfig):
     env: Task | None = Field(None, description=ENV_HELP)
     dry_run: bool = Field(False, description="do not write the mapping into the artifact")
     classifier_name: str | None = not_from_web(description="the classifier's name in the evidence")
+    shards: int = Field(1, ge=1, le=MAX_SHARDS, description=SHARDS_HELP)
+
+
+class RolloutShard(RolloutJob):
+    """One shard of a sharded rollout job (app/jobs/shards.py): its seeds, its phase, the pooled references."""
+
+    phase: Literal["base", "derived"] = "base"
+    references: dict[str, dict[str, Any]] | None = Field(None, json_schema_extra={"form": False})
+
+
+class CalibrateShard(CalibrateJob):
+    """One shard of one validation run of a sharded calibrate job: its seeds, the run's mapping and verdict."""
+
+    run_mapping: dict[str, str] = Field(default_factory=dict, json_schema_extra={"form": False})
+    need: int | None = Field(None, ge=0, description="successes of the whole run that pass (None: every episode)")
+    total: int = Field(1, ge=1, description="episodes of the whole run")
+    run_id: str = Field("run", max_length=40, pattern=r"^[\w\-]+$")
 
 
 def _settings(params: RunSettings, model: type[S]) -> S:
@@ -244,17 +269,66 @@ def _view(result: dict[str, Any], params: RolloutJob, policy_id: str, out: Path)
     }
 
 
+def _specs(ctx: JobContext, params: RolloutJob) -> list[Any]:
+    return [_load_classifier(ctx, a, n) for a, n in zip(params.classifiers, params.classifier_names or [],
+                                                        strict=True)]
+
+
+def _sharded_rollout(params: RolloutJob, cfg: RolloutConfig, ctx: JobContext, out: Path) -> dict[str, Any]:
+    """The run in `params.shards` child jobs (app/jobs/shards.py), pooled (policy.runtime.shards)."""
+    from policy.runtime import shard_videos, sharded_rollouts
+
+    spans = {"base": (0.0, 0.8), "derived": (0.8, 0.97)}
+
+    def run(tasks: list[Any]) -> list[dict[str, Any]]:
+        specs = []
+        for i, (shard, phase, refs) in enumerate(tasks):
+            video, video_episodes = shard_videos(params, shard, params.video)
+            child = RolloutShard(**{**params.model_dump(), "seed": shard.seed, "episodes": shard.episodes,
+                                    "inference_seeds": shard.inference_seeds, "shards": 1, "video": video,
+                                    "video_episodes": video_episodes, "phase": phase, "references": refs})
+            specs.append(ChildSpec(f"{phase}-{i + 1}", child.model_dump(mode="json"),
+                                   shard.episodes * len(shard.inference_seeds)))
+        lo, hi = spans[tasks[0][1]]
+        return run_children(ctx, ROLLOUT_SHARD.name, specs,
+                            report=lambda f, m: ctx.progress(lo + (hi - lo) * f, f"{tasks[0][1]} modes, {m}"))
+
+    started = time.perf_counter()
+    result = sharded_rollouts(cfg, params.shards, run)
+    result["wall_s"] = time.perf_counter() - started  # this attempt's, shards in parallel
+    for note in result.get("pool_notes") or []:
+        ctx.log(f"pooling the shards: {note}", "warn")
+    videos = ctx.checkpoint_dir / "videos"
+    if videos.is_dir():
+        shutil.copytree(videos, out / "videos")
+    return result
+
+
+def _run_rollout_shard(params: RolloutShard, ctx: JobContext) -> dict[str, Any]:
+    from policy.runtime import run_rollouts
+
+    folder = _load_policy_folder(ctx, params.policy)
+    videos = parent_checkpoint(ctx) / "videos" if params.video else None  # the parent collects them
+    result = run_rollouts(_settings(params, RolloutConfig), str(folder), _specs(ctx, params),
+                          video_dir=str(videos) if videos else None, progress=ctx.progress,
+                          should_stop=ctx.should_stop, phase=params.phase, references=params.references)
+    ctx.check_stop()
+    return write_output(ctx, _scrub(result, params.policy))
+
+
 def _run_rollout(params: RolloutJob, ctx: JobContext) -> dict[str, Any]:
     from policy.runtime import run_rollouts, write_result_files
 
     folder = _load_policy_folder(ctx, params.policy)
-    specs = [_load_classifier(ctx, a, n) for a, n in zip(params.classifiers, params.classifier_names or [],
-                                                         strict=True)]
     out = ctx.work_dir / "out"
     out.mkdir(parents=True, exist_ok=True)
     cfg = _settings(params, RolloutConfig)
-    result = run_rollouts(cfg, str(folder), specs, video_dir=str(out / "videos") if params.video else None,
-                          progress=lambda f, m: ctx.progress(0.97 * f, m), should_stop=ctx.should_stop)
+    if params.shards > 1:
+        result = _sharded_rollout(params, cfg, ctx, out)
+    else:
+        result = run_rollouts(cfg, str(folder), _specs(ctx, params),
+                              video_dir=str(out / "videos") if params.video else None,
+                              progress=lambda f, m: ctx.progress(0.97 * f, m), should_stop=ctx.should_stop)
     ctx.check_stop()
     ctx.progress(0.97, "writing the result files, plots and tables")
     _scrub(result, params.policy)
@@ -287,14 +361,64 @@ def _write_mapping(ctx: JobContext, art_id: str, mapping: dict[str, str], note: 
     return ctx.db.run_write(tx, attempts=1)
 
 
+def _calibration_runs(params: CalibrateJob, cfg: CalibrationConfig, ctx: JobContext,
+                      at: list[float]) -> Any:
+    """calibrate()'s runs_via: each validation run in `params.shards` child jobs, pooled."""
+    from policy.runtime import calibration_runs
+    from policy.runtime.journal import run_key
+
+    def run(tasks: list[Any]) -> list[list[dict[str, Any]]]:
+        _, mapping, need, total = tasks[0]
+        run_id = hashlib.sha256(run_key(mapping, need).encode()).hexdigest()[:16]
+        specs = []
+        for i, (shard, mapping, need, total) in enumerate(tasks):
+            child = CalibrateShard(**{**params.model_dump(), "seed": shard.seed, "episodes": shard.episodes,
+                                      "inference_seeds": shard.inference_seeds, "shards": 1,
+                                      "run_mapping": mapping, "need": need, "total": total, "run_id": run_id})
+            specs.append(ChildSpec(f"{run_id}-{i + 1}", child.model_dump(mode="json"),
+                                   shard.episodes * len(shard.inference_seeds)))
+        return run_children(ctx, CALIBRATE_SHARD.name, specs,
+                            report=lambda f, m: ctx.progress(at[0], f"validation run: {m}"))
+
+    return calibration_runs(cfg, params.shards, run)
+
+
+def _run_calibrate_shard(params: CalibrateShard, ctx: JobContext) -> dict[str, Any]:
+    from policy.runtime import FileTally, run_calibration_shard
+
+    folder = _load_policy_folder(ctx, params.policy)
+    spec = _load_classifier(ctx, params.classifier, params.classifier_name or params.classifier)
+    # the run's sibling shards count their successes here, so each stops once the verdict is certain
+    tally = FileTally(parent_checkpoint(ctx) / "tallies" / params.run_id, ctx.shard_key or str(ctx.job_id))
+    units = params.episodes * len(params.inference_seeds)
+
+    def on_episode(records: list[dict[str, Any]]) -> None:
+        tally.record(records)
+        ctx.progress(len(records) / units, f"{len(records)}/{units} episodes")
+
+    episodes = run_calibration_shard(_settings(params, CalibrationConfig), str(folder), spec, params.run_mapping,
+                                     need=params.need, total=params.total, others=tally.others,
+                                     on_episode=on_episode, should_stop=ctx.should_stop)
+    ctx.check_stop()
+    return write_output(ctx, episodes)
+
+
 def _run_calibrate(params: CalibrateJob, ctx: JobContext) -> dict[str, Any]:
     from policy.runtime import calibrate
 
     folder = _load_policy_folder(ctx, params.policy)
     spec = _load_classifier(ctx, params.classifier, params.classifier_name or params.classifier)
-    evidence = calibrate(_settings(params, CalibrationConfig), str(folder), spec,
+    cfg = _settings(params, CalibrationConfig)
+    at = [0.0]  # the calibration's last progress: a sharded run reports its shards there
+
+    def tell(f: float, m: str) -> None:
+        at[0] = 0.97 * f
+        ctx.progress(at[0], m)
+
+    evidence = calibrate(cfg, str(folder), spec,
                          journal=ctx.checkpoint_dir / "calibration-journal.jsonl",  # a requeued attempt resumes
-                         progress=lambda f, m: ctx.progress(0.97 * f, m), should_stop=ctx.should_stop)
+                         progress=tell, should_stop=ctx.should_stop,
+                         runs_via=_calibration_runs(params, cfg, ctx, at) if params.shards > 1 else None)
     ctx.check_stop()
     evidence["checkpoint"] = params.policy
     written = None
@@ -328,6 +452,20 @@ ROLLOUT = JobKind(
                 "fixed:T, the frontier) on the same seeds; the result page has the paper's tables, plots and "
                 "videos.",
     config=RolloutJob, prepare=_prepare_rollout, runner=_run_rollout,
+)
+def _shard_only(params: Any, ctx: SubmitContext) -> Prepared:
+    raise Invalid("params: a shard job is created by its parent (give the rollout or calibrate job shards > 1)")
+
+
+ROLLOUT_SHARD = JobKind(
+    name="rollout-shard", title="Rollouts: one shard",
+    description="A part of a sharded rollout job (its env seeds x inference seeds), started by that job.",
+    config=RolloutShard, prepare=_shard_only, runner=_run_rollout_shard, form=False,
+)
+CALIBRATE_SHARD = JobKind(
+    name="calibrate-shard", title="Mapping calibration: one shard",
+    description="A part of one validation run of a sharded calibrate job, started by that job.",
+    config=CalibrateShard, prepare=_shard_only, runner=_run_calibrate_shard, form=False,
 )
 CALIBRATE = JobKind(
     name="calibrate", title="Mapping calibration",
