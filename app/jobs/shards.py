@@ -130,6 +130,10 @@ def run_children(ctx: JobContext, kind: str, specs: Sequence[ChildSpec],
             bad = [(s, r) for s, r in zip(specs, rows, strict=True)
                    if r.status in (JobStatus.failed.value, JobStatus.cancelled.value)]
             if bad:
+                state = service.job_state(ctx.db, ctx.job_id)  # fresh: our own cancel explains a cancelled shard
+                if state is not None and state[3]:
+                    ctx.cancel_requested = True
+                    raise JobCancelled("cancelled")
                 spec, row = bad[0]
                 raise ShardFailed(f"shard {spec.key} (job {row.id}) {row.status}"
                                   + (f": {row.error}" if row.error else ""))
