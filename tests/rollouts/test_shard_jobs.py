@@ -92,3 +92,34 @@ def test_cancel_of_a_sharded_rollout_cancels_its_shards(app, db: Database, setti
     kids = wait_for(lambda: (k := list_jobs(db, parent=job["id"])) and all(s["finished"] for s in k) and k,
                     timeout=120, what="the shards to finish")
     assert {s["status"] for s in kids} == {"cancelled"}, kids
+
+
+def test_a_worker_killed_mid_shard_loses_only_that_shard(app, db: Database, settings: Settings, researcher: str,
+                                                          worker_process, policy_id: str) -> None:
+    """Two worker processes; the one running a shard (not the parent) is killed with SIGKILL: the reaper requeues
+    that shard, the parent runs it again, the other shard's result is kept, and the run is complete."""
+    client = client_for(app, researcher)
+    job = _submit(client, "rollout", {"policy": policy_id, "modes": "max", "episodes": 4, "vector": 1,
+                                      "max_steps": 300, "max_triple": "50:heun:sde:none", "shards": 2})
+    procs = [worker_process(), worker_process()]
+
+    def victim():  # type: ignore[no-untyped-def]
+        parent = get_job(db, job["id"], log_after=None)
+        if parent["status"] != "running":
+            return None
+        for s in parent["shards"]:
+            if s["status"] == "running" and s["worker_id"] != parent["worker_id"]:
+                return s
+        return None
+
+    shard = wait_for(victim, timeout=600, what="a shard running on the other worker")
+    proc = next(p for p in procs if f":{p.pid}:" in shard["worker_id"])
+    proc.kill9()
+    done = wait_finished(db, job["id"], timeout=900)
+    assert done["status"] == "succeeded", done
+    kids = {s["shard_key"]: s for s in get_job(db, job["id"], log_after=None)["shards"]}
+    assert kids[shard["shard_key"]]["attempts"] == 2 and kids[shard["shard_key"]]["status"] == "succeeded"
+    assert [s["attempts"] for k, s in kids.items() if k != shard["shard_key"]] == [1]
+    result = _result(settings, job["id"])
+    assert [(e["sample_seed"], e["seed"]) for e in result["modes"]["max"]["episodes"]] == \
+        [(0, 100000 + i) for i in range(4)]

@@ -129,3 +129,30 @@ def test_calibrate_writes_a_new_mapping_version(ckpt: Path, cnn_artifact: Path, 
 @pytest.mark.parametrize("text,expected", [("300000:50", (300000, 50)), ("300000-300049", (300000, 50))])
 def test_seed_ranges(text: str, expected: tuple[int, int]) -> None:
     assert commands_rollout._seed_range(text, "--seeds") == expected
+
+
+def test_rollout_and_calibrate_in_local_shard_processes(ckpt: Path, cnn_artifact: Path, tmp_path: Path) -> None:
+    """--shards 2 with folders (no queue): two local processes, pooled; the result equals the unsharded run's
+    (one env at a time), and a sharded calibration writes the unsharded mapping."""
+    from policy.runtime import compare_episodes
+
+    base = ["rollout", "--ckpt", str(ckpt), "--classifier", f"small={cnn_artifact}", "--modes", "max,adaptive,random",
+            "--episodes", "2", "--vector", "1", "--max-steps", "16", "--quiet"]
+    paths = []
+    for extra in ([], ["--shards", "2"]):
+        paths.append(tmp_path / f"r{len(extra)}.json")
+        res = runner.invoke(root, [*base, *extra, "--json", str(paths[-1])], catch_exceptions=False)
+        assert res.exit_code == 0, res.output
+    whole, sharded = (json.loads(p.read_text()) for p in paths)
+    assert compare_episodes(whole, sharded)["identical"] and len(sharded["shards"]) == 2
+    assert sharded["order"] == whole["order"] == ["adaptive:small", "max", "random:small"]
+    cal = ["calibrate", "--ckpt", str(ckpt), "--classifier", str(cnn_artifact), "--seeds", "300000:2",
+           "--vector", "1", "--max-steps", "16", "--grid", "1:euler:ode:none", "--tolerance", "0.5", "--no-flat",
+           "--dry-run", "--quiet"]
+    outs = []
+    for extra in ([], ["--shards", "2"]):
+        outs.append(tmp_path / f"c{len(extra)}.json")
+        res = runner.invoke(root, [*cal, *extra, "--json", str(outs[-1])], catch_exceptions=False)
+        assert res.exit_code == 0, res.output
+    a, b = (json.loads(p.read_text()) for p in outs)
+    assert a["mapping"] == b["mapping"] and a["baseline"]["n_success"] == b["baseline"]["n_success"]
