@@ -29,6 +29,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 OUT = ROOT / "bench" / "out"
+# docs/results.md, "The calibrated mapping": max = 25 Euler steps + an Euler last step (26 NFE a call)
+CALIBRATED = {"I": "1:euler:ode:euler", "N": "5:euler:ode:none", "C": "25:euler:ode:euler", "E": "5:euler:ode:euler"}
 
 
 def write_text(path: Path, text: str) -> None:
@@ -95,7 +97,7 @@ def _timed(settings: Any, db: Any, kind: str, params: dict[str, Any], n_workers:
 
     procs = _workers(settings.data_dir, n_workers, logs)
     try:
-        deadline = time.monotonic() + 300
+        deadline = time.monotonic() + 1200  # a loaded machine takes minutes to import torch; not timed
         while sum(w["alive"] for w in workers(db, settings)) < n_workers:
             if time.monotonic() > deadline:
                 raise SystemExit("the workers did not start (see bench/out/shards-logs/)")
@@ -122,7 +124,9 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=16, help="rollout episodes (env seeds 100000..)")
     ap.add_argument("--modes", default="max,adaptive")
     ap.add_argument("--val-episodes", type=int, default=16, help="calibration validation episodes (300000..)")
-    ap.add_argument("--grid", default="1:euler:ode:none,5:euler:ode:none,10:euler:ode:none")
+    ap.add_argument("--grid", default="1:euler:ode:none,5:euler:ode:none")
+    ap.add_argument("--mapping", default=json.dumps(CALIBRATED),
+                    help="label -> triple (JSON; default: docs/results.md's calibrated Push-T mapping)")
     ap.add_argument("--vector", type=int, default=8)
     ap.add_argument("--shards", type=int, default=2)
     ap.add_argument("--max-steps", type=int, default=None, help="cut episodes short (a quick check)")
@@ -132,10 +136,11 @@ def main() -> None:
     logs.mkdir(parents=True, exist_ok=True)
     data = Path(tempfile.mkdtemp(prefix="dasip-shards-"))
     settings, db, art = _setup(data, args.artifact)
-    common = {"policy": args.policy, "vector": args.vector, "threads": 1, "max_steps": args.max_steps}
+    common = {"policy": args.policy, "vector": args.vector, "threads": 1, "max_steps": args.max_steps,
+              "mapping": json.loads(args.mapping)}
     jobs = {"rollout": ("rollout", {**common, "classifiers": [art], "modes": args.modes, "episodes": args.episodes}),
             "calibrate": ("calibrate", {**common, "classifier": art, "episodes": args.val_episodes,
-                                        "grid": args.grid.split(","), "dry_run": True})}
+                                        "grid": args.grid.split(","), "dry_run": True, "flat": False})}
     rows: dict[str, Any] = {}
     for name, (kind, params) in jobs.items():
         if args.only and name != args.only:

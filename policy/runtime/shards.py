@@ -204,13 +204,22 @@ def behaviour(episode: Mapping[str, Any]) -> dict[str, Any]:
 def compare_episodes(a: Mapping[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
     """Episode by episode, two results of one configuration (e.g. sharded vs not): per mode, how many
     episodes behave identically (success, steps, NFE, every logged decision), how many ended differently
-    (success or steps) and which are missing from either."""
+    (success or steps) and which are missing from either; `first_difference` shows the first episode that
+    differs, field by field."""
     out: dict[str, Any] = {"modes": {}, "identical": True}
     for mode in dict.fromkeys([*a["order"], *b["order"]]):
         ea = {(e["sample_seed"], e["seed"]): e for e in a["modes"].get(mode, {}).get("episodes", [])}
         eb = {(e["sample_seed"], e["seed"]): e for e in b["modes"].get(mode, {}).get("episodes", [])}
         both = sorted(set(ea) & set(eb))
-        same = sum(behaviour(ea[k]) == behaviour(eb[k]) for k in both)
+        same = 0
+        for key in both:
+            x, y = behaviour(ea[key]), behaviour(eb[key])
+            if x == y:
+                same += 1
+            elif "first_difference" not in out:  # what a reader needs to see why
+                out["first_difference"] = {"mode": mode, "episode": list(key), "fields": {
+                    k: [str(x.get(k))[:300], str(y.get(k))[:300]] for k in sorted(set(x) | set(y))
+                    if x.get(k) != y.get(k)}}
         ended = sum((ea[k]["success"], ea[k]["steps"]) != (eb[k]["success"], eb[k]["steps"]) for k in both)
         row = {"episodes": len(both), "identical": same, "ended_differently": ended,
                "missing": len(set(ea) ^ set(eb))}
