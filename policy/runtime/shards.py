@@ -43,6 +43,7 @@ C = TypeVar("C", bound=RunSettings)
 SAME = ("env", "mapping", "max_triple", "options")
 # fields of an episode record that are measured time, not behaviour (they differ between any two runs)
 TIME_FIELDS = ("policy_s", "classifier_s", "frame_s", "sim_s")
+SIGNIFICANT = 9  # digits of a float two runs of one episode agree on
 
 
 class PoolError(ValueError):
@@ -194,10 +195,20 @@ def join_phases(base: Mapping[str, Any], derived: Mapping[str, Any] | None) -> d
     return out
 
 
+def _rounded(value: Any) -> Any:
+    if isinstance(value, float):
+        return float(f"{value:.{SIGNIFICANT}g}")
+    if isinstance(value, list):
+        return [_rounded(v) for v in value]
+    return value
+
+
 def behaviour(episode: Mapping[str, Any]) -> dict[str, Any]:
-    """An episode record without its measured times (what two runs of one episode must agree on)."""
-    out = {k: v for k, v in episode.items() if k not in (*TIME_FIELDS, "log", "video")}
-    out["log"] = {k: v for k, v in (episode.get("log") or {}).items() if k not in TIME_FIELDS}
+    """An episode record without its measured times (what two runs of one episode must agree on), its floats
+    (coverage, confidence) to SIGNIFICANT digits: an environment is reused from episode to episode, and its
+    physics carries last-digit differences from the episodes it ran before."""
+    out = {k: _rounded(v) for k, v in episode.items() if k not in (*TIME_FIELDS, "log", "video")}
+    out["log"] = {k: _rounded(v) for k, v in (episode.get("log") or {}).items() if k not in TIME_FIELDS}
     return out
 
 

@@ -44,7 +44,7 @@ def test_sharded_rollout_job_equals_the_unsharded_one(app, db: Database, setting
         assert done["status"] == "succeeded", done
     a, b = _result(settings, whole["id"]), _result(settings, sharded["id"])
     diff = compare_episodes(a, b)
-    assert diff["identical"], diff
+    assert diff["identical"], json.dumps(diff)
     assert b["order"] == a["order"] and len(b["shards"]) == 2
     # the shards: two for the base modes, two for random (from the pooled adaptive counts), under their parent
     shards = client.get(f"/api/jobs?parent={sharded['id']}").json()

@@ -48,18 +48,6 @@ def _local(ckpt: Path, specs: list[ClassifierSpec], calls: list[tuple[int, str]]
     return run
 
 
-def _first_difference(a: dict, b: dict) -> list:
-    from policy.runtime.shards import behaviour
-
-    for m in a["order"]:
-        for x, y in zip(a["modes"][m]["episodes"], b["modes"][m]["episodes"], strict=False):
-            bx, by = behaviour(x), behaviour(y)
-            if bx != by:
-                return [m, x["seed"], x["sample_seed"], {k: (str(bx[k])[:200], str(by.get(k))[:200])
-                                                         for k in bx if bx[k] != by.get(k)}]
-    return []
-
-
 def test_pooled_shards_equal_the_unsharded_run_episode_by_episode(ckpt: Path, cnn_spec: ClassifierSpec) -> None:
     cfg = RolloutConfig(**SETTINGS)
     whole = run_rollouts(cfg, str(ckpt), [cnn_spec])
@@ -70,7 +58,7 @@ def test_pooled_shards_equal_the_unsharded_run_episode_by_episode(ckpt: Path, cn
                      (100000, "derived"), (100001, "derived"), (100002, "derived")]
     assert pooled["order"] == whole["order"] and pooled["seeds"] == whole["seeds"]
     diff = compare_episodes(whole, pooled)
-    assert diff["identical"], json.dumps({"diff": diff, "first": _first_difference(whole, pooled)})
+    assert diff["identical"], json.dumps(diff)
     for name in whole["order"]:
         keys = [(e["sample_seed"], e["seed"]) for e in whole["modes"][name]["episodes"]]
         assert [(e["sample_seed"], e["seed"]) for e in pooled["modes"][name]["episodes"]] == keys
