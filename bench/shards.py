@@ -91,30 +91,47 @@ def _stop(procs: list[subprocess.Popen]) -> None:
             p.kill()
 
 
-def _timed(settings: Any, db: Any, kind: str, params: dict[str, Any], n_workers: int, logs: Path) -> dict[str, Any]:
-    from app.jobs.service import get_job, workers
+def _wait_workers(settings: Any, db: Any, n: int) -> None:
+    from app.jobs.service import workers
+
+    deadline = time.monotonic() + 1800  # a loaded machine takes minutes to import torch; not timed
+    while sum(w["alive"] for w in workers(db, settings)) != n:
+        if time.monotonic() > deadline:
+            raise SystemExit(f"not {n} live workers (see bench/out/shards-logs/)")
+        time.sleep(0.5)
+
+
+def _timed(settings: Any, db: Any, kind: str, params: dict[str, Any], n_workers: int) -> dict[str, Any]:
+    """Submit one job to the running workers and wait for it; wall time from submission to its end."""
+    from app.jobs.service import get_job
     from app.jobs.submit import submit_job
 
-    procs = _workers(settings.data_dir, n_workers, logs)
-    try:
-        deadline = time.monotonic() + 1200  # a loaded machine takes minutes to import torch; not timed
-        while sum(w["alive"] for w in workers(db, settings)) < n_workers:
-            if time.monotonic() > deadline:
-                raise SystemExit("the workers did not start (see bench/out/shards-logs/)")
-            time.sleep(0.5)
-        load = os.getloadavg()
-        t0 = time.perf_counter()
-        job_id = submit_job(db, settings, kind, params, owner_id=None, via="cli")
-        while not (job := get_job(db, job_id, log_after=None))["finished"]:
-            time.sleep(0.5)
-        wall = time.perf_counter() - t0
-    finally:
-        _stop(procs)
+    _wait_workers(settings, db, n_workers)
+    load = os.getloadavg()
+    t0 = time.perf_counter()
+    job_id = submit_job(db, settings, kind, params, owner_id=None, via="cli")
+    while not (job := get_job(db, job_id, log_after=None))["finished"]:
+        time.sleep(0.5)
+    wall = time.perf_counter() - t0
     if job["status"] != "succeeded":
         raise SystemExit(f"{kind} job {job_id} {job['status']}: {job['error']}")
     return {"job": job_id, "workers": n_workers, "shards": params.get("shards", 1), "wall_s": wall,
             "load_before": [round(x, 2) for x in load], "load_after": [round(x, 2) for x in os.getloadavg()],
             "result": job["result"]}
+
+
+def _row(settings: Any, kind: str, one: dict[str, Any], two: dict[str, Any]) -> dict[str, Any]:
+    row: dict[str, Any] = {"one_worker": one, "two_workers": two, "speedup": one["wall_s"] / two["wall_s"]}
+    if kind == "calibrate":
+        row["same_mapping"] = one["result"]["mapping"] == two["result"]["mapping"]
+        row["mapping"] = {"unsharded": one["result"]["mapping"], "sharded": two["result"]["mapping"]}
+        return row
+    from policy.runtime import compare_episodes
+
+    res = [json.loads((settings.data_dir / "rollouts" / str(r["job"]) / "result.json").read_text()) for r in (one, two)]
+    row["episodes_compared"] = compare_episodes(*res)
+    row["success"] = {m: [r["summary"]["modes"][m]["n_success"] for r in res] for m in res[0]["order"]}
+    return row
 
 
 def main() -> None:
@@ -142,32 +159,30 @@ def main() -> None:
             "calibrate": ("calibrate", {**common, "classifier": art, "episodes": args.val_episodes,
                                         "grid": args.grid.split(","), "dry_run": True, "flat": False})}
     rows: dict[str, Any] = {}
-    for name, (kind, params) in jobs.items():
-        if args.only and name != args.only:
-            continue
-        one = _timed(settings, db, kind, params, 1, logs)
-        two = _timed(settings, db, kind, {**params, "shards": args.shards}, 2, logs)
-        row = {"one_worker": one, "two_workers": two, "speedup": one["wall_s"] / two["wall_s"]}
-        if kind == "calibrate":
-            row["same_mapping"] = one["result"]["mapping"] == two["result"]["mapping"]
-            row["mapping"] = {"unsharded": one["result"]["mapping"], "sharded": two["result"]["mapping"]}
-        else:
-            from policy.runtime import compare_episodes
-
-            res = [json.loads((settings.data_dir / "rollouts" / str(r["job"]) / "result.json").read_text())
-                   for r in (one, two)]
-            row["episodes_compared"] = compare_episodes(*res)
-            row["success"] = {m: [r["summary"]["modes"][m]["n_success"] for r in res] for m in res[0]["order"]}
+    wanted = [name for name in jobs if not args.only or name == args.only]
+    # two workers start once (minutes of imports on a loaded machine); the sharded jobs run on both, then the
+    # second stops and the unsharded jobs run on the first alone
+    procs = _workers(settings.data_dir, 2, logs)
+    try:
+        two = {name: _timed(settings, db, jobs[name][0], {**jobs[name][1], "shards": args.shards}, 2)
+               for name in wanted}
+        _stop(procs[1:])
+        one = {name: _timed(settings, db, jobs[name][0], jobs[name][1], 1) for name in wanted}
+    finally:
+        _stop(procs)
+    for name in wanted:
+        row = _row(settings, jobs[name][0], one[name], two[name])
         rows[name] = row
-        print(f"{name}: 1 worker {one['wall_s']:.1f} s, {args.shards} shards on 2 workers {two['wall_s']:.1f} s "
-              f"-> {row['speedup']:.2f}x", flush=True)
+        print(f"{name}: 1 worker {one[name]['wall_s']:.1f} s, {args.shards} shards on 2 workers "
+              f"{two[name]['wall_s']:.1f} s -> {row['speedup']:.2f}x", flush=True)
     out = {"args": vars(args) | {"artifact": str(args.artifact)}, "date": time.strftime("%Y-%m-%d %H:%M UTC",
                                                                                           time.gmtime()),
            "cpus": os.cpu_count(), "rows": rows}
     write_text(OUT / "shards.json", json.dumps(out, indent=1, default=str) + "\n")
     md = ["# Sharded runs: 1 worker against 2 workers (1 thread each)", "",
           f"`nice -n 10 .venv/bin/python bench/shards.py --episodes {args.episodes} --val-episodes "
-          f"{args.val_episodes} --vector {args.vector} --shards {args.shards}` ({out['date']}, {os.cpu_count()} "
+          f"{args.val_episodes} --vector {args.vector} --shards {args.shards}"
+          + (f" --max-steps {args.max_steps}" if args.max_steps else "") + f"` ({out['date']}, {os.cpu_count()} "
           "CPUs, policy " + args.policy + ")", "",
           "| run | 1 worker, unsharded (s) | 2 workers, sharded (s) | speed-up | load avg (1 min) before / after | "
           "same result |", "|---|---:|---:|---:|---|---|"]
