@@ -11,10 +11,11 @@
   const FROM_SCHEMA = {
     rollout: { "r-episodes": "episodes", "r-seed": "seed", "r-sample-seeds": "inference_seeds", "r-vector": "vector",
       "r-smoothing": "smoothing", "r-hold": "hold", "r-confidence": "confidence_threshold", "r-max-steps": "max_steps",
-      "r-action-steps": "action_steps", "r-escalate": "escalate", "r-escalate-triple": "escalate_triple" },
+      "r-action-steps": "action_steps", "r-escalate": "escalate", "r-escalate-triple": "escalate_triple",
+      "r-shards": "shards" },
     calibrate: { "c-seed": "seed", "c-episodes": "episodes", "c-tolerance": "tolerance", "c-min-share": "min_share",
       "c-margin-se": "margin_se", "c-backoff-slack": "backoff_slack", "c-vector": "vector", "c-max-steps": "max_steps",
-      "c-action-steps": "action_steps", "c-grid": "grid" },
+      "c-action-steps": "action_steps", "c-grid": "grid", "c-shards": "shards" },
     "policy-train": { "t-obs": "obs_type", "t-interpolant": "interpolant", "t-target": "target", "t-epochs": "epochs", "t-seed": "seed" },
   };
   const dash = (x) => x === null || x === undefined;
@@ -252,6 +253,7 @@
       if (mapping === "calibrated" && calib && calib.mapping) params.mapping = calib.mapping;
       else if (mapping) params.mapping = mapping;
       if ($("r-max-triple").value.trim()) params.max_triple = $("r-max-triple").value.trim();
+      const shards = intOrNull("r-shards"); if (shards !== null) params.shards = shards;
       if ($("r-escalate").value.trim()) params.escalate = $("r-escalate").value.trim();
       if ($("r-escalate-triple").value.trim()) params.escalate_triple = $("r-escalate-triple").value.trim();
       return params;
@@ -314,6 +316,7 @@
       const steps = intOrNull("c-max-steps"); if (steps !== null) params.max_steps = steps;
       const act = intOrNull("c-action-steps"); if (act !== null) params.action_steps = act;
       const grid = strList($("c-grid").value); if (grid.length) params.grid = grid;
+      const shards = intOrNull("c-shards"); if (shards !== null) params.shards = shards;
       submit("calibrate", params, "c-error", (id) => "/rollouts/" + id, $("calibrate-form"));
     });
     $("train-form").addEventListener("submit", (ev) => {

@@ -21,6 +21,8 @@ KINDS: tuple[JobKind, ...] = (
     rollout.ROLLOUT,
     rollout.CALIBRATE,
     suggest.SUGGEST,
+    rollout.ROLLOUT_SHARD,
+    rollout.CALIBRATE_SHARD,
 )
 
 _BY_NAME: dict[str, JobKind] = {kind.name: kind for kind in KINDS}
