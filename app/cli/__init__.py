@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "commands_policy",
     "commands_policies",
     "commands_rollout",
+    "commands_difficulty",
     "commands_jobs",
 )
 for _name in COMMAND_MODULES:

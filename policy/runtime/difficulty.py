@@ -173,6 +173,9 @@ def _play(policy: Any, envs: Sequence[Any], store: Any, rows: Sequence[tuple[_Fr
     sim, states = store.load(["sim_state"])["sim_state"], store.load(["state"])["state"]
     hist, err = [], 0.0
     for env, (frame, _) in zip(envs, rows, strict=False):
+        # a fresh simulator first: contact caches left by the previous play would make the two plays of one
+        # state differ by ~1e-4 of reward; after a reset both triples start from the very same simulator
+        env.reset(0)
         obs = env.restore(np.asarray(sim[frame.row], np.float64))
         err = max(err, float(np.abs(np.asarray(obs["state"], np.float64) - states[frame.row]).max()))
         hist.append(list(store.window("state", frame.episode, frame.step - n_obs + 1, n_obs)))
