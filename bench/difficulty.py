@@ -3,7 +3,8 @@
     .venv/bin/python bench/difficulty.py [--ckpt checkpoints/pusht_lowdim_v2] [--episodes 12] [--record-seed 400000]
         [--record-triple 5:euler:ode:euler] [--every 4] [--horizon 16] [--signal-seeds 0,1]
         [--cheap 1:euler:ode:euler] [--costly 25:euler:ode:euler] [--epochs 30] [--test-episodes 100]
-        [--test-seed 500000] [--sample-seeds 0] [--vector 50] [--threads 1] [--name difficulty_pusht] [--fresh]
+        [--test-seed 500000] [--sample-seeds 0] [--vector 50] [--threads 1] [--modes M,...]
+        [--name difficulty_pusht] [--fresh]
 
 1. Records `--episodes` closed-loop episodes of the policy at `--record-triple` on env seeds 400000.. (no other
    benchmark uses them) with every step's frame (96 px, the runtime's classifier frame) and simulator state.
@@ -16,10 +17,10 @@
 4. Trains two CNNs (classifiers.training, the same frames, episode split, recipe and seed): phase
    (I/N/C/E, mapping C -> costly, the rest -> cheap) and signal (L/H, H -> costly).
 5. Rolls out on env seeds `--test-seed`.. x `--sample-seeds`: adaptive with each CNN, random labels with each
-   CNN's histogram (the same NFE), and the fixed cheap and costly triples; every mode on the same episodes,
-   so every comparison is paired (Newcombe's interval, McNemar's exact test).
+   CNN's histogram (the same NFE), and the fixed cheap triple (`--modes` adds e.g. fixed:COSTLY); every mode
+   on the same episodes, so every comparison is paired (Newcombe's interval, McNemar's exact test).
 
-Steps 1-4 are cached in bench/out/difficulty/ (`--fresh` redoes them). Writes bench/out/<name>.json and
+Steps 1-5 are cached in bench/out/difficulty/ (`--fresh` redoes them). Writes bench/out/<name>.json and
 bench/out/<name>.md. Sized for about 20 minutes on one thread of the shared 2-core machine.
 """
 
@@ -113,7 +114,7 @@ def mode_rows(result: dict[str, Any]) -> list[str]:
     for name in result["order"]:
         s = summ[name]
         p = paired_vs(modes[name]["episodes"], modes[cheap]["episodes"]) if name != cheap else None
-        counts = s.get("label_histogram") or {}
+        counts = {str(k): v for k, v in (s.get("label_histogram") or {}).items() if k not in (None, "None")}
         total = sum(counts.values()) or 1
         hist = ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in sorted(counts.items())) or "-"
         vs = (f"{p['diff_points']:+.1f} ({p['ci95_points'][0]:+.1f} to {p['ci95_points'][1]:+.1f}), "
@@ -163,6 +164,7 @@ def main() -> None:
     ap.add_argument("--sample-seeds", default="0")
     ap.add_argument("--vector", type=int, default=50)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--modes", help="rollout modes (default: adaptive,random,fixed:CHEAP)")
     ap.add_argument("--name", default="difficulty_pusht")
     ap.add_argument("--fresh", action="store_true")
     ARGS = args = ap.parse_args()
@@ -183,18 +185,29 @@ def main() -> None:
     c_share = float(np.mean([r["oracle_phase"] == "C" for r in doc["rows"]]))
     matched = relabel(json.loads(json.dumps(doc)), threshold=args.threshold, share=c_share)
     t_signal = time.time() - t0
+    write_text(OUT / f"{args.name}.md", "\n".join([  # the signal alone, in case the rest does not finish
+        "# Difficulty signal (partial: the CNNs and rollouts had not finished)", "",
+        f"{doc['measure']['states']} states of {doc['store']['episodes']} episodes, cheap `{args.cheap}` vs costly "
+        f"`{args.costly}`, horizon {args.horizon}, seeds {args.signal_seeds}; {t_signal / 60:.1f} min", "",
+        *evidence_rows(doc), ""]) + "\n")
     phase_map = {c: args.costly if c == "C" else args.cheap for c in "INGSCE"}
     arts = {"phase": train(args, matched, store, "phase", phase_map),
             "signal": train(args, matched, store, "budget", {"L": args.cheap, "H": args.costly})}
     specs = [spec(name, path) for name, path in arts.items()]
     t_train = time.time() - t0 - t_signal
     seeds = [int(s) for s in args.sample_seeds.split(",")]
-    modes = f"adaptive,random,fixed:{args.cheap},fixed:{args.costly}"
-    log(f"rollouts: {modes} on seeds {args.test_seed}..{args.test_seed + args.test_episodes - 1} x {seeds}")
-    result = run_rollouts(RolloutConfig(env="pusht", modes=modes, episodes=args.test_episodes, seed=args.test_seed,
-                                        inference_seeds=seeds, vector=args.vector, frame_size=FRAME,
-                                        threads=args.threads, record_phase=False), args.ckpt, specs,
-                          progress=progress_printer("rollouts", 0.05))
+    modes = args.modes or f"adaptive,random,fixed:{args.cheap}"
+    cached = WORK / (f"rollouts-{len(matched['rows'])}f-{modes.replace(':', '_').replace(',', '+')}-"
+                     f"{args.test_seed}x{args.test_episodes}-s{args.sample_seeds.replace(',', '_')}.json")
+    if cached.exists():
+        result = json.loads(cached.read_text())
+    else:
+        log(f"rollouts: {modes} on seeds {args.test_seed}..{args.test_seed + args.test_episodes - 1} x {seeds}")
+        result = run_rollouts(RolloutConfig(env="pusht", modes=modes, episodes=args.test_episodes,
+                                            seed=args.test_seed, inference_seeds=seeds, vector=args.vector,
+                                            frame_size=FRAME, threads=args.threads, record_phase=False),
+                              args.ckpt, specs, progress=progress_printer("rollouts", 0.05))
+        write_text(cached, json.dumps(result) + "\n")  # before the report: a report bug costs no rerun
     wall = time.time() - t0
     report(args, doc, by_threshold, matched, c_share, specs, result, wall, t_signal, t_train)
 

@@ -37,6 +37,11 @@ def store(policy, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.fixture(scope="module")
+def doc(policy, store: Path) -> dict:
+    return measure_difficulty({**FAST, "cheap": "1:euler:ode", "costly": "4:euler:ode:euler"}, policy, store)
+
+
 def test_recorded_store_has_what_a_replay_needs(store: Path) -> None:
     from policy.episodes import EpisodeStore
 
@@ -101,8 +106,7 @@ def test_labels_from_threshold_and_share() -> None:
         relabel(doc, share=1.5)
 
 
-def test_labels_file_round_trips(policy, store: Path, tmp_path: Path) -> None:
-    doc = measure_difficulty({**FAST, "cheap": "1:euler:ode", "costly": "4:euler:ode:euler"}, policy, store)
+def test_labels_file_round_trips(doc: dict, tmp_path: Path) -> None:
     paths = write_labels(doc, tmp_path / "labels")
     assert [p.name for p in paths] == ["labels.json", "labels.csv"]
     back = read_labels(paths[0])
@@ -118,11 +122,10 @@ def test_labels_file_round_trips(policy, store: Path, tmp_path: Path) -> None:
     assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
 
 
-def test_labels_become_classifier_training_frames(policy, store: Path) -> None:
+def test_labels_become_classifier_training_frames(doc: dict, store: Path) -> None:
     from classifiers.data import LabelledFrames
     from classifiers.training.inputs import check_inputs
 
-    doc = measure_difficulty({**FAST, "cheap": "1:euler:ode", "costly": "4:euler:ode:euler"}, policy, store)
     for target, size in (("budget", 32), ("phase", 48)):  # 32: the stored frames; 48: rendered from sim_state
         fields = labelled_frames(doc, store, target=target, frame_size=size)
         assert fields["images"].shape == (len(doc["rows"]), size, size, 3)
