@@ -4,7 +4,7 @@
         [--record-triple 5:euler:ode:euler] [--every 4] [--horizon 16] [--signal-seeds 0,1]
         [--cheap 1:euler:ode:euler] [--costly 25:euler:ode:euler] [--epochs 30] [--test-episodes 100]
         [--test-seed 500000] [--sample-seeds 0] [--vector 50] [--threads 1] [--modes M,...]
-        [--name difficulty_pusht] [--fresh]
+        [--max-steps N] [--work DIR] [--name difficulty_pusht] [--fresh]
 
 1. Records `--episodes` closed-loop episodes of the policy at `--record-triple` on env seeds 400000.. (no other
    benchmark uses them) with every step's frame (96 px, the runtime's classifier frame) and simulator state.
@@ -60,7 +60,8 @@ def record(args: argparse.Namespace, policy: Any) -> Path:
         log(f"recording {args.episodes} episodes at {args.record_triple} on seeds {args.record_seed}..")
         t0 = time.time()
         info = record_rollouts(policy, "pusht", path, episodes=args.episodes, seed=args.record_seed,
-                               triple=args.record_triple, vector=args.episodes, frame_size=FRAME)
+                               triple=args.record_triple, vector=args.episodes, frame_size=FRAME,
+                               max_steps=args.max_steps)
         log(f"  {info['successes']}/{info['episodes']} successful, {info['steps']} steps, {time.time() - t0:.0f} s")
     return path
 
@@ -165,9 +166,13 @@ def main() -> None:
     ap.add_argument("--vector", type=int, default=50)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--modes", help="rollout modes (default: adaptive,random,fixed:CHEAP)")
+    ap.add_argument("--max-steps", type=int, help="cut episodes short (a smoke run; not for results)")
+    ap.add_argument("--work", help="cache folder (default bench/out/difficulty)")
     ap.add_argument("--name", default="difficulty_pusht")
     ap.add_argument("--fresh", action="store_true")
     ARGS = args = ap.parse_args()
+    global WORK
+    WORK = Path(args.work) if args.work else WORK
     import torch
 
     from policy.runtime.rollout import load_policy
@@ -205,7 +210,8 @@ def main() -> None:
         log(f"rollouts: {modes} on seeds {args.test_seed}..{args.test_seed + args.test_episodes - 1} x {seeds}")
         result = run_rollouts(RolloutConfig(env="pusht", modes=modes, episodes=args.test_episodes,
                                             seed=args.test_seed, inference_seeds=seeds, vector=args.vector,
-                                            frame_size=FRAME, threads=args.threads, record_phase=False),
+                                            frame_size=FRAME, threads=args.threads, record_phase=False,
+                                            max_steps=args.max_steps),
                               args.ckpt, specs, progress=progress_printer("rollouts", 0.05))
         write_text(cached, json.dumps(result) + "\n")  # before the report: a report bug costs no rerun
     wall = time.time() - t0
