@@ -152,6 +152,13 @@ def test_bad_input_is_refused_clearly(policy, store: Path, tmp_path: Path) -> No
         measure_difficulty({**FAST, "episodes": [7]}, policy, store)
     with pytest.raises(DifficultyError, match="does not exist"):
         measure_difficulty(FAST, policy, tmp_path / "nowhere")
+    from policy.runtime import RuntimeConfigError
+    from policy.runtime.recording import record_rollouts
+
+    with pytest.raises(RuntimeConfigError, match="triple: "):
+        record_rollouts(policy, "pusht", tmp_path / "new", triple="2:nope:ode")
+    with pytest.raises(RuntimeConfigError, match="already exists"):
+        record_rollouts(policy, "pusht", store)
     (tmp_path / "x.json").write_text('{"format": "other"}')
     with pytest.raises(DifficultyError, match="not a dasip-difficulty file"):
         read_labels(tmp_path / "x.json")
