@@ -54,7 +54,8 @@ def test_every_operation_declares_its_answer_and_its_errors(app) -> None:  # typ
                 for media, body in content.items():
                     assert _typed(body.get("schema") or {}), (*where, code, media, body)
             refused = [c for c in codes if c.startswith("4")]
-            assert refused and "4XX" not in codes, where  # each status named, no catch-all
+            # each status named, no catch-all; the health probe takes no account and no parameter: it refuses nothing
+            assert (refused or where == ("get", "/api/health")) and "4XX" not in codes, where
             for code in [*refused, "5XX"]:
                 assert codes[code]["content"]["application/json"]["schema"]["$ref"] == error_ref, (*where, code)
             operations += 1

@@ -19,11 +19,14 @@ from sqlmodel import select
 from app.api.deps import CurrentUser, DbDep, PlainInt, ProjectName, ResearcherUser, RowId, SettingsDep
 from app.jobs import active_learning
 from app.models import Frame, Project, QueueOrder, SuggestionDisplay, Vote
+from app.schemas.common import errors
+from app.schemas.suggestions import FrameSuggestion, SuggesterPublic, SuggestionsPublic
 from app.services import suggestions as suggestion_service
 from app.services.errors import NotFound
 from app.services.labels import check_may_label
 
-router = APIRouter(prefix="/api", tags=["suggestions"])
+router = APIRouter(prefix="/api", tags=["suggestions"], responses=errors(401, 403, 404))
+_AS_IS = {"response_model_exclude_unset": True}
 
 Display = Literal[tuple(d.value for d in SuggestionDisplay)]  # type: ignore[valid-type]
 Order = Literal[tuple(o.value for o in QueueOrder)]  # type: ignore[valid-type]
@@ -45,14 +48,14 @@ def _state(db: Any, project: str) -> dict[str, Any]:
     return active_learning.status(db, project)
 
 
-@router.get("/projects/{project}/suggester")
+@router.get("/projects/{project}/suggester", response_model=SuggesterPublic, **_AS_IS)
 def get_suggester(project: ProjectName, _user: ResearcherUser, db: DbDep) -> dict:
     """The project's suggester: its artifact, when annotators see suggestions, the queue order, active learning
     (retrain every N new consensus labels, the running jobs, what it last did)."""
     return _state(db, project)
 
 
-@router.put("/projects/{project}/suggester")
+@router.put("/projects/{project}/suggester", response_model=SuggesterPublic, responses=errors(409, 422), **_AS_IS)
 def put_suggester(project: ProjectName, body: SuggesterPatch, user: ResearcherUser, db: DbDep,
                   settings: SettingsDep) -> dict:
     """Change the suggester settings (fields left out stay). A new artifact must name exactly the project's
@@ -71,14 +74,16 @@ def put_suggester(project: ProjectName, body: SuggesterPatch, user: ResearcherUs
     return _state(db, project)
 
 
-@router.post("/projects/{project}/suggester/refresh", status_code=202)
+@router.post("/projects/{project}/suggester/refresh", status_code=202, response_model=SuggesterPublic,
+             responses=errors(409, 422), **_AS_IS)
 def refresh(project: ProjectName, user: ResearcherUser, db: DbDep, settings: SettingsDep) -> dict:
     """Recompute every frame's suggestion with the project's suggester artifact (a suggest job)."""
     job_id = active_learning.refresh(db, settings, project, owner_id=user.id)
     return {"job_id": job_id, **_state(db, project)}
 
 
-@router.post("/projects/{project}/suggester/retrain", status_code=202)
+@router.post("/projects/{project}/suggester/retrain", status_code=202, response_model=SuggesterPublic,
+             responses=errors(409, 422), **_AS_IS)
 def retrain(project: ProjectName, user: ResearcherUser, db: DbDep, settings: SettingsDep) -> dict:
     """Retrain the CNN on the project's consensus labels now (a snapshot and a train-cnn job); when it succeeds,
     its artifact becomes the suggester and the suggestions are refreshed. 409 while a retrain runs."""
@@ -86,7 +91,7 @@ def retrain(project: ProjectName, user: ResearcherUser, db: DbDep, settings: Set
     return {"job_id": job_id, **_state(db, project)}
 
 
-@router.get("/projects/{project}/suggestions")
+@router.get("/projects/{project}/suggestions", response_model=SuggestionsPublic, responses=errors(422), **_AS_IS)
 def list_suggestions(
     project: ProjectName, _user: ResearcherUser, db: DbDep,
     order: Annotated[Literal["uncertainty", "frame"], Query(description="most uncertain first, or frame order")]
@@ -97,7 +102,7 @@ def list_suggestions(
     return suggestion_service.list_suggestions(db, project, limit=limit, order=order)
 
 
-@router.get("/frames/{frame_id}/suggestion")
+@router.get("/frames/{frame_id}/suggestion", response_model=FrameSuggestion, **_AS_IS)
 def frame_suggestion(frame_id: RowId, user: CurrentUser, db: DbDep) -> dict:
     """The frame's machine suggestion as the labelling page may show it to you: with the project's display
     "after", only once you voted on the frame; `suggestion` is null when there is none to show."""

@@ -1,0 +1,80 @@
+"""Machine suggestions and a project's suggester (app/api/routes/suggestions.py)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import Field
+
+from app.schemas.common import Public
+
+
+class SuggesterArtifact(Public):
+    id: str
+    name: str
+    kind: str
+    classes: list[str]
+    accuracy: float | None
+
+
+class SuggesterJob(Public):
+    id: int
+    kind: str
+    status: str
+    progress: float | None
+    message: str | None
+    error: str | None
+
+
+class SuggesterPublic(Public):
+    """A project's suggester: the artifact, when annotators see its answers, the queue order, retraining."""
+
+    project: str
+    source: str
+    artifact: SuggesterArtifact | None
+    display: str
+    queue_order: str
+    suggestions: int = Field(description="frames with a suggestion from this source")
+    frames: int
+    computed_at: str | None
+    retrain_every: int | None
+    retrain_epochs: int | None
+    consensus_labels: int
+    new_since_retrain: int
+    retrain_job: SuggesterJob | None
+    suggest_job: SuggesterJob | None
+    message: str | None
+    job_id: int | None = Field(None, description="the job just started (refresh, retrain)")
+
+
+class SuggestionPublic(Public):
+    """A machine label: never a vote, never counted in consensus."""
+
+    label: str
+    confidence: float
+    margin: float | None
+    source: str
+    artifact_id: str | None
+    machine: bool = True
+
+
+class SuggestionRow(SuggestionPublic):
+    frame_id: int
+    uncertainty: float | None
+    probs: Any
+    consensus: str | None
+
+
+class SuggestionsPublic(Public):
+    project: str
+    source: str
+    suggestions: list[SuggestionRow]
+
+
+class FrameSuggestion(Public):
+    """One frame's suggestion as the labelling page may show it to the caller."""
+
+    frame_id: int
+    my_vote: str | None
+    suggestion: SuggestionPublic | None
+    suggestion_after_vote: bool
