@@ -9,6 +9,7 @@ from pydantic import Field
 from app.models import ConsensusMethod, ConsensusStatus
 from app.schemas.common import Public, Timestamp
 from app.schemas.projects import ProgressPublic
+from app.schemas.suggestions import SuggestionPublic
 
 
 class ConsensusPublic(Public):
@@ -53,6 +54,10 @@ class FramePublic(Public):
     my_vote: str | None
     neighbours: list[Neighbour]
     lease_expires_at: Timestamp | None = Field(description="yours to label until then (null: not leased)")
+    suggestion: SuggestionPublic | None = Field(None, description="the machine label, when the project shows it "
+                                                "to you now (before your vote, or after it)")
+    suggestion_after_vote: bool = Field(False, description="a machine label waits to be shown after your vote "
+                                        "(GET /api/frames/{id}/suggestion)")
 
 
 class QueuedFrame(FramePublic):

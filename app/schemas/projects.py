@@ -159,6 +159,25 @@ class PhaseGrammar(Public):
     flagged: list[FlaggedEpisode]
 
 
+class SuggesterAnnotator(Public):
+    user: str
+    votes: int = Field(description="label votes on frames with a suggestion")
+    agreement: float
+
+
+class SuggesterAgreement(Public):
+    """Annotators against the machine suggestions, and the suggester against the consensus and the oracle."""
+
+    source: str
+    artifact_id: str | None
+    display: str = Field(description='"before": annotators saw it first, so their agreement with it is anchored')
+    frames_with_suggestion: int
+    vs_consensus: float | None
+    vs_consensus_frames: int
+    vs_oracle: float | None
+    annotators: list[SuggesterAnnotator]
+
+
 class AgreementPublic(Public):
     project: str
     k: int
@@ -175,3 +194,4 @@ class AgreementPublic(Public):
     review: int
     consensus_vs_oracle: float | None
     phase_grammar: PhaseGrammar
+    suggester: SuggesterAgreement | None = None

@@ -56,6 +56,7 @@ class SuggestionPublic(Public):
     source: str
     artifact_id: str | None
     machine: bool = True
+    display: str | None = Field(None, description="on the labelling page: before or after the vote")
 
 
 class SuggestionRow(SuggestionPublic):
