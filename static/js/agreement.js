@@ -71,28 +71,28 @@
   }
 
   function perLabelRows(a) {
-    return Object.entries(a.per_label || {}).map(([label, r]) => ({
+    return Object.entries(a.per_label).map(([label, r]) => ({
       label: label, kappa: num(r.fleiss_kappa), alpha: num(r.krippendorff_alpha), votes: r.votes,
     }));
   }
 
   function render(a, project) {
-    const letters = (project.labels || []).map((l) => l.letter);
+    const letters = project.labels.map((l) => l.letter);
     const letterIndex = {};
     letters.forEach((l, i) => { letterIndex[l] = i; });
     const kappa = num(a.fleiss_kappa);
     const alpha = num(a.krippendorff_alpha);
     $("m-kappa").textContent = fmt.fixed(kappa, 3);
-    $("m-kappa-note").textContent = verdict(kappa) + (a.fleiss_frames !== undefined ? " · over " + fmt.int(a.fleiss_frames) + " frames with all their votes" : "");
+    $("m-kappa-note").textContent = verdict(kappa) + " · over " + fmt.int(a.fleiss_frames) + " frames with all their votes";
     $("m-alpha").textContent = fmt.fixed(alpha, 3);
     $("m-alpha-note").textContent = verdict(alpha);
-    const pr = a.progress || {};
+    const pr = a.progress;
     const total = pr.frames;
-    const complete = (pr.resolved || 0) + (pr.review || 0);
+    const complete = pr.resolved + pr.review;
     $("m-complete").textContent = fmt.int(complete) + " / " + fmt.int(total);
     $("m-complete-bar").style.width = (total ? (100 * complete) / total : 0).toFixed(1) + "%";
     $("m-complete-note").textContent = fmt.int(pr.votes) + " votes cast";
-    const review = a.review !== undefined ? a.review : pr.review;
+    const review = a.review;
     $("m-review").textContent = fmt.int(review);
     if (review) $("review-btn").textContent = "Review queue (" + review + ")";
 
@@ -111,7 +111,7 @@
 
     const ab = $("annotators").querySelector("tbody");
     ab.replaceChildren();
-    const people = a.annotators || [];
+    const people = a.annotators;
     if (!people.length) ab.appendChild(el("tr", {}, el("td", { colspan: 7, class: "empty", text: "No votes yet." })));
     people.forEach((p) => {
       const agree = num(p.agreement_with_consensus);
@@ -125,20 +125,20 @@
         el("td", { class: "num", text: oracle === null ? "–" : fmt.pct(oracle, 1) }),
         el("td", { class: "num", text: fmt.fixed(p.votes_per_hour, 0) })));
     });
-    renderModes(a.votes_per_minute_by_mode || {});
+    renderModes(a.votes_per_minute_by_mode);
 
     const gb = $("grammar").querySelector("tbody");
     gb.replaceChildren();
-    const g = a.phase_grammar || {};
-    const flags = g.flagged || [];
-    $("grammar-summary").textContent = g.checked === false ? (g.reason || "Not checked for this label set.")
+    const g = a.phase_grammar;
+    const flags = g.flagged;
+    $("grammar-summary").textContent = !g.checked ? "Not checked for this label set."
       : fmt.int(g.episodes_flagged) + " of " + fmt.int(g.episodes_checked) + " episodes with consensus labels break the order.";
     if (!flags.length) gb.appendChild(el("tr", {}, el("td", { colspan: 4, class: "muted", text: "No episode breaks the order." })));
     flags.forEach((f) => {
-      const breaks = (f.breaks || []).map((b) => b.label + " at step " + b.index + " after " + b.after + " (step " + b.after_index + ")");
+      const breaks = f.breaks.map((b) => b.label + " at step " + b.index + " after " + b.after + " (step " + b.after_index + ")");
       gb.appendChild(el("tr", { "data-episode": f.episode_id },
         el("td", { text: f.episode }),
-        el("td", {}, el("span", { class: "row", style: { gap: "3px" } }, (f.sequence || "").split(" ").filter(Boolean).map((l) => chipFor(l, letterIndex)))),
+        el("td", {}, el("span", { class: "row", style: { gap: "3px" } }, f.sequence.split(" ").filter(Boolean).map((l) => chipFor(l, letterIndex)))),
         el("td", { class: "small", text: breaks.slice(0, 3).join("; ") + (breaks.length > 3 ? "; +" + (breaks.length - 3) + " more" : "") }),
         el("td", { class: "right" }, el("a", { class: "btn small", href: "/projects/" + P + "/timeline?episode=" + encodeURIComponent(f.episode_id), text: "Open timeline" }))));
     });

@@ -85,7 +85,7 @@
     let list = [];
     try {
       const raw = await api("GET", "/api/projects");
-      list = Array.isArray(raw) ? raw : raw.projects || [];
+      list = raw;
     } catch (err) {
       if (err.status === 401) return;
     }

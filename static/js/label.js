@@ -23,40 +23,34 @@
     current: null,       // normalized frame
     revisiting: false,   // the current frame was opened from the filmstrip / timeline, not handed out by the queue
     history: [],         // [{frame, previous, label}] votes cast on this page, newest last (for undo)
-    episodes: new Map(), // episode id -> {frames: [{id, index, mine}], total}
+    episodes: new Map(), // episode id -> {frames: [{id, index, mine}], length, name}
     busy: false,
     doneToday: null,
     remaining: null,
-    total: null,
     voteTimes: [],       // Date.now() of each vote on this page (for votes / min)
   };
 
   // ---- adapters: the one place that knows the API's field names ----
+  // A frame of GET /api/projects/{p}/next or /api/frames/{id} (app/schemas/frames.py: FramePublic).
   function normFrame(raw) {
-    const neighbours = (raw.neighbours || raw.neighbors || []).map((n) => ({
-      id: n.id !== undefined ? n.id : (n.frame_id !== undefined ? n.frame_id : null),
-      index: n.index !== undefined ? n.index : n.step,
-      imageUrl: n.image_url || n.thumb_url || n.url || null,
-      mine: n.my_vote !== undefined ? n.my_vote : (n.mine !== undefined ? n.mine : null),
-      current: !!n.current,
-    }));
     return {
-      id: raw.id !== undefined ? raw.id : raw.frame_id,
-      imageUrl: raw.image_url || raw.url,
-      episode: raw.episode_id !== undefined ? raw.episode_id : (raw.episode && typeof raw.episode === "object" ? raw.episode.id : raw.episode),
-      episodeName: raw.episode_name || (raw.episode && typeof raw.episode === "object" ? raw.episode.name : null),
-      index: raw.index !== undefined ? raw.index : raw.step,
-      length: raw.episode_length !== undefined ? raw.episode_length : (raw.episode && raw.episode.length),
-      mine: raw.my_vote !== undefined ? raw.my_vote : null,
-      neighbours: neighbours,
+      id: raw.id,
+      imageUrl: raw.image_url,
+      episode: raw.episode.id,
+      episodeName: raw.episode.name,
+      index: raw.index,
+      length: raw.episode.length,
+      mine: raw.my_vote,
+      neighbours: raw.neighbours.map((n) => ({
+        id: n.id, index: n.index, imageUrl: n.image_url, mine: n.my_vote, current: n.current,
+      })),
     };
   }
+  // ProgressPublic (app/schemas/projects.py).
   function applyProgress(p) {
     if (!p) return;
-    const mine = p;
-    if (mine.done_today !== undefined) state.doneToday = mine.done_today;
-    if (mine.remaining !== undefined) state.remaining = mine.remaining;
-    if (mine.total !== undefined) state.total = mine.total;
+    state.doneToday = p.done_today;
+    state.remaining = p.remaining;
   }
 
   // ---- rendering ----
@@ -155,16 +149,15 @@
   function renderFilmstrip(frame) {
     const strip = $("filmstrip");
     strip.replaceChildren();
-    const items = frame.neighbours.length ? frame.neighbours : [{ id: frame.id, index: frame.index, imageUrl: frame.imageUrl, current: true }];
-    items.forEach((n) => {
-      const isCurrent = n.current || n.id === frame.id;
+    // The server's window of sampled frames around this one, the current frame included.
+    frame.neighbours.forEach((n) => {
       const mine = mineFor(frame.episode, n.id, n.mine);
       const b = el("button", {
-        type: "button", class: "thumb" + (isCurrent ? " current" : "") + (n.id === null ? " unsampled" : ""),
+        type: "button", class: "thumb" + (n.current ? " current" : ""),
         title: "step " + n.index + (mine ? " · your vote " + mine : ""), "aria-label": "step " + n.index,
-        onclick: () => { if (n.id !== null && !isCurrent) revisit(n.id); },
+        onclick: () => { if (!n.current) revisit(n.id); },
       },
-      n.imageUrl ? el("img", { src: n.imageUrl, alt: "", loading: "eager", decoding: "async" }) : null,
+      el("img", { src: n.imageUrl, alt: "", loading: "eager", decoding: "async" }),
       el("span", { class: "idx", text: String(n.index) }),
       mine ? chip(mine) : null);
       strip.appendChild(b);
@@ -176,7 +169,7 @@
 
   function mineFor(episode, frameId, fallback) {
     const ep = state.episodes.get(episode);
-    if (ep && frameId !== null) {
+    if (ep) {
       const f = ep.frames.find((x) => x.id === frameId);
       if (f) return f.mine;
     }
@@ -187,10 +180,8 @@
     if (!force && state.episodes.has(episode)) return state.episodes.get(episode);
     try {
       const raw = await api("GET", "/api/episodes/" + encodeURIComponent(episode));
-      const frames = (raw.frames || []).map((f) => ({
-        id: f.id !== undefined ? f.id : f.frame_id, index: f.index !== undefined ? f.index : f.step,
-        mine: f.my_vote !== undefined ? f.my_vote : (f.mine !== undefined ? f.mine : null),
-      }));
+      // EpisodePublic (app/schemas/episodes.py)
+      const frames = raw.frames.map((f) => ({ id: f.id, index: f.index, mine: f.my_vote }));
       const ep = { frames: frames, length: raw.length, name: raw.name };
       state.episodes.set(episode, ep);
       return ep;
@@ -218,7 +209,7 @@
         onclick: () => { if (f.id !== frame.id) revisit(f.id); },
       }));
     });
-    $("tl-title").textContent = (ep.name || frame.episodeName || "Episode " + frame.episode) + ": your labels";
+    $("tl-title").textContent = ep.name + ": your labels";
     $("tl-legend").textContent = voted + " of " + ep.frames.length + " sampled frames voted by you";
   }
 
@@ -262,7 +253,7 @@
 
   async function showQueued(raw) {
     state.revisiting = false;
-    if (raw === null || raw === undefined || raw === "") {
+    if (raw === null) {  // 204 from next, or `next: null` after a vote or a skip
       state.current = null;
       showOnly("done");
       try { applyProgress(await api("GET", "/api/projects/" + P + "/progress")); } catch (e) { /* keep the old numbers */ }
@@ -425,7 +416,7 @@
   }
   async function startClip() {
     const frame = state.current;
-    if (!frame || frame.episode === null || frame.episode === undefined) return;
+    if (!frame) return;
     const token = ++clip.token;
     app.dataset.playing = "loading";
     $("btn-play").setAttribute("aria-pressed", "true");

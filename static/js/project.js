@@ -60,7 +60,7 @@
     const body = $("ep-table").querySelector("tbody");
     try {
       const raw = await api("GET", "/api/projects/" + P + "/episodes");
-      const list = Array.isArray(raw) ? raw : raw.episodes || [];
+      const list = raw;
       body.replaceChildren();
       if (!list.length) body.appendChild(el("tr", {}, el("td", { colspan: 5, class: "empty", text: "No episodes yet." })));
       list.slice(0, 200).forEach((e) => body.appendChild(el("tr", {},
@@ -103,7 +103,7 @@
     const body = table.querySelector("tbody");
     try {
       const raw = await api("GET", "/api/projects/" + P + "/snapshots");
-      const list = Array.isArray(raw) ? raw : raw.snapshots || [];
+      const list = raw;
       body.replaceChildren();
       if (!list.length) body.appendChild(el("tr", {}, el("td", { colspan: 4, class: "muted", text: "No snapshots yet: training freezes one, or freeze it here." })));
       list.slice(0, 10).forEach((s) => body.appendChild(el("tr", {},

@@ -8,8 +8,8 @@
 
   // counts: the project's frames by consensus status; a frame is complete once it has its k votes.
   function progressOf(p) {
-    const c = p.counts || {};
-    return { total: c.frames, complete: (c.resolved || 0) + (c.review || 0), review: c.review, episodes: c.episodes };
+    const c = p.counts;  // ProjectCounts (app/schemas/projects.py)
+    return { total: c.frames, complete: c.resolved + c.review, review: c.review, episodes: c.episodes };
   }
 
   function card(p) {
@@ -47,7 +47,7 @@
   async function load() {
     try {
       const raw = await api("GET", "/api/projects");
-      const list = Array.isArray(raw) ? raw : raw.projects || [];
+      const list = raw;
       box.replaceChildren();
       if (!list.length) {
         box.appendChild(el("div", { class: "card empty" },

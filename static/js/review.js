@@ -31,10 +31,9 @@
     el("span", { class: "desc", text: l.description || "" }))));
   }
 
-  function queueId(item) { return item.frame_id !== undefined ? item.frame_id : item.id; }
-
+  // `item`: a ReviewItem of GET /api/projects/{p}/review; `f`: the FrameDetail (app/schemas/review.py, frames.py).
   async function showFrame(item) {
-    const id = queueId(item);
+    const id = item.id;
     let f;
     try {
       f = await api("GET", "/api/frames/" + encodeURIComponent(id));
@@ -47,15 +46,13 @@
     img.src = f.image_url;
     img.classList.add("pixelated");
     img.dataset.frameId = String(id);
-    const epName = f.episode_name || (f.episode && f.episode.name) || ("episode " + (f.episode_id !== undefined ? f.episode_id : f.episode));
-    $("frame-info").textContent = epName + " · step " + (f.index !== undefined ? f.index : "?") + " · frame " + id;
+    $("frame-info").textContent = f.episode.name + " · step " + f.index + " · frame " + id;
     show("frame");
-    const c = f.consensus || {};
     const reasons = { tie: "tied votes", unsure: "too many “unsure”", stuck: "stuck" };
-    const reason = item.reason || c.reason;
-    $("r-reason").textContent = reasons[reason] || reason || "in review";
+    const reason = item.reason;
+    $("r-reason").textContent = reasons[reason] || reason;
     showStuck(reason === "stuck" ? item : null);
-    const counts = f.distribution || c.counts || item.counts || {};
+    const counts = f.consensus.counts;
     const total = Object.values(counts).reduce((s, v) => s + Number(v || 0), 0);
     const dist = $("r-dist");
     dist.replaceChildren();
@@ -64,16 +61,15 @@
       el("span", { class: "num", text: String(n) }))));
     const votes = $("r-votes");
     votes.replaceChildren();
-    (f.votes || []).forEach((v) => votes.appendChild(el("div", { class: "vote" },
-      chip(v.label), el("span", { class: "who", text: v.user || v.name || v.annotator || "?" }),
+    f.votes.forEach((v) => votes.appendChild(el("div", { class: "vote" },
+      chip(v.label), el("span", { class: "who", text: v.user }),
       v.simulated ? el("span", { class: "badge sim", text: "simulated" }) : null,
       v.mode === "timeline" ? el("span", { class: "badge", text: "timeline" }) : null)));
-    if (!(f.votes || []).length) votes.appendChild(el("div", { class: "small muted", text: fmt.int(f.n_votes) + " votes (names hidden)" }));
-    const episodeId = f.episode_id !== undefined ? f.episode_id : (f.episode && f.episode.id);
-    $("btn-timeline").href = "/projects/" + P + "/timeline" + (episodeId !== undefined ? "?episode=" + encodeURIComponent(episodeId) : "");
+    if (!f.votes.length) votes.appendChild(el("div", { class: "small muted", text: "no votes yet" }));
+    $("btn-timeline").href = "/projects/" + P + "/timeline?episode=" + encodeURIComponent(f.episode.id);
     const strip = $("filmstrip");
     strip.replaceChildren();
-    (f.neighbours || []).forEach((n) => strip.appendChild(el("div", { class: "thumb" + (n.id === id || n.current ? " current" : "") },
+    f.neighbours.forEach((n) => strip.appendChild(el("div", { class: "thumb" + (n.current ? " current" : "") },
       el("img", { src: n.image_url, alt: "" }), el("span", { class: "idx", text: String(n.index) }))));
   }
 
@@ -84,7 +80,7 @@
     $("r-stuck-why").textContent = "It has " + item.n_votes + " of its " + item.k + " votes and " + item.why + ".";
     const box = $("r-reassign");
     box.replaceChildren();
-    (item.skipped_by || []).forEach((name) => box.appendChild(el("button", {
+    item.skipped_by.forEach((name) => box.appendChild(el("button", {
       type: "button", class: "btn small", "data-reassign": name, text: "Give back to " + name,
       onclick: () => act(() => api("POST", "/api/frames/" + encodeURIComponent(item.id) + "/reassign", { user: name }),
         "Frame " + item.id + " goes back to " + name + "'s queue."),
@@ -129,9 +125,9 @@
   async function loadQueue() {
     try {
       const raw = await api("GET", "/api/projects/" + P + "/review");
-      state.queue = Array.isArray(raw) ? raw : raw.frames || raw.items || [];
+      state.queue = raw.frames;
       state.at = 0;
-      $("r-left").textContent = fmt.int(raw.total !== undefined ? raw.total : state.queue.length);
+      $("r-left").textContent = fmt.int(raw.total);
       if (!state.queue.length) { show("done"); return; }
       await showFrame(state.queue[0]);
     } catch (err) {

@@ -23,25 +23,25 @@
     busy: false,
   };
 
-  // ---- adapters ----
+  // ---- adapters: the API's fields (app/schemas/episodes.py, projects.py) ----
   function normEpisodeFrames(raw) {
-    return (raw.frames || []).map((f) => ({
-      id: f.id !== undefined ? f.id : f.frame_id,
-      index: f.index !== undefined ? f.index : f.step,
-      imageUrl: f.image_url || f.url,
-      mine: f.my_vote !== undefined ? f.my_vote : (f.mine !== undefined ? f.mine : null),
+    return raw.frames.map((f) => ({
+      id: f.id,
+      index: f.index,
+      imageUrl: f.image_url,
+      mine: f.my_vote,
       // All k votes cast by others: a timeline segment cannot add this annotator's vote here.
-      full: !!f.full && !f.my_vote,
-    })).sort((a, b) => a.index - b.index);
+      full: f.full && !f.my_vote,
+    }));  // in step order
   }
   function normEpisodeRow(e) {
-    return { id: e.id, name: e.name || ("episode " + e.id), nFrames: e.frames, myVotes: e.my_votes,
+    return { id: e.id, name: e.name, nFrames: e.frames, myVotes: e.my_votes,
       votes: e.votes, votesNeeded: e.votes_needed };
   }
   // Votes per minute by mode from GET /api/projects/{p}: "votes_per_minute" (every person in the project, active
   // time only) and "progress.votes_per_minute" (the caller's own).
   function ratesFrom(r) {
-    return r ? { frame: r.frame === undefined ? null : r.frame, timeline: r.timeline === undefined ? null : r.timeline } : null;
+    return r ? { frame: r.frame, timeline: r.timeline } : null;
   }
 
   // ---- segments ----
@@ -214,9 +214,9 @@
     const sel = $("ep-select");
     sel.replaceChildren();
     state.episodes.forEach((e) => {
-      const done = e.nFrames !== undefined && e.myVotes !== undefined && e.myVotes >= e.nFrames;
+      const done = e.myVotes >= e.nFrames;
       sel.appendChild(el("option", { value: String(e.id), selected: state.episode && e.id === state.episode.id,
-        text: e.name + (e.nFrames !== undefined && e.nFrames !== null ? " · you " + (e.myVotes || 0) + "/" + e.nFrames : "") + (done ? " ✓" : "") }));
+        text: e.name + " · you " + e.myVotes + "/" + e.nFrames + (done ? " ✓" : "") }));
     });
   }
 
@@ -232,11 +232,11 @@
   async function openEpisode(id) {
     try {
       const raw = await api("GET", "/api/episodes/" + encodeURIComponent(id));
-      if (raw.project !== undefined && raw.project !== page.project) {
+      if (raw.project !== page.project) {
         showEmpty("Not an episode of this project", "Episode " + id + " belongs to project " + raw.project + ".");
         return;
       }
-      state.episode = { id: raw.id !== undefined ? raw.id : id, name: raw.name, length: raw.length, frames: normEpisodeFrames(raw) };
+      state.episode = { id: raw.id, name: raw.name, length: raw.length, frames: normEpisodeFrames(raw) };
       state.starts = new Map([[0, null]]);
       state.cursor = 0;
       state.saved = false;
@@ -329,7 +329,7 @@
           ? "Timeline mode: " + fmt.fixed(r.timeline / r.frame, 1) + "× the votes per minute of frame-by-frame labelling (everyone's votes in this project, active time only)."
           : "Measured over everyone's votes in this project (active time only) once both modes have votes.";
       }
-      const mine = ratesFrom((p.progress || {}).votes_per_minute);
+      const mine = ratesFrom(p.progress.votes_per_minute);
       if (mine && (mine.frame || mine.timeline)) {
         $("rate-mine").textContent = "You: " + fmt.fixed(mine.timeline, 0) + " votes / min in timeline mode, " +
           fmt.fixed(mine.frame, 0) + " frame by frame.";
