@@ -572,7 +572,7 @@ def bench_loop(kind: str, workers_list: list[int], annotators_list: list[int], t
             base = dataclasses.replace(Settings.from_env(), data_dir=data_dir, database_url=template_url, demo=False)
             tokens = prepare(base, store, "load", max(annotators_list), every=1, k=k)
             sizes = [p.stat().st_size for p in base.frames_dir.rglob("*.*")]
-            image = {"files": len(sizes), "mean_bytes": int(np.mean(sizes)) if sizes else 0,
+            files = {"files": len(sizes), "mean_bytes": int(np.mean(sizes)) if sizes else 0,
                      "format": sorted({p.suffix for p in base.frames_dir.rglob("*.*")})}
             for workers in workers_list:
                 with database_copy(kind, template_url, f"w{workers}") as url:
@@ -585,7 +585,7 @@ def bench_loop(kind: str, workers_list: list[int], annotators_list: list[int], t
                                 print(f"{kind}: --workers {workers}, {n} annotators, think {think} s ...", flush=True)
                                 row = loop_point(server, db, tokens, n, think, duration, len(rows), history, k)
                                 rows.append({"db": kind, "workers": workers, "frames": frames, "k": k,
-                                             "image": image, **row})
+                                             "image_files": files, **row})
                                 if on_row is not None:
                                     on_row(rows[-1])
     finally:
@@ -673,7 +673,7 @@ def _pp(stats: dict) -> str:
 
 
 def loop_table(rows: list[dict], command: str) -> str:
-    image = rows[0]["image"] if rows else {}
+    image = rows[0]["image_files"] if rows else {}
     lines = [
         f"Closed loop (GET next, GET image, PUT vote), `{command}`: each annotator a thread with its own token and "
         f"connection, k={rows[0]['k'] if rows else 3}, {rows[0]['frames'] if rows else 0} frames "
