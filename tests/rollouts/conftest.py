@@ -19,6 +19,7 @@ from tests.jobs.conftest import (  # noqa: F401
     toy_store,
     wait_finished,
     worker,
+    worker_process,
 )
 
 # Rollout episodes are cut short: enough control steps for every mode to call the policy and the classifier.

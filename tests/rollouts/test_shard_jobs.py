@@ -10,7 +10,7 @@ from app.core.config import Settings
 from app.core.db import Database
 from app.jobs.service import get_job, list_jobs
 from tests.app.conftest import client_for
-from tests.jobs.conftest import wait_for, worker_process  # noqa: F401  (a fixture)
+from tests.jobs.conftest import wait_for
 from tests.rollouts.conftest import MAX_STEPS, wait_finished
 
 SMALL = {"modes": "max,adaptive,random", "episodes": 2, "inference_seeds": [0, 1], "vector": 1,
