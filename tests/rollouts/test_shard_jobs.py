@@ -123,3 +123,30 @@ def test_a_worker_killed_mid_shard_loses_only_that_shard(app, db: Database, sett
     result = _result(settings, job["id"])
     assert [(e["sample_seed"], e["seed"]) for e in result["modes"]["max"]["episodes"]] == \
         [(0, 100000 + i) for i in range(4)]
+
+
+def test_the_cli_submits_a_sharded_rollout_when_a_worker_is_up(db: Database, settings: Settings, worker,
+                                                                policy_id: str, monkeypatch, tmp_path) -> None:
+    """`dasip rollout --ckpt pol-... --shards 2` with a live worker: a sharded job on the queue, its result
+    copied to --json."""
+    from typer.testing import CliRunner
+
+    from app.cli import commands_rollout  # noqa: F401  (registers the command)
+    from app.cli.groups import root
+    from app.core.config import reset_settings_cache
+
+    for key, value in (("DASIP_DATA_DIR", str(settings.data_dir)), ("DASIP_DATABASE_URL", settings.database_url),
+                       ("DASIP_QUEUE_URL", settings.queue_url), ("DASIP_QUEUE_NAME", settings.extra["queue_name"])):
+        monkeypatch.setenv(key, value)
+    reset_settings_cache()
+    worker(threads=1)
+    out = tmp_path / "r.json"
+    res = CliRunner().invoke(root, ["rollout", "--ckpt", policy_id, "--modes", "max", "--episodes", "2",
+                                    "--vector", "1", "--max-steps", str(MAX_STEPS), "--shards", "2", "--json",
+                                    str(out), "--quiet"], catch_exceptions=False)
+    reset_settings_cache()
+    assert res.exit_code == 0, res.output
+    result = json.loads(out.read_text())
+    assert len(result["shards"]) == 2 and result["checkpoint"]["policy"] == policy_id
+    jobs = list_jobs(db, kind="rollout")
+    assert len(jobs) == 1 and jobs[0]["params"]["shards"] == 2 and len(list_jobs(db, parent=jobs[0]["id"])) == 2
