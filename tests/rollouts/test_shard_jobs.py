@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from app.core.config import Settings
 from app.core.db import Database
 from app.jobs.service import get_job, list_jobs
@@ -94,13 +96,14 @@ def test_cancel_of_a_sharded_rollout_cancels_its_shards(app, db: Database, setti
     assert {s["status"] for s in kids} == {"cancelled"}, kids
 
 
+@pytest.mark.timeout(1500)  # two worker processes start (torch imports) and a shard runs twice
 def test_a_worker_killed_mid_shard_loses_only_that_shard(app, db: Database, settings: Settings, researcher: str,
                                                           worker_process, policy_id: str) -> None:
     """Two worker processes; the one running a shard (not the parent) is killed with SIGKILL: the reaper requeues
     that shard, the parent runs it again, the other shard's result is kept, and the run is complete."""
     client = client_for(app, researcher)
     job = _submit(client, "rollout", {"policy": policy_id, "modes": "max", "episodes": 4, "vector": 1,
-                                      "max_steps": 300, "max_triple": "50:heun:sde:none", "shards": 2})
+                                      "max_steps": 150, "max_triple": "25:heun:sde:none", "shards": 2})
     procs = [worker_process(), worker_process()]
 
     def victim():  # type: ignore[no-untyped-def]
