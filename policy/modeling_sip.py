@@ -343,11 +343,20 @@ class SIPPolicy(nn.Module):
     def act(self, obs_history: Any, triple: Any, generator: torch.Generator | None = None) -> tuple[np.ndarray, int]:
         """obs_history (B, To, S) array, or a dict with "state" / "image" histories -> (actions (B, Ta, A), nfe).
 
-        The actions are float32 numpy, unnormalised, to be executed in order starting at the current step.
+        The actions are float32 numpy, unnormalised, to be executed in order starting at the current step;
+        Ta is the triple's horizon (`10:euler:ode@4`: 4 actions), else the config's n_action_steps.
         """
+        from policy.triple import Triple
+
+        triple = Triple.parse(triple)
+        n = triple.actions_for(self.config.n_action_steps)
+        most = max_action_steps(self.config.horizon, self.config.n_obs_steps)
+        if n > most:
+            raise ValueError(f"triple {triple}: {n} actions per call, this checkpoint executes at most {most} "
+                             f"(horizon {self.config.horizon}, {self.config.n_obs_steps} observed steps)")
         chunk, nfe = self.sample_chunk(obs_history, triple, generator)
         start = self.config.first_action
-        return chunk[:, start : start + self.config.n_action_steps], nfe
+        return chunk[:, start : start + n], nfe
 
     def with_action_steps(self, n: int | None) -> SIPPolicy:
         """This network executing `n` actions per call (None: as trained); shares the weights, never copies them.

@@ -58,7 +58,7 @@ from typing import Any
 
 import torch
 
-from policy.runtime.config import CalibrationConfig
+from policy.runtime.config import CalibrationConfig, CheckpointInfo, check_horizons
 from policy.runtime.controller import ClassifierSource, Controller, OracleSource
 from policy.runtime.errors import RuntimeConfigError
 from policy.runtime.journal import RunJournal, run_key, tensor_digest
@@ -178,7 +178,7 @@ def back_off(chosen: dict[str, Triple], base: Mapping[str, Triple], max_t: Tripl
 
 
 def flat_search(grid: Sequence[Triple], combined: Mapping[str, Any],
-                evaluate: Callable[[Triple, bool], Mapping[str, Any]]) -> dict[str, Any]:
+                evaluate: Callable[[Triple, bool], Mapping[str, Any]], default_actions: int = 1) -> dict[str, Any]:
     """The cheapest single triple that passes the floor with every label mapped to it, compared with the
     calibrated mapping's whole run (`combined`) on NFE per episode (NFE per call x calls per episode).
 
@@ -186,11 +186,17 @@ def flat_search(grid: Sequence[Triple], combined: Mapping[str, Any],
     that passes is then run on every episode (`full`), because an early stop keeps the quick successes and
     would understate its calls per episode. Candidates are tried cheapest first while their NFE per call is
     below twice the mapping's: a uniform budget dearer per call would have to finish episodes in half the
-    calls to tie. `won`: the flat mapping costs no more, so the classifier adds nothing for this policy."""
+    calls to tie. `won`: the flat mapping costs no more, so the classifier adds nothing for this policy.
+    A grid triple with its own horizon counts its NFE per call scaled by default_actions / its actions (a call
+    that executes twice the actions is made about half as often), for the order and the limit alike."""
     mapping_cost = float(combined["nfe_per_call"]) * float(combined["calls_per_episode"])
     limit = 2 * float(combined["nfe_per_call"])
+
+    def per_call(t: Triple) -> float:  # NFE per call at the default horizon's call rate
+        return t.nfe * default_actions / t.actions_for(default_actions)
     tried: list[dict[str, Any]] = []
-    for t in sorted({t for t in grid if t.nfe < limit}, key=lambda t: (t.nfe, t.mode == "sde", t.last, str(t))):
+    for t in sorted({t for t in grid if per_call(t) < limit},
+                    key=lambda t: (per_call(t), t.mode == "sde", t.last, str(t))):
         r = evaluate(t, False)
         tried.append({"triple": str(t), "nfe": t.nfe, **{k: v for k, v in r.items() if k != "label_calls"}})
         if not r["passed"]:
@@ -206,6 +212,38 @@ def flat_search(grid: Sequence[Triple], combined: Mapping[str, Any],
     return {"triple": None, "cost_nfe_per_episode": None, "mapping_cost_nfe_per_episode": mapping_cost,
             "won": False, "tried": tried,
             "note": "no single triple below twice the mapping's NFE per call passed the floor"}
+
+
+def _nfe_per_episode(run: Mapping[str, Any]) -> float:
+    return float(run["nfe_per_call"]) * float(run["calls_per_episode"])
+
+
+def horizon_search(chosen: dict[str, Triple], horizons: Sequence[int], calls_at_max: Mapping[str, int],
+                   combined: Mapping[str, Any], whole: Callable[[Mapping[str, Triple], str], Mapping[str, Any]],
+                   ) -> tuple[Mapping[str, Any], list[dict[str, Any]]]:
+    """Each label's execution horizon, in place: labels in order of their calls in the all-max run (most
+    first: the biggest savings), each horizon of `horizons` longest first (fewest calls); a whole-mapping run
+    with the label at that horizon is kept when it passes the floor at less NFE per episode than the current
+    mapping's run, and the label's search ends there. Bounded: at most labels x horizons whole runs. Labels
+    the all-max run never produced are not tried (nothing can be learned about them). 0 in `horizons`
+    stands for the policy's default. Returns the last kept whole run and every step tried."""
+    steps: list[dict[str, Any]] = []
+    labels = sorted((lab for lab in chosen if calls_at_max.get(lab, 0) > 0), key=lambda lab: -calls_at_max[lab])
+    for lab in labels:
+        for n in sorted(set(horizons), reverse=True):
+            cand = chosen[lab].with_action_steps(n)
+            if cand == chosen[lab]:
+                continue
+            r = whole({**chosen, lab: cand}, f"horizon: {lab} -> {cand}, all labels")
+            cheaper = _nfe_per_episode(r) < _nfe_per_episode(combined)
+            kept = bool(r["passed"]) and cheaper
+            steps.append({"label": lab, "from": str(chosen[lab]), "to": str(cand),
+                          **{k: v for k, v in r.items() if k != "label_calls"},
+                          "nfe_per_episode": _nfe_per_episode(r), "cheaper": cheaper, "kept": kept})
+            if kept:
+                chosen[lab], combined = cand, r
+                break
+    return combined, steps
 
 
 def floor_of(n_success: int, n: int, tolerance: float, margin_se: float) -> float:
@@ -265,6 +303,10 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
         torch.set_num_threads(c.threads)
     base = dict(plan.clf_mappings[classifier.name]) if classifier else dict(plan.run_mapping)
     max_t = plan.max_triple
+    default_actions = int(plan.policy.config.n_action_steps)
+    check_horizons(plan, CheckpointInfo.of(plan.policy.config), c.horizons)
+    # a horizon equal to the policy's default is the default (one run, one name)
+    horizons = [0 if n == default_actions else n for n in (c.horizons or [])]
     grid = [Triple.parse(t) for t in c.grid] if c.grid is not None else list(ABLATION_GRID)
     tell = progress or (lambda fraction, message: None)
     seeds = list(val)
@@ -353,7 +395,10 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
             cands = _candidates(grid, base[lab], max_t)
             entry: dict[str, Any] = {"base": str(base[lab]), "observed_calls": observed, "share": share,
                                      "skipped": False, "tried": []}
-            if observed == 0:
+            if not c.search_triples:
+                chosen[lab] = base[lab]
+                entry["reason"] = "search_triples off: the base triple is kept"
+            elif observed == 0:
                 chosen[lab] = base[lab]
                 entry["reason"] = "never produced on the validation seeds at max: the base triple is kept"
             elif share < c.min_share:
@@ -373,6 +418,7 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
             evidence[lab] = entry
             labels_left -= 1
         combined = backoff = flat = None
+        horizon_steps: list[dict[str, Any]] | None = None
         if c.verify:
             def whole(mapping: Mapping[str, Triple], what: str) -> dict[str, Any]:
                 r = run(mapping, what)  # every episode: the whole mapping's success is reported, not just a verdict
@@ -389,13 +435,23 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
                 evidence[step["label"]]["chosen"] = step["to"]
                 evidence[step["label"]]["reason"] = ("backed off: the whole mapping fell below the floor on the "
                                                      "validation seeds")
+            if horizons and combined is not None and combined["passed"]:
+                labels_left = 1  # the horizon runs' number depends on their results
+                combined, horizon_steps = horizon_search(chosen, horizons, baseline["label_calls"], combined, whole)
+                labels_left = 0
+                for step in horizon_steps:
+                    if step["kept"]:
+                        evidence[step["label"]]["chosen"] = step["to"]
+                        evidence[step["label"]]["reason"] += (f"; horizon {step['to']}: passes the floor at less "
+                                                              "NFE per episode")
             if c.flat and combined is not None:
                 def every_label(t: Triple, full: bool) -> dict[str, Any]:
                     if full:
                         return whole(dict.fromkeys(labels, t), f"every label -> {t}, all episodes")
                     return run(dict.fromkeys(labels, t), f"every label -> {t}", floor)
 
-                flat = flat_search(grid, combined, every_label)
+                flat_grid = [*grid, *(t.with_action_steps(n) for n in horizons for t in grid)]
+                flat = flat_search(flat_grid, combined, every_label, default_actions)
                 if flat["won"]:
                     chosen = dict.fromkeys(labels, Triple.parse(flat["triple"]))
                     for entry in evidence.values():
@@ -414,12 +470,13 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
         "seeds": {"validation": seeds, "sample_seeds": plan.inference_seeds,
                   "test_avoided": [test.start, test.stop - 1] if len(test) else []},
         "tolerance": c.tolerance, "min_share": c.min_share, "margin_se": c.margin_se,
+        "horizon_candidates": c.horizons, "search_triples": c.search_triples,
         "backoff_slack": c.backoff_slack, "floor": floor,
         "needed_successes": _needed(floor, total), "episodes_per_run": total,
         "base_mapping": {k: str(v) for k, v in base.items()}, "max_triple": str(max_t),
         "grid": [str(t) for t in grid],
         "mapping": {k: str(v) for k, v in chosen.items()},
-        "baseline": baseline, "labels": evidence, "combined": combined, "backoff": backoff, "flat": flat,
+        "baseline": baseline, "labels": evidence, "combined": combined, "backoff": backoff, "horizons": horizon_steps, "flat": flat,
         "options": {"confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing, "hold": c.hold,
                     "hold_up": c.hold_up, "frame_size": c.frame_size,
                     "action_steps": plan.policy.config.n_action_steps, **plan.escalation()},

@@ -90,6 +90,25 @@ Escalation = Annotated[
                               {"type": "object", "additionalProperties": {"type": "integer", "minimum": 1}}]}),
 ]
 Seed = Annotated[int, Field(ge=0, le=SEED_MAX)]
+ActionSteps = Annotated[int, Field(ge=1, le=64)]
+
+
+def _horizons(value: Any) -> Any:
+    if isinstance(value, str):  # "8,15" from a form or the CLI
+        try:
+            return [int(v) for v in value.split(",") if v.strip()]
+        except ValueError:
+            raise ValueError(f"expected comma-separated actions per call (e.g. 8,15), got {value!r}") from None
+    return _seeds(value)
+
+
+def _distinct(values: list[int] | None) -> list[int] | None:
+    if values is not None and len(set(values)) != len(values):
+        raise ValueError(f"repeated values in {values}")
+    return values
+
+
+Horizons = Annotated[list[ActionSteps], BeforeValidator(_horizons)]
 Triples = Annotated[list[TripleText], BeforeValidator(_listed)]
 Modes = Annotated[str, BeforeValidator(lambda v: ",".join(mode_items(v)))]
 
@@ -164,6 +183,15 @@ class RolloutConfig(RunSettings):
     video_episodes: int | None = Field(None, ge=0, le=10000,
                                        description="videos per mode (first inference seed); empty: all")
     record_phase: bool = Field(True, description="log the oracle phase at every control step (all modes)")
+    frontier_action_steps: Horizons | None = Field(
+        None, min_length=1, max_length=8,
+        description="the frontier mode also runs every grid triple at each of these actions per call (e.g. 15: "
+                    "fixed:T@15 beside fixed:T at the policy's default)")
+
+    @field_validator("frontier_action_steps")
+    @classmethod
+    def _frontier_distinct(cls, values: list[int] | None) -> list[int] | None:
+        return _distinct(values)
 
 
 class CalibrationConfig(RunSettings):
@@ -189,6 +217,18 @@ class CalibrationConfig(RunSettings):
     verify: bool = Field(True, description="finally run the whole new mapping once (and back off if it fails)")
     flat: bool = Field(True, description="also try one triple for every label (needs verify): when that is as "
                                          "cheap, the mapping returned is flat and the classifier adds nothing")
+    horizons: Horizons | None = Field(
+        None, min_length=1, max_length=4,
+        description="actions per call a label may get besides the policy's default (e.g. 15): after the triples, "
+                    "each label tries each horizon in a whole-mapping run; kept when it passes the floor at less "
+                    "NFE per episode (needs verify)")
+    search_triples: bool = Field(True, description="search each label's triple; off: keep the base mapping's "
+                                                   "triples (a horizon-only calibration)")
+
+    @field_validator("horizons")
+    @classmethod
+    def _horizons_distinct(cls, values: list[int] | None) -> list[int] | None:
+        return _distinct(values)
 
     @field_validator("grid")
     @classmethod
@@ -204,6 +244,8 @@ class CalibrationConfig(RunSettings):
         if len(test) and val.start < test.stop and test.start < val.stop:
             raise FieldError("seed", f"validation seeds {val.start}..{val.stop - 1} overlap the test seeds "
                                      f"{test.start}..{test.stop - 1}; calibrate on other seeds")
+        if self.horizons and not self.verify:
+            raise FieldError("horizons", "a label's horizon is tried in whole-mapping runs, which need verify")
         if self.min_share > 0 and not self.verify:
             raise FieldError("min_share", "skipping a rare label's search needs the whole-mapping check (verify), "
                                           "which is what decides its triple")
@@ -315,8 +357,31 @@ def plan_run(cfg: RunSettings, classifiers: Sequence[ClassifierInfo], checkpoint
         check_escalate(escalate, list(mapping), f"the mapping of classifier {name!r}")
     esc_t = Triple.parse(cfg.escalate_triple) if cfg.escalate_triple is not None else max_t
     run_modes = modes if modes is not None else getattr(cfg, "modes", "max")
-    planned = parse_modes(run_modes, names)
-    return RunPlan(planned, run_mapping, max_t, clf_mappings, escalate, esc_t)
+    planned = parse_modes(run_modes, names, getattr(cfg, "frontier_action_steps", None) or ())
+    plan = RunPlan(planned, run_mapping, max_t, clf_mappings, escalate, esc_t)
+    if checkpoint is not None:
+        check_horizons(plan, checkpoint, [] if isinstance(cfg, RolloutConfig) else getattr(cfg, "horizons", None))
+    return plan
+
+
+def check_horizons(plan: RunPlan, checkpoint: CheckpointInfo, extra: Sequence[int] | None = None) -> None:
+    """Every triple's actions per call (and every extra horizon) fit the checkpoint's chunk, named by where it
+    was given: 'mapping entry 'I': 1:euler:ode@20 executes 20 actions per call; this checkpoint ...'."""
+    if not checkpoint.horizon or not checkpoint.n_obs_steps:
+        return
+    most = max_action_steps(int(checkpoint.horizon), int(checkpoint.n_obs_steps))
+    why = f"this checkpoint executes at most {most} (horizon {checkpoint.horizon}, {checkpoint.n_obs_steps} observed steps)"
+    named: list[tuple[str, Triple | None]] = [("max_triple", plan.max_triple), ("escalate_triple", plan.escalate_triple)]
+    for name, mapping in {"": plan.run_mapping, **plan.clf_mappings}.items():
+        where = "mapping" if not name else f"classifier {name!r}: mapping"
+        named += [(f"{where} entry {k!r}", t) for k, t in mapping.items()]
+    named += [("modes", m.triple) for m in plan.modes]
+    for where, t in named:
+        if t is not None and t.action_steps > most:
+            raise RuntimeConfigError(f"{where}: {t} executes {t.action_steps} actions per call; {why}")
+    for n in extra or ():
+        if n > most:
+            raise RuntimeConfigError(f"horizons: {n} actions per call; {why}")
 
 
 def check_checkpoint(cfg: RunSettings, checkpoint: CheckpointInfo, *, check_tasks: bool = True) -> None:

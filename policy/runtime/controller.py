@@ -9,6 +9,12 @@ raw label and its confidence, whether the fallback or the escalation fired, the 
 and the episode's share of the frame-render, classifier and policy wall time. The episode's log keeps them as one
 list per field (LOG_KEYS), the form the rollout results store.
 
+The execution horizon: a triple may carry its own actions per call (`5:euler:ode:euler@15`); a call made under
+it executes that many actions of its chunk (fewer if the episode ends), a triple without one the policy's
+n_action_steps. The label source is consulted at every policy call and only there: a chunk started under one
+label runs to its end even if the scene has changed meanwhile, so a label's horizon is a promise that its
+states tolerate that many open-loop actions (a longer horizon saves calls, a shorter one reacts sooner).
+
 Escalation (`escalate`, label -> n): an episode whose label stays L for more than n control steps in a row gets
 `escalate_triple` (default: the max triple) until its label changes. Why: a label that overstays contradicts
 what it means or says the policy is stuck. On Push-T, End during a running episode is such a label (the
@@ -33,6 +39,7 @@ import torch
 from policy.runtime.config import check_escalate, parse_escalate
 from policy.runtime.errors import RuntimeConfigError
 from policy.runtime.grouping import episode_generator, group_by_triple, sample_group
+from policy.runtime.modes import max_triple_of
 from policy.runtime.protocol import Classifier
 from policy.runtime.smoothing import LabelSmoother
 from policy.triple import Triple
@@ -114,8 +121,8 @@ class RandomSource:
         return SourceOutput(None, labels, [0.0] * len(episodes), 0.0)
 
 
-LOG_KEYS = ("t", "label", "raw_label", "confidence", "fallback", "escalated", "phase", "triple", "nfe", "batch",
-            "frame_s", "classifier_s", "policy_s", "sim_s")
+LOG_KEYS = ("t", "label", "raw_label", "confidence", "fallback", "escalated", "phase", "triple", "nfe", "actions",
+            "batch", "frame_s", "classifier_s", "policy_s", "sim_s")
 
 
 @dataclass
@@ -131,6 +138,7 @@ class Decision:
     escalated: bool = False  # the label overstayed: the escalation triple
     phase: str | None = None  # the oracle phase, when recorded
     nfe: int = 0
+    actions: int = 0  # actions the call returned to execute (its horizon; the episode may end sooner)
     batch: int = 0  # episodes in the sampler call
     frame_s: float = 0.0
     classifier_s: float = 0.0  # share of the batched classifier call
@@ -141,7 +149,7 @@ class Decision:
         return {"t": self.t, "label": self.label, "raw_label": self.raw_label,
                 "confidence": None if self.confidence is None else round(self.confidence, 4),
                 "fallback": self.fallback, "escalated": self.escalated, "phase": self.phase,
-                "triple": str(self.triple), "nfe": self.nfe, "batch": self.batch, "frame_s": self.frame_s,
+                "triple": str(self.triple), "nfe": self.nfe, "actions": self.actions, "batch": self.batch, "frame_s": self.frame_s,
                 "classifier_s": self.classifier_s, "policy_s": self.policy_s, "sim_s": 0.0}
 
 
@@ -211,8 +219,7 @@ class Controller:
         self.source = source
         self.mapping = dict(mapping or {})
         self.fixed = fixed
-        self.max_triple = max_triple or (max(self.mapping.values(), key=lambda t: (t.nfe, t)) if self.mapping
-                                         else fixed)
+        self.max_triple = max_triple or (max_triple_of(self.mapping) if self.mapping else fixed)
         self.threshold = None if confidence_threshold is None else float(confidence_threshold)
         self.smoothing = smoothing
         self.hold, self.hold_up = hold, hold_up
@@ -222,10 +229,24 @@ class Controller:
         check_escalate(self.escalate, list(self.mapping))
         self.escalate_triple = escalate_triple or self.max_triple
         cfg = policy.config
+        self.default_actions = int(cfg.n_action_steps)
+        self._check_horizons(cfg)
         self.keys = (["state"] if cfg.obs_type == "state" or cfg.use_state_with_image else []) + (
             ["image"] if cfg.obs_type == "image" else [])
         # check the smoothing options once, before any episode runs
         self._make_smoother()
+
+    def _check_horizons(self, cfg: Any) -> None:
+        """Every triple this controller can use executes at most what the policy's chunk holds."""
+        most = int(cfg.horizon) - int(cfg.n_obs_steps) + 1
+        named = [(f"mapping entry {k!r}", t) for k, t in self.mapping.items()]
+        named += [("fixed triple", self.fixed), ("max triple", self.max_triple), ("escalate triple",
+                                                                                self.escalate_triple)]
+        for where, t in named:
+            if t is not None and t.action_steps > most:
+                raise RuntimeConfigError(f"{where}: {t} executes {t.action_steps} actions per call; this checkpoint "
+                                         f"executes at most {most} (horizon {cfg.horizon}, {cfg.n_obs_steps} "
+                                         "observed steps)")
 
     def _make_smoother(self) -> LabelSmoother | None:
         if self.source is None or getattr(self.source, "kind", "") != "classifier":
@@ -301,12 +322,14 @@ class Controller:
         actions: list[np.ndarray | None] = [None] * n
         groups = list(group_by_triple(triples).values()) if self.batched else [[i] for i in range(n)]
         for rows in groups:
-            res = sample_group(self.policy, _take(obs, rows), triples[rows[0]],
-                               [episodes[i].generator for i in rows])
+            # one call for rows that differ only in horizon: the longest is sampled, each keeps its prefix
+            wants = [triples[i].actions_for(self.default_actions) for i in rows]
+            res = sample_group(self.policy, _take(obs, rows), triples[rows[0]].sampler,
+                               [episodes[i].generator for i in rows], action_steps=max(wants))
             for j, i in enumerate(rows):
-                actions[i] = res.actions[j]
+                actions[i] = res.actions[j][: wants[j]]
                 d = decisions[i]
-                d.policy_s, d.batch, d.nfe = res.wall_s / len(rows), len(rows), res.nfe
+                d.policy_s, d.batch, d.nfe, d.actions = res.wall_s / len(rows), len(rows), res.nfe, wants[j]
         return [a for a in actions if a is not None]
 
     def _obs_batch(self, episodes: Sequence[EpisodeState]) -> dict[str, np.ndarray]:

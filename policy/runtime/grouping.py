@@ -42,15 +42,24 @@ def _randn_rows(shape: tuple[int, ...], generators: Sequence[torch.Generator], d
 
 @dataclass
 class GroupResult:
-    actions: np.ndarray  # (B, n_action_steps, A) float32, environment units
+    actions: np.ndarray  # (B, action_steps, A) float32, environment units
     nfe: int  # network evaluations of the call (== triple.nfe; every row costs that much)
     wall_s: float  # wall time of the whole call (encode + sample + unnormalise)
 
 
-def sample_group(policy: Any, obs: Any, triple: Triple | str, generators: Sequence[torch.Generator]) -> GroupResult:
-    """One batched policy call for a group of episodes that share `triple` (row j uses generators[j])."""
+def sample_group(policy: Any, obs: Any, triple: Triple | str, generators: Sequence[torch.Generator],
+                 action_steps: int | None = None) -> GroupResult:
+    """One batched policy call for a group of episodes that share `triple` (row j uses generators[j]).
+
+    The call returns `action_steps` actions per row (default: the triple's horizon, else the policy's
+    n_action_steps). The whole chunk is sampled whatever that number, so rows that execute different
+    horizons can share one call and each keeps a prefix of its own chunk."""
     triple = Triple.parse(triple)
     cfg = policy.config
+    n = int(action_steps or triple.actions_for(cfg.n_action_steps))
+    if not 1 <= n <= cfg.horizon - cfg.first_action:
+        raise ValueError(f"{n} actions per call: this policy predicts {cfg.horizon - cfg.first_action} from the "
+                         f"current step (horizon {cfg.horizon}, {cfg.n_obs_steps} observed steps)")
     t0 = time.perf_counter()
     with torch.no_grad():
         cond = policy.encode(obs)
@@ -70,12 +79,13 @@ def sample_group(policy: Any, obs: Any, triple: Triple | str, generators: Sequen
         chunk = chunk.cpu().numpy().astype(np.float32)
     wall = time.perf_counter() - t0
     start = cfg.first_action
-    return GroupResult(chunk[:, start:start + cfg.n_action_steps], nfe, wall)
+    return GroupResult(chunk[:, start:start + n], nfe, wall)
 
 
 def group_by_triple(triples: Sequence[Triple]) -> dict[Triple, list[int]]:
-    """Row indices per distinct triple, in first-seen order (the order the calls are made in)."""
+    """Row indices per distinct sampler triple (the horizon stripped: rows that differ only in how many
+    actions they execute share a call), in first-seen order (the order the calls are made in)."""
     groups: dict[Triple, list[int]] = {}
     for i, t in enumerate(triples):
-        groups.setdefault(t, []).append(i)
+        groups.setdefault(t.sampler, []).append(i)
     return groups

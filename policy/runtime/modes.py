@@ -2,14 +2,15 @@
 
     max                every step the most expensive triple of the mapping (or the run's max_triple)
     min                every step 1 Euler ODE step (1:euler:ode:none)
-    fixed:T            every step triple T (e.g. fixed:10:heun:ode)
+    fixed:T            every step triple T (e.g. fixed:10:heun:ode; fixed:10:heun:ode@4 executes 4 actions a call)
     adaptive           one mode per classifier: its labels pick the triple (adaptive:NAME)
     oracle             the privileged phase from the simulator picks the triple
     random             one per reference: labels drawn from the reference run's label histogram (random:NAME)
     matched            one per reference: the single grid triple whose NFE is closest to the reference run's
                        mean NFE per call (matched:NAME)
     frontier           the fixed-budget frontier: one fixed:T mode per triple of FRONTIER_GRID (and max), so the
-                       summary can name the cheapest uniform budget that does as well as max
+                       summary can name the cheapest uniform budget that does as well as max; with the run's
+                       frontier_action_steps, each grid triple also at those actions per call (fixed:T@N)
 
 The reference of random/matched is each adaptive classifier, or the oracle run when no classifier is given.
 """
@@ -86,11 +87,13 @@ def mode_items(modes: str | Sequence[str]) -> list[str]:
     return items
 
 
-def parse_modes(modes: str | Sequence[str], classifiers: Sequence[str]) -> list[ModeSpec]:
+def parse_modes(modes: str | Sequence[str], classifiers: Sequence[str],
+                frontier_action_steps: Sequence[int] = ()) -> list[ModeSpec]:
     """'max,min,adaptive,oracle,random,matched,fixed:10:heun:ode' -> ModeSpecs in run order.
 
     Adaptive modes run first (random and matched need their label histograms and NFE), then the oracle, the
-    fixed budgets, and last random/matched.
+    fixed budgets, and last random/matched. `frontier_action_steps`: the frontier's grid also runs at each
+    of these actions per call (fixed:T@N), so the cheapest fixed setting is a triple and a horizon.
     """
     try:
         items = mode_items(modes)
@@ -118,7 +121,8 @@ def parse_modes(modes: str | Sequence[str], classifiers: Sequence[str]) -> list[
         if not any(m.kind == "max" for m in simple):
             simple.insert(0, ModeSpec("max", "max"))
         given = {m.triple for m in fixed}
-        fixed += [ModeSpec(f"fixed:{t}", "fixed", t) for t in FRONTIER_GRID if t not in given]
+        grid = [*FRONTIER_GRID, *(t.with_action_steps(n) for n in frontier_action_steps for t in FRONTIER_GRID)]
+        fixed += [ModeSpec(f"fixed:{t}", "fixed", t) for t in grid if t not in given]
     if wants["adaptive"] and not classifiers:
         raise RuntimeConfigError("modes: adaptive needs at least one classifier")
     refs: list[str] = []
@@ -161,4 +165,5 @@ def label_histogram(labels: Iterable[str | None]) -> dict[str, int]:
 
 
 def max_triple_of(mapping: Mapping[str, Triple]) -> Triple:
-    return max(mapping.values(), key=lambda t: (t.nfe, t))
+    """The mapping's costliest call, at the policy's default horizon (max compute is not a longer horizon)."""
+    return max(mapping.values(), key=lambda t: (t.nfe, t)).sampler

@@ -137,6 +137,8 @@ def _mode_summary(mode: Mapping[str, Any]) -> dict[str, Any]:
         "mean_max_coverage": mean_of("mean_max_coverage"), "mean_max_coverage_sd": sd_of("mean_max_coverage"),
         "mean_steps": float(np.mean([e["steps"] for e in episodes])) if episodes else None,
         "calls": calls, "calls_per_episode": calls / n_eps if n_eps else None,
+        # environment steps per policy call: the execution horizon as run (an episode's last chunk may be cut)
+        "actions_per_call": n_steps / calls if calls else None,
         "nfe_total": mean_of("nfe_total"), "nfe_total_sd": sd_of("nfe_total"),
         "nfe_per_episode": nfe / n_eps if n_eps else None, "nfe_per_call": nfe / calls if calls else None,
         "policy_s_total": mean_of("policy_s_total"), "policy_s_total_sd": sd_of("policy_s_total"),
@@ -269,8 +271,8 @@ def time_table(result: Mapping[str, Any]) -> str:
     summ = result["summary"]
     lines = [
         "| Mode | Compute (s) | Policy (s) | Classifier + frames (s) | Fold vs max (time) | NFE / episode "
-        "| NFE / call | Fold vs max (NFE) | Policy ms / call | Classifier share of cycle |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| Calls / episode | NFE / call | Fold vs max (NFE) | Policy ms / call | Classifier share of cycle |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name in summ["order"]:
         s = summ["modes"][name]
@@ -279,7 +281,7 @@ def time_table(result: Mapping[str, Any]) -> str:
         lines.append(
             f"| {s['title']} | {_pm(s['compute_s_total'], s['compute_s_total_sd'])} | {_f(s['policy_s_total'])} "
             f"| {_f(clf, '{:.3f}')} | {_fold(fold.get('compute_s'))} | {_f(s['nfe_per_episode'], '{:.0f}')} "
-            f"| {_f(s['nfe_per_call'], '{:.1f}')} | {_fold(fold.get('nfe'))} | {_f(s['policy_ms_per_call'], '{:.1f}')} "
+            f"| {_f(s['calls_per_episode'], '{:.1f}')} | {_f(s['nfe_per_call'], '{:.1f}')} | {_fold(fold.get('nfe'))} | {_f(s['policy_ms_per_call'], '{:.1f}')} "
             f"| {_f(None if s['classifier_share'] is None else 100 * s['classifier_share'], '{:.1f}%')} |")
     return "\n".join(lines) + "\n"
 
@@ -361,11 +363,13 @@ def frontier_table(result: Mapping[str, Any]) -> str:
         lines.append(f"| {modes[name]['title']} | " + " | ".join(_f(ms.get(k), "{:.2f}") for k in
                                                                  ("policy", "classifier", "frame", "sim")) + " |")
     lines += ["", "Every uniform budget of the run (the frontier's candidates):", "",
-              "| Budget | Success | Diff vs max (points) | NFE / call | NFE / episode | Within tolerance |",
-              "|---|---:|---:|---:|---:|:---:|"]
+              "| Budget | Success | Diff vs max (points) | NFE / call | Calls / episode | NFE / episode "
+              "| Within tolerance |",
+              "|---|---:|---:|---:|---:|---:|:---:|"]
     for c in front["candidates"]:
         lines.append(f"| {modes[c['mode']]['title']} | {_f(100 * c['success_rate'], '{:.1f}')}% "
                      f"| {c['diff_points']:+.1f} | {_f(c['nfe_per_call'], '{:.1f}')} "
+                     f"| {_f(modes[c['mode']]['calls_per_episode'], '{:.1f}')} "
                      f"| {_f(c['nfe_per_episode'], '{:.0f}')} | {'yes' if c['within'] else 'no'} |")
     return "\n".join(lines) + "\n"
 
@@ -416,7 +420,7 @@ def paper_tables(results: Sequence[Mapping[str, Any]]) -> str:
 MODE_COLUMNS = ("name", "title", "kind", "triple", "episodes", "inference_seeds", "n_success", "success_rate",
                 "success_sd", "success_diff_vs_max", "paired_ci95_low", "paired_ci95_high", "won_vs_max",
                 "lost_vs_max", "mcnemar_p", "mean_max_coverage", "nfe_total", "nfe_total_sd",
-                "nfe_per_episode", "nfe_per_call", "policy_s_total", "classifier_s_total", "frame_s_total",
+                "nfe_per_episode", "nfe_per_call", "calls_per_episode", "actions_per_call", "policy_s_total", "classifier_s_total", "frame_s_total",
                 "sim_s_total", "compute_s_total", "compute_s_total_sd", "policy_ms_per_call", "classifier_share",
                 "fold_nfe", "fold_compute_s", "compute_vs_oracle", "oracle_agreement", "fallback_rate",
                 "escalation_rate", "is_frontier", "nfe_fold_vs_frontier", "compute_fold_vs_frontier",

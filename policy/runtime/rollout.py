@@ -34,6 +34,7 @@ from policy.runtime.config import (
     RunPlan,
     RunSettings,
     check_checkpoint,
+    check_horizons,
     plan_run,
 )
 from policy.runtime.controller import ClassifierSource, Controller, EpisodeState, OracleSource, RandomSource
@@ -77,7 +78,9 @@ def _check(cfg: RunSettings, policy: Any, classifiers: Sequence[ClassifierSpec],
     infos = [spec.to_info() for spec in classifiers]
     plan = plan_run(cfg, infos, modes=modes, classifier_field=classifier_field, check_tasks=env_factory is None)
     loaded = load_policy(policy)  # after the checks that need no network
-    check_checkpoint(cfg, CheckpointInfo.of(loaded.config), check_tasks=env_factory is None)
+    info = CheckpointInfo.of(loaded.config)
+    check_checkpoint(cfg, info, check_tasks=env_factory is None)
+    check_horizons(plan, info)
     device = cfg.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"

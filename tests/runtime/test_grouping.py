@@ -81,11 +81,12 @@ def test_each_decision_is_one_row_of_the_stored_log() -> None:
     confidence, the triple as its string, sim_s left for the rollout loop)."""
     from policy.runtime.controller import LOG_KEYS, Decision
 
-    decision = Decision(12, Triple.parse("5:euler:ode"), label="N", raw_label="I", confidence=0.123456,
-                        fallback=True, phase="N", nfe=5, batch=2, frame_s=0.5, classifier_s=0.25, policy_s=1.0)
+    decision = Decision(12, Triple.parse("5:euler:ode@4"), label="N", raw_label="I", confidence=0.123456,
+                        fallback=True, phase="N", nfe=5, actions=4, batch=2, frame_s=0.5, classifier_s=0.25,
+                        policy_s=1.0)
     row = decision.log_row()
     assert tuple(row) == LOG_KEYS
     assert row == {"t": 12, "label": "N", "raw_label": "I", "confidence": 0.1235, "fallback": True,
-                   "escalated": False, "phase": "N", "triple": "5:euler:ode:none", "nfe": 5, "batch": 2,
+                   "escalated": False, "phase": "N", "triple": "5:euler:ode:none@4", "nfe": 5, "actions": 4, "batch": 2,
                    "frame_s": 0.5, "classifier_s": 0.25, "policy_s": 1.0, "sim_s": 0.0}
     assert Decision(0, Triple.parse("1:euler:ode")).log_row()["confidence"] is None
