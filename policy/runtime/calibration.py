@@ -304,7 +304,8 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
     base = dict(plan.clf_mappings[classifier.name]) if classifier else dict(plan.run_mapping)
     max_t = plan.max_triple
     default_actions = int(plan.policy.config.n_action_steps)
-    check_horizons(plan, CheckpointInfo.of(plan.policy.config), c.horizons)
+    check_horizons(plan, CheckpointInfo.of(plan.policy.config), c.horizons, override=c.mapping is not None,
+                   classifier_field="classifier")
     # a horizon equal to the policy's default is the default (one run, one name)
     horizons = [0 if n == default_actions else n for n in (c.horizons or [])]
     grid = [Triple.parse(t) for t in c.grid] if c.grid is not None else list(ABLATION_GRID)

@@ -360,21 +360,29 @@ def plan_run(cfg: RunSettings, classifiers: Sequence[ClassifierInfo], checkpoint
     planned = parse_modes(run_modes, names, getattr(cfg, "frontier_action_steps", None) or ())
     plan = RunPlan(planned, run_mapping, max_t, clf_mappings, escalate, esc_t)
     if checkpoint is not None:
-        check_horizons(plan, checkpoint, [] if isinstance(cfg, RolloutConfig) else getattr(cfg, "horizons", None))
+        check_horizons(plan, checkpoint, getattr(cfg, "horizons", None), override=override is not None,
+                       classifier_field=classifier_field)
     return plan
 
 
-def check_horizons(plan: RunPlan, checkpoint: CheckpointInfo, extra: Sequence[int] | None = None) -> None:
-    """Every triple's actions per call (and every extra horizon) fit the checkpoint's chunk, named by where it
-    was given: 'mapping entry 'I': 1:euler:ode@20 executes 20 actions per call; this checkpoint ...'."""
+def check_horizons(plan: RunPlan, checkpoint: CheckpointInfo, extra: Sequence[int] | None = None, *,
+                   override: bool = False, classifier_field: str = "classifiers") -> None:
+    """Every triple's actions per call (and every `extra` horizon) fit the checkpoint's chunk; an error starts
+    with the field it came from ('mapping: entry 'C': 2:euler:ode:none@20 executes 20 actions per call; ...').
+    `override`: the run mapping is the run's own `mapping` setting (else the classifiers' manifests')."""
     if not checkpoint.horizon or not checkpoint.n_obs_steps:
         return
     most = max_action_steps(int(checkpoint.horizon), int(checkpoint.n_obs_steps))
-    why = f"this checkpoint executes at most {most} (horizon {checkpoint.horizon}, {checkpoint.n_obs_steps} observed steps)"
+    why = (f"this checkpoint executes at most {most} (horizon {checkpoint.horizon}, {checkpoint.n_obs_steps} "
+           "observed steps)")
     named: list[tuple[str, Triple | None]] = [("max_triple", plan.max_triple), ("escalate_triple", plan.escalate_triple)]
-    for name, mapping in {"": plan.run_mapping, **plan.clf_mappings}.items():
-        where = "mapping" if not name else f"classifier {name!r}: mapping"
-        named += [(f"{where} entry {k!r}", t) for k, t in mapping.items()]
+    if override:
+        named += [(f"mapping: entry {k!r}", t) for k, t in plan.run_mapping.items()]
+    else:
+        for i, (name, mapping) in enumerate(plan.clf_mappings.items()):
+            where = classifier_field if classifier_field != "classifiers" else f"classifiers[{i}]"
+            named += [(f"{where}: classifier {name!r}: mapping entry {k!r}", t) for k, t in mapping.items()]
+        named += [(f"mapping: entry {k!r}", t) for k, t in plan.run_mapping.items()]  # oracle runs: the base
     named += [("modes", m.triple) for m in plan.modes]
     for where, t in named:
         if t is not None and t.action_steps > most:

@@ -80,7 +80,7 @@ def _check(cfg: RunSettings, policy: Any, classifiers: Sequence[ClassifierSpec],
     loaded = load_policy(policy)  # after the checks that need no network
     info = CheckpointInfo.of(loaded.config)
     check_checkpoint(cfg, info, check_tasks=env_factory is None)
-    check_horizons(plan, info)
+    check_horizons(plan, info, override=cfg.mapping is not None, classifier_field=classifier_field)
     device = cfg.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"

@@ -142,6 +142,11 @@ def test_bad_params_are_422_and_annotators_403(app, db: Database, settings: Sett
                      "escalate_triple": "3:warp:ode"}, "params.escalate_triple"),
         ("rollout", {"policy": policy_id, "classifiers": [artifact_id], "mapping": {"I": "1:euler:ode"}},
          "params.mapping"),
+        ("rollout", {"policy": policy_id, "mapping": {"I": "1:euler:ode@0"}}, "params.mapping"),
+        ("rollout", {"policy": policy_id, "mapping": dict.fromkeys("INGSCE", "1:euler:ode@16")},
+         "params.mapping: entry 'I': 1:euler:ode:none@16 executes 16 actions per call"),
+        ("rollout", {"policy": policy_id, "modes": "fixed:1:euler:ode@16"}, "params.modes"),
+        ("calibrate", {"policy": policy_id, "classifier": artifact_id, "horizons": [16]}, "params.horizons"),
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "seed": 100010}, "params.seed"),
         ("calibrate", {"policy": policy_id, "classifier": artifact_id, "grid": ["7:nope:ode"]}, "params.grid[0]"),
         ("calibrate", {"policy": policy_id}, "params.classifier"),
@@ -222,6 +227,18 @@ def test_the_job_params_are_the_runtime_configuration(app, db: Database, setting
     params = client.get(f"/api/jobs/{job['id']}").json()["params"]
     assert params["grid"] == ["1:euler:ode:none"] and CalibrateJob.parse(params).classifier == artifact_id
     assert params["flat"] is False and not CalibrateJob.parse(params).flat
+    # the execution horizon: both forms accepted, stored as strings
+    job = _submit(client, "rollout", {"policy": policy_id, "modes": "fixed:1:euler:ode@4,frontier",
+                                      "frontier_action_steps": [12],
+                                      "mapping": {**dict.fromkeys("INGSE", "1:euler:ode@12"),
+                                                  "C": {"triple": "5:euler:ode", "action_steps": 4}}})
+    params = client.get(f"/api/jobs/{job['id']}").json()["params"]
+    assert params["mapping"]["I"] == "1:euler:ode:none@12" and params["mapping"]["C"] == "5:euler:ode:none@4"
+    assert params["frontier_action_steps"] == [12] and RolloutJob.parse(params).modes.startswith("fixed:1:euler:ode")
+    job = _submit(client, "calibrate", {"policy": policy_id, "classifier": artifact_id, "horizons": [12],
+                                        "search_triples": False, "flat": False})
+    params = client.get(f"/api/jobs/{job['id']}").json()["params"]
+    assert params["horizons"] == [12] and params["search_triples"] is False
 
 
 def test_policy_train_resumes_after_a_graceful_worker_stop(app, db: Database, settings: Settings, researcher: str,

@@ -129,3 +129,27 @@ def test_calibrate_writes_a_new_mapping_version(ckpt: Path, cnn_artifact: Path, 
 @pytest.mark.parametrize("text,expected", [("300000:50", (300000, 50)), ("300000-300049", (300000, 50))])
 def test_seed_ranges(text: str, expected: tuple[int, int]) -> None:
     assert commands_rollout._seed_range(text, "--seeds") == expected
+
+
+def test_rollout_takes_horizons_in_modes_and_mapping(ckpt: Path, tmp_path: Path) -> None:
+    """`fixed:T@N` modes and a --mapping with '@N' strings or {"triple", "action_steps"} objects run; the result
+    stores the string form and logs N actions per call; a bad horizon is one line naming the option."""
+    out = tmp_path / "h.json"
+    mapping = json.dumps({k: {"triple": "1:euler:ode", "action_steps": 5} for k in "INGSCE"})
+    res = runner.invoke(root, ["rollout", "--ckpt", str(ckpt), "--modes", "fixed:1:euler:ode@3,oracle", "--episodes",
+                               "1", "--max-steps", "9", "--vector", "1", "--mapping", mapping, "--json", str(out),
+                               "--quiet"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    assert data["mapping"] == dict.fromkeys("INGSCE", "1:euler:ode:none@5")
+    assert data["modes"]["fixed:1:euler:ode:none@3"]["episodes"][0]["log"]["actions"] == [3, 3, 3]
+    assert data["modes"]["oracle"]["episodes"][0]["log"]["actions"] == [5, 5]
+    assert data["summary"]["modes"]["oracle"]["calls_per_episode"] == 2
+    base = ["rollout", "--ckpt", str(ckpt), "--json", str(tmp_path / "bad.json"), "--episodes", "1", "--quiet"]
+    for extra, match in ((["--modes", "max", "--mapping", '{"I": "1:euler:ode@0"}'], "--mapping"),
+                         (["--modes", "fixed:1:euler:ode@99"], "--modes"),
+                         (["--modes", "frontier", "--frontier-action-steps", "4,x"], "--frontier-action-steps")):
+        res = runner.invoke(root, base + extra)
+        assert isinstance(res.exception, CliError) and match in str(res.exception), (extra, res.exception)
+        assert "\n" not in str(res.exception)
+    assert not (tmp_path / "bad.json").exists()

@@ -75,3 +75,57 @@ def test_presets_and_mappings() -> None:
         parse_mapping({"I": "1:euler:ode", "G": "ten:euler:ode"})
     with pytest.raises(TripleError, match="non-empty"):
         parse_mapping({})
+
+
+def test_the_execution_horizon_is_an_optional_fourth_element() -> None:
+    """'T@N' and {"triple": T, "action_steps": N} name the same triple; N leaves the NFE alone, is dropped by
+    `sampler`, and an old string means the policy's default (action_steps 0)."""
+    t = Triple.parse("5:euler:ode:euler@15")
+    assert t == Triple(5, "euler", "ode", "euler", 15) and str(t) == "5:euler:ode:euler@15"
+    assert Triple.parse(str(t)) == t and Triple.parse(" 5:EULER:ode:euler @ 15 ".replace(" @ ", "@")) == t
+    assert Triple.parse({"triple": "5:euler:ode:euler", "action_steps": 15}) == t
+    assert Triple.parse({"triple": "5:euler:ode:euler"}) == Triple.parse("5:euler:ode:euler")
+    assert t.nfe == Triple.parse("5:euler:ode:euler").nfe == 6
+    assert t.sampler == Triple(5, "euler", "ode", "euler") and t.sampler.action_steps == 0
+    assert t.actions_for(8) == 15 and t.sampler.actions_for(8) == 8
+    assert Triple.parse("1:euler:ode").action_steps == 0 and str(Triple.parse("1:euler:ode")) == "1:euler:ode:none"
+    assert most_expensive(parse_mapping({"I": "1:euler:ode@15", "C": "10:heun:ode@4"})) == Triple(10, "heun", "ode")
+    mapping = parse_mapping({"I": "1:euler:ode:euler@15", "C": {"triple": "25:euler:ode:euler", "action_steps": 4},
+                             "E": "5:euler:ode"})
+    assert format_mapping(mapping) == {"I": "1:euler:ode:euler@15", "C": "25:euler:ode:euler@4",
+                                       "E": "5:euler:ode:none"}
+
+
+@pytest.mark.parametrize("value, match", [
+    ("1:euler:ode@0", "actions per call '0' after '@' must be an integer >= 1"),
+    ("1:euler:ode@", "actions per call '' after '@'"),
+    ("1:euler:ode@x", "actions per call 'x'"),
+    ("1:euler:ode@4@5", "actions per call '4@5'"),
+    ("1:euler@4", "expected steps:solver:ode|sde"),
+    ({"triple": "1:euler:ode", "horizon": 4}, "'horizon' is the checkpoint's chunk length"),
+    ({"action_steps": 4}, "a triple object has 'triple'"),
+    ({"triple": "1:euler:ode@3"}, "the horizon goes in 'action_steps'"),
+    ({"triple": "1:euler:ode", "action_steps": 0}, "'action_steps' .* must be an integer >= 1"),
+    ({"triple": "1:euler:ode", "action_steps": "4"}, "'action_steps' .* must be an integer >= 1"),
+    ({"triple": "1:euler:ode", "action_steps": True}, "'action_steps' .* must be an integer >= 1"),
+])
+def test_bad_horizons(value: object, match: str) -> None:
+    with pytest.raises(TripleError, match=match):
+        Triple.parse(value)  # type: ignore[arg-type]
+    with pytest.raises(TripleError, match="mapping entry 'C'"):
+        parse_mapping({"I": "1:euler:ode", "C": value})
+
+
+def test_mapping_settings_accept_the_horizon() -> None:
+    """The pydantic mapping types (run settings, job params) take both forms and store strings, so an artifact
+    manifest stays label -> string."""
+    from pydantic import TypeAdapter, ValidationError
+
+    from policy.triple import MappingChoice, TripleMapping, TripleText
+
+    value = {"I": {"triple": "1:euler:ode:euler", "action_steps": 12}, "C": "25:euler:ode:euler"}
+    for kind in (TripleMapping, MappingChoice):
+        assert TypeAdapter(kind).validate_python(value) == {"I": "1:euler:ode:euler@12", "C": "25:euler:ode:euler"}
+        with pytest.raises(ValidationError, match="after '@'"):
+            TypeAdapter(kind).validate_python({"I": "1:euler:ode@-2"})
+    assert TypeAdapter(TripleText).validate_python("10:heun:ode@4") == "10:heun:ode:none@4"
