@@ -63,11 +63,13 @@ def _mapping_option(text: str | None) -> dict[str, str] | None:
     if text in MAPPING_PRESETS:
         return dict(MAPPING_PRESETS[text])
     path = Path(text)
-    raw = path.read_text() if path.is_file() else text
+    # inline JSON is not a path (a long one would make is_file() raise "File name too long")
+    is_file = not text.lstrip().startswith("{") and path.is_file()
+    raw = path.read_text() if is_file else text
     try:
         data = json.loads(raw)
     except json.JSONDecodeError as exc:
-        where = str(path) if path.is_file() else "--mapping"
+        where = str(path) if is_file else "--mapping"
         raise CliError(f"{where}: not a preset ({', '.join(MAPPING_PRESETS)}), a JSON file or JSON ({exc.msg})"
                        ) from None
     if isinstance(data, dict) and isinstance(data.get("mapping"), dict):

@@ -10,11 +10,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from policy.runtime import CalibrationConfig, RolloutConfig, RuntimeConfigError, calibrate, run_rollouts
+from policy.runtime import (
+    CalibrationConfig,
+    ClassifierSpec,
+    RolloutConfig,
+    RuntimeConfigError,
+    calibrate,
+    run_rollouts,
+)
 from policy.runtime.controller import Controller, OracleSource
 from policy.runtime.grouping import episode_generator, sample_group
 from policy.runtime.rollout import run_episodes
 from policy.triple import Triple
+from tests.runtime.conftest import CLASSES, Scripted
 
 # every oracle phase of Push-T, each with its own horizon, so a log tells which label made which call
 ORACLE_MAPPING = {"I": "1:euler:ode@3", "N": "1:euler:ode@5", "G": "1:euler:ode@2", "S": "1:euler:ode@2",
@@ -127,23 +135,24 @@ def test_horizons_beyond_the_checkpoint_are_refused_before_any_episode(ckpt: Pat
 
 
 def test_calibration_picks_a_longer_horizon_when_it_saves_nfe(ckpt: Path) -> None:
-    """A tiny oracle-label calibration: the random policy never succeeds, so every whole mapping passes the
-    floor, and a label at 12 actions a call (fewer calls than the default 8) is kept; at 4 it would cost more
-    calls and is not. The search is bounded: one whole run per produced label and horizon tried."""
-    common = {"env": "pusht", "mapping": dict.fromkeys("INGSCE", "1:euler:ode"), "seed": 300000,
-              "episodes": 2, "vector": 2, "max_steps": 24, "grid": ["1:euler:ode"], "search_triples": False,
-              "flat": False, "max_triple": "2:euler:ode"}
-    out = calibrate(CalibrationConfig(**common, horizons=[12]), str(ckpt))
-    steps = out["horizons"]
-    produced = [lab for lab, n in out["baseline"]["label_calls"].items() if n]
-    assert steps and {s["label"] for s in steps} == set(produced)
-    first = steps[0]  # the label with the most calls at max goes first; 24 steps in 2 calls instead of 3
-    assert first["kept"] and first["to"] == "1:euler:ode:none@12" and out["mapping"][first["label"]] == first["to"]
-    assert all(s["passed"] for s in steps) and len(steps) == len(produced)
-    assert out["combined"]["nfe_per_call"] * out["combined"]["calls_per_episode"] <= first["nfe_per_episode"]
-    shorter = calibrate(CalibrationConfig(**common, horizons=[4]), str(ckpt))
-    assert shorter["horizons"] and not any(s["kept"] for s in shorter["horizons"])
-    assert all("@" not in t for t in shorter["mapping"].values())
+    """A tiny calibration on the real env whose classifier always says C: the random policy never succeeds, so
+    every whole mapping passes the floor; C at 12 actions a call (2 calls for 24 steps instead of 3 at the
+    default 8) is kept, C at 4 (6 calls) is not. Bounded: one whole run per produced label and horizon."""
+    clf = Scripted(CLASSES, [[0.0, 0.0, 1.0, 0.0]])
+    spec = ClassifierSpec("always-c", clf, dict.fromkeys(CLASSES, "1:euler:ode"))
+    common = {"env": "pusht", "seed": 300000, "episodes": 2, "vector": 2, "max_steps": 24, "grid": ["1:euler:ode"],
+              "search_triples": False, "flat": False, "max_triple": "2:euler:ode"}
+    out = calibrate(CalibrationConfig(**common, horizons=[12]), str(ckpt), spec)
+    (step,) = out["horizons"]  # only C was produced
+    assert step["label"] == "C" and step["passed"] and step["cheaper"] and step["kept"]
+    assert step["to"] == "1:euler:ode:none@12" and out["mapping"]["C"] == "1:euler:ode:none@12"
+    assert out["mapping"]["I"] == "1:euler:ode:none"  # never produced: not tried
+    assert out["combined"]["calls_per_episode"] == 2 and step["nfe_per_episode"] == 2
+    assert out["labels"]["C"]["chosen"] == "1:euler:ode:none@12"
+    shorter = calibrate(CalibrationConfig(**common, horizons=[4]), str(ckpt), spec)
+    (step,) = shorter["horizons"]
+    assert step["passed"] and not step["cheaper"] and not step["kept"] and step["nfe_per_episode"] == 6
+    assert shorter["mapping"]["C"] == "1:euler:ode:none" and shorter["combined"]["calls_per_episode"] == 3
 
 
 def test_calibration_horizon_settings_are_checked(ckpt: Path) -> None:
