@@ -20,7 +20,7 @@ import pytest
 from app.core.config import Settings
 from tests.app.conftest import client_for
 from tests.app.test_security import _stored, _zip_folder
-from tests.episodes.helpers import frames, write_lerobot, write_robomimic
+from tests.support.episodes import frames, write_lerobot, write_robomimic
 
 # An upload's zip is unpacked to DATA/uploads/up-<token>/unpacked/<folder>: five levels below the data dir's parent.
 UP_TO_TMP = "../../../../../"
@@ -157,7 +157,7 @@ def test_error_messages_name_the_uploaded_file_once(app, db, settings, tokens) -
 def test_cli_import_of_a_folder_with_a_link_out_is_refused(settings, db, tmp_path, monkeypatch, capsys) -> None:
     """`dasip import FOLDER` reads only inside FOLDER: a link to a file beside it is one error line, exit 2."""
     from tests.app.test_cli_errors import run_main
-    from tests.episodes.helpers import write_image_folder
+    from tests.support.episodes import write_image_folder
 
     write_image_folder(tmp_path / "ep", frames(3, 16))
     write_image_folder(tmp_path / "private", frames(1, 16, seed=9), ["x.png"])

@@ -18,7 +18,7 @@ import pytest
 
 from app.core.config import Settings
 from app.core.db import forget_databases, get_database, migrate
-from tests.browser.dataset import PHASE_LETTERS, build_pusht_store
+from tests.support.pusht_store import PHASE_LETTERS, build_pusht_store
 
 ROOT = Path(__file__).resolve().parents[2]
 OUTPUT_DIR = ROOT / "test-output"

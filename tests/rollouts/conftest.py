@@ -10,7 +10,7 @@ import pytest
 
 from app.core.config import Settings
 from app.core.db import Database
-from tests.jobs.conftest import (  # noqa: F401
+from tests.app.jobs.conftest import (  # noqa: F401
     _databases,
     app,
     db,
@@ -32,7 +32,7 @@ def backend() -> str:
 
 @pytest.fixture(scope="session")
 def tiny_ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from tests.runtime.conftest import tiny_policy
+    from tests.policy.runtime.conftest import tiny_policy
 
     path = tmp_path_factory.mktemp("ckpt") / "pusht_tiny"
     tiny_policy().save_pretrained(path)
@@ -44,7 +44,7 @@ def tiny_cnn(tmp_path_factory: pytest.TempPathFactory) -> Path:
     import numpy as np
 
     from classifiers.training import LabelledFrames, train_classifier
-    from tests.runtime.conftest import CLASSES, MAPPING, expert_frames
+    from tests.policy.runtime.conftest import CLASSES, MAPPING, expert_frames
 
     images, labels = expert_frames(episodes=2, every=3)
     split = np.random.default_rng(0).choice(["train", "val", "test"], size=len(labels), p=[0.7, 0.15, 0.15])
