@@ -14,7 +14,7 @@ from app.services import votes
 from app.services.agreement import grammar_breaks
 from app.services.simulate import simulate_annotators
 from app.services.users import user_for_token
-from tests.app.conftest import client_for
+from tests.support.app import client_for
 
 LETTERS = list("INGSCE")
 

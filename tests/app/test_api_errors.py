@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from tests.app.conftest import client_for
+from tests.support.app import client_for
 
 
 def test_malformed_json_body_is_named(app, tokens) -> None:  # type: ignore[no-untyped-def]

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 from app.core import security
 from app.models import AuthSession, User
 from app.services import users
-from tests.app.conftest import client_for, make_user
+from tests.support.app import client_for, make_user
 
 
 def login(client, name: str, password: str):  # type: ignore[no-untyped-def]

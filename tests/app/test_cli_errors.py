@@ -10,19 +10,7 @@ from pathlib import Path
 import pytest
 
 from app.core.config import reset_settings_cache
-
-
-def run_main(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
-    from app.cli import main
-
-    monkeypatch.setattr(sys, "argv", ["dasip", *args])
-    reset_settings_cache()
-    try:
-        with pytest.raises(SystemExit) as exit_info:
-            main()
-    finally:
-        reset_settings_cache()
-    return int(exit_info.value.code or 0), capsys.readouterr().err
+from tests.support.cli import run_main
 
 
 def assert_one_line(err: str, *fragments: str) -> None:

@@ -7,7 +7,7 @@ import io
 import numpy as np
 from PIL import Image
 
-from tests.app.conftest import client_for
+from tests.support.app import client_for
 
 
 def test_a_clip_is_the_second_around_the_frame_at_the_recorded_rate(app, toy_project, tokens) -> None:

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from app.services import snapshots, votes
 from app.services.users import user_for_token
-from tests.app.conftest import client_for
+from tests.support.app import client_for
 
 
 def _label_all(db, tokens) -> None:  # type: ignore[no-untyped-def]

@@ -27,7 +27,7 @@ from starlette.concurrency import run_in_threadpool
 from app.core.db import Database
 from app.models import Job
 from app.services import users as user_service
-from tests.app.conftest import make_user
+from tests.support.app import make_user
 
 MAX_EXAMPLES = 10  # generated cases per operation in the fuzzing phase
 EDGE_INTEGERS = [0, 1, 2, 2**31 - 1, 2**31, 2**53 + 1, 2**63 - 1, 2**63, 2**64, 10**20, -(2**63) - 1]

@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 
 from app.core.config import Settings
-from tests.app.conftest import client_for
-from tests.app.test_security import _stored, _zip_folder
+from tests.support.app import client_for
 from tests.support.episodes import frames, write_lerobot, write_robomimic
+from tests.support.uploads import stored_state, zip_folder
 
 # An upload's zip is unpacked to DATA/uploads/up-<token>/unpacked/<folder>: five levels below the data dir's parent.
 UP_TO_TMP = "../../../../../"
@@ -40,7 +40,7 @@ def _upload(client, name: str, data: bytes, project: str = "fresh"):  # type: ig
 
 
 def _refused(client, db, settings: Settings, name: str, data: bytes, status: int, *needles: str) -> str:  # type: ignore[no-untyped-def]
-    before, files = _stored(db, settings), _files(settings)
+    before, files = stored_state(db, settings), _files(settings)
     r = _upload(client, name, data)
     assert r.status_code == status, (name, r.status_code, r.text)
     detail = r.json()["detail"]
@@ -48,7 +48,7 @@ def _refused(client, db, settings: Settings, name: str, data: bytes, status: int
         assert needle in detail, (needle, detail)
     assert str(settings.data_dir) not in detail and "up-" not in detail  # the server's paths stay hidden
     assert client.get("/api/projects/fresh").status_code == 404  # create=true made no project
-    assert _stored(db, settings) == before and _files(settings) == files
+    assert stored_state(db, settings) == before and _files(settings) == files
     return detail
 
 
@@ -103,7 +103,7 @@ def _lerobot_zip(tmp_path: Path, **info_changes: str) -> bytes:
         shutil.rmtree(work / "videos")
     if "data_path" in info_changes:
         shutil.rmtree(work / "data")
-    return _zip_folder(work)
+    return zip_folder(work)
 
 
 def test_lerobot_upload_pointing_out_is_refused(app, db, settings, tokens, tmp_path) -> None:
@@ -156,7 +156,7 @@ def test_error_messages_name_the_uploaded_file_once(app, db, settings, tokens) -
 
 def test_cli_import_of_a_folder_with_a_link_out_is_refused(settings, db, tmp_path, monkeypatch, capsys) -> None:
     """`dasip import FOLDER` reads only inside FOLDER: a link to a file beside it is one error line, exit 2."""
-    from tests.app.test_cli_errors import run_main
+    from tests.support.cli import run_main
     from tests.support.episodes import write_image_folder
 
     write_image_folder(tmp_path / "ep", frames(3, 16))
@@ -164,9 +164,9 @@ def test_cli_import_of_a_folder_with_a_link_out_is_refused(settings, db, tmp_pat
     (tmp_path / "ep/3.png").symlink_to(tmp_path / "private/x.png")
     monkeypatch.setenv("DASIP_DATA_DIR", str(settings.data_dir))
     monkeypatch.setenv("DASIP_DATABASE_URL", settings.database_url)
-    before, files = _stored(db, settings), _files(settings)
+    before, files = stored_state(db, settings), _files(settings)
     code, err = run_main(monkeypatch, capsys, "import", str(tmp_path / "ep"), "--project", "cli-proj")
     errors = [line for line in err.splitlines() if line.startswith("error: ")]  # the others are progress lines
     assert code == 2 and len(errors) == 1 and "Traceback" not in err, err
     assert "'3.png' is a symbolic link to outside the dataset folder" in errors[0]
-    assert _stored(db, settings) == before and _files(settings) == files
+    assert stored_state(db, settings) == before and _files(settings) == files

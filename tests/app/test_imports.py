@@ -9,7 +9,7 @@ import numpy as np
 from PIL import Image
 
 from app.services.projects import create_project
-from tests.app.conftest import client_for
+from tests.support.app import client_for
 
 
 def _png(value: int) -> bytes:
@@ -65,7 +65,7 @@ def test_images_by_id_with_caching_headers(app, db, settings, toy_project, token
     from app.services.imports import import_path
 
     before = len(list(settings.frames_dir.rglob("*.png")))
-    from tests.app.conftest import write_toy_store
+    from tests.support.app import write_toy_store
 
     import_path(db, settings, "toy", write_toy_store(settings.data_dir / "again"), every=5, adaptive=False)
     assert len(list(settings.frames_dir.rglob("*.png"))) == before
@@ -74,7 +74,7 @@ def test_images_by_id_with_caching_headers(app, db, settings, toy_project, token
 
 
 def test_upload_with_create_makes_the_project_in_the_same_transaction(app, db, settings, tokens, toy_store) -> None:
-    from tests.app.test_security import _stored, _zip, _zip_folder
+    from tests.support.uploads import stored_state, zip_folder, zip_members
 
     res = client_for(app, tokens["researcher"])
 
@@ -82,27 +82,27 @@ def test_upload_with_create_makes_the_project_in_the_same_transaction(app, db, s
         return client.post(f"/api/projects/{project}/imports", files={"file": (name, io.BytesIO(data))},
                            data={"every": "5", "adaptive": "false", "create": "true"})
 
-    before = _stored(db, settings)
+    before = stored_state(db, settings)
     # Bad uploads for a new name: the error, and neither the project nor anything of the upload stays.
     for name, data, status in (("notes.txt", b"hello", 415), ("broken.zip", b"PK\x03\x04 nope", 400),
-                               ("nothing.zip", _zip({"readme.md": b"no data here"}), 422)):
+                               ("nothing.zip", zip_members({"readme.md": b"no data here"}), 422)):
         r = upload(name, data, "fresh")
         assert r.status_code == status, (name, r.text)
         assert res.get("/api/projects/fresh").status_code == 404, name
-        assert _stored(db, settings) == before, name
+        assert stored_state(db, settings) == before, name
     # Annotators may not import, whether or not the project would be new.
-    r = upload("toy.zip", _zip_folder(toy_store), "fresh", client=client_for(app, tokens["a1"]))
+    r = upload("toy.zip", zip_folder(toy_store), "fresh", client=client_for(app, tokens["a1"]))
     assert r.status_code == 403 and res.get("/api/projects/fresh").status_code == 404
     # A good upload creates the project with the paper's label set and k = 3, then imports into it.
-    r = upload("toy.zip", _zip_folder(toy_store), "fresh")
+    r = upload("toy.zip", zip_folder(toy_store), "fresh")
     assert r.status_code == 201, r.text
     assert (r.json()["project"], r.json()["episodes"], r.json()["frames"]) == ("fresh", 2, 18)
     project = res.get("/api/projects/fresh").json()
     assert [x["letter"] for x in project["labels"]] == list("INGSCE") and project["k"] == 3
     assert project["counts"]["frames"] == 18
     # create=true on an existing project imports into it; without create an unknown name stays 404.
-    assert upload("toy.zip", _zip_folder(toy_store), "fresh").status_code == 201
+    assert upload("toy.zip", zip_folder(toy_store), "fresh").status_code == 201
     assert len(res.get("/api/projects/fresh/imports").json()) == 2
-    r = res.post("/api/projects/other/imports", files={"file": ("toy.zip", io.BytesIO(_zip_folder(toy_store)))})
+    r = res.post("/api/projects/other/imports", files={"file": ("toy.zip", io.BytesIO(zip_folder(toy_store)))})
     assert r.status_code == 404
     assert upload("toy.zip", b"x", "Bad Name").status_code == 404  # not a project name

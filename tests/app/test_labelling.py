@@ -10,7 +10,7 @@ from sqlmodel import select
 from app.models import UNSURE, Frame, Vote, VoteEvent
 from app.services import queue, votes
 from app.services.consensus import resolve, soft_labels
-from tests.app.conftest import client_for, make_user
+from tests.support.app import client_for, make_user
 
 
 def _next(c, project: str = "toy"):  # type: ignore[no-untyped-def]

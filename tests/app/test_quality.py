@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from app.models import UNSURE
 from app.services import votes
-from tests.app.conftest import client_for
+from tests.support.app import client_for
 
 
 def _vote(app, tokens, frame_id: int, labels: list[str]) -> None:  # type: ignore[no-untyped-def]

@@ -5,17 +5,13 @@ from __future__ import annotations
 import dataclasses
 import io
 import re
-import zipfile
-from pathlib import Path
 
 from fastapi.routing import APIRoute
-from sqlalchemy import func
-from sqlmodel import select
 from starlette.routing import Route
 
-from app.models import Dataset, Episode, Frame
 from app.services import users
-from tests.app.conftest import client_for, make_user
+from tests.support.app import client_for, make_user
+from tests.support.uploads import stored_state, zip_folder, zip_members
 
 PUBLIC = {("POST", "/api/auth/login"), ("GET", "/login")}
 PARAM_VALUES = {"project": "toy", "frame_id": "1", "episode_id": "1", "user_id": "1", "token_id": "1",
@@ -126,67 +122,40 @@ def _upload(c, name: str, data: bytes, project: str = "toy"):  # type: ignore[no
     return c.post(f"/api/projects/{project}/imports", files={"file": (name, io.BytesIO(data))}, data={"every": "5"})
 
 
-def _zip(members: dict[str, bytes]) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as zf:
-        for name, data in members.items():
-            zf.writestr(name, data)
-    return buf.getvalue()
-
-
-def _zip_folder(folder: Path) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as zf:
-        for p in sorted(folder.rglob("*")):
-            if p.is_file():
-                zf.write(p, (Path(folder.name) / p.relative_to(folder)).as_posix())
-    return buf.getvalue()
-
-
-def _stored(db, settings) -> tuple:  # type: ignore[no-untyped-def]
-    with db.read() as s:
-        rows = tuple(s.exec(select(func.count()).select_from(t)).one() for t in (Dataset, Episode, Frame))
-    files = tuple(
-        sorted(str(p.relative_to(settings.data_dir)) for p in (settings.data_dir / d).rglob("*") if p.is_file())
-        for d in ("uploads", "datasets", "frames")
-    )
-    return rows, files
-
-
 def test_bad_uploads_are_refused_and_leave_nothing(app, db, settings, tokens, toy_store) -> None:
     from app.services.projects import create_project
 
     create_project(db, "toy")
     app.state.settings = dataclasses.replace(settings, upload_max_bytes=200_000)
     c = client_for(app, tokens["researcher"])
-    before = _stored(db, settings)
+    before = stored_state(db, settings)
     bad = [
         ("notes.txt", b"hello", 415),
         ("empty.zip", b"", 400),
         ("broken.zip", b"PK\x03\x04 not really a zip", 400),
-        ("evil.zip", _zip({"../../outside.txt": b"x"}), 400),
-        ("abs.zip", _zip({"/etc/cron.d/x": b"x"}), 400),
-        ("nothing.zip", _zip({"readme.md": b"no data here"}), 422),
+        ("evil.zip", zip_members({"../../outside.txt": b"x"}), 400),
+        ("abs.zip", zip_members({"/etc/cron.d/x": b"x"}), 400),
+        ("nothing.zip", zip_members({"readme.md": b"no data here"}), 422),
         ("fake.hdf5", b"\x89HDF\r\n\x1a\n but truncated", 422),
         ("fake.mp4", b"\x00\x00\x00\x18ftypmp42 garbage", 422),
         ("big.zip", b"0" * 300_000, 413),
-        ("bomb.zip", _zip({"a.bin": b"\0" * 400_000}), 413),
+        ("bomb.zip", zip_members({"a.bin": b"\0" * 400_000}), 413),
     ]
     for name, data, status in bad:
         r = _upload(c, name, data)
         assert r.status_code == status, (name, r.status_code, r.text)
         detail = r.json()["detail"]
         assert isinstance(detail, str) and str(settings.data_dir) not in detail  # no server paths leak
-        assert _stored(db, settings) == before, name
+        assert stored_state(db, settings) == before, name
     assert not (settings.data_dir / "outside.txt").exists()
     # Unknown project: 404, and nothing stored either.
-    assert _upload(c, "ok.zip", _zip_folder(toy_store), project="nope").status_code == 404
-    assert _stored(db, settings) == before
+    assert _upload(c, "ok.zip", zip_folder(toy_store), project="nope").status_code == 404
+    assert stored_state(db, settings) == before
     # A good upload after all that.
-    r = _upload(c, "toy.zip", _zip_folder(toy_store))
+    r = _upload(c, "toy.zip", zip_folder(toy_store))
     assert r.status_code == 201, r.text
     assert r.json()["episodes"] == 2 and r.json()["frames"] > 0
-    rows, files = _stored(db, settings)
+    rows, files = stored_state(db, settings)
     assert rows[0] == 1 and files[0] == [] and files[1] and files[2]  # the upload itself is gone
     assert client_for(app, tokens["researcher"]).get("/api/projects/toy/imports").json()[0]["name"] == "toy"
 

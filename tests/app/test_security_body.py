@@ -23,7 +23,7 @@ import uvicorn
 
 from app.core import security
 from app.services import users
-from tests.app.conftest import client_for
+from tests.support.app import client_for
 
 MB = 1024 * 1024
 SLACK = MB // 2  # uvicorn hands a body over in pieces of up to a few hundred KB: a cut-off overshoots by one

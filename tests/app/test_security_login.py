@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 from app.core import security
 from app.services import users
 from app.services.errors import NotAuthenticated, Throttled
-from tests.app.conftest import client_for, make_user
+from tests.support.app import client_for, make_user
 
 ROOT = Path(__file__).resolve().parents[2]
 

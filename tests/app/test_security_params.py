@@ -6,7 +6,7 @@ from __future__ import annotations
 from urllib.parse import quote
 
 from app.models import Job
-from tests.app.conftest import client_for
+from tests.support.app import client_for
 
 MAX_ID = 2**31 - 1  # the largest id the API accepts: PostgreSQL's INTEGER
 HTML = {"accept": "text/html"}

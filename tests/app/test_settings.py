@@ -8,7 +8,7 @@ import pytest
 from app.models import UNSURE
 from app.services import votes
 from app.services.consensus import resolve
-from tests.app.conftest import client_for, make_user, write_toy_store
+from tests.support.app import client_for, make_user, write_toy_store
 
 
 def test_strict_majority_and_plurality_are_named_as_what_they_are() -> None:

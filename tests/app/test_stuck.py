@@ -11,7 +11,7 @@ from app.models import FrameSlot, Lease, Vote
 from app.services import votes
 from app.services.errors import Conflict
 from app.services.users import user_for_token
-from tests.app.conftest import client_for
+from tests.support.app import client_for
 
 
 def _two_votes_and_a_skip(clients, frame_id: int, skipper: str = "a3") -> None:  # type: ignore[no-untyped-def]

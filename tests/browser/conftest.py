@@ -1,5 +1,6 @@
 """Browser-test fixtures: a live server (uvicorn subprocess, temp data dir, SQLite) with a small Push-T project,
-and Debian's Chromium driven by Playwright (never `playwright install`: FACTS.md)."""
+and Debian's Chromium driven by Playwright (never `playwright install`: FACTS.md); for the tests that run jobs in
+this process (an app served from a thread), the job stack's settings on SQLite."""
 
 from __future__ import annotations
 
@@ -10,7 +11,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
@@ -18,35 +18,10 @@ import pytest
 
 from app.core.config import Settings
 from app.core.db import forget_databases, get_database, migrate
+from tests.support.browser import PASSWORD, PEOPLE, SIMULATED, Live
+from tests.support.jobs import job_settings
+from tests.support.paths import OUTPUT_DIR, ROOT
 from tests.support.pusht_store import PHASE_LETTERS, build_pusht_store
-
-ROOT = Path(__file__).resolve().parents[2]
-OUTPUT_DIR = ROOT / "test-output"
-PASSWORD = "browser-test-pw"
-PEOPLE = {
-    "admin": "admin", "rita": "researcher", "ann": "annotator", "bob": "annotator", "cleo": "annotator", "dave": "annotator",
-}
-SIMULATED = ("sim-a", "sim-b", "sim-c")
-
-
-@dataclass
-class Live:
-    base_url: str
-    data_dir: Path
-    log_path: Path
-    project: str = "pusht"
-    tiny: str = "tiny"
-    episodes: list[int] = field(default_factory=list)  # episode ids of `project`, in order
-    review_frames: list[int] = field(default_factory=list)  # frames put in review by the fixture
-    upload_zip: Path | None = None  # a zipped one-episode episode store, for the import page
-    tiny_store: Path | None = None  # that episode store itself, for tests that import it into their own project
-    settings: Settings | None = None  # the server's: a test may start a job worker on them
-
-    def log_tail(self, n: int = 40) -> str:
-        try:
-            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
-        except OSError:
-            return ""
 
 
 def _free_port() -> int:
@@ -186,3 +161,10 @@ def login(page, user: str, next_path: str | None = None) -> None:  # type: ignor
 def output_dir() -> Path:
     OUTPUT_DIR.mkdir(exist_ok=True)
     return OUTPUT_DIR
+
+
+@pytest.fixture
+def settings(_databases: dict[str, str], tmp_path: Path) -> Iterator[Settings]:
+    """The job stack on SQLite (tests/support/jobs.py); `db`, `app`, `worker` (tests/conftest.py) build on it."""
+    with job_settings("sqlite", _databases, tmp_path) as s:
+        yield s

@@ -12,16 +12,16 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import httpx
 import pytest
 
-from tests.app.jobs.conftest import ROOT, TIMINGS, base_settings, labelled_project
+from tests.support.app import base_settings, write_toy_store
+from tests.support.jobs import TIMINGS, labelled_project
+from tests.support.paths import OUTPUT_DIR, ROOT
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 PASSWORD = "jobs-browser-pw"
-OUTPUT = ROOT / "test-output"  # screenshots (git-ignored)
 
 
 def _port() -> int:
@@ -31,7 +31,7 @@ def _port() -> int:
 
 
 @pytest.fixture(scope="module")
-def live(tmp_path_factory: pytest.TempPathFactory, toy_store: Path) -> Iterator[str]:
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     import dataclasses
 
     from app.core.db import forget_databases, get_database, migrate
@@ -43,7 +43,8 @@ def live(tmp_path_factory: pytest.TempPathFactory, toy_store: Path) -> Iterator[
     migrate(settings)
     db = get_database(settings)
     users.create_user(db, "rita", "researcher", PASSWORD)
-    labelled_project(db, settings, toy_store)
+    # four episodes, as the job tests use: enough for train / val / test episodes
+    labelled_project(db, settings, write_toy_store(root / "toy-store", episodes=4, steps=40, size=32))
     forget_databases()
     env = {**os.environ, "DASIP_DATA_DIR": str(data_dir), "DASIP_DEMO": "0", "DASIP_DATABASE_URL": settings.database_url,
            "DASIP_QUEUE_URL": settings.queue_url, "OMP_NUM_THREADS": "1",
@@ -121,17 +122,17 @@ def test_start_a_job_from_the_form_and_follow_it_to_its_artifact(page) -> None: 
     result.locator("[data-metric=accuracy]").wait_for()
     page.wait_for_function("(() => { const i = document.querySelector('#j-result img.confusion');"
                            " return i && i.complete && i.naturalWidth > 0; })()")
-    OUTPUT.mkdir(exist_ok=True)
-    page.screenshot(path=str(OUTPUT / "job.png"), full_page=True)
+    OUTPUT_DIR.mkdir(exist_ok=True)
+    page.screenshot(path=str(OUTPUT_DIR / "job.png"), full_page=True)
     result.locator("a", has_text="Artifact art-").click()
     page.wait_for_url(lambda url: "/artifacts/art-" in url)
     page.wait_for_selector("#artifact-app[data-state=ready]")
     assert page.locator("#a-mapping tbody tr").count() == 6
-    page.screenshot(path=str(OUTPUT / "artifact.png"), full_page=True)
+    page.screenshot(path=str(OUTPUT_DIR / "artifact.png"), full_page=True)
     page.goto("/artifacts")
     page.wait_for_selector("[data-testid=artifact-groups] tr[data-artifact]")
     assert page.locator("[data-testid=artifact-groups] [data-snapshot]").count() == 1
-    page.screenshot(path=str(OUTPUT / "artifacts.png"), full_page=True)
+    page.screenshot(path=str(OUTPUT_DIR / "artifacts.png"), full_page=True)
     assert page.js_errors == []  # type: ignore[attr-defined]
 
 
@@ -151,7 +152,7 @@ def test_cancel_a_running_job_from_its_page(page) -> None:  # type: ignore[no-un
     # a worker is alive: the "how to start a worker" hint stays hidden (it showed whatever the workers were)
     page.wait_for_selector("#worker-table tbody tr .badge.ok")
     assert page.locator("#worker-hint").count() == 1 and page.locator("#worker-hint").is_hidden()
-    page.screenshot(path=str(OUTPUT / "jobs.png"), full_page=True)
+    page.screenshot(path=str(OUTPUT_DIR / "jobs.png"), full_page=True)
     assert page.js_errors == []  # type: ignore[attr-defined]
 
 

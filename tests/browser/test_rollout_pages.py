@@ -18,13 +18,12 @@ import pytest
 
 from app.core.config import Settings
 from app.core.db import Database
-from tests.app.conftest import client_for, make_user
-from tests.app.jobs.conftest import ROOT
-from tests.rollouts.conftest import MAX_STEPS, wait_finished
+from tests.support.app import client_for, make_user
+from tests.support.jobs import MAX_STEPS, wait_finished
+from tests.support.paths import OUTPUT_DIR, ROOT
 
 pytestmark = [pytest.mark.browser]
 PASSWORD = "rollout-browser-pw"
-OUTPUT = ROOT / "test-output"  # screenshots (git-ignored)
 
 
 @pytest.fixture
@@ -146,8 +145,8 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
                                "return v.readyState >= 1 && v.videoWidth > 0; }", timeout=15000)
         assert page.locator("[data-download]").count() == 3
         assert view["code_version"] in page.locator("#ro-result").inner_text()
-        OUTPUT.mkdir(exist_ok=True)
-        page.screenshot(path=str(OUTPUT / "rollout.png"), full_page=True)
+        OUTPUT_DIR.mkdir(exist_ok=True)
+        page.screenshot(path=str(OUTPUT_DIR / "rollout.png"), full_page=True)
 
         # the job's own page leads to the result page (not only raw JSON)
         page.goto(f"/jobs/{job_id}")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from tests.browser.conftest import PASSWORD, Live
+from tests.support.browser import PASSWORD, Live
 
 pytestmark = pytest.mark.browser
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 from sqlmodel import select
 
-from tests.browser.conftest import Live
+from tests.support.browser import Live
 
 pytestmark = pytest.mark.browser
 

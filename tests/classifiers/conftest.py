@@ -1,4 +1,4 @@
-"""Synthetic frames whose classes differ by shape (not colour: per-channel equalisation removes colour)."""
+"""Fixtures of the classifier tests: synthetic shape frames (tests/support/classifiers.py) and one CNN trained on them."""
 
 from __future__ import annotations
 
@@ -7,35 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-CLASSES = ["I", "N", "G", "S"]
-MAPPING = {"I": "1:euler:ode:none", "N": "5:euler:ode:none", "G": "10:euler:ode:none", "S": "50:euler:sde:euler"}
-
-
-def shapes(n: int, seed: int, size: int = 16, probs: tuple[float, ...] = (0.4, 0.3, 0.2, 0.1)) -> tuple[np.ndarray, np.ndarray]:
-    """Class 0 a horizontal bar, 1 a vertical bar, 2 a filled square, 3 a diagonal; random place,
-    random colour, noisy background."""
-    rng = np.random.default_rng(seed)
-    labels = rng.choice(len(probs), size=n, p=np.asarray(probs) / np.sum(probs))
-    images = rng.integers(0, 70, size=(n, size, size, 3)).astype(np.int32)
-    for i, k in enumerate(labels):
-        colour = rng.integers(120, 186, size=3)
-        a, b = rng.integers(1, size - 6, size=2)
-        if k == 0:
-            images[i, a:a + 2, 1:size - 1] += colour
-        elif k == 1:
-            images[i, 1:size - 1, b:b + 2] += colour
-        elif k == 2:
-            images[i, a:a + 5, b:b + 5] += colour
-        else:
-            d = np.arange(1, size - 1)
-            images[i, d, d] += colour
-            images[i, d[:-1], d[1:]] += colour
-    return np.clip(images, 0, 255).astype(np.uint8), labels.astype(np.int64)
-
-
-def splits(n: int, val: float = 0.15, test: float = 0.2) -> np.ndarray:
-    n_test, n_val = int(n * test), int(n * val)
-    return np.array(["train"] * (n - n_val - n_test) + ["val"] * n_val + ["test"] * n_test)
+from tests.support.classifiers import CLASSES, MAPPING, shapes, splits
 
 
 @pytest.fixture(scope="session")
@@ -45,7 +17,14 @@ def data() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @pytest.fixture(scope="session")
-def trained(tmp_path_factory: pytest.TempPathFactory, data: tuple[np.ndarray, np.ndarray, np.ndarray]) -> Path:
+def training_progress() -> list[tuple[float, str]]:
+    """What the shared training run (`trained`) reported, (fraction, message) in order."""
+    return []
+
+
+@pytest.fixture(scope="session")
+def trained(tmp_path_factory: pytest.TempPathFactory, data: tuple[np.ndarray, np.ndarray, np.ndarray],
+            training_progress: list[tuple[float, str]]) -> Path:
     """One CNN artifact at the paper's 32 px with both studies on, shared by the read-only tests."""
     from classifiers.training import LabelledFrames, train_classifier
 
@@ -55,8 +34,6 @@ def trained(tmp_path_factory: pytest.TempPathFactory, data: tuple[np.ndarray, np
         LabelledFrames(images, labels, split, CLASSES, MAPPING),
 out, kind="cnn", snapshot={"id": "snap-1", "hash": "abc123"},
         seed=0, epochs=6, patience=4, latency_runs=30, noise_robustness=True, data_efficiency=[40, 80, 1000],
-        progress=lambda fraction, message: PROGRESS.append((fraction, message)),
+        progress=lambda fraction, message: training_progress.append((fraction, message)),
     )
 
-
-PROGRESS: list[tuple[float, str]] = []  # what the shared training run reported

@@ -22,8 +22,7 @@ from classifiers.artifact import (
     zip_artifact,
 )
 from classifiers.cnn import CNNClassifier
-
-from .conftest import CLASSES, MAPPING
+from tests.support.classifiers import CLASSES, MAPPING
 
 
 @pytest.fixture()

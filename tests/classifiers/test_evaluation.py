@@ -19,8 +19,7 @@ from classifiers.evaluation import (
     noise_markdown,
     plot_confusion,
 )
-
-from .conftest import CLASSES
+from tests.support.classifiers import CLASSES
 
 
 def test_scores_on_a_hand_checked_example() -> None:

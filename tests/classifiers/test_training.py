@@ -24,8 +24,7 @@ from classifiers.training import (
 )
 from classifiers.training.augment import augmenter, noisy_batches
 from classifiers.training.fit import soft_cross_entropy
-
-from .conftest import CLASSES, MAPPING, PROGRESS, shapes, splits
+from tests.support.classifiers import CLASSES, MAPPING, shapes, splits
 
 FAST = {"augment": False, "latency_runs": 3, "image_size": 16}
 
@@ -42,10 +41,11 @@ def test_cnn_beats_majority_baseline_on_held_out_frames(trained: Path) -> None:
     assert m.params["data"]["n"] == {"train": 312, "val": 72, "test": 96}
 
 
-def test_progress_is_monotonic_through_training_and_studies(trained: Path) -> None:
-    fractions = [f for f, _ in PROGRESS]
+def test_progress_is_monotonic_through_training_and_studies(trained: Path,
+                                                            training_progress: list[tuple[float, str]]) -> None:
+    fractions = [f for f, _ in training_progress]
     assert fractions == sorted(fractions) and fractions[0] == 0.0 and fractions[-1] == 1.0
-    messages = [m for _, m in PROGRESS]
+    messages = [m for _, m in training_progress]
     assert sum(m.startswith("epoch ") for m in messages) == read_manifest(trained).metrics["training"]["epochs_run"]
     assert any(m.startswith("[40 images] epoch 1/6") for m in messages)
     assert any(m.startswith("[80 images] epoch") for m in messages)

@@ -1,4 +1,4 @@
-"""Fixtures for the policy tests: small synthetic episode stores and tiny network settings."""
+"""Fixtures for the policy tests: small synthetic episode stores (the tiny network is tests/support/policy.py)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,6 @@ import numpy as np
 import pytest
 
 from policy.episodes import EpisodeWriter
-
-# A network small enough to train for a few hundred steps in seconds on one thread.
-TINY = {"down_dims": [16, 32], "kernel_size": 3, "time_embed_dim": 16, "state_hidden": 32, "state_feature_dim": 16}
 
 
 def write_synthetic(path: Path, *, episodes: int = 6, state_dim: int = 4, action_dim: int = 2, env: str = "synthetic",

@@ -16,7 +16,7 @@ from policy.episodes import EpisodeStore
 from policy.evaluate import EvaluationError, evaluate, wilson_interval
 from policy.modeling_sip import SIPPolicy
 from policy.train import TrainConfig, train
-from tests.policy.conftest import TINY
+from tests.support.policy import TINY
 
 runner = CliRunner()
 

@@ -11,7 +11,7 @@ import torch
 from policy.configuration_sip import SIPConfig, SIPConfigError
 from policy.modeling_sip import ConditionalUnet1d, SinusoidalTimeEmbedding, SIPPolicy, SpatialSoftmax
 from policy.normalize import MinMax, Normalizer, NormalizerError
-from tests.policy.conftest import TINY
+from tests.support.policy import TINY
 
 
 def _cfg(**kw) -> SIPConfig:

@@ -11,7 +11,7 @@ from policy.episodes import EpisodeStore, EpisodeWriter
 from policy.modeling_sip import CheckpointError, SIPPolicy
 from policy.train import EMA, TrainConfig, TrainingCancelled, TrainingError, cosine_with_warmup, train
 from policy.triple import LAST_STEPS, MODES, SOLVERS, Triple
-from tests.policy.conftest import TINY
+from tests.support.policy import TINY
 
 
 def _cfg(**kw) -> TrainConfig:

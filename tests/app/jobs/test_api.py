@@ -11,7 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from app.jobs import service
-from tests.app.jobs.conftest import api_client, make_user, wait_finished
+from tests.support.app import client_for, make_user
+from tests.support.jobs import wait_finished
 
 FAST = {"epochs": 2, "train": {"latency_runs": 3}}
 
@@ -26,7 +27,8 @@ def stack(_databases, toy_store, tmp_path_factory):  # type: ignore[no-untyped-d
     from app.core.db import get_database
     from app.jobs.worker import Worker
     from app.main import create_app
-    from tests.app.jobs.conftest import TIMINGS, _forget, base_settings, labelled_project
+    from tests.support.app import base_settings
+    from tests.support.jobs import TIMINGS, forget_stack, labelled_project
 
     data_dir = tmp_path_factory.mktemp("api") / "data"
     data_dir.mkdir()
@@ -36,10 +38,10 @@ def stack(_databases, toy_store, tmp_path_factory):  # type: ignore[no-untyped-d
     db = get_database(settings)
     app = create_app(settings)
     clients = {
-        "admin": api_client(app, make_user(db, "boss", "admin")),
-        "res": api_client(app, make_user(db, "res", "researcher")),
-        "res2": api_client(app, make_user(db, "res2", "researcher")),
-        "ann": api_client(app, make_user(db, "ann", "annotator")),
+        "admin": client_for(app, make_user(db, "boss", "admin")),
+        "res": client_for(app, make_user(db, "res", "researcher")),
+        "res2": client_for(app, make_user(db, "res2", "researcher")),
+        "ann": client_for(app, make_user(db, "ann", "annotator")),
     }
     labelled_project(db, settings, toy_store)
     r = clients["res"].post("/api/jobs", json={"kind": "train-cnn", "params": {"project": "toy", **FAST}})
@@ -51,7 +53,7 @@ def stack(_databases, toy_store, tmp_path_factory):  # type: ignore[no-untyped-d
         worker.stop()  # later jobs of this module stay queued
     assert job["status"] == "succeeded", job["error"]
     yield {"settings": settings, "db": db, "app": app, "clients": clients, "job": job}
-    _forget()
+    forget_stack()
 
 
 @pytest.fixture
@@ -231,8 +233,6 @@ def test_train_inline_runs_in_the_foreground(db, settings) -> None:
 
 
 def test_pages(app, clients, finished_job) -> None:
-    from tests.app.jobs.conftest import client_for
-
     res = clients["res"]
     for path in ("/jobs", f"/jobs/{finished_job['id']}", "/artifacts", f"/artifacts/{finished_job['artifacts'][0]}"):
         r = res.get(path)
@@ -251,7 +251,7 @@ def test_serve_runs_a_reaper_and_an_embedded_worker_process(clients, db, setting
     import os
 
     from app.jobs.worker import serve_jobs
-    from tests.app.jobs.conftest import wait_for
+    from tests.support.jobs import wait_for
 
     with serve_jobs(settings) as proc:
         assert proc is not None and proc.pid != os.getpid()

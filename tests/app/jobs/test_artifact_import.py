@@ -3,8 +3,6 @@ bad folders are one-line errors that leave nothing behind."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 from typer.testing import CliRunner
 
@@ -13,9 +11,8 @@ from app.cli.groups import CliError
 from app.core.config import Settings, get_settings
 from app.core.db import Database
 from app.services import artifacts as artifact_service
-from tests.app.jobs.conftest import api_client, make_user
-
-ROOT = Path(__file__).resolve().parents[3]
+from tests.support.app import client_for, make_user
+from tests.support.paths import ROOT
 
 
 def _cli(settings: Settings, *args: str):  # type: ignore[no-untyped-def]
@@ -33,7 +30,7 @@ def test_import_registers_a_verified_copy_the_api_lists(settings: Settings, db: 
     art_id = result.output.split()[0]
     folder = settings.artifacts_dir / art_id
     assert (folder / "manifest.json").is_file() and (ROOT / "checkpoints" / "lift_cnn" / "manifest.json").is_file()
-    listed = api_client(app, make_user(db, "rita", "researcher")).get("/api/artifacts").json()
+    listed = client_for(app, make_user(db, "rita", "researcher")).get("/api/artifacts").json()
     assert [a["id"] for a in listed] == [art_id] and listed[0]["name"] == "lift cnn (repo)"
     assert listed[0]["classes"] == ["I", "N", "G", "E"]
     assert art_id in _cli(settings, "list").output

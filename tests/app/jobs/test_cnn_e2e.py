@@ -21,7 +21,9 @@ import numpy as np
 import pytest
 
 from app.jobs import service
-from tests.app.jobs.conftest import ROOT, api_client, make_user, wait_finished
+from tests.support.app import client_for, make_user
+from tests.support.jobs import wait_finished
+from tests.support.paths import ROOT
 
 pytestmark = pytest.mark.slow
 RECORD = "from policy.record import record; import sys; record(sys.argv[1], int(sys.argv[2]), sys.argv[3], " \
@@ -52,7 +54,7 @@ def recordings(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def _train(app, db, settings, worker, project: str, params: dict) -> dict:  # type: ignore[no-untyped-def]
-    client = api_client(app, make_user(db, f"res-{project}", "researcher"))
+    client = client_for(app, make_user(db, f"res-{project}", "researcher"))
     r = client.post("/api/jobs", json={"kind": "train-cnn", "params": {"project": project, **params}})
     assert r.status_code == 201, r.text
     worker()

@@ -9,8 +9,9 @@ import time
 import pytest
 
 from app.jobs.submit import submit_job
-from tests.app.test_security import _stored, _zip, _zip_folder
-from tests.app.jobs.conftest import api_client, log_text, wait_finished, wait_for
+from tests.support.app import client_for
+from tests.support.jobs import log_text, wait_finished, wait_for
+from tests.support.uploads import stored_state, zip_folder, zip_members
 
 
 def _upload(client, project: str, name: str, data: bytes, **form: str):  # type: ignore[no-untyped-def]
@@ -26,8 +27,8 @@ def test_a_background_upload_is_imported_by_a_job(app, db, settings, researcher,
     from app.services.projects import create_project
 
     create_project(db, "bg")
-    client = api_client(app, researcher)
-    r = _upload(client, "bg", "toy-store.zip", _zip_folder(toy_store))
+    client = client_for(app, researcher)
+    r = _upload(client, "bg", "toy-store.zip", zip_folder(toy_store))
     assert r.status_code == 202, r.text
     job = r.json()["job"]
     assert job["kind"] == "import" and job["status"] == "queued" and r.json()["url"] == f"/jobs/{job['id']}"
@@ -55,22 +56,22 @@ def test_bad_uploads_are_refused_before_any_job(app, db, settings, researcher) -
     from app.services.projects import create_project
 
     create_project(db, "bg")
-    client = api_client(app, researcher)
-    before = _stored(db, settings)
+    client = client_for(app, researcher)
+    before = stored_state(db, settings)
     cases = [
         ("bg", "notes.txt", b"hello", {}, 415, "unsupported file type"),
         ("bg", "empty.zip", b"", {}, 400, "the file is empty"),
         ("bg", "fake.zip", b"not a zip at all", {}, 400, "not a readable zip file"),
-        ("bg", "evil.zip", _zip({"../escape.png": b"x"}), {}, 400, "unsafe path"),
-        ("nope", "data.zip", _zip({"a.png": b"x"}), {}, 404, "nope"),
-        ("bg", "data.zip", _zip({"a.png": b"x"}), {"every": "0"}, 422, "every"),
+        ("bg", "evil.zip", zip_members({"../escape.png": b"x"}), {}, 400, "unsafe path"),
+        ("nope", "data.zip", zip_members({"a.png": b"x"}), {}, 404, "nope"),
+        ("bg", "data.zip", zip_members({"a.png": b"x"}), {"every": "0"}, 422, "every"),
     ]
     for project, name, data, form, status, words in cases:
         r = _upload(client, project, name, data, **form)
         assert r.status_code == status, (name, r.status_code, r.text)
         assert words.lower() in r.json()["detail"].lower(), (name, r.text)
         assert str(settings.data_dir) not in r.text
-    assert client.get("/api/jobs").json() == [] and _uploads(settings) == [] and _stored(db, settings) == before
+    assert client.get("/api/jobs").json() == [] and _uploads(settings) == [] and stored_state(db, settings) == before
     # The kind is the upload route's alone: the jobs API refuses it, and the new-job form does not offer it.
     r = client.post("/api/jobs", json={"kind": "import", "params": {}})
     assert r.status_code == 422 and "upload" in r.json()["detail"]
@@ -81,10 +82,10 @@ def test_bad_uploads_are_refused_before_any_job(app, db, settings, researcher) -
 
 
 def test_a_failed_background_import_stores_nothing(app, db, settings, researcher, worker) -> None:
-    client = api_client(app, researcher)
-    before = _stored(db, settings)
+    client = client_for(app, researcher)
+    before = stored_state(db, settings)
     # A readable zip of no dataset, for a project the import would create: the job fails, nothing is left.
-    r = _upload(client, "fresh", "notes.zip", _zip({"readme.txt": b"not a dataset"}), create="true")
+    r = _upload(client, "fresh", "notes.zip", zip_members({"readme.txt": b"not a dataset"}), create="true")
     assert r.status_code == 202, r.text
     worker()
     done = wait_finished(db, r.json()["job"]["id"])
@@ -92,7 +93,7 @@ def test_a_failed_background_import_stores_nothing(app, db, settings, researcher
     assert "notes" in done["error"] and str(settings.data_dir) not in done["error"]
     assert client.get("/api/projects/fresh").status_code == 404
     wait_for(lambda: not (settings.jobs_dir / str(done["id"])).exists(), 30, what="the job folder to go")
-    assert _stored(db, settings) == before and _uploads(settings) == []
+    assert stored_state(db, settings) == before and _uploads(settings) == []
 
 
 def test_a_requeued_import_finds_its_upload_in_the_checkpoint_folder(app, db, settings, researcher, worker,
@@ -102,8 +103,8 @@ def test_a_requeued_import_finds_its_upload_in_the_checkpoint_folder(app, db, se
     from app.services.projects import create_project
 
     create_project(db, "bg")
-    client = api_client(app, researcher)
-    job = _upload(client, "bg", "toy-store.zip", _zip_folder(toy_store)).json()["job"]
+    client = client_for(app, researcher)
+    job = _upload(client, "bg", "toy-store.zip", zip_folder(toy_store)).json()["job"]
     checkpoint = settings.jobs_dir / str(job["id"]) / "checkpoint"
     checkpoint.mkdir(parents=True)
     shutil.move(str(settings.uploads_dir / f"up-{job['params']['upload']}"), str(checkpoint / "upload"))
@@ -119,9 +120,9 @@ def test_cancelled_before_it_ran_its_upload_is_swept(app, db, settings, research
     from app.services.projects import create_project
 
     create_project(db, "bg")
-    client = api_client(app, researcher)
-    first = _upload(client, "bg", "a.zip", _zip({"a/0.png": b"x"})).json()["job"]
-    second = _upload(client, "bg", "b.zip", _zip({"b/0.png": b"x"})).json()["job"]
+    client = client_for(app, researcher)
+    first = _upload(client, "bg", "a.zip", zip_members({"a/0.png": b"x"})).json()["job"]
+    second = _upload(client, "bg", "b.zip", zip_members({"b/0.png": b"x"})).json()["job"]
     assert client.post(f"/api/jobs/{first['id']}/cancel").json()["status"] == "cancelled"
     folders = {j["id"]: settings.uploads_dir / f"up-{j['params']['upload']}" for j in (first, second)}
     reaper = Reaper(settings)

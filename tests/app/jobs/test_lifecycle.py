@@ -13,7 +13,7 @@ from sqlmodel import select
 from app.jobs import queues, service
 from app.jobs.submit import submit_job
 from app.models import Artifact, Job, utcnow
-from tests.app.jobs.conftest import log_text, wait_finished, wait_for
+from tests.support.jobs import log_text, wait_finished, wait_for
 
 FAST = {"epochs": 3, "train": {"latency_runs": 5}}
 # Long enough to be caught mid-training; patience never stops it early.

@@ -12,9 +12,13 @@ import pytest
 
 from app.core.config import Settings
 from app.core.db import Database
-from tests.app.conftest import client_for, make_user
-from tests.app.jobs.conftest import wait_for
-from tests.rollouts.conftest import MAX_STEPS, wait_finished
+from tests.support.app import client_for, make_user
+from tests.support.jobs import MAX_STEPS, wait_finished, wait_for
+
+
+@pytest.fixture
+def backend() -> str:
+    return "sqlite"  # the job stack itself is tested on both backends by the other job tests
 
 
 def _from_jobs(client) -> list[dict]:  # type: ignore[no-untyped-def]
@@ -226,7 +230,7 @@ def test_the_job_params_are_the_runtime_configuration(app, db: Database, setting
 
 def test_policy_train_resumes_after_a_graceful_worker_stop(app, db: Database, settings: Settings, researcher: str,
                                                            worker, toy_store: Path) -> None:
-    from tests.app.jobs.conftest import log_text
+    from tests.support.jobs import log_text
 
     shutil.copytree(toy_store, settings.datasets_dir / "toy-store")
     client = client_for(app, researcher)

@@ -11,7 +11,7 @@ import pytest
 
 from app.jobs import service
 from app.jobs.submit import submit_job
-from tests.app.jobs.conftest import labelled_project, log_text, wait_finished, wait_for
+from tests.support.jobs import labelled_project, log_text, wait_finished, wait_for
 
 pytestmark = pytest.mark.slow
 TINY = {"image_size": 56}  # the tiny model's processor budget: 4 tokens an image

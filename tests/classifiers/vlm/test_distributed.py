@@ -11,7 +11,7 @@ from classifiers.artifact import load_artifact, read_manifest
 from classifiers.data import LabelledFrames
 from classifiers.vlm.distributed import launch_data_parallel
 from classifiers.vlm.errors import VLMError
-from tests.classifiers.vlm.conftest import CLASSES, MAPPING, frames
+from tests.support.vlm import CLASSES, MAPPING, frames
 
 
 def test_two_gloo_processes_end_with_the_same_adapter(tiny_model: Path, tmp_path: Path) -> None:

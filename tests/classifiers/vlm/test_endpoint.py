@@ -15,7 +15,7 @@ import pytest
 from classifiers.vlm.endpoint import EndpointClient, parse_answer
 from classifiers.vlm.errors import EndpointError
 from classifiers.vlm.prompt import PromptSpec, fewshot_prompt
-from tests.classifiers.vlm.conftest import CLASSES, MAPPING, frames
+from tests.support.vlm import CLASSES, MAPPING, frames
 
 
 class _Server:

@@ -13,7 +13,7 @@ from classifiers.artifact import ArtifactError, load_artifact, read_manifest
 from classifiers.data import LabelledFrames
 from classifiers.vlm.errors import Cancelled, VLMError
 from classifiers.vlm.fewshot import build_fewshot
-from tests.classifiers.vlm.conftest import CLASSES, MAPPING, frames
+from tests.support.vlm import CLASSES, MAPPING, frames
 
 
 @pytest.fixture(scope="module")

@@ -19,7 +19,7 @@ from classifiers.vlm.loading import (
     resolve_quantization,
     resolve_source,
 )
-from tests.classifiers.vlm.conftest import CLASSES
+from tests.support.vlm import CLASSES
 
 
 def test_tiny_folder_loads_through_auto_classes(tiny_model: Path) -> None:

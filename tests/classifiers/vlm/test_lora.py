@@ -12,7 +12,7 @@ from classifiers.artifact import load_artifact, read_manifest
 from classifiers.data import LabelledFrames
 from classifiers.vlm.errors import Cancelled, VLMError
 from classifiers.vlm.lora import LoraParams, applied_ranks, export_merged, lora_config, train_lora
-from tests.classifiers.vlm.conftest import CLASSES, MAPPING, frames
+from tests.support.vlm import CLASSES, MAPPING, frames
 
 # Small, fast settings; the paper's defaults (lr 2e-5, batch 32, 12 epochs) need far more steps than a test has.
 FAST = {"image_size": 56, "micro_batch_size": 4, "batch_size": 4, "lr": 5e-3}

@@ -18,7 +18,7 @@ from classifiers.vlm.prompt import (
     single_image_prompt,
 )
 from classifiers.vlm.scoring import LabelScorer, encode
-from tests.classifiers.vlm.conftest import CLASSES, frames
+from tests.support.vlm import CLASSES, frames
 
 
 def test_exemplars_highest_agreement_first_from_different_episodes() -> None:

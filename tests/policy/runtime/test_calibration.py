@@ -11,7 +11,7 @@ import pytest
 from policy.runtime import CalibrationConfig, ClassifierSpec, RuntimeConfigError, calibrate, search_label
 from policy.runtime.calibration import _backoff_steps, _candidates, back_off, floor_of
 from policy.triple import Triple, parse_mapping
-from tests.policy.runtime.conftest import CLASSES, MAPPING, Scripted
+from tests.support.runtime import CLASSES, MAPPING, Scripted
 
 GRID = ["1:euler:ode:none", "2:euler:ode:none", "2:heun:ode:none", "3:euler:sde:none"]
 

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[3]
+from tests.support.paths import ROOT
+
 FRESH_SEED = 900_000  # the recordings that trained it start at seed 0 (bench/classifier_study.py)
 EPISODES = 20
 EVERY = 2

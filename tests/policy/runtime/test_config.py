@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -20,8 +19,8 @@ from policy.runtime.config import (
 )
 from policy.runtime.errors import RuntimeConfigError
 from policy.vocab import SMOOTHING, TASKS
+from tests.support.paths import ROOT
 
-ROOT = Path(__file__).resolve().parents[3]
 MAPPING = {"I": "1:euler:ode", "N": "5:euler:ode", "C": "10:heun:sde:tweedie", "E": "1:euler:ode"}
 CNN = ClassifierInfo("cnn", ("I", "N", "C", "E"), MAPPING, env="pusht", source="art-0123456789abcdef")
 CKPT = CheckpointInfo("pusht", horizon=16, n_obs_steps=2)

@@ -7,7 +7,7 @@ import pytest
 
 from policy.runtime import Controller, episode_generator, group_by_triple, sample_group
 from policy.triple import Triple
-from tests.policy.runtime.conftest import tiny_policy
+from tests.support.policy import tiny_policy
 
 SDE_TRIPLES = ["3:euler:sde:none", "2:euler:sde:euler", "3:heun:sde:tweedie", "2:heun:sde:none",
                "2:rk4:sde:euler", "1:rk4:sde:tweedie"]

@@ -26,7 +26,8 @@ from policy.runtime import (
 )
 from policy.runtime.controller import ClassifierSource
 from policy.triple import MIN_TRIPLE, Triple, parse_mapping
-from tests.policy.runtime.conftest import CLASSES, MAPPING, Scripted
+from tests.support.paths import ROOT
+from tests.support.runtime import CLASSES, MAPPING, Scripted
 
 MAX = Triple.parse(MAPPING["C"])
 
@@ -313,7 +314,7 @@ def test_lift_oracle_mode_runs() -> None:
     from policy.envs import make_env
     from policy.modeling_sip import SIPConfig, SIPPolicy
     from policy.normalize import MinMax, Normalizer
-    from tests.policy.runtime.conftest import TINY
+    from tests.support.policy import TINY
 
     env = make_env("lift")
     state_dim, action_dim = env.state_dim, env.action_dim
@@ -348,7 +349,7 @@ def test_run_episodes_stops_when_decided(policy) -> None:
 def test_image_policy_reuses_the_observation_frame(cnn_spec: ClassifierSpec) -> None:
     """An image-observation policy: the env renders obs images, and the classifier reads the same frame when
     it asks for that size (no second render)."""
-    from tests.policy.runtime.conftest import tiny_policy
+    from tests.support.policy import tiny_policy
 
     pol = tiny_policy(obs_type="image")
     res = run_rollouts({"modes": "adaptive,min", "episodes": 1, "vector": 1, "max_steps": 16, "frame_size": 24},
@@ -371,7 +372,7 @@ def test_pooling_runs_on_disjoint_seeds_gives_the_summary_of_one_run(result: dic
     import copy
     import sys
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[3] / "bench"))
+    sys.path.insert(0, str(ROOT / "bench"))
     from pool_results import pool
 
     seeds = sorted(result["seeds"]["env"])

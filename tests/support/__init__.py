@@ -1,0 +1,1 @@
+"""Plain helpers the tests import (functions, classes, constants); fixtures live in the conftest files."""
