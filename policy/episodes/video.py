@@ -13,7 +13,7 @@ import numpy as np
 from policy.episodes.errors import EpisodeFormatError
 
 VIDEO_SUFFIXES = (".mp4", ".webm", ".mkv", ".mov", ".avi", ".m4v")
-# libx264 at crf 18 in yuv420p: about 1-2 grey levels of mean error on rendered frames (tests/episodes and
+# libx264 at crf 18 in yuv420p: about 1-2 grey levels of mean error on rendered frames (tests/policy/episodes and
 # bench/episode_store.py measure it), and the files play in browsers and in LeRobot's decoders.
 DEFAULT_CODEC = "libx264"
 DEFAULT_CRF = 18

@@ -4,7 +4,7 @@ Every episode owns a torch generator (`episode_generator(sample_seed, env_seed)`
 of a policy call for that episode (the initial noise, the SDE increments) comes from it. Row j of a grouped
 call therefore draws exactly what `policy.act(obs_j, triple, generator_j)` draws for a batch of one, so an
 episode's actions do not depend on which other episodes shared its calls, on the number of vector
-environments, or on the order the episodes ran in (tests/runtime/test_grouping.py checks it).
+environments, or on the order the episodes ran in (tests/policy/runtime/test_grouping.py checks it).
 
 SDE triples pass `policy.sip.sample` a `noise` function that draws row j's Gaussians from generators[j] (as a
 batch of one), so the grouped call runs the library's own integration (tested equal to one-by-one calls for

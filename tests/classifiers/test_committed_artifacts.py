@@ -31,7 +31,7 @@ def test_committed_artifact_loads_and_tells_the_phases_apart(task: str) -> None:
     # it tells the phases apart (the majority answer's balanced accuracy is 1 / n_classes) ...
     assert test["balanced_accuracy"] > base["balanced_accuracy"] + 0.3
     # ... and is more often right than always answering the commonest phase (Push-T: 82 % of frames are C, so
-    # the margin there is smaller; tests/runtime/test_committed_classifier.py checks it on fresh episodes)
+    # the margin there is smaller; tests/policy/runtime/test_committed_classifier.py checks it on fresh episodes)
     assert test["accuracy"] > base["accuracy"] + (0.3 if task == "lift" else 0.05)
     # a frame as the runtime renders it gives one distribution over the classes
     probs = clf.predict(np.full((2, size, size, 3), 255, np.uint8))

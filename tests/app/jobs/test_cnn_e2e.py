@@ -5,7 +5,7 @@ Lift's phases (far, near, grasping/lifting, lifted) are visible at the CNN's 32 
 beat the majority-class baseline on the held-out episodes. Push-T is four fifths C (pushing in contact, see
 docs/envs.md) and its agent is a few pixels at 32 px: beating always answering C takes about 200 episodes
 (bench/classifier_study.py, bench/cnn.py: minutes of training), so the Push-T run here checks the pipeline and
-the round trip on 4 episodes, and tests/runtime/test_committed_classifier.py checks the committed Push-T
+the round trip on 4 episodes, and tests/policy/runtime/test_committed_classifier.py checks the committed Push-T
 artifact against the majority answer on freshly recorded episodes.
 """
 

@@ -4,7 +4,7 @@ The expected law is the exact law of what the sampler returns: the interpolant's
 pushed through the last step (none: itself; tweedie: E[x* | X]; euler: X - t_stop v(X, t_stop)), by
 quadrature. Every interpolant x solver x diffusion runs on a Gaussian; the mixture runs every interpolant
 x solver. Targets and last steps rotate over the cases so that each appears with every solver.
-Few steps: tests/sip/test_sde_few_steps.py.
+Few steps: tests/policy/sip/test_sde_few_steps.py.
 """
 
 from __future__ import annotations
