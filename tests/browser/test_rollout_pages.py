@@ -1,48 +1,23 @@
 """A rollout job through the queue, then its result page in Chromium: the two tables with a row per mode, the
 plots, the videos (served by id), the downloads; and a second rollout started from the /rollouts form.
 
-The app runs in this process (uvicorn in a thread, the same database as the in-process worker); the browser is
-the session's shared Chromium (tests/conftest.py)."""
+The app runs in this process (`server`: uvicorn in a thread, the same database as the in-process worker); the
+browser is the session's shared Chromium (tests/conftest.py)."""
 
 from __future__ import annotations
 
 import json
-import socket
-import threading
-import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
-from typing import Any
 
 import pytest
 
 from app.core.config import Settings
 from app.core.db import Database
 from tests.support.app import client_for, make_user
+from tests.support.browser import PASSWORD, rollout_page
 from tests.support.jobs import MAX_STEPS, wait_finished
 from tests.support.paths import OUTPUT_DIR, ROOT
 
 pytestmark = [pytest.mark.browser]
-PASSWORD = "rollout-browser-pw"
-
-
-@pytest.fixture
-def server(app) -> Iterator[str]:  # type: ignore[no-untyped-def]
-    import uvicorn
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=srv.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not srv.started:
-        assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
-        time.sleep(0.05)
-    yield f"http://127.0.0.1:{port}"
-    srv.should_exit = True
-    thread.join(10)
 
 
 def _run_job(client, db: Database, worker, kind: str, params: dict) -> int:  # type: ignore[no-untyped-def]
@@ -54,28 +29,6 @@ def _run_job(client, db: Database, worker, kind: str, params: dict) -> int:  # t
     done = wait_finished(db, job_id)
     assert done["status"] == "succeeded", done
     return job_id
-
-
-@contextmanager
-def _browser(chromium, server: str, username: str) -> Iterator[tuple[Any, list[str], Callable[[int], None]]]:  # type: ignore[no-untyped-def]
-    """A logged-in page, the page errors it raised, and open(job_id): the result page, waited until ready."""
-    ctx = chromium.new_context(base_url=server, viewport={"width": 1280, "height": 900})
-    try:
-        assert ctx.request.post("/api/auth/login", data={"username": username, "password": PASSWORD}).ok
-        page = ctx.new_page()
-        errors: list[str] = []
-        page.on("pageerror", lambda exc: errors.append(str(exc)))
-
-        def open_result(job_id: int) -> None:
-            page.goto(f"/rollouts/{job_id}")
-            try:
-                page.wait_for_selector("#rollout-app[data-state=ready]", timeout=30000)
-            except Exception:
-                pytest.fail(f"result page not ready: {errors} {page.locator('#ro-error').inner_text()!r}")
-
-        yield page, errors, open_result
-    finally:
-        ctx.close()
 
 
 def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, policy_id: str, artifact_id: str,
@@ -110,7 +63,7 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
     assert client.get(f"/api/rollouts/{job_id}/videos/{len(modes)}.mp4").status_code == 404
     assert client.get(f"/api/rollouts/{job_id}/files/view.json").status_code == 404
 
-    with _browser(chromium, server, "rita") as (page, errors, open_result):
+    with rollout_page(chromium, server, "rita") as (page, errors, open_result):
         open_result(job_id)
         for table in ("time-table", "success-table"):
             rows = page.locator(f"[data-testid={table}] tbody tr")
@@ -195,7 +148,7 @@ def test_calibration_page_shows_evidence_and_back_off(app, db: Database, setting
     evidence = client.get(f"/api/rollouts/{job_id}").json()["evidence"]
     assert evidence["margin_se"] == 1.0 and evidence["floor"] <= evidence["baseline"]["success_rate"]
 
-    with _browser(chromium, server, "cara") as (page, errors, open_result):
+    with rollout_page(chromium, server, "cara") as (page, errors, open_result):
         open_result(job_id)
         assert page.locator("#ro-evidence tbody tr").count() == len(evidence["labels"])
         assert f"margin 1 SE (floor {100 * evidence['floor']:.1f}%)" in page.locator("#ro-sub").inner_text()

@@ -1,9 +1,15 @@
-"""The live studio the browser tests drive (tests/browser/conftest.py starts it): its address, data and people."""
+"""The live studio the browser tests drive (tests/browser/conftest.py starts it): its address, data and people;
+a logged-in page on an app served from this process (the `server` fixture), for the rollout pages."""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+import pytest
 
 from app.core.config import Settings
 
@@ -32,3 +38,26 @@ class Live:
             return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
         except OSError:
             return ""
+
+
+@contextmanager
+def rollout_page(chromium, server: str, username: str,  # type: ignore[no-untyped-def]
+                 password: str = PASSWORD) -> Iterator[tuple[Any, list[str], Callable[[int], None]]]:
+    """A logged-in page, the page errors it raised, and open(job_id): the result page, waited until ready."""
+    ctx = chromium.new_context(base_url=server, viewport={"width": 1280, "height": 900})
+    try:
+        assert ctx.request.post("/api/auth/login", data={"username": username, "password": password}).ok
+        page = ctx.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+
+        def open_result(job_id: int) -> None:
+            page.goto(f"/rollouts/{job_id}")
+            try:
+                page.wait_for_selector("#rollout-app[data-state=ready]", timeout=30000)
+            except Exception:
+                pytest.fail(f"result page not ready: {errors} {page.locator('#ro-error').inner_text()!r}")
+
+        yield page, errors, open_result
+    finally:
+        ctx.close()
