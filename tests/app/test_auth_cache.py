@@ -16,7 +16,7 @@ from app.core.auth_cache import EPOCH_FILE
 from app.core.db import Database
 from app.models import ApiToken
 from app.services import users
-from tests.app.conftest import client_for, make_user
+from tests.support.app import client_for, make_user
 
 
 @contextlib.contextmanager
@@ -140,7 +140,7 @@ def test_health_says_little_and_needs_no_login(app, db, settings) -> None:
 
 def test_health_is_503_without_a_database(tmp_path) -> None:
     from app.main import create_app
-    from tests.app.conftest import base_settings
+    from tests.support.app import base_settings
 
     # A PostgreSQL database that does not exist: the server process is up, the database does not answer.
     settings = base_settings(tmp_path, "postgresql+psycopg://postgres@127.0.0.1:5432/dasip_missing_db_for_health")

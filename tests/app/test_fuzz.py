@@ -31,7 +31,7 @@ from starlette.concurrency import run_in_threadpool
 from app.core.db import Database
 from app.models import Job
 from app.services import users as user_service
-from tests.app.conftest import make_user
+from tests.support.app import make_user
 
 MAX_EXAMPLES = 10  # generated cases per operation in the fuzzing phase
 RESPONSE_CHECKS = ("status_code_conformance", "content_type_conformance", "response_schema_conformance",

@@ -16,7 +16,7 @@ from sqlmodel import select
 from app.core.db import forget_databases, get_database, migrate
 from app.models import JobWorker
 from app.services import users
-from tests.app.conftest import base_settings, make_user
+from tests.support.app import base_settings, make_user
 
 _spec = importlib.util.spec_from_file_location(
     "labelling_load", Path(__file__).resolve().parents[2] / "bench" / "labelling_load.py"

@@ -17,7 +17,7 @@ from app.models import Consensus, Frame, Job, Suggester, Suggestion, Vote
 from app.services import projects, snapshots, suggestions, votes
 from app.services.artifacts import import_artifact
 from app.services.imports import import_path
-from tests.app.conftest import client_for
+from tests.support.app import client_for
 
 ROOT = Path(__file__).resolve().parents[2]
 PUSHT_CNN = ROOT / "checkpoints" / "pusht_cnn"  # classes I N C E

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from sqlmodel import select
 
-from tests.browser.conftest import Live
+from tests.support.browser import Live
 
 pytestmark = pytest.mark.browser
 ROOT = Path(__file__).resolve().parents[2]
