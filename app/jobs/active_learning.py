@@ -57,9 +57,9 @@ def start_retrain(db: Database, settings: Settings, project_name: str, *, owner_
 
 def refresh(db: Database, settings: Settings, project_name: str, *, owner_id: int | None) -> int:
     """Submit the suggest job for the project's suggester artifact; returns the job id."""
-    job_id = submit_job(db, settings, "suggest", {"project": project_name}, owner_id=owner_id, via="cli")
     with db.read() as session:
-        project = get_project(session, project_name)
+        project = get_project(session, project_name)  # an unknown project is a 404 before any job is made
+    job_id = submit_job(db, settings, "suggest", {"project": project_name}, owner_id=owner_id, via="cli")
     suggestion_service.set_state(db, int(project.id), suggest_job_id=job_id)
     return job_id
 

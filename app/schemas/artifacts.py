@@ -53,6 +53,8 @@ class ArtifactPublic(Public):
     size_bytes: int
     job_id: int | None
     created_at: Timestamp | None
+    beats_baseline: bool | None = Field(None, description="held-out accuracy above the majority baseline (null: "
+                                        "not measured); a classifier that does not is never pre-selected")
 
 
 class JobRef(Public):

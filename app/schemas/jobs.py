@@ -43,10 +43,27 @@ class JobPublic(Public):
     log_lines: int
     artifacts: list[str] = Field(description="ids of the artifacts it published")
     finished: bool
+    parent_id: int | None = Field(None, description="the sharded job this one is a shard of")
+    shard_key: str | None = Field(None, description="the shard's name within its parent (e.g. base-1)")
+
+
+class ShardPublic(Public):
+    """One shard of a sharded rollout or calibration, as its parent lists it."""
+
+    id: int
+    shard_key: str | None
+    status: JobStatus
+    progress: float
+    message: str
+    attempts: int
+    worker_id: str | None
+    error: str | None
 
 
 class JobDetail(JobPublic):
     """A job followed with its log: the lines after `log_after`; poll again with `log_next`."""
+
+    shards: list[ShardPublic] | None = Field(None, description="a sharded job's shards (empty for a plain job)")
 
     log: list[JobLogLine] | None = None
     log_next: int | None = None
