@@ -260,18 +260,7 @@ def calibrate_command(
     if shards > 1 and _registry(ckpt_text, [classifier]):
         db, ckpt_text, folders = _queue_or_folders(ckpt_text, [classifier], quiet)
         if db is not None:
-            if journal is not None:
-                raise CliError("--journal: a queued calibration keeps its own journal; leave --journal out")
-            params = {**settings.model_dump(mode="json"), "policy": ckpt_text, "classifier": classifier,
-                      "shards": shards, "dry_run": dry_run}
-            job = _submit(db, "calibrate", params, quiet)
-            from app.core.config import get_settings
-
-            out = json.loads((get_settings().data_dir / "rollouts" / str(job["id"]) / "calibration.json").read_text())
-            if json_out is not None:
-                write_text_atomic(json_out, json.dumps(out, indent=1) + "\n")
-            typer.echo(f"mapping {json.dumps(out['mapping'])}" + ("" if out.get("written") is None else
-                       f" written as version {out['written']['mapping_version']} of {classifier}"))
+            _calibrate_on_queue(db, settings, ckpt_text, classifier, shards, dry_run, journal, json_out, quiet)
             return
         folder = folders[0]
     (spec,) = classifier_specs([folder])
@@ -301,19 +290,41 @@ def calibrate_command(
     if json_out is not None:
         write_text_atomic(json_out, json.dumps(out, indent=1) + "\n")
     if not quiet:
-        base = out["base_mapping"]
-        typer.echo(f"all-max success on validation seeds: {out['baseline']['success_rate']:.3f} "
-                   f"({out['baseline']['n_success']}/{out['baseline']['episodes']})")
-        for label, ev in out["labels"].items():
-            typer.echo(f"  {label}: {base[label]} -> {ev['chosen']}  ({ev['reason']}; {len(ev['tried'])} tried)")
-        for step in out.get("backoff") or []:
-            typer.echo(f"  back-off round {step['round']}: {step['label']} {step['from']} -> {step['to']}: "
-                       f"{step['n_success']}/{step['episodes']} {'pass' if step['passed'] else 'fail'}"
-                       f"{', kept' if step['kept'] else ''}")
-        if out["combined"] is not None:
-            typer.echo(f"whole new mapping: success {out['combined']['success_rate']:.3f}, "
-                       f"NFE/call {out['combined']['nfe_per_call']:.1f}")
-        if out["replayed_runs"]:
-            typer.echo(f"{out['replayed_runs']} of {out['runs']} runs replayed from {journal}")
+        _print_calibration(out, journal)
     typer.echo(f"mapping {json.dumps(out['mapping'])}" + ("" if dry_run else
                f" written as version {out['written']['mapping_version']} of {spec.source}"))
+
+
+def _calibrate_on_queue(db, settings: CalibrationConfig, ckpt: str, classifier: str, shards: int,  # type: ignore[no-untyped-def]
+                        dry_run: bool, journal: Path | None, json_out: Path | None, quiet: bool) -> None:
+    """A sharded calibration of registry ids as a job on the queue, waited for; its evidence as the local run's."""
+    if journal is not None:
+        raise CliError("--journal: a queued calibration keeps its own journal; leave --journal out")
+    params = {**settings.model_dump(mode="json"), "policy": ckpt, "classifier": classifier, "shards": shards,
+              "dry_run": dry_run}
+    job = _submit(db, "calibrate", params, quiet)
+    from app.core.config import get_settings
+
+    out = json.loads((get_settings().data_dir / "rollouts" / str(job["id"]) / "calibration.json").read_text())
+    if json_out is not None:
+        write_text_atomic(json_out, json.dumps(out, indent=1) + "\n")
+    typer.echo(f"mapping {json.dumps(out['mapping'])}" + ("" if out.get("written") is None else
+               f" written as version {out['written']['mapping_version']} of {classifier}"))
+
+
+def _print_calibration(out: dict, journal: Path | None) -> None:
+    """What the calibration found, label by label, for a person at the terminal."""
+    base = out["base_mapping"]
+    typer.echo(f"all-max success on validation seeds: {out['baseline']['success_rate']:.3f} "
+               f"({out['baseline']['n_success']}/{out['baseline']['episodes']})")
+    for label, ev in out["labels"].items():
+        typer.echo(f"  {label}: {base[label]} -> {ev['chosen']}  ({ev['reason']}; {len(ev['tried'])} tried)")
+    for step in out.get("backoff") or []:
+        typer.echo(f"  back-off round {step['round']}: {step['label']} {step['from']} -> {step['to']}: "
+                   f"{step['n_success']}/{step['episodes']} {'pass' if step['passed'] else 'fail'}"
+                   f"{', kept' if step['kept'] else ''}")
+    if out["combined"] is not None:
+        typer.echo(f"whole new mapping: success {out['combined']['success_rate']:.3f}, "
+                   f"NFE/call {out['combined']['nfe_per_call']:.1f}")
+    if out["replayed_runs"]:
+        typer.echo(f"{out['replayed_runs']} of {out['runs']} runs replayed from {journal}")

@@ -54,6 +54,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -351,6 +352,177 @@ def run_calibration_shard(config: CalibrationConfig | Mapping[str, Any], policy:
 RunsVia = Callable[[Mapping[str, Triple], "int | None", str], Sequence[Mapping[str, Any]]]
 
 
+class _Runs:
+    """The calibration's validation runs: one mapping over every validation episode (or until the verdict
+    against a floor is certain), replayed from the journal when it holds the run, counted for the progress."""
+
+    def __init__(self, c: CalibrationConfig, plan: Any, classifier: ClassifierSpec | None, seeds: list[int],
+                 envs: list[Any], journal: RunJournal | None, tell: Progress, should_stop: ShouldStop | None,
+                 runs_via: RunsVia | None, labels: int) -> None:
+        self.c, self.plan, self.classifier, self.seeds, self.envs = c, plan, classifier, seeds, envs
+        self.journal, self.tell, self.should_stop, self.runs_via = journal, tell, should_stop, runs_via
+        self.total = len(seeds) * len(plan.inference_seeds)
+        self.done = 0
+        # progress = runs done / (runs done + runs still expected): a label's search usually ends at its first
+        # candidates, so counting every candidate would crawl and then jump; this rises with each run and each
+        # finished label, and the back-off's rounds (of unknown length) keep one run expected until they end
+        self.labels_left = labels
+
+    def fraction(self) -> float:
+        return min(self.done / (self.done + self.labels_left + int(self.c.verify)), 0.999)
+
+    def __call__(self, mapping: Mapping[str, Triple], what: str, floor: float | None = None) -> dict[str, Any]:
+        """All validation episodes; with `floor`, stop as soon as success >= floor is certain either way."""
+        need = None if floor is None else _needed(floor, self.total)
+        if need == 0:  # all-max success is within the tolerance of zero: every candidate passes unseen
+            self.done += 1
+            self.tell(self.fraction(), f"{what}: passes without a run (needs 0 successes)")
+            return {"success_rate": None, "n_success": 0, "episodes": 0, "nfe_per_call": None, "label_calls": {},
+                    "passed": True, "needed_successes": 0}
+        key = run_key(mapping, need)
+        replay = self.journal.get(key) if self.journal is not None else None
+        if replay is not None:
+            self.done += 1
+            self.tell(self.fraction(), f"{what}: {replay['n_success']}/{replay['episodes']} successes (replayed "
+                                       "from the journal)")
+            return dict(replay)
+        episodes = self._episodes(mapping, need, what)
+        self.done += 1
+        out = self._summary(episodes, need)
+        k, n = out["n_success"], out["episodes"]
+        self.tell(self.fraction(), f"{what}: {k}/{n} successes" +
+                  ("" if need is None else f" (needed {need} of {self.total}: {'pass' if k >= need else 'fail'})"))
+        if self.journal is not None:
+            self.journal.record(key, out)
+        return out
+
+    def _episodes(self, mapping: Mapping[str, Triple], need: int | None, what: str) -> list[dict[str, Any]]:
+        if self.runs_via is not None:  # shards elsewhere run the episodes (policy/runtime/shards.py)
+            return list(self.runs_via(mapping, need, what))
+        ctl = _controller(self.c, self.plan, self.classifier, mapping)
+        episodes: list[dict[str, Any]] = []
+
+        def decided(records: list[dict[str, Any]]) -> bool:
+            return _certain(need, self.total, episodes + records)
+
+        for s in self.plan.inference_seeds:
+            episodes += run_episodes(ctl, self.envs, self.seeds, s, title=what, should_stop=self.should_stop,
+                                     decided=decided)
+            if decided([]):
+                break
+        return episodes
+
+    def _summary(self, episodes: list[dict[str, Any]], need: int | None) -> dict[str, Any]:
+        n = len(episodes)
+        k = int(sum(e["success"] for e in episodes))
+        calls = sum(e["calls"] for e in episodes)
+        out: dict[str, Any] = {"success_rate": k / n if n == self.total else None, "n_success": k, "episodes": n,
+                               "nfe_per_call": sum(e["nfe"] for e in episodes) / max(calls, 1),
+                               "calls_per_episode": calls / max(n, 1),
+                               "label_calls": reference_stats(episodes)["labels"]}
+        if need is not None:
+            out["passed"] = k >= need
+            out["needed_successes"] = need
+        return out
+
+
+def _search_labels(c: CalibrationConfig, run: _Runs, base: Mapping[str, Triple], max_t: Triple,
+                   grid: list[Triple], baseline: Mapping[str, Any], floor: float,
+                   ) -> tuple[dict[str, Triple], dict[str, Any]]:
+    """Each label's cheapest candidate within the floor, the other labels at max: (chosen, evidence)."""
+    all_max = dict.fromkeys(base, max_t)
+    evidence: dict[str, Any] = {}
+    chosen: dict[str, Triple] = {}
+    calls_at_max = max(sum(baseline["label_calls"].values()), 1)
+    for lab in base:
+        observed = int(baseline["label_calls"].get(lab, 0))
+        share = observed / calls_at_max
+        cands = _candidates(grid, base[lab], max_t)
+        entry: dict[str, Any] = {"base": str(base[lab]), "observed_calls": observed, "share": share,
+                                 "skipped": False, "tried": []}
+        if not c.search_triples:
+            chosen[lab] = base[lab]
+            entry["reason"] = "search_triples off: the base triple is kept"
+        elif observed == 0:
+            chosen[lab] = base[lab]
+            entry["reason"] = "never produced on the validation seeds at max: the base triple is kept"
+        elif share < c.min_share:
+            chosen[lab] = cands[0] if cands else max_t
+            entry["skipped"] = True
+            entry["reason"] = (f"{share:.1%} of the calls at max, under min_share {c.min_share:g}: search "
+                               "skipped, the cheapest candidate taken (the whole-mapping check decides)")
+        else:
+            pick, entry["tried"] = search_label(
+                cands, lambda cand, lab=lab: run({**all_max, lab: cand}, f"{lab} -> {cand}", floor), floor)
+            chosen[lab] = pick or max_t
+            entry["reason"] = (f"cheapest candidate within {c.tolerance:g} of all-max success" if pick
+                               else "no cheaper candidate stayed within the tolerance: the max triple is kept")
+        entry["chosen"] = str(chosen[lab])
+        evidence[lab] = entry
+        run.labels_left -= 1
+    return chosen, evidence
+
+
+@dataclass
+class _Verified:
+    """What the whole-mapping checks of a calibration found (all None without `verify`)."""
+
+    chosen: dict[str, Triple]
+    combined: dict[str, Any] | None = None
+    backoff: list[dict[str, Any]] | None = None
+    horizons: list[dict[str, Any]] | None = None
+    flat: dict[str, Any] | None = None
+
+
+def _verify(c: CalibrationConfig, run: _Runs, chosen: dict[str, Triple], evidence: dict[str, Any],
+            base: Mapping[str, Triple], max_t: Triple, grid: list[Triple], baseline: Mapping[str, Any],
+            floor: float, horizons: list[int], default_actions: int) -> _Verified:
+    """Run the chosen mapping whole; back off labels while it falls below the floor, then try longer
+    horizons per label and one flat triple for every label. `evidence` is updated with each change."""
+    out = _Verified(chosen)
+    if not c.verify:
+        return out
+
+    def whole(mapping: Mapping[str, Triple], what: str) -> dict[str, Any]:
+        r = run(mapping, what)  # every episode: the whole mapping's success is reported, not just a verdict
+        return {**r, "passed": _reaches(r["success_rate"], floor)}
+
+    # without fallback or smoothing a label is the source's alone, so an unproduced label's climb is a no-op
+    # (the oracle never says E during a Push-T episode: each round climbed E and replayed the same run)
+    out.combined, out.backoff = back_off(chosen, base, max_t, baseline["label_calls"], whole, grid,
+                                         vector=min(c.vector, c.episodes), slack=c.backoff_slack,
+                                         skip_unused=c.confidence_threshold is None and c.smoothing == "none")
+    for step in out.backoff:
+        if step["kept"]:
+            evidence[step["label"]]["chosen"] = step["to"]
+            evidence[step["label"]]["reason"] = "backed off: the whole mapping fell below the floor on the " \
+                                                "validation seeds"
+    if horizons and out.combined is not None and out.combined["passed"]:
+        run.labels_left = 1  # the horizon runs' number depends on their results
+        out.combined, out.horizons = horizon_search(chosen, horizons, baseline["label_calls"], out.combined, whole)
+        run.labels_left = 0
+        for step in out.horizons:
+            if step["kept"]:
+                evidence[step["label"]]["chosen"] = step["to"]
+                evidence[step["label"]]["reason"] += f"; horizon {step['to']}: passes the floor at less NFE per episode"
+    if c.flat and out.combined is not None:
+        labels = list(base)
+
+        def every_label(t: Triple, full: bool) -> dict[str, Any]:
+            if full:
+                return whole(dict.fromkeys(labels, t), f"every label -> {t}, all episodes")
+            return run(dict.fromkeys(labels, t), f"every label -> {t}", floor)
+
+        flat_grid = [*grid, *(t.with_action_steps(n) for n in horizons for t in grid)]
+        out.flat = flat_search(flat_grid, out.combined, every_label, default_actions)
+        if out.flat["won"]:
+            out.chosen = dict.fromkeys(labels, Triple.parse(out.flat["triple"]))
+            for entry in evidence.values():
+                entry["chosen"] = out.flat["triple"]
+                entry["reason"] = "flat: one triple for every label is as cheap as the calibrated mapping"
+    return out
+
+
 def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classifier: ClassifierSpec | None = None,
               *, journal: str | os.PathLike[str] | None = None, env_factory: EnvFactory | None = None,
               progress: Progress | None = None, should_stop: ShouldStop | None = None,
@@ -366,9 +538,6 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
     each, pooled) and returns its episodes (at least `slim` records); the search is the same.
     """
     c = CalibrationConfig.parse(config)
-    ckpt = str(policy) if isinstance(policy, str | os.PathLike) else None
-    val = range(c.seed, c.seed + c.episodes)
-    test = range(c.test_seed, c.test_seed + c.test_episodes)
     if classifier is None and c.mapping is None:
         raise RuntimeConfigError("mapping: give a base mapping (or a classifier, whose mapping is the base)")
     rc = c.rollout()
@@ -383,158 +552,38 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
     # a horizon equal to the policy's default is the default (one run, one name)
     horizons = [0 if n == default_actions else n for n in (c.horizons or [])]
     grid = [Triple.parse(t) for t in c.grid] if c.grid is not None else list(ABLATION_GRID)
-    tell = progress or (lambda fraction, message: None)
-    seeds = list(val)
+    seeds = list(range(c.seed, c.seed + c.episodes))
     try:
-        runs = RunJournal(journal, _fingerprint(c, plan, classifier, seeds, max_t)) if journal is not None else None
+        journal_ = RunJournal(journal, _fingerprint(c, plan, classifier, seeds, max_t)) if journal is not None else None
     except OSError as exc:
         raise RuntimeConfigError(f"journal: cannot use {journal}: {exc}") from None
     # shards make their own environments
     envs = _make_envs(rc, plan.policy, min(c.vector, c.episodes), env_factory) if runs_via is None else []
-    stepped = min(c.vector, c.episodes)
-    labels = list(base)
-    runs_done = 0
-    # progress = runs done / (runs done + runs still expected): a label's search usually ends at its first
-    # candidates, so counting every candidate would crawl and then jump; this rises with each run and each
-    # finished label, and the back-off's rounds (of unknown length) keep one run expected until they end
-    labels_left = len(labels)
-
-    def fraction() -> float:
-        return min(runs_done / (runs_done + labels_left + int(c.verify)), 0.999)
+    tell = progress or (lambda fraction, message: None)
+    run = _Runs(c, plan, classifier, seeds, envs, journal_, tell, should_stop, runs_via, len(base))
     started = time.perf_counter()
-
-    total = len(seeds) * len(plan.inference_seeds)
-
-    def run(mapping: Mapping[str, Triple], what: str, floor: float | None = None) -> dict[str, Any]:
-        """All validation episodes; with `floor`, stop as soon as success >= floor is certain either way."""
-        nonlocal runs_done
-        need = None if floor is None else _needed(floor, total)
-        episodes: list[dict[str, Any]] = []
-        if need == 0:  # all-max success is within the tolerance of zero: every candidate passes unseen
-            runs_done += 1
-            tell(fraction(), f"{what}: passes without a run (needs 0 successes)")
-            return {"success_rate": None, "n_success": 0, "episodes": 0, "nfe_per_call": None, "label_calls": {},
-                    "passed": True, "needed_successes": 0}
-        key = run_key(mapping, need)
-        replay = runs.get(key) if runs is not None else None
-        if replay is not None:
-            runs_done += 1
-            tell(fraction(), f"{what}: {replay['n_success']}/{replay['episodes']} successes (replayed from the "
-                             "journal)")
-            return dict(replay)
-
-        if runs_via is not None:  # shards elsewhere run the episodes (policy/runtime/shards.py)
-            episodes = list(runs_via(mapping, need, what))
-        else:
-            ctl = _controller(c, plan, classifier, mapping)
-
-            def decided(records: list[dict[str, Any]]) -> bool:
-                return _certain(need, total, episodes + records)
-
-            for s in plan.inference_seeds:
-                episodes += run_episodes(ctl, envs, seeds, s, title=what, should_stop=should_stop, decided=decided)
-                if decided([]):
-                    break
-        runs_done += 1
-        n = len(episodes)
-        k = int(sum(e["success"] for e in episodes))
-        calls = sum(e["calls"] for e in episodes)
-        out: dict[str, Any] = {"success_rate": k / n if n == total else None, "n_success": k, "episodes": n,
-                               "nfe_per_call": sum(e["nfe"] for e in episodes) / max(calls, 1),
-                               "calls_per_episode": calls / max(n, 1),
-                               "label_calls": reference_stats(episodes)["labels"]}
-        if need is not None:
-            out["passed"] = k >= need
-            out["needed_successes"] = need
-        tell(fraction(), f"{what}: {k}/{n} successes" +
-             ("" if need is None else f" (needed {need} of {total}: {'pass' if k >= need else 'fail'})"))
-        if runs is not None:
-            runs.record(key, out)
-        return out
-
     try:
-        all_max = {lab: max_t for lab in labels}
-        baseline = run(all_max, "all labels at max")
-        floor = floor_of(baseline["n_success"], total, c.tolerance, c.margin_se)
-        evidence: dict[str, Any] = {}
-        chosen: dict[str, Triple] = {}
-        calls_at_max = max(sum(baseline["label_calls"].values()), 1)
-        for lab in labels:
-            observed = int(baseline["label_calls"].get(lab, 0))
-            share = observed / calls_at_max
-            cands = _candidates(grid, base[lab], max_t)
-            entry: dict[str, Any] = {"base": str(base[lab]), "observed_calls": observed, "share": share,
-                                     "skipped": False, "tried": []}
-            if not c.search_triples:
-                chosen[lab] = base[lab]
-                entry["reason"] = "search_triples off: the base triple is kept"
-            elif observed == 0:
-                chosen[lab] = base[lab]
-                entry["reason"] = "never produced on the validation seeds at max: the base triple is kept"
-            elif share < c.min_share:
-                chosen[lab] = cands[0] if cands else max_t
-                entry["skipped"] = True
-                entry["reason"] = (f"{share:.1%} of the calls at max, under min_share "
-                                   f"{c.min_share:g}: search skipped, the cheapest candidate taken (the "
-                                   "whole-mapping check decides)")
-            else:
-                pick, entry["tried"] = search_label(
-                    cands,
-                    lambda cand, lab=lab: run({**all_max, lab: cand}, f"{lab} -> {cand}", floor), floor)
-                chosen[lab] = pick or max_t
-                entry["reason"] = (f"cheapest candidate within {c.tolerance:g} of all-max success" if pick
-                                   else "no cheaper candidate stayed within the tolerance: the max triple is kept")
-            entry["chosen"] = str(chosen[lab])
-            evidence[lab] = entry
-            labels_left -= 1
-        combined = backoff = flat = None
-        horizon_steps: list[dict[str, Any]] | None = None
-        if c.verify:
-            def whole(mapping: Mapping[str, Triple], what: str) -> dict[str, Any]:
-                r = run(mapping, what)  # every episode: the whole mapping's success is reported, not just a verdict
-                return {**r, "passed": _reaches(r["success_rate"], floor)}
-
-            # without fallback or smoothing a label is the source's alone, so an unproduced label's climb is a no-op
-            # (the oracle never says E during a Push-T episode: each round climbed E and replayed the same run)
-            combined, backoff = back_off(chosen, base, max_t, baseline["label_calls"], whole, grid,
-                                         vector=stepped, slack=c.backoff_slack,
-                                         skip_unused=c.confidence_threshold is None and c.smoothing == "none")
-            for step in backoff:
-                if not step["kept"]:
-                    continue
-                evidence[step["label"]]["chosen"] = step["to"]
-                evidence[step["label"]]["reason"] = ("backed off: the whole mapping fell below the floor on the "
-                                                     "validation seeds")
-            if horizons and combined is not None and combined["passed"]:
-                labels_left = 1  # the horizon runs' number depends on their results
-                combined, horizon_steps = horizon_search(chosen, horizons, baseline["label_calls"], combined, whole)
-                labels_left = 0
-                for step in horizon_steps:
-                    if step["kept"]:
-                        evidence[step["label"]]["chosen"] = step["to"]
-                        evidence[step["label"]]["reason"] += (f"; horizon {step['to']}: passes the floor at less "
-                                                              "NFE per episode")
-            if c.flat and combined is not None:
-                def every_label(t: Triple, full: bool) -> dict[str, Any]:
-                    if full:
-                        return whole(dict.fromkeys(labels, t), f"every label -> {t}, all episodes")
-                    return run(dict.fromkeys(labels, t), f"every label -> {t}", floor)
-
-                flat_grid = [*grid, *(t.with_action_steps(n) for n in horizons for t in grid)]
-                flat = flat_search(flat_grid, combined, every_label, default_actions)
-                if flat["won"]:
-                    chosen = dict.fromkeys(labels, Triple.parse(flat["triple"]))
-                    for entry in evidence.values():
-                        entry["chosen"] = flat["triple"]
-                        entry["reason"] = "flat: one triple for every label is as cheap as the calibrated mapping"
+        baseline = run(dict.fromkeys(base, max_t), "all labels at max")
+        floor = floor_of(baseline["n_success"], run.total, c.tolerance, c.margin_se)
+        chosen, evidence = _search_labels(c, run, base, max_t, grid, baseline, floor)
+        found = _verify(c, run, chosen, evidence, base, max_t, grid, baseline, floor, horizons, default_actions)
     finally:
         for env in envs:
             with contextlib.suppress(Exception):
                 env.close()
     tell(1.0, "done")
+    return _report(c, policy, plan, classifier, seeds, run, base, max_t, grid, baseline, floor, evidence, found,
+                   wall_s=time.perf_counter() - started)
+
+
+def _report(c: CalibrationConfig, policy: Any, plan: Any, classifier: ClassifierSpec | None, seeds: list[int],
+            run: _Runs, base: Mapping[str, Triple], max_t: Triple, grid: list[Triple], baseline: dict[str, Any],
+            floor: float, evidence: dict[str, Any], found: _Verified, wall_s: float) -> dict[str, Any]:
+    """The calibration document (docs/runtime.md, "Calibration")."""
+    test = range(c.test_seed, c.test_seed + c.test_episodes)
     return {
         "format": "dasip-calibration", "format_version": 1, "created_at": now_iso(), "code_version": code_version(),
-        "env": c.env, "checkpoint": ckpt,
+        "env": c.env, "checkpoint": str(policy) if isinstance(policy, str | os.PathLike) else None,
         "classifier": classifier.describe() if classifier else None,
         "label_source": "classifier" if classifier else "oracle",
         "seeds": {"validation": seeds, "sample_seeds": plan.inference_seeds,
@@ -542,14 +591,15 @@ def calibrate(config: CalibrationConfig | Mapping[str, Any], policy: Any, classi
         "tolerance": c.tolerance, "min_share": c.min_share, "margin_se": c.margin_se,
         "horizon_candidates": c.horizons, "search_triples": c.search_triples,
         "backoff_slack": c.backoff_slack, "floor": floor,
-        "needed_successes": _needed(floor, total), "episodes_per_run": total,
+        "needed_successes": _needed(floor, run.total), "episodes_per_run": run.total,
         "base_mapping": {k: str(v) for k, v in base.items()}, "max_triple": str(max_t),
         "grid": [str(t) for t in grid],
-        "mapping": {k: str(v) for k, v in chosen.items()},
-        "baseline": baseline, "labels": evidence, "combined": combined, "backoff": backoff, "horizons": horizon_steps, "flat": flat,
+        "mapping": {k: str(v) for k, v in found.chosen.items()},
+        "baseline": baseline, "labels": evidence, "combined": found.combined, "backoff": found.backoff,
+        "horizons": found.horizons, "flat": found.flat,
         "options": {"confidence_threshold": c.confidence_threshold, "smoothing": c.smoothing, "hold": c.hold,
                     "hold_up": c.hold_up, "frame_size": c.frame_size,
                     "action_steps": plan.policy.config.n_action_steps, **plan.escalation()},
-        "runs": runs_done, "replayed_runs": runs.replayed if runs is not None else 0,
-        "wall_s": time.perf_counter() - started,
+        "runs": run.done, "replayed_runs": run.journal.replayed if run.journal is not None else 0,
+        "wall_s": wall_s,
     }

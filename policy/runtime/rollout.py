@@ -146,24 +146,10 @@ def run_episodes(controller: Controller, envs: Sequence[Any], seeds: Sequence[in
     meta: dict[int, dict[str, Any]] = {}
     records: dict[int, dict[str, Any]] = {}
 
-    def coverage(env: Any) -> float | None:
-        if env.name != "pusht":
-            return None
-        return float(env.privileged()["coverage"][0])
-
     def finish(slot: int) -> None:
         ep = running[slot]
         assert ep is not None
-        m = meta.pop(slot)
-        log = ep.log
-        rec = {
-            "seed": ep.seed, "sample_seed": ep.sample_seed, "success": bool(m["success"]),
-            "steps": int(ep.env.t), "max_coverage": m["max_cov"], "final_coverage": m["final_cov"],
-            "calls": len(log["nfe"]), "nfe": int(sum(log["nfe"])),
-            "policy_s": float(sum(log["policy_s"])), "classifier_s": float(sum(log["classifier_s"])),
-            "frame_s": float(sum(log["frame_s"])), "sim_s": float(sum(log["sim_s"])),
-            "labels": label_histogram(log["label"]), "video": None, "log": log,
-        }
+        rec = _episode_record(ep, meta.pop(slot))
         if slot in frames:
             name = (f"{video_prefix}seed{ep.seed}_{'success' if rec['success'] else 'fail'}.mp4")
             assert video_dir is not None
@@ -183,7 +169,7 @@ def run_episodes(controller: Controller, envs: Sequence[Any], seeds: Sequence[in
                     seed = pending.popleft()
                     ep = controller.start(env, seed, sample_seed)
                     running[slot] = ep
-                    cov = coverage(env)
+                    cov = _coverage(env)
                     meta[slot] = {"success": bool(env.success), "max_cov": cov, "final_cov": cov}
                     if seed in video_seeds:
                         frames[slot] = [env.render(video_size)]
@@ -196,30 +182,13 @@ def run_episodes(controller: Controller, envs: Sequence[Any], seeds: Sequence[in
                 raise RolloutCancelled(f"{title}: cancelled")
             chunks = controller.step([ep for _, ep in active])
             for (slot, ep), chunk in zip(active, chunks, strict=True):
-                env, m, log = ep.env, meta[slot], ep.log
-                lines = None
+                video = None
                 if slot in frames:
-                    conf = log["confidence"][-1]
-                    lines = caption(title, log["label"][-1], conf, log["triple"][-1], log["nfe"][-1], int(env.t))
-                    colour = LABEL_COLOURS.get(log["label"][-1] or "", (60, 60, 60))
-                sim = 0.0
-                done = False
-                for a in chunk:
-                    t0 = time.perf_counter()
-                    obs, _, done, info = env.step(a)
-                    sim += time.perf_counter() - t0
-                    ep.push(obs)
-                    if "coverage" in info:
-                        c = float(info["coverage"])
-                        m["final_cov"] = c
-                        m["max_cov"] = c if m["max_cov"] is None else max(m["max_cov"], c)
-                    if lines is not None:
-                        frames[slot].append(overlay(env.render(video_size), lines, colour))
-                    if done:
-                        m["success"] = bool(info.get("success", env.success))
-                        break
-                log["sim_s"][-1] = sim
-                if done:
+                    log = ep.log
+                    lines = caption(title, log["label"][-1], log["confidence"][-1], log["triple"][-1],
+                                    log["nfe"][-1], int(ep.env.t))
+                    video = (frames[slot], lines, LABEL_COLOURS.get(log["label"][-1] or "", (60, 60, 60)), video_size)
+                if _play_chunk(ep, chunk, meta[slot], video):
                     finish(slot)
             if on_step is not None:
                 on_step(len(records) + sum(min(1.0, ep.env.t / max(1, getattr(ep.env, "max_steps", 1000)))
@@ -227,6 +196,48 @@ def run_episodes(controller: Controller, envs: Sequence[Any], seeds: Sequence[in
     except _Decided:
         pass  # the caller has what it needs: the episodes still running are dropped
     return [records[int(s)] for s in seeds if int(s) in records]
+
+
+def _coverage(env: Any) -> float | None:
+    return float(env.privileged()["coverage"][0]) if env.name == "pusht" else None
+
+
+def _episode_record(ep: EpisodeState, m: Mapping[str, Any]) -> dict[str, Any]:
+    """One finished episode's record (docs/runtime.md, the result schema): outcome, steps, costs, its log."""
+    log = ep.log
+    return {
+        "seed": ep.seed, "sample_seed": ep.sample_seed, "success": bool(m["success"]),
+        "steps": int(ep.env.t), "max_coverage": m["max_cov"], "final_coverage": m["final_cov"],
+        "calls": len(log["nfe"]), "nfe": int(sum(log["nfe"])),
+        "policy_s": float(sum(log["policy_s"])), "classifier_s": float(sum(log["classifier_s"])),
+        "frame_s": float(sum(log["frame_s"])), "sim_s": float(sum(log["sim_s"])),
+        "labels": label_histogram(log["label"]), "video": None, "log": log,
+    }
+
+
+def _play_chunk(ep: EpisodeState, chunk: Any, m: dict[str, Any], video: tuple | None) -> bool:
+    """Execute one call's actions in the episode's env (coverage and success into `m`, captioned frames into
+    `video` = (frames, caption lines, colour, size) when filmed); True when the episode ended."""
+    env = ep.env
+    sim = 0.0
+    done = False
+    for a in chunk:
+        t0 = time.perf_counter()
+        obs, _, done, info = env.step(a)
+        sim += time.perf_counter() - t0
+        ep.push(obs)
+        if "coverage" in info:
+            c = float(info["coverage"])
+            m["final_cov"] = c
+            m["max_cov"] = c if m["max_cov"] is None else max(m["max_cov"], c)
+        if video is not None:
+            frames, lines, colour, size = video
+            frames.append(overlay(env.render(size), lines, colour))
+        if done:
+            m["success"] = bool(info.get("success", env.success))
+            break
+    ep.log["sim_s"][-1] = sim
+    return done
 
 
 class _Decided(Exception):
@@ -295,8 +306,48 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], policy: Any,
     cfg = RolloutConfig.parse(config)
     if phase not in ("all", "base", "derived"):
         raise RuntimeConfigError(f"phase: {phase!r} is not all, base or derived")
-    ckpt = str(policy) if isinstance(policy, str | os.PathLike) else None
     plan = _check(cfg, policy, classifiers, env_factory)
+    derived = _select_phase(plan, phase, references)
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
+    video_dir = Path(video_dir) if video_dir else None
+    if video_dir is not None:
+        video_dir.mkdir(parents=True, exist_ok=True)
+    counter = _Counter(progress or (lambda fraction, message: None),
+                       len(plan.modes) * len(plan.inference_seeds) * len(seeds))
+    mode_results: dict[str, dict[str, Any]] = {}
+    counter.tell(0.0, f"starting {min(cfg.vector, cfg.episodes)} {cfg.env} environments")
+    envs = _make_envs(cfg, plan.policy, min(cfg.vector, cfg.episodes), env_factory)
+    started = time.perf_counter()
+    try:
+        for mode in plan.modes:
+            stats = None
+            if mode.kind in DERIVED_KINDS:
+                ref = mode.reference or ""
+                stats = (references or {}).get(ref) if phase == "derived" else None
+                if stats is None:
+                    stats = reference_stats(mode_results[ref]["episodes"])
+            mode_results[mode.name] = _run_mode(cfg, plan, mode, stats, envs, seeds, video_dir, counter,
+                                                should_stop)
+    finally:
+        for env in envs:
+            with contextlib.suppress(Exception):  # best effort: the results are in memory already
+                env.close()
+    counter.tell(1.0, f"{len(plan.modes)} mode(s) x {len(seeds)} episodes x {len(plan.inference_seeds)} "
+                      "inference seed(s) done")
+    result = _result_document(cfg, plan, policy, classifiers, seeds, len(envs), video_dir, mode_results,
+                              time.perf_counter() - started)
+    if phase != "all":
+        result["phase"] = phase
+        result["derived"] = derived if phase == "base" else {}
+    result["summary"] = summarise(result)
+    counter.tell(1.0, "done")
+    return result
+
+
+def _select_phase(plan: _Plan, phase: str, references: Mapping[str, Any] | None) -> dict[str, str | None]:
+    """Keep the modes of `phase` in `plan`; returns every derived mode's reference (for a base phase)."""
     derived = {m.name: m.reference for m in plan.modes if m.kind in DERIVED_KINDS}
     if phase == "base":
         plan.modes = [m for m in plan.modes if m.kind not in DERIVED_KINDS]
@@ -305,71 +356,68 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], policy: Any,
         missing = sorted({str(m.reference) for m in plan.modes} - set(references or {}))
         if missing:
             raise RuntimeConfigError(f"references: the derived phase needs the stats of {', '.join(missing)}")
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
-    tell = progress or (lambda fraction, message: None)
-    seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
-    video_dir = Path(video_dir) if video_dir else None
-    if video_dir is not None:
-        video_dir.mkdir(parents=True, exist_ok=True)
-    total = len(plan.modes) * len(plan.inference_seeds) * len(seeds)
-    done_units = 0
-    mode_results: dict[str, dict[str, Any]] = {}
-    tell(0.0, f"starting {min(cfg.vector, cfg.episodes)} {cfg.env} environments")
-    envs = _make_envs(cfg, plan.policy, min(cfg.vector, cfg.episodes), env_factory)
-    started = time.perf_counter()
-    try:
-        for mode in plan.modes:
-            triple, histogram = mode.triple, None
-            if mode.kind == "max":
-                triple = plan.max_triple
-            ref_summary: dict[str, Any] = {}
-            if mode.kind in DERIVED_KINDS:
-                ref = mode.reference or ""
-                stats = (references or {}).get(ref) if phase == "derived" else None
-                if stats is None:
-                    stats = reference_stats(mode_results[ref]["episodes"])
-                triple, histogram, ref_summary = _derived(cfg, plan, mode, stats)
-            controller = _controller(cfg, plan, mode, triple, histogram)
-            t_mode = time.perf_counter()
-            episodes: list[dict[str, Any]] = []
-            for si, sample_seed in enumerate(plan.inference_seeds):
-                # one message per finished episode (each is a log line), reported with the fraction after every
-                # control step: finished episodes plus the running ones' shares (so it never goes back)
-                where = f"{mode.title}, inference seed {sample_seed}"
-                status = [f"{where}: episodes 1-{min(len(envs), len(seeds))} of {len(seeds)} running"]
-                base = done_units
-                tell(base / total, status[0])
+    return derived
 
-                def on_episode(rec: dict[str, Any], _where: str = where, _status: list[str] = status,
-                               _b: int = base) -> None:
-                    nonlocal done_units
-                    done_units += 1
-                    _status[0] = (f"{_where}: episode {done_units - _b} of {len(seeds)} done (seed {rec['seed']}, "
-                                  f"{'success' if rec['success'] else 'failure'})")
 
-                def on_step(done: float, _b: int = base, _status: list[str] = status) -> None:
-                    tell(min(total, _b + done) / total, _status[0])
+@dataclass
+class _Counter:
+    """Episodes finished over the whole run, for the progress fraction (it never goes back)."""
 
-                episodes += run_episodes(
-                    controller, envs, seeds, sample_seed, title=mode.title,
-                    video_dir=video_dir if si == 0 else None, video_size=cfg.video_size,
-                    video_episodes=cfg.video_episodes, video_prefix=f"{_slug(mode.name)}_s{sample_seed}_",
-                    on_episode=on_episode, should_stop=should_stop, on_step=on_step)
-            mapping = None if controller.source is None else {k: str(v) for k, v in controller.mapping.items()}
-            mode_results[mode.name] = {
-                "name": mode.name, "kind": mode.kind, "title": mode.title,
-                "triple": str(controller.fixed) if controller.fixed is not None else None,
-                "classifier": mode.classifier, "reference": mode.reference, "mapping": mapping,
-                **ref_summary, "wall_s": time.perf_counter() - t_mode, "episodes": episodes,
-            }
-    finally:
-        for env in envs:
-            with contextlib.suppress(Exception):  # best effort: the results are in memory already
-                env.close()
-    tell(1.0, f"{len(plan.modes)} mode(s) x {len(seeds)} episodes x {len(plan.inference_seeds)} inference seed(s) done")
+    tell: Progress
+    total: int
+    done: int = 0
+
+
+def _run_mode(cfg: RolloutConfig, plan: _Plan, mode: ModeSpec, stats: Mapping[str, Any] | None,
+              envs: Sequence[Any], seeds: list[int], video_dir: Path | None, counter: _Counter,
+              should_stop: ShouldStop | None) -> dict[str, Any]:
+    """Every episode of one mode (each inference seed over every env seed) and its result entry; `stats`:
+    the reference's `reference_stats` for a random or matched mode."""
+    triple, histogram = (plan.max_triple if mode.kind == "max" else mode.triple), None
+    ref_summary: dict[str, Any] = {}
+    if stats is not None:
+        triple, histogram, ref_summary = _derived(cfg, plan, mode, stats)
+    controller = _controller(cfg, plan, mode, triple, histogram)
+    t_mode = time.perf_counter()
+    episodes: list[dict[str, Any]] = []
+    for si, sample_seed in enumerate(plan.inference_seeds):
+        # one message per finished episode (each is a log line), reported with the fraction after every
+        # control step: finished episodes plus the running ones' shares (so it never goes back)
+        where = f"{mode.title}, inference seed {sample_seed}"
+        status = [f"{where}: episodes 1-{min(len(envs), len(seeds))} of {len(seeds)} running"]
+        base = counter.done
+        counter.tell(base / counter.total, status[0])
+
+        def on_episode(rec: dict[str, Any], _where: str = where, _status: list[str] = status,
+                       _b: int = base) -> None:
+            counter.done += 1
+            _status[0] = (f"{_where}: episode {counter.done - _b} of {len(seeds)} done (seed {rec['seed']}, "
+                          f"{'success' if rec['success'] else 'failure'})")
+
+        def on_step(done: float, _b: int = base, _status: list[str] = status) -> None:
+            counter.tell(min(counter.total, _b + done) / counter.total, _status[0])
+
+        episodes += run_episodes(
+            controller, envs, seeds, sample_seed, title=mode.title,
+            video_dir=video_dir if si == 0 else None, video_size=cfg.video_size,
+            video_episodes=cfg.video_episodes, video_prefix=f"{_slug(mode.name)}_s{sample_seed}_",
+            on_episode=on_episode, should_stop=should_stop, on_step=on_step)
+    mapping = None if controller.source is None else {k: str(v) for k, v in controller.mapping.items()}
+    return {
+        "name": mode.name, "kind": mode.kind, "title": mode.title,
+        "triple": str(controller.fixed) if controller.fixed is not None else None,
+        "classifier": mode.classifier, "reference": mode.reference, "mapping": mapping,
+        **ref_summary, "wall_s": time.perf_counter() - t_mode, "episodes": episodes,
+    }
+
+
+def _result_document(cfg: RolloutConfig, plan: _Plan, policy: Any, classifiers: Sequence[ClassifierSpec],
+                     seeds: list[int], vector: int, video_dir: Path | None,
+                     mode_results: dict[str, dict[str, Any]], wall_s: float) -> dict[str, Any]:
+    """The rollout result (format RESULT_FORMAT), before its summary."""
+    ckpt = str(policy) if isinstance(policy, str | os.PathLike) else None
     pcfg = plan.policy.config
-    result = {
+    return {
         "format": RESULT_FORMAT,
         "format_version": RESULT_VERSION,
         "created_at": now_iso(),
@@ -390,15 +438,9 @@ def run_rollouts(config: RolloutConfig | Mapping[str, Any], policy: Any,
                     **plan.escalation()},
         "torch_threads": torch.get_num_threads(),
         "device": str(next(plan.policy.parameters()).device),
-        "vector": len(envs),
-        "wall_s": time.perf_counter() - started,
+        "vector": vector,
+        "wall_s": wall_s,
         "order": [m.name for m in plan.modes],
         "modes": mode_results,
         "video_dir": str(video_dir) if video_dir is not None else None,
     }
-    if phase != "all":
-        result["phase"] = phase
-        result["derived"] = derived if phase == "base" else {}
-    result["summary"] = summarise(result)
-    tell(1.0, "done")
-    return result
