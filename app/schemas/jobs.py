@@ -18,6 +18,19 @@ class JobLogLine(Public):
     text: str
 
 
+class ShardPublic(Public):
+    """One shard of a sharded rollout or calibration, as its parent lists it."""
+
+    id: int
+    shard_key: str | None
+    status: JobStatus
+    progress: float
+    message: str
+    attempts: int
+    worker_id: str | None
+    error: str | None
+
+
 class JobPublic(Public):
     id: int
     kind: str
@@ -45,25 +58,12 @@ class JobPublic(Public):
     finished: bool
     parent_id: int | None = Field(None, description="the sharded job this one is a shard of")
     shard_key: str | None = Field(None, description="the shard's name within its parent (e.g. base-1)")
-
-
-class ShardPublic(Public):
-    """One shard of a sharded rollout or calibration, as its parent lists it."""
-
-    id: int
-    shard_key: str | None
-    status: JobStatus
-    progress: float
-    message: str
-    attempts: int
-    worker_id: str | None
-    error: str | None
+    shards: list[ShardPublic] | None = Field(None, description="a sharded job's shards (empty for a plain job)")
 
 
 class JobDetail(JobPublic):
     """A job followed with its log: the lines after `log_after`; poll again with `log_next`."""
 
-    shards: list[ShardPublic] | None = Field(None, description="a sharded job's shards (empty for a plain job)")
 
     log: list[JobLogLine] | None = None
     log_next: int | None = None

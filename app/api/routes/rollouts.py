@@ -45,7 +45,7 @@ class EstimateRequest(BaseModel):
     params: dict[str, Any] = {}
 
 
-@router.get("/defaults", response_model=RolloutDefaults, responses=errors(404))
+@router.get("/defaults", response_model=RolloutDefaults, responses=errors(404, 422))
 def rollout_defaults(_user: ResearcherUser, db: DbDep, settings: SettingsDep,
                      policy: Annotated[str | None, Query(max_length=200)] = None) -> dict:
     """The Rollouts form's starting values for a checkpoint (default: repo-pusht_lowdim_v2): episodes, modes,
