@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "commands_rollout",
     "commands_difficulty",
     "commands_jobs",
+    "commands_suggestions",
 )
 for _name in COMMAND_MODULES:
     importlib.import_module(f"app.cli.{_name}")

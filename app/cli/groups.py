@@ -27,6 +27,8 @@ export = typer.Typer(help="Export labels, models and datasets.", no_args_is_help
 train = typer.Typer(help="Train difficulty classifiers (enqueued as jobs unless --inline).", no_args_is_help=True)
 policy = typer.Typer(help="Stochastic interpolant policies: train and evaluate.", no_args_is_help=True)
 artifact = typer.Typer(help="The classifier artifact registry.", no_args_is_help=True)
+suggestions = typer.Typer(help="Machine suggestions: a project's suggester (an artifact, or the policy's difficulty "
+                          "labels) and its label for each frame, never a vote.", no_args_is_help=True)
 
 root.add_typer(demo, name="demo")
 root.add_typer(user, name="user")
@@ -35,6 +37,7 @@ root.add_typer(export, name="export")
 root.add_typer(train, name="train")
 root.add_typer(policy, name="policy")
 root.add_typer(artifact, name="artifact")
+root.add_typer(suggestions, name="suggestions")
 
 
 

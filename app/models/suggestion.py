@@ -1,10 +1,10 @@
 """Machine suggestions: a suggester's label for each frame, with its confidence, kept apart from the votes.
 
 A suggestion is never a vote: it has no slot, no vote event and never enters a consensus or a snapshot. Rows are
-keyed by (frame, source): `source` names what made them ("artifact": a classifier artifact's predictions; the
-policy-derived difficulty labels can be a second source later). The project's `Suggester` row says which source
-annotators see, when they see it (before their vote or only after it), which queue order the project uses, and
-the active-learning state (retrain every N new consensus labels).
+keyed by (frame, source): `source` names what made them ("artifact": a classifier artifact's predictions;
+"difficulty": the policy's own difficulty labels, imported from a `dasip difficulty label` file). The project's
+`Suggester` row says which source annotators see, when they see it (before their vote or only after it), which
+queue order the project uses, and the active-learning state (retrain every N new consensus labels).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from app.models.base import utcnow
 
 class SuggestionSource(StrEnum):
     artifact = "artifact"  # a classifier artifact's predictions
-    policy = "policy"  # the policy-derived difficulty labels (not computed by this studio yet)
+    difficulty = "difficulty"  # the policy's difficulty labels (app.services.difficulty_suggestions)
 
 
 class SuggestionDisplay(StrEnum):
@@ -68,6 +68,8 @@ class Suggester(SQLModel, table=True):
     retrain_job_id: int | None = Field(default=None, foreign_key="job.id", ondelete="SET NULL")
     suggest_job_id: int | None = Field(default=None, foreign_key="job.id", ondelete="SET NULL")
     message: str = Field(default="", max_length=500)  # what active learning last did or why it could not
-    computed_at: dt.datetime | None = None  # when the suggestions of `artifact_id` were last written
+    computed_at: dt.datetime | None = None  # when the suggestions of `artifact_id` (or the difficulty file) were written
+    # Source "difficulty": what the imported labels file was (name, env, checkpoint, triples, rule, counts).
+    difficulty: dict[str, Any] | None = Field(default=None, sa_column=Column(JSON, nullable=True))
     updated_by: int | None = Field(default=None, foreign_key="user.id", ondelete="SET NULL")
     updated_at: dt.datetime = Field(default_factory=utcnow)

@@ -26,8 +26,31 @@ class SuggesterJob(Public):
     error: str | None
 
 
+class DifficultyFile(Public):
+    """The policy's difficulty labels a project imported as its suggester (source "difficulty")."""
+
+    file: str | None = Field(description="the labels file's name")
+    env: str | None
+    store: str | None = Field(description="the episode store the labels were measured on")
+    checkpoint: str | None
+    cheap: str | None = Field(description="the cheap triple")
+    costly: str | None = Field(description="the costly triple")
+    horizon: int | None
+    threshold: float | None = Field(description="gain above which a frame is H")
+    share: float | None = Field(description="or: the top share of frames by gain that is H")
+    map: dict[str, str] = Field(description="file key (L, H, or a phase_budget such as C+) -> project letter")
+    rows: int
+    episodes: int = Field(description="episodes of the file the project holds")
+    matched: int = Field(description="rows whose (episode, step) is a frame of the project")
+    unmatched: int
+    unmapped: int = Field(description="matched rows the map names no letter for")
+    written: int
+    imported_at: str
+
+
 class SuggesterPublic(Public):
-    """A project's suggester: the artifact, when annotators see its answers, the queue order, retraining."""
+    """A project's suggester (an artifact, or the policy's difficulty labels), when annotators see its answers,
+    the queue order, retraining."""
 
     project: str
     source: str
@@ -44,6 +67,7 @@ class SuggesterPublic(Public):
     retrain_job: SuggesterJob | None
     suggest_job: SuggesterJob | None
     message: str | None
+    difficulty: DifficultyFile | None = Field(None, description='source "difficulty": the imported file')
     job_id: int | None = Field(None, description="the job just started (refresh, retrain)")
 
 
@@ -79,3 +103,21 @@ class FrameSuggestion(Public):
     my_vote: str | None
     suggestion: SuggestionPublic | None
     suggestion_after_vote: bool
+
+
+class DifficultyImportPublic(Public):
+    """What importing a difficulty labels file did: rows matched to frames, and the suggester now."""
+
+    project: str
+    file: str | None
+    env: str | None
+    rows: int
+    episodes: int
+    matched: int
+    unmatched: int
+    unmapped: int
+    written: int
+    frames: int = Field(description="frames of the project (those without a matched row have no suggestion)")
+    by_label: dict[str, int]
+    mean_confidence: float
+    suggester: SuggesterPublic

@@ -9,14 +9,17 @@ Rules:
   ("after": no anchoring), or never ("hidden"); researchers read every suggestion through the API;
 - the active-learning queue orders (`uncertainty`, `margin`) serve frames by the stored `uncertainty` column,
   which follows the order chosen (1 - top probability, or 1 - the margin between the top two);
-- the rows keep a `source` ("artifact" now; the policy-derived difficulty labels can be another source) and the
-  artifact they came from, so a newer artifact replaces them in one transaction.
+- the rows keep a `source` ("artifact", or "difficulty": the policy's difficulty labels, imported by
+  app.services.difficulty_suggestions) and the artifact they came from, so a newer artifact replaces them in one
+  transaction; a project has one suggester at a time: making one source the suggester removes the other's rows.
 """
 
 from __future__ import annotations
 
+import csv
 from collections import Counter, defaultdict
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import bindparam, delete, func, update
@@ -24,11 +27,13 @@ from sqlmodel import Session, select
 
 from app.core.config import Settings
 from app.core.db import Database
+from app.core.files import atomic_path
 from app.models import (
     UNSURE,
     Artifact,
     Consensus,
     ConsensusStatus,
+    Episode,
     Frame,
     Job,
     Project,
@@ -82,6 +87,15 @@ def resolved_count(session: Session, project_id: int) -> int:
         Consensus.project_id == project_id, Consensus.status == ConsensusStatus.resolved.value)).one())
 
 
+def use_source(session: Session, row: Suggester, source: str) -> None:
+    """Make `source` the project's suggester (one at a time): the other sources' suggestions are removed, and
+    the difficulty file's description goes when another source takes over."""
+    session.execute(delete(Suggestion).where(Suggestion.project_id == row.project_id, Suggestion.source != source))
+    row.source = source
+    if source != SuggestionSource.difficulty.value:
+        row.difficulty = None
+
+
 # ------------------------------------------------------------------------------------------- settings
 
 
@@ -129,6 +143,7 @@ def update_suggester(
         if artifact is not _UNSET:
             if artifact is not None:
                 check_artifact(db, settings, session, project, artifact)
+                use_source(session, row, SuggestionSource.artifact.value)
             changed = artifact != row.artifact_id
             row.artifact_id = artifact
             if artifact is None:
@@ -189,6 +204,7 @@ def suggester_dict(session: Session, project: Project) -> dict[str, Any]:
         "retrain_job": job(row.retrain_job_id),
         "suggest_job": job(row.suggest_job_id),
         "message": row.message,
+        "difficulty": row.difficulty if row.source == SuggestionSource.difficulty.value else None,
     }
 
 
@@ -234,6 +250,7 @@ def compute_suggestions(
         row = session.get(Suggester, project.id)
         if row is None or row.artifact_id != artifact_id:
             return False
+        use_source(session, row, SuggestionSource.artifact.value)  # a retrained artifact takes over
         session.execute(delete(Suggestion).where(Suggestion.project_id == project.id,
                                                  Suggestion.source == SuggestionSource.artifact.value))
         if rows:
@@ -295,6 +312,54 @@ def list_suggestions(db: Database, project_name: str, *, limit: int = 500, order
         for s, _seq, label, status in rows]}
 
 
+TABLE_ORDERS = ("uncertainty", "margin", "frame")
+
+
+def suggestion_table(db: Database, project_name: str, *, limit: int | None = None, order: str = "uncertainty",
+                     ) -> dict[str, Any]:
+    """The suggestions of the project's suggester with each frame's episode, step, votes and consensus (the
+    CLI's table and CSV): "uncertainty" lowest confidence first, "margin" smallest margin first, or frame order.
+    Read in one transaction, whatever the queue order stores in `uncertainty`."""
+    if order not in TABLE_ORDERS:
+        raise Invalid(f"order: {order!r} is not one of {', '.join(TABLE_ORDERS)}")
+    if limit is not None and limit < 1:
+        raise Invalid(f"limit: at least 1, got {limit}")
+    with db.read() as session:
+        project = get_project(session, project_name)
+        setting = get_suggester(session, project)
+        q = (select(Suggestion, Episode.name, Frame.index, Frame.n_votes, Frame.k_override, Consensus.label,
+                    Consensus.status)
+             .join(Frame, Frame.id == Suggestion.frame_id)
+             .join(Episode, Episode.id == Frame.episode_id)
+             .join(Consensus, Consensus.frame_id == Suggestion.frame_id, isouter=True)
+             .where(Suggestion.project_id == project.id, Suggestion.source == setting.source))
+        first = {"uncertainty": Suggestion.confidence, "margin": Suggestion.margin}.get(order)
+        q = q.order_by(first, Frame.seq) if first is not None else q.order_by(Frame.seq)
+        rows = session.exec(q if limit is None else q.limit(limit)).all()
+        state = suggester_dict(session, project)
+    return {**state, "letters": letters(project), "k": project.k, "order": order, "rows": [
+        {"frame_id": s.frame_id, "episode": episode, "step": index, "label": s.label, "confidence": s.confidence,
+         "margin": s.margin, "probs": s.probs, "source": s.source, "artifact_id": s.artifact_id,
+         "votes": n_votes, "k": k_override if k_override is not None else project.k,
+         "consensus_status": status, "consensus": label if status == ConsensusStatus.resolved.value else None}
+        for s, episode, index, n_votes, k_override, label, status in rows]}
+
+
+def export_suggestions(db: Database, project_name: str, path: Path) -> dict[str, Any]:
+    """Every suggestion of the project's suggester as CSV (frame order, one p_<letter> column per label), written
+    to a temporary name and renamed. Returns the table's header (`suggestion_table` without its rows) and rows."""
+    table = suggestion_table(db, project_name, order="frame")
+    fields = ["frame_id", "episode", "step", "source", "artifact_id", "label", "confidence", "margin",
+              *(f"p_{x}" for x in table["letters"]), "votes", "k", "consensus_status", "consensus"]
+    with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore", lineterminator="\n")
+        writer.writeheader()
+        for r in table["rows"]:
+            probs = {f"p_{x}": r["probs"].get(x, "") for x in table["letters"]}
+            writer.writerow({**r, **probs, "artifact_id": r["artifact_id"] or ""})
+    return {**table, "path": str(path), "count": len(table["rows"])}
+
+
 def _share(pairs: list[tuple[str, str]]) -> float | None:
     return round(sum(a == b for a, b in pairs) / len(pairs), 4) if pairs else None
 
@@ -315,7 +380,9 @@ def agreement_report(db: Database, project: Project, votes: list[Any], info: dic
             per_user[uid]["agree"] += label == sugg[fid]
     cons = [(sugg[fid], v[4]) for fid, v in info.items() if fid in sugg and v[3] == ConsensusStatus.resolved.value
             and v[4] is not None]
-    oracle = [(sugg[fid], v[2]) for fid, v in info.items() if fid in sugg and v[2] is not None]
+    # only oracle phases the project can name: an L/H suggester has nothing to say about the phase letters
+    named = set(letters(project))
+    oracle = [(sugg[fid], v[2]) for fid, v in info.items() if fid in sugg and v[2] in named]
     return {
         "source": setting.source,
         "artifact_id": setting.artifact_id,

@@ -212,10 +212,12 @@ def _project_exists(request: Request, name: str) -> bool:
     return True
 
 
-async def _project_page(
+async def render_project_page(
     request: Request, user: AuthUser | None, project: str, template: str, active: str, role: Role = Role.annotator,
     **page_data: Any,
 ) -> Response:
+    """A page of one project: the role gate, a 404 page for an unknown project, then the template (the other
+    page modules use it for their project pages)."""
     if (denied := gate(request, user, role)) is not None:
         return denied
     if not await run_in_threadpool(_project_exists, request, project):
@@ -225,39 +227,39 @@ async def _project_page(
 
 @router.get("/projects/{project}")
 async def project_page(request: Request, user: OptionalUser, project: str) -> Response:
-    return await _project_page(request, user, project, "project.html", "projects")
+    return await render_project_page(request, user, project, "project.html", "projects")
 
 
 @router.get("/projects/{project}/label")
 async def label_page(request: Request, user: OptionalUser, project: str) -> Response:
-    return await _project_page(request, user, project, "label.html", "label")
+    return await render_project_page(request, user, project, "label.html", "label")
 
 
 @router.get("/projects/{project}/timeline")
 async def timeline_page(request: Request, user: OptionalUser, project: str, episode: str | None = None) -> Response:
     # A malformed ?episode= opens the first episode that needs votes instead of answering a JSON error.
     chosen = parse_id(episode)
-    return await _project_page(request, user, project, "timeline.html", "timeline", episode=chosen)
+    return await render_project_page(request, user, project, "timeline.html", "timeline", episode=chosen)
 
 
 @router.get("/projects/{project}/agreement")
 async def agreement_page(request: Request, user: OptionalUser, project: str) -> Response:
-    return await _project_page(request, user, project, "agreement.html", "agreement", Role.researcher)
+    return await render_project_page(request, user, project, "agreement.html", "agreement", Role.researcher)
 
 
 @router.get("/projects/{project}/settings")
 async def settings_page(request: Request, user: OptionalUser, project: str) -> Response:
-    return await _project_page(request, user, project, "settings.html", "projects", Role.admin)
+    return await render_project_page(request, user, project, "settings.html", "projects", Role.admin)
 
 
 @router.get("/projects/{project}/quality")
 async def quality_page(request: Request, user: OptionalUser, project: str) -> Response:
-    return await _project_page(request, user, project, "quality.html", "review", Role.researcher)
+    return await render_project_page(request, user, project, "quality.html", "review", Role.researcher)
 
 
 @router.get("/projects/{project}/review")
 async def review_page(request: Request, user: OptionalUser, project: str) -> Response:
-    return await _project_page(request, user, project, "review.html", "review", Role.researcher)
+    return await render_project_page(request, user, project, "review.html", "review", Role.researcher)
 
 
 @router.get("/review")

@@ -12,11 +12,11 @@ from fastapi.responses import Response
 
 from app.api.deps import OptionalUser
 from app.models import Role
-from app.web.pages import _project_page
+from app.web.pages import render_project_page
 
 router = APIRouter(include_in_schema=False)
 
 
 @router.get("/projects/{project}/suggester")
 async def suggester_page(request: Request, user: OptionalUser, project: str) -> Response:
-    return await _project_page(request, user, project, "suggester.html", "projects", Role.researcher)
+    return await render_project_page(request, user, project, "suggester.html", "projects", Role.researcher)

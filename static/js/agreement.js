@@ -150,7 +150,8 @@
     const card = $("suggester-card");
     card.hidden = !sg || !sg.frames_with_suggestion;
     if (card.hidden) return;
-    $("sg-summary").textContent = fmt.int(sg.frames_with_suggestion) + " frames have a suggestion (" + (sg.artifact_id || sg.source) +
+    const from = sg.source === "difficulty" ? "the policy's difficulty labels" : (sg.artifact_id || sg.source);
+    $("sg-summary").textContent = fmt.int(sg.frames_with_suggestion) + " frames have a suggestion (" + from +
       "). It equals the consensus on " + fmt.pct(sg.vs_consensus, 1) + " of " + fmt.int(sg.vs_consensus_frames) + " resolved frames" +
       (sg.vs_oracle === null ? "" : " and the oracle phase on " + fmt.pct(sg.vs_oracle, 1)) + "." +
       (sg.display === "before" ? " Annotators see it before they vote, so their agreement with it is anchored." : "");

@@ -151,14 +151,23 @@
 
   // The machine suggestion, marked as a machine label (never a vote): the API sends it only when the project
   // shows it before the vote, or once this annotator has voted the frame.
+  // Two sources: a classifier artifact, or the policy's difficulty signal (its confidence is the share of the
+  // replayed inference seeds that agree with the label).
   function suggestionText(s) {
     const name = labelName(s.label);
-    return "machine label " + s.label + (name !== s.label ? " · " + name : "") + " (" + fmt.pct(s.confidence, 0) + " sure)";
+    const label = "machine label " + s.label + (name !== s.label ? " · " + name : "");
+    if (s.source === "difficulty") return label + " from the policy's difficulty signal (" + fmt.pct(s.confidence, 0) + " of its seeds agree)";
+    return label + " (" + fmt.pct(s.confidence, 0) + " sure)";
   }
+  const SOURCE_TITLE = {
+    artifact: "A classifier's label: not a vote, never counted in consensus",
+    difficulty: "The policy's difficulty signal (the cheap and the costly triple played from this state): a machine label, not a vote, never counted in consensus",
+  };
   function renderSuggestion(frame) {
     const box = $("frame-suggest");
     const s = frame.suggestion;
     box.hidden = !s;
+    if (s) { box.title = SOURCE_TITLE[s.source] || SOURCE_TITLE.artifact; box.dataset.source = s.source; }
     box.replaceChildren(...(s ? [el("span", { text: "🤖" }), el("span", { text: suggestionText(s) })] : []));
     box.dataset.label = s ? s.label : "";
     document.querySelectorAll(".label-btn").forEach((b) => b.classList.toggle("machine-pick", !!s && b.dataset.label === s.label));

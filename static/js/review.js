@@ -91,20 +91,32 @@
     $("r-lower-reason").value = "";
   }
 
+  // The counters above the frame: frames settled on this page, and frames left in review.
+  function addDone(delta) {
+    state.done = Math.max(0, state.done + delta);
+    $("r-done").textContent = String(state.done);
+  }
+  function addLeft(delta) {
+    $("r-left").textContent = fmt.int(Math.max(0, Number($("r-left").textContent.replace(/,/g, "")) + delta));
+  }
+
+  // The current frame is settled (decided, given back, its k lowered): count it, drop it from the queue, go on.
+  async function frameDone(message, ms) {
+    addDone(1);
+    addLeft(-1);
+    toast(message, "ok", ms);
+    state.queue.splice(state.at, 1);
+    state.at -= 1;
+    await advance();
+  }
+
   // One remedy for the current frame; on success it leaves the queue.
   async function act(request, message) {
     if (!state.current || state.busy) return;
     state.busy = true;
     try {
       await request();
-      state.done += 1;
-      $("r-done").textContent = String(state.done);
-      const left = Math.max(0, Number($("r-left").textContent.replace(/,/g, "")) - 1);
-      $("r-left").textContent = fmt.int(left);
-      toast(message, "ok", 2000);
-      state.queue.splice(state.at, 1);
-      state.at -= 1;
-      await advance();
+      await frameDone(message, 2000);
     } catch (err) {
       if (err.status !== 401) toast("Not saved: " + err.message, "error");
     } finally {
@@ -146,16 +158,9 @@
     state.busy = true;
     try {
       await api("PUT", "/api/frames/" + encodeURIComponent(state.current.id) + "/adjudication", { label: letter });
-      state.done += 1;
-      $("r-done").textContent = String(state.done);
-      const left = Math.max(0, Number($("r-left").textContent.replace(/,/g, "")) - 1);
-      $("r-left").textContent = fmt.int(left);
-      toast("Frame " + state.current.id + " decided: " + letter + ".", "ok", 1500);
       state.last = { id: state.current.id, item: state.queue[state.at], letter: letter };
       showLast();
-      state.queue.splice(state.at, 1);
-      state.at -= 1;
-      await advance();
+      await frameDone("Frame " + state.current.id + " decided: " + letter + ".", 1500);
     } catch (err) {
       if (err.status !== 401) toast("Not saved: " + err.message, "error");
     } finally {
@@ -176,14 +181,13 @@
       const c = await api("POST", "/api/frames/" + encodeURIComponent(last.id) + "/adjudication/undo");
       state.last = null;
       showLast();
-      state.done = Math.max(0, state.done - 1);
-      $("r-done").textContent = String(state.done);
+      addDone(-1);
       toast("Decision on frame " + last.id + " undone (" + (c.label ? c.label : c.status) + ").", "ok", 1500);
       if (c.status !== "resolved" && last.item) {  // back in review: show it again, the current frame comes next
         const pos = Math.max(0, Math.min(state.at, state.queue.length));
         state.queue.splice(pos, 0, last.item);
         state.at = pos;
-        $("r-left").textContent = fmt.int(Number($("r-left").textContent.replace(/,/g, "")) + 1);
+        addLeft(1);
         await showFrame(last.item);
       }
     } catch (err) {

@@ -1,5 +1,6 @@
-/* Machine suggestions of a project (researchers): the suggester artifact, when annotators see its label, the
- * queue order, active learning (retrain every N new consensus labels), and the least certain frames. */
+/* Machine suggestions of a project (researchers): the suggester (an artifact, or the policy's difficulty labels
+ * imported from a file), when annotators see its label, the queue order, active learning (retrain every N new
+ * consensus labels), and the least certain frames. */
 (function () {
   "use strict";
   const { api, el, toast, fmt } = DASIP;
@@ -15,11 +16,21 @@
     return what + " job " + job.id + ": " + job.status + (job.error ? " (" + job.error + ")" : "");
   }
 
+  function difficultyText(d) {
+    const rule = d.share !== null ? "top " + fmt.pct(d.share, 0) + " by gain" : "gain above " + d.threshold;
+    return "Suggesting: the policy's difficulty labels of " + (d.file || "a file") + " (" + (d.env || "env ?") + ", " +
+      (d.cheap || "?") + " vs " + (d.costly || "?") + ", H when " + rule + "): " + d.matched + " of " + d.rows +
+      " rows matched a frame" + (d.unmapped ? ", " + d.unmapped + " not mapped" : "") + ".";
+  }
+
   function render(s) {
+    const difficulty = s.source === "difficulty" && s.difficulty;
     $("g-artifact").value = s.artifact ? s.artifact.id : "";
-    $("g-artifact-note").textContent = s.artifact
+    $("g-artifact-note").textContent = s.artifact || difficulty
       ? s.suggestions + " of " + s.frames + " frames have a suggestion" + (s.computed_at ? " (computed " + fmt.date(s.computed_at) + ")" : "")
       : "No suggester: annotators see no machine label.";
+    $("d-state").textContent = difficulty ? difficultyText(s.difficulty) : "";
+    $("d-detach").hidden = !difficulty;
     $("g-display").value = s.display;
     $("g-order").value = s.queue_order;
     $("g-every").value = s.retrain_every === null ? "" : String(s.retrain_every);
@@ -87,6 +98,60 @@
     }
   }
   $("g-refresh").addEventListener("click", () => post("refresh", "Computing the suggestions (a job)."));
+
+  // "C+=P, C-=C" -> {"C+": "P", "C-": "C"}; empty: null (the server's default L -> L, H -> H).
+  function parseMap(text) {
+    const parts = text.split(/[\s,]+/).filter(Boolean);
+    if (!parts.length) return null;
+    const out = {};
+    parts.forEach((p) => {
+      const m = /^([^=]+)=([^=]+)$/.exec(p);
+      if (!m) throw new Error("Map: " + JSON.stringify(p) + " is not KEY=LETTER (e.g. C+=P)");
+      out[m[1]] = m[2].toUpperCase();
+    });
+    return out;
+  }
+  // Only the fields the server reads are sent, so a large labels file fits the request limit.
+  function difficultyBody(doc, name) {
+    const rows = Array.isArray(doc.rows) ? doc.rows.map((r) => ({ episode_name: r.episode_name, step: r.step, label: r.label,
+      soft_H: r.soft_H, phase_budget: r.phase_budget })) : doc.rows;
+    return { format: doc.format, format_version: doc.format_version, env: doc.env, store: doc.store,
+      checkpoint: doc.checkpoint, measure: doc.measure, rule: doc.rule, rows: rows, file: name };
+  }
+  $("difficulty-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    showError("");
+    const file = $("d-file").files[0];
+    if (!file) { showError("Choose a labels file (OUT.json of dasip difficulty label)."); return; }
+    let body;
+    try {
+      let doc;
+      try { doc = JSON.parse(await file.text()); } catch (_) { throw new Error(file.name + ": not a JSON labels file (choose OUT.json, not OUT.csv)"); }
+      if (!doc || typeof doc !== "object") throw new Error(file.name + ": not a JSON labels file");
+      body = difficultyBody(doc, file.name);
+      const map = parseMap($("d-map").value);
+      if (map) body.map = map;
+    } catch (err) { showError(err.message); return; }
+    try {
+      const res = await api("POST", "/api/projects/" + P + "/suggester/difficulty", body);
+      render(res.suggester);
+      toast(res.written + " frames get the policy's difficulty label (" + res.unmatched + " rows matched no frame).", "ok", 3000);
+      app.dataset.state = "imported";
+      loadTable();
+    } catch (err) {
+      if (err.status !== 401) showError(err.message);
+    }
+  });
+  $("d-detach").addEventListener("click", async () => {
+    showError("");
+    try {
+      render(await api("DELETE", "/api/projects/" + P + "/suggester/difficulty"));
+      toast("Difficulty labels detached.", "ok", 1500);
+      loadTable();
+    } catch (err) {
+      if (err.status !== 401) showError(err.message);
+    }
+  });
   $("g-retrain").addEventListener("click", () => post("retrain", "Retraining the CNN (a job)."));
   load();
 })();

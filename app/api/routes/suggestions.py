@@ -4,6 +4,8 @@
     PUT   /api/projects/{project}/suggester            attach / detach an artifact, display, queue order, retrain N
     POST  /api/projects/{project}/suggester/refresh    recompute every frame's suggestion (a suggest job)
     POST  /api/projects/{project}/suggester/retrain    retrain the CNN now (a train-cnn job), then refresh
+    POST  /api/projects/{project}/suggester/difficulty the policy's difficulty labels (a labels file) suggest
+    DELETE /api/projects/{project}/suggester/difficulty  detach them
     GET   /api/projects/{project}/suggestions          the suggestions, most uncertain first (researchers)
     GET   /api/frames/{frame_id}/suggestion            one frame's, under the project's display rule
 """
@@ -20,7 +22,13 @@ from app.api.deps import CurrentUser, DbDep, PlainInt, ProjectName, ResearcherUs
 from app.jobs import active_learning
 from app.models import Frame, Project, QueueOrder, SuggestionDisplay, Vote
 from app.schemas.common import errors
-from app.schemas.suggestions import FrameSuggestion, SuggesterPublic, SuggestionsPublic
+from app.schemas.suggestions import (
+    DifficultyImportPublic,
+    FrameSuggestion,
+    SuggesterPublic,
+    SuggestionsPublic,
+)
+from app.services import difficulty_suggestions as difficulty_service
 from app.services import suggestions as suggestion_service
 from app.services.errors import NotFound
 from app.services.labels import check_may_label
@@ -115,3 +123,50 @@ def frame_suggestion(frame_id: RowId, user: CurrentUser, db: DbDep) -> dict:
         mine = session.exec(select(Vote.label).where(Vote.frame_id == frame_id, Vote.user_id == user.id)).first()
         suggestion, after_vote = suggestion_service.for_annotator(session, project, frame_id, mine)
         return {"frame_id": frame_id, "my_vote": mine, "suggestion": suggestion, "suggestion_after_vote": after_vote}
+
+
+class DifficultyRow(BaseModel):
+    """One row of a `dasip difficulty label` file (its other fields may be sent; they are not read)."""
+
+    episode_name: str = Field(min_length=1, max_length=255, description="STORE/epNNNN, as the import names it")
+    step: int = Field(ge=0, le=10**9, description="the frame's index in its episode")
+    label: Literal["L", "H"]
+    soft_H: float = Field(ge=0, le=1, description="share of the inference seeds whose gain says H")
+    phase_budget: str | None = Field(None, max_length=8, description="the oracle letter and + / -, e.g. C+")
+
+
+class DifficultyImport(BaseModel):
+    """A difficulty labels document (OUT.json of `dasip difficulty label`; the suggester page sends only the
+    fields read here, so a large file fits the body limit) and how to use it."""
+
+    format: Literal["dasip-difficulty"]
+    format_version: int
+    env: str | None = Field(None, max_length=64)
+    store: dict[str, Any] | None = None
+    checkpoint: str | None = Field(None, max_length=1000)
+    measure: dict[str, Any] | None = None
+    rule: dict[str, Any] | None = None
+    rows: list[DifficultyRow] = Field(min_length=1, max_length=difficulty_service.ROWS_MAX)
+    file: str | None = Field(None, max_length=255, description="the file's name, for the suggester page")
+    display: Display | None = Field(None, description="when annotators see the suggestions (left out: unchanged)")
+    map: dict[str, str] | None = Field(None, max_length=64, description="file key (L, H, or a phase_budget "
+                                       "such as C+) -> project letter; default L -> L, H -> H")
+
+
+@router.post("/projects/{project}/suggester/difficulty", response_model=DifficultyImportPublic,
+             responses=errors(422), **_AS_IS)
+def import_difficulty(project: ProjectName, body: DifficultyImport, user: ResearcherUser, db: DbDep) -> dict:
+    """Make the policy's difficulty labels the project's suggester: rows matched to frames by episode name and
+    step, confidence = the seeds' share for the label; a suggester artifact is detached. 422 for a file of
+    another env, one with no matching frame, or labels the project cannot name."""
+    doc = body.model_dump(exclude={"file", "display", "map"})
+    result = difficulty_service.import_difficulty(db, project, doc, user_id=user.id, file_name=body.file,
+                                                  mapping=body.map, display=body.display)
+    return {**result, "suggester": _state(db, project)}
+
+
+@router.delete("/projects/{project}/suggester/difficulty", response_model=SuggesterPublic, **_AS_IS)
+def remove_difficulty(project: ProjectName, user: ResearcherUser, db: DbDep) -> dict:
+    """Detach the difficulty labels and remove their suggestions (nothing changes when they are not attached)."""
+    difficulty_service.remove_difficulty(db, project, user_id=user.id)
+    return _state(db, project)

@@ -13,6 +13,7 @@ from pydantic import Field
 
 from app.jobs.context import JobContext
 from app.jobs.registry import JobKind, Prepared, SubmitContext
+from app.models import SuggestionSource
 from app.services import suggestions as suggestion_service
 from app.services.errors import Invalid, NotFound
 from app.services.projects import get_project
@@ -31,8 +32,12 @@ def _prepare(params: SuggestParams, ctx: SubmitContext) -> Prepared:
             project = get_project(session, params.project)
         except NotFound:
             raise Invalid(f"params.project: no project {params.project!r}") from None
-        attached = suggestion_service.get_suggester(session, project).artifact_id
+        setting = suggestion_service.get_suggester(session, project)
+        attached = setting.artifact_id
         artifact = params.artifact or attached
+        if artifact is None and setting.source == SuggestionSource.difficulty.value:
+            raise Invalid(f"params.artifact: project {project.name!r} suggests from the policy's difficulty labels, "
+                          "which no job computes: import the labels file again to change them")
         if artifact is None:
             raise Invalid(f"params.artifact: project {project.name!r} has no suggester artifact; attach one first")
         if artifact != attached:
