@@ -39,9 +39,10 @@ def _state(db: Database, project: str) -> dict[str, Any]:
 def _what(state: dict[str, Any]) -> str:
     """The suggester in a few words: its artifact, or the difficulty file, or none."""
     if state["source"] == SuggestionSource.difficulty.value and state.get("difficulty"):
-        d = state["difficulty"]
-        return (f"the policy's difficulty labels of {d['file'] or 'a file'} (env {d['env'] or '?'}, "
-                f"{d['cheap'] or '?'} vs {d['costly'] or '?'})")
+        d = state["difficulty"]  # a CSV file names neither its env nor its triples
+        known = [f"env {d['env']}"] if d["env"] else []
+        known += [f"{d['cheap']} vs {d['costly']}"] if d["cheap"] and d["costly"] else []
+        return f"the policy's difficulty labels of {d['file'] or 'a file'}" + (f" ({', '.join(known)})" if known else "")
     art = state["artifact"]
     return "none" if art is None else f"artifact {art['id']} ({art['kind']}, {art['name']})"
 

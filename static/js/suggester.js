@@ -17,10 +17,10 @@
   }
 
   function difficultyText(d) {
-    const rule = d.share !== null ? "top " + fmt.pct(d.share, 0) + " by gain" : "gain above " + d.threshold;
-    return "Suggesting: the policy's difficulty labels of " + (d.file || "a file") + " (" + (d.env || "env ?") + ", " +
-      (d.cheap || "?") + " vs " + (d.costly || "?") + ", H when " + rule + "): " + d.matched + " of " + d.rows +
-      " rows matched a frame" + (d.unmapped ? ", " + d.unmapped + " not mapped" : "") + ".";
+    const known = [d.env ? "env " + d.env : "", d.cheap && d.costly ? d.cheap + " vs " + d.costly : "",
+      d.share !== null ? "H: the top " + fmt.pct(d.share, 0) + " by gain" : d.threshold !== null ? "H: gain above " + d.threshold : ""].filter(Boolean);
+    return "Suggesting: the policy's difficulty labels of " + (d.file || "a file") + (known.length ? " (" + known.join(", ") + ")" : "") +
+      ": " + d.matched + " of " + d.rows + " rows matched a frame" + (d.unmapped ? ", " + d.unmapped + " not mapped" : "") + ".";
   }
 
   function render(s) {

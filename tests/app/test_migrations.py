@@ -123,3 +123,24 @@ def test_0006_quality_control_downgrades_and_upgrades_again(settings, db, toy_pr
     _alembic(settings, "upgrade", "head")
     assert _schema_diff(settings) == []
     assert votes.consensus_mismatches(db, 1) == []
+
+
+def test_0009_difficulty_suggester_downgrades_dropping_its_rows_and_upgrades_again(settings, db, toy_store) -> None:
+    """Down to 0008 (no `difficulty` column): the difficulty suggestions go and the suggester falls back to the
+    artifact source, so the older code never shows rows it cannot name; up again the column is back, empty."""
+    from app.services import difficulty_suggestions, projects
+    from app.services.imports import import_path
+    from tests.support.difficulty import toy_labels
+
+    projects.create_project(db, "lh", labels=[{"letter": "L"}, {"letter": "H"}], k=3)
+    import_path(db, settings, "lh", toy_store, every=5, adaptive=False)
+    assert difficulty_suggestions.import_difficulty(db, "lh", toy_labels(), user_id=None)["written"] == 18
+    _alembic(settings, "downgrade", "0008")
+    with db.engine.connect() as conn:
+        assert "difficulty" not in {c["name"] for c in inspect(conn).get_columns("suggester")}
+        assert conn.execute(text("SELECT count(*) FROM suggestion")).scalar() == 0
+        assert conn.execute(text("SELECT source, display FROM suggester")).one() == ("artifact", "after")
+    _alembic(settings, "upgrade", "head")
+    assert _schema_diff(settings) == []
+    with db.read() as s:
+        assert s.exec(select(models.Suggester.difficulty)).one() is None
