@@ -87,3 +87,51 @@ def test_suggestion_after_the_vote_then_before_it(new_page, live: Live) -> None:
     assert f"{len(frames)} frames have a suggestion" in card.inner_text() and "anchored" in card.inner_text()
     assert rita.inner_text('#sg-annotators tr[data-user="ann"]').split() == ["ann", "1", "0.0%"]
     assert rita.js_errors == []
+
+
+def test_difficulty_labels_imported_on_the_page_show_as_the_policy_signal(new_page, live: Live, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A researcher imports a `dasip difficulty label` file on the suggester page; annotators then see its label
+    before their vote, named as the policy's difficulty signal; detaching removes it."""
+    from app.core.db import get_database
+    from app.services import imports, projects
+    from policy.runtime.difficulty import write_labels
+    from tests.support.difficulty import toy_labels
+
+    db = get_database(live.settings)
+    projects.create_project(db, "diffp", title="diffp", k=3, labels=[
+        {"letter": "L", "name": "Low budget"}, {"letter": "H", "name": "High budget"}])
+    imports.import_path(db, live.settings, "diffp", live.tiny_store, every=10, adaptive=False)
+    json_path, _ = write_labels(toy_labels(store=live.tiny_store.name, env="pusht", episodes=1, steps=30),
+                                tmp_path / "labels")
+
+    rita = new_page("rita")
+    rita.goto("/projects/diffp/suggester")
+    rita.wait_for_selector('#suggester-app[data-state="ready"]')
+    rita.set_input_files("#d-file", str(json_path))
+    rita.click("#d-import")
+    rita.wait_for_selector('#suggester-app[data-state="imported"]')
+    state = rita.inner_text('[data-testid="difficulty-state"]')
+    assert "difficulty labels of labels.json (env pusht, 1:euler:ode vs 25:euler:ode:euler, H: gain above 0.02)" in state
+    assert "of 30 rows matched a frame" in state and rita.is_visible("#d-detach")
+    rita.wait_for_function("() => document.querySelectorAll('#g-table tbody tr').length > 0")
+    assert rita.input_value("#g-artifact") == ""
+    rita.select_option("#g-display", "before")
+    rita.click("#g-save")
+    rita.wait_for_selector('#suggester-app[data-state="saved"]')
+    assert "difficulty labels of labels.json" in rita.inner_text('[data-testid="difficulty-state"]')  # kept
+
+    page = new_page("ann")
+    page.goto("/projects/diffp/label")
+    page.wait_for_selector('#label-app[data-state="frame"]')
+    badge = page.wait_for_selector('[data-testid="suggestion"]', state="visible")
+    assert badge.get_attribute("data-source") == "difficulty" and "policy's difficulty signal" in badge.get_attribute("title")
+    assert badge.inner_text().endswith("machine label L · Low budget from the policy's difficulty signal (100% of its seeds agree)")
+    assert page.js_errors == []
+
+    rita.click("#d-detach")
+    rita.wait_for_function("() => document.getElementById('d-detach').hidden")
+    assert rita.inner_text('[data-testid="difficulty-state"]') == ""
+    page.reload()
+    page.wait_for_selector('#label-app[data-state="frame"]')
+    assert not page.is_visible('[data-testid="suggestion"]')
+    assert rita.js_errors == [] and page.js_errors == []
