@@ -121,7 +121,7 @@ def _parse_map(text: str | None) -> dict[str, str] | None:
         key, sep, letter = item.partition("=")
         if not sep or not key or not letter:
             raise CliError(f"--map {text!r}: expected KEY=LETTER[,KEY=LETTER...], e.g. C+=P,C-=C")
-        out[key] = letter.upper()
+        out[key.upper()] = letter.upper()
     return out
 
 

@@ -107,7 +107,7 @@
     parts.forEach((p) => {
       const m = /^([^=]+)=([^=]+)$/.exec(p);
       if (!m) throw new Error("Map: " + JSON.stringify(p) + " is not KEY=LETTER (e.g. C+=P)");
-      out[m[1]] = m[2].toUpperCase();
+      out[m[1].toUpperCase()] = m[2].toUpperCase();
     });
     return out;
   }

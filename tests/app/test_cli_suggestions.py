@@ -117,7 +117,7 @@ def test_import_difficulty_json_and_csv(db, two_projects, cli_env, tmp_path) -> 
     out = dasip("suggestions", "import-difficulty", "--project", "lh", str(csv_path))
     assert out.startswith("labels.csv: 18 of 80 rows matched")
     # on the phase project, only with a map; C+ -> C leaves the other rows unmapped
-    out = dasip("suggestions", "import-difficulty", "--project", "ince", str(json_path), "--map", "C+=C")
+    out = dasip("suggestions", "import-difficulty", "--project", "ince", str(json_path), "--map", "c+=c")
     assert "(62 did not, 12 not mapped); 6 of 18 frames" in out
     assert dasip("suggestions", "detach", "--project", "lh").strip() == (
         "detached the policy's difficulty labels of labels.csv from project lh (18 suggestions removed)")

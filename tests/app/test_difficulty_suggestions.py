@@ -82,6 +82,12 @@ def test_difficulty_labels_suggest_matched_frames_with_the_seeds_share(app, db, 
     assert (got[0, 5].label, got[0, 5].confidence, got[0, 5].probs) == ("L", 1.0, {"L": 1.0, "H": 0.0})
     assert got[0, 25].uncertainty == pytest.approx(0.5) and got[0, 5].uncertainty == 0.0
 
+    # the uncertainty order serves a frame the seeds disagree on first
+    assert research.put("/api/projects/lh/suggester", json={"queue_order": "uncertainty"}).status_code == 200
+    half = {s.frame_id for s in got.values() if s.confidence == 0.5}
+    assert client_for(app, tokens["a2"]).get("/api/projects/lh/next").json()["id"] in half
+    research.put("/api/projects/lh/suggester", json={"queue_order": "breadth-first"})
+
     # annotators see it as the policy's signal, before their vote (the project's choice here); never a vote
     a1 = client_for(app, tokens["a1"])
     nxt = a1.get("/api/projects/lh/next").json()
