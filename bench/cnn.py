@@ -84,7 +84,7 @@ def run_task(task: str, args: argparse.Namespace, work: Path) -> dict[str, Any]:
 
     params: dict[str, Any] = {"project": task, "epochs": args.epochs, "data_efficiency": list(SIZES),
                               "noise_robustness": list(SIGMAS), "seed": args.seed,
-                              "train": {"latency_runs": 200, **json.loads(args.train)}}
+                              "latency_runs": 200, **json.loads(args.train)}
     if args.image_size:
         params["image_size"] = args.image_size
     job_id = submit_job(db, settings, "train-cnn", params, owner_id=None, via="cli", enqueue=False)
@@ -244,7 +244,7 @@ def main() -> None:
     ap.add_argument("--accuracy", type=float, default=0.85)
     ap.add_argument("--epochs", type=int, default=100)
     ap.add_argument("--image-size", type=int, default=None, help="default: the CNN's 32 px")
-    ap.add_argument("--train", default="{}", help="more TrainParams as JSON, e.g. '{\"class_weighting\": false}'")
+    ap.add_argument("--train", default="{}", help="more train-cnn parameters (TrainParams fields) as JSON, e.g. '{\"class_weighting\": false}'")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="6 Push-T / 3 Lift episodes, 15 epochs (a smoke run)")

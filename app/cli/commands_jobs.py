@@ -202,10 +202,27 @@ def _wait(db, job_id: int, quiet: bool) -> dict[str, Any]:  # type: ignore[no-un
             bar.close()
 
 
+def _param_lines(kind_name: str) -> list[str]:
+    """The kind's parameters (its model's JSON schema, as the new-job form gets it): name, default, what."""
+    from app.jobs.kinds import get_kind
+    from app.jobs.registry import web_schema
+
+    props = web_schema(get_kind(kind_name).config)["properties"]
+    width = max(map(len, props))
+    lines = []
+    for name, prop in props.items():
+        default = json.dumps(prop["default"]) if "default" in prop else "-"
+        lines.append(f"{name:<{width}}  {default:<12}  {prop.get('description', '')}".rstrip())
+    return lines
+
+
 def _train(kind_short: str, project: str | None, snapshot: str | None, mapping: str | None, model: str | None,
            param: list[str], params_json: str | None, wait: bool, inline: bool, max_attempts: int | None,
-           quiet: bool) -> None:
+           quiet: bool, list_params: bool) -> None:
     kind = KIND_OF[kind_short]
+    if list_params:
+        typer.echo("\n".join(_param_lines(kind)))
+        return
     if wait and inline:
         raise CliError("--wait and --inline exclude each other (--inline always waits)")
     params = _params(project, snapshot, mapping, model, param, params_json, kind)
@@ -253,16 +270,22 @@ def _train_command(kind_short: str, help_text: str) -> None:
         mapping: str = typer.Option(None, "--mapping", help="paper, paper-3level, or a JSON file label -> triple"),
         model: str = typer.Option(None, "--model", help="VLM kinds: a model folder (default DASIP_VLM_PATH)",
                                   hidden=not vlm),
-        param: list[str] = typer.Option([], "--param", "-p", help="NAME=VALUE job parameter (repeatable)"),
+        param: list[str] = typer.Option([], "--param", "-p", help="NAME=VALUE job parameter, VALUE JSON or a word "
+                                                                  "(repeatable; --list-params names them)"),
         params_json: str = typer.Option(None, "--params", help="job parameters as one JSON object"),
+        list_params: bool = typer.Option(False, "--list-params", help="list the kind's parameters with their "
+                                                                      "defaults and exit"),
         wait: bool = typer.Option(False, "--wait", help="wait for the job and show its progress"),
         inline: bool = typer.Option(False, "--inline", help="run the job in this process (no worker needed)"),
         max_attempts: int = typer.Option(None, "--max-attempts", help="attempts before a lost worker fails it"),
         quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
     ) -> None:
-        _train(kind_short, project, snapshot, mapping, model, param, params_json, wait, inline, max_attempts, quiet)
+        _train(kind_short, project, snapshot, mapping, model, param, params_json, wait, inline, max_attempts, quiet,
+               list_params)
 
-    command.__doc__ = help_text
+    command.__doc__ = (f"{help_text}\n\nEvery parameter of the job kind is a -p NAME=VALUE or a key of --params: "
+                       f"`dasip train {kind_short} --list-params` lists them (the kind's JSON schema, GET "
+                       "/api/jobs/kinds; docs/jobs.md).")
     train.command(kind_short)(command)
 
 

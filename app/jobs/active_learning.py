@@ -44,7 +44,7 @@ def start_retrain(db: Database, settings: Settings, project_name: str, *, owner_
         return None
     # latency_runs: a retrain every N labels need not time 200 single-frame calls each time
     params = {"project": project.name, "epochs": row.retrain_epochs, "patience": 10, "labels": "soft", "seed": 0,
-              "mapping": suggestion_service.retrain_mapping(project), "train": {"latency_runs": 20}}
+              "mapping": suggestion_service.retrain_mapping(project), "latency_runs": 20}
     try:
         job_id = submit_job(db, settings, "train-cnn", params, owner_id=owner_id, via="cli")
     except ServiceError as exc:

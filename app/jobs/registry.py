@@ -28,7 +28,9 @@ Parameters are checked when the job is submitted (unknown names, types, ranges),
 naming ``params.<name>``, never a failed job; what is stored is the model's JSON (with what prepare() added),
 and it is validated again when a worker loads it. A field marked ``not_from_web()`` is accepted only from the
 CLI or set by prepare() (e.g. a server-side path): requests from the web name things by id only. A field
-marked ``form=False`` (``Field(json_schema_extra={"form": False})``) is left to the form's JSON box.
+marked ``form=False`` (``Field(json_schema_extra={"form": False})``) is left to the form's JSON box. A model
+with many parameters names the main ones, ``model_config = main_fields("project", "epochs", ...)``: the form
+shows those and puts the others under "More parameters".
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from pydantic import Field, ValidationError
+from pydantic import ConfigDict, Field, ValidationError
 
 from app.models import Role
 from app.services.errors import Invalid
@@ -77,6 +79,20 @@ Prepare = Callable[[Any, SubmitContext], Prepared]
 def not_from_web(default: Any = None, **kw: Any) -> Any:
     """A field a web request may not set (a server path, or what prepare() resolves); the form never shows it."""
     return Field(default, json_schema_extra={"api": False}, **kw)
+
+
+def main_fields(*names: str) -> ConfigDict:
+    """A kind's params config whose schema lists the fields `names` first, in that order, and marks every other
+    one advanced (``"form": "advanced"``: the form groups them under "More parameters")."""
+
+    def mark(schema: dict[str, Any], _model: type) -> None:
+        props = schema.get("properties", {})
+        for name, prop in props.items():
+            if name not in names and "form" not in prop:
+                prop["form"] = "advanced"
+        schema["properties"] = {**{n: props[n] for n in names if n in props}, **props}
+
+    return ConfigDict(json_schema_extra=mark)
 
 
 def _web_fields(config: type[Config]) -> set[str]:

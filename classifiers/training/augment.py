@@ -8,9 +8,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from classifiers.params import TrainParams
 from classifiers.preprocess import prepare
 from classifiers.training.inputs import Images, take
-from classifiers.training.params import TrainParams
 
 
 def augmenter(params: TrainParams) -> Callable[[torch.Tensor], torch.Tensor] | None:

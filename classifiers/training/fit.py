@@ -20,10 +20,10 @@ from torch import nn
 
 from classifiers.cnn import build_model, load_backbone_weights
 from classifiers.errors import Cancelled
+from classifiers.params import TrainParams
 from classifiers.preprocess import Preprocessing
 from classifiers.training.augment import augmenter
 from classifiers.training.balance import class_balance_weights, prior_adjustment, sample_weights
-from classifiers.training.params import TrainParams
 from classifiers.training.resume import load_fit_state, own_rng, save_fit_state, set_rng_state
 
 Report = Callable[[float, str], None]

@@ -21,7 +21,7 @@ import torch
 from classifiers.artifact import ArtifactError
 from classifiers.cnn import KINDS
 from classifiers.data import LabelledFrames
-from classifiers.training.params import TrainingError, TrainParams
+from classifiers.params import TrainingError, TrainParams
 
 SPLITS = ("train", "val", "test")
 Images = np.ndarray | list[np.ndarray]

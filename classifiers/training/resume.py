@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from classifiers.atomic import atomic_path, write_text_atomic
-from classifiers.training.params import TrainingError
+from classifiers.params import TrainingError
 
 CHECKPOINT = "train_state.pt"
 STUDIES = "studies.json"

@@ -11,10 +11,10 @@ import numpy as np
 
 from classifiers.cnn import CNNClassifier
 from classifiers.evaluation import evaluate
+from classifiers.params import TrainParams
 from classifiers.preprocess import add_noise
 from classifiers.training.fit import FitSetting, Report, ShouldStop, fit
 from classifiers.training.inputs import CheckedData, Images, take
-from classifiers.training.params import TrainParams
 from classifiers.training.resume import load_study_rows, save_study_rows, study_checkpoint
 
 
@@ -27,7 +27,7 @@ def data_efficiency(setting: FitSetting, data: CheckedData, classes: list[str], 
     train_idx, test_idx = data.index["train"], data.index["test"]
     order = train_idx[np.random.default_rng(setting.seed).permutation(len(train_idx))]
     done = load_study_rows(ckdir, setting.fingerprint)
-    sub_params = dataclasses.replace(p, data_efficiency=None, noise_robustness=None)
+    sub_params = p.model_copy(update={"data_efficiency": None, "noise_robustness": None})
     sub = dataclasses.replace(setting, params=sub_params)
     test_images = take(data.images, test_idx)
     rows = []

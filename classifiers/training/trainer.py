@@ -14,11 +14,11 @@ from classifiers.cnn import DEFAULT_IMAGE_SIZE, CNNClassifier
 from classifiers.data import LabelledFrames
 from classifiers.errors import Cancelled
 from classifiers.evaluation import evaluate, majority_baseline, measure_latency
+from classifiers.params import TrainingError, TrainParams
 from classifiers.preprocess import ImageError, Preprocessing, channel_stats, prepare
 from classifiers.training.augment import noisy_batches
 from classifiers.training.fit import FitResult, FitSetting, Report, ShouldStop, fit
 from classifiers.training.inputs import TrainingRun, check_run, fingerprint, take
-from classifiers.training.params import TrainingError, TrainParams
 from classifiers.training.publish import write_cnn_artifact
 from classifiers.training.resume import CHECKPOINT, remove_checkpoints
 from classifiers.training.studies import data_efficiency, noise_robustness

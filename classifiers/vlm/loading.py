@@ -14,20 +14,18 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 from classifiers.vlm.errors import VLMError
+from classifiers.vlm.params import DEFAULT_IMAGE_SIZE, Precision, Quantization
 
 log = logging.getLogger(__name__)
 
 ENV_VAR = "DASIP_VLM_PATH"
 # Architectures whose processor, chat template and generation interface this package uses.
 SUPPORTED_MODEL_TYPES = ("qwen2_5_vl", "qwen2_vl")
-# The paper trains on 224x224 images; this caps the processor's pixel budget (Qwen2.5-VL-7B's default allows
-# up to 1280 tokens per image).
-DEFAULT_IMAGE_SIZE = 224
-QUANTIZATIONS = ("none", "8bit", "nf4")
-PRECISIONS = ("auto", "fp32", "fp16", "bf16")
+QUANTIZATIONS: tuple[str, ...] = get_args(Quantization)
+PRECISIONS: tuple[str, ...] = get_args(Precision)
 
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 _WEIGHT_FILES = (

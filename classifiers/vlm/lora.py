@@ -35,7 +35,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +54,6 @@ from classifiers.vlm.evaluation import (
 )
 from classifiers.vlm.fewshot import check_model_hash, resolve_artifact_model
 from classifiers.vlm.loading import (
-    DEFAULT_IMAGE_SIZE,
     LoadedVLM,
     check_model_source,
     label_token_ids,
@@ -64,6 +63,7 @@ from classifiers.vlm.loading import (
     resolve_device,
     resolve_quantization,
 )
+from classifiers.vlm.params import DEFAULT_IMAGE_SIZE, LoraParams
 from classifiers.vlm.prompt import (
     LORA_INSTRUCTION,
     Prompt,
@@ -76,55 +76,12 @@ from classifiers.vlm.prompt import (
 from classifiers.vlm.scoring import LabelScorer, encode
 
 KIND = "lora-vlm"
-LANGUAGE_TARGETS: tuple[str, ...] = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 # Module names under the vision tower (Qwen2.5-VL: model.visual.blocks.N.mlp.{gate,up,down}_proj match the
 # target names; its fused attention "qkv"/"proj" do not).
 VISION_PATTERN = r"visual\..*"
 
 log = logging.getLogger(__name__)
 Progress = Callable[[float, str], None]
-
-
-@dataclass
-class LoraParams:
-    """Every training parameter, defaults the paper's. Stored in the artifact's manifest."""
-
-    rank: int = 16
-    alpha: int = 32
-    dropout: float = 0.05
-    vision_rank: int = 8
-    vision_alpha: int = 16
-    target_modules: list[str] = field(default_factory=lambda: list(LANGUAGE_TARGETS))
-    lr: float = 2e-5
-    weight_decay: float = 0.01
-    warmup_ratio: float = 0.03
-    lr_scheduler: str = "linear"
-    epochs: int = 12
-    batch_size: int = 32  # effective: micro_batch_size x accumulation x processes
-    micro_batch_size: int = 4
-    max_seq_length: int = 200
-    image_size: int = DEFAULT_IMAGE_SIZE
-    gradient_checkpointing: bool = True
-    precision: str = "auto"  # fp32 on CPU; bf16 (fp16 where bf16 is missing) on GPU
-    quantization: str = "none"  # "8bit" or "nf4": CUDA only
-    max_grad_norm: float = 1.0
-    max_steps: int | None = None  # stop early after this many optimizer steps (tests, quick runs)
-    seed: int = 0
-
-    def check(self) -> None:
-        positive = ("rank", "alpha", "vision_rank", "vision_alpha", "epochs", "batch_size", "micro_batch_size",
-                    "max_seq_length", "image_size")
-        for name in positive:
-            if int(getattr(self, name)) < 1:
-                raise VLMError(f"LoRA parameter {name} must be at least 1, got {getattr(self, name)}")
-        if not 0 <= self.dropout < 1:
-            raise VLMError(f"LoRA parameter dropout must be in [0, 1), got {self.dropout}")
-        if self.lr <= 0 or self.weight_decay < 0 or not 0 <= self.warmup_ratio < 1:
-            raise VLMError("LoRA parameters: lr must be > 0, weight_decay >= 0, warmup_ratio in [0, 1)")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise VLMError(f"LoRA parameter max_steps must be at least 1, got {self.max_steps}")
-        if not self.target_modules:
-            raise VLMError("LoRA parameter target_modules is empty")
 
 
 def _checkpointing(model: Any, on: bool, kwargs: dict[str, Any] | None = None) -> None:
@@ -219,15 +176,13 @@ class LoraRun:
         """``run`` (or the defaults) with keyword overrides of its fields and of its params' fields, checked."""
         base = run or cls()
         run_names = {f.name for f in dataclasses.fields(cls)}
-        param_names = set(asdict(LoraParams()))
+        param_names = set(LoraParams.model_fields)
         unknown = sorted(set(overrides) - run_names - param_names)
         if unknown:
             raise VLMError(f"train_lora: unknown parameters {unknown}")
         p = overrides.get("params", base.params) or LoraParams()
         given = {k: v for k, v in overrides.items() if k in param_names and k not in run_names}
-        if given:
-            p = LoraParams(**{**asdict(p), **given})
-        p.check()
+        p = LoraParams.from_mapping(p, **given)
         fields = {k: v for k, v in overrides.items() if k in run_names and k != "params"}
         return dataclasses.replace(base, **fields, params=p)
 
@@ -235,7 +190,7 @@ class LoraRun:
 def _fingerprint(p: LoraParams, ref_hash: str, images: Sequence[np.ndarray], soft: np.ndarray, world: int,
                  spec: PromptSpec) -> str:
     h = hashlib.sha256()
-    h.update(json.dumps({"params": asdict(p), "model": ref_hash, "world": world, "prompt": spec.to_dict()},
+    h.update(json.dumps({"params": p.model_dump(), "model": ref_hash, "world": world, "prompt": spec.to_dict()},
                         sort_keys=True).encode())
     for im in images:
         h.update(im.tobytes())
@@ -608,7 +563,7 @@ class _LoraTraining:
             snapshot=dict(self.run.snapshot or {}),
             params={
                 "model": self.ref.to_dict(),
-                "lora": {**asdict(p), "quantization_used": self.quant, "processes": self.world,
+                "lora": {**p.to_dict(), "quantization_used": self.quant, "processes": self.world,
                          "effective_batch_size": p.micro_batch_size * s.accum * self.world,
                          "accumulation": s.accum, "total_steps": s.total, "warmup_steps": s.warmup},
                 "merged": bool(self.run.export_merged),

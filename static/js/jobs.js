@@ -38,11 +38,13 @@
     const kindSel = $("job-kind"), projSel = $("job-project"), snapSel = $("job-snapshot");
 
     // The form is drawn from each kind's JSON schema (its parameters' pydantic model): one widget per
-    // property, chosen by its type; a null member of anyOf means "leave empty for the default".
+    // property, chosen by its type; a null member of anyOf means "leave empty for the default". A property
+    // marked "form": "advanced" goes under "More parameters".
     function widget(prop) {
       const options = (prop.anyOf || [prop]).filter((o) => o.type !== "null");
       const nullable = (prop.anyOf || []).some((o) => o.type === "null");
-      const w = { nullable: nullable, def: prop.default === undefined ? null : prop.default, help: prop.description || "" };
+      const w = { nullable: nullable, def: prop.default === undefined ? null : prop.default, help: prop.description || "",
+        advanced: prop.form === "advanced" };
       if (prop.form === false) return { ...w, kind: "skip" };
       const types = options.map((o) => (o.enum ? "enum" : o.type));
       const one = options.length === 1 ? options[0] : null;
@@ -93,13 +95,16 @@
 
     function showKind() {
       const k = kinds.find((x) => x.kind === kindSel.value);
-      const box = $("job-fields");
+      const box = $("job-fields"), more = $("job-more-fields");
       box.replaceChildren();
+      more.replaceChildren();
+      $("job-more").hidden = true;
       if (!k) return;
       $("job-kind-help").textContent = k.description + (k.queue === "gpu" ? " Runs on a GPU worker when one is up, else on the CPU (slowly)." : "");
       // kinds without a project/snapshot/mapping (policy-train, rollout, calibrate) hide those controls
       FIXED.forEach((name) => { $("job-" + name).closest("label").hidden = !(name === "mapping" ? FIXED.every((n) => has(k, n)) : has(k, name)); });
-      fields(k).forEach((f) => box.appendChild(fieldInput(f.name, f.w)));
+      fields(k).forEach((f) => (f.w.advanced ? more : box).appendChild(fieldInput(f.name, f.w)));
+      $("job-more").hidden = !more.children.length;
     }
 
     function readFields(k) {
@@ -109,7 +114,7 @@
         if (!node) return;
         let v;
         if (w.kind === "check") v = node.checked;
-        else if (w.kind === "orbool") v = node.value === "true";
+        else if (w.kind === "orbool") { v = node.value === "true"; if (!v && !w.def) return; }
         else if (w.kind === "number") {
           if (node.value === "") { if (w.nullable) v = null; else return; }
           else v = Number(node.value);

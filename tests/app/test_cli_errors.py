@@ -81,6 +81,19 @@ def test_train_mapping_file_not_json(data_env: Path, monkeypatch: pytest.MonkeyP
     assert_one_line(err, "--mapping", "not valid JSON")
 
 
+@pytest.mark.parametrize(("args", "fragments"), [
+    (["cnn", "-p", "epochs=0"], ("params.epochs: must be at least 1, got 0",)),
+    (["cnn", "-p", "augmnt=false"], ("params: unknown parameter(s) augmnt for train-cnn", "augment")),
+    (["cnn", "--params", '{"train": {"rotation": 500}}'], ("params.rotation: must be at most 180, got 500",)),
+    (["lora", "-p", "quantization=4bit"], ("params.quantization: must be one of 'none', '8bit' or 'nf4', got '4bit'",)),
+])
+def test_train_bad_parameter_is_one_line(args: list[str], fragments: tuple[str, ...], data_env: Path,
+                                         monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    code, err = run_main(monkeypatch, capsys, "train", *args, "--project", "p")
+    assert code == 2
+    assert_one_line(err, *fragments)
+
+
 def _dasip(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     # a child process: these commands import torch and the simulators, kept out of the app tests' process
     return subprocess.run([sys.executable, "-c", "from app.cli import main; main()", *args], capture_output=True,

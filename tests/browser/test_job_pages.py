@@ -97,20 +97,26 @@ def page(live: str, chromium):  # type: ignore[no-untyped-def]
     context.close()
 
 
-def _submit_cnn_job(page, fields: dict[str, str]) -> None:  # type: ignore[no-untyped-def]
-    """Fill the new-job form for a train-cnn job on the toy project, submit it and wait for its page."""
+def _submit_cnn_job(page, fields: dict[str, str], more: dict[str, str] | None = None) -> None:  # type: ignore[no-untyped-def]
+    """Fill the new-job form for a train-cnn job on the toy project (`more`: fields under "More parameters"),
+    submit it and wait for its page."""
     page.wait_for_selector("#job-kind option[value=train-cnn]", state="attached")
     page.select_option("#job-kind", "train-cnn")
     page.wait_for_selector("#job-project option[value=toy]", state="attached")
     page.select_option("#job-project", "toy")
     for selector, value in fields.items():
         page.fill(selector, value)
+    if more:
+        assert not page.is_visible("#f-latency_runs")  # the trainer's other parameters start folded away
+        page.click("#job-more summary")
+        for selector, value in more.items():
+            page.fill(selector, value)
     page.click("[data-testid=job-submit]")
     page.wait_for_url(lambda url: "/jobs/" in url, timeout=120_000)
 
 
 def test_start_a_job_from_the_form_and_follow_it_to_its_artifact(page) -> None:  # type: ignore[no-untyped-def]
-    _submit_cnn_job(page, {"#f-epochs": "3", "#job-extra": '{"train": {"latency_runs": 5}}'})
+    _submit_cnn_job(page, {"#f-epochs": "3"}, more={"#f-latency_runs": "5"})
     status = page.locator("[data-testid=job-status]")
     page.wait_for_function("document.querySelector('[data-testid=job-status]').dataset.status === 'succeeded'",
                            timeout=180_000)

@@ -1,26 +1,30 @@
 """Classifier training jobs: train-cnn, train-resnet18 (classifiers.training), fewshot-vlm and lora-vlm
 (classifiers.vlm). Each trains on a label snapshot and hands one artifact to the registry.
 
-Each kind's params are a pydantic model (the form's schema, the 422s): the label snapshot, the mapping, the
-trainer's main options as fields and the rest of the trainer's parameters as one object (``train``, ``lora``),
-which classifiers.training.TrainParams / classifiers.vlm.lora.LoraParams check. Submitting checks everything
-that can be checked without training: the project or snapshot (a job started from a project freezes its
-current consensus labels into a snapshot right then, so every attempt of the job sees the same labels), the
-mapping (a preset or label -> triple covering every class), the trainer's parameters and, for the VLM kinds,
-the model folder when one is named.
+Each kind's params are a pydantic model (the form's schema, the 422s): the label snapshot and the mapping
+(SnapshotTraining) plus the trainer's own parameter model, classifiers.params.TrainParams (train-cnn,
+train-resnet18) or classifiers.vlm.params.LoraParams (lora-vlm), which the job model extends: every trainer
+parameter is a field of the job, declared and checked once, in classifiers, and the runner hands the trainer
+those fields. Submitting checks everything that can be checked without training: the project or snapshot (a
+job started from a project freezes its current consensus labels into a snapshot right then, so every attempt
+of the job sees the same labels), the mapping (a preset or label -> triple covering every class), the
+parameters and, for the VLM kinds, the model folder when one is named. Earlier versions took the trainer's
+less common parameters as one object (``train``, ``lora``): such a request or stored job still validates, its
+keys lifted to the top level.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BeforeValidator, Field, WithJsonSchema
+from pydantic import BaseModel, Field, model_validator
 
 from app.jobs.context import JobContext
-from app.jobs.registry import JobKind, Prepared, SubmitContext, not_from_web
+from app.jobs.registry import JobKind, Prepared, SubmitContext, main_fields, not_from_web
 from app.jobs.service import gpu_worker_alive
 from app.models import Project
 from app.services import snapshots as snapshot_service
@@ -28,10 +32,14 @@ from app.services.artifacts import summarize_metrics
 from app.services.errors import Invalid, NotFound
 from app.services.projects import DEFAULT_LABELS, get_project
 from classifiers.artifact import read_manifest
-from policy.configs import Config
+from classifiers.config import study
+from classifiers.params import TrainParams
+from classifiers.vlm.params import DEFAULT_IMAGE_SIZE, LoraParams, Precision
+from policy.configs import Config, FieldError
 from policy.triple import MAPPING_PRESETS, MappingChoice, format_mapping, parse_mapping
 
-# The trainers (classifiers.training, classifiers.vlm: torch, transformers) are imported inside the runners.
+# The trainers (classifiers.training, classifiers.vlm: torch, transformers) are imported inside the runners;
+# their parameter models (classifiers.params, classifiers.vlm.params) import no torch.
 
 MAPPING_HELP = "label -> triple: a preset (paper, paper-3level) or an object like {\"I\": \"1:euler:ode:none\"}"
 MODELS_DIR = "models"  # under the data dir: model folders (VLMs) and weight files (ResNet-18) jobs may name
@@ -39,27 +47,6 @@ MODELS_DIR = "models"  # under the data dir: model folders (VLMs) and weight fil
 
 class JobInputError(ValueError):
     """A job's input that turned out unusable on the worker (a frame file gone, no model folder there)."""
-
-
-def _study(item: type, low: float, high: float | None = None):  # type: ignore[no-untyped-def]
-    """A study option: false (skip), true (the paper's values) or the values to study, each in [low, high]."""
-    what = "an integer" if item is int else "a number"
-
-    def check(value: Any) -> Any:
-        if isinstance(value, bool):
-            return value
-        if not isinstance(value, list) or len(value) > 100:
-            raise ValueError(f"true, false or a list of values, got {value!r}")
-        for i, v in enumerate(value):
-            ok = isinstance(v, int) if item is int else isinstance(v, int | float)
-            if isinstance(v, bool) or not ok or v < low or (high is not None and v > high):
-                bounds = f"from {low:g}" + (f" to {high:g}" if high is not None else "")
-                raise ValueError(f"item {i}: must be {what} {bounds}, got {v!r}")
-        return [item(v) for v in value]
-
-    schema = {"type": "array", "items": {"type": "integer" if item is int else "number", "minimum": low}}
-    return Annotated[bool | list[item], BeforeValidator(check),  # type: ignore[valid-type]
-                     WithJsonSchema({"anyOf": [schema, {"type": "boolean"}]})]
 
 
 class SnapshotTraining(Config):
@@ -76,6 +63,19 @@ class SnapshotTraining(Config):
     # set on submission
     snapshot_hash: str | None = not_from_web()
     mapping_preset: str | None = not_from_web()
+    # a kind whose params extend a trainer's model: (the one object earlier versions took its less common
+    # parameters in, that model, where an earlier submission recorded what the trainer got)
+    trainer_object: ClassVar[tuple[str, type[BaseModel], str | None] | None] = None
+
+    @classmethod
+    def field_names(cls) -> set[str]:
+        names = super().field_names()
+        return names | {cls.trainer_object[0]} if cls.trainer_object else names
+
+    @model_validator(mode="before")
+    @classmethod
+    def _lift_trainer_object(cls, data: Any) -> Any:
+        return _lifted(data, *cls.trainer_object) if cls.trainer_object else data
 
 
 # ------------------------------------------------------------------------------------------- submit side
@@ -139,70 +139,73 @@ def _models_file(settings: Any, name: str, what: str) -> Path:
     return settings.data_dir / MODELS_DIR / name
 
 
-class CnnTraining(SnapshotTraining):
-    """train-cnn: the paper's lightweight CNN; the main options as fields, the rest of TrainParams in train."""
+def _lifted(data: Any, box: str, trainer: type[BaseModel], record: str | None = None) -> Any:
+    """`data` with the trainer parameters given in one object, `box` (``train``, ``lora``: how earlier versions
+    took them, and stored jobs still have them), moved to the top level, where they are fields; a name given
+    both ways is refused. `record`: where an earlier CNN submission kept what the trainer got (checked then);
+    it wins, except for its resolved weights path (the job's own pretrained_weights names that file)."""
+    if not isinstance(data, Mapping) or not {box, record} & set(data):
+        return data
+    out = dict(data)
+    given = out.pop(box, None)
+    recorded = out.pop(record, None) if record else None
+    if isinstance(recorded, Mapping):
+        return {**out, **{k: v for k, v in recorded.items() if k != "pretrained_weights"}}
+    if given is None:
+        return out
+    if not isinstance(given, Mapping):
+        raise FieldError(box, f"must be an object of trainer parameters, got {given!r}")
+    unknown = sorted(set(given) - set(trainer.model_fields))
+    if unknown:
+        raise FieldError(box, f"unknown trainer parameter(s) {unknown}")
+    twice = sorted(set(given) & set(out))
+    if twice:
+        raise FieldError(twice[0], f"given twice: on its own and in params.{box}")
+    return {**out, **given}
 
-    epochs: int = Field(100, ge=1, le=10000)
-    patience: int = Field(15, ge=0, le=10000, description="early stopping on the val loss")
-    batch_size: int = Field(64, ge=2, le=4096)
-    lr: float = Field(1e-3, ge=1e-8, le=10.0)
-    image_size: int | None = Field(None, ge=8, le=1024, description="input side (default 32 for the CNN, 96 for "
-                                                                    "ResNet-18)")
-    data_efficiency: _study(int, 2) = Field(False, description="also train on 100, 200, 300, 500, 2000 images "  # type: ignore[valid-type]
-                                                                "(true) or the sizes given")
-    noise_robustness: _study(float, 0) = Field(False, description="also test with Gaussian noise sigma 0, 0.05, "  # type: ignore[valid-type]
-                                                                   "0.15, 0.30, 2.0 (true) or the sigmas given")
-    train: dict[str, Any] = Field({}, json_schema_extra={"form": False},
-                                  description="any other training parameter of classifiers.training.TrainParams "
-                                              "(augment, class_weighting, ...)")
-    train_params: dict[str, Any] | None = not_from_web(description="what the trainer gets (checked on submission)")
+
+SNAPSHOT_FIELDS = ("project", "snapshot", "mapping", "labels", "seed")
+CNN_MAIN = (*SNAPSHOT_FIELDS, "preset", "epochs", "patience", "batch_size", "lr", "image_size", "data_efficiency",
+            "noise_robustness")
+
+
+class CnnTraining(SnapshotTraining, TrainParams):
+    """train-cnn: the paper's lightweight CNN; every TrainParams field is a parameter (the form shows the main
+    ones and folds the rest under "More parameters")."""
+
+    model_config = main_fields(*CNN_MAIN)
+    trainer_object = ("train", TrainParams, "train_params")
+
+    pretrained_weights: str | None = not_from_web(description="train-resnet18 only")
+
+    def trainer_params(self, settings: Any) -> TrainParams:
+        """What the trainer takes: this job's TrainParams fields, a weights file name resolved to its path."""
+        fields = self.model_dump(include=set(TrainParams.model_fields))
+        if self.pretrained_weights:
+            fields["pretrained_weights"] = str(_models_file(settings, self.pretrained_weights, "pretrained_weights"))
+        return TrainParams(**fields)
 
 
 class ResnetTraining(CnnTraining):
     """train-resnet18: torchvision's ResNet-18, optionally from a local weights file."""
+
+    model_config = main_fields(*CNN_MAIN, "pretrained_weights")
 
     pretrained_weights: str | None = Field(None, min_length=1, max_length=200,
                                            description=f"a torchvision ResNet-18 weights file under the data dir's "
                                                        f"{MODELS_DIR}/ (default: random init)")
 
 
-CNN_FIELDS = ("epochs", "patience", "batch_size", "lr", "image_size", "data_efficiency", "noise_robustness")
-
-
-def _train_params(params: CnnTraining) -> dict[str, Any]:
-    train = dict(params.train)
-    clash = sorted(set(train) & {*CNN_FIELDS, "pretrained_weights"})
-    if clash:
-        raise Invalid(f"params.train: {clash} are parameters of their own (params.{clash[0]}), not of train")
-    for name in CNN_FIELDS:
-        train[name] = getattr(params, name)
-    for name in ("data_efficiency", "noise_robustness"):
-        if train.get(name) is False:
-            train[name] = None
-    return train
-
-
 def _prepare_cnn(kind: str):  # type: ignore[no-untyped-def]
     def prepare(params: CnnTraining, ctx: SubmitContext) -> Prepared:
-        train = _train_params(params)
-        weights = getattr(params, "pretrained_weights", None)
-        if weights:
-            path = _models_file(ctx.settings, weights, "pretrained_weights")
-            if not path.is_file():
-                raise Invalid(f"params.pretrained_weights: no file {weights!r} in the data dir's {MODELS_DIR}/")
-            train["pretrained_weights"] = str(path)
-        if kind == "cnn" and train.get("image_size") and train["image_size"] % 8:
-            raise Invalid(f"params.image_size: the cnn needs a multiple of 8, got {train['image_size']}")
-        extra = set(train) - set(CNN_FIELDS)
-        if extra:  # only then: classifiers.training imports torch, which a web process need not load for this
-            from classifiers.training import TrainingError, TrainParams
-
-            try:
-                checked = TrainParams.from_mapping(train).to_dict()
-            except TrainingError as exc:
-                raise Invalid(str(exc)) from None
-            train = {k: v for k, v in checked.items() if k in train}  # what was asked, checked
-        return _base_prepare(params, ctx, train_params=train)
+        weights = params.pretrained_weights
+        if weights and kind != "resnet18":
+            raise Invalid("params.pretrained_weights: only train-resnet18 takes pretrained weights")
+        if weights and not _models_file(ctx.settings, weights, "pretrained_weights").is_file():
+            raise Invalid(f"params.pretrained_weights: no file {weights!r} in the data dir's {MODELS_DIR}/")
+        if kind == "cnn" and params.image_size and params.image_size % 8:
+            raise Invalid(f"params.image_size: the cnn needs a multiple of 8, got {params.image_size}")
+        return _base_prepare(params, ctx)
 
     return prepare
 
@@ -262,11 +265,8 @@ def _run_cnn(kind: str):  # type: ignore[no-untyped-def]
         train_classifier(
             LabelledFrames(images, _targets(snap, params.labels), [r.split for r in snap.rows],
                            list(snap.info.classes), params.mapping), out,
-            kind=kind, snapshot=_snapshot_ref(snap),
-            # train_params: what submission checked; jobs stored by earlier versions kept it in train
-            params=params.train_params if params.train_params is not None else params.train,
-            seed=params.seed, progress=_scaled(ctx, 0.02, 1.0), should_stop=ctx.should_stop,
-            checkpoint_dir=ctx.checkpoint_dir,
+            kind=kind, snapshot=_snapshot_ref(snap), params=params.trainer_params(ctx.settings), seed=params.seed,
+            progress=_scaled(ctx, 0.02, 1.0), should_stop=ctx.should_stop, checkpoint_dir=ctx.checkpoint_dir,
         )
         ctx.add_artifact(out, name=f"{kind} · {snap.info.project} · {snap.info.id} · job {ctx.job_id}")
         return {"summary": _summary(out), "snapshot": snap.info.id}
@@ -278,7 +278,7 @@ def _run_cnn(kind: str):  # type: ignore[no-untyped-def]
 
 
 class VlmTraining(SnapshotTraining):
-    """What both VLM kinds take: the model, where the job runs, the image size and precision."""
+    """What both VLM kinds take: the model and where the job runs."""
 
     model: str | None = Field(None, min_length=1, max_length=200,
                               description=f"a model folder name under the data dir's {MODELS_DIR}/ (default: the "
@@ -286,33 +286,35 @@ class VlmTraining(SnapshotTraining):
     model_path: str | None = not_from_web(description="CLI only: a model folder or hub id on the worker")
     queue: Literal["auto", "gpu", "cpu"] = Field("auto", description="auto: the gpu queue when a GPU worker is up, "
                                                                      "else cpu")
-    image_size: int = Field(224, ge=28, le=1024)
-    precision: Literal["auto", "fp32", "fp16", "bf16"] = "auto"
     meanings: dict[str, str] | None = not_from_web(description="prompt meanings of the project's custom labels")
 
 
 class FewshotTraining(VlmTraining):
     """fewshot-vlm: Qwen2.5-VL prompted with exemplar frames of each label."""
 
+    image_size: int = Field(DEFAULT_IMAGE_SIZE, ge=28, le=1024)
+    precision: Precision = Field("auto", description="fp32 on CPU; bf16 (fp16 where bf16 is missing) on GPU")
     shots: int = Field(3, ge=1, le=3, description="exemplar images per label")
-    study_shots: _study(int, 1, 3) = Field(False, description="also evaluate with 1, 2 and 3 exemplars per "  # type: ignore[valid-type]
-                                                               "label (true) or the counts given")
+    study_shots: study(int, 1, 3, paper=(1, 2, 3)) = Field(  # type: ignore[valid-type]
+        None, description="also evaluate with 1, 2 and 3 exemplars per label (true) or the counts given")
 
 
-class LoraTraining(VlmTraining):
-    """lora-vlm: Qwen2.5-VL with LoRA adapters; the main options as fields, the rest of LoraParams in lora."""
+LORA_MAIN = (*SNAPSHOT_FIELDS, "model", "queue", "image_size", "precision", "epochs", "lr", "batch_size",
+             "micro_batch_size", "max_steps", "quantization", "checkpoint_every", "export_merged")
 
-    epochs: int = Field(12, ge=1, le=1000)
-    lr: float = Field(2e-5, ge=1e-9, le=1.0)
-    batch_size: int = Field(32, ge=1, le=4096, description="effective, by accumulation")
-    micro_batch_size: int = Field(4, ge=1, le=512)
-    max_steps: int | None = Field(None, ge=1, le=10**7, description="stop after this many steps")
-    quantization: Literal["none", "8bit", "nf4"] = Field("none", description="bitsandbytes, only on a CUDA worker")
+
+class LoraTraining(VlmTraining, LoraParams):
+    """lora-vlm: Qwen2.5-VL with LoRA adapters; every LoraParams field is a parameter (the form shows the main
+    ones and folds the rest under "More parameters"), plus the run's checkpoint interval and merged export."""
+
+    model_config = main_fields(*LORA_MAIN)
+    trainer_object = ("lora", LoraParams, None)
+
     checkpoint_every: int = Field(50, ge=1, le=10**6, description="optimizer steps between checkpoints")
     export_merged: bool = Field(False, description="also store base + adapter merged")
-    lora: dict[str, Any] = Field({}, json_schema_extra={"form": False},
-                                 description="other classifiers.vlm.lora.LoraParams fields (rank, alpha, vision_rank, "
-                                             "...)")
+
+    def trainer_params(self) -> LoraParams:
+        return LoraParams(**self.model_dump(include=set(LoraParams.model_fields)))
 
 
 def _prepare_vlm(params: VlmTraining, ctx: SubmitContext, **update: Any) -> Prepared:
@@ -370,13 +372,6 @@ def _device(ctx: JobContext) -> str:
     return "cpu"
 
 
-def _prepare_fewshot(params: FewshotTraining, ctx: SubmitContext) -> Prepared:
-    shots = params.study_shots
-    if isinstance(shots, bool):  # true: the paper's study of 1, 2 and 3 exemplars; false: none
-        shots = [1, 2, 3] if shots else []
-    return _prepare_vlm(params, ctx, study_shots=shots)
-
-
 def _run_fewshot(params: FewshotTraining, ctx: JobContext) -> dict[str, Any]:
     from classifiers.data import LabelledFrames
     from classifiers.vlm.fewshot import build_fewshot
@@ -398,46 +393,15 @@ def _run_fewshot(params: FewshotTraining, ctx: JobContext) -> dict[str, Any]:
     return {"summary": _summary(out), "snapshot": snap.info.id}
 
 
-LORA_FIELDS = ("epochs", "lr", "batch_size", "micro_batch_size", "max_steps", "quantization", "image_size",
-               "precision")
-
-
-def _lora_overrides(params: LoraTraining) -> dict[str, Any]:
-    extra = dict(params.lora)
-    clash = sorted(set(extra) & {*LORA_FIELDS, "seed"})
-    if clash:
-        raise Invalid(f"params.lora: {clash} are parameters of their own (params.{clash[0]}), not of lora")
-    extra.update({k: getattr(params, k) for k in LORA_FIELDS})
-    extra["seed"] = params.seed
-    return extra
-
-
-def _prepare_lora(params: LoraTraining, ctx: SubmitContext) -> Prepared:
-    from dataclasses import asdict
-
-    from classifiers.vlm.errors import VLMError
-    from classifiers.vlm.lora import LoraParams
-
-    overrides = _lora_overrides(params)
-    unknown = sorted(set(overrides) - set(asdict(LoraParams())))
-    if unknown:
-        raise Invalid(f"params.lora: unknown LoRA parameter(s) {unknown}")
-    try:
-        LoraParams(**overrides).check()
-    except (VLMError, TypeError, ValueError) as exc:
-        raise Invalid(f"params: {exc}") from None
-    return _prepare_vlm(params, ctx)
-
-
 def _run_lora(params: LoraTraining, ctx: JobContext) -> dict[str, Any]:
     from classifiers.data import LabelledFrames
     from classifiers.vlm.lora import train_lora
 
     snap, images = _load(params, ctx)
     device = _device(ctx)
-    overrides = _lora_overrides(params)
-    if device == "cpu" and overrides.get("quantization", "none") != "none":
-        ctx.log(f"quantization {overrides['quantization']!r} needs CUDA: training unquantised on the CPU", "warn")
+    lora = params.trainer_params()
+    if device == "cpu" and lora.quantization != "none":
+        ctx.log(f"quantization {lora.quantization!r} needs CUDA: training unquantised on the CPU", "warn")
     out = ctx.work_dir / "artifact"
     train_lora(
         LabelledFrames(images, _targets(snap, params.labels), [r.split for r in snap.rows],
@@ -445,7 +409,7 @@ def _run_lora(params: LoraTraining, ctx: JobContext) -> dict[str, Any]:
         model_path=_model_source(params, ctx), snapshot=_snapshot_ref(snap),
         meanings=params.meanings or None, device=device, progress=_scaled(ctx, 0.02, 1.0),
         should_stop=ctx.should_stop, checkpoint_dir=ctx.checkpoint_dir,
-        checkpoint_every=params.checkpoint_every, export_merged=params.export_merged, **overrides,
+        checkpoint_every=params.checkpoint_every, export_merged=params.export_merged, params=lora,
     )
     ctx.add_artifact(out, name=f"lora-vlm · {snap.info.project} · {snap.info.id} · job {ctx.job_id}")
     return {"summary": _summary(out), "snapshot": snap.info.id}
@@ -466,10 +430,10 @@ TRAIN_RESNET18 = JobKind(
 FEWSHOT_VLM = JobKind(
     name="fewshot-vlm", title="Few-shot VLM classifier",
     description="Qwen2.5-VL prompted with 1-3 exemplar frames per label from the snapshot; constrained scoring.",
-    config=FewshotTraining, prepare=_prepare_fewshot, runner=_run_fewshot, queue="gpu", produces_artifacts=True,
+    config=FewshotTraining, prepare=_prepare_vlm, runner=_run_fewshot, queue="gpu", produces_artifacts=True,
 )
 LORA_VLM = JobKind(
     name="lora-vlm", title="LoRA fine-tuned VLM classifier",
     description="Qwen2.5-VL with LoRA adapters (language rank 16, vision rank 8) fine-tuned on the snapshot.",
-    config=LoraTraining, prepare=_prepare_lora, runner=_run_lora, queue="gpu", produces_artifacts=True,
+    config=LoraTraining, prepare=_prepare_vlm, runner=_run_lora, queue="gpu", produces_artifacts=True,
 )

@@ -14,7 +14,7 @@ from app.jobs import service
 from tests.support.app import client_for, make_user
 from tests.support.jobs import wait_finished
 
-FAST = {"epochs": 2, "train": {"latency_runs": 3}}
+FAST = {"epochs": 2, "latency_runs": 3}
 
 
 @pytest.fixture(scope="module")
@@ -102,8 +102,19 @@ BAD = [
     ({"project": "toy", "mapping": "fast"}, "params.mapping: unknown preset 'fast'"),
     ({"project": "toy", "mapping": {"I": "1:euler:ode"}}, "params.mapping: no triple for labels"),
     ({"project": "toy", "mapping": {c: "1:warp:ode" for c in "INGSCE"}}, "params.mapping: mapping entry"),
-    ({"project": "toy", "train": {"dropout": 2}}, "params.dropout: must be in [0, 1)"),
-    ({"project": "toy", "train": {"epochs": 3}}, "params.train: ['epochs'] are parameters of their own"),
+    ({"project": "toy", "dropout": 2}, "params.dropout: must be less than 1, got 2"),
+    ({"project": "toy", "class_weighting": 1}, "params.class_weighting: must be true or false, got 1"),
+    ({"project": "toy", "color_jitter": [0.2, 0.2, 0.2, 0.9]}, "params.color_jitter: must be [brightness, contrast"),
+    ({"project": "toy", "preset": "fast"}, "params.preset: unknown preset 'fast' (known: default, paper)"),
+    ({"project": "toy", "data_efficiency": [1]}, "params.data_efficiency: item 0: must be an integer from 2"),
+    ({"project": "toy", "pretrained_weights": "w.pth"}, "params.pretrained_weights: cannot be set through the web"),
+    ({"project": "toy", "train": {"dropout": 2}}, "params.dropout: must be less than 1, got 2"),
+    ({"project": "toy", "epochs": 2, "train": {"epochs": 3}}, "params.epochs: given twice: on its own and in "
+                                                              "params.train"),
+    ({"project": "toy", "train": {"snapshot_hash": "x"}}, "params.train: unknown trainer parameter(s) "
+                                                          "['snapshot_hash']"),
+    ({"project": "toy", "train": [1]}, "params.train: must be an object of trainer parameters"),
+    ({"project": "toy", "train_params": {}}, "params: unknown parameter(s) train_params"),
 ]
 
 
@@ -123,6 +134,11 @@ def test_other_request_errors(clients) -> None:
     assert r.status_code == 422 and "params.model_path: cannot be set through the web API" in r.json()["detail"]
     r = clients["res"].post("/api/jobs", json={"kind": "lora-vlm", "params": {"project": "toy", "model": "../x"}})
     assert r.status_code == 422 and "must be a plain name" in r.json()["detail"]
+    for params, expect in (({"rank": 0}, "params.rank: must be at least 1, got 0"),
+                           ({"lora": {"vision_rank": -1}}, "params.vision_rank: must be at least 1, got -1"),
+                           ({"lora": {"model_path": "/etc"}}, "params.lora: unknown trainer parameter(s)")):
+        r = clients["res"].post("/api/jobs", json={"kind": "lora-vlm", "params": {"project": "toy", **params}})
+        assert r.status_code == 422 and expect in r.json()["detail"], r.text
     r = clients["res"].post("/api/jobs", json={"kind": "train-cnn", "params": {"project": "toy"}, "max_attempts": 0})
     assert r.status_code == 422 and "max_attempts" in r.json()["detail"]
     r = clients["res"].post("/api/jobs", json={"kind": "train-resnet18",
@@ -217,6 +233,7 @@ def test_train_inline_runs_in_the_foreground(db, settings) -> None:
            "DASIP_QUEUE_URL": settings.queue_url}
     reset_settings_cache()
     try:
+        # --params in the older form, the trainer's other parameters in one `train` object: still taken
         res = CliRunner().invoke(root, ["train", "resnet18", "--project", "toy", "--inline", "-p", "epochs=1",
                                         "-p", "image_size=32", "--params", json.dumps({"train": {"latency_runs": 3}})],
                                  env=env)

@@ -90,7 +90,7 @@ def test_lift_cnn_beats_the_majority_baseline_and_round_trips(app, db, settings,
     imported = import_path(db, settings, "lift", recordings["lift"], every=1)
     assert imported.episodes == 6
     simulate_annotators(db, "lift", users=5, accuracy=0.85, seed=0)  # 3 votes per frame, 85 % accurate
-    job = _train(app, db, settings, worker, "lift", {"epochs": 40, "train": {"latency_runs": 50}})
+    job = _train(app, db, settings, worker, "lift", {"epochs": 40, "latency_runs": 50})
     summary = job["result"]["summary"]
     assert summary["n"] >= 20  # a whole held-out episode
     assert summary["accuracy"] >= summary["baseline_accuracy"] + 0.2, summary
@@ -121,7 +121,7 @@ def test_pusht_cnn_job_runs_end_to_end(app, db, settings, recordings, worker) ->
     create_project(db, "pusht", k=1)
     import_path(db, settings, "pusht", recordings["pusht"], every=3)
     simulate_annotators(db, "pusht", users=2, accuracy=0.85, seed=0)
-    job = _train(app, db, settings, worker, "pusht", {"epochs": 5, "train": {"latency_runs": 20}})
+    job = _train(app, db, settings, worker, "pusht", {"epochs": 5, "latency_runs": 20})
     assert job["result"]["summary"]["n"] > 0 and job["result"]["summary"]["latency_median_ms"] > 0
     _round_trip(db, settings, job)
     [row] = service.get_job(db, job["id"], log_after=None)["artifacts"]

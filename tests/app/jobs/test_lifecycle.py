@@ -15,9 +15,9 @@ from app.jobs.submit import submit_job
 from app.models import Artifact, Job, utcnow
 from tests.support.jobs import log_text, wait_finished, wait_for
 
-FAST = {"epochs": 3, "train": {"latency_runs": 5}}
+FAST = {"epochs": 3, "latency_runs": 5}
 # Long enough to be caught mid-training; patience never stops it early.
-LONG = {"epochs": 400, "patience": 1000, "batch_size": 8, "train": {"latency_runs": 5}}
+LONG = {"epochs": 400, "patience": 1000, "batch_size": 8, "latency_runs": 5}
 # Queue-storage independent paths of the DB logic: one stack is enough.
 SQLITE_ONLY = pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
 

@@ -217,5 +217,5 @@ def test_run_settings_come_from_the_run_and_its_overrides() -> None:
     run = LoraRun.build(None, {"params": LoraParams(rank=4), "alpha": 8, "device": "cpu"})
     assert (run.params.rank, run.params.alpha, run.device) == (4, 8, "cpu")
     assert LoraRun.build(None, {"params": None}).params == LoraParams()
-    with pytest.raises(VLMError, match="LoRA parameter epochs must be at least 1"):
+    with pytest.raises(VLMError, match="params.epochs: input should be greater than or equal to 1"):
         LoraRun.build(base, {"epochs": 0})
