@@ -164,9 +164,9 @@ def _lifted(data: Any, box: str, trainer: type[BaseModel], record: str | None = 
     return {**out, **given}
 
 
-SNAPSHOT_FIELDS = ("project", "snapshot", "mapping", "labels", "seed")
-CNN_MAIN = (*SNAPSHOT_FIELDS, "preset", "epochs", "patience", "batch_size", "lr", "image_size", "data_efficiency",
-            "noise_robustness")
+# the form's main fields in its order (project, snapshot and mapping have controls of their own)
+CNN_MAIN = ("project", "snapshot", "mapping", "preset", "epochs", "patience", "batch_size", "lr", "image_size",
+            "data_efficiency", "noise_robustness", "labels", "seed")
 
 
 class CnnTraining(SnapshotTraining, TrainParams):
@@ -299,8 +299,9 @@ class FewshotTraining(VlmTraining):
         None, description="also evaluate with 1, 2 and 3 exemplars per label (true) or the counts given")
 
 
-LORA_MAIN = (*SNAPSHOT_FIELDS, "model", "queue", "image_size", "precision", "epochs", "lr", "batch_size",
-             "micro_batch_size", "max_steps", "quantization", "checkpoint_every", "export_merged")
+LORA_MAIN = ("project", "snapshot", "mapping", "model", "queue", "epochs", "lr", "batch_size", "micro_batch_size",
+             "max_steps", "image_size", "precision", "quantization", "checkpoint_every", "export_merged", "labels",
+             "seed")
 
 
 class LoraTraining(VlmTraining, LoraParams):
