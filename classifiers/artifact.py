@@ -244,6 +244,16 @@ def update_mapping(path: str | os.PathLike[str], mapping: Mapping[str, str], not
     return manifest
 
 
+def committee_files(manifest: Manifest) -> list[str]:
+    """The weight files of the committee's added members, as the trainers list them in ``params.committee``
+    (empty: trained without a committee). Plain manifest data, so the studio reads it without torch."""
+    committee = manifest.params.get("committee")
+    files = committee.get("files") if isinstance(committee, Mapping) else None
+    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+        return []
+    return list(files)
+
+
 Loader = Callable[[Path, Manifest], Classifier]
 _LOADERS: dict[str, Loader] = {}
 # Kinds whose loader lives in a module imported on first use (keeps torch/transformers off start-up).

@@ -1,7 +1,8 @@
 """The paper's lightweight CNN, a ResNet-18 variant, and the loader of their artifacts.
 
 Importing this module registers the artifact kinds ``cnn`` and ``resnet18`` with
-:mod:`classifiers.artifact`, so ``load_artifact(path)`` returns a :class:`CNNClassifier`.
+:mod:`classifiers.artifact`, so ``load_artifact(path)`` returns a :class:`CNNClassifier`; ``load_committee(path)``
+returns the networks of an artifact trained with a committee (``TrainParams.committee``).
 """
 
 from __future__ import annotations
@@ -15,7 +16,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from classifiers.artifact import ArtifactError, Manifest, register_kind, sha256_file
+from classifiers.artifact import (
+    ArtifactError,
+    Manifest,
+    committee_files,
+    read_manifest,
+    register_kind,
+    sha256_file,
+)
 from classifiers.preprocess import Preprocessing
 
 KINDS = ("cnn", "resnet18")
@@ -151,10 +159,10 @@ def save_weights(model: nn.Module, path: Path) -> None:
     save_file(state, str(path), metadata={"format": "pt"})
 
 
-def load_classifier(folder: Path, manifest: Manifest, device: str = "cpu") -> CNNClassifier:
-    """The artifact loader registered for ``cnn`` and ``resnet18``."""
-    if WEIGHTS not in manifest.files:
-        raise ArtifactError(f"{folder}: manifest lists no {WEIGHTS}")
+def _network(folder: Path, manifest: Manifest, weights: str) -> nn.Module:
+    """The manifest's network with the weights of file ``weights`` (relative to the artifact)."""
+    if weights not in manifest.files:
+        raise ArtifactError(f"{folder}: manifest lists no {weights}")
     spec = manifest.params.get("model")
     if not isinstance(spec, Mapping) or spec.get("kind") != manifest.kind:
         raise ArtifactError(f"{folder}: manifest params.model does not describe a {manifest.kind} network")
@@ -162,23 +170,48 @@ def load_classifier(folder: Path, manifest: Manifest, device: str = "cpu") -> CN
         raise ArtifactError(
             f"{folder}: params.model.n_classes {spec.get('n_classes')} != {len(manifest.classes)} classes"
         )
-    try:
-        preprocessing = Preprocessing.from_dict(manifest.preprocessing)
-    except ValueError as exc:
-        raise ArtifactError(f"{folder}: {exc}") from None
     from safetensors.torch import load_file
 
     try:
-        state = load_file(str(folder / WEIGHTS))
+        state = load_file(str(folder / weights))
     except Exception as exc:
-        raise ArtifactError(f"{folder}: {WEIGHTS} is not readable safetensors ({exc})") from None
+        raise ArtifactError(f"{folder}: {weights} is not readable safetensors ({exc})") from None
     model = build_model(spec)
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()[0:2]
-        raise ArtifactError(f"{folder}: {WEIGHTS} does not fit the {manifest.kind} network ({' '.join(first)})") from None
-    return CNNClassifier(model, preprocessing, manifest.classes, manifest.mapping, manifest, device=device)
+        raise ArtifactError(f"{folder}: {weights} does not fit the {manifest.kind} network ({' '.join(first)})") from None
+    return model
+
+
+def _preprocessing(folder: Path, manifest: Manifest) -> Preprocessing:
+    try:
+        return Preprocessing.from_dict(manifest.preprocessing)
+    except ValueError as exc:
+        raise ArtifactError(f"{folder}: {exc}") from None
+
+
+def load_classifier(folder: Path, manifest: Manifest, device: str = "cpu") -> CNNClassifier:
+    """The artifact loader registered for ``cnn`` and ``resnet18``."""
+    model = _network(folder, manifest, WEIGHTS)
+    return CNNClassifier(model, _preprocessing(folder, manifest), manifest.classes, manifest.mapping, manifest,
+                         device=device)
+
+
+def load_committee(path: str | os.PathLike[str], device: str = "cpu") -> list[CNNClassifier]:
+    """The artifact's own network and its committee's added members (same preprocessing and classes), for
+    query by committee; an artifact trained without a committee raises ArtifactError."""
+    folder = Path(path)
+    manifest = read_manifest(folder)
+    if manifest.kind not in KINDS:
+        raise ArtifactError(f"{folder}: a {manifest.kind} artifact has no committee")
+    files = committee_files(manifest)
+    if not files:
+        raise ArtifactError(f"{folder}: trained without a committee (training parameter committee 1)")
+    pre = _preprocessing(folder, manifest)
+    return [CNNClassifier(_network(folder, manifest, f), pre, manifest.classes, manifest.mapping, manifest,
+                          device=device) for f in [WEIGHTS, *files]]
 
 
 for _kind in KINDS:

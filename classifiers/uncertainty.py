@@ -1,7 +1,8 @@
-"""How sure a classifier is of each image: the top label, its probability, the margin to the runner-up.
+"""How sure a classifier is of each image: the top label, its probability, the margin to the runner-up, and how
+much a committee of classifiers disagrees on it.
 
-Used by the studio's machine suggestions and its active-learning queue (least confident or smallest margin
-first). Plain numpy over ``Classifier.predict`` output, so any artifact kind works.
+Used by the studio's machine suggestions and its active-learning queue (least confident, smallest margin or most
+disputed first). Plain numpy over ``Classifier.predict`` output, so any artifact kind works.
 """
 
 from __future__ import annotations
@@ -43,6 +44,22 @@ def score(probs: np.ndarray, classes: Sequence[str]) -> list[Scored]:
         out.append(Scored(label=str(classes[idx[0]]), confidence=round(top, 6), margin=round(top - second, 6),
                           probs={str(c): round(float(v), 6) for c, v in zip(classes, row, strict=True)}))
     return out
+
+
+def disagreement(member_probs: np.ndarray) -> np.ndarray:
+    """(M, B, C) probabilities of M committee members -> (B,) disagreement: the mean KL divergence of each
+    member's distribution from the committee's mean (in nats; 0 when all members agree, at most log M). Unlike
+    the vote entropy of M hard votes it stays graded with a committee of 3 and sees members that share a top
+    label but not their confidence."""
+    p = np.asarray(member_probs, dtype=np.float64)
+    if p.ndim != 3 or p.shape[0] < 2:
+        raise ValueError(f"committee probabilities must be (members >= 2, images, classes), got shape {p.shape}")
+    p = np.clip(p, 0.0, None)
+    p = p / np.maximum(p.sum(axis=2, keepdims=True), 1e-12)
+    mean = p.mean(axis=0)
+    # 0 log 0 = 0: a class a member gives no mass adds nothing to its divergence
+    ratio = np.where(p > 0, p / np.maximum(mean[None], 1e-300), 1.0)
+    return np.maximum((p * np.log(ratio)).sum(axis=2).mean(axis=0), 0.0)
 
 
 def predict_in_batches(predict: Callable[[list[np.ndarray]], np.ndarray], images: Iterable[np.ndarray],

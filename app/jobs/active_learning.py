@@ -4,9 +4,10 @@ A small state machine on the project's suggester row, advanced by `tick` (the re
 running studio notices new labels within a heartbeat; a researcher's "retrain now" calls `start_retrain`):
 
 1. due (at least `retrain_every` consensus labels since the last retrain, none running): freeze a snapshot and
-   submit the ordinary ``train-cnn`` job on it; the row keeps the job id and the label count it started from;
+   submit the ordinary ``train-cnn`` job on it (with the project's ``committee``: that many CNNs, whose
+   disagreement the disagreement order reads); the row keeps the job id and the label count it started from;
 2. that job succeeded: its artifact becomes the project's suggester and a ``suggest`` job computes every
-   frame's suggestion and uncertainty from it (the active-learning queue orders read those);
+   frame's suggestion, uncertainty and committee disagreement from it (the active-learning orders read those);
 3. it failed or was cancelled: the row says so and the next retrain waits for N more labels.
 """
 
@@ -43,8 +44,11 @@ def start_retrain(db: Database, settings: Settings, project_name: str, *, owner_
     if not suggestion_service.claim_retrain(db, int(project.id), due_at):
         return None
     # latency_runs: a retrain every N labels need not time 200 single-frame calls each time
+    train: dict[str, Any] = {"latency_runs": 20}
+    if row.committee > 1:
+        train["committee"] = row.committee
     params = {"project": project.name, "epochs": row.retrain_epochs, "patience": 10, "labels": "soft", "seed": 0,
-              "mapping": suggestion_service.retrain_mapping(project), "train": {"latency_runs": 20}}
+              "mapping": suggestion_service.retrain_mapping(project), "train": train}
     try:
         job_id = submit_job(db, settings, "train-cnn", params, owner_id=owner_id, via="cli")
     except ServiceError as exc:

@@ -34,12 +34,15 @@ class QueueOrder(StrEnum):
     breadth_first = "breadth-first"  # fewest votes first, then episode order
     uncertainty = "uncertainty"  # the suggester's lowest top probability first
     margin = "margin"  # the smallest gap between the top two probabilities first
+    disagreement = "disagreement"  # the frame the retrain job's committee of CNNs disagrees on most first
 
 
 class Suggestion(SQLModel, table=True):
     __table_args__ = (
         # The active-learning queue walks this index from the most uncertain frame down.
         Index("ix_suggestion_order", "project_id", "source", "uncertainty"),
+        # ... and the disagreement order this one, from the most disputed frame down
+        Index("ix_suggestion_disagreement", "project_id", "source", "disagreement"),
     )
     frame_id: int = Field(foreign_key="frame.id", primary_key=True, ondelete="CASCADE")
     source: str = Field(primary_key=True, max_length=16)
@@ -49,6 +52,9 @@ class Suggestion(SQLModel, table=True):
     margin: float = 0.0  # top minus second probability
     uncertainty: float = 0.0  # what the project's queue order sorts on (1 - confidence or 1 - margin), high first
     probs: dict[str, Any] = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))  # letter -> p
+    # the suggester's committee: mean KL of its members to their mean (classifiers.uncertainty.disagreement);
+    # None when the artifact was trained without a committee
+    disagreement: float | None = None
     artifact_id: str | None = Field(default=None, max_length=32)  # no foreign key: the artifact may be removed
     created_at: dt.datetime = Field(default_factory=utcnow)
 
@@ -64,6 +70,9 @@ class Suggester(SQLModel, table=True):
     # Active learning: retrain the CNN after this many new consensus labels (None: never by itself).
     retrain_every: int | None = None
     retrain_epochs: int = 30
+    # CNNs each retrain trains (1: the suggester alone); 2 or more: a committee whose disagreement the
+    # disagreement order sorts on
+    committee: int = 1
     retrain_base: int = 0  # consensus labels when the last retrain was submitted
     retrain_job_id: int | None = Field(default=None, foreign_key="job.id", ondelete="SET NULL")
     suggest_job_id: int | None = Field(default=None, foreign_key="job.id", ondelete="SET NULL")

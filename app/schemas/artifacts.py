@@ -37,6 +37,7 @@ class MetricsSummary(Public):
     data_efficiency: list[StudyPoint] | None = None
     noise_robustness: list[StudyPoint] | None = None
     shots_study: list[StudyPoint] | None = None
+    committee: int | None = Field(None, description="networks of its committee (query by committee), when it has one")
 
 
 class ArtifactPublic(Public):

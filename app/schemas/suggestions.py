@@ -15,6 +15,7 @@ class SuggesterArtifact(Public):
     kind: str
     classes: list[str]
     accuracy: float | None
+    committee: int = Field(1, description="networks it was trained with (1: no committee, no disagreement)")
 
 
 class SuggesterJob(Public):
@@ -35,6 +36,9 @@ class SuggesterPublic(Public):
     display: str
     queue_order: str
     suggestions: int = Field(description="frames with a suggestion from this source")
+    with_disagreement: int = Field(0, description="of those, frames with a committee disagreement (what the "
+                                   "disagreement order serves first)")
+    committee: int = Field(1, description="CNNs each retrain trains (1: the suggester alone)")
     frames: int
     computed_at: str | None
     retrain_every: int | None
@@ -62,6 +66,7 @@ class SuggestionPublic(Public):
 class SuggestionRow(SuggestionPublic):
     frame_id: int
     uncertainty: float | None
+    disagreement: float | None = Field(None, description="the committee's: mean KL of its members to their mean")
     probs: Any
     consensus: str | None
 

@@ -79,6 +79,8 @@ def summarize_metrics(metrics: dict[str, Any]) -> dict[str, Any]:
                                    for r in metrics["noise_robustness"].get("rows", [])]
     if isinstance(metrics.get("shots_study"), list):
         out["shots_study"] = [{"shots": r.get("shots"), "accuracy": r.get("accuracy")} for r in metrics["shots_study"]]
+    if isinstance(metrics.get("committee"), dict) and isinstance(metrics["committee"].get("members"), int):
+        out["committee"] = metrics["committee"]["members"]
     return out
 
 

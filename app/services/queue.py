@@ -1,9 +1,11 @@
-"""The labelling queue: which frame an annotator gets next, breadth-first or by uncertainty, with a short lease.
+"""The labelling queue: which frame an annotator gets next, breadth-first, by uncertainty or by a committee's
+disagreement, with a short lease.
 
 `next_frame` hands out the frame with the fewest votes (then episode order) that the annotator has neither voted
 nor skipped and that still has a slot free of votes and of other annotators' unexpired leases (with the project's
-queue order "uncertainty" or "margin": the frame its suggester is least sure of first, app.services.suggestions;
-frames without a suggestion come after those, breadth-first). It leases that slot to the annotator for
+queue order "uncertainty" or "margin": the frame its suggester is least sure of first; "disagreement": the frame
+the suggester's committee disagrees on most first, app.services.suggestions; frames without a suggestion, or
+without a disagreement, come after those, breadth-first). It leases that slot to the annotator for
 `LEASE_S` seconds (the lease row's primary key (frame, slot) keeps two annotators from holding the same slot);
 asking again before voting returns the same frame. Votes and skips end the lease; leases expire.
 """
@@ -100,6 +102,17 @@ _CANDIDATE_UNCERTAIN = (
     .limit(1)
     .with_for_update(skip_locked=True, of=_frame_t)
 )
+# Query by committee: the frame the committee disagrees on most first (ix_suggestion_disagreement); frames whose
+# suggester had no committee have no disagreement and are left to the breadth-first candidate.
+_CANDIDATE_DISPUTED = (
+    select(_frame_t.c.id)
+    .select_from(_sugg_t.join(_frame_t, _frame_t.c.id == _sugg_t.c.frame_id))
+    .where(_sugg_t.c.project_id == bindparam("project"), _sugg_t.c.source == bindparam("source"),
+           _sugg_t.c.disagreement.is_not(None), *_OPEN_TO_USER)
+    .order_by(_sugg_t.c.disagreement.desc(), _frame_t.c.n_votes.desc(), _frame_t.c.seq)
+    .limit(1)
+    .with_for_update(skip_locked=True, of=_frame_t)
+)
 _MY_LEASES = (
     select(_lease_t.c.frame_id, _lease_t.c.expires_at)
     .where(_lease_t.c.user_id == bindparam("user"), _lease_t.c.project_id == bindparam("project"))
@@ -120,7 +133,8 @@ def _candidate(session: Session, project: Project, user_id: int, now: dt.datetim
     params = {"project": project.id, "k": project.k, "user": user_id, "now": now, "tried": tried or [-1]}
     setting = get_suggester(session, project)
     if setting.queue_order != QueueOrder.breadth_first.value:
-        found = session.connection().execute(_CANDIDATE_UNCERTAIN, {**params, "source": setting.source}).scalar()
+        stmt = _CANDIDATE_DISPUTED if setting.queue_order == QueueOrder.disagreement.value else _CANDIDATE_UNCERTAIN
+        found = session.connection().execute(stmt, {**params, "source": setting.source}).scalar()
         if found is not None:
             return found
     return session.connection().execute(_CANDIDATE, params).scalar()

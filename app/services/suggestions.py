@@ -9,6 +9,11 @@ Rules:
   ("after": no anchoring), or never ("hidden"); researchers read every suggestion through the API;
 - the active-learning queue orders (`uncertainty`, `margin`) serve frames by the stored `uncertainty` column,
   which follows the order chosen (1 - top probability, or 1 - the margin between the top two);
+- the `disagreement` order (query by committee) serves them by the stored `disagreement` column: how much the
+  networks of the suggester's committee disagree on the frame (the mean KL of each to their mean). Only an
+  artifact trained with a committee has one (the retrain job trains `committee` CNNs on one snapshot); so the
+  order is refused unless the project's retrain trains a committee or its artifact has one, and frames without
+  a disagreement (an artifact without a committee) are served breadth-first, as frames without a suggestion are;
 - the rows keep a `source` ("artifact" now; the policy-derived difficulty labels can be another source) and the
   artifact they came from, so a newer artifact replaces them in one transaction.
 """
@@ -17,8 +22,10 @@ from __future__ import annotations
 
 from collections import Counter, defaultdict
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 from sqlalchemy import bindparam, delete, func, update
 from sqlmodel import Session, select
 
@@ -44,11 +51,12 @@ from app.services.artifacts import ARTIFACT_ID_RE, ArtifactDamaged, artifact_fol
 from app.services.errors import Invalid
 from app.services.labels import letters
 from app.services.projects import get_project
-from classifiers.artifact import ArtifactError, read_manifest
-from classifiers.uncertainty import predict_in_batches, score
+from classifiers.artifact import ArtifactError, committee_files, read_manifest
+from classifiers.uncertainty import disagreement, predict_in_batches, score
 
 RETRAIN_EVERY_MAX = 100_000
 RETRAIN_EPOCHS_MAX = 1000
+COMMITTEE_MAX = 5  # CNNs per retrain (classifiers.training allows more; each one costs a training)
 _UNSET: Any = object()
 
 
@@ -107,7 +115,7 @@ def check_artifact(db: Database, settings: Settings, session: Session, project: 
 def update_suggester(
     db: Database, settings: Settings, project_name: str, user_id: int | None, *, artifact: str | None = _UNSET,
     display: str | None = None, queue_order: str | None = None, retrain_every: int | None = _UNSET,
-    retrain_epochs: int | None = None,
+    retrain_epochs: int | None = None, committee: int | None = None,
 ) -> tuple[Suggester, bool]:
     """Change a project's suggester settings in one transaction; returns (row, whether the artifact changed:
     the caller then computes its suggestions). `artifact` None detaches it and removes its suggestions."""
@@ -119,6 +127,8 @@ def update_suggester(
         raise Invalid(f"retrain_every: from 1 to {RETRAIN_EVERY_MAX} new consensus labels, or null (never)")
     if retrain_epochs is not None and not 1 <= retrain_epochs <= RETRAIN_EPOCHS_MAX:
         raise Invalid(f"retrain_epochs: from 1 to {RETRAIN_EPOCHS_MAX}")
+    if committee is not None and not 1 <= committee <= COMMITTEE_MAX:
+        raise Invalid(f"committee: from 1 (the suggester alone) to {COMMITTEE_MAX} CNNs per retrain")
 
     def tx(session: Session) -> tuple[Suggester, bool]:
         project = get_project(session, project_name)
@@ -146,12 +156,32 @@ def update_suggester(
             row.retrain_every = retrain_every
         if retrain_epochs is not None:
             row.retrain_epochs = retrain_epochs
+        if committee is not None:
+            row.committee = committee
+        _check_disagreement(session, row, "committee" if committee is not None and queue_order is None else
+                            "artifact" if artifact is not _UNSET and queue_order is None else "queue_order")
         row.updated_by, row.updated_at = user_id, utcnow()
         session.add(row)
         session.flush()
         return row, changed
 
     return db.run_write(tx)
+
+
+def has_committee(session: Session, artifact_id: str | None) -> bool:
+    """Whether the artifact was trained with a committee (its registry summary says how many networks)."""
+    art = session.get(Artifact, artifact_id) if artifact_id else None
+    return art is not None and int(art.metrics.get("committee") or 1) > 1
+
+
+def _check_disagreement(session: Session, row: Suggester, field: str) -> None:
+    """The disagreement order needs a committee's disagreement: the project's retrain trains one, or the
+    attached artifact has one. Otherwise it would silently serve breadth-first for ever."""
+    if row.queue_order != QueueOrder.disagreement.value or row.committee > 1 or has_committee(session, row.artifact_id):
+        return
+    raise Invalid(f"{field}: the disagreement order ranks frames by how much a committee of CNNs disagrees on "
+                  "them, and this project has none: set committee to 2 or more (each retrain then trains that "
+                  "many CNNs on one snapshot) or attach an artifact trained with a committee")
 
 
 def _reorder(session: Session, project_id: int, order: str) -> None:
@@ -163,8 +193,8 @@ def _reorder(session: Session, project_id: int, order: str) -> None:
 def suggester_dict(session: Session, project: Project) -> dict[str, Any]:
     row = get_suggester(session, project)
     art = session.get(Artifact, row.artifact_id) if row.artifact_id else None
-    n = int(session.exec(select(func.count()).select_from(Suggestion).where(
-        Suggestion.project_id == project.id, Suggestion.source == row.source)).one())
+    n, disputed = session.exec(select(func.count(), func.count(Suggestion.disagreement)).where(
+        Suggestion.project_id == project.id, Suggestion.source == row.source)).one()
     resolved = resolved_count(session, project.id)
 
     def job(job_id: int | None) -> dict[str, Any] | None:
@@ -176,10 +206,13 @@ def suggester_dict(session: Session, project: Project) -> dict[str, Any]:
         "project": project.name,
         "source": row.source,
         "artifact": None if art is None else {"id": art.id, "name": art.name, "kind": art.kind,
-                                               "classes": art.classes, "accuracy": art.metrics.get("accuracy")},
+                                               "classes": art.classes, "accuracy": art.metrics.get("accuracy"),
+                                               "committee": int(art.metrics.get("committee") or 1)},
         "display": row.display,
         "queue_order": row.queue_order,
-        "suggestions": n,
+        "suggestions": int(n),
+        "with_disagreement": int(disputed),
+        "committee": row.committee,
         "frames": int(session.exec(select(func.count()).select_from(Frame).where(Frame.project_id == project.id)).one()),
         "computed_at": row.computed_at.isoformat() if row.computed_at else None,
         "retrain_every": row.retrain_every,
@@ -201,16 +234,15 @@ def compute_suggestions(
     batch: int = 256,
 ) -> dict[str, Any]:
     """Run the artifact over every frame of the project and replace the project's artifact suggestions with its
-    answers, in one transaction. Nothing is written when the project's suggester changed meanwhile."""
-    from classifiers.artifact import load_artifact  # torch: only where suggestions are computed
-
+    answers (and its committee's disagreement, when it has a committee), in one transaction. Nothing is written
+    when the project's suggester changed meanwhile."""
     with db.read() as session:
         project = get_project(session, project_name)
         check_artifact(db, settings, session, project, artifact_id)
         frames = session.exec(select(Frame.id, Frame.image_hash, Frame.image_ext)
                               .where(Frame.project_id == project.id).order_by(Frame.seq)).all()
         order = get_suggester(session, project).queue_order
-    clf = load_artifact(artifact_folder(db, settings, artifact_id))
+    predict, classes, members = _predictor(artifact_folder(db, settings, artifact_id))
     total = len(frames)
 
     def on_batch(done: int) -> None:
@@ -219,15 +251,16 @@ def compute_suggestions(
         if progress is not None:
             progress(0.95 * done / max(total, 1), f"{done} of {total} frames")
 
-    probs = predict_in_batches(clf.predict, (images.load_image(settings.frames_dir, h, ext) for _fid, h, ext in frames),
-                               batch=batch, on_batch=on_batch)
-    scored = score(probs, list(clf.classes)) if total else []
+    probs = predict_in_batches(predict, (images.load_image(settings.frames_dir, h, ext) for _fid, h, ext in frames),
+                               batch=batch, on_batch=on_batch).reshape(total, members, len(classes))
+    scored = score(probs[:, 0], classes) if total else []
+    disputed = [round(float(d), 6) for d in disagreement(probs.transpose(1, 0, 2))] if members > 1 else [None] * total
     now = utcnow()
     rows = [
         {"frame_id": fid, "source": SuggestionSource.artifact.value, "project_id": project.id, "label": s.label,
          "confidence": s.confidence, "margin": s.margin, "uncertainty": _uncertainty(s.confidence, s.margin, order),
-         "probs": s.probs, "artifact_id": artifact_id, "created_at": now}
-        for (fid, _h, _e), s in zip(frames, scored, strict=True)
+         "disagreement": d, "probs": s.probs, "artifact_id": artifact_id, "created_at": now}
+        for (fid, _h, _e), s, d in zip(frames, scored, disputed, strict=True)
     ]
 
     def tx(session: Session) -> bool:
@@ -248,6 +281,24 @@ def compute_suggestions(
     return {"project": project.name, "artifact": artifact_id, "frames": len(rows), "written": written,
             "by_label": dict(sorted(labels.items())),
             "mean_confidence": round(sum(r["confidence"] for r in rows) / len(rows), 4) if rows else None}
+
+
+def _predictor(folder: Path) -> tuple[Callable[[list[np.ndarray]], np.ndarray], list[str], int]:
+    """(predict: a batch -> (B, M x C) probabilities of the artifact's M networks, its own first; its classes;
+    M). M is 1 for an artifact without a committee."""
+    from classifiers.artifact import load_artifact  # torch: only where suggestions are computed
+
+    if committee_files(read_manifest(folder, verify=False)):
+        from classifiers.cnn import load_committee
+
+        nets = list(load_committee(folder))
+    else:
+        nets = [load_artifact(folder)]
+
+    def predict(batch: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate([np.asarray(net.predict(batch)) for net in nets], axis=1)
+
+    return predict, list(nets[0].classes), len(nets)
 
 
 # ------------------------------------------------------------------------------------------- reading
@@ -279,7 +330,8 @@ def for_annotator(session: Session, project: Project, frame_id: int, my_vote: st
 
 def list_suggestions(db: Database, project_name: str, *, limit: int = 500, order: str = "uncertainty",
                      ) -> dict[str, Any]:
-    """A researcher's view: the project's suggestions, most uncertain first (or in frame order)."""
+    """A researcher's view: the project's suggestions, most uncertain first, most disputed by the committee
+    first (frames without a disagreement last), or in frame order."""
     with db.read() as session:
         project = get_project(session, project_name)
         setting = get_suggester(session, project)
@@ -287,10 +339,16 @@ def list_suggestions(db: Database, project_name: str, *, limit: int = 500, order
              .join(Frame, Frame.id == Suggestion.frame_id)
              .join(Consensus, Consensus.frame_id == Suggestion.frame_id, isouter=True)
              .where(Suggestion.project_id == project.id, Suggestion.source == setting.source))
-        q = q.order_by(Suggestion.uncertainty.desc(), Frame.seq) if order == "uncertainty" else q.order_by(Frame.seq)
+        if order == "uncertainty":
+            q = q.order_by(Suggestion.uncertainty.desc(), Frame.seq)
+        elif order == "disagreement":
+            q = q.order_by(Suggestion.disagreement.is_(None), Suggestion.disagreement.desc(), Frame.seq)
+        else:
+            q = q.order_by(Frame.seq)
         rows = session.exec(q.limit(max(1, min(limit, 5000)))).all()
     return {"project": project.name, "source": setting.source, "suggestions": [
-        {"frame_id": s.frame_id, **suggestion_dict(s), "uncertainty": s.uncertainty, "probs": s.probs,
+        {"frame_id": s.frame_id, **suggestion_dict(s), "uncertainty": s.uncertainty,
+         "disagreement": s.disagreement, "probs": s.probs,
          "consensus": label if status == ConsensusStatus.resolved.value else None}
         for s, _seq, label, status in rows]}
 

@@ -16,6 +16,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "paper": {"balanced_sampling": True, "class_weighting": True, "equalize": True, "image_size": None},
 }
+COMMITTEE_MAX = 8
 
 
 class TrainingError(ValueError):
@@ -59,6 +60,10 @@ class TrainParams:
     data_efficiency: list[int] | None = None  # train sizes to study ([] or None: skip); True: the paper's
     noise_robustness: list[float] | None = None  # sigmas to study; True: the paper's
     noise_seed: int = 42
+    # query by committee (active learning): this many networks in all, the artifact's own on the training split
+    # and committee - 1 more (seeds seed + 1, ..., each on a bootstrap sample of the split) stored beside its
+    # weights, whose disagreement ranks frames (classifiers.uncertainty.disagreement); 1: the network alone
+    committee: int = 1
     latency_runs: int = 200
     device: str = "auto"  # auto: cuda when available
     check_every: int = 5  # batches between should_stop() calls
@@ -107,6 +112,8 @@ class TrainParams:
             need(is_int(getattr(self, name)) and getattr(self, name) >= 1, name, "must be an integer >= 1")
         for name in ("patience", "latency_runs", "noise_seed"):
             need(is_int(getattr(self, name)) and getattr(self, name) >= 0, name, "must be an integer >= 0")
+        need(is_int(self.committee) and 1 <= self.committee <= COMMITTEE_MAX, "committee",
+             f"must be an integer from 1 (no committee) to {COMMITTEE_MAX}")
         need(isinstance(self.lr, int | float) and self.lr > 0, "lr", "must be a number > 0")
         need(isinstance(self.weight_decay, int | float) and self.weight_decay >= 0, "weight_decay", "must be >= 0")
         need(self.dropout is None or (isinstance(self.dropout, int | float) and 0 <= self.dropout < 1), "dropout",

@@ -29,11 +29,16 @@ def study_checkpoint(ckdir: Path | None, n: int) -> Path | None:
     return ckdir / f"train_state_n{n}.pt" if ckdir else None
 
 
+def member_checkpoint(ckdir: Path | None, i: int) -> Path | None:
+    """Where committee member i keeps its resume state."""
+    return ckdir / f"train_state_member{i}.pt" if ckdir else None
+
+
 def remove_checkpoints(checkpoint_dir: str | os.PathLike[str]) -> None:
     """Forget a run's resume state (for a job that is restarted from scratch, and once a run is complete)."""
     ck = Path(checkpoint_dir)
     if ck.is_dir():
-        for f in [ck / CHECKPOINT, ck / STUDIES, *ck.glob("train_state_n*.pt")]:
+        for f in [ck / CHECKPOINT, ck / STUDIES, *ck.glob("train_state_n*.pt"), *ck.glob("train_state_member*.pt")]:
             f.unlink(missing_ok=True)
 
 

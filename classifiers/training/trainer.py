@@ -16,6 +16,7 @@ from classifiers.errors import Cancelled
 from classifiers.evaluation import evaluate, majority_baseline, measure_latency
 from classifiers.preprocess import ImageError, Preprocessing, channel_stats, prepare
 from classifiers.training.augment import noisy_batches
+from classifiers.training.committee import committee_metrics, train_members
 from classifiers.training.fit import FitResult, FitSetting, Report, ShouldStop, fit
 from classifiers.training.inputs import TrainingRun, check_run, fingerprint, take
 from classifiers.training.params import TrainingError, TrainParams
@@ -58,6 +59,9 @@ def train_classifier(
     # evaluation on CPU, through the same predict path the loaded artifact uses
     clf = CNNClassifier(result.model, setting.pre, run.classes, dict(run.mapping), device="cpu")
     metrics, test_probs = _evaluate(clf, run)
+    members = _committee(run, setting, part, should_stop)
+    if members:
+        metrics["committee"] = committee_metrics(clf, members, run.data, run.classes)
     if should_stop is not None and should_stop():
         raise Cancelled("cancelled before the latency measurement")
     metrics["latency"] = _latency(clf, run)
@@ -65,7 +69,7 @@ def train_classifier(
     metrics.update(_studies(clf, run, setting, part, should_stop))
     if should_stop is not None and should_stop():
         raise Cancelled("cancelled before writing the artifact")
-    write_cnn_artifact(run, setting, result, metrics, test_probs)
+    write_cnn_artifact(run, setting, result, metrics, test_probs, members)
     if run.ckdir is not None:  # the run is complete: its resume state is no longer needed
         remove_checkpoints(run.ckdir)
     tell(1.0, f"done: test accuracy {metrics['test']['accuracy']}, majority {metrics['baseline']['accuracy']}")
@@ -97,12 +101,26 @@ def _prepare(run: TrainingRun) -> FitSetting:
                       train_batch=noisy_batches(data.images, size, p) if p.noise_augment > 0 else None)
 
 
+def _fitted_sizes(run: TrainingRun) -> list[int]:
+    """The data-efficiency sizes that are fitted (those up to the training split's size)."""
+    return [n for n in (run.params.data_efficiency or []) if n <= len(run.data.index["train"])]
+
+
+def _committee(run: TrainingRun, setting: FitSetting, part: Parts, should_stop: ShouldStop | None) -> list[FitResult]:
+    """The committee's added members (none for committee 1); their progress parts follow the studies'."""
+    if run.params.committee <= 1:
+        return []
+    return train_members(setting, run.data, run.params.committee, run.ckdir, part, 1 + len(_fitted_sizes(run)),
+                         should_stop)
+
+
 def _progress_parts(run: TrainingRun, tell: Progress) -> Parts:
-    """``part(i, label)``: the reporter of the i-th fit (0 the main one, then the data-efficiency fits). Each fit
-    weighs its training size; evaluation and the studies' evaluation share the rest."""
+    """``part(i, label)``: the reporter of the i-th fit (0 the main one, then the data-efficiency fits, then the
+    committee's added members). Each fit weighs its training size; evaluation and the studies' evaluation share
+    the rest."""
     n_train = len(run.data.index["train"])
-    sizes = [n for n in (run.params.data_efficiency or []) if n <= n_train]
-    weights = [n_train] + sizes
+    sizes = _fitted_sizes(run)
+    weights = [n_train] + sizes + [n_train] * (run.params.committee - 1)
     total = float(sum(weights)) * 1.05
     done_before = [sum(weights[:i]) for i in range(len(weights))]
 

@@ -250,3 +250,81 @@ def test_retrain_every_n_consensus_labels_trains_attaches_and_refreshes(app, db,
     open_rows = sorted((r for r in rows if r.frame_id not in frames[:5]), key=lambda r: (-r.uncertainty, r.frame_id))
     nxt = client_for(app, tokens["a1"]).get("/api/projects/ince/next").json()["id"]
     assert nxt in {r.frame_id for r in open_rows if r.uncertainty == open_rows[0].uncertainty}
+
+
+def _seed_disagreement(db: Database, project: str, values: dict[int, float | None]) -> None:
+    """Suggestions with a chosen committee disagreement per frame (confidence 0.9 everywhere)."""
+    with db.write() as session:
+        p = projects.get_project(session, project)
+        for fid, d in values.items():
+            session.add(Suggestion(frame_id=fid, source="artifact", project_id=p.id, label="I", confidence=0.9,
+                                   margin=0.8, uncertainty=0.1, disagreement=d, probs={}))
+
+
+def test_disagreement_order_needs_a_committee_and_serves_the_most_disputed_frame_first(app, db, tokens, ince) -> None:  # type: ignore[no-untyped-def]
+    frames = _frames(db, "ince")
+    # frames[7] is the most disputed, then frames[3]; frames[10] has a suggestion but no committee's disagreement
+    values: dict[int, float | None] = {fid: 0.01 for fid in frames[2:]}
+    values.update({frames[7]: 0.6, frames[3]: 0.3, frames[10]: None})
+    _seed_disagreement(db, "ince", values)
+    research = client_for(app, tokens["researcher"])
+    r = research.put("/api/projects/ince/suggester", json={"queue_order": "disagreement"})
+    assert r.status_code == 422 and "committee" in r.json()["detail"] and r.json()["detail"].startswith("queue_order")
+    for body in ({"committee": 0}, {"committee": 6}, {"committee": "three"}):
+        r = research.put("/api/projects/ince/suggester", json=body)
+        assert r.status_code == 422 and "committee" in r.text, (body, r.text)
+    with db.read() as session:
+        assert session.get(Suggester, projects.get_project(session, "ince").id) is None  # nothing stored
+
+    r = research.put("/api/projects/ince/suggester", json={"queue_order": "disagreement", "committee": 3})
+    assert r.status_code == 200, r.text
+    state = r.json()
+    assert state["queue_order"] == "disagreement" and state["committee"] == 3
+    assert state["suggestions"] == len(frames) - 2 and state["with_disagreement"] == len(frames) - 3
+    r = research.put("/api/projects/ince/suggester", json={"committee": 1})  # would leave the order without one
+    assert r.status_code == 422 and r.json()["detail"].startswith("committee")
+
+    a1, a2, a3 = (client_for(app, tokens[n]) for n in ("a1", "a2", "a3"))
+    assert [c.get("/api/projects/ince/next").json()["id"] for c in (a1, a2, a3)] == [frames[7]] * 3
+    for c in (a1, a2, a3):
+        c.put(f"/api/frames/{frames[7]}/vote", json={"label": "N"})
+    assert a1.get("/api/projects/ince/next").json()["id"] == frames[3]
+    listed = research.get("/api/projects/ince/suggestions?order=disagreement").json()["suggestions"]
+    assert [s["frame_id"] for s in listed[:2]] == [frames[7], frames[3]] and listed[0]["disagreement"] == 0.6
+    assert listed[-1]["frame_id"] == frames[10] and listed[-1]["disagreement"] is None  # none: last
+
+    # every disputed frame done: the frame without a disagreement and those without a suggestion, breadth-first
+    with db.write() as session:
+        for s in session.exec(select(Suggestion).where(Suggestion.frame_id != frames[10])).all():
+            session.delete(s)
+    a1.put(f"/api/frames/{frames[3]}/vote", json={"label": "N"})
+    assert a1.get("/api/projects/ince/next").json()["id"] == frames[0]
+
+
+def test_a_retrain_with_a_committee_stores_each_frames_disagreement(app, db, settings, tokens, ince) -> None:  # type: ignore[no-untyped-def]
+    research = client_for(app, tokens["researcher"])
+    r = research.put("/api/projects/ince/suggester", json={"retrain_epochs": 2, "committee": 2,
+                                                            "queue_order": "disagreement"})
+    assert r.status_code == 200, r.text
+    frames = _frames(db, "ince")
+    ids = [u.id for u in _users(db, "a1", "a2", "a3")]
+    with db.read() as session:
+        phase = dict(session.exec(select(Frame.id, Frame.phase).where(Frame.id.in_(frames))).all())
+    for fid in frames[:6]:
+        for uid in ids:
+            votes.cast_vote(db, uid, fid, phase[fid])
+    assert research.post("/api/projects/ince/suggester/retrain").status_code == 202
+    with db.read() as session:
+        job = session.exec(select(Job)).one()
+    assert job.params["train_params"]["committee"] == 2
+    assert _run_jobs(db, settings) == ["succeeded"]  # train-cnn: the CNN and one more committee member
+    assert len(active_learning.tick(db, settings)) == 1
+    assert _run_jobs(db, settings) == ["succeeded"]  # suggest, with the committee
+    state = research.get("/api/projects/ince/suggester").json()
+    assert state["artifact"]["committee"] == 2 and state["with_disagreement"] == state["suggestions"] == 18
+    with db.read() as session:
+        rows = session.exec(select(Suggestion)).all()
+    assert all(r.disagreement is not None and r.disagreement >= 0 for r in rows)
+    assert len({r.disagreement for r in rows}) > 1  # graded, not one value for every frame
+    top = max((r for r in rows if r.frame_id not in frames[:6]), key=lambda r: r.disagreement)
+    assert client_for(app, tokens["a1"]).get("/api/projects/ince/next").json()["id"] == top.frame_id

@@ -1,10 +1,11 @@
 """Machine suggestions and active learning: a project's suggester (researchers), the suggestions, one frame's.
 
     GET   /api/projects/{project}/suggester            settings and state (researchers)
-    PUT   /api/projects/{project}/suggester            attach / detach an artifact, display, queue order, retrain N
+    PUT   /api/projects/{project}/suggester            attach / detach an artifact, display, queue order, retrain N,
+                                                       committee
     POST  /api/projects/{project}/suggester/refresh    recompute every frame's suggestion (a suggest job)
     POST  /api/projects/{project}/suggester/retrain    retrain the CNN now (a train-cnn job), then refresh
-    GET   /api/projects/{project}/suggestions          the suggestions, most uncertain first (researchers)
+    GET   /api/projects/{project}/suggestions          the suggestions, most uncertain / disputed first (researchers)
     GET   /api/frames/{frame_id}/suggestion            one frame's, under the project's display rule
 """
 
@@ -38,10 +39,15 @@ class SuggesterPatch(BaseModel):
     display: Display | None = Field(None, description='"before": annotators see it before they vote; "after": only '
                                     'on frames they voted; "hidden": never on the labelling page')
     queue_order: Order | None = Field(None, description='"breadth-first", or the active-learning orders '
-                                      '"uncertainty" (lowest top probability first) and "margin"')
+                                      '"uncertainty" (lowest top probability first), "margin" and "disagreement" '
+                                      "(what the committee disagrees on most first; needs committee >= 2 or an "
+                                      "artifact trained with a committee)")
     retrain_every: int | None = Field(None, ge=1, le=suggestion_service.RETRAIN_EVERY_MAX,
                                       description="retrain the CNN after this many new consensus labels; null: never")
     retrain_epochs: int | None = Field(None, ge=1, le=suggestion_service.RETRAIN_EPOCHS_MAX)
+    committee: int | None = Field(None, ge=1, le=suggestion_service.COMMITTEE_MAX,
+                                  description="CNNs each retrain trains on its snapshot (seeds 0, 1, ...; the "
+                                  "others on bootstrap samples): 1 the suggester alone, 2 or more a committee")
 
 
 def _state(db: Any, project: str) -> dict[str, Any]:
@@ -59,7 +65,8 @@ def get_suggester(project: ProjectName, _user: ResearcherUser, db: DbDep) -> dic
 def put_suggester(project: ProjectName, body: SuggesterPatch, user: ResearcherUser, db: DbDep,
                   settings: SettingsDep) -> dict:
     """Change the suggester settings (fields left out stay). A new artifact must name exactly the project's
-    labels (422 otherwise); its suggestions are then computed by a suggest job (`suggest_job` in the answer)."""
+    labels (422 otherwise); its suggestions are then computed by a suggest job (`suggest_job` in the answer).
+    The disagreement order without a committee (committee 1 and an artifact trained alone) is a 422."""
     given = body.model_fields_set
     extra: dict[str, Any] = {}
     if "artifact" in given:
@@ -68,7 +75,7 @@ def put_suggester(project: ProjectName, body: SuggesterPatch, user: ResearcherUs
         extra["retrain_every"] = body.retrain_every
     _row, changed = suggestion_service.update_suggester(
         db, settings, project, user.id, display=body.display, queue_order=body.queue_order,
-        retrain_epochs=body.retrain_epochs, **extra)
+        retrain_epochs=body.retrain_epochs, committee=body.committee, **extra)
     if changed and body.artifact is not None:
         active_learning.refresh(db, settings, project, owner_id=user.id)
     return _state(db, project)
@@ -94,11 +101,13 @@ def retrain(project: ProjectName, user: ResearcherUser, db: DbDep, settings: Set
 @router.get("/projects/{project}/suggestions", response_model=SuggestionsPublic, responses=errors(422), **_AS_IS)
 def list_suggestions(
     project: ProjectName, _user: ResearcherUser, db: DbDep,
-    order: Annotated[Literal["uncertainty", "frame"], Query(description="most uncertain first, or frame order")]
+    order: Annotated[Literal["uncertainty", "disagreement", "frame"],
+                     Query(description="most uncertain first, most disputed by the committee first, or frame order")]
     = "uncertainty",
     limit: Annotated[int, Query(ge=1, le=5000), PlainInt] = 500,
 ) -> dict:
-    """Each frame's suggestion (label, confidence, margin, uncertainty, probabilities) beside its consensus."""
+    """Each frame's suggestion (label, confidence, margin, uncertainty, committee disagreement, probabilities)
+    beside its consensus."""
     return suggestion_service.list_suggestions(db, project, limit=limit, order=order)
 
 
