@@ -1,7 +1,8 @@
 """Active learning against random-order labelling: votes needed for the CNN to reach full-labelling accuracy.
 
     .venv/bin/python bench/active_learning.py [--tasks lift,pusht] [--seeds 0] [--retrain-every 20]
-                                              [--epochs 10] [--annotators 3] [--accuracy 0.85] [--quick]
+                                              [--epochs 10] [--annotators 3] [--accuracy 0.85]
+                                              [--orders uncertainty,disagreement] [--committee 3] [--quick]
 
 For each task: scripted-expert episodes (policy.record, cached under bench/out/cache/) for the labelling pool and,
 from other seeds, for a held-out test set (oracle phases). The pool is imported into a project (k = 3) of a
@@ -12,13 +13,17 @@ confusions) label it through the studio's queue, one order per run:
   k votes before the next one starts, as in the active-learning order);
 - uncertainty: the same random scores until the first retrain, then the active-learning loop of the studio: every
   N new consensus labels a train-cnn job on a fresh snapshot (app.jobs.active_learning.start_retrain), its artifact
-  attached as the suggester and every frame's suggestion recomputed, so the queue serves the least confident frames.
+  attached as the suggester and every frame's suggestion recomputed, so the queue serves the least confident frames;
+- disagreement: the same loop with the project's committee set (`--committee` CNNs per retrain, the added ones on
+  bootstrap samples), so the queue serves the frames the committee disagrees on most (query by committee).
 
-Both orders train the same CNN on the same schedule (every N consensus labels) and evaluate it on the test set
-against the oracle. The target is the random order's accuracy once every frame is labelled; reported: the votes
-the uncertainty order needed to reach it (and within 1 and 2 points of it; the run stops at the target), against
-the votes random order needed and the votes of labelling every frame. Writes bench/out/active_learning.json and
-.md. Sized for a shared 2-core machine: a few hundred frames, a 10-epoch CNN, one thread.
+Every order trains the same CNN on the same schedule (every N consensus labels; for the disagreement order the
+committee's first network, which trains on the whole snapshot like the others' only one) and evaluates it on the
+test set against the oracle. The target is the random order's accuracy once every frame is labelled; reported per
+active-learning order: the votes it needed to reach it (and within 1 and 2 points of it; the run stops at the
+target), against the votes random order needed and the votes of labelling every frame. Writes
+bench/out/active_learning.json and .md. Sized for a shared 2-core machine: a few hundred frames, a 10-epoch CNN,
+one thread.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ EVERY = {"pusht": 20, "lift": 2}  # a few hundred frames: Push-T ~125 of 2,488 s
 POOL = {"pusht": (16, 0), "lift": (5, 0)}  # (episodes, seed) of the labelling pool
 TEST = {"pusht": (6, 1000), "lift": (2, 1000)}  # of the held-out test set
 K = 3
+ACTIVE = ("uncertainty", "disagreement")  # the studio's orders this compares with random ("margin" is left out)
 
 
 def recorded(task: str, episodes: int, seed: int) -> Path:
@@ -104,7 +110,8 @@ class Run:
         self._random_scores()
 
     def _random_scores(self) -> None:
-        """Suggestions with random scores and the uncertainty order: a random frame order through the queue."""
+        """Suggestions with random scores (uncertainty and disagreement alike) and an active-learning order: a
+        random frame order through the queue until the first retrain replaces them."""
         from sqlmodel import select
 
         from app.models import Frame, Suggestion
@@ -112,16 +119,20 @@ class Run:
         from app.services.projects import get_project
 
         rng = random.Random(self.seed)
+        committee = self.args.committee if self.order == "disagreement" else 1
+        # the order first: choosing one rewrites the stored uncertainty from the confidence (suggestions._reorder)
+        suggestions.update_suggester(self.db, self.settings, self.task, None, retrain_epochs=self.args.epochs,
+                                     queue_order="disagreement" if self.order == "disagreement" else "uncertainty",
+                                     committee=committee)
         with self.db.write() as session:
             project = get_project(session, self.task)
             self.project_id = int(project.id)
             ids = session.exec(select(Frame.id).where(Frame.project_id == project.id)).all()
             for fid in ids:
+                r = rng.random()  # every measure agrees: 1 - confidence = 1 - margin = disagreement = r
                 session.add(Suggestion(frame_id=fid, source="artifact", project_id=project.id, label="?",
-                                       confidence=0.0, margin=0.0, uncertainty=rng.random(), probs={}))
+                                       confidence=1.0 - r, margin=1.0 - r, uncertainty=r, disagreement=r, probs={}))
         self.n_frames = len(ids)
-        suggestions.update_suggester(self.db, self.settings, self.task, None, queue_order="uncertainty",
-                                     retrain_epochs=self.args.epochs)
 
     def label_until(self, target: int, sims: list[Any], ctx: dict[int, Any], letters: list[str],
                     order_rng: random.Random) -> int:
@@ -149,7 +160,7 @@ class Run:
                 return cast
 
     def retrain(self, test_images: list[np.ndarray], test_labels: list[str]) -> float:
-        """A train-cnn job on the current consensus labels (run here), its test accuracy; for the uncertainty
+        """A train-cnn job on the current consensus labels (run here), its test accuracy; for an active-learning
         order its artifact becomes the suggester and the suggestions are recomputed (the studio's loop)."""
         from sqlmodel import select
 
@@ -169,7 +180,7 @@ class Run:
         clf = load_artifact(self.settings.data_dir / art.path)
         pred = clf.predict(test_images).argmax(axis=1)
         acc = float(np.mean([clf.classes[p] == y for p, y in zip(pred, test_labels, strict=True)]))
-        if self.order == "uncertainty":
+        if self.order in ACTIVE:
             suggestions.set_state(self.db, self.project_id, artifact_id=art.id)
             suggestions.compute_suggestions(self.db, self.settings, self.task, art.id)
         return acc
@@ -178,8 +189,8 @@ class Run:
 def run_order(task: str, order: str, seed: int, args: argparse.Namespace, work: Path,
               test: tuple[list[np.ndarray], list[str]], letters: list[str], stop_at: float | None = None,
               ) -> dict[str, Any]:
-    """One labelling run; `stop_at`: stop once the CNN reaches this accuracy (the uncertainty order stops at the
-    random order's final accuracy: the votes after that point cannot change the result)."""
+    """One labelling run; `stop_at`: stop once the CNN reaches this accuracy (an active-learning order stops at
+    the random order's final accuracy: the votes after that point cannot change the result)."""
     from app.services import simulate
 
     t0 = time.perf_counter()
@@ -211,16 +222,19 @@ def first_reaching(curve: list[dict[str, Any]], target: float) -> int | None:
     return next((p["votes"] for p in curve if p["accuracy"] >= target - 1e-9), None)
 
 
-def summarize(task: str, seed: int, random_run: dict[str, Any], al_run: dict[str, Any]) -> dict[str, Any]:
+def summarize(task: str, seed: int, random_run: dict[str, Any], runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The votes each order needed to reach the random order's final accuracy (and within 1 and 2 points of it),
+    and their share of the votes for every frame."""
     target = random_run["curve"][-1]["accuracy"]
     full = random_run["curve"][-1]["votes"]
     out: dict[str, Any] = {"task": task, "seed": seed, "frames": random_run["frames"], "target": target,
                            "votes_all_frames": full}
     for name, tol in (("", 0.0), ("_1pt", 0.01), ("_2pt", 0.02)):
-        r, a = first_reaching(random_run["curve"], target - tol), first_reaching(al_run["curve"], target - tol)
-        out[f"random_votes{name}"] = r
-        out[f"uncertainty_votes{name}"] = a
-        out[f"ratio{name}"] = round(a / full, 3) if a is not None else None
+        out[f"random_votes{name}"] = first_reaching(random_run["curve"], target - tol)
+        for order, run in runs.items():
+            a = first_reaching(run["curve"], target - tol)
+            out[f"{order}_votes{name}"] = a
+            out[f"{order}_ratio{name}"] = round(a / full, 3) if a is not None else None
     return out
 
 
@@ -228,22 +242,29 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     lines = [
         f"Active learning vs random order ({meta['when']}; `{meta['command']}`; {meta['annotators']} simulated "
         f"annotators at {meta['accuracy']:.0%}, k = {K}; CNN {meta['epochs']} epochs, retrained every "
-        f"{meta['retrain_every']} consensus labels; {meta['threads']} thread; load average {meta['load']}).",
+        f"{meta['retrain_every']} consensus labels; committee of {meta['committee']} for the disagreement order; "
+        f"{meta['threads']} thread; load average {meta['load']}).",
         "",
         "| task | seed | frames | target acc (random, all frames) | votes, all frames | random: votes to target | "
-        "uncertainty: votes to target | share | within 1 pt | within 2 pt |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "order | votes to target | share | within 1 pt | within 2 pt |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in rows:
-        def v(x: Any) -> str:
-            return "not reached" if x is None else str(x)
 
-        share = "–" if r["ratio"] is None else f"{r['ratio']:.0%}"
-        lines.append(
-            f"| {r['task']} | {r['seed']} | {r['frames']} | {r['target']:.3f} | {r['votes_all_frames']} | "
-            f"{v(r['random_votes'])} | {v(r['uncertainty_votes'])} | {share} | "
-            f"{v(r['uncertainty_votes_1pt'])} ({'–' if r['ratio_1pt'] is None else format(r['ratio_1pt'], '.0%')}) | "
-            f"{v(r['uncertainty_votes_2pt'])} ({'–' if r['ratio_2pt'] is None else format(r['ratio_2pt'], '.0%')}) |")
+    def v(x: Any) -> str:
+        return "not reached" if x is None else str(x)
+
+    def share(x: Any) -> str:
+        return "–" if x is None else f"{x:.0%}"
+
+    for r in rows:
+        for order in meta["orders"]:
+            if f"{order}_votes" not in r:
+                continue
+            lines.append(
+                f"| {r['task']} | {r['seed']} | {r['frames']} | {r['target']:.3f} | {r['votes_all_frames']} | "
+                f"{v(r['random_votes'])} | {order} | {v(r[f'{order}_votes'])} | {share(r[f'{order}_ratio'])} | "
+                f"{v(r[f'{order}_votes_1pt'])} ({share(r[f'{order}_ratio_1pt'])}) | "
+                f"{v(r[f'{order}_votes_2pt'])} ({share(r[f'{order}_ratio_2pt'])}) |")
     return "\n".join(lines) + "\n"
 
 
@@ -256,8 +277,15 @@ def main() -> None:
     ap.add_argument("--annotators", type=int, default=3)
     ap.add_argument("--accuracy", type=float, default=0.85)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--orders", default=",".join(ACTIVE), help="active-learning orders to compare with random")
+    ap.add_argument("--committee", type=int, default=3, help="CNNs per retrain for the disagreement order")
     ap.add_argument("--quick", action="store_true", help="Lift only, 3 epochs, retrain every 40 (a smoke run)")
     args = ap.parse_args()
+    orders = [o.strip() for o in args.orders.split(",") if o.strip()]
+    if not orders or set(orders) - set(ACTIVE):
+        ap.error(f"--orders: a comma-separated list of {', '.join(ACTIVE)}")
+    if not 2 <= args.committee <= 5:
+        ap.error("--committee: from 2 to 5 CNNs (the studio's range for a committee)")
     if args.quick:
         args.tasks, args.seeds, args.epochs, args.retrain_every = "lift", "0", 3, 40
     os.environ.setdefault("MUJOCO_GL", "osmesa")
@@ -274,19 +302,24 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
     meta = {"when": time.strftime("%Y-%m-%d"), "command": "python bench/active_learning.py " + " ".join(sys.argv[1:]),
             "threads": args.threads, "epochs": args.epochs, "retrain_every": args.retrain_every,
-            "annotators": args.annotators, "accuracy": args.accuracy, "torch": torch.__version__}
+            "annotators": args.annotators, "accuracy": args.accuracy, "torch": torch.__version__,
+            "orders": orders, "committee": args.committee}
     try:
         for task in tasks:
             pool, test_dir = recorded(task, *POOL[task]), recorded(task, *TEST[task])
             letters = pool_letters(pool, test_dir)
             test = test_set(test_dir, EVERY[task])
             for seed in seeds:
-                pair = {"random": run_order(task, "random", seed, args, work, test, letters)}
-                target = pair["random"]["curve"][-1]["accuracy"]
-                pair["uncertainty"] = run_order(task, "uncertainty", seed, args, work, test, letters, stop_at=target)
-                runs.append({"task": task, "test_frames": len(test[0]), **pair})
-                rows.append(summarize(task, seed, pair["random"], pair["uncertainty"]))
-                write(meta, rows, runs)  # after each pair: a run cut short keeps what it measured
+                base = run_order(task, "random", seed, args, work, test, letters)
+                target = base["curve"][-1]["accuracy"]
+                active: dict[str, dict[str, Any]] = {}
+                for order in orders:
+                    active[order] = run_order(task, order, seed, args, work, test, letters, stop_at=target)
+                    partial = [r for r in rows if (r["task"], r["seed"]) != (task, seed)]
+                    rows[:] = [*partial, summarize(task, seed, base, active)]
+                    # after each run: a benchmark cut short keeps what it measured
+                    write(meta, rows, [*runs, {"task": task, "test_frames": len(test[0]), "random": base, **active}])
+                runs.append({"task": task, "test_frames": len(test[0]), "random": base, **active})
     finally:
         shutil.rmtree(work, ignore_errors=True)
     print(write(meta, rows, runs))
