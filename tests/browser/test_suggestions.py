@@ -87,3 +87,26 @@ def test_suggestion_after_the_vote_then_before_it(new_page, live: Live) -> None:
     assert f"{len(frames)} frames have a suggestion" in card.inner_text() and "anchored" in card.inner_text()
     assert rita.inner_text('#sg-annotators tr[data-user="ann"]').split() == ["ann", "1", "0.0%"]
     assert rita.js_errors == []
+
+
+def test_the_disagreement_order_asks_for_a_committee_on_the_suggester_page(new_page, live: Live) -> None:
+    frames, _art = _project_with_suggestions(live, "suggd")  # the committed CNN: trained without a committee
+    rita = new_page("rita")
+    rita.goto("/projects/suggd/suggester")
+    rita.wait_for_selector('#suggester-app[data-state="ready"]')
+    assert rita.input_value("#g-committee") == "1" and "trained without a committee" in rita.inner_text("#g-artifact-note")
+    assert rita.locator("#g-table thead th").all_inner_texts()[4].lower() == "disagreement"
+    rita.select_option("#g-order", "disagreement")
+    rita.click("#g-save")
+    error = rita.wait_for_selector("#g-error", state="visible")
+    assert "committee" in error.inner_text() and "2 or more" in error.inner_text()
+    assert rita.request.get("/api/projects/suggd/suggester").json()["queue_order"] == "breadth-first"  # not saved
+    rita.fill("#g-committee", "3")
+    rita.click("#g-save")
+    rita.wait_for_selector('#suggester-app[data-state="saved"]')
+    assert not rita.is_visible("#g-error")
+    state = rita.request.get("/api/projects/suggd/suggester").json()
+    assert state["queue_order"] == "disagreement" and state["committee"] == 3
+    rita.wait_for_function("() => document.getElementById('g-table-title').textContent === 'Most disputed frames'")
+    assert rita.locator("#g-table tbody tr").count() == len(frames)
+    assert rita.js_errors == []
