@@ -162,28 +162,51 @@ class Run:
     def retrain(self, test_images: list[np.ndarray], test_labels: list[str]) -> float:
         """A train-cnn job on the current consensus labels (run here), its test accuracy; for an active-learning
         order its artifact becomes the suggester and the suggestions are recomputed (the studio's loop)."""
-        from sqlmodel import select
-
         from app.jobs import active_learning
-        from app.jobs.executor import execute_job
-        from app.models import Artifact
         from app.services import suggestions
-        from classifiers.artifact import load_artifact
 
         job_id = active_learning.start_retrain(self.db, self.settings, self.task, owner_id=None)
-        status = execute_job(self.db, self.settings, int(job_id), "bench")
-        if status != "succeeded":
-            raise SystemExit(f"[{self.task}/{self.order}] train-cnn job {job_id} {status}")
-        with self.db.read() as session:
-            art = session.exec(select(Artifact).where(Artifact.job_id == job_id)).one()
+        art, acc = self._run_and_score(int(job_id), test_images, test_labels)
         suggestions.set_state(self.db, self.project_id, retrain_job_id=None)
-        clf = load_artifact(self.settings.data_dir / art.path)
-        pred = clf.predict(test_images).argmax(axis=1)
-        acc = float(np.mean([clf.classes[p] == y for p, y in zip(pred, test_labels, strict=True)]))
         if self.order in ACTIVE:
             suggestions.set_state(self.db, self.project_id, artifact_id=art.id)
             suggestions.compute_suggestions(self.db, self.settings, self.task, art.id)
         return acc
+
+
+    def _run_and_score(self, job_id: int, test_images: list[np.ndarray], test_labels: list[str]) -> tuple[Any, float]:
+        """Run a train-cnn job here; its artifact row and the artifact's accuracy on the test set."""
+        from sqlmodel import select
+
+        from app.jobs.executor import execute_job
+        from app.models import Artifact
+        from classifiers.artifact import load_artifact
+
+        status = execute_job(self.db, self.settings, job_id, "bench")
+        if status != "succeeded":
+            raise SystemExit(f"[{self.task}/{self.order}] train-cnn job {job_id} {status}")
+        with self.db.read() as session:
+            art = session.exec(select(Artifact).where(Artifact.job_id == job_id)).one()
+        clf = load_artifact(self.settings.data_dir / art.path)
+        pred = clf.predict(test_images).argmax(axis=1)
+        return art, float(np.mean([clf.classes[p] == y for p, y in zip(pred, test_labels, strict=True)]))
+
+    def seed_spread(self, test_images: list[np.ndarray], test_labels: list[str], seeds: list[int]) -> list[float]:
+        """The test accuracy of the CNN trained on the same consensus labels with other training seeds (the
+        retrain's parameters otherwise): how far the training's own noise moves one accuracy."""
+        from app.jobs.submit import submit_job
+        from app.services import suggestions
+        from app.services.projects import get_project
+
+        with self.db.read() as session:
+            mapping = suggestions.retrain_mapping(get_project(session, self.task))
+        out = []
+        for s in seeds:
+            params = {"project": self.task, "epochs": self.args.epochs, "patience": 10, "labels": "soft", "seed": s,
+                      "mapping": mapping, "train": {"latency_runs": 20}}
+            job_id = submit_job(self.db, self.settings, "train-cnn", params, owner_id=None, via="cli")
+            out.append(round(self._run_and_score(job_id, test_images, test_labels)[1], 4))
+        return out
 
 
 def run_order(task: str, order: str, seed: int, args: argparse.Namespace, work: Path,
@@ -214,8 +237,12 @@ def run_order(task: str, order: str, seed: int, args: argparse.Namespace, work: 
         print(f"[{task}/{order}/seed {seed}] {votes} votes, {labels} labels: accuracy {acc:.3f}", flush=True)
         if stop_at is not None and acc >= stop_at - 1e-9:
             break
-    return {"order": order, "seed": seed, "frames": run.n_frames, "curve": curve,
-            "seconds": round(time.perf_counter() - t0, 1)}
+    out = {"order": order, "seed": seed, "frames": run.n_frames, "curve": curve}
+    if order == "random" and args.spread_seeds:  # every frame labelled: the target's own spread
+        out["target_spread"] = run.seed_spread(*test, list(range(1, args.spread_seeds + 1)))
+        print(f"[{task}/random/seed {seed}] all labels, training seeds 0, 1, ...: accuracy "
+              f"{[curve[-1]['accuracy'], *out['target_spread']]}", flush=True)
+    return {**out, "seconds": round(time.perf_counter() - t0, 1)}
 
 
 def first_reaching(curve: list[dict[str, Any]], target: float) -> int | None:
@@ -229,6 +256,10 @@ def summarize(task: str, seed: int, random_run: dict[str, Any], runs: dict[str, 
     full = random_run["curve"][-1]["votes"]
     out: dict[str, Any] = {"task": task, "seed": seed, "frames": random_run["frames"], "target": target,
                            "votes_all_frames": full}
+    if random_run.get("target_spread"):
+        accs = [target, *random_run["target_spread"]]
+        out["target_seeds"] = {"n": len(accs), "mean": round(float(np.mean(accs)), 4),
+                               "sd": round(float(np.std(accs, ddof=1)), 4), "min": min(accs), "max": max(accs)}
     for name, tol in (("", 0.0), ("_1pt", 0.01), ("_2pt", 0.02)):
         out[f"random_votes{name}"] = first_reaching(random_run["curve"], target - tol)
         for order, run in runs.items():
@@ -256,6 +287,8 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     def share(x: Any) -> str:
         return "–" if x is None else f"{x:.0%}"
 
+    spreads = [f"{r['task']} seed {r['seed']}: {r['target_seeds']['mean']:.3f} ± {r['target_seeds']['sd']:.3f} "
+               f"({r['target_seeds']['min']:.3f}–{r['target_seeds']['max']:.3f})" for r in rows if "target_seeds" in r]
     for r in rows:
         for order in meta["orders"]:
             if f"{order}_votes" not in r:
@@ -265,6 +298,10 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
                 f"{v(r['random_votes'])} | {order} | {v(r[f'{order}_votes'])} | {share(r[f'{order}_ratio'])} | "
                 f"{v(r[f'{order}_votes_1pt'])} ({share(r[f'{order}_ratio_1pt'])}) | "
                 f"{v(r[f'{order}_votes_2pt'])} ({share(r[f'{order}_ratio_2pt'])}) |")
+    if spreads:
+        n = next(r["target_seeds"]["n"] for r in rows if "target_seeds" in r)
+        lines += ["", f"The target's own spread: the CNN trained on the same full random-order labels with {n} "
+                  "training seeds, test accuracy mean ± sd (min–max): " + "; ".join(spreads) + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -279,6 +316,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--orders", default=",".join(ACTIVE), help="active-learning orders to compare with random")
     ap.add_argument("--committee", type=int, default=3, help="CNNs per retrain for the disagreement order")
+    ap.add_argument("--spread-seeds", type=int, default=4,
+                    help="retrain the random order's final CNN with this many other training seeds (the target's "
+                         "spread; 0: skip)")
     ap.add_argument("--quick", action="store_true", help="Lift only, 3 epochs, retrain every 40 (a smoke run)")
     args = ap.parse_args()
     orders = [o.strip() for o in args.orders.split(",") if o.strip()]
