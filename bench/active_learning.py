@@ -2,7 +2,8 @@
 
     .venv/bin/python bench/active_learning.py [--tasks lift,pusht] [--seeds 0] [--retrain-every 20]
                                               [--epochs 10] [--annotators 3] [--accuracy 0.85]
-                                              [--orders uncertainty,disagreement] [--committee 3] [--quick]
+                                              [--orders uncertainty,disagreement] [--committee 3]
+                                              [--every N] [--pool-episodes N] [--test-episodes N] [--quick]
 
 For each task: scripted-expert episodes (policy.record, cached under bench/out/cache/) for the labelling pool and,
 from other seeds, for a held-out test set (oracle phases). The pool is imported into a project (k = 3) of a
@@ -21,9 +22,10 @@ Every order trains the same CNN on the same schedule (every N consensus labels; 
 committee's first network, which trains on the whole snapshot like the others' only one) and evaluates it on the
 test set against the oracle. The target is the random order's accuracy once every frame is labelled; reported per
 active-learning order: the votes it needed to reach it (and within 1 and 2 points of it; the run stops at the
-target), against the votes random order needed and the votes of labelling every frame. Writes
-bench/out/active_learning.json and .md. Sized for a shared 2-core machine: a few hundred frames, a 10-epoch CNN,
-one thread.
+target), against the votes random order needed and the votes of labelling every frame, and the spread of the
+target itself over training seeds (the CNN retrained on the same full labels). Writes bench/out/NAME.json and .md
+(--name, default active_learning). Sized for a shared 2-core machine: by default a few hundred frames, a 10-epoch
+CNN, one thread; --every, --pool-episodes and --test-episodes set other sizes.
 """
 
 from __future__ import annotations
@@ -60,6 +62,14 @@ def recorded(task: str, episodes: int, seed: int) -> Path:
         cache.parent.mkdir(parents=True, exist_ok=True)
         record(task, episodes, cache, seed=seed, image_size=96 if task == "pusht" else 84, progress=False)
     return cache
+
+
+def sizes(task: str, args: argparse.Namespace) -> tuple[tuple[int, int], tuple[int, int], int]:
+    """(pool episodes, seed), (test episodes, seed) and the sampling step of a task: the defaults above unless the
+    command line sets them."""
+    pool, test = POOL[task], TEST[task]
+    return ((args.pool_episodes or pool[0], pool[1]), (args.test_episodes or test[0], test[1]),
+            args.every or EVERY[task])
 
 
 def test_set(store_dir: Path, every: int) -> tuple[list[np.ndarray], list[str]]:
@@ -106,7 +116,8 @@ class Run:
         migrate(self.settings)
         self.db = get_database(self.settings)
         create_project(self.db, task, k=K, labels=[{"letter": x} for x in letters])
-        import_path(self.db, self.settings, task, recorded(task, *POOL[task]), every=EVERY[task], adaptive=False)
+        import_path(self.db, self.settings, task, recorded(task, *sizes(task, args)[0]), every=sizes(task, args)[2],
+                    adaptive=False)
         self._random_scores()
 
     def _random_scores(self) -> None:
@@ -316,6 +327,10 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--orders", default=",".join(ACTIVE), help="active-learning orders to compare with random")
     ap.add_argument("--committee", type=int, default=3, help="CNNs per retrain for the disagreement order")
+    ap.add_argument("--name", default="active_learning", help="bench/out/NAME.json and .md")
+    ap.add_argument("--every", type=int, help="label every N-th step (default: Push-T 20, Lift 2)")
+    ap.add_argument("--pool-episodes", type=int, help="episodes of the labelling pool (default: Push-T 16, Lift 5)")
+    ap.add_argument("--test-episodes", type=int, help="held-out test episodes (default: Push-T 6, Lift 2)")
     ap.add_argument("--spread-seeds", type=int, default=4,
                     help="retrain the random order's final CNN with this many other training seeds (the target's "
                          "spread; 0: skip)")
@@ -343,12 +358,13 @@ def main() -> None:
     meta = {"when": time.strftime("%Y-%m-%d"), "command": "python bench/active_learning.py " + " ".join(sys.argv[1:]),
             "threads": args.threads, "epochs": args.epochs, "retrain_every": args.retrain_every,
             "annotators": args.annotators, "accuracy": args.accuracy, "torch": torch.__version__,
-            "orders": orders, "committee": args.committee}
+            "orders": orders, "committee": args.committee, "name": args.name}
     try:
         for task in tasks:
-            pool, test_dir = recorded(task, *POOL[task]), recorded(task, *TEST[task])
+            (pool_size, test_size, every) = sizes(task, args)
+            pool, test_dir = recorded(task, *pool_size), recorded(task, *test_size)
             letters = pool_letters(pool, test_dir)
-            test = test_set(test_dir, EVERY[task])
+            test = test_set(test_dir, every)
             for seed in seeds:
                 base = run_order(task, "random", seed, args, work, test, letters)
                 target = base["curve"][-1]["accuracy"]
@@ -367,9 +383,14 @@ def main() -> None:
 
 def write(meta: dict[str, Any], rows: list[dict[str, Any]], runs: list[dict[str, Any]]) -> str:
     meta = {**meta, "load": round(os.getloadavg()[0], 1)}
-    (OUT / "active_learning.json").write_text(json.dumps({"meta": meta, "summary": rows, "runs": runs}, indent=1) + "\n")
+    name = meta["name"]
+    tmp = OUT / f"{name}.json.tmp-w"
+    tmp.write_text(json.dumps({"meta": meta, "summary": rows, "runs": runs}, indent=1) + "\n")
+    tmp.replace(OUT / f"{name}.json")
     md = markdown(rows, meta)
-    (OUT / "active_learning.md").write_text(md)
+    tmp = OUT / f"{name}.md.tmp-w"
+    tmp.write_text(md)
+    tmp.replace(OUT / f"{name}.md")
     return md
 
 
