@@ -123,3 +123,26 @@ def test_0006_quality_control_downgrades_and_upgrades_again(settings, db, toy_pr
     _alembic(settings, "upgrade", "head")
     assert _schema_diff(settings) == []
     assert votes.consensus_mismatches(db, 1) == []
+
+
+def test_0009_committee_downgrades_to_breadth_first_and_upgrades_again(settings, db, toy_project) -> None:
+    """A project on the disagreement order with a committee: down to 0008 (no disagreement, no committee) it is
+    breadth-first and its suggestions stay; up again it retrains one CNN until someone asks for a committee."""
+    from app.services import suggestions
+
+    with db.write() as s:
+        s.add(models.Suggestion(frame_id=1, source="artifact", project_id=1, label="I", confidence=0.6, margin=0.2,
+                                uncertainty=0.4, disagreement=0.3, probs={}))
+    suggestions.update_suggester(db, settings, "toy", None, queue_order="disagreement", committee=3)
+    _alembic(settings, "downgrade", "0008")
+    with db.engine.connect() as conn:
+        assert "disagreement" not in {c["name"] for c in inspect(conn).get_columns("suggestion")}
+        assert "committee" not in {c["name"] for c in inspect(conn).get_columns("suggester")}
+        assert conn.execute(text("SELECT queue_order FROM suggester")).scalar() == "breadth-first"
+        assert conn.execute(text("SELECT count(*) FROM suggestion")).scalar() == 1
+    _alembic(settings, "upgrade", "head")
+    assert _schema_diff(settings) == []
+    with db.read() as s:
+        row = s.exec(select(models.Suggester)).one()
+        assert row.committee == 1 and row.queue_order == "breadth-first"
+        assert s.exec(select(models.Suggestion.disagreement)).one() is None
