@@ -47,7 +47,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 OUT = Path(__file__).resolve().parent / "out"
-EVERY = {"pusht": 20, "lift": 2}  # a few hundred frames: Push-T ~125 of 2,488 steps, Lift ~105 of 209
+EVERY = {"pusht": 20, "lift": 2}  # a few hundred frames: Push-T 146 of 2,488 steps, Lift 108 of 209
 POOL = {"pusht": (16, 0), "lift": (5, 0)}  # (episodes, seed) of the labelling pool
 TEST = {"pusht": (6, 1000), "lift": (2, 1000)}  # of the held-out test set
 K = 3
