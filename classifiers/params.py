@@ -24,6 +24,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"balanced_sampling": True, "class_weighting": True, "equalize": True, "image_size": None},
 }
 assert tuple(PRESETS) == get_args(Preset), "Preset names the presets"
+COMMITTEE_MAX = 8
 
 
 class TrainingError(ValueError):
@@ -94,6 +95,11 @@ class TrainParams(Params):
     noise_robustness: study(float, 0, paper=PAPER_NOISE_SIGMAS) = Field(  # type: ignore[valid-type]
         None, description="also test with Gaussian noise sigma 0, 0.05, 0.15, 0.30, 2.0 (true) or the sigmas given")
     noise_seed: int = Field(42, ge=0, le=2**31 - 1)
+    # query by committee (active learning): the artifact's own network on the training split and committee - 1
+    # more (seeds seed + 1, ..., each on a bootstrap sample of the split), stored beside its weights; their
+    # disagreement ranks frames (classifiers.uncertainty.disagreement)
+    committee: int = Field(1, ge=1, le=COMMITTEE_MAX, description="networks in all for query by committee; 1: the "
+                                                                   "network alone")
     latency_runs: int = Field(200, ge=0, le=100000, description="repetitions of the latency measurement")
     device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$", description="auto: cuda when available")
     check_every: int = Field(5, ge=1, le=100000, description="batches between should_stop() calls")

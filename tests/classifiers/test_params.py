@@ -18,7 +18,7 @@ TRAIN_DEFAULTS = {
     "weight_decay": 0.0, "dropout": None, "balanced_sampling": True, "class_weighting": False, "soft_labels": True,
     "prior_correction": False, "augment": True, "flip": True, "rotation": 15.0, "color_jitter": [0.2, 0.2, 0.2, 0.0],
     "equalize": True, "noise_augment": 0.0, "normalize": True, "pretrained_weights": None, "data_efficiency": None,
-    "noise_robustness": None, "noise_seed": 42, "latency_runs": 200, "device": "auto", "check_every": 5,
+    "noise_robustness": None, "noise_seed": 42, "committee": 1, "latency_runs": 200, "device": "auto", "check_every": 5,
     "preset": None,
 }
 LORA_DEFAULTS = {
