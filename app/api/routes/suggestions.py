@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Depends, Query
 from pydantic import BaseModel, Field
 from sqlmodel import select
 
@@ -33,6 +33,7 @@ from app.services import difficulty_suggestions as difficulty_service
 from app.services import suggestions as suggestion_service
 from app.services.errors import NotFound
 from app.services.labels import check_may_label
+from app.services.projects import get_project
 
 router = APIRouter(prefix="/api", tags=["suggestions"], responses=errors(401, 403, 404))
 _AS_IS = {"response_model_exclude_unset": True}
@@ -162,9 +163,18 @@ class DifficultyImport(BaseModel):
                                        "such as C+) -> project letter; default L -> L, H -> H")
 
 
+def _known_project(project: ProjectName, user: ResearcherUser, db: DbDep) -> str:
+    """The project's name once the caller is a researcher and it exists: an unknown project is a 404 before the
+    body is validated (a dependency runs before the body is read)."""
+    with db.read() as session:
+        get_project(session, project)
+    return project
+
+
 @router.post("/projects/{project}/suggester/difficulty", response_model=DifficultyImportPublic,
              responses=errors(422), **_AS_IS)
-def import_difficulty(project: ProjectName, body: DifficultyImport, user: ResearcherUser, db: DbDep) -> dict:
+def import_difficulty(project: Annotated[str, Depends(_known_project)], user: ResearcherUser, db: DbDep,
+                      body: DifficultyImport) -> dict:
     """Make the policy's difficulty labels the project's suggester: rows matched to frames by episode name and
     step, confidence = the seeds' share for the label; a suggester artifact is detached. 422 for a file of
     another env, one with no matching frame, or labels the project cannot name."""
