@@ -4,7 +4,8 @@ SQLite and on PostgreSQL, with one or several server processes (`--workers`).
 Two modes, one command each:
 
     # the closed loop of issue 23: each annotator repeats GET next -> GET the frame's image -> PUT vote for
-    # --duration seconds; every (db, workers, annotators, think) point; bench/out/labelling_loop.json + .md
+    # --duration seconds; every (db, workers, annotators, think) point; bench/out/labelling_loop.json + .md;
+    # the annotators are coroutines of bench/loadgen.py (`--client threads`: a thread and an httpx client each)
     .venv/bin/python bench/labelling_load.py --duration 20 [--annotators 1,10,50] [--think 0,1]
                                              [--db sqlite,postgres] [--workers 1,2] [--frames 3000]
 
@@ -527,11 +528,19 @@ def _process_cpu() -> float:
 
 
 def loop_point(server: Server, db, tokens: dict[str, str], annotators: int, think: float, duration: float,  # type: ignore[no-untyped-def]
-               seed: int, history: list[AnnotatorLog], k: int) -> dict:
-    """One point of the closed loop on a running server; `history` collects every log of that server's run."""
+               seed: int, history: list[AnnotatorLog], k: int, client: str = "async") -> dict:
+    """One point of the closed loop on a running server; `history` collects every log of that server's run.
+    `client`: "async" (bench/loadgen.py, one event loop) or "threads" (a thread and an httpx client each)."""
+    from bench import loadgen
+
     subset = dict(list(tokens.items())[:annotators])
     load_before, cpu0, client0 = load_average(), server.cpu_seconds(), _process_cpu()
-    logs, wall = run_annotators(server.url, "load", subset, think=think, seed=seed, flow="loop", duration=duration)
+    if client == "async":
+        logs = [AnnotatorLog(name) for name in subset]
+        wall = loadgen.run_loop(server.url, "load", subset, logs, "INGCE", think, seed, duration)
+    else:
+        logs, wall = run_annotators(server.url, "load", subset, think=think, seed=seed, flow="loop",
+                                    duration=duration)
     cpu, client = server.cpu_seconds() - cpu0, _process_cpu() - client0
     load_after = load_average()
     history.extend(logs)
@@ -539,7 +548,7 @@ def loop_point(server: Server, db, tokens: dict[str, str], annotators: int, thin
     n_requests = len(lat["next"]) + len(lat["image"]) + len(lat["vote"])
     n_loops = len(lat["loop"])
     return {
-        "annotators": annotators, "think_s": think, "duration_s": duration, "wall_s": round(wall, 2),
+        "annotators": annotators, "think_s": think, "duration_s": duration, "wall_s": round(wall, 2), "client": client,
         "loops": n_loops, "loops_per_s": round(n_loops / wall, 1), "requests": n_requests,
         "loop": percentiles(lat["loop"]), "next": percentiles(lat["next"]), "image": percentiles(lat["image"]),
         "vote": percentiles(lat["vote"]),
@@ -554,7 +563,7 @@ def loop_point(server: Server, db, tokens: dict[str, str], annotators: int, thin
 
 def bench_loop(kind: str, workers_list: list[int], annotators_list: list[int], thinks: list[float],
                duration: float, frames: int, image_size: int = 256, k: int = 3,
-               on_row: Callable[[dict], None] | None = None) -> list[dict]:
+               on_row: Callable[[dict], None] | None = None, client: str = "async") -> list[dict]:
     """Every (workers, think, annotators) point of one database kind; one server per workers count. `on_row`
     sees each row as soon as it is measured (the command writes its files after every point)."""
     import dataclasses
@@ -583,7 +592,8 @@ def bench_loop(kind: str, workers_list: list[int], annotators_list: list[int], t
                         for think in thinks:
                             for n in annotators_list:
                                 print(f"{kind}: --workers {workers}, {n} annotators, think {think} s ...", flush=True)
-                                row = loop_point(server, db, tokens, n, think, duration, len(rows), history, k)
+                                row = loop_point(server, db, tokens, n, think, duration, len(rows), history, k,
+                                                 client)
                                 rows.append({"db": kind, "workers": workers, "frames": frames, "k": k,
                                              "image_files": files, **row})
                                 if on_row is not None:
@@ -675,17 +685,18 @@ def _pp(stats: dict) -> str:
 def loop_table(rows: list[dict], command: str) -> str:
     image = rows[0]["image_files"] if rows else {}
     lines = [
-        f"Closed loop (GET next, GET image, PUT vote), `{command}`: each annotator a thread with its own token and "
-        f"connection, k={rows[0]['k'] if rows else 3}, {rows[0]['frames'] if rows else 0} frames "
+        f"Closed loop (GET next, GET image, PUT vote), `{command}`: each annotator its own token and keep-alive "
+        f"connection ({'one event loop, bench/loadgen.py' if rows and rows[0].get('client') == 'async' else 'a thread and an httpx client each'}), "
+        f"k={rows[0]['k'] if rows else 3}, {rows[0]['frames'] if rows else 0} frames "
         f"({image.get('format')}, mean {image.get('mean_bytes')} bytes), `dasip serve --no-worker --workers N`, "
         f"server and load generator on this machine ({os.cpu_count()} cores, shared). loop = the three requests "
         "(think time excluded); CPU ms/req = the server's processes' CPU per request; cores = server CPU seconds "
-        "per second; load = the 1-minute load average before/after; violations: frames over k / an annotator "
+        "per second (client: the load generator's); load = the 1-minute load average before/after; violations: frames over k / an annotator "
         "twice on a frame (stored or handed) / votes lost or unacknowledged / errors.",
         "",
         "| DB | workers | annotators | think s | loops/s | loop p50/p99 ms | next p99 | image p99 | vote p99 "
-        "| CPU ms/req | server cores | load | over k | twice | lost | errors |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| CPU ms/req | server cores | client cores | load | over k | twice | lost | errors |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         v = r["violations"]
@@ -693,7 +704,7 @@ def loop_table(rows: list[dict], command: str) -> str:
         lines.append(
             f"| {r['db']} | {r['workers']} | {r['annotators']} | {r['think_s']} | {r['loops_per_s']}{dry} "
             f"| {_pp(r['loop'])} | {r['next']['p99_ms']} | {r['image']['p99_ms']} | {r['vote']['p99_ms']} "
-            f"| {r['server_cpu_ms_per_request']} | {r['server_cores_busy']} "
+            f"| {r['server_cpu_ms_per_request']} | {r['server_cores_busy']} | {r.get('client_cores_busy', '–')} "
             f"| {r['load_average_before'][0]}/{r['load_average_after'][0]} | {v['frames_over_k']} "
             f"| {v['annotator_twice'] + v['handed_twice']} | {v['lost'] + v['unacknowledged']} | {v['errors']} |"
         )
@@ -749,6 +760,8 @@ def main() -> None:
     ap.add_argument("--workers", default=None, help="comma-separated server process counts (default: 1,2 in "
                     "the loop, 1 draining)")
     ap.add_argument("--image-size", type=int, default=256, help="frame side in pixels (the loop)")
+    ap.add_argument("--client", choices=("async", "threads"), default="async",
+                    help="the loop's load generator: async (bench/loadgen.py, light) or threads (httpx per thread)")
     ap.add_argument("--cpu", type=int, default=0, help="LOOPS: instead, the server's CPU per next, image and "
                     "vote request in this process (no HTTP server), over LOOPS loops; bench/out/labelling_cpu.*")
     ap.add_argument("--profile", type=int, default=0, help="with --cpu: also cProfile's heaviest N functions")
@@ -784,7 +797,8 @@ def main() -> None:
             _write("labelling_loop", rows, loop_table(rows, command))
 
         for kind in args.db.split(","):
-            bench_loop(kind, workers, annotators, thinks, args.duration, frames, args.image_size, on_row=keep)
+            bench_loop(kind, workers, annotators, thinks, args.duration, frames, args.image_size, on_row=keep,
+                       client=args.client)
         print(loop_table(rows, command))
         return
     flows = args.flow.split(",")

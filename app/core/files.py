@@ -1,4 +1,5 @@
-"""Writing files and folders so that a reader sees the whole thing or nothing (temporary name, then rename).
+"""Writing files and folders so that a reader sees the whole thing or nothing (temporary name, then rename), and
+reading a small file on the event loop when the page cache already holds it.
 
 The app writes through the policy library's helper (`policy.atomic`: ``atomic_path`` gives a hidden temporary
 path beside the destination and renames it over the destination when the block succeeds); classifiers keeps
@@ -8,14 +9,40 @@ its own copy because the two libraries share no code. This module adds what only
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 from typing import Any
 
 from policy.atomic import atomic_path, swap_in, temp_beside, write_text_atomic
 
-__all__ = ["atomic_path", "copy_folder", "move_folder", "swap_in", "temp_beside", "write_bytes_atomic",
-           "write_json_atomic", "write_text_atomic"]
+__all__ = ["atomic_path", "copy_folder", "move_folder", "read_if_cached", "swap_in", "temp_beside",
+           "write_bytes_atomic", "write_json_atomic", "write_text_atomic"]
+CACHED_READ_MAX = 1 << 20  # larger files go to the thread pool anyway
+
+
+def read_if_cached(path: Path) -> bytes | None:
+    """The whole file if the page cache holds all of it, else None (the caller reads it in a thread).
+
+    `preadv` with RWF_NOWAIT (Linux 4.14+) answers EAGAIN instead of waiting for the disk, so an event loop can
+    serve a hot file without a thread-pool round trip and never stalls on a cold one. Raises OSError (e.g.
+    FileNotFoundError) as open() would; None also where the flag is not supported."""
+    flag = getattr(os, "RWF_NOWAIT", None)
+    if flag is None:
+        return None
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        size = os.fstat(fd).st_size
+        if size > CACHED_READ_MAX:
+            return None
+        buf = bytearray(size)
+        try:
+            n = os.preadv(fd, [buf], 0, flag) if size else 0
+        except (BlockingIOError, OSError):  # not cached (EAGAIN), or a file system without the flag
+            return None
+        return bytes(buf) if n == size else None
+    finally:
+        os.close(fd)
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field
+from starlette.responses import JSONResponse
 
 
 class Public(BaseModel):
@@ -23,6 +24,14 @@ class Ok(Public):
     """An action that has nothing else to say."""
 
     ok: bool = True
+
+
+def as_declared(payload: dict[str, Any]) -> JSONResponse:
+    """A hot route's answer (next, vote), sent as the service built it. FastAPI would validate it against the
+    route's response model again and encode it twice; these payloads are built key by key to that model (the
+    schemathesis fuzz checks every answer against the OpenAPI schema), and the labelling loop pays for each
+    step on every request."""
+    return JSONResponse(payload)
 
 
 # Times leave the services as ISO 8601 text (UTC); they are declared as text so they are sent unchanged.

@@ -22,10 +22,10 @@ from app.models import Consensus, ConsensusStatus, Episode, Frame, FrameSlot, Le
 from app.services.consensus import Rule, describe_rule
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.labels import letters
+from app.services.project_reads import PROJECT_NAME_RE
 from app.services.stuck import project_annotators
 from app.services.votes import effective_k, recompute_consensus_in
 
-PROJECT_NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 MAX_K = 16
 
 # The paper's six difficulty categories, with the descriptions of its appendix "Difficulty Categories".

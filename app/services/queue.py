@@ -19,6 +19,7 @@ from sqlalchemy import and_, bindparam, exists, func, text
 from sqlmodel import Session, select
 
 from app.core.db import Database
+from app.core.prepared import Prepared
 from app.models import (
     Consensus,
     Episode,
@@ -36,8 +37,9 @@ from app.models import (
 )
 from app.services.errors import NotFound
 from app.services.labels import check_may_label
+from app.services.project_reads import read_project
 from app.services.projects import get_project
-from app.services.suggestions import for_annotator, get_suggester
+from app.services.suggestions import for_annotator, queue_setting
 from app.services.votes import (
     FrameRow,
     VoteResult,
@@ -84,7 +86,7 @@ _OPEN_TO_USER = (
     _frame_t.c.n_votes + _OTHERS_LEASING < func.coalesce(_frame_t.c.k_override, bindparam("k")),
     _frame_t.c.id.not_in(bindparam("tried", expanding=True)),
 )
-_CANDIDATE = (
+_CANDIDATE = Prepared(
     select(_frame_t.c.id)
     .where(*_OPEN_TO_USER)
     .order_by(_frame_t.c.n_votes, _frame_t.c.seq)
@@ -94,7 +96,7 @@ _CANDIDATE = (
 )
 # Active learning: the most uncertain frame first (ix_suggestion_order), its votes finished before the next
 # frame's start, so consensus labels arrive where the classifier needs them.
-_CANDIDATE_UNCERTAIN = (
+_CANDIDATE_UNCERTAIN = Prepared(
     select(_frame_t.c.id)
     .select_from(_sugg_t.join(_frame_t, _frame_t.c.id == _sugg_t.c.frame_id))
     .where(_sugg_t.c.project_id == bindparam("project"), _sugg_t.c.source == bindparam("source"), *_OPEN_TO_USER)
@@ -104,7 +106,7 @@ _CANDIDATE_UNCERTAIN = (
 )
 # Query by committee: the frame the committee disagrees on most first (ix_suggestion_disagreement); frames whose
 # suggester had no committee have no disagreement and are left to the breadth-first candidate.
-_CANDIDATE_DISPUTED = (
+_CANDIDATE_DISPUTED = Prepared(
     select(_frame_t.c.id)
     .select_from(_sugg_t.join(_frame_t, _frame_t.c.id == _sugg_t.c.frame_id))
     .where(_sugg_t.c.project_id == bindparam("project"), _sugg_t.c.source == bindparam("source"),
@@ -113,31 +115,34 @@ _CANDIDATE_DISPUTED = (
     .limit(1)
     .with_for_update(skip_locked=True, of=_frame_t)
 )
-_MY_LEASES = (
+_MY_LEASES = Prepared(
     select(_lease_t.c.frame_id, _lease_t.c.expires_at)
     .where(_lease_t.c.user_id == bindparam("user"), _lease_t.c.project_id == bindparam("project"))
     .order_by(_lease_t.c.expires_at)
 )
-_EXTEND_LEASE = (
+_EXTEND_LEASE = Prepared(
     _lease_t.update()
     .where(_lease_t.c.frame_id == bindparam("f"), _lease_t.c.user_id == bindparam("u"))
     .values(expires_at=bindparam("until", type_=_lease_t.c.expires_at.type))
 )
-_DROP_LEASE = _lease_t.delete().where(_lease_t.c.frame_id == bindparam("f"), _lease_t.c.user_id == bindparam("u"))
-_MY_VOTES_AMONG = select(_vote_t.c.frame_id, _vote_t.c.label).where(
-    _vote_t.c.user_id == bindparam("user"), _vote_t.c.frame_id.in_(bindparam("frames", expanding=True))
+_DROP_LEASE = Prepared(
+    _lease_t.delete().where(_lease_t.c.frame_id == bindparam("f"), _lease_t.c.user_id == bindparam("u"))
+)
+_MY_VOTES_AMONG = Prepared(
+    select(_vote_t.c.frame_id, _vote_t.c.label).where(
+        _vote_t.c.user_id == bindparam("user"), _vote_t.c.frame_id.in_(bindparam("frames", expanding=True)))
 )
 
 
 def _candidate(session: Session, project: Project, user_id: int, now: dt.datetime, tried: list[int]) -> int | None:
     params = {"project": project.id, "k": project.k, "user": user_id, "now": now, "tried": tried or [-1]}
-    setting = get_suggester(session, project)
-    if setting.queue_order != QueueOrder.breadth_first.value:
+    setting = queue_setting(session, project.id)
+    if setting is not None and setting.queue_order != QueueOrder.breadth_first.value:
         stmt = _CANDIDATE_DISPUTED if setting.queue_order == QueueOrder.disagreement.value else _CANDIDATE_UNCERTAIN
-        found = session.connection().execute(stmt, {**params, "source": setting.source}).scalar()
+        found = stmt.run(session, {**params, "source": setting.source}).scalar()
         if found is not None:
             return found
-    return session.connection().execute(_CANDIDATE, params).scalar()
+    return _CANDIDATE.run(session, params).scalar()
 
 
 def next_frame(
@@ -147,7 +152,7 @@ def next_frame(
     `with_progress` adds the annotator's progress (counted inside the same transaction)."""
 
     def tx(session: Session) -> dict[str, Any] | None:
-        project = get_project(session, project_name)
+        project = read_project(session, project_name)
         check_may_label(project, user_id)
         return lease_next(db, session, project, user_id, lease_s, with_progress=with_progress)
 
@@ -169,13 +174,12 @@ def lease_next(
         return out
 
     session.flush()  # anything an ORM caller left pending must be seen by the queries below (usually nothing)
-    conn = session.connection()
-    for frame_id, until in conn.execute(_MY_LEASES, {"user": user_id, "project": project.id}).all():
+    for frame_id, until in _MY_LEASES.run(session, {"user": user_id, "project": project.id}).all():
         if until > now:
             state = load_state(session, frame_id, project)
-            conn.execute(_EXTEND_LEASE, {"f": frame_id, "u": user_id, "until": expires})
+            _EXTEND_LEASE.run(session, {"f": frame_id, "u": user_id, "until": expires})
             return _payload(state.frame)
-        conn.execute(_DROP_LEASE, {"f": frame_id, "u": user_id})
+        _DROP_LEASE.run(session, {"f": frame_id, "u": user_id})
     tried: list[int] = []
     for _ in range(20):
         frame_id = _candidate(session, project, user_id, now, tried)
@@ -246,7 +250,7 @@ def frame_payload(
     pos = next(i for i, (fid, _) in enumerate(around) if fid == frame.id)
     window = around[max(0, pos - NEIGHBOURS) : pos + NEIGHBOURS + 1]
     my_votes = dict(
-        session.connection().execute(_MY_VOTES_AMONG, {"user": user_id, "frames": [fid for fid, _ in window]}).all()
+        _MY_VOTES_AMONG.run(session, {"user": user_id, "frames": [fid for fid, _ in window]}).all()
     )
     suggestion, after_vote = for_annotator(session, project, frame.id, my_votes.get(frame.id))
     return {
@@ -281,7 +285,7 @@ def progress(db: Database, user_id: int, project_name: str) -> dict[str, Any]:
 # frames (a covering-index count) minus the ones this annotator voted or skipped: written as joins, SQLite's
 # planner scanned every frame of the project instead, ~20 ms a call at 20,000 frames on this machine. Frames whose
 # k a researcher lowered are few: the second count reads only them (the partial covering index ix_frame_lowered).
-_PROGRESS = text(
+_PROGRESS = Prepared(text(
     """
     SELECT
       (SELECT count(*) FROM vote v WHERE v.user_id = :user
@@ -299,14 +303,14 @@ _PROGRESS = text(
       (SELECT count(*) FROM skip s WHERE s.user_id = :user
          AND EXISTS (SELECT 1 FROM frame f WHERE f.id = s.frame_id AND f.project_id = :project))
     """
-).bindparams(bindparam("today", type_=Vote.__table__.c.created_at.type))
+).bindparams(bindparam("today", type_=Vote.__table__.c.created_at.type)))
 
 
 def progress_in(session: Session, project: Project, user_id: int) -> dict[str, Any]:
     """`progress` inside the caller's session (one query)."""
     today = utcnow().replace(hour=0, minute=0, second=0, microsecond=0)
-    done, done_today, remaining, skipped = session.connection().execute(
-        _PROGRESS, {"user": user_id, "project": project.id, "k": project.k, "today": today}
+    done, done_today, remaining, skipped = _PROGRESS.run(
+        session, {"user": user_id, "project": project.id, "k": project.k, "today": today}
     ).one()
     return {"done_today": done_today, "done": done, "remaining": remaining, "skipped": skipped}
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 import csv
 from collections import Counter, defaultdict
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,7 @@ from sqlmodel import Session, select
 from app.core.config import Settings
 from app.core.db import Database
 from app.core.files import atomic_path
+from app.core.prepared import Prepared
 from app.models import (
     UNSURE,
     Artifact,
@@ -72,6 +74,32 @@ def stored_suggester(session: Session, project: Project) -> Suggester | None:
     if project.id not in seen:
         seen[project.id] = session.get(Suggester, project.id)
     return seen[project.id]
+
+
+@dataclass(frozen=True)
+class QueueSetting:
+    """What the queue and the labelling page read of a project's suggester on every `next`."""
+
+    source: str
+    display: str
+    queue_order: str
+
+
+_QUEUE_SETTING = Prepared(
+    select(Suggester.__table__.c.source, Suggester.__table__.c.display, Suggester.__table__.c.queue_order).where(
+        Suggester.__table__.c.project_id == bindparam("project"))
+)
+
+
+def queue_setting(session: Session, project_id: int) -> QueueSetting | None:
+    """The stored suggester's source, display and queue order (None: no suggester set), read once per
+    transaction with one plain statement: loading the ORM row, or building the defaults, costs more than `next`'s
+    own queries."""
+    seen = session.info.setdefault("queue_setting", {})
+    if project_id not in seen:
+        row = _QUEUE_SETTING.run(session, {"project": project_id}).first()
+        seen[project_id] = QueueSetting(*row) if row is not None else None
+    return seen[project_id]
 
 
 def get_suggester(session: Session, project: Project) -> Suggester:
@@ -322,11 +350,20 @@ def _predictor(folder: Path) -> tuple[Callable[[list[np.ndarray]], np.ndarray], 
 
 
 def suggestion_dict(row: Suggestion) -> dict[str, Any]:
-    return {"label": row.label, "confidence": row.confidence, "margin": row.margin, "source": row.source,
-            "artifact_id": row.artifact_id, "machine": True}
+    return _suggestion_fields(row.label, row.confidence, row.margin, row.source, row.artifact_id)
 
 
-_ONE = select(Suggestion).where(Suggestion.frame_id == bindparam("frame"), Suggestion.source == bindparam("source"))
+def _suggestion_fields(label: str, confidence: float, margin: float, source: str, artifact_id: str | None,
+                       ) -> dict[str, Any]:
+    return {"label": label, "confidence": confidence, "margin": margin, "source": source,
+            "artifact_id": artifact_id, "machine": True}
+
+
+_sugg_t = Suggestion.__table__
+_ONE = Prepared(
+    select(_sugg_t.c.label, _sugg_t.c.confidence, _sugg_t.c.margin, _sugg_t.c.source, _sugg_t.c.artifact_id).where(
+        _sugg_t.c.frame_id == bindparam("frame"), _sugg_t.c.source == bindparam("source"))
+)
 
 
 def for_annotator(session: Session, project: Project, frame_id: int, my_vote: str | None,
@@ -334,15 +371,15 @@ def for_annotator(session: Session, project: Project, frame_id: int, my_vote: st
     """(the frame's suggestion as the labelling page may show it to this annotator, or None; whether one is
     waiting to be shown after the vote). The label itself never reaches an annotator before their vote unless
     the project shows suggestions before votes."""
-    setting = stored_suggester(session, project)
+    setting = queue_setting(session, project.id)
     if setting is None or setting.display == SuggestionDisplay.hidden.value:
         return None, False
-    row = session.exec(_ONE, params={"frame": frame_id, "source": setting.source}).first()
+    row = _ONE.run(session, {"frame": frame_id, "source": setting.source}).first()
     if row is None:
         return None, False
     if setting.display == SuggestionDisplay.after.value and my_vote is None:
         return None, True
-    return {**suggestion_dict(row), "display": setting.display}, False
+    return {**_suggestion_fields(*row), "display": setting.display}, False
 
 
 def list_suggestions(db: Database, project_name: str, *, limit: int = 500, order: str = "uncertainty",

@@ -17,6 +17,7 @@ from sqlalchemy import bindparam, or_
 from sqlmodel import Session, select
 
 from app.core.db import Database
+from app.core.prepared import Prepared
 from app.models import (
     Consensus,
     Episode,
@@ -33,6 +34,7 @@ from app.models import (
 from app.services import consensus as consensus_rules
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.labels import check_label, check_may_label, letters
+from app.services.project_reads import read_project_by_id
 
 
 @dataclass(frozen=True)
@@ -113,7 +115,7 @@ class FrameState:
     leases: list[LeaseRow]
 
 
-_LOCK_FRAME = (
+_LOCK_FRAME = Prepared(
     select(
         _frame_t.c.id, _frame_t.c.project_id, _frame_t.c.episode_id, _frame_t.c.index, _frame_t.c.width,
         _frame_t.c.height, _frame_t.c.n_votes, _frame_t.c.k_override, _cons_t.c.frame_id.label("has_consensus"),
@@ -123,27 +125,35 @@ _LOCK_FRAME = (
     .where(_frame_t.c.id == bindparam("frame"))
     .with_for_update(of=_frame_t)
 )
-_FRAME_VOTES = select(_vote_t.c.user_id, _vote_t.c.slot, _vote_t.c.label, _vote_t.c.mode).where(
-    _vote_t.c.frame_id == bindparam("frame")
+_FRAME_VOTES = Prepared(
+    select(_vote_t.c.user_id, _vote_t.c.slot, _vote_t.c.label, _vote_t.c.mode).where(
+        _vote_t.c.frame_id == bindparam("frame"))
 )
-_FRAME_LEASES = select(_lease_t.c.user_id, _lease_t.c.slot, _lease_t.c.expires_at).where(
-    _lease_t.c.frame_id == bindparam("frame")
+_FRAME_LEASES = Prepared(
+    select(_lease_t.c.user_id, _lease_t.c.slot, _lease_t.c.expires_at).where(_lease_t.c.frame_id == bindparam("frame"))
 )
-_INSERT_VOTE = _vote_t.insert()
-_CHANGE_VOTE = (
+_INSERT_VOTE = Prepared(_vote_t.insert())
+_CHANGE_VOTE = Prepared(
     _vote_t.update()
     .where(_vote_t.c.frame_id == bindparam("f"), _vote_t.c.user_id == bindparam("u"))
     .values(label=bindparam("new_label"), mode=bindparam("new_mode"),
             updated_at=bindparam("at", type_=_vote_t.c.updated_at.type))
 )
-_DELETE_VOTE = _vote_t.delete().where(_vote_t.c.frame_id == bindparam("f"), _vote_t.c.user_id == bindparam("u"))
-_INSERT_EVENT = _event_t.insert()
-_INSERT_LEASE = _lease_t.insert()
-_DELETE_MY_LEASE = _lease_t.delete().where(_lease_t.c.frame_id == bindparam("f"), _lease_t.c.user_id == bindparam("u"))
-_DELETE_MY_LEASE_OR_SLOT = _lease_t.delete().where(
-    _lease_t.c.frame_id == bindparam("f"), or_(_lease_t.c.user_id == bindparam("u"), _lease_t.c.slot == bindparam("s"))
+_DELETE_VOTE = Prepared(
+    _vote_t.delete().where(_vote_t.c.frame_id == bindparam("f"), _vote_t.c.user_id == bindparam("u"))
 )
-_UPDATE_CONSENSUS = (
+_INSERT_EVENT = Prepared(_event_t.insert())
+_INSERT_LEASE = Prepared(_lease_t.insert())
+_DELETE_MY_LEASE = Prepared(
+    _lease_t.delete().where(_lease_t.c.frame_id == bindparam("f"), _lease_t.c.user_id == bindparam("u"))
+)
+_DELETE_MY_LEASE_OR_SLOT = Prepared(
+    _lease_t.delete().where(
+        _lease_t.c.frame_id == bindparam("f"),
+        or_(_lease_t.c.user_id == bindparam("u"), _lease_t.c.slot == bindparam("s")),
+    )
+)
+_UPDATE_CONSENSUS = Prepared(
     _cons_t.update()
     .where(_cons_t.c.frame_id == bindparam("f"))
     .values(
@@ -151,28 +161,29 @@ _UPDATE_CONSENSUS = (
         updated_at=bindparam("v_updated_at", type_=_cons_t.c.updated_at.type),
     )
 )
-_INSERT_CONSENSUS = _cons_t.insert()
-_SET_FRAME_VOTES = _frame_t.update().where(_frame_t.c.id == bindparam("f")).values(n_votes=bindparam("n"))
-_HAS_SKIP = select(_skip_t.c.user_id).where(_skip_t.c.user_id == bindparam("u"), _skip_t.c.frame_id == bindparam("f"))
-_INSERT_SKIP = _skip_t.insert()
+_INSERT_CONSENSUS = Prepared(_cons_t.insert())
+_SET_FRAME_VOTES = Prepared(
+    _frame_t.update().where(_frame_t.c.id == bindparam("f")).values(n_votes=bindparam("n"))
+)
+_HAS_SKIP = Prepared(
+    select(_skip_t.c.user_id).where(_skip_t.c.user_id == bindparam("u"), _skip_t.c.frame_id == bindparam("f"))
+)
+_INSERT_SKIP = Prepared(_skip_t.insert())
 
 
 def load_state(session: Session, frame_id: int, project: Project | None = None) -> FrameState:
     """Lock the frame row (PostgreSQL; SQLite's BEGIN IMMEDIATE already excludes other writers) and read its
     project, consensus, votes and leases. Every change of a frame's votes or leases holds this lock."""
-    conn = session.connection()
     params = {"frame": frame_id}
-    row = conn.execute(_LOCK_FRAME, params).first()
+    row = _LOCK_FRAME.run(session, params).first()
     if row is None:
         raise NotFound(f"no frame with id {frame_id}")
-    m = row._mapping
-    frame = FrameRow(m["id"], m["project_id"], m["episode_id"], m["index"], m["width"], m["height"], m["n_votes"],
-                     m["k_override"])
-    cons = ConsensusRow(*(m[f"c_{name}"] for name in _CONSENSUS_COLS)) if m["has_consensus"] is not None else None
+    frame = FrameRow(*row[:8])  # the columns of _LOCK_FRAME in order: the frame's, then the consensus's
+    cons = ConsensusRow(*row[9:]) if row[8] is not None else None
     if project is None or project.id != frame.project_id:
-        project = session.get(Project, frame.project_id)
-    votes = [VoteRow(*r) for r in conn.execute(_FRAME_VOTES, params)]
-    leases = [LeaseRow(*r) for r in conn.execute(_FRAME_LEASES, params)]
+        project = read_project_by_id(session, frame.project_id)
+    votes = [VoteRow(*r) for r in _FRAME_VOTES.run(session, params)]
+    leases = [LeaseRow(*r) for r in _FRAME_LEASES.run(session, params)]
     return FrameState(frame, project, cons, votes, leases)
 
 
@@ -210,18 +221,15 @@ def release(session: Session, state: FrameState, user_id: int, slot: int | None 
     gone = [x for x in state.leases if x.user_id == user_id or x.slot == slot]
     if gone:
         if slot is None:
-            session.connection().execute(_DELETE_MY_LEASE, {"f": state.frame.id, "u": user_id})
+            _DELETE_MY_LEASE.run(session, {"f": state.frame.id, "u": user_id})
         else:
-            session.connection().execute(_DELETE_MY_LEASE_OR_SLOT, {"f": state.frame.id, "u": user_id, "s": slot})
+            _DELETE_MY_LEASE_OR_SLOT.run(session, {"f": state.frame.id, "u": user_id, "s": slot})
         state.leases = [x for x in state.leases if x not in gone]
 
 
 def add_lease(session: Session, state: FrameState, user_id: int, slot: int, expires_at: dt.datetime) -> None:
-    session.connection().execute(
-        _INSERT_LEASE,
-        {"frame_id": state.frame.id, "slot": slot, "user_id": user_id, "project_id": state.frame.project_id,
-         "expires_at": expires_at},
-    )
+    _INSERT_LEASE.run(session, {"frame_id": state.frame.id, "slot": slot, "user_id": user_id,
+                                "project_id": state.frame.project_id, "expires_at": expires_at})
     state.leases.append(LeaseRow(user_id, slot, expires_at))
 
 
@@ -234,25 +242,19 @@ def refresh_consensus(session: Session, state: FrameState) -> ConsensusRow:
     res = consensus_rules.resolve([v.label for v in state.votes], frame_k(state), adjudicated,
                                   project.consensus_rule, project.min_share, rejected)
     now = utcnow()
-    conn = session.connection()
     if row is None:
         row = state.consensus = ConsensusRow(res.status, res.label, res.method, res.counts, res.n_votes, res.n_unsure,
                                              None, None, None, None)
-        conn.execute(
-            _INSERT_CONSENSUS,
-            {"frame_id": frame.id, "project_id": frame.project_id, "updated_at": now,
-             **{name: getattr(row, name) for name in _CONSENSUS_COLS}},
-        )
+        _INSERT_CONSENSUS.run(session, {"frame_id": frame.id, "project_id": frame.project_id, "updated_at": now,
+                                        **{name: getattr(row, name) for name in _CONSENSUS_COLS}})
     else:
         row.status, row.label, row.method = res.status, res.label, res.method
         row.counts, row.n_votes, row.n_unsure = res.counts, res.n_votes, res.n_unsure
-        conn.execute(
-            _UPDATE_CONSENSUS,
-            {"f": frame.id, "v_updated_at": now, **{f"v_{name}": getattr(row, name) for name in _CONSENSUS_COLS}},
-        )
+        _UPDATE_CONSENSUS.run(session, {"f": frame.id, "v_updated_at": now,
+                                        **{f"v_{name}": getattr(row, name) for name in _CONSENSUS_COLS}})
     if frame.n_votes != len(state.votes):
         frame.n_votes = len(state.votes)
-        conn.execute(_SET_FRAME_VOTES, {"f": frame.id, "n": frame.n_votes})
+        _SET_FRAME_VOTES.run(session, {"f": frame.id, "n": frame.n_votes})
     return row
 
 
@@ -270,11 +272,8 @@ def consensus_dict(row: Consensus | ConsensusRow | None, project: Project) -> di
 
 
 def _event(session: Session, frame: FrameRow, user_id: int, old: str | None, new: str | None, mode: str, at) -> None:
-    session.connection().execute(
-        _INSERT_EVENT,
-        {"project_id": frame.project_id, "frame_id": frame.id, "user_id": user_id, "old_label": old,
-         "new_label": new, "mode": mode, "at": at},
-    )
+    _INSERT_EVENT.run(session, {"project_id": frame.project_id, "frame_id": frame.id, "user_id": user_id,
+                                "old_label": old, "new_label": new, "mode": mode, "at": at})
 
 
 def _apply(session: Session, state: FrameState, user_id: int, label: str, mode: str, now: dt.datetime) -> str:
@@ -285,20 +284,15 @@ def _apply(session: Session, state: FrameState, user_id: int, label: str, mode: 
         if existing.label == label:
             return "same"
         _event(session, frame, user_id, existing.label, label, mode, now)
-        session.connection().execute(
-            _CHANGE_VOTE, {"f": frame.id, "u": user_id, "new_label": label, "new_mode": mode, "at": now}
-        )
+        _CHANGE_VOTE.run(session, {"f": frame.id, "u": user_id, "new_label": label, "new_mode": mode, "at": now})
         existing.label, existing.mode = label, mode
         release(session, state, user_id)
         return "changed"
     slot = take_slot(session, state, user_id, now)
     if slot is None:
         return "full"
-    session.connection().execute(
-        _INSERT_VOTE,
-        {"frame_id": frame.id, "slot": slot, "user_id": user_id, "label": label, "mode": mode, "created_at": now,
-         "updated_at": now},
-    )
+    _INSERT_VOTE.run(session, {"frame_id": frame.id, "slot": slot, "user_id": user_id, "label": label, "mode": mode,
+                               "created_at": now, "updated_at": now})
     state.votes.append(VoteRow(user_id, slot, label, mode))
     _event(session, frame, user_id, None, label, mode, now)
     return "new"
@@ -334,7 +328,7 @@ def undo_vote(db: Database, user_id: int, frame_id: int) -> VoteResult:
         if vote is None:
             raise NotFound(f"you have no vote on frame {frame_id}")
         _event(session, state.frame, user_id, vote.label, None, vote.mode, now)
-        session.connection().execute(_DELETE_VOTE, {"f": frame_id, "u": user_id})
+        _DELETE_VOTE.run(session, {"f": frame_id, "u": user_id})
         state.votes.remove(vote)
         row = refresh_consensus(session, state)
         return VoteResult(frame_id, None, True, len(state.votes), consensus_dict(row, state.project))
@@ -351,9 +345,8 @@ def skip_in(session: Session, user_id: int, frame_id: int) -> FrameState:
     """`skip_frame` inside the caller's write transaction."""
     state = load_state(session, frame_id)
     check_may_label(state.project, user_id)
-    conn = session.connection()
-    if conn.execute(_HAS_SKIP, {"u": user_id, "f": frame_id}).first() is None:
-        conn.execute(_INSERT_SKIP, {"user_id": user_id, "frame_id": frame_id, "at": utcnow()})
+    if _HAS_SKIP.run(session, {"u": user_id, "f": frame_id}).first() is None:
+        _INSERT_SKIP.run(session, {"user_id": user_id, "frame_id": frame_id, "at": utcnow()})
     release(session, state, user_id)
     return state
 

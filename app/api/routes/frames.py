@@ -13,8 +13,9 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import CurrentUser, DbDep, RowId, SettingsDep
 from app.core.db import Database
+from app.core.files import read_if_cached
 from app.models import Frame, FrameReview, GoldLabel, Role
-from app.schemas.common import errors, file_response
+from app.schemas.common import as_declared, errors, file_response
 from app.schemas.frames import FrameDetail, SkipPublic, VotePublic
 from app.services import images
 from app.services import queue as queue_service
@@ -111,21 +112,24 @@ async def frame_image(frame_id: RowId, request: Request, _user: CurrentUser, db:
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
     path = images.image_path(settings.frames_dir, image_hash, ext)
-    try:  # frames are small (tens of KB): one read in the thread pool beats FileResponse's several
-        data = await run_in_threadpool(path.read_bytes)
+    try:  # frames are small (tens of KB): read on the loop from the page cache, else once in the thread pool
+        data = read_if_cached(path)
+        if data is None:
+            data = await run_in_threadpool(path.read_bytes)
     except OSError:
         raise NotFound(f"the image of frame {frame_id} is missing on the server") from None
     return Response(data, media_type=images.EXTENSIONS[ext], headers=headers)
 
 
 @router.put("/{frame_id}/vote", response_model=VotePublic, responses=_WRITE, **_AS_IS)
-def put_vote(frame_id: RowId, body: VoteBody, user: CurrentUser, db: DbDep, then_next: ThenNext = False) -> dict:
+def put_vote(frame_id: RowId, body: VoteBody, user: CurrentUser, db: DbDep,
+             then_next: ThenNext = False) -> Response:
     """Cast or change your vote (a project letter or "unsure"). 409 when the frame already has its k votes.
     With `?next=1` the answer adds `next` (a refused vote leases nothing)."""
     if not then_next:
-        return _vote_dict(vote_service.cast_vote(db, user.id, frame_id, body.label))
+        return as_declared(_vote_dict(vote_service.cast_vote(db, user.id, frame_id, body.label)))
     result, following = queue_service.vote_then_next(db, user.id, frame_id, body.label)
-    return {**_vote_dict(result), "next": following}
+    return as_declared({**_vote_dict(result), "next": following})
 
 
 @router.delete("/{frame_id}/vote", response_model=VotePublic, responses=errors(403, 409), **_AS_IS)

@@ -10,7 +10,7 @@ from sqlmodel import select
 
 from app.api.deps import MAX_ID, AdminUser, CurrentUser, DbDep, ProjectName, ResearcherUser
 from app.models import User
-from app.schemas.common import errors
+from app.schemas.common import as_declared, errors
 from app.schemas.frames import QueuedFrame
 from app.schemas.projects import (
     AgreementPublic,
@@ -152,7 +152,7 @@ def next_frame(project: ProjectName, user: CurrentUser, db: DbDep) -> Any:
     frame = queue_service.next_frame(db, user.id, project, with_progress=True)
     if frame is None:
         return Response(status_code=204)
-    return frame
+    return as_declared(frame)
 
 
 @router.get("/{project}/progress", response_model=ProgressPublic, responses=errors(404), **_AS_IS)
