@@ -528,14 +528,14 @@ def _process_cpu() -> float:
 
 
 def loop_point(server: Server, db, tokens: dict[str, str], annotators: int, think: float, duration: float,  # type: ignore[no-untyped-def]
-               seed: int, history: list[AnnotatorLog], k: int, client: str = "async") -> dict:
+               seed: int, history: list[AnnotatorLog], k: int, generator: str = "async") -> dict:
     """One point of the closed loop on a running server; `history` collects every log of that server's run.
-    `client`: "async" (bench/loadgen.py, one event loop) or "threads" (a thread and an httpx client each)."""
+    `generator`: "async" (bench/loadgen.py, one event loop) or "threads" (a thread and an httpx client each)."""
     from bench import loadgen
 
     subset = dict(list(tokens.items())[:annotators])
     load_before, cpu0, client0 = load_average(), server.cpu_seconds(), _process_cpu()
-    if client == "async":
+    if generator == "async":
         logs = [AnnotatorLog(name) for name in subset]
         wall = loadgen.run_loop(server.url, "load", subset, logs, "INGCE", think, seed, duration)
     else:
@@ -548,7 +548,7 @@ def loop_point(server: Server, db, tokens: dict[str, str], annotators: int, thin
     n_requests = len(lat["next"]) + len(lat["image"]) + len(lat["vote"])
     n_loops = len(lat["loop"])
     return {
-        "annotators": annotators, "think_s": think, "duration_s": duration, "wall_s": round(wall, 2), "client": client,
+        "annotators": annotators, "think_s": think, "duration_s": duration, "wall_s": round(wall, 2), "generator": generator,
         "loops": n_loops, "loops_per_s": round(n_loops / wall, 1), "requests": n_requests,
         "loop": percentiles(lat["loop"]), "next": percentiles(lat["next"]), "image": percentiles(lat["image"]),
         "vote": percentiles(lat["vote"]),
@@ -686,7 +686,7 @@ def loop_table(rows: list[dict], command: str) -> str:
     image = rows[0]["image_files"] if rows else {}
     lines = [
         f"Closed loop (GET next, GET image, PUT vote), `{command}`: each annotator its own token and keep-alive "
-        f"connection ({'one event loop, bench/loadgen.py' if rows and rows[0].get('client') == 'async' else 'a thread and an httpx client each'}), "
+        f"connection ({'one event loop, bench/loadgen.py' if rows and rows[0].get('generator') == 'async' else 'a thread and an httpx client each'}), "
         f"k={rows[0]['k'] if rows else 3}, {rows[0]['frames'] if rows else 0} frames "
         f"({image.get('format')}, mean {image.get('mean_bytes')} bytes), `dasip serve --no-worker --workers N`, "
         f"server and load generator on this machine ({os.cpu_count()} cores, shared). loop = the three requests "

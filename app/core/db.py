@@ -136,6 +136,14 @@ class Database:
                 time.sleep(0.002 * (attempt + 1))
         raise AssertionError("unreachable")
 
+    def without_flush_wait(self, session: Session) -> None:
+        """PostgreSQL: this transaction's COMMIT returns without waiting for its WAL record to reach the disk
+        (`synchronous_commit = off`, for this transaction only). A crash may then lose it, never corrupt
+        anything: only for writes that may be lost, such as a queue lease (the frame is offered again). SQLite
+        (WAL, synchronous=NORMAL) already commits without a sync."""
+        if not self.is_sqlite:
+            session.connection().connection.driver_connection.execute("SET LOCAL synchronous_commit TO OFF")
+
     def dispose(self) -> None:
         self.engine.dispose()
 

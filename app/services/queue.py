@@ -152,6 +152,7 @@ def next_frame(
     `with_progress` adds the annotator's progress (counted inside the same transaction)."""
 
     def tx(session: Session) -> dict[str, Any] | None:
+        db.without_flush_wait(session)  # it writes only a lease (a vote goes through vote_then_next)
         project = read_project(session, project_name)
         check_may_label(project, user_id)
         return lease_next(db, session, project, user_id, lease_s, with_progress=with_progress)
