@@ -1,14 +1,14 @@
 """Agreement and quality of a project's votes.
 
-Fleiss' kappa (statsmodels) over frames with k label votes (no "unsure"); Krippendorff's alpha (krippendorff,
-nominal) over every frame with at least two label votes; both also per label, one-vs-rest. The annotator-vs-
-annotator confusion matrix counts, for every frame, each ordered pair of different annotators' answers (so it is
-symmetric; the paper's N vs G boundary shows as a large N/G cell). Per annotator: votes, agreement with the
-consensus, agreement with the oracle phase where the source had one, votes per hour. Annotators against the
-machine suggestions and the suggester against the consensus (app.services.suggestions). Votes per minute by mode
-(frame vs episode-timeline; `mode_rates`, which GET /api/projects/{project} also serves to annotators). The
-phase-grammar check flags episodes whose consensus sequence breaks
-I -> N -> G/S/C -> E and says where.
+Fleiss' kappa (a few lines of numpy, checked against statsmodels in the tests) over frames with k label votes
+(no "unsure"); Krippendorff's alpha (krippendorff, nominal) over every frame with at least two label votes;
+both also per label, one-vs-rest. The annotator-vs-annotator confusion matrix counts, for every frame, each
+ordered pair of different annotators' answers (so it is symmetric; the paper's N vs G boundary shows as a
+large N/G cell). Per annotator: votes, agreement with the consensus, agreement with the oracle phase where the
+source had one, votes per hour. Annotators against the machine suggestions and the suggester against the
+consensus (app.services.suggestions). Votes per minute by mode (frame vs episode-timeline; `mode_rates`, which
+GET /api/projects/{project} also serves to annotators). The phase-grammar check flags episodes whose consensus
+sequence breaks I -> N -> G/S/C -> E and says where.
 """
 
 from __future__ import annotations
@@ -41,12 +41,17 @@ def _num(x: float) -> float | None:
 
 
 def fleiss(table: np.ndarray) -> float | None:
-    from statsmodels.stats.inter_rater import fleiss_kappa
+    """Fleiss' kappa of a (frames, labels) count table whose rows all sum to the same number of raters.
 
+    Computed here rather than with statsmodels: importing statsmodels loads pandas and scipy.stats (seconds on a
+    loaded machine), which the first agreement request of a server process would pay."""
     if table.shape[0] < 2 or table.sum() == 0:
         return None
+    raters = table.sum(axis=1).max()
     with np.errstate(all="ignore"):
-        return _num(fleiss_kappa(table, method="fleiss"))
+        observed = ((table * table).sum(axis=1) - raters) / (raters * (raters - 1.0))
+        expected = float(((table.sum(axis=0) / table.sum()) ** 2).sum())
+        return _num((observed.mean() - expected) / (1.0 - expected))
 
 
 def kripp(value_counts: np.ndarray) -> float | None:

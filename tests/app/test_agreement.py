@@ -3,6 +3,9 @@ votes per mode, and the simulated annotators."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import krippendorff
 import numpy as np
 from sqlmodel import select
@@ -11,7 +14,7 @@ from typer.testing import CliRunner
 
 from app.models import Frame, User
 from app.services import votes
-from app.services.agreement import grammar_breaks
+from app.services.agreement import fleiss, grammar_breaks
 from app.services.simulate import simulate_annotators
 from app.services.users import user_for_token
 from tests.support.app import client_for
@@ -54,6 +57,24 @@ def test_kappa_alpha_confusion_match_the_libraries(app, db, toy_project, tokens)
     assert {x["user"] for x in a["annotators"]} == {"a1", "a2", "a3"}
     assert all(0 <= x["agreement_with_consensus"] <= 1 and x["votes_per_hour"] > 0 for x in a["annotators"])
     assert a["votes_per_minute_by_mode"]["frame"]["votes"] == 54
+
+
+def test_fleiss_matches_statsmodels() -> None:
+    rng = np.random.default_rng(7)
+    for raters, labels in ((2, 2), (3, 6), (5, 3)):
+        table = np.stack([rng.multinomial(raters, rng.dirichlet(np.ones(labels))) for _ in range(40)]).astype(float)
+        assert fleiss(table) == round(float(fleiss_kappa(table, method="fleiss")), 4)
+    assert fleiss(np.array([[3.0, 0.0], [3.0, 0.0]])) is None  # every answer the same: kappa is undefined
+
+
+def test_agreement_numbers_load_neither_statsmodels_nor_pandas() -> None:
+    """The first agreement request of a server process must not pay for importing statsmodels (pandas and
+    scipy.stats: seconds on a loaded machine, past a client's timeout)."""
+    code = ("import sys, numpy as np; import app.main; from app.services.agreement import fleiss, kripp; "
+            "t = np.array([[2.0, 1.0], [0.0, 3.0], [3.0, 0.0]]); fleiss(t); kripp(t); "
+            "print(sorted(m for m in ('statsmodels', 'pandas', 'scipy') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300)
+    assert out.stdout.strip() == "[]"
 
 
 def test_phase_grammar_flags_where_the_order_breaks(app, db, toy_project, tokens) -> None:

@@ -34,6 +34,7 @@ from app.services import users as user_service
 from tests.support.app import make_user
 
 MAX_EXAMPLES = 10  # generated cases per operation in the fuzzing phase
+REQUEST_TIMEOUT_S = 120  # a request slower than this is a hang, not a loaded machine
 RESPONSE_CHECKS = ("status_code_conformance", "content_type_conformance", "response_schema_conformance",
                    "response_headers_conformance")
 EDGE_INTEGERS = [0, 1, 2, 2**31 - 1, 2**31, 2**53 + 1, 2**63 - 1, 2**63, 2**64, 10**20, -(2**63) - 1]
@@ -92,6 +93,9 @@ def _config(seed: int, integers: dict[str, str], *, fuzzing: bool) -> Any:
     return SchemathesisConfig.from_dict({
         "seed": seed,
         "workers": 1,
+        # schemathesis fails a request after 10 s by default; in-process on a loaded 2-core machine a cold
+        # import can take that long. A hang still fails: pytest's timeout stops the run.
+        "request-timeout": REQUEST_TIMEOUT_S,
         # Path ids mostly name the seeded objects (so requests reach the database), query integers are often
         # the edges; the fuzzer's own draws fill the rest.
         "dictionaries": {"ids": {"values": [1, 2, 3]}, "edges": {"values": EDGE_INTEGERS}},
