@@ -102,6 +102,14 @@ def wait_finished(db: Database, job_id: int, timeout: float = 180.0) -> dict[str
                     what=f"job {job_id} to finish")
 
 
+def wait_job_dir_removed(settings: Settings, job_id: int, timeout: float = 60.0) -> None:
+    """Wait for a finished job's folder to go. The executor removes it after it records the final status (the
+    folder may belong to a worker that took the job over until then), so a test that saw the status finished
+    can still find the folder for a moment, longer on a loaded machine."""
+    folder = settings.jobs_dir / str(job_id)
+    wait_for(lambda: not folder.exists(), timeout, what=f"the folder of job {job_id} to be removed")
+
+
 def log_text(db: Database, job_id: int) -> str:
     from app.jobs.service import get_job
 

@@ -10,7 +10,7 @@ import pytest
 
 from app.jobs.submit import submit_job
 from tests.support.app import client_for
-from tests.support.jobs import log_text, wait_finished, wait_for
+from tests.support.jobs import log_text, wait_finished, wait_job_dir_removed
 from tests.support.uploads import stored_state, zip_folder, zip_members
 
 
@@ -44,8 +44,7 @@ def test_a_background_upload_is_imported_by_a_job(app, db, settings, researcher,
     assert res["frames"] == 4 * 11  # steps 0, 4, ..., 36 and the last (39) of each 40-step episode
     listed = client.get("/api/projects/bg/imports").json()
     assert [(d["id"], d["frames"]) for d in listed] == [(res["dataset_id"], res["frames"])]
-    # the executor removes the job's folder (with the upload moved into it) right after the last status
-    wait_for(lambda: not (settings.jobs_dir / str(job["id"])).exists(), 30, what="the job folder to go")
+    wait_job_dir_removed(settings, job["id"])  # with the upload moved into it
     assert _uploads(settings) == []
     text = log_text(db, job["id"])
     assert "storing 44 frames" in text and "writing 4 episodes and 44 frames to the database" in text
@@ -92,7 +91,7 @@ def test_a_failed_background_import_stores_nothing(app, db, settings, researcher
     assert done["status"] == "failed"
     assert "notes" in done["error"] and str(settings.data_dir) not in done["error"]
     assert client.get("/api/projects/fresh").status_code == 404
-    wait_for(lambda: not (settings.jobs_dir / str(done["id"])).exists(), 30, what="the job folder to go")
+    wait_job_dir_removed(settings, done["id"])
     assert stored_state(db, settings) == before and _uploads(settings) == []
 
 

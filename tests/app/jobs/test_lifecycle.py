@@ -6,14 +6,15 @@ from __future__ import annotations
 
 import datetime as dt
 import re
+import threading
 
 import pytest
 from sqlmodel import select
 
-from app.jobs import queues, service
+from app.jobs import executor, queues, service
 from app.jobs.submit import submit_job
 from app.models import Artifact, Job, utcnow
-from tests.support.jobs import log_text, wait_finished, wait_for
+from tests.support.jobs import log_text, wait_finished, wait_for, wait_job_dir_removed
 
 FAST = {"epochs": 3, "latency_runs": 5}
 # Long enough to be caught mid-training; patience never stops it early.
@@ -59,7 +60,7 @@ def test_a_job_runs_through_the_queue_with_progress_and_publishes_its_artifact(d
     assert [r.id for r in rows] == [art] and rows[0].job_id == job_id and rows[0].snapshot_id == job["snapshot_id"]
     assert published(settings) == [art]
     assert job["result"]["summary"]["n"] == rows[0].metrics["n"] > 0
-    assert not (settings.jobs_dir / str(job_id)).exists()  # scratch and checkpoints are gone
+    wait_job_dir_removed(settings, job_id)  # scratch and checkpoints are gone
 
 
 def test_a_failing_job_says_why_and_keeps_the_traceback_in_its_log(db, settings, toy_project, worker) -> None:
@@ -100,7 +101,30 @@ def test_a_running_job_cancels_within_seconds_and_leaves_no_artifact(db, setting
     took = dt.datetime.fromisoformat(job["finished_at"]) - asked
     assert took < dt.timedelta(seconds=60)  # cooperative: the next should_stop() check, not the end of training
     assert artifact_rows(db) == [] and published(settings) == []
-    assert not (settings.jobs_dir / str(job_id)).exists()
+    wait_job_dir_removed(settings, job_id)
+
+
+@SQLITE_ONLY
+def test_a_finished_job_folder_goes_after_its_final_status(db, settings, toy_project, worker, monkeypatch) -> None:
+    """The executor records how a job ended, then removes its folder (until that record the folder may be the one
+    of a worker that took the job over), so a test that sees the job finished waits for the folder to go. Here the
+    removal is held back, as a loaded machine can: the status is there, the folder still is, then it goes."""
+    release = threading.Event()
+    clean = executor._clean
+
+    def held(ctx, finished: bool) -> None:  # type: ignore[no-untyped-def]
+        release.wait(60)
+        clean(ctx, finished)
+
+    monkeypatch.setattr(executor, "_clean", held)
+    job_id = submit(db, settings, FAST)
+    worker()
+    try:
+        assert wait_finished(db, job_id)["status"] == "succeeded"
+        assert (settings.jobs_dir / str(job_id)).exists()
+    finally:
+        release.set()
+    wait_job_dir_removed(settings, job_id)
 
 
 @SQLITE_ONLY

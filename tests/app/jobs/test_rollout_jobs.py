@@ -13,7 +13,7 @@ import pytest
 from app.core.config import Settings
 from app.core.db import Database
 from tests.support.app import client_for, make_user
-from tests.support.jobs import MAX_STEPS, wait_finished, wait_for
+from tests.support.jobs import MAX_STEPS, wait_finished, wait_for, wait_job_dir_removed
 
 
 @pytest.fixture
@@ -55,7 +55,7 @@ def test_policy_train_job_lists_its_checkpoint(app, db: Database, settings: Sett
     detail = client.get(f"/api/policies/{pid}").json()
     assert "model.safetensors" in detail["files"] and detail["has_loss_png"]
     assert client.get(f"/api/policies/{pid}/loss.png").headers["content-type"] == "image/png"
-    assert not (settings.jobs_dir / str(job["id"])).exists()  # the job's checkpoint folder went with the job
+    wait_job_dir_removed(settings, job["id"])  # the job's checkpoint folder goes with the job
 
 
 def test_calibrate_job_writes_a_new_mapping_version(app, db: Database, settings: Settings, researcher: str,

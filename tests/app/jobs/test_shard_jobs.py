@@ -12,7 +12,7 @@ from app.core.config import Settings
 from app.core.db import Database
 from app.jobs.service import get_job, list_jobs
 from tests.support.app import client_for
-from tests.support.jobs import MAX_STEPS, wait_finished, wait_for
+from tests.support.jobs import MAX_STEPS, wait_finished, wait_for, wait_job_dir_removed
 
 SMALL = {"modes": "max,adaptive,random", "episodes": 2, "inference_seeds": [0, 1], "vector": 1,
          "max_steps": MAX_STEPS}
@@ -58,7 +58,7 @@ def test_sharded_rollout_job_equals_the_unsharded_one(app, db: Database, setting
     vb = sorted(v["file"] for v in client.get(f"/api/rollouts/{sharded['id']}").json()["videos"])
     assert va == vb and len(va) == len(a["order"])
     assert client.get(f"/api/rollouts/{sharded['id']}/videos/0.mp4").status_code == 200
-    assert not (settings.jobs_dir / str(sharded["id"])).exists()  # shard outputs went with the parent
+    wait_job_dir_removed(settings, sharded["id"])  # shard outputs go with the parent
 
 
 def test_sharded_calibrate_job_chooses_the_unsharded_mapping(app, db: Database, settings: Settings,
