@@ -360,7 +360,19 @@
   function card(title, ...children) { return el("div", { class: "card", style: { marginTop: "16px" } }, el("h2", { text: title }), ...children); }
   function kv(rows) {
     return el("table", { class: "table small kv" }, el("tbody", {}, rows.map(([k, v]) => el("tr", {}, el("td", { text: k }),
-      el("td", {}, typeof v === "string" ? v : el("pre", { class: "mono small", style: { margin: 0, whiteSpace: "pre-wrap" }, text: JSON.stringify(v, null, 1) }))))));
+      el("td", {}, typeof v === "string" || v instanceof Node ? v : el("pre", { class: "mono small", style: { margin: 0, whiteSpace: "pre-wrap" }, text: JSON.stringify(v, null, 1) }))))));
+  }
+  // The execution horizon, a triple's fourth element: "T@N" executes N actions a call, a bare T the run's
+  // default (its action_steps, else the checkpoint's). `dflt`: that default, when the result says it.
+  const bareTriple = (t) => String(t).split("@")[0];
+  function horizon(t, dflt) {
+    if (!t) return "by label";
+    const n = String(t).split("@")[1];
+    return n ? n : (dash(dflt) ? "default" : dflt + " (default)");
+  }
+  function mappingTable(mapping, dflt, id) {
+    return table(["Label", "Triple", "Actions / call"], Object.entries(mapping || {}).map(([lab, t]) => ({ dataset: { label: lab },
+      cells: [lab, bareTriple(t), horizon(t, dflt)] })), { id: id, "data-testid": id });
   }
   function labelChips(hist) {
     const total = Object.values(hist || {}).reduce((a, b) => a + b, 0);
@@ -371,6 +383,7 @@
     const s = v.summary.modes;
     const order = v.summary.order;
     const box = $("ro-result");
+    const dflt = (v.config && v.config.action_steps) || (v.checkpoint && v.checkpoint.action_steps);
     $("ro-sub").textContent = [v.env, "policy " + v.policy, v.classifiers.map((c) => c.name + " = " + c.artifact).join(", ") || "no classifier",
       fmt.int(v.seeds.env.length) + " episodes × " + v.seeds.sample_seeds.length + " inference seed(s)", "code " + v.code_version].join(" · ");
     const time = table(["Mode", "Compute (s)", "Policy (s)", "Classifier + frames (s)", "Fold vs max (time)", "NFE / episode", "NFE / call",
@@ -393,25 +406,25 @@
           n === "max" || dash(diff) ? "–" : fmt.signed(diff, 1)].concat(paired(m.success_vs_max_paired),
           pusht ? [num(m.mean_max_coverage, 3)] : [], [pct(m.oracle_agreement, 0), labelChips(m.label_histogram)]) };
       }), { id: "ro-success-table", "data-testid": "success-table" });
-    const nfe = table(["Mode", "Triple", "Calls / episode", "NFE / call", "NFE / episode", "NFE total", "Fallback rate", "Escalated", "Triples used"], order.map((n) => {
-      const m = s[n];
-      return { dataset: { mode: n }, cells: [m.title, v.modes[n].triple || "by label", num(m.calls_per_episode, 1), num(m.nfe_per_call, 1),
+    const nfe = table(["Mode", "Triple", "Horizon", "Actions / call", "Calls / episode", "NFE / call", "NFE / episode", "NFE total", "Fallback rate", "Escalated", "Triples used"], order.map((n) => {
+      const m = s[n], t = v.modes[n].triple;
+      return { dataset: { mode: n }, cells: [m.title, t ? bareTriple(t) : "by label", horizon(t, dflt), num(m.actions_per_call, 2), num(m.calls_per_episode, 1), num(m.nfe_per_call, 1),
         num(m.nfe_per_episode, 0), pm(m.nfe_total, m.nfe_total_sd, 0), pct(m.fallback_rate), pct(m.escalation_rate), labelChips(m.triple_histogram)] };
-    }), { id: "ro-nfe-table" });
+    }), { id: "ro-nfe-table", "data-testid": "nfe-table" });
     const fr = v.summary.frontier;
     let frontierCard;
     if (fr) {
       const diffCell = (p) => p ? fmt.signed(p.diff_points, 1) + " (" + fmt.signed(p.ci95_points[0], 1) + " to " + fmt.signed(p.ci95_points[1], 1) + ")" : "–";
       const rows = [...new Set(["max", fr.mode].concat(order.filter((n) => !["max", "min", "fixed", "matched"].includes(s[n].kind))))];
-      const vsFront = table(["Mode", "Success", "Diff vs max (paired 95% CI)", "Diff vs frontier (paired 95% CI)", "NFE / episode",
+      const vsFront = table(["Mode", "Success", "Diff vs max (paired 95% CI)", "Diff vs frontier (paired 95% CI)", "Actions / call", "NFE / episode",
         "NFE fold vs frontier", "Compute fold vs frontier", "Compute fold vs max"], rows.map((n) => {
         const m = s[n], vf = m.vs_frontier || {}, f = m.fold_vs_max || {};
         return { dataset: { mode: n }, cells: [m.title, pct(m.success_rate, 1), n === "max" ? "–" : diffCell(m.success_vs_max_paired),
-          diffCell(vf.paired), num(m.nfe_per_episode, 0), fold(vf.nfe_per_episode), fold(vf.compute_s), n === "max" ? "1×" : fold(f.compute_s)] };
+          diffCell(vf.paired), num(m.actions_per_call, 2), num(m.nfe_per_episode, 0), fold(vf.nfe_per_episode), fold(vf.compute_s), n === "max" ? "1×" : fold(f.compute_s)] };
       }), { id: "ro-frontier-table", "data-testid": "frontier-table" });
-      const cands = table(["Uniform budget", "Success", "Diff vs max (points)", "NFE / call", "NFE / episode", "Within tolerance"],
+      const cands = table(["Uniform budget", "Success", "Diff vs max (points)", "Actions / call", "NFE / call", "NFE / episode", "Within tolerance"],
         fr.candidates.map((c) => ({ dataset: { mode: c.mode }, cells: [s[c.mode].title, pct(c.success_rate, 1), fmt.signed(c.diff_points, 1),
-          num(c.nfe_per_call, 1), num(c.nfe_per_episode, 0), c.within ? "yes" : "no"] })), { id: "ro-frontier-candidates" });
+          num(s[c.mode].actions_per_call, 2), num(c.nfe_per_call, 1), num(c.nfe_per_episode, 0), c.within ? "yes" : "no"] })), { id: "ro-frontier-candidates" });
       frontierCard = card("Against the fixed-budget frontier",
         el("p", { id: "ro-frontier", "data-mode": fr.mode, text: "Frontier: " + s[fr.mode].title + ", the cheapest uniform budget within " + fr.tolerance_points +
           " points of max on the same episodes. Fold = the reference's cost / this mode's (above 1×: this mode is cheaper)." }), vsFront, cands);
@@ -432,7 +445,7 @@
         : el("p", { class: "muted", text: "No videos in this run (start it with videos on)." })),
       card("Seeds, configuration, code version", kv([
         ["code version", v.code_version], ["created", fmt.date(v.created_at)], ["env seeds", v.seeds.env[0] + " … " + v.seeds.env[v.seeds.env.length - 1] + " (" + v.seeds.env.length + ")"],
-        ["inference seeds", v.seeds.sample_seeds.join(", ")], ["mapping", v.mapping], ["max triple", v.max_triple], ["options", v.options],
+        ["inference seeds", v.seeds.sample_seeds.join(", ")], ["mapping", mappingTable(v.mapping, dflt, "ro-mapping")], ["max triple", v.max_triple], ["options", v.options],
         ["checkpoint", v.checkpoint], ["classifiers", v.classifiers], ["device / threads / vector", v.device + " / " + v.torch_threads + " / " + v.vector],
         ["wall time", num(v.wall_s, 1) + " s"], ["configuration", v.config]])));
   }
@@ -447,7 +460,8 @@
       s.n_success + "/" + s.episodes, s.passed ? "pass" : "fail", s.kept ? "yes" : "no"] }));
     const written = e.written ? "written as mapping version " + e.written.mapping_version + " of " + e.written.artifact + " (was " + e.written.previous_version + ")" : "dry run: not written";
     $("ro-result").replaceChildren(
-      card("New mapping", el("p", { id: "ro-written", text: written }), kv([["mapping", e.mapping], ["base mapping", e.base_mapping], ["max triple", e.max_triple]])),
+      card("New mapping", el("p", { id: "ro-written", text: written }), kv([["mapping", mappingTable(e.mapping, (e.options || {}).action_steps, "ro-mapping")],
+        ["base mapping", mappingTable(e.base_mapping, (e.options || {}).action_steps, "ro-base-mapping")], ["max triple", e.max_triple]])),
       card("Evidence per label", el("p", { class: "small muted", text: "All labels at max on the validation seeds: " + b.n_success + "/" + b.episodes + " successes (" + pct(b.success_rate) + "). Each candidate ran with the other labels at max; the first within the tolerance was chosen (✓ within, ✗ not)." }),
         table(["Label", "Base", "Chosen", "Calls at max", "Tried (successes / episodes)", "Why"], rows, { id: "ro-evidence" })),
       card("Whole new mapping", e.combined ? el("p", { text: "success " + pct(e.combined.success_rate) + " (" + e.combined.n_success + "/" + e.combined.episodes + "), NFE per call " + num(e.combined.nfe_per_call, 1) }) : el("p", { class: "muted", text: "not verified" })),

@@ -16,8 +16,10 @@ from tests.support.app import client_for, make_user
 from tests.support.browser import PASSWORD, rollout_page
 from tests.support.jobs import MAX_STEPS, wait_finished
 from tests.support.paths import OUTPUT_DIR, ROOT
+from tests.support.runtime import MAPPING
 
 pytestmark = [pytest.mark.browser]
+FIXED_AT_4 = "1:euler:ode:euler@4"  # a fixed mode with its own execution horizon
 
 
 def _run_job(client, db: Database, worker, kind: str, params: dict) -> int:  # type: ignore[no-untyped-def]
@@ -43,9 +45,11 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
     refused = client.post("/api/jobs", json={"kind": "calibrate", "params": {
         "policy": policy_id, "classifier": lift_id, "episodes": 2}})
     assert refused.status_code == 422 and "params.classifier: artifact" in refused.text, refused.text
+    # label I and one fixed mode carry an execution horizon (4 actions a call; the tiny policy's default is 8)
     job_id = _run_job(client, db, worker, "rollout", {
-        "policy": policy_id, "classifiers": [artifact_id], "modes": "max,min,adaptive,oracle,random,matched",
-        "episodes": 2, "vector": 2, "max_steps": MAX_STEPS, "video": True, "video_episodes": 1, "video_size": 64})
+        "policy": policy_id, "classifiers": [artifact_id], "mapping": {**MAPPING, "I": f"{MAPPING['I']}@4"},
+        "modes": f"max,min,adaptive,oracle,random,matched,fixed:{FIXED_AT_4}", "episodes": 2, "vector": 2,
+        "max_steps": MAX_STEPS, "video": True, "video_episodes": 1, "video_size": 64})
     view = client.get(f"/api/rollouts/{job_id}").json()
     modes = view["order"]
     assert modes[0].startswith("adaptive:cnn-") and {"max", "min", "oracle"} <= set(modes)
@@ -76,7 +80,8 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
             "rs => rs.map(r => r.dataset.mode)")
         assert front_rows[0] == "max" and front["mode"] in front_rows
         assert {m for m in modes if m.startswith(("adaptive:", "random:"))} | {"oracle"} <= set(front_rows)
-        assert page.locator("#ro-frontier-candidates tbody tr").count() == len(front["candidates"]) == 3
+        assert page.locator("#ro-frontier-candidates tbody tr").count() == len(front["candidates"]) == 4
+        _check_horizons(page, view)
         max_row = page.locator("[data-testid=time-table] tbody tr[data-mode=max] td")
         assert max_row.nth(4).inner_text() == "1×"
         # the paired comparison: none for max itself; "lo to hi" and "won / lost (p ...)" for the others
@@ -149,6 +154,21 @@ def test_rollout_job_result_page(app, db: Database, settings: Settings, worker, 
         assert params["shards"] == 2 and client.get(f"/api/jobs?parent={second}").json()[0]["kind"] == "rollout-shard"
 
 
+def _check_horizons(page, view: dict) -> None:  # type: ignore[no-untyped-def]
+    """Wherever the result page shows a mode's triple or the mapping, it shows the actions per call too."""
+    summary = view["summary"]["modes"]
+    cells = {name: page.locator(f"[data-testid=nfe-table] tbody tr[data-mode='{name}'] td").all_inner_texts()
+             for name in ("max", f"fixed:{FIXED_AT_4}", view["order"][0])}
+    fixed = cells[f"fixed:{FIXED_AT_4}"]
+    assert fixed[1:4] == ["1:euler:ode:euler", "4", f"{summary[f'fixed:{FIXED_AT_4}']['actions_per_call']:.2f}"]
+    assert cells["max"][2] == "8 (default)" and cells[view["order"][0]][1:3] == ["by label", "by label"]
+    candidate = page.locator(f"#ro-frontier-candidates tbody tr[data-mode='fixed:{FIXED_AT_4}'] td").all_inner_texts()
+    assert candidate[3] == fixed[3]
+    mapping = {row[0]: row[1:] for row in page.locator("[data-testid=ro-mapping] tbody tr").evaluate_all(
+        "rs => rs.map(r => [...r.cells].map(c => c.innerText))")}
+    assert mapping["I"] == [MAPPING["I"], "4"] and mapping["C"] == [MAPPING["C"], "8 (default)"]
+
+
 def test_calibration_page_shows_evidence_and_back_off(app, db: Database, settings: Settings, worker, policy_id: str,
                                                       artifact_id: str, server: str, chromium) -> None:  # type: ignore[no-untyped-def]
     client = client_for(app, make_user(db, "cara", "researcher", PASSWORD))
@@ -161,6 +181,9 @@ def test_calibration_page_shows_evidence_and_back_off(app, db: Database, setting
     with rollout_page(chromium, server, "cara") as (page, errors, open_result):
         open_result(job_id)
         assert page.locator("#ro-evidence tbody tr").count() == len(evidence["labels"])
+        mapping = page.locator("[data-testid=ro-mapping] tbody tr")  # label, triple, actions per call
+        assert mapping.count() == len(evidence["mapping"]) and mapping.first.locator("td").nth(2).inner_text() == (
+            f"{evidence['options']['action_steps']} (default)")
         assert f"margin 1 SE (floor {100 * evidence['floor']:.1f}%)" in page.locator("#ro-sub").inner_text()
         assert page.locator("#ro-backoff tbody tr").count() == len(evidence["backoff"] or [])
         if not evidence["backoff"]:  # the tiny policy rarely needs one: the card says why there is none
