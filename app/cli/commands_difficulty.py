@@ -1,5 +1,6 @@
 """`dasip difficulty record` (a policy's own episodes, with simulator state) and `dasip difficulty label`
-(per-frame budget labels from replaying those states with the cheap and the costly triple).
+(per-frame budget labels from replaying those states with the cheap and the costly triple; with --project, the
+labels then become that project's suggester, as `dasip suggestions import-difficulty` makes them).
 
 Thin: policy.runtime.difficulty and policy.runtime.recording do the work (docs/runtime.md, "The difficulty
 signal"); policy.runtime is imported inside the commands (it loads torch).
@@ -11,8 +12,10 @@ from pathlib import Path
 
 import typer
 
-from app.cli.groups import CliError, check_output_dir, check_output_file, root
+from app.cli.commands_suggestions import DISPLAY_HELP, import_difficulty_file, parse_map
+from app.cli.groups import CliError, check_output_dir, check_output_file, database, root
 from app.cli.options import cli_message, config_options
+from app.services import difficulty_suggestions as difficulty_service
 from policy.runtime.difficulty import DifficultyConfig
 
 difficulty = typer.Typer(help="A difficulty signal from the policy itself: per-frame budget labels.",
@@ -69,6 +72,11 @@ def label_command(
     ckpt: Path = typer.Option(..., "--ckpt", help="Policy checkpoint folder."),
     store: Path = typer.Option(..., "--store", help="Episode store with sim_state (dasip difficulty record)."),
     out: Path = typer.Option(..., "--out", help="Labels file: OUT.json and OUT.csv are written."),
+    project: str = typer.Option(None, "--project", help="Then import the labels as this project's suggester "
+                                "(its episodes: `dasip import` of the same store)."),
+    map_text: str = typer.Option(None, "--map", help="With --project: file key -> project letter (keys: L, H, or "
+                                 "a phase_budget such as C+); default L=L,H=H"),
+    display: str = typer.Option(None, "--display", help=f"With --project: when annotators see it: {DISPLAY_HELP}"),
     quiet: bool = typer.Option(False, "--quiet", help="No progress and no table."),
 ) -> None:
     """Replay every --every-th recorded state with the cheap and the costly triple (shared noise) and label
@@ -77,6 +85,12 @@ def label_command(
     from policy.runtime.difficulty import measure_difficulty, write_labels
 
     check_output_file(out, "--out")
+    mapping = parse_map(map_text)
+    if project is None and (mapping is not None or display is not None):
+        raise CliError("--map and --display say how to import the labels: give --project too")
+    if project is not None:  # refused now, not after minutes of replays
+        with database() as db:
+            difficulty_service.check_import(db, project, mapping, display)
     tell = None if quiet else (lambda fraction, message: typer.echo(f"  {100 * fraction:5.1f}%  {message}", err=True))
     try:
         doc = measure_difficulty(settings, str(ckpt), str(store), progress=tell)
@@ -86,6 +100,8 @@ def label_command(
     if not quiet:
         typer.echo(summary_table(doc))
     typer.echo("wrote " + ", ".join(str(p) for p in paths))
+    if project is not None:
+        import_difficulty_file(paths[0], project, mapping, display)
 
 
 def summary_table(doc: dict) -> str:  # type: ignore[type-arg]

@@ -111,7 +111,7 @@ def refresh_cmd(
         _compute(db, settings, project, state["artifact"]["id"], inline, quiet)
 
 
-def _parse_map(text: str | None) -> dict[str, str] | None:
+def parse_map(text: str | None) -> dict[str, str] | None:
     if not text:
         return None
     out = {}
@@ -135,13 +135,18 @@ def import_difficulty_cmd(
 ) -> None:
     """Make the policy's difficulty labels the project's suggester: rows matched to frames by episode and step,
     confidence = the share of the replayed seeds that agree; an attached artifact is detached."""
+    import_difficulty_file(file, project, parse_map(map_text), display)
+
+
+def import_difficulty_file(file: Path, project: str, mapping: dict[str, str] | None, display: str | None) -> None:
+    """Read a labels file and make it the project's suggester; prints what matched (also `dasip difficulty label
+    --project`, right after it wrote the file)."""
     from policy.runtime.difficulty import read_labels
 
     try:
         doc = read_labels(file)
     except (ValueError, csv.Error) as exc:  # DifficultyError is a ValueError; so is a file that is not UTF-8
         raise CliError(str(exc) if str(file) in str(exc) else f"{file}: {exc}") from None
-    mapping = _parse_map(map_text)
     with database() as db:
         r = difficulty_service.import_difficulty(db, project, doc, user_id=None, file_name=file.name,
                                                  mapping=mapping, display=display)

@@ -172,14 +172,27 @@ def _describe(doc: Mapping[str, Any], file_name: str | None, mapping: Mapping[st
             "map": dict(mapping), **counts, "imported_at": utcnow().isoformat()}
 
 
+def _check_display(display: str | None) -> None:
+    if display is not None and display not in {d.value for d in SuggestionDisplay}:
+        raise Invalid(f"display: {display!r} is not one of {', '.join(d.value for d in SuggestionDisplay)}")
+
+
+def check_import(db: Database, project_name: str, mapping: Mapping[str, str] | None = None,
+                 display: str | None = None) -> None:
+    """Refuse what `import_difficulty` would refuse before it reads a row (an unknown project, a map or display
+    it cannot use), for a caller about to spend minutes measuring the labels it will import."""
+    _check_display(display)
+    with db.read() as session:
+        _check_map(get_project(session, project_name), mapping)
+
+
 def import_difficulty(db: Database, project_name: str, doc: Mapping[str, Any], *, user_id: int | None,
                       file_name: str | None = None, mapping: Mapping[str, str] | None = None,
                       display: str | None = None) -> dict[str, Any]:
     """Make the labels document (`policy.runtime.difficulty.read_labels`, or the same fields as JSON) the
     project's suggester, in one transaction; returns the counts: rows, matched, unmatched, unmapped, written."""
     rows = _rows(doc)
-    if display is not None and display not in {d.value for d in SuggestionDisplay}:
-        raise Invalid(f"display: {display!r} is not one of {', '.join(d.value for d in SuggestionDisplay)}")
+    _check_display(display)
     env = doc.get("env") if isinstance(doc.get("env"), str) else None
 
     def tx(session: Session) -> dict[str, Any]:

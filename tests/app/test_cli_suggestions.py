@@ -123,6 +123,35 @@ def test_import_difficulty_json_and_csv(db, two_projects, cli_env, tmp_path) -> 
         "detached the policy's difficulty labels of labels.csv from project lh (18 suggestions removed)")
 
 
+def test_difficulty_label_imports_into_a_project(db, two_projects, cli_env, tmp_path, monkeypatch,
+                                                 capsys) -> None:  # type: ignore[no-untyped-def]
+    """`dasip difficulty label --project P`: the labels written, then P's suggester, in one command. The replays
+    are tests/policy/runtime/test_difficulty.py's; here the measurement is the toy store's labels document."""
+    from policy.runtime import difficulty
+
+    measured: list[str] = []
+    monkeypatch.setattr(difficulty, "measure_difficulty", lambda *a, **k: measured.append("run") or toy_labels())
+    label = ["difficulty", "label", "--ckpt", str(tmp_path / "ckpt"), "--store", str(tmp_path / "rec"), "--quiet"]
+    out = dasip(*label, "--out", str(tmp_path / "labels"), "--project", "lh", "--display", "hidden")
+    assert out.splitlines()[-1] == ("labels.json: 18 of 80 rows matched a frame of project lh (62 did not); 18 of "
+                                    "18 frames suggest the policy's difficulty label (H=6 L=12, mean confidence "
+                                    "0.8333)")
+    show = dasip("suggestions", "show", "--project", "lh")
+    assert "the policy's difficulty labels of labels.json" in show and "display hidden" in show
+    assert "suggest the policy's difficulty label" in dasip(*label, "--out", str(tmp_path / "ince"), "--project",
+                                                              "ince", "--map", "c+=c")
+    # refused before any replay: an unknown project, a map or display the import cannot use, or no project
+    for extra, fragment in ((["--project", "nope"], "no project named 'nope'"),
+                            (["--project", "ince"], "the difficulty labels are L and H"),
+                            (["--project", "lh", "--map", "c+=q"], "not one of the project's letters"),
+                            (["--project", "lh", "--display", "sometimes"], "display: 'sometimes'"),
+                            (["--map", "c+=c"], "give --project too")):
+        code, err = run_main(monkeypatch, capsys, *label, "--out", str(tmp_path / "refused"), *extra)
+        assert code == 2, (extra, err)
+        assert_one_line(err, fragment)
+    assert len(measured) == 2 and not (tmp_path / "refused.json").exists()
+
+
 def assert_one_line(err: str, *fragments: str) -> None:
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: "), err
