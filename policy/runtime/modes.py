@@ -7,7 +7,7 @@
     oracle             the privileged phase from the simulator picks the triple
     random             one per reference: labels drawn from the reference run's label histogram (random:NAME)
     matched            one per reference: the single grid triple whose NFE is closest to the reference run's
-                       mean NFE per call (matched:NAME)
+                       mean NFE per call, executing the reference's mean actions per call (matched:NAME)
     frontier           the fixed-budget frontier: one fixed:T mode per triple of FRONTIER_GRID (and max), so the
                        summary can name the cheapest uniform budget that does as well as max; with the run's
                        frontier_action_steps, each grid triple also at those actions per call (fixed:T@N)
@@ -154,6 +154,16 @@ def matched_triple(mean_nfe: float, candidates: Iterable[Triple] = ABLATION_GRID
     if not pool:
         raise RuntimeConfigError("matched mode: no candidate triples")
     return min(pool, key=lambda t: (abs(t.nfe - mean_nfe), t.nfe, t.mode == "sde", LAST_STEPS.index(t.last), str(t)))
+
+
+def matched_horizon(calls: int, actions: int | None, default: int) -> int:
+    """The actions per call of a matched mode: its reference's mean over calls (`actions`: the horizons its calls
+    executed, summed), to the nearest integer, so both run about as many calls per episode; 0 (the policy's
+    default) when that is the default or the reference's horizons are not known."""
+    if not calls or actions is None:
+        return 0
+    n = max(1, round(actions / calls))
+    return 0 if n == int(default) else n
 
 
 def label_histogram(labels: Iterable[str | None]) -> dict[str, int]:

@@ -39,7 +39,7 @@ from policy.runtime.config import (
 )
 from policy.runtime.controller import ClassifierSource, Controller, EpisodeState, OracleSource, RandomSource
 from policy.runtime.errors import RolloutCancelled, RuntimeConfigError
-from policy.runtime.modes import ABLATION_GRID, ModeSpec, label_histogram, matched_triple
+from policy.runtime.modes import ABLATION_GRID, ModeSpec, label_histogram, matched_horizon, matched_triple
 from policy.runtime.protocol import ClassifierSpec
 from policy.runtime.results import RESULT_FORMAT, RESULT_VERSION, code_version, now_iso, summarise
 from policy.runtime.shards import reference_stats
@@ -274,16 +274,22 @@ DERIVED_KINDS = ("random", "matched")  # modes that follow a reference mode's la
 
 def _derived(cfg: RolloutConfig, plan: _Plan, mode: ModeSpec, stats: Mapping[str, Any],
              ) -> tuple[Triple | None, dict[str, float] | None, dict[str, Any]]:
-    """random: the reference's label histogram; matched: the triple nearest its mean NFE per call."""
+    """random: the reference's label histogram; matched: the triple nearest its mean NFE per call, at the
+    reference's mean actions per call (a mapping's horizons change its calls per episode, so NFE per episode
+    compares fairly only at the same call rate). A `matched_candidates` triple with its own horizon keeps it."""
     if mode.kind == "random":
         histogram = dict(stats["labels"])
         return mode.triple, histogram, {"label_histogram": histogram}
     mean_nfe = stats["nfe"] / max(stats["calls"], 1)
-    pool = ([Triple.parse(t) for t in cfg.matched_candidates]
-            if cfg.matched_candidates else [*ABLATION_GRID, *_reference_mapping(plan, mode).values(),
-                                            MIN_TRIPLE, plan.max_triple])
+    # the mapping's triples without their horizons: the horizon is the reference's, set below
+    defaults = (*ABLATION_GRID, *_reference_mapping(plan, mode).values(), MIN_TRIPLE, plan.max_triple)
+    pool = [Triple.parse(t) for t in cfg.matched_candidates] if cfg.matched_candidates else [t.sampler for t in defaults]
     pool = [t for t in pool if t.nfe <= plan.max_triple.nfe] or pool
-    return matched_triple(mean_nfe, pool), None, {"reference_mean_nfe_per_call": mean_nfe}
+    chosen, actions = matched_triple(mean_nfe, pool), stats.get("actions")
+    if not chosen.action_steps:
+        chosen = chosen.with_action_steps(matched_horizon(stats["calls"], actions, plan.policy.config.n_action_steps))
+    per_call = actions / stats["calls"] if actions is not None and stats["calls"] else None
+    return chosen, None, {"reference_mean_nfe_per_call": mean_nfe, "reference_actions_per_call": per_call}
 
 
 def run_rollouts(config: RolloutConfig | Mapping[str, Any], policy: Any,

@@ -105,15 +105,18 @@ def shard_config(cfg: C, shard: Shard) -> C:
 
 
 def reference_stats(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """What random and matched take from their reference mode's episodes: label counts, calls and NFE.
+    """What random and matched take from their reference mode's episodes: label counts, calls, NFE and the
+    actions its calls executed (their horizons, summed; None when a log lacks them).
 
     Counts add up over disjoint episodes, so the stats of pooled shards are those of the whole run."""
     labels: dict[str, int] = {}
     for e in episodes:
         for lab, n in (e.get("labels") or {}).items():
             labels[lab] = labels.get(lab, 0) + int(n)
+    horizons = [(e.get("log") or {}).get("actions") for e in episodes]
     return {"labels": dict(sorted(labels.items())), "calls": int(sum(e["calls"] for e in episodes)),
-            "nfe": int(sum(e["nfe"] for e in episodes))}
+            "nfe": int(sum(e["nfe"] for e in episodes)),
+            "actions": None if any(h is None for h in horizons) else int(sum(sum(h) for h in horizons))}
 
 
 

@@ -118,6 +118,35 @@ def test_rollout_reports_calls_and_nfe_per_episode_for_horizon_modes(ckpt: Path)
     assert "fixed:1:euler:ode:none@4" in cand
 
 
+def test_matched_horizon_is_the_references_mean_actions_per_call() -> None:
+    from policy.runtime.modes import matched_horizon
+    from policy.runtime.shards import reference_stats
+
+    assert matched_horizon(10, 40, 8) == 4 and matched_horizon(3, 4 + 4 + 8, 8) == 5  # 5.33: the nearest
+    assert matched_horizon(10, 80, 8) == 0  # the policy's default is written as no horizon
+    assert matched_horizon(0, 0, 8) == 0 and matched_horizon(5, None, 8) == 0
+    eps = [{"calls": 2, "nfe": 2, "labels": {"I": 2}, "log": {"actions": [3, 5]}},
+           {"calls": 1, "nfe": 4, "labels": {"C": 1}, "log": {"actions": [4]}}]
+    assert reference_stats(eps) == {"labels": {"C": 1, "I": 2}, "calls": 3, "nfe": 6, "actions": 12}
+    assert reference_stats([*eps, {"calls": 1, "nfe": 1, "labels": {}}])["actions"] is None
+
+
+def test_matched_runs_at_the_horizon_its_reference_ran(ckpt: Path) -> None:
+    """A mapping with a horizon per label: the oracle's calls execute 2..6 actions; matched takes the triple
+    nearest the oracle's NFE per call (the mapping's horizons stripped) at the oracle's mean actions per call,
+    so the two make about as many calls per episode and their NFE per episode compares."""
+    res = run_rollouts(RolloutConfig(env="pusht", modes="oracle,matched", mapping=ORACLE_MAPPING, episodes=2,
+                                     vector=2, max_steps=24), str(ckpt))
+    oracle = res["modes"]["oracle"]
+    calls = sum(e["calls"] for e in oracle["episodes"])
+    actions = sum(sum(e["log"]["actions"]) for e in oracle["episodes"])
+    matched = res["modes"]["matched:oracle"]
+    assert matched["reference_actions_per_call"] == pytest.approx(actions / calls)
+    triple = Triple.parse(matched["triple"])
+    assert triple.action_steps == round(actions / calls) != 8, matched["triple"]
+    assert all(n == triple.action_steps for e in matched["episodes"] for n in e["log"]["actions"])
+
+
 def test_horizons_beyond_the_checkpoint_are_refused_before_any_episode(ckpt: Path) -> None:
     base = {"env": "pusht", "episodes": 1, "max_steps": 4}
     for extra, match in (({"modes": "fixed:1:euler:ode@16"}, "modes: 1:euler:ode:none@16 executes 16 actions"),
