@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -24,6 +25,11 @@ from sqlmodel import Session
 
 from app.core.auth_cache import EPOCH_FILE, AuthCache
 from app.core.config import Settings
+
+try:
+    import fcntl
+except ImportError:  # not on Windows
+    fcntl = None  # type: ignore[assignment]
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -84,6 +90,34 @@ def _retryable(exc: Exception) -> bool:
     return False
 
 
+class _WriterFileLock:
+    """An exclusive flock on `<database file>.write-lock`, held for one write transaction (callers hold the
+    process's own write lock first, so one thread of a process takes it at a time). No file (an in-memory
+    database, a folder that cannot be written, a platform without fcntl): a no-op, and SQLite's busy_timeout
+    alone orders the writers, as before."""
+
+    def __init__(self, url: str) -> None:
+        self._fd: int | None = None
+        self._pid = 0
+        memory = url in ("sqlite://", "sqlite:///:memory:")
+        self._path = None if memory or fcntl is None else Path(url.removeprefix("sqlite:///") + ".write-lock")
+
+    def __enter__(self) -> None:
+        # a forked child must open its own: an inherited descriptor shares the parent's lock
+        if self._path is not None and (self._fd is None or self._pid != os.getpid()):
+            try:
+                self._fd, self._pid = os.open(self._path, os.O_RDWR | os.O_CREAT, 0o600), os.getpid()
+            except OSError as exc:
+                log.warning("no writer lock file %s (%s): SQLite's busy handler orders the writers", self._path, exc)
+                self._path = None
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_EX)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+
+
 class Database:
     """One engine per URL. `read()` for plain reads, `write()` / `run_write()` for every change."""
 
@@ -97,6 +131,10 @@ class Database:
         # SQLite's busy handler, which polls with growing sleeps and starves some waiters for seconds.
         # busy_timeout still covers writers in other processes (the CLI, a job worker).
         self._write_lock = threading.Lock() if self.is_sqlite else None
+        # Writers in other processes (`dasip serve --workers N`, the job worker, the CLI) queue on a file lock
+        # beside the database: a blocked flock wakes the moment it is released, where SQLite's busy handler
+        # sleeps and polls (its waits, up to seconds, were the p99 of two server processes).
+        self._file_lock = _WriterFileLock(url) if self.is_sqlite else None
         # Per-database caches of things that never change once written (e.g. an episode's frame list).
         self.cache: dict[str, dict] = {}
         # Verified logins of this process (app.core.auth_cache); the epoch file lives in the data dir.
@@ -116,7 +154,8 @@ class Database:
     def write(self) -> Iterator[Session]:
         """One transaction: committed when the block ends, rolled back on any exception."""
         lock = self._write_lock or contextlib.nullcontext()
-        with lock, Session(self._write_engine, expire_on_commit=False) as session:
+        file_lock = self._file_lock or contextlib.nullcontext()
+        with lock, file_lock, Session(self._write_engine, expire_on_commit=False) as session:
             try:
                 yield session
                 session.commit()
