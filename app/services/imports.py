@@ -68,6 +68,10 @@ def _store_name(source: Path) -> str:
     return stem
 
 
+# The tables an import fills; their planner statistics are refreshed after it (Database.refresh_statistics).
+IMPORTED_TABLES = ("episode", "frame", "frame_slot", "consensus")
+
+
 def import_path(
     db: Database,
     settings: Settings,
@@ -111,12 +115,14 @@ def import_path(
             return _insert_import(session, project_name, create, batch)
 
         # With `create`, two imports may race to create the same project: the loser runs again and finds it.
-        return db.run_write(tx, attempts=3 if create else 1)
+        result = db.run_write(tx, attempts=3 if create else 1)
     except BaseException:
         shutil.rmtree(dest, ignore_errors=True)
         for path in new_files:
             path.unlink(missing_ok=True)
         raise
+    db.refresh_statistics(IMPORTED_TABLES)
+    return result
 
 
 def _read_source(source: Path, dest: Path, every: int, adaptive: bool, label: str, say: Progress) -> tuple:

@@ -106,3 +106,25 @@ def test_upload_with_create_makes_the_project_in_the_same_transaction(app, db, s
     r = res.post("/api/projects/other/imports", files={"file": ("toy.zip", io.BytesIO(zip_folder(toy_store)))})
     assert r.status_code == 404
     assert upload("toy.zip", b"x", "Bad Name").status_code == 404  # not a project name
+
+
+def test_an_import_refreshes_the_planner_statistics(db, settings, toy_project, backend) -> None:
+    """PostgreSQL plans the queue's queries from statistics; without them a new project's `next` scans every
+    frame per candidate (Database.refresh_statistics). SQLite needs none."""
+    from sqlalchemy import text
+
+    from app.services.imports import IMPORTED_TABLES, import_path
+    from tests.support.app import write_toy_store
+
+    if backend == "sqlite":
+        return
+    query = ("SELECT relname, coalesce(last_analyze, last_autoanalyze) IS NOT NULL FROM pg_stat_user_tables "
+             "WHERE relname IN ('episode', 'frame', 'frame_slot', 'consensus')")
+    with db.write() as session:  # forget what earlier tests' imports left in the statistics views
+        session.execute(text("SELECT pg_stat_reset_single_table_counters(relid) FROM pg_stat_user_tables "
+                             "WHERE relname IN ('episode', 'frame', 'frame_slot', 'consensus')"))
+    with db.read() as session:
+        assert not any(dict(session.execute(text(query)).all()).values())
+    import_path(db, settings, "toy", write_toy_store(settings.data_dir / "again"), every=5, adaptive=False)
+    with db.read() as session:
+        assert dict(session.execute(text(query)).all()) == {table: True for table in IMPORTED_TABLES}
