@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import AsyncIterator
+
+import anyio.to_thread
 from fastapi import FastAPI
 
 from app.api.errors import ERROR_RESPONSES, install_error_handlers, install_openapi
@@ -87,6 +91,13 @@ def _routers() -> list:
     ]
 
 
+@contextlib.asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    # The routes' blocking work (sync endpoints, run_in_threadpool) shares anyio's default limiter.
+    anyio.to_thread.current_default_thread_limiter().total_tokens = app.state.settings.threads_per_process
+    yield
+
+
 def create_app(settings: Settings | None = None, *, run_migrations: bool = True) -> FastAPI:
     settings = settings or get_settings()
     if run_migrations:
@@ -98,6 +109,7 @@ def create_app(settings: Settings | None = None, *, run_migrations: bool = True)
         redoc_url=None,
         openapi_url=None,
         responses=ERROR_RESPONSES,
+        lifespan=_lifespan,
     )
     app.state.settings = settings
     app.state.db = get_database(settings)

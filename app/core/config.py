@@ -75,6 +75,10 @@ class Settings:
     # DASIP_ORIGINS: origins besides the request's own host that may send a login (e.g. https://studio.example
     # when a proxy rewrites the Host header).
     origins: tuple[str, ...] = ()
+    # DASIP_REQUEST_THREADS: threads per server process for the routes' blocking work (database transactions);
+    # 0 (the default): 40 on SQLite (anyio's default; its writers queue on a lock anyway), 8 on PostgreSQL,
+    # where 40 concurrent transactions per process cost more in contention than they win (docs/results.md).
+    request_threads: int = 0
     extra: dict[str, str] = field(default_factory=dict)
 
     @property
@@ -101,6 +105,10 @@ class Settings:
     def is_sqlite(self) -> bool:
         return self.database_url.startswith("sqlite")
 
+    @property
+    def threads_per_process(self) -> int:
+        return self.request_threads or (40 if self.is_sqlite else 8)
+
     @classmethod
     def from_env(cls) -> Settings:
         data_dir = Path(_env("DASIP_DATA_DIR", "./dasip-data")).expanduser().resolve()
@@ -119,6 +127,7 @@ class Settings:
             body_max_bytes=_env_int("DASIP_BODY_MAX_BYTES", 1024**2, 1024),
             trusted_proxies=_env_proxies("DASIP_TRUSTED_PROXIES"),
             origins=_env_origins("DASIP_ORIGINS"),
+            request_threads=_env_int("DASIP_REQUEST_THREADS", 0, 0, 1000),
         )
 
 
