@@ -74,6 +74,13 @@ DEFAULT_COSTS: dict[str, dict[str, Cost]] = {
         "frame_ms": Cost(35.0, "default: an 84 px robosuite camera frame for the classifier"),
         "video_ms_per_step": Cost(40.0, "default: a 256 px robosuite camera frame, and its encoding"),
     },
+    "can": {
+        "policy_ms_per_nfe": Cost(2.0, "default: the Push-T figure (no Can run measured here yet)"),
+        "calls_per_episode": Cost(16.0, "default: repo-can_lowdim, about 125 steps an episode, 8 actions a call"),
+        "sim_ms_per_step": Cost(20.0, "default: robosuite PickPlaceCan, low-dim observation, at load 3-5"),
+        "frame_ms": Cost(35.0, "default: the Lift figure for an 84 px robosuite camera frame"),
+        "video_ms_per_step": Cost(40.0, "default: the Lift figure for a 256 px robosuite frame, and its encoding"),
+    },
 }
 DEFAULT_OVERHEAD = Cost(10.0, "default: loading the checkpoint and classifiers, making the envs, writing plots")
 DEFAULT_CLASSIFIER_MS = 2.0  # per call, when neither an earlier run nor the manifest's latency has a figure
