@@ -38,7 +38,7 @@ def read_if_cached(path: Path) -> bytes | None:
         buf = bytearray(size)
         try:
             n = os.preadv(fd, [buf], 0, flag) if size else 0
-        except (BlockingIOError, OSError):  # not cached (EAGAIN), or a file system without the flag
+        except OSError:  # not cached (EAGAIN: BlockingIOError), or a file system without the flag
             return None
         return bytes(buf) if n == size else None
     finally:

@@ -47,7 +47,7 @@ class _Plan:
     order: tuple[str, ...]  # rendered names in text order (positional paramstyles)
     binds: dict[str, _Bind]  # by rendered name
     columns: tuple[Any, ...]  # the selected columns (SQL types), converters made from them at the first run
-    results: tuple[Converter, ...] | None
+    results: tuple[Converter, ...] | None  # () where no column needs one
     texts: dict[tuple[int, ...], str]  # the text for each combination of expanding list lengths
 
 
@@ -169,8 +169,9 @@ class Prepared:
             rowcount = cursor.rowcount
             if plan.results is None and description is not None:
                 # some converters depend on the driver's type code of the column (psycopg's numerics)
-                plan.results = tuple(_converter(c.type, conn.dialect, "result", d[1])
-                                     for c, d in zip(plan.columns, description, strict=False))
+                converters = tuple(_converter(c.type, conn.dialect, "result", d[1])
+                                   for c, d in zip(plan.columns, description, strict=False))
+                plan.results = converters if any(converters) else ()
         except conn.dialect.loaded_dbapi.Error as exc:
             # The errors SQLAlchemy would raise (IntegrityError, OperationalError, ...), so that callers and
             # Database.run_write's retries see the same exceptions on both paths.
@@ -181,6 +182,6 @@ class Prepared:
                                       connection_invalidated=gone, dialect=conn.dialect) from exc
         finally:
             cursor.close()
-        if plan.results and any(plan.results):
+        if plan.results:
             rows = [tuple(f(v) if f else v for f, v in zip(plan.results, row, strict=True)) for row in rows]
         return Rows(rows, rowcount)

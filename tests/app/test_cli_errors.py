@@ -10,15 +10,7 @@ from pathlib import Path
 import pytest
 
 from app.core.config import reset_settings_cache
-from tests.support.cli import run_main
-
-
-def assert_one_line(err: str, *fragments: str) -> None:
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert "Traceback" not in err
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
+from tests.support.cli import assert_one_line, run_main
 
 
 @pytest.fixture

@@ -19,7 +19,7 @@ from app.services import projects
 from app.services.artifacts import import_artifact
 from app.services.imports import import_path
 from policy.runtime.difficulty import write_labels
-from tests.support.cli import run_main
+from tests.support.cli import assert_one_line, run_main
 from tests.support.difficulty import toy_labels
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -150,14 +150,6 @@ def test_difficulty_label_imports_into_a_project(db, two_projects, cli_env, tmp_
         assert code == 2, (extra, err)
         assert_one_line(err, fragment)
     assert len(measured) == 2 and not (tmp_path / "refused.json").exists()
-
-
-def assert_one_line(err: str, *fragments: str) -> None:
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert "Traceback" not in err
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
 
 
 def test_bad_input_is_one_line_and_exit_2(db, two_projects, cli_env, tmp_path, monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]

@@ -21,3 +21,12 @@ def run_main(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
     finally:
         reset_settings_cache()
     return int(exit_info.value.code or 0), capsys.readouterr().err
+
+
+def assert_one_line(err: str, *fragments: str) -> None:
+    """A refused command's stderr: one `error: ...` line holding every fragment, no traceback."""
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert "Traceback" not in err
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
